@@ -1,0 +1,69 @@
+"""What to quantize and how: one validated dataclass per compile.
+
+`bits` names the scheme the way the paper does (W4A8 = int4 weights, int8 activations; A16 means
+weight-only). `layout` selects linears by (region, role) as found from the graph, METHOD.md's
+selective layout being the default: every backbone linear plus the action head's MLPs, while the
+action head's attention projections q/k/v/o stay floating point.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from qvla_compiler.errors import QvlaInputError
+
+BITS = ("w4a8", "w8a8", "w4a4", "w4a16", "w8a16")
+LAYOUTS = ("llm+dit-mlp", "llm", "dit-mlp", "all")
+TARGETS = ("ort-cpu", "qdq")
+WEIGHT_BLOCKS = (0, 32, 64, 128)
+ATTENTION_ROLES = ("q", "k", "v", "o")
+
+# (region, role) pairs each layout quantizes. Roles "other" (embeddings, input/output projections,
+# adaLN modulation, heads) and the vision/io regions always stay float.
+_LAYOUT_SELECTION = {
+    "llm": {("llm", r) for r in (*ATTENTION_ROLES, "mlp")},
+    "dit-mlp": {("action", "mlp")},
+    "all": {("llm", r) for r in (*ATTENTION_ROLES, "mlp")} | {("action", r) for r in (*ATTENTION_ROLES, "mlp")},
+}
+_LAYOUT_SELECTION["llm+dit-mlp"] = _LAYOUT_SELECTION["llm"] | _LAYOUT_SELECTION["dit-mlp"]
+
+
+@dataclasses.dataclass(frozen=True)
+class QuantConfig:
+    bits: str = "w4a8"
+    layout: str = "llm+dit-mlp"
+    weight_block: int = 0  # 0 = one scale per output channel, else blocks of this many along K
+    target: str = "ort-cpu"
+    act_percentile: float = 99.9  # clip activations at this percentile of |x| on the buffer
+    # Weight scale = maxabs / qmax / d, the d with least MSE wins (the official code's grid).
+    clip_divisors: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
+    per_step_scales: bool = False
+    calib_batch: int = 8
+
+    def __post_init__(self):
+        for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS)):
+            if getattr(self, name) not in allowed:
+                raise QvlaInputError(f"{name} must be one of {', '.join(map(str, allowed))}, got {getattr(self, name)!r}")
+        if not 50.0 < self.act_percentile <= 100.0:
+            raise QvlaInputError(f"act_percentile must be in (50, 100], got {self.act_percentile}")
+        if not self.clip_divisors or min(self.clip_divisors) <= 0:
+            raise QvlaInputError("clip_divisors must be positive")
+        if self.target == "ort-cpu" and self.act_bits == 4 and self.weight_block:
+            raise QvlaInputError(
+                "w4a4 with --weight-block has no ONNX Runtime CPU integer kernel; use --weight-block 0 or --target qdq"
+            )
+        if self.calib_batch < 1:
+            raise QvlaInputError("calib_batch must be >= 1")
+
+    @property
+    def weight_bits(self) -> int:
+        return int(self.bits[1])
+
+    @property
+    def act_bits(self) -> int | None:
+        """Activation bits, or None for weight-only schemes (A16 = activations stay float)."""
+        a = int(self.bits.split("a")[1])
+        return None if a == 16 else a
+
+    def selects(self, region: str, role: str) -> bool:
+        return (region, role) in _LAYOUT_SELECTION[self.layout]

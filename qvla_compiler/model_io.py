@@ -1,0 +1,93 @@
+"""Loading and saving ONNX models safely.
+
+Loading validates what a compiler needs before touching the graph: the file is ONNX, its default
+opset is one we support, and external data stays inside the model's folder (a tensor whose
+`location` climbs out with `..` or is absolute would make us read an arbitrary file).
+Saving never leaves a partial file: everything is written into a temporary folder beside the
+destination and renamed into place only once complete.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import onnx
+import onnx_ir as ir
+
+from qvla_compiler.errors import QvlaInputError
+
+SUPPORTED_OPSETS = range(17, 22)  # 17..21; 21 is what --target qdq writes
+_EXTERNAL_DATA_THRESHOLD = 2**31 - 2**26  # leave protobuf headroom below its 2 GiB limit
+
+
+def load_model(path: str | os.PathLike) -> ir.Model:
+    path = Path(path)
+    if not path.is_file():
+        raise QvlaInputError(f"model file not found: {path}")
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+    except Exception as exc:  # onnx raises DecodeError, RuntimeError, ... for garbage input
+        raise QvlaInputError(f"{path} is not a readable ONNX model ({type(exc).__name__})") from exc
+    if not proto.graph.node:
+        raise QvlaInputError(f"{path} is not a readable ONNX model (its graph has no nodes)")
+    opset = next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), None)
+    if opset not in SUPPORTED_OPSETS:
+        raise QvlaInputError(
+            f"{path} uses opset {opset}; qvla supports opsets "
+            f"{SUPPORTED_OPSETS.start}-{SUPPORTED_OPSETS.stop - 1}"
+        )
+    _check_external_data(proto, path.parent)
+    try:
+        return ir.load(str(path))
+    except Exception as exc:
+        raise QvlaInputError(f"{path} could not be loaded: {exc}") from exc
+
+
+def _check_external_data(proto: onnx.ModelProto, folder: Path) -> None:
+    root = folder.resolve()
+    for tensor in _all_tensors(proto.graph):
+        if tensor.data_location != onnx.TensorProto.EXTERNAL:
+            continue
+        location = next((e.value for e in tensor.external_data if e.key == "location"), "")
+        target = (root / location).resolve()
+        if os.path.isabs(location) or not target.is_relative_to(root):
+            raise QvlaInputError(
+                f"external data of tensor {tensor.name!r} points outside the model's folder "
+                f"({location!r}); refusing to read it"
+            )
+        if not target.is_file():
+            raise QvlaInputError(f"external data file {location!r} of tensor {tensor.name!r} is missing")
+
+
+def _all_tensors(graph: onnx.GraphProto):
+    yield from graph.initializer
+    for node in graph.node:
+        for attr in node.attribute:
+            if attr.type == onnx.AttributeProto.TENSOR:
+                yield attr.t
+            for sub in [attr.g] if attr.type == onnx.AttributeProto.GRAPH else list(attr.graphs):
+                yield from _all_tensors(sub)
+
+
+def model_bytes(model: ir.Model) -> int:
+    """Bytes of all initializers (the weights), as stored."""
+    return sum(v.const_value.nbytes for v in model.graph.initializers.values() if v.const_value is not None)
+
+
+def save_model(model: ir.Model, path: str | os.PathLike) -> None:
+    """Atomically write `model` to `path`; weights go to `<name>.data` beside it when > ~2 GB."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    external = model_bytes(model) >= _EXTERNAL_DATA_THRESHOLD
+    data_name = path.name + ".data"
+    staging = Path(tempfile.mkdtemp(prefix=".qvla-", dir=path.parent))
+    try:
+        ir.save(model, staging / path.name, external_data=data_name if external else None)
+        if external:
+            os.replace(staging / data_name, path.parent / data_name)
+        os.replace(staging / path.name, path)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)

@@ -1,0 +1,116 @@
+"""Numerics of symmetric quantization, independent of any graph.
+
+Weights (K, N) as ONNX MatMul stores them (y = x @ W): symmetric integers q in [-2^(b-1), 2^(b-1)-1]
+with w ~= s * q. One scale per output channel (column) or per block of `block` rows along K within
+a column. For each group the scale is s = maxabs / qmax / d for the divisor d in the grid that
+minimises sum((w - s * clip(round(w / s)))^2), the MSE clip search of the official QuantVLA code.
+
+Activations: one static scale per tensor from the `percentile` of |x| over the calibration buffer,
+s = p / qmax. `StreamingAbsHistogram` computes that percentile in bounded memory: a fixed number of
+bins over [0, range); when a larger value arrives the range doubles and pairs of bins merge, which
+is exact because the range is kept a power of two and bin edges stay aligned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+def qrange(bits: int) -> tuple[int, int]:
+    return -(2 ** (bits - 1)), 2 ** (bits - 1) - 1
+
+
+@dataclasses.dataclass
+class QuantizedWeight:
+    q: np.ndarray  # int8 (K, N), values inside qrange(bits)
+    scale: np.ndarray  # float32 (N,) per channel, or (ceil(K / block), N) per block
+    bits: int
+    block: int  # 0 = per output channel
+
+    def dequantize(self) -> np.ndarray:
+        if self.block == 0:
+            return self.q.astype(np.float32) * self.scale[None, :]
+        rows = np.repeat(self.scale, self.block, axis=0)[: self.q.shape[0]]
+        return self.q.astype(np.float32) * rows
+
+
+def quantize_weight(w: np.ndarray, bits: int, block: int = 0, divisors=(0.5, 0.75, 1.0, 1.25, 1.5)) -> QuantizedWeight:
+    w = np.asarray(w, dtype=np.float32)
+    k, n = w.shape
+    lo, hi = qrange(bits)
+    group = k if block == 0 else block
+    groups = -(-k // group)
+    padded = np.zeros((groups * group, n), np.float32)
+    padded[:k] = w
+    g = padded.reshape(groups, group, n)  # zero padding never raises a group's maxabs or its MSE
+    maxabs = np.abs(g).max(axis=1)  # (groups, N)
+    maxabs = np.where(maxabs > 0, maxabs, 1.0)
+    best_err = np.full(maxabs.shape, np.inf, np.float64)
+    best_scale = np.zeros(maxabs.shape, np.float32)
+    for d in divisors:
+        s = (maxabs / hi / d).astype(np.float32)
+        err = ((g - s[:, None, :] * np.clip(np.round(g / s[:, None, :]), lo, hi)) ** 2).sum(axis=1)
+        better = err < best_err
+        best_err = np.where(better, err, best_err)
+        best_scale = np.where(better, s, best_scale)
+    q = np.clip(np.round(g / best_scale[:, None, :]), lo, hi).astype(np.int8).reshape(groups * group, n)[:k]
+    scale = best_scale[0] if block == 0 else best_scale
+    return QuantizedWeight(q=q, scale=scale.astype(np.float32), bits=bits, block=block)
+
+
+def activation_scale(abs_percentile: float, bits: int) -> np.float32:
+    return np.float32(max(float(abs_percentile), 1e-8) / qrange(bits)[1])
+
+
+class StreamingAbsHistogram:
+    """Percentiles of |x| over many arrays without keeping them.
+
+    The range is always a power of two, so two histograms (or one that grew) line up exactly
+    after doubling the narrower one's bin width.
+    """
+
+    def __init__(self, bins: int = 4096):
+        self.bins = bins
+        self.counts = np.zeros(bins, np.int64)
+        self.range = 0.0  # 0 until the first value arrives
+
+    def _grow_to(self, new_range: float) -> None:
+        while self.range < new_range:
+            merged = self.counts.reshape(-1, 2).sum(axis=1)  # bins 2i, 2i+1 -> bin i at twice the width
+            self.counts = np.concatenate([merged, np.zeros(self.bins - merged.size, np.int64)])
+            self.range *= 2.0
+
+    def update(self, x: np.ndarray) -> None:
+        a = np.abs(np.asarray(x, np.float32)).ravel()
+        if a.size == 0:
+            return
+        needed = 2.0 ** np.ceil(np.log2(max(float(a.max()), 2.0**-40) * (1 + 2**-20)))
+        if self.range == 0.0:
+            self.range = needed
+        self._grow_to(needed)
+        hist, _ = np.histogram(a, bins=self.bins, range=(0.0, self.range))
+        self.counts += hist
+
+    def merge(self, other: "StreamingAbsHistogram") -> "StreamingAbsHistogram":
+        out = StreamingAbsHistogram(self.bins)
+        out.range = max(self.range, other.range)
+        for h in (self, other):
+            if h.range:
+                copy = StreamingAbsHistogram(h.bins)
+                copy.counts, copy.range = h.counts.copy(), h.range
+                copy._grow_to(out.range)
+                out.counts += copy.counts
+        return out
+
+    def percentile(self, p: float) -> float:
+        total = int(self.counts.sum())
+        if total == 0:
+            return 0.0
+        cdf = np.cumsum(self.counts)
+        target = p / 100.0 * total
+        i = min(int(np.searchsorted(cdf, target)), self.bins - 1)
+        below = cdf[i - 1] if i > 0 else 0
+        frac = (target - below) / max(self.counts[i], 1)
+        return (i + min(max(frac, 0.0), 1.0)) * self.range / self.bins
