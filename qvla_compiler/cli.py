@@ -1,0 +1,109 @@
+"""qvla-compile: ONNX in, selectively quantized ONNX out.
+
+Exit status: 0 on success; 2 with one line on stderr for bad input; 3 when the compile finished but
+a selected linear did not end on an ONNX Runtime integer kernel (the model is not written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from qvla_compiler.calib_buffer import load_calibration_buffer
+from qvla_compiler.compiler import analyze, compile_model
+from qvla_compiler.config import BITS, LAYOUTS, TARGETS, WEIGHT_BLOCKS, QuantConfig
+from qvla_compiler.errors import QvlaInputError
+from qvla_compiler.model_io import load_model, save_model
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="qvla-compile", description="QuantVLA post-training quantization of an ONNX VLA policy.")
+    p.add_argument("model", help="input ONNX model (never modified)")
+    p.add_argument("--calib", help="calibration buffer: .npz keyed by input name, or a folder of them")
+    p.add_argument("-o", "--output", help="output ONNX model")
+    p.add_argument("--bits", choices=BITS, default="w4a8")
+    p.add_argument("--layout", choices=LAYOUTS, default="llm+dit-mlp")
+    p.add_argument("--weight-block", type=int, choices=WEIGHT_BLOCKS, default=0, help="0 = per output channel")
+    p.add_argument("--target", choices=TARGETS, default="ort-cpu")
+    p.add_argument("--per-step-scales", action=argparse.BooleanOptionalAction, default=False,
+                   help="one static activation scale per denoising step instead of one per layer")
+    p.add_argument("--act-percentile", type=float, default=99.9)
+    p.add_argument("--role-override", action="append", default=[], metavar="PATTERN=ROLE",
+                   help="force the role of linears whose name matches the fnmatch PATTERN")
+    p.add_argument("--report", help="write the compile report (JSON) here")
+    p.add_argument("--explain", action="store_true", help="print the layer-role table and exit without writing a model")
+    return p
+
+
+def _overrides(items: list[str]) -> list[tuple[str, str]]:
+    out = []
+    for item in items:
+        pattern, sep, role = item.rpartition("=")
+        if not sep or not pattern:
+            raise QvlaInputError(f"--role-override expects PATTERN=ROLE, got {item!r}")
+        out.append((pattern, role))
+    return out
+
+
+def explain_table(layers) -> str:
+    rows = [("name", "role", "region", "step", "K", "N")]
+    rows += [(l.name, l.role, l.region, "" if l.step is None else str(l.step), str(l.in_features), str(l.out_features)) for l in layers]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides = _overrides(args.role_override)
+    config = QuantConfig(bits=args.bits, layout=args.layout, weight_block=args.weight_block, target=args.target,
+                         per_step_scales=args.per_step_scales, act_percentile=args.act_percentile)
+    model = load_model(args.model)
+    if args.explain:
+        layers = analyze(model, overrides)
+        print(explain_table(layers))
+        selected = sum(config.selects(l.region, l.role) for l in layers)
+        print(f"\n{len(layers)} linears; layout {config.layout} selects {selected} for {config.bits}")
+        return 0
+    if not args.output:
+        raise QvlaInputError("an output path is required (-o OUT.onnx)")
+    if Path(args.output).resolve() == Path(args.model).resolve():
+        raise QvlaInputError("the output path is the input model; refusing to overwrite the input")
+    buffer = load_calibration_buffer(args.calib, model) if args.calib else None
+    result = compile_model(model, buffer, config, overrides)
+    census = result.report["census"]
+    if args.report:
+        _write_json(args.report, result.report)
+    print(f"qvla-compile: {census['selected']} of {census['linears']} linears quantized ({config.bits}, {config.layout}); "
+          f"{census['on_integer_kernel']} on an ORT integer kernel; {result.report['nodes_before']} -> "
+          f"{result.report['nodes_after']} nodes in {result.report['compile_seconds']:.1f} s")
+    if config.target == "ort-cpu" and result.left_float:
+        print(f"qvla-compile: error: {len(result.left_float)} selected linear(s) did not land on an integer kernel: "
+              f"{', '.join(result.left_float[:5])}", file=sys.stderr)
+        return 3
+    save_model(result.model, args.output)
+    return 0
+
+
+def _write_json(path: str, data: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".qvla-", suffix=".json", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except QvlaInputError as exc:
+        print(f"qvla-compile: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,168 @@
+"""The compile pipeline: roles -> selection -> calibration -> QDQ -> lowering -> census.
+
+    layers   = find_layer_roles(model)                      structural roles and regions
+    selected = layers the layout quantizes                  (config.selects(region, role))
+    s_x      = percentile(|x|) / qmax per activation         streamed over the calibration buffer
+    W_q      = MSE-searched symmetric weights                one per stored weight (shared by steps)
+    QDQ      = InsertQdqPass                                 canonical, any runtime (--target qdq)
+    ORT CPU  = LowerToOrtCpuPass                             explicit integer kernels (--target ort-cpu)
+
+The report's census is computed from ONNX Runtime's own optimized graph, so "on an integer
+kernel" is what ORT runs, not what we meant to emit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import defaultdict
+
+import numpy as np
+import onnx_ir as ir
+
+from qvla_compiler.calib_buffer import CalibrationBuffer
+from qvla_compiler.census import INTEGER_KERNELS, kernels_in_ort
+from qvla_compiler.config import QuantConfig
+from qvla_compiler.errors import QvlaInputError
+from qvla_compiler.ir_build import opset_version
+from qvla_compiler.passes.find_layer_roles import LayerRoleError, LinearLayer, find_layer_roles
+from qvla_compiler.passes.insert_qdq import InsertQdqPass, LinearQuantPlan
+from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
+from qvla_compiler.probes import run_with_probes
+from qvla_compiler.quant_math import StreamingAbsHistogram, activation_scale, quantize_weight
+
+
+@dataclasses.dataclass
+class CompileResult:
+    model: ir.Model
+    report: dict
+
+    @property
+    def left_float(self) -> list[str]:
+        return [l["name"] for l in self.report["layers"] if l["quantized"] and not l["on_integer_kernel"]]
+
+
+def analyze(model: ir.Model, overrides=()) -> list[LinearLayer]:
+    try:
+        return find_layer_roles(model, overrides)
+    except LayerRoleError as exc:
+        raise QvlaInputError(str(exc)) from exc
+
+
+def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: QuantConfig, overrides=()) -> CompileResult:
+    start = time.perf_counter()
+    nodes_before = model.graph.num_nodes()
+    if _needs_opset_21(config) and opset_version(model) < 21:
+        _convert_opset(model, 21)
+    layers = analyze(model, overrides)
+    # Rewrites keep each linear's final output tensor name; record it before they run.
+    outputs = {l.node.name: (l.bias_add or l.node).outputs[0].name for l in layers}
+    selected = [l for l in layers if config.selects(l.region, l.role)]
+    if not selected:
+        raise QvlaInputError(f"layout {config.layout!r} selects none of the {len(layers)} linears found")
+    act_scales = {}
+    if config.act_bits is not None:
+        if buffer is None:
+            raise QvlaInputError(f"{config.bits} quantizes activations: a calibration buffer (--calib) is required")
+        act_scales = calibrate_activation_scales(model, selected, buffer, config)
+    plans = _plan(selected, act_scales, config)
+    InsertQdqPass(plans)(model)
+    skipped = {}
+    if config.target == "ort-cpu":
+        lowering = LowerToOrtCpuPass()
+        lowering(model)
+        skipped = lowering.skipped
+    report = _report(model, layers, outputs, selected, act_scales, config, skipped)
+    report.update(nodes_before=nodes_before, nodes_after=model.graph.num_nodes(), compile_seconds=round(time.perf_counter() - start, 3))
+    return CompileResult(model, report)
+
+
+def _needs_opset_21(config: QuantConfig) -> bool:
+    """INT4 tensors and blocked DequantizeLinear exist from opset 21 on."""
+    if config.target == "qdq":
+        return config.weight_bits == 4 or config.act_bits == 4 or config.weight_block > 0
+    # ort-cpu keeps int4 weights as INT4 + Cast for the int8 kernel; MatMulNBits needs nothing new.
+    return config.weight_bits == 4 and config.act_bits is not None and config.weight_block == 0
+
+
+def _convert_opset(model: ir.Model, version: int) -> None:
+    from onnxscript import version_converter
+
+    try:
+        version_converter.convert_version(model, version)
+    except Exception as exc:
+        raise QvlaInputError(f"could not convert the model to opset {version} for INT4 tensors: {exc}") from exc
+
+
+def _weight_key(layer: LinearLayer) -> str:
+    return layer.weight.name or layer.node.name
+
+
+def calibrate_activation_scales(model: ir.Model, selected: list[LinearLayer], buffer: CalibrationBuffer,
+                                config: QuantConfig) -> dict[str, float]:
+    """Static activation scale per selected MatMul node name (shared by a weight's steps unless per-step)."""
+    probes = {l.node.name: l.node.inputs[0].name for l in selected}
+    hists = {name: StreamingAbsHistogram() for name in set(probes.values())}
+
+    def observe(values: dict[str, np.ndarray]) -> None:
+        for name, value in values.items():
+            hists[name].update(value)
+
+    run_with_probes(model, list(hists), buffer, config.calib_batch, observe)
+    groups: dict[str, list[LinearLayer]] = defaultdict(list)
+    for l in selected:
+        groups[l.node.name if config.per_step_scales else _weight_key(l)].append(l)
+    scales = {}
+    for members in groups.values():
+        merged = StreamingAbsHistogram()
+        for value_name in dict.fromkeys(probes[l.node.name] for l in members):
+            merged = merged.merge(hists[value_name])
+        scale = float(activation_scale(merged.percentile(config.act_percentile), config.act_bits))
+        scales.update({l.node.name: scale for l in members})
+    return scales
+
+
+def _plan(selected: list[LinearLayer], act_scales: dict[str, float], config: QuantConfig) -> list[LinearQuantPlan]:
+    quantized = {}
+    plans = []
+    for layer in selected:
+        key = _weight_key(layer)
+        if key not in quantized:
+            w = layer.weight.const_value.numpy().astype(np.float32)
+            quantized[key] = quantize_weight(w.T if layer.transposed else w, config.weight_bits,
+                                             config.weight_block, config.clip_divisors)
+        plans.append(LinearQuantPlan(layer, quantized[key], act_scales.get(layer.node.name), config.act_bits))
+    return plans
+
+
+def _report(model, layers, outputs, selected, act_scales, config, skipped) -> dict:
+    chosen = {id(l) for l in selected}
+    kernels = kernels_in_ort(model, outputs)
+    entries = []
+    for l in layers:
+        q = id(l) in chosen
+        kernel = kernels[l.node.name]
+        entries.append({
+            "name": l.name, "node": l.node.name, "role": l.role, "region": l.region, "step": l.step,
+            "in_features": l.in_features, "out_features": l.out_features,
+            "quantized": q, "bits": config.bits if q else None,
+            "weight_block": config.weight_block if q else None,
+            "act_scale": act_scales.get(l.node.name) if q else None,
+            "kernel": kernel, "on_integer_kernel": kernel in INTEGER_KERNELS,
+            **({"not_lowered": skipped[l.node.name]} if l.node.name in skipped else {}),
+        })
+    sel = [e for e in entries if e["quantized"]]
+    roles = defaultdict(int)
+    for e in entries:
+        roles[f"{e['region']}/{e['role']}"] += 1
+    return {
+        "config": dataclasses.asdict(config),
+        "layers": entries,
+        "roles": dict(sorted(roles.items())),
+        "census": {
+            "linears": len(entries),
+            "selected": len(sel),
+            "on_integer_kernel": sum(e["on_integer_kernel"] for e in sel),
+            "float_on_integer_kernel": sum(e["on_integer_kernel"] for e in entries if not e["quantized"]),
+        },
+    }
