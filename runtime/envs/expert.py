@@ -1,0 +1,95 @@
+"""Scripted expert for the tabletop suites: solves every task from the true physics state.
+
+For the first sub-goal that does not hold yet it runs the phases
+  approach (at APPROACH_Z above the cube) -> descend -> grasp -> lift to CARRY_Z -> carry ->
+  descend to the release height -> release -> retreat while the cube settles,
+choosing the phase from the state alone (gripper pose, held cube, object poses), so it is
+deterministic given the state and recovers from perturbations (a dropped cube is re-grasped).
+Motion is a saturated proportional step toward the phase's way-point: the displacement is scaled
+by its largest component so the gripper moves in a straight line at <= MAX_DELTA per step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .tabletop import BIN_INNER_HALF, CUBE_HALF, MAX_DELTA, PLATE_RADIUS, PLATE_TOP, Subgoal, TabletopEnv
+
+APPROACH_Z = 0.12  # gripper height when travelling empty (cube tops are at 0.06)
+CARRY_Z = 0.17  # gripper height when carrying: the held cube clears the bin walls and other cubes
+XY_TOL = 0.008  # horizontal error below which the gripper descends
+BIN_FLOOR_TOP = 0.008
+
+
+def _release_pos(env: TabletopEnv, g: Subgoal) -> np.ndarray:
+    """Where the held cube's centre should be when it is let go (a little above its rest pose)."""
+    if g.target == "plate":
+        return env.object_pos("plate")[:2].tolist() + [PLATE_TOP + CUBE_HALF + 0.01]
+    if g.target == "bin":
+        return env.object_pos("bin")[:2].tolist() + [BIN_FLOOR_TOP + CUBE_HALF + 0.02]
+    q = env.object_pos(g.target)
+    return [q[0], q[1], q[2] + 2 * CUBE_HALF + 0.01]
+
+
+def _at_target_xy(env: TabletopEnv, g: Subgoal) -> bool:
+    p = env.object_pos(g.obj)
+    if g.target == "plate":
+        return np.linalg.norm(p[:2] - env.object_pos("plate")[:2]) < PLATE_RADIUS - 0.01
+    if g.target == "bin":
+        return bool(np.all(np.abs(p[:2] - env.object_pos("bin")[:2]) < BIN_INNER_HALF))
+    return np.linalg.norm(p[:2] - env.object_pos(g.target)[:2]) < 0.035
+
+
+def _step_toward(pos: np.ndarray, target, grip: float) -> np.ndarray:
+    delta = (np.asarray(target, dtype=np.float64) - pos) / MAX_DELTA
+    peak = np.max(np.abs(delta))
+    if peak > 1.0:
+        delta /= peak
+    return np.array([*delta, grip], dtype=np.float32)
+
+
+def _travel(pos: np.ndarray, dest_xy, height: float, grip: float) -> np.ndarray:
+    """Go to `height` above dest_xy; when low and still far away, rise vertically first."""
+    far = np.linalg.norm(np.asarray(dest_xy) - pos[:2]) > 3 * XY_TOL
+    if far and pos[2] < height - 0.01:
+        return _step_toward(pos, [pos[0], pos[1], height], grip)
+    return _step_toward(pos, [dest_xy[0], dest_xy[1], height], grip)
+
+
+def _plan(env: TabletopEnv) -> np.ndarray:
+    pos = env.gripper_pos()
+    goal = next((g for g in env.subgoals if not env.subgoal_holds(g)), None)
+    if goal is None:  # solved: back off upward with the gripper open
+        return _step_toward(pos, [pos[0], pos[1], APPROACH_Z], -1.0)
+    if env.holding is not None and env.holding != goal.obj:
+        return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)
+    if env.holding == goal.obj:
+        offset = env.object_pos(goal.obj) - pos  # the held cube's centre relative to the gripper
+        dest = np.asarray(_release_pos(env, goal)) - offset
+        if np.linalg.norm(dest[:2] - pos[:2]) > XY_TOL:
+            return _travel(pos, dest[:2], CARRY_Z, 1.0)
+        if pos[2] > dest[2] + 0.005:
+            return _step_toward(pos, dest, 1.0)
+        return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)  # release
+    # Not holding the cube of the current sub-goal.
+    if _at_target_xy(env, goal) and env.object_speed(goal.obj) > 0.02:
+        return _step_toward(pos, [pos[0], pos[1], APPROACH_Z], -1.0)  # let it settle
+    cube = env.object_pos(goal.obj)
+    if np.linalg.norm(cube[:2] - pos[:2]) > XY_TOL:
+        return _travel(pos, cube[:2], APPROACH_Z, -1.0)
+    if pos[2] > cube[2] + 0.005:
+        return _step_toward(pos, cube, -1.0)
+    return np.array([0.0, 0.0, 0.0, 1.0], dtype=np.float32)  # grasp
+
+
+def expert_action(env, rng: np.random.Generator | None = None, noise: float = 0.1) -> np.ndarray:
+    """The expert's action (dx, dy, dz, grip) for the env's current state.
+
+    ``env`` may be wrapped (its ``unwrapped`` is used). With ``rng``, Gaussian noise of std
+    ``noise`` is added to the motion components (never to grip) for exploration in
+    demonstrations; the result is clipped to the action space.
+    """
+    action = _plan(env.unwrapped)
+    if rng is not None and noise > 0:
+        action[:3] += rng.normal(0.0, noise, 3).astype(np.float32)
+    return np.clip(action, -1.0, 1.0).astype(np.float32)
