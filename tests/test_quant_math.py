@@ -1,0 +1,46 @@
+import numpy as np
+import pytest
+
+from qvla_compiler.quant_math import StreamingAbsHistogram, activation_scale, qrange, quantize_weight
+
+
+@pytest.mark.parametrize("bits,block", [(8, 0), (4, 0), (4, 32), (4, 64), (8, 128)])
+def test_weight_quantization_is_symmetric_in_range_and_mse_optimal_on_grid(bits, block):
+    rng = np.random.default_rng(0)
+    w = rng.standard_normal((130, 24)).astype(np.float32)  # K not a multiple of the block
+    w[3, 5] = 12.0  # an outlier the clip search should not let dominate a per-channel scale blindly
+    qw = quantize_weight(w, bits, block)
+    lo, hi = qrange(bits)
+    assert qw.q.dtype == np.int8 and qw.q.min() >= lo and qw.q.max() <= hi
+    assert qw.scale.shape == ((24,) if block == 0 else (-(-130 // block), 24))
+    err = ((qw.dequantize() - w) ** 2).sum()
+    plain = quantize_weight(w, bits, block, divisors=(1.0,))  # maxabs / qmax only
+    assert err <= ((plain.dequantize() - w) ** 2).sum() + 1e-6
+
+
+def test_zero_weight_column_does_not_divide_by_zero():
+    w = np.zeros((32, 4), np.float32)
+    qw = quantize_weight(w, 4)
+    assert np.all(qw.q == 0) and np.all(np.isfinite(qw.scale))
+
+
+def test_streaming_percentile_matches_numpy_and_merge_is_exact():
+    rng = np.random.default_rng(1)
+    parts = [rng.standard_normal(20000) * s for s in (0.5, 1.0, 3.0, 0.1)]
+    h = StreamingAbsHistogram()
+    for p in parts:
+        h.update(p)
+    pooled = np.abs(np.concatenate(parts))
+    for q in (50.0, 99.0, 99.9):
+        assert h.percentile(q) == pytest.approx(np.percentile(pooled, q), rel=1e-2)
+    a, b = StreamingAbsHistogram(), StreamingAbsHistogram()
+    for p in parts[:2]:
+        a.update(p)
+    for p in parts[2:]:
+        b.update(p)
+    assert np.array_equal(a.merge(b).counts, h.counts)
+
+
+def test_activation_scale_maps_percentile_to_qmax():
+    assert activation_scale(12.7, 8) == pytest.approx(0.1)
+    assert activation_scale(0.0, 8) > 0
