@@ -1,0 +1,226 @@
+"""qvla-eval: closed-loop success of an ONNX policy on the tabletop suites.
+
+Protocol (identical for every model, so results are comparable episode by episode): in each
+suite, episode i resets the env with seed S+i and runs task i mod n_tasks, so with N a multiple
+of n_tasks every task gets N / n_tasks episodes. The policy is re-planned every EXECUTE steps;
+chunk j of an episode uses noise from ``default_rng([S+i, suite_index, j])`` (policy.chunk_noise).
+Success rates come with a 95% Wilson interval (stats.wilson_interval). With ``--reference``, the
+reference (float) model is run on the same feeds as the evaluated model (same observations, same
+noise) and the per-step absolute action error |a - a_ref| of the executed actions is reported.
+
+Exit status: 0 on success; 2 with one line on stderr for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from qvla_compiler.errors import QvlaInputError
+from qvla_compiler.runtime.policy import EpisodeResult, OnnxPolicy, file_sha256, run_episode
+from qvla_compiler.runtime.stats import wilson_interval
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line on stderr (exit 2), like every other bad input."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+
+
+def suites_arg(value: str) -> tuple[str, ...]:
+    from qvla_compiler.runtime.envs import SUITES
+
+    return SUITES if value == "all" else (value,)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = OneLineParser(prog="qvla-eval", description="Closed-loop success of an ONNX VLA policy on the qvla tabletop suites.")
+    p.add_argument("model", help="ONNX policy to evaluate")
+    p.add_argument("--suite", choices=("spatial", "object", "goal", "long", "all"), default="all")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per suite (tasks cycled; default 20)")
+    p.add_argument("--seed", type=int, default=0, help="episode i of a suite uses seed SEED+i (default 0)")
+    p.add_argument("--reference", help="float ONNX policy to compare actions against on the same feeds")
+    p.add_argument("--out", help="write the result JSON here")
+    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (default 2)")
+    p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
+    p.add_argument("--execute", type=int, default=None, help="actions executed per chunk (default: models.EXECUTE)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _validate(args) -> None:
+    if args.episodes < 1:
+        raise QvlaInputError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seed < 0:
+        raise QvlaInputError(f"--seed must be >= 0, got {args.seed}")
+    if args.threads < 1:
+        raise QvlaInputError(f"--threads must be >= 1, got {args.threads}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise QvlaInputError(f"--max-steps must be >= 1, got {args.max_steps}")
+    if args.execute is not None and args.execute < 1:
+        raise QvlaInputError(f"--execute must be >= 1, got {args.execute}")
+    if args.out and not Path(args.out).resolve().parent.is_dir():
+        raise QvlaInputError(f"output folder does not exist: {Path(args.out).parent}")
+
+
+def _error_summary(errors: list[np.ndarray]) -> dict | None:
+    if not errors:
+        return None
+    e = np.stack(errors)  # (steps, 4) or (chunks, H, 4)
+    return {
+        "mean_abs": float(e.mean()),
+        "rms": float(np.sqrt(np.mean(e ** 2))),
+        "max_abs": float(e.max()),
+        "mean_abs_per_dim": e.reshape(-1, e.shape[-1]).mean(axis=0).tolist(),
+        "count": int(e.shape[0]),
+    }
+
+
+def _rate(successes: int, episodes: int) -> dict:
+    low, high = wilson_interval(successes, episodes)
+    return {"episodes": episodes, "successes": successes,
+            "success_rate": successes / episodes if episodes else 0.0, "ci95": [low, high]}
+
+
+def write_json_atomic(path: str | os.PathLike, payload: dict) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.resolve().parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(payload, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: OnnxPolicy | None = None,
+             max_steps: int | None = None, execute: int | None = None, progress: bool = True) -> dict:
+    """Run the protocol; returns the result dict (without the command-line fields)."""
+    from tqdm import tqdm
+
+    from qvla_compiler.models import EXECUTE
+    from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
+
+    execute = EXECUTE if execute is None else execute
+    bar = tqdm(total=len(suites) * episodes, desc="qvla-eval", unit="ep", disable=not progress, file=sys.stderr)
+    per_suite, records, all_results = {}, [], []
+    for suite in suites:
+        instructions = suite_instructions(suite)
+        n_tasks = len(instructions)
+        env_kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
+        envs = {}
+        results: list[EpisodeResult] = []
+        for i in range(episodes):
+            task = i % n_tasks
+            if task not in envs:
+                envs[task] = make_env(suite, task=task, **env_kwargs)
+            r = run_episode(envs[task], seed + i, policy, execute, reference, stream=SUITES.index(suite))
+            results.append(r)
+            records.append({"suite": suite, "episode": i, "seed": seed + i, "task": task,
+                            "success": r.success, "steps": r.steps})
+            bar.update(1)
+            bar.set_postfix_str(f"{suite} {sum(x.success for x in results)}/{len(results)}")
+        for env in envs.values():
+            env.close()
+        tasks = {}
+        for t, text in enumerate(instructions):
+            rs = [r for j, r in enumerate(results) if j % n_tasks == t]
+            tasks[str(t)] = {"instruction": text, **_rate(sum(r.success for r in rs), len(rs))}
+        per_suite[suite] = {
+            **_rate(sum(r.success for r in results), len(results)),
+            "seeds": [seed, seed + episodes - 1],
+            "mean_steps": float(np.mean([r.steps for r in results])),
+            "tasks": tasks,
+            "action_error": _error_summary([e for r in results for e in r.abs_errors]),
+        }
+        all_results += results
+    bar.close()
+    lat = np.array([x for r in all_results for x in r.latencies]) * 1e3
+    ref_lat = np.array([x for r in all_results for x in r.reference_latencies]) * 1e3
+    total = sum(r.success for r in all_results)
+    return {
+        "suites": per_suite,
+        "overall": _rate(total, len(all_results)),
+        "average_success_rate": float(np.mean([s["success_rate"] for s in per_suite.values()])),
+        "action_error": _error_summary([e for r in all_results for e in r.abs_errors]),
+        "chunk_action_error": _error_summary([e for r in all_results for e in r.chunk_abs_errors]),
+        "latency_ms": {"mean_chunk": float(lat.mean()), "p50_chunk": float(np.median(lat)),
+                       "p90_chunk": float(np.percentile(lat, 90)), "chunks": int(lat.size)},
+        "reference_latency_ms": ({"mean_chunk": float(ref_lat.mean()), "p50_chunk": float(np.median(ref_lat)),
+                                  "chunks": int(ref_lat.size)} if ref_lat.size else None),
+        "chunk": policy.horizon,
+        "execute": min(execute, policy.horizon),
+        "episodes": records,
+    }
+
+
+def summary_table(result: dict) -> str:
+    lines = [f"{'suite':<8} {'success':>9} {'95% CI':>15} {'mean |a-a_ref|':>15}"]
+    for suite, s in result["suites"].items():
+        err = s["action_error"]["mean_abs"] if s["action_error"] else float("nan")
+        lines.append(f"{suite:<8} {s['successes']:>3}/{s['episodes']:<5} "
+                     f"[{s['ci95'][0]:.3f}, {s['ci95'][1]:.3f}] {err:>15.3g}")
+    o = result["overall"]
+    lines.append(f"{'all':<8} {o['successes']:>3}/{o['episodes']:<5} [{o['ci95'][0]:.3f}, {o['ci95'][1]:.3f}]"
+                 f"   avg {result['average_success_rate']:.3f}")
+    lines.append(f"mean chunk latency {result['latency_ms']['mean_chunk']:.2f} ms over {result['latency_ms']['chunks']} chunks")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    _validate(args)
+    policy = OnnxPolicy(args.model, threads=args.threads)
+    reference = None
+    if args.reference:
+        reference = OnnxPolicy(args.reference, threads=args.threads)
+        if reference.horizon != policy.horizon:
+            raise QvlaInputError(f"reference horizon {reference.horizon} differs from the model's {policy.horizon}")
+    import mujoco
+    import onnxruntime
+
+    result = evaluate(policy, suites_arg(args.suite), args.episodes, args.seed, reference,
+                      args.max_steps, args.execute, progress=not args.no_progress)
+    payload = {
+        "command": ["qvla-eval", *args.argv],
+        "model": str(args.model),
+        "model_sha256": file_sha256(args.model),
+        "reference": args.reference,
+        "reference_sha256": file_sha256(args.reference) if args.reference else None,
+        "seed": args.seed,
+        "episodes_per_suite": args.episodes,
+        "max_steps": args.max_steps,
+        "threads": args.threads,
+        "versions": {"onnxruntime": onnxruntime.__version__, "mujoco": mujoco.__version__,
+                     "numpy": np.__version__, "python": platform.python_version()},
+        **result,
+    }
+    print(summary_table(result))
+    if args.out:
+        write_json_atomic(args.out, payload)
+    return 0
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    try:
+        return run(args)
+    except QvlaInputError as exc:
+        print(f"qvla-eval: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""An exported ONNX VLA policy in ONNX Runtime, and the closed loop that runs it in an env.
+
+Loop (one episode): every EXECUTE env steps the policy is called once on the current observation,
+the instruction and a fresh noise tensor, and returns a chunk of H actions; the first EXECUTE
+(at most H) are executed. The noise of chunk j of an episode with seed s is drawn from
+``numpy.random.default_rng([s, stream, j])``, so every model evaluated on that episode gets
+exactly the same noise for its j-th chunk, and a reference model run on the same feeds sees the
+same observations *and* the same noise as the model under test.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from qvla_compiler.errors import QvlaInputError
+
+ACTION_DIM = 4
+REQUIRED_INPUTS = ("image", "tokens", "state", "noise")
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def chunk_noise(episode_seed: int, chunk: int, horizon: int, stream: int = 0) -> np.ndarray:
+    """float32 (1, H, 4) standard normal noise for chunk ``chunk`` of an episode."""
+    rng = np.random.default_rng([int(episode_seed), int(stream), int(chunk)])
+    return rng.standard_normal((1, horizon, ACTION_DIM)).astype(np.float32)
+
+
+class OnnxPolicy:
+    """An ONNX policy with the qvla I/O contract (see qvla_compiler.models)."""
+
+    def __init__(self, path: str | os.PathLike, threads: int | None = None):
+        path = Path(path)
+        if not path.is_file():
+            raise QvlaInputError(f"model file not found: {path}")
+        options = ort.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = int(threads)
+            options.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # ORT raises its own exception types for unreadable models
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise QvlaInputError(f"{path} could not be loaded by ONNX Runtime: {msg}") from exc
+        self.path = path
+        self.inputs = {i.name: i for i in self.session.get_inputs()}
+        missing = [n for n in REQUIRED_INPUTS if n not in self.inputs]
+        if missing:
+            raise QvlaInputError(f"{path} lacks policy input(s) {', '.join(missing)} (has {', '.join(self.inputs)})")
+        outputs = [o.name for o in self.session.get_outputs()]
+        if "actions" not in outputs:
+            raise QvlaInputError(f"{path} has no 'actions' output (has {', '.join(outputs)})")
+        self.horizon = self._static_dim("noise", 1)
+        tokens = self.inputs["tokens"].shape[1]
+        self.max_tokens = tokens if isinstance(tokens, int) else None
+        self.use_wrist = "wrist" in self.inputs
+
+    def _static_dim(self, name: str, axis: int) -> int:
+        dim = self.inputs[name].shape[axis]
+        if isinstance(dim, int) and dim > 0:
+            return dim
+        from qvla_compiler.models import CHUNK
+        return CHUNK
+
+    def feeds(self, obs: dict, instruction: str, noise: np.ndarray) -> dict[str, np.ndarray]:
+        """Every model input (batch 1) for one observation, its instruction and the chunk's noise."""
+        from qvla_compiler.models import policy_inputs
+
+        kwargs = {"use_wrist": self.use_wrist}
+        if self.max_tokens is not None:
+            kwargs["max_tokens"] = self.max_tokens
+        feeds = policy_inputs(obs, instruction, **kwargs)
+        feeds["noise"] = np.asarray(noise, dtype=np.float32).reshape(1, self.horizon, ACTION_DIM)
+        return {k: v for k, v in feeds.items() if k in self.inputs}
+
+    def run(self, feeds: dict[str, np.ndarray]) -> np.ndarray:
+        """Actions (B, H, 4) for a feed dict (extra keys are ignored)."""
+        return self.session.run(["actions"], {k: feeds[k] for k in self.inputs})[0]
+
+    def act_chunk(self, obs: dict, instruction: str, noise: np.ndarray) -> np.ndarray:
+        """The (H, 4) action chunk for one observation."""
+        return self.run(self.feeds(obs, instruction, noise))[0]
+
+
+@dataclass
+class EpisodeResult:
+    success: bool
+    steps: int
+    chunks: int
+    latencies: list[float] = field(default_factory=list)  # seconds per chunk of the policy
+    reference_latencies: list[float] = field(default_factory=list)
+    abs_errors: list[np.ndarray] = field(default_factory=list)  # |a - a_ref| of executed actions
+    chunk_abs_errors: list[np.ndarray] = field(default_factory=list)  # over the whole chunk
+
+
+def run_episode(env, seed: int, policy: OnnxPolicy, execute: int, reference: OnnxPolicy | None = None,
+                record=None, stream: int = 0) -> EpisodeResult:
+    """One closed-loop episode of ``policy`` in ``env`` (reset with ``seed``).
+
+    ``reference`` is run on the very feeds the policy saw (same observation, same noise); its
+    actions are only compared, never executed. ``record(feeds)`` is called for every chunk.
+    """
+    obs, info = env.reset(seed=int(seed))
+    instruction = info["instruction"]
+    execute = max(1, min(int(execute), policy.horizon))
+    result = EpisodeResult(success=False, steps=0, chunks=0)
+    done = False
+    while not done:
+        feeds = policy.feeds(obs, instruction, chunk_noise(seed, result.chunks, policy.horizon, stream))
+        if record is not None:
+            record(feeds)
+        start = time.perf_counter()
+        actions = policy.run(feeds)[0]
+        result.latencies.append(time.perf_counter() - start)
+        if reference is not None:
+            start = time.perf_counter()
+            same_inputs = set(reference.inputs) <= set(feeds)
+            ref = reference.run(feeds if same_inputs else reference.feeds(obs, instruction, feeds["noise"]))[0]
+            result.reference_latencies.append(time.perf_counter() - start)
+            diff = np.abs(actions.astype(np.float64) - ref.astype(np.float64))
+            result.chunk_abs_errors.append(diff)
+        result.chunks += 1
+        for k in range(execute):
+            obs, _, terminated, truncated, info = env.step(actions[k])
+            result.steps += 1
+            if reference is not None:
+                result.abs_errors.append(diff[k])
+            if terminated or truncated:
+                done = True
+                break
+    result.success = bool(info["is_success"])
+    return result

@@ -1,0 +1,175 @@
+"""Closed loop: Wilson intervals, qvla-eval and qvla-calib on a tiny stand-in ONNX policy."""
+
+import json
+
+import numpy as np
+import onnx
+import onnx_ir as ir
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+from qvla_compiler.calib_buffer import load_calibration_buffer
+from qvla_compiler.runtime import calibrate, evaluate
+from qvla_compiler.runtime.envs import STATE_DIM
+from qvla_compiler.runtime.policy import OnnxPolicy, chunk_noise, file_sha256
+from qvla_compiler.runtime.stats import wilson_interval
+
+H = 8
+T = 20
+
+
+def stand_in_policy(path, seed=0, tokens_len=T):
+    """A policy with the qvla I/O signature: actions = tanh(state W + mean(image) + mean(tokens) + noise / 4)."""
+    rng = np.random.default_rng(seed)
+    batch = "B"
+    inputs = [
+        helper.make_tensor_value_info("image", TensorProto.FLOAT, [batch, 3, 64, 64]),
+        helper.make_tensor_value_info("tokens", TensorProto.INT64, [batch, tokens_len]),
+        helper.make_tensor_value_info("state", TensorProto.FLOAT, [batch, STATE_DIM]),
+        helper.make_tensor_value_info("noise", TensorProto.FLOAT, [batch, H, 4]),
+    ]
+    inits = [
+        numpy_helper.from_array(rng.normal(0, 0.5, (STATE_DIM, H * 4)).astype(np.float32), "W"),
+        numpy_helper.from_array(np.array([-1, H, 4], np.int64), "chunk_shape"),
+        numpy_helper.from_array(np.array([-1, 1, 1], np.int64), "one_shape"),
+        numpy_helper.from_array(np.array(rng.normal(0, 0.3), np.float32), "c_img"),
+        numpy_helper.from_array(np.array(0.01, np.float32), "c_tok"),
+        numpy_helper.from_array(np.array(0.25, np.float32), "c_noise"),
+    ]
+    nodes = [
+        helper.make_node("MatMul", ["state", "W"], ["sw"]),
+        helper.make_node("Reshape", ["sw", "chunk_shape"], ["s3"]),
+        helper.make_node("ReduceMean", ["image"], ["im"], axes=[1, 2, 3], keepdims=1),
+        helper.make_node("Reshape", ["im", "one_shape"], ["im3"]),
+        helper.make_node("Mul", ["im3", "c_img"], ["im_t"]),
+        helper.make_node("Cast", ["tokens"], ["tokf"], to=TensorProto.FLOAT),
+        helper.make_node("ReduceMean", ["tokf"], ["tk"], axes=[1], keepdims=1),
+        helper.make_node("Reshape", ["tk", "one_shape"], ["tk3"]),
+        helper.make_node("Mul", ["tk3", "c_tok"], ["tk_t"]),
+        helper.make_node("Mul", ["noise", "c_noise"], ["nz"]),
+        helper.make_node("Add", ["s3", "im_t"], ["a1"]),
+        helper.make_node("Add", ["a1", "tk_t"], ["a2"]),
+        helper.make_node("Add", ["a2", "nz"], ["a3"]),
+        helper.make_node("Tanh", ["a3"], ["actions"]),
+    ]
+    out = helper.make_tensor_value_info("actions", TensorProto.FLOAT, [batch, H, 4])
+    graph = helper.make_graph(nodes, "stand_in_vla", inputs, [out], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    d = tmp_path_factory.mktemp("policies")
+    return stand_in_policy(d / "a.onnx", seed=0), stand_in_policy(d / "b.onnx", seed=1)
+
+
+def test_wilson_interval_values():
+    assert wilson_interval(5, 10) == pytest.approx((0.236593, 0.763407), abs=1e-6)
+    assert wilson_interval(85, 100) == pytest.approx((0.767164, 0.906940), abs=1e-6)
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.277533), abs=1e-6)
+    low, high = wilson_interval(20, 20)
+    assert high == 1.0 and low == pytest.approx(0.838875, abs=1e-6)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    wide, narrow = wilson_interval(9, 10), wilson_interval(90, 100)
+    assert wide[1] - wide[0] > narrow[1] - narrow[0]
+    with pytest.raises(ValueError):
+        wilson_interval(11, 10)
+
+
+def test_policy_chunk_shape_and_noise_effect(models):
+    from qvla_compiler.runtime.envs import make_env
+
+    env = make_env("goal", task=0)
+    obs, info = env.reset(seed=0)
+    policy = OnnxPolicy(models[0], threads=1)
+    a = policy.act_chunk(obs, info["instruction"], chunk_noise(0, 0, H))
+    b = policy.act_chunk(obs, info["instruction"], chunk_noise(0, 1, H))
+    assert a.shape == (H, 4) and a.dtype == np.float32
+    assert not np.allclose(a, b)  # different chunks draw different noise
+    assert np.array_equal(chunk_noise(3, 2, H), chunk_noise(3, 2, H))
+    env.close()
+
+
+def _eval(tmp_path, model, *extra):
+    out = tmp_path / "result.json"
+    rc = evaluate.main([str(model), "--suite", "spatial", "--episodes", "2", "--max-steps", "10",
+                        "--threads", "1", "--no-progress", "--out", str(out), *extra])
+    assert rc == 0
+    return json.loads(out.read_text())
+
+
+def test_eval_writes_result_json_and_zero_error_against_itself(tmp_path, models):
+    model = models[0]
+    res = _eval(tmp_path, model, "--reference", str(model), "--seed", "7")
+    assert res["command"][0] == "qvla-eval" and str(model) in res["command"]
+    assert res["model_sha256"] == file_sha256(model) and len(res["model_sha256"]) == 64
+    assert res["reference_sha256"] == res["model_sha256"]
+    assert res["seed"] == 7 and res["episodes_per_suite"] == 2
+    s = res["suites"]["spatial"]
+    assert s["episodes"] == 2 and 0 <= s["successes"] <= 2
+    assert s["ci95"] == list(wilson_interval(s["successes"], 2))
+    assert [e["seed"] for e in res["episodes"]] == [7, 8] and [e["task"] for e in res["episodes"]] == [0, 1]
+    assert all(e["steps"] == 10 for e in res["episodes"])  # the stand-in never succeeds in 10 steps
+    assert res["latency_ms"]["mean_chunk"] > 0 and res["latency_ms"]["chunks"] == 2 * 3  # ceil(10 / 4)
+    assert s["action_error"]["mean_abs"] == 0.0 and s["action_error"]["count"] == 20
+    assert res["action_error"]["max_abs"] == 0.0
+
+
+def test_eval_reference_error_is_positive_and_runs_are_repeatable(tmp_path, models):
+    res = _eval(tmp_path, models[0], "--reference", str(models[1]))
+    assert res["action_error"]["mean_abs"] > 1e-3
+    again = _eval(tmp_path, models[0])
+    assert again["action_error"] is None
+    assert again["episodes"] == res["episodes"]  # same seeds + same noise -> same rollouts
+
+
+def test_eval_bad_input_is_one_line_exit_2(tmp_path, capsys, models):
+    out = tmp_path / "r.json"
+    assert evaluate.main([str(tmp_path / "missing.onnx"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "model file not found" in err and err.count("\n") == 1
+    assert not out.exists()
+    garbage = tmp_path / "garbage.onnx"
+    garbage.write_bytes(b"not onnx")
+    assert evaluate.main([str(garbage)]) == 2
+    assert "could not be loaded" in capsys.readouterr().err
+    assert evaluate.main([str(models[0]), "--episodes", "0"]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main([str(models[0]), "--suite", "kitchen"])
+    assert exc.value.code == 2
+    assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_calib_buffer_matches_model_signature(tmp_path, models):
+    model = models[0]
+    out = tmp_path / "buffer.npz"
+    rc = calibrate.main([str(model), "-o", str(out), "--samples", "6", "--per-task", "1", "--suite", "object",
+                         "--max-steps", "8", "--threads", "1", "--no-progress", "--seed", "3"])
+    assert rc == 0
+    proto = onnx.load(str(model))
+    with np.load(out) as data:
+        arrays = {k: data[k] for k in data.files}
+    assert set(arrays) == {i.name for i in proto.graph.input}
+    for inp in proto.graph.input:
+        arr = arrays[inp.name]
+        assert arr.dtype == helper.tensor_dtype_to_np_dtype(inp.type.tensor_type.elem_type)
+        assert arr.ndim == len(inp.type.tensor_type.shape.dim) and arr.shape[0] == 6
+    assert arrays["image"].min() >= 0 and arrays["image"].max() <= 1
+    # each sample's noise is one of the chunk noises of the rollouts (4 tasks x seed 3 x 2 chunks)
+    candidates = [chunk_noise(3, j, H, stream=1) for j in range(2)]
+    assert all(any(np.array_equal(arrays["noise"][i:i + 1], c) for c in candidates) for i in range(6))
+    buffer = load_calibration_buffer(out, ir.load(str(model)))  # the compiler accepts it
+    assert buffer.num_samples == 6
+    assert not list(tmp_path.glob(".*"))  # no temp file left behind
+
+
+def test_calib_too_few_samples_writes_nothing(tmp_path, capsys, models):
+    out = tmp_path / "buffer.npz"
+    rc = calibrate.main([str(models[0]), "-o", str(out), "--samples", "100", "--per-task", "1", "--suite", "goal",
+                         "--max-steps", "4", "--threads", "1", "--no-progress"])
+    assert rc == 2 and not out.exists() and not list(tmp_path.iterdir())
+    assert "fewer than --samples" in capsys.readouterr().err
