@@ -5,6 +5,7 @@
     s_x      = percentile(|x|) / qmax per activation         streamed over the calibration buffer
     W_q      = MSE-searched symmetric weights                one per stored weight (shared by steps)
     QDQ      = InsertQdqPass                                 canonical, any runtime (--target qdq)
+    ATM, OHB = alpha per head into W_q, beta per layer into W_o, from teacher vs QDQ student
     ORT CPU  = LowerToOrtCpuPass                             explicit integer kernels (--target ort-cpu)
 
 The report's census is computed from ONNX Runtime's own optimized graph, so "on an integer
@@ -26,9 +27,11 @@ from qvla_compiler.config import QuantConfig
 from qvla_compiler.errors import QvlaInputError
 from qvla_compiler.ir_build import opset_version
 from qvla_compiler.passes.find_layer_roles import LayerRoleError, LinearLayer, find_layer_roles
+from qvla_compiler.passes.fold_attention_temperature import FoldAttentionTemperaturePass, HeadScale, attention_temperature
+from qvla_compiler.passes.fold_output_balance import FoldOutputBalancePass, LayerGain, output_balance
 from qvla_compiler.passes.insert_qdq import InsertQdqPass, LinearQuantPlan
 from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
-from qvla_compiler.probes import run_with_probes
+from qvla_compiler.scale_calibration import ScaleStats, Sites, find_sites, measure, weight_key
 from qvla_compiler.quant_math import StreamingAbsHistogram, activation_scale, quantize_weight
 
 
@@ -60,21 +63,51 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
     selected = [l for l in layers if config.selects(l.region, l.role)]
     if not selected:
         raise QvlaInputError(f"layout {config.layout!r} selects none of the {len(layers)} linears found")
-    act_scales = {}
-    if config.act_bits is not None:
-        if buffer is None:
-            raise QvlaInputError(f"{config.bits} quantizes activations: a calibration buffer (--calib) is required")
-        act_scales = calibrate_activation_scales(model, selected, buffer, config)
-    plans = _plan(selected, act_scales, config)
-    InsertQdqPass(plans)(model)
+    if config.act_bits is not None and buffer is None:
+        raise QvlaInputError(f"{config.bits} quantizes activations: a calibration buffer (--calib) is required")
+    sites = find_sites(layers) if buffer is not None and (config.atm or config.ohb) else find_sites([])
+    # One teacher pass: activation ranges for the scales, and the float logit/output statistics.
+    hists = {l.node.inputs[0].name: StreamingAbsHistogram() for l in selected} if config.act_bits else {}
+    teacher = None
+    if buffer is not None:
+        teacher = measure(model, sites, buffer, config.calib_batch, extra_probes=list(hists),
+                          on_extra=lambda values: [hists[n].update(v) for n, v in values.items() if n in hists])
+    act_scales = activation_scales(selected, hists, config) if hists else {}
+    InsertQdqPass(_plan(selected, act_scales, config))(model)
+    calibration = {}
+    if teacher is not None and (sites.q or sites.o):
+        calibration = fold_quantvla_scales(model, sites, teacher, buffer, config)
     skipped = {}
     if config.target == "ort-cpu":
         lowering = LowerToOrtCpuPass()
         lowering(model)
         skipped = lowering.skipped
     report = _report(model, layers, outputs, selected, act_scales, config, skipped)
+    report.update(calibration)
     report.update(nodes_before=nodes_before, nodes_after=model.graph.num_nodes(), compile_seconds=round(time.perf_counter() - start, 3))
     return CompileResult(model, report)
+
+
+def fold_quantvla_scales(model: ir.Model, sites: Sites, teacher: ScaleStats, buffer: CalibrationBuffer,
+                         config: QuantConfig) -> dict:
+    """ATM, then OHB measured with ATM applied; both fold into constants of the student."""
+    report = {"atm": {}, "ohb": {}, "logit_std": {}}
+    student = measure(model, sites, buffer, config.calib_batch)
+    if config.atm:
+        folds = [HeadScale(sites.q[k], attention_temperature(teacher.logit_std[k], student.logit_std[k])) for k in sites.q]
+        FoldAttentionTemperaturePass(folds)(model)
+        report["atm"] = {f.q.name: f.alpha.tolist() for f in folds}
+        after = measure(model, sites, buffer, config.calib_batch)
+    else:
+        after = student
+    for k, q in sites.q.items():
+        report["logit_std"][q.name] = {"teacher": teacher.logit_std[k].tolist(), "student": student.logit_std[k].tolist(),
+                                       "student_atm": after.logit_std[k].tolist()}
+    if config.ohb:
+        gains = [LayerGain(sites.o[k], output_balance(teacher.output_rms[k], after.output_rms[k])) for k in sites.o]
+        FoldOutputBalancePass(gains)(model)
+        report["ohb"] = {g.o.name: g.beta for g in gains}
+    return report
 
 
 def _needs_opset_21(config: QuantConfig) -> bool:
@@ -94,28 +127,16 @@ def _convert_opset(model: ir.Model, version: int) -> None:
         raise QvlaInputError(f"could not convert the model to opset {version} for INT4 tensors: {exc}") from exc
 
 
-def _weight_key(layer: LinearLayer) -> str:
-    return layer.weight.name or layer.node.name
-
-
-def calibrate_activation_scales(model: ir.Model, selected: list[LinearLayer], buffer: CalibrationBuffer,
-                                config: QuantConfig) -> dict[str, float]:
+def activation_scales(selected: list[LinearLayer], hists: dict[str, StreamingAbsHistogram],
+                      config: QuantConfig) -> dict[str, float]:
     """Static activation scale per selected MatMul node name (shared by a weight's steps unless per-step)."""
-    probes = {l.node.name: l.node.inputs[0].name for l in selected}
-    hists = {name: StreamingAbsHistogram() for name in set(probes.values())}
-
-    def observe(values: dict[str, np.ndarray]) -> None:
-        for name, value in values.items():
-            hists[name].update(value)
-
-    run_with_probes(model, list(hists), buffer, config.calib_batch, observe)
     groups: dict[str, list[LinearLayer]] = defaultdict(list)
     for l in selected:
-        groups[l.node.name if config.per_step_scales else _weight_key(l)].append(l)
+        groups[l.node.name if config.per_step_scales else weight_key(l)].append(l)
     scales = {}
     for members in groups.values():
         merged = StreamingAbsHistogram()
-        for value_name in dict.fromkeys(probes[l.node.name] for l in members):
+        for value_name in dict.fromkeys(l.node.inputs[0].name for l in members):
             merged = merged.merge(hists[value_name])
         scale = float(activation_scale(merged.percentile(config.act_percentile), config.act_bits))
         scales.update({l.node.name: scale for l in members})
@@ -126,7 +147,7 @@ def _plan(selected: list[LinearLayer], act_scales: dict[str, float], config: Qua
     quantized = {}
     plans = []
     for layer in selected:
-        key = _weight_key(layer)
+        key = weight_key(layer)
         if key not in quantized:
             w = layer.weight.const_value.numpy().astype(np.float32)
             quantized[key] = quantize_weight(w.T if layer.transposed else w, config.weight_bits,

@@ -38,6 +38,8 @@ class QuantConfig:
     # Weight scale = maxabs / qmax / d, the d with least MSE wins (the official code's grid).
     clip_divisors: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
     per_step_scales: bool = False
+    atm: bool = True  # attention temperature matching on the action head's heads
+    ohb: bool = True  # output head balancing on the action head's O projections
     calib_batch: int = 8
 
     def __post_init__(self):

@@ -79,3 +79,45 @@ def check_model(model: ir.Model) -> None:
 
 def rel_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-12))
+
+
+def attention_graph(heads: int = 2, head_dim: int = 8, k_scale: float = 1.0, seed: int = 0) -> tuple[ir.Model, dict[str, LinearLayer]]:
+    """One self-attention block over x (B, T, C): q/k/v/o linears with bias, softmax(q k^T / sqrt(d)) v.
+
+    `k_scale` multiplies W_k and b_k: a student whose logits are k_scale times too sharp.
+    Returns the model and its linears by role (region "action").
+    """
+    from onnx import TensorProto, helper, numpy_helper
+
+    c = heads * head_dim
+    rng = np.random.default_rng(seed)
+    inits, nodes = [], []
+    for name in "qkvo":
+        w = (rng.standard_normal((c, c)) / np.sqrt(c)).astype(np.float32) * (k_scale if name == "k" else 1.0)
+        b = (rng.standard_normal(c) * 0.1).astype(np.float32) * (k_scale if name == "k" else 1.0)
+        inits += [numpy_helper.from_array(w, f"W{name}"), numpy_helper.from_array(b, f"b{name}")]
+    inits += [numpy_helper.from_array(np.array([0, 0, heads, head_dim], np.int64), "split_shape"),
+              numpy_helper.from_array(np.array([0, 0, c], np.int64), "merge_shape"),
+              numpy_helper.from_array(np.array(1 / np.sqrt(head_dim), np.float32), "inv_sqrt_d")]
+    for name in "qkv":
+        nodes += [helper.make_node("MatMul", ["x", f"W{name}"], [f"{name}_mm"], name=f"{name}_proj"),
+                  helper.make_node("Add", [f"{name}_mm", f"b{name}"], [f"{name}_lin"], name=f"{name}_bias"),
+                  helper.make_node("Reshape", [f"{name}_lin", "split_shape"], [f"{name}_h"]),
+                  helper.make_node("Transpose", [f"{name}_h"], [f"{name}_t"], perm=[0, 2, 3, 1] if name == "k" else [0, 2, 1, 3])]
+    nodes += [helper.make_node("MatMul", ["q_t", "k_t"], ["qk"], name="qk"),
+              helper.make_node("Mul", ["qk", "inv_sqrt_d"], ["logits"]),
+              helper.make_node("Softmax", ["logits"], ["p"], axis=-1),
+              helper.make_node("MatMul", ["p", "v_t"], ["ctx"], name="pv"),
+              helper.make_node("Transpose", ["ctx"], ["ctx_t"], perm=[0, 2, 1, 3]),
+              helper.make_node("Reshape", ["ctx_t", "merge_shape"], ["ctx_m"]),
+              helper.make_node("MatMul", ["ctx_m", "Wo"], ["o_mm"], name="o_proj"),
+              helper.make_node("Add", ["o_mm", "bo"], ["y"], name="o_bias")]
+    graph = helper.make_graph(nodes, "attention", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["B", "T", c])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["B", "T", c])], inits)
+    model = ir.from_proto(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=10))
+    g = model.graph
+    layers = {}
+    for name in "qkvo":
+        node, add = g.node(f"{name}_proj"), g.node(f"{name}_bias")
+        layers[name] = LinearLayer(node, node.inputs[1], None, False, add.inputs[1], add, name, "action", None, f"{name}_proj", c, c)
+    return model, layers

@@ -1,0 +1,58 @@
+"""Attention Temperature Matching (ATM): per-head logit temperature folded into W_q.
+
+Quantization upstream of a DiT attention changes the spread of its logits L = Q K^T / sqrt(d) and
+so the softmax temperature. On the calibration buffer, per head h,
+
+    alpha_h = Std(L_teacher,h) / (Std(L_student,h) + 1e-6),  clipped to [0.8, 1.25],
+    alpha_h = 1 where |alpha_h - 1| < 0.05 (neutral band: do not chase noise),
+
+with masked logits excluded. Multiplying head h's logits by alpha_h is exactly multiplying the
+q projection's output channels of head h (columns h*d .. (h+1)*d - 1 of W_q, and b_q) by alpha_h,
+because L is linear in q. So the fold changes constants only: no node is added or reordered.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+import onnx_ir as ir
+
+from qvla_compiler.linear_fold import scale_output_channels
+from qvla_compiler.passes.find_layer_roles import LinearLayer
+
+ALPHA_CLIP = (0.8, 1.25)
+ALPHA_NEUTRAL = 0.05
+
+
+def attention_temperature(std_teacher: np.ndarray, std_student: np.ndarray, clip=ALPHA_CLIP,
+                          neutral: float = ALPHA_NEUTRAL) -> np.ndarray:
+    alpha = np.asarray(std_teacher, np.float64) / (np.asarray(std_student, np.float64) + 1e-6)
+    alpha = np.clip(alpha, *clip)
+    return np.where(np.abs(alpha - 1.0) < neutral, 1.0, alpha).astype(np.float32)
+
+
+@dataclasses.dataclass
+class HeadScale:
+    q: LinearLayer  # one q linear; others sharing its weight are covered by the same fold
+    alpha: np.ndarray  # (heads,)
+
+
+class FoldAttentionTemperaturePass(ir.passes.InPlacePass):
+    def __init__(self, folds: Sequence[HeadScale]):
+        super().__init__()
+        self.folds = folds
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        modified = False
+        for fold in self.folds:
+            if np.all(fold.alpha == 1.0):
+                continue
+            heads = fold.alpha.size
+            if fold.q.out_features % heads:
+                raise ValueError(f"{fold.q.name}: {fold.q.out_features} channels do not split into {heads} heads")
+            factor = np.repeat(fold.alpha, fold.q.out_features // heads)  # head-major channel layout
+            scale_output_channels(fold.q.node, fold.q.bias, factor)
+            modified = True
+        return ir.passes.PassResult(model, modified=modified)

@@ -1,0 +1,52 @@
+"""Output Head Balancing (OHB): per-layer residual gain folded into W_o and b_o.
+
+Quantization changes how much energy an attention block injects into the residual stream. On the
+calibration buffer, per DiT attention layer, with y the O projection's output,
+
+    RMS = sqrt(mean(y^2) + 1e-12),   log beta = log(RMS_teacher / RMS_student) clamped to [-0.3, 0.3],
+    beta = 1 where |log beta| < 0.03,
+
+and y' = beta * y is folded into the O projection's weight and bias (or its dequantize scale):
+constants only, no node added.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+import onnx_ir as ir
+
+from qvla_compiler.linear_fold import scale_output_channels
+from qvla_compiler.passes.find_layer_roles import LinearLayer
+
+LOG_BETA_CLAMP = 0.3
+LOG_BETA_NEUTRAL = 0.03
+
+
+def output_balance(rms_teacher: float, rms_student: float, clamp: float = LOG_BETA_CLAMP,
+                   neutral: float = LOG_BETA_NEUTRAL) -> float:
+    log_beta = float(np.clip(np.log(rms_teacher / max(rms_student, 1e-12)), -clamp, clamp))
+    return 1.0 if abs(log_beta) < neutral else float(np.exp(log_beta))
+
+
+@dataclasses.dataclass
+class LayerGain:
+    o: LinearLayer
+    beta: float
+
+
+class FoldOutputBalancePass(ir.passes.InPlacePass):
+    def __init__(self, folds: Sequence[LayerGain]):
+        super().__init__()
+        self.folds = folds
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        modified = False
+        for fold in self.folds:
+            if fold.beta == 1.0:
+                continue
+            scale_output_channels(fold.o.node, fold.o.bias, np.full(fold.o.out_features, fold.beta, np.float32))
+            modified = True
+        return ir.passes.PassResult(model, modified=modified)

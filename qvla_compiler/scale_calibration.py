@@ -1,0 +1,133 @@
+"""Teacher/student statistics for ATM and OHB, gathered in ONNX Runtime on the calibration buffer.
+
+Probed values: for every action-region q linear, the Softmax input it reaches (the attention
+logits, scale and mask applied); for every action-region o linear, its output. Layers whose weight
+is shared by the unrolled denoising steps pool their statistics over all steps, because one fold
+into the shared weight serves every step.
+
+Logit std per head is accumulated as count / sum / sum of squares (float64) over unmasked entries
+(> -1e4: masks are written as -inf or a very negative constant), heads being axis 1 (and any
+further group axes) of a (B, H, ..., Tq, Tk) logit tensor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import defaultdict, deque
+
+import numpy as np
+import onnx_ir as ir
+
+from qvla_compiler.calib_buffer import CalibrationBuffer
+from qvla_compiler.passes.find_layer_roles import LinearLayer
+from qvla_compiler.probes import run_with_probes
+
+_MASKED = -1e4
+_MAX_HOPS = 24
+
+
+def weight_key(layer: LinearLayer) -> str:
+    return layer.weight.name or layer.node.name
+
+
+def output_of(layer: LinearLayer) -> ir.Value:
+    return (layer.bias_add or layer.node).outputs[0]
+
+
+def softmax_reached_from(value: ir.Value) -> ir.Node | None:
+    """The first Softmax downstream of `value` (breadth first, a bounded number of hops)."""
+    seen, queue = set(), deque([(value, 0)])
+    while queue:
+        v, hops = queue.popleft()
+        for use in v.uses():
+            node = use.node
+            if node.op_type == "Softmax":
+                return node
+            if id(node) in seen or hops >= _MAX_HOPS:
+                continue
+            seen.add(id(node))
+            queue.extend((o, hops + 1) for o in node.outputs)
+    return None
+
+
+@dataclasses.dataclass
+class Sites:
+    """What to probe: logits per q weight, outputs per o weight (one value per denoising step)."""
+
+    q: dict[str, LinearLayer]
+    logits: dict[str, list[str]]
+    o: dict[str, LinearLayer]
+    o_outputs: dict[str, list[str]]
+
+    def probe_names(self) -> list[str]:
+        names = [n for v in self.logits.values() for n in v] + [n for v in self.o_outputs.values() for n in v]
+        return list(dict.fromkeys(names))
+
+
+def find_sites(layers: list[LinearLayer]) -> Sites:
+    sites = Sites({}, defaultdict(list), {}, defaultdict(list))
+    for layer in layers:
+        if layer.region != "action":
+            continue
+        key = weight_key(layer)
+        if layer.role == "q":
+            softmax = softmax_reached_from(output_of(layer))
+            if softmax is not None:
+                sites.q.setdefault(key, layer)
+                sites.logits[key].append(softmax.inputs[0].name)
+        elif layer.role == "o":
+            sites.o.setdefault(key, layer)
+            sites.o_outputs[key].append(output_of(layer).name)
+    return sites
+
+
+class _Moments:
+    def __init__(self):
+        self.n = self.s = self.ss = 0.0
+
+    def add(self, n, s, ss):
+        self.n, self.s, self.ss = self.n + n, self.s + s, self.ss + ss
+
+    def std(self):
+        n = np.maximum(self.n, 1)
+        return np.sqrt(np.maximum(self.ss / n - (self.s / n) ** 2, 0.0))
+
+    def rms(self):
+        return float(np.sqrt(self.ss / max(self.n, 1) + 1e-12))
+
+
+@dataclasses.dataclass
+class ScaleStats:
+    logit_std: dict[str, np.ndarray]  # q weight key -> (heads,)
+    output_rms: dict[str, float]  # o weight key -> RMS
+
+
+def measure(model: ir.Model, sites: Sites, buffer: CalibrationBuffer, batch: int, extra_probes=(), on_extra=None) -> ScaleStats:
+    """One ORT pass over the buffer: logit std per head and output RMS per site.
+
+    `extra_probes` / `on_extra` let the caller piggy-back other statistics (activation ranges) on
+    the same run.
+    """
+    logit = {k: _Moments() for k in sites.logits}
+    rms = {k: _Moments() for k in sites.o_outputs}
+    owner = {n: k for k, names in sites.logits.items() for n in names}
+    o_owner = {n: k for k, names in sites.o_outputs.items() for n in names}
+
+    def observe(values):
+        for name, v in values.items():
+            if name in owner:
+                v = v.astype(np.float64)
+                heads = int(np.prod(v.shape[1:-2])) if v.ndim >= 4 else 1
+                v = v.reshape(v.shape[0], heads, -1).transpose(1, 0, 2).reshape(heads, -1)
+                keep = v > _MASKED
+                x = np.where(keep, v, 0.0)
+                logit[owner[name]].add(keep.sum(1), x.sum(1), (x * x).sum(1))
+            if name in o_owner:
+                v = v.astype(np.float64)
+                rms[o_owner[name]].add(v.size, v.sum(), (v * v).sum())
+        if on_extra is not None:
+            on_extra(values)
+
+    probes = list(dict.fromkeys([*sites.probe_names(), *extra_probes]))
+    run_with_probes(model, probes, buffer, batch, observe)
+    return ScaleStats({k: m.std() for k, m in logit.items()}, {k: m.rms() for k, m in rms.items()})
