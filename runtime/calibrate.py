@@ -50,15 +50,17 @@ def record_feeds(policy: OnnxPolicy, suites, per_task: int, seed: int, max_steps
     from qvla_compiler.models import EXECUTE
     from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
 
-    jobs = [(s, t) for s in suites for t in range(len(suite_instructions(s)))]
+    n_episodes = per_task * sum(len(suite_instructions(s)) for s in suites)
     feeds: list[dict[str, np.ndarray]] = []
     kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
-    with tqdm(total=len(jobs) * per_task, desc="qvla-calib", unit="ep", disable=not progress, file=sys.stderr) as bar:
-        for suite, task in jobs:
-            env = make_env(suite, task=task, **kwargs)
-            for k in range(per_task):
-                run_episode(env, seed + k, policy, EXECUTE, record=feeds.append, stream=SUITES.index(suite))
-                bar.update(1)
+    with tqdm(total=n_episodes, desc="qvla-calib", unit="ep", disable=not progress, file=sys.stderr) as bar:
+        for suite in suites:
+            env = make_env(suite, **kwargs)
+            for task in range(len(suite_instructions(suite))):
+                for k in range(per_task):
+                    run_episode(env, seed + k, policy, EXECUTE, record=feeds.append,
+                                stream=SUITES.index(suite), task=task)
+                    bar.update(1)
             env.close()
     return feeds
 

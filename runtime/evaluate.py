@@ -119,20 +119,17 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
         instructions = suite_instructions(suite)
         n_tasks = len(instructions)
         env_kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
-        envs = {}
+        env = make_env(suite, **env_kwargs)
         results: list[EpisodeResult] = []
         for i in range(episodes):
             task = i % n_tasks
-            if task not in envs:
-                envs[task] = make_env(suite, task=task, **env_kwargs)
-            r = run_episode(envs[task], seed + i, policy, execute, reference, stream=SUITES.index(suite))
+            r = run_episode(env, seed + i, policy, execute, reference, stream=SUITES.index(suite), task=task)
             results.append(r)
             records.append({"suite": suite, "episode": i, "seed": seed + i, "task": task,
                             "success": r.success, "steps": r.steps})
             bar.update(1)
             bar.set_postfix_str(f"{suite} {sum(x.success for x in results)}/{len(results)}")
-        for env in envs.values():
-            env.close()
+        env.close()
         tasks = {}
         for t, text in enumerate(instructions):
             rs = [r for j, r in enumerate(results) if j % n_tasks == t]

@@ -107,13 +107,14 @@ class EpisodeResult:
 
 
 def run_episode(env, seed: int, policy: OnnxPolicy, execute: int, reference: OnnxPolicy | None = None,
-                record=None, stream: int = 0) -> EpisodeResult:
+                record=None, stream: int = 0, task: int | None = None) -> EpisodeResult:
     """One closed-loop episode of ``policy`` in ``env`` (reset with ``seed``).
 
     ``reference`` is run on the very feeds the policy saw (same observation, same noise); its
     actions are only compared, never executed. ``record(feeds)`` is called for every chunk.
+    ``task`` selects the env's task for this episode (reset option), else the env's own choice.
     """
-    obs, info = env.reset(seed=int(seed))
+    obs, info = env.reset(seed=int(seed), options=None if task is None else {"task": int(task)})
     instruction = info["instruction"]
     execute = max(1, min(int(execute), policy.horizon))
     result = EpisodeResult(success=False, steps=0, chunks=0)

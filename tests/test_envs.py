@@ -61,6 +61,11 @@ def test_seed_determines_scene_and_task():
     assert not np.array_equal(a["image"], c["image"])
     tasks = {env.reset(seed=s)[1]["task_id"] for s in range(30)}
     assert tasks == set(range(len(suite_instructions("object"))))
+    # the scene does not depend on the task: only the instruction tells the tasks apart
+    d, info_d = env.reset(seed=5, options={"task": (info_a["task_id"] + 1) % 4})
+    assert np.array_equal(a["image"], d["image"]) and info_d["instruction"] != info_a["instruction"]
+    with pytest.raises(ValueError, match="task"):
+        env.reset(seed=5, options={"task": 4})
 
 
 @pytest.mark.parametrize("suite", SUITES)

@@ -93,3 +93,43 @@ def expert_action(env, rng: np.random.Generator | None = None, noise: float = 0.
     if rng is not None and noise > 0:
         action[:3] += rng.normal(0.0, noise, 3).astype(np.float32)
     return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+def main(argv=None) -> int:
+    """`python -m qvla_compiler.runtime.envs.expert`: expert success, episode length and timing."""
+    import argparse
+    import time
+
+    from . import SUITES, make_env, suite_instructions
+
+    p = argparse.ArgumentParser(prog="python -m qvla_compiler.runtime.envs.expert",
+                                description="Roll out the scripted expert; print success, steps and wall time per episode.")
+    p.add_argument("--suite", choices=(*SUITES, "all"), default="all")
+    p.add_argument("--episodes", type=int, default=20, help="per suite, tasks cycled")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", type=float, default=0.0, help="std of exploration noise on the motion")
+    args = p.parse_args(argv)
+    print(f"{'suite':<8} {'success':>8} {'steps mean/max':>15} {'s/episode':>10} {'ms/step':>8}")
+    for suite in SUITES if args.suite == "all" else (args.suite,):
+        env = make_env(suite)
+        n_tasks = len(suite_instructions(suite))
+        wins, lengths, start = 0, [], time.perf_counter()
+        for i in range(args.episodes):
+            rng = np.random.default_rng(args.seed + i) if args.noise > 0 else None
+            env.reset(seed=args.seed + i, options={"task": i % n_tasks})  # reset renders the first frame
+            steps, done, info = 0, False, {}
+            while not done:
+                _, _, terminated, truncated, info = env.step(expert_action(env, rng, args.noise))
+                steps += 1
+                done = terminated or truncated
+            wins += info["is_success"]
+            lengths.append(steps)
+        elapsed = time.perf_counter() - start
+        print(f"{suite:<8} {wins:>4}/{args.episodes:<3} {np.mean(lengths):>8.1f}/{max(lengths):<6} "
+              f"{elapsed / args.episodes:>10.3f} {1e3 * elapsed / sum(lengths):>8.2f}")
+        env.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

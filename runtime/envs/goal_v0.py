@@ -27,9 +27,10 @@ Object positions are not observed. `info["instruction"]` holds the task's instru
 Sparse: 1.0 on the step the task is solved, else 0.0.
 
 ## Starting State
-From the reset seed: the task (unless fixed with `task=`), the xy positions of the plate, the bin
-and the two cubes (uniform over the table, non-overlapping), cube yaw in [-0.4, 0.4] rad, and the
-gripper's start in a box above the front of the table.
+From the reset seed, in this order: the xy positions of the plate, the bin and the two cubes
+(uniform over the table, non-overlapping), cube yaw in [-0.4, 0.4] rad, and the gripper's start in
+a box above the front of the table. Then the task, unless it is fixed by `task=` or
+`reset(options={"task": k})`: a seed gives the same scene whatever the task.
 
 ## Success
 The moved cube is released and at rest: on the plate (centre within 7 cm of the plate centre),

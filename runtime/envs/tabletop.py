@@ -170,16 +170,13 @@ class TabletopEnv(gym.Env):
 
     # ----- gymnasium API -----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset to a scene drawn from ``seed``; ``options={"task": k}`` overrides the task."""
         super().reset(seed=seed)
         rng = self.np_random
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
-        self.task_id = self.fixed_task if self.fixed_task is not None else int(rng.integers(len(self.tasks)))
-        task = self.tasks[self.task_id]
+        # The whole scene is drawn before the task, so a seed gives the same scene for every task.
         self.layout = self.sample_scene(rng)
-        self.instruction = task.instruction
-        self.subgoals = tuple(task.subgoals(self.layout))
-
         far = {"plate": (2.0, 2.0), "bin": (2.5, 2.0)}
         for name in ("plate", "bin"):
             m.body_pos[self._body[name], :2] = self.layout.get(name, far[name])
@@ -191,6 +188,15 @@ class TabletopEnv(gym.Env):
             d.qpos[a:a + 3] = (xy[0], xy[1], z)
             d.qpos[a + 3:a + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
         d.mocap_pos[self._mocap] = (rng.uniform(-0.1, 0.1), rng.uniform(-0.14, -0.06), rng.uniform(0.2, 0.25))
+        task_id = (options or {}).get("task", self.fixed_task)
+        if task_id is None:
+            task_id = int(rng.integers(len(self.tasks)))
+        elif not 0 <= int(task_id) < len(self.tasks):
+            raise ValueError(f"task must be in [0, {len(self.tasks)}) for suite {self.suite!r}, got {task_id}")
+        self.task_id = int(task_id)
+        task = self.tasks[self.task_id]
+        self.instruction = task.instruction
+        self.subgoals = tuple(task.subgoals(self.layout))
         d.mocap_quat[self._mocap] = (1.0, 0.0, 0.0, 0.0)
         d.eq_active[:] = 0
         self.holding = None
