@@ -33,3 +33,47 @@ def scale_output_channels(node: ir.Node, bias: ir.Value | None, factor: np.ndarr
         raise ValueError(f"cannot fold a channel factor into the weight of {node.name}")
     if bias is not None:
         _scaled(bias, factor)
+
+
+def _weight_value(node: ir.Node) -> tuple[ir.Value, bool]:
+    """The float constant holding the linear's weight and whether it is stored (N, K)."""
+    b_in = node.inputs[1]
+    if b_in.const_value is not None:
+        return b_in, bool(node.op_type == "Gemm" and node.attributes.get_int("transB", 0))
+    producer = b_in.producer()
+    if producer is not None and producer.op_type == "Transpose" and producer.inputs[0].const_value is not None:
+        return producer.inputs[0], True
+    raise ValueError(f"the weight of {node.name} is not a float constant")
+
+
+def scale_input_channels(node: ir.Node, factor: np.ndarray) -> None:
+    """Multiply input channel (row) j of the float weight by factor[j]: W' = diag(f) W."""
+    value, transposed = _weight_value(node)
+    factor = np.asarray(factor, np.float32)
+    _scaled(value, factor[None, :] if transposed else factor[:, None])
+
+
+def _mapped(value: ir.Value, fn) -> None:
+    arr = value.const_value.numpy()
+    value.const_value = ir.tensor(fn(arr.astype(np.float64)).astype(arr.dtype), name=value.name)
+
+
+def rotate_output_channels(node: ir.Node, bias: ir.Value | None, rotation: np.ndarray) -> None:
+    """y' = y R: W' = W R (stored (N, K): R^T W), b' = b R."""
+    value, transposed = _weight_value(node)
+    _mapped(value, (lambda w: rotation.T @ w) if transposed else (lambda w: w @ rotation))
+    if bias is not None:
+        _mapped(bias, lambda b: b @ rotation)
+
+
+def rotate_input_channels(node: ir.Node, rotation: np.ndarray) -> None:
+    """For an input rotated as x R, keep y: W' = R^T W (stored (N, K): W R)."""
+    value, transposed = _weight_value(node)
+    _mapped(value, (lambda w: w @ rotation) if transposed else (lambda w: rotation.T @ w))
+
+
+def weight_matrix(node: ir.Node) -> np.ndarray:
+    """The float weight as (K, N), whatever its storage."""
+    value, transposed = _weight_value(node)
+    w = value.const_value.numpy()
+    return w.T if transposed else w

@@ -81,10 +81,11 @@ def rel_err(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-12))
 
 
-def attention_graph(heads: int = 2, head_dim: int = 8, k_scale: float = 1.0, seed: int = 0) -> tuple[ir.Model, dict[str, LinearLayer]]:
+def attention_graph(heads: int = 2, head_dim: int = 8, k_scale: float = 1.0, seed: int = 0, norm: bool = False) -> tuple[ir.Model, dict[str, LinearLayer]]:
     """One self-attention block over x (B, T, C): q/k/v/o linears with bias, softmax(q k^T / sqrt(d)) v.
 
     `k_scale` multiplies W_k and b_k: a student whose logits are k_scale times too sharp.
+    `norm` puts x * gamma (an RMSNorm's affine weight) in front of q/k/v.
     Returns the model and its linears by role (region "action").
     """
     from onnx import TensorProto, helper, numpy_helper
@@ -99,8 +100,13 @@ def attention_graph(heads: int = 2, head_dim: int = 8, k_scale: float = 1.0, see
     inits += [numpy_helper.from_array(np.array([0, 0, heads, head_dim], np.int64), "split_shape"),
               numpy_helper.from_array(np.array([0, 0, c], np.int64), "merge_shape"),
               numpy_helper.from_array(np.array(1 / np.sqrt(head_dim), np.float32), "inv_sqrt_d")]
+    xin = "x"
+    if norm:
+        inits.append(numpy_helper.from_array((1 + 0.3 * rng.standard_normal(c)).astype(np.float32), "gamma"))
+        nodes.append(helper.make_node("Mul", ["x", "gamma"], ["x_norm"], name="norm"))
+        xin = "x_norm"
     for name in "qkv":
-        nodes += [helper.make_node("MatMul", ["x", f"W{name}"], [f"{name}_mm"], name=f"{name}_proj"),
+        nodes += [helper.make_node("MatMul", [xin, f"W{name}"], [f"{name}_mm"], name=f"{name}_proj"),
                   helper.make_node("Add", [f"{name}_mm", f"b{name}"], [f"{name}_lin"], name=f"{name}_bias"),
                   helper.make_node("Reshape", [f"{name}_lin", "split_shape"], [f"{name}_h"]),
                   helper.make_node("Transpose", [f"{name}_h"], [f"{name}_t"], perm=[0, 2, 3, 1] if name == "k" else [0, 2, 1, 3])]
