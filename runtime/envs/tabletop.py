@@ -295,7 +295,13 @@ class TabletopEnv(gym.Env):
 
     def _render(self, camera: str) -> np.ndarray:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
+            try:
+                self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
+            except Exception as exc:
+                raise RuntimeError(
+                    "cannot create MuJoCo's offscreen renderer; without a display set MUJOCO_GL=egl in the "
+                    f"environment before mujoco is first imported (now MUJOCO_GL={os.environ.get('MUJOCO_GL')!r})"
+                ) from exc
         self._renderer.update_scene(self.data, camera=camera)
         return self._renderer.render()
 
