@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from qvla_compiler.errors import QvlaInputError
+# imported before anything that may import mujoco: it selects the headless GL backend (EGL)
+from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
 from qvla_compiler.runtime.evaluate import OneLineParser, suites_arg
 from qvla_compiler.runtime.policy import OnnxPolicy, run_episode
 
@@ -48,7 +50,6 @@ def record_feeds(policy: OnnxPolicy, suites, per_task: int, seed: int, max_steps
     from tqdm import tqdm
 
     from qvla_compiler.models import EXECUTE
-    from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
 
     n_episodes = per_task * sum(len(suite_instructions(s)) for s in suites)
     feeds: list[dict[str, np.ndarray]] = []

@@ -14,6 +14,7 @@ Exit status: 0 on success; 2 with one line on stderr for bad input.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import os
 import platform
@@ -24,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from qvla_compiler.errors import QvlaInputError
+# imported before anything that may import mujoco: it selects the headless GL backend (EGL)
+from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
 from qvla_compiler.runtime.policy import EpisodeResult, OnnxPolicy, file_sha256, run_episode
 from qvla_compiler.runtime.stats import wilson_interval
 
@@ -36,8 +39,6 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def suites_arg(value: str) -> tuple[str, ...]:
-    from qvla_compiler.runtime.envs import SUITES
-
     return SUITES if value == "all" else (value,)
 
 
@@ -110,7 +111,6 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
     from tqdm import tqdm
 
     from qvla_compiler.models import EXECUTE
-    from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
 
     execute = EXECUTE if execute is None else execute
     bar = tqdm(total=len(suites) * episodes, desc="qvla-eval", unit="ep", disable=not progress, file=sys.stderr)
@@ -183,7 +183,6 @@ def run(args) -> int:
         reference = OnnxPolicy(args.reference, threads=args.threads)
         if reference.horizon != policy.horizon:
             raise QvlaInputError(f"reference horizon {reference.horizon} differs from the model's {policy.horizon}")
-    import mujoco
     import onnxruntime
 
     result = evaluate(policy, suites_arg(args.suite), args.episodes, args.seed, reference,
@@ -198,7 +197,7 @@ def run(args) -> int:
         "episodes_per_suite": args.episodes,
         "max_steps": args.max_steps,
         "threads": args.threads,
-        "versions": {"onnxruntime": onnxruntime.__version__, "mujoco": mujoco.__version__,
+        "versions": {"onnxruntime": onnxruntime.__version__, "mujoco": importlib.metadata.version("mujoco"),
                      "numpy": np.__version__, "python": platform.python_version()},
         **result,
     }

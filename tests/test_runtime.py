@@ -173,3 +173,18 @@ def test_calib_too_few_samples_writes_nothing(tmp_path, capsys, models):
                          "--max-steps", "4", "--threads", "1", "--no-progress"])
     assert rc == 2 and not out.exists() and not list(tmp_path.iterdir())
     assert "fewer than --samples" in capsys.readouterr().err
+
+
+def test_eval_command_line_renders_headless_without_mujoco_gl(tmp_path, models):
+    """The installed entry point picks the headless GL backend itself (MUJOCO_GL unset)."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
+    out = tmp_path / "r.json"
+    proc = subprocess.run([sys.executable, "-m", "qvla_compiler.runtime.evaluate", str(models[0]), "--suite", "goal",
+                           "--episodes", "1", "--max-steps", "3", "--threads", "1", "--out", str(out)],
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "goal" in proc.stdout and json.loads(out.read_text())["suites"]["goal"]["episodes"] == 1

@@ -23,10 +23,12 @@ Object positions are not observed.
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-# The GL backend is chosen when mujoco is imported; default to headless EGL.
+# The GL backend is chosen when mujoco is first imported; default to headless EGL.
+_MUJOCO_IMPORTED_FIRST = "mujoco" in sys.modules and "MUJOCO_GL" not in os.environ
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
@@ -298,9 +300,10 @@ class TabletopEnv(gym.Env):
             try:
                 self._renderer = mujoco.Renderer(self.model, IMAGE_SIZE, IMAGE_SIZE)
             except Exception as exc:
+                first = " (mujoco was imported before qvla_compiler.runtime.envs)" if _MUJOCO_IMPORTED_FIRST else ""
                 raise RuntimeError(
-                    "cannot create MuJoCo's offscreen renderer; without a display set MUJOCO_GL=egl in the "
-                    f"environment before mujoco is first imported (now MUJOCO_GL={os.environ.get('MUJOCO_GL')!r})"
+                    "cannot create MuJoCo's offscreen renderer; without a display, set MUJOCO_GL=egl in the "
+                    f"environment before mujoco is first imported{first}"
                 ) from exc
         self._renderer.update_scene(self.data, camera=camera)
         return self._renderer.render()
