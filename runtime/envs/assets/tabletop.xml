@@ -31,7 +31,7 @@
     <light name="sun" directional="true" pos="0 -0.3 1.5" dir="0 0.3 -1" diffuse="0.5 0.5 0.5" castshadow="false"/>
     <geom name="floor" type="plane" pos="0 0 -0.05" size="3 3 0.1" rgba="0.35 0.35 0.38 1"/>
     <geom name="table" type="box" pos="0 0 -0.025" size="0.36 0.24 0.025" rgba="0.55 0.5 0.45 1"/>
-    <camera name="front" pos="0 -0.55 0.55" xyaxes="1 0 0 0 0.6727 0.7399" fovy="45"/>
+    <camera name="front" pos="0 -0.62 0.62" xyaxes="1 0 0 0 0.707 0.707" fovy="40"/>
 
     <body name="gripper" mocap="true" pos="0 -0.05 0.25">
       <geom name="palm" class="visual" type="box" pos="0 0 0.05" size="0.045 0.015 0.012" rgba="0.2 0.2 0.2 1"/>
