@@ -1,0 +1,281 @@
+"""Find each linear layer's role (q/k/v/o/mlp/other) and region (vision/llm/action/io) from the
+ONNX graph's structure. Module names are only an override (`overrides`), never the mechanism.
+
+Linear: a MatMul/Gemm whose B operand is a rank-2 constant, directly or through Identity/Cast
+and at most one Transpose (dynamo shares one Transpose among the MatMuls of unrolled steps).
+Bias: Gemm's constant C, or the constant operand of the single Add that follows a MatMul.
+
+Roles
+- Attention, per Softmax: walk back through score ops (scale Mul/Div, mask Add/Where, Cast,
+  reshapes, soft-capping Tanh) to the QK^T MatMul (a MatMul of two activations). Walking its
+  left operand back through head split/merge reshapes, RoPE arithmetic, Concat/Split/Slice,
+  GQA Expand/Tile and QK-norms gives the `q` linears, its right operand the `k` linears (a Concat
+  of a prefix cache with the expert's own K gives both; a cache that is a graph input gives
+  none). The MatMul reading the Softmax output has the V side -> `v`; linears reading that
+  MatMul's output through the head merge -> `o`. A linear on several sides keeps the first of
+  q, k, v, o (so a fused QKV projection is `q`).
+- MLP: linear B is a down/fc2 when its input is a pointwise function, containing an activation
+  (Gelu, Erf, Tanh, Sigmoid, Relu, ...), of linear outputs A only (gate/up/fc1), and B's output
+  reaches, through bias/gate/Cast/Reshape ops, an Add whose other operand is a value A's input
+  is normalized from (the residual stream). A and B are `mlp`. All other linears are `other`.
+
+Regions, by data dependence on classified graph inputs (Shape/Size cut dependence):
+- images: float inputs of rank 4/5; tokens: integer inputs feeding a Gather's indices; noise:
+  the input a graph output is reached from by an Euler chain x_{i+1} = x_i +/- c*v_i (c a scalar
+  constant), else, if images or tokens exist, the only other float input with an output's shape;
+  `noise_input=` names it.
+- `action`: the linear's input depends on the noise; or the linear is k/v and every attention
+  it feeds has noise-dependent queries and a noise-free K (resp. V) side (cross-attention over
+  backbone features). pi0's prefix K/V meet the expert's own noisy K/V, so they stay `llm`.
+- `llm`: depends on tokens, not on the noise; `vision`: on images only; `io`: on none of them
+  (state/time embeddings, adaLN modulation of a constant time). Action in/out projections read
+  the noisy action: region `action`, role `other`.
+- step (action linears): the largest i with the input depending on x_i (x_0 = noise); for
+  noise-free cross K/V the step shared by the queries of all their attentions, else None.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+from collections.abc import Sequence
+
+import onnx_ir as ir
+
+from qvla_compiler import graph as g
+
+ROLES = ("q", "k", "v", "o", "mlp", "other")
+REGIONS = ("vision", "llm", "action", "io")
+
+_ACTIVATIONS = frozenset({"Erf", "Tanh", "Sigmoid", "Gelu", "FastGelu", "BiasGelu", "QuickGelu", "Relu",
+                          "LeakyRelu", "Elu", "Selu", "Celu", "Softplus", "Softsign", "HardSigmoid",
+                          "HardSwish", "Mish", "PRelu"})
+_POINTWISE = _ACTIVATIONS | {"Mul", "Add", "Sub", "Div", "Pow", "Sqrt", "Neg", "Abs", "Exp", "Log", "Cast",
+                             "Identity", "Min", "Max", "Clip", "Split", "Slice"}
+_SHAPING = frozenset({"Reshape", "Transpose", "Unsqueeze", "Squeeze", "Expand", "Tile", "Flatten", "Identity",
+                      "Cast", "Concat", "Split", "Slice"})
+_NORMS = frozenset({"ReduceMean", "LayerNormalization", "SimplifiedLayerNormalization", "RMSNormalization",
+                    "Reciprocal", "Pow", "Sqrt"})
+_SCORE_OPS = frozenset({"Mul", "Div", "Add", "Sub", "Where", "Cast", "Identity", "Reshape", "Transpose",
+                        "Unsqueeze", "Squeeze", "Expand", "Tanh", "Clip", "Min", "Max", "Neg"})
+_PROJ_OPS = _SHAPING | _NORMS | {"Mul", "Div", "Add", "Sub", "Neg"}
+_MERGE_OPS = _SHAPING - {"Expand", "Tile"}
+_RESIDUAL_PATH = frozenset({"Mul", "Div", "Cast", "Identity", "Reshape", "Transpose", "Add", "Sub"})
+_FLOATS = frozenset({ir.DataType.FLOAT, ir.DataType.FLOAT16, ir.DataType.BFLOAT16, ir.DataType.DOUBLE})
+_INTS = frozenset({ir.DataType.INT64, ir.DataType.INT32, ir.DataType.INT16, ir.DataType.INT8,
+                   ir.DataType.UINT64, ir.DataType.UINT32, ir.DataType.UINT16, ir.DataType.UINT8})
+_IMAGE, _TOKENS, _NOISE_SHIFT = 1, 2, 2  # dependence bits; x_i of the Euler chain is bit 2 + i
+
+
+class LayerRoleError(ValueError):
+    """Roles cannot be found from the graph's structure."""
+
+
+@dataclasses.dataclass
+class LinearLayer:
+    node: ir.Node
+    weight: ir.Value
+    weight_transpose: ir.Node | None
+    transposed: bool
+    bias: ir.Value | None
+    bias_add: ir.Node | None
+    role: str
+    region: str
+    step: int | None
+    name: str
+    in_features: int
+    out_features: int
+
+    @property
+    def output(self) -> ir.Value:
+        """The linear's result, after its bias Add when there is one."""
+        return (self.bias_add or self.node).outputs[0]
+
+
+@dataclasses.dataclass
+class _Attention:
+    q_side: ir.Value
+    k_side: ir.Value
+    v_side: ir.Value | None
+    members: dict[str, list[ir.Node]]
+
+
+def _ops(names):
+    return lambda node: node.op_type in names
+
+
+def _as_linear(node: ir.Node, name: str) -> LinearLayer | None:
+    if node.op_type not in ("MatMul", "Gemm") or node.domain not in ("", "ai.onnx") or len(node.inputs) < 2:
+        return None
+    src = g.trace_weight(node.inputs[1])
+    if src is None or node.inputs[0] is None or g.is_constant(node.inputs[0]):
+        return None
+    attr = node.attributes.get("transB") if node.op_type == "Gemm" else None
+    transposed = (src.transpose is not None) != bool(attr is not None and attr.as_int())
+    rows, cols = (int(d) for d in src.tensor.shape)
+    in_f, out_f = (cols, rows) if transposed else (rows, cols)
+    bias = bias_add = None
+    if node.op_type == "Gemm":
+        bias = node.inputs[2] if len(node.inputs) > 2 and g.is_constant(node.inputs[2]) else None
+    else:
+        users = g.consumers(node.outputs[0])
+        if len(users) == 1 and users[0].op_type == "Add" and len(users[0].inputs) == 2:
+            other = [v for v in users[0].inputs if v is not node.outputs[0]]
+            tensor = g.constant_tensor(other[0]) if len(other) == 1 else None
+            if tensor is not None and tensor.size == out_f and tensor.shape and tensor.shape[-1] == out_f:
+                bias, bias_add = other[0], users[0]
+    return LinearLayer(node, src.constant, src.transpose, transposed, bias, bias_add, "other", "io", None,
+                       name, in_f, out_f)
+
+
+def _find_attentions(graph: ir.Graph, is_linear) -> list[_Attention]:
+    def act_matmul(node):
+        return node.op_type == "MatMul" and not is_linear(node)
+
+    def side(value):
+        return g.walk_back([value], _ops(_PROJ_OPS), is_linear, max_depth=24).hits if value is not None else []
+
+    found = []
+    for softmax in graph:
+        if softmax.op_type != "Softmax":
+            continue
+        qk = g.walk_back([softmax.inputs[0]], _ops(_SCORE_OPS), act_matmul, max_depth=12).hits
+        if not qk:
+            continue
+        fwd = g.walk_forward(softmax.outputs, _ops(_SCORE_OPS), act_matmul, max_depth=6)
+        av = next((n for n in fwd.hits if n.inputs[0] in fwd.reached), None)
+        v_side = av.inputs[1] if av is not None else None
+        members = {"q": side(qk[0].inputs[0]), "k": side(qk[0].inputs[1]), "v": side(v_side), "o": []}
+        if av is not None:
+            merge = g.walk_forward(av.outputs, _ops(_MERGE_OPS), is_linear, max_depth=8)
+            members["o"] = [n for n in merge.hits if n.inputs[0] in merge.reached]
+        found.append(_Attention(qk[0].inputs[0], qk[0].inputs[1], v_side, members))
+    return found
+
+
+def _is_residual_add(node: ir.Node) -> bool:
+    return node.op_type == "Add" and not any(g.is_constant(v) for v in node.inputs)
+
+
+def _find_mlps(layers: dict[ir.Node, LinearLayer], is_linear, taken: set[ir.Node]) -> set[ir.Node]:
+    found: set[ir.Node] = set()
+    for node, layer in layers.items():
+        if node in taken:
+            continue
+        hidden = g.walk_back([node.inputs[0]], _ops(_POINTWISE), is_linear, max_depth=24)
+        ups = [n for n in hidden.hits if n not in taken]
+        if hidden.blocked or not ups or len(ups) != len(hidden.hits):
+            continue
+        if not any(n.op_type in _ACTIVATIONS for n in hidden.passed):
+            continue
+        stream = g.walk_back([u.inputs[0] for u in ups], _ops(_POINTWISE | _NORMS | _SHAPING), lambda n: False,
+                             max_depth=16).reached
+        residual = g.walk_forward([layer.output], lambda n: n.op_type in _RESIDUAL_PATH and not _is_residual_add(n),
+                                  _is_residual_add, max_depth=4)
+        if any(v in stream and v not in residual.reached for add in residual.hits for v in add.inputs):
+            found.update([node, *ups])
+    return found
+
+
+def _chain(graph: ir.Graph, noise_input: str | None) -> tuple[list[ir.Value], list[ir.Value], list[ir.Value]]:
+    """(image inputs, token inputs, [x_0 = noise, x_1, ...]) of the graph."""
+    images = [v for v in graph.inputs if v.dtype in _FLOATS and v.shape is not None and len(v.shape) in (4, 5)]
+    tokens = []
+    for value in graph.inputs:
+        if value.dtype in _INTS:
+            walk = g.walk_forward([value], _ops(_SHAPING | {"Add", "Sub", "Mul", "Clip"}),
+                                  lambda n: n.op_type == "Gather", max_depth=4)
+            if any(n.inputs[1] in walk.reached for n in walk.hits):
+                tokens.append(value)
+    named = None
+    if noise_input is not None:
+        named = next((v for v in graph.inputs if v.name == noise_input), None)
+        if named is None:
+            raise LayerRoleError(f"noise input {noise_input!r} is not a graph input "
+                                 f"(inputs: {', '.join(str(v.name) for v in graph.inputs)})")
+    chain = g.euler_chain(graph, named)
+    if not chain and named is None and (images or tokens):
+        same = [v for v in graph.inputs if v.dtype in _FLOATS and v not in images
+                and any(g.same_shape(v, out) for out in graph.outputs)]
+        named = same[0] if len(same) == 1 else None
+    return images, tokens, chain or ([named] if named is not None else [])
+
+
+def _region_step(layer: LinearLayer, masks, attentions: list[_Attention]) -> tuple[str, int | None]:
+    mask = masks.get(layer.node.inputs[0], 0)
+    if mask >> _NOISE_SHIFT:
+        return "action", (mask >> _NOISE_SHIFT).bit_length() - 1
+    if layer.role in ("k", "v"):
+        mine = [a for a in attentions if layer.node in a.members["k"] + a.members["v"]]
+        queries = [masks.get(a.q_side, 0) >> _NOISE_SHIFT for a in mine]
+        sides = [a.k_side if layer.node in a.members["k"] else a.v_side for a in mine]
+        if mine and all(queries) and not any(masks.get(s, 0) >> _NOISE_SHIFT for s in sides):
+            steps = {q.bit_length() - 1 for q in queries}
+            return "action", steps.pop() if len(steps) == 1 else None
+    if mask & _TOKENS:
+        return "llm", None
+    return ("vision" if mask & _IMAGE else "io"), None
+
+
+def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (), *,
+                     noise_input: str | None = None) -> list[LinearLayer]:
+    """Every linear of `model.graph` in graph order, with role, region and step (see module doc).
+    `overrides`: (fnmatch pattern on the display or node name, role), applied in order after
+    structural detection."""
+    for pattern, role in overrides:
+        if role not in ROLES:
+            raise LayerRoleError(f"role override {pattern!r}: unknown role {role!r} (expected one of {ROLES})")
+    graph = model.graph
+    namer = g.scope_namer(graph)
+    layers = {n: layer for n in graph if (layer := _as_linear(n, namer(n) or n.name or "")) is not None}
+    if not layers:
+        raise LayerRoleError("no linear layer (MatMul/Gemm with a constant weight) in the graph")
+    attentions = _find_attentions(graph, lambda n: n in layers)
+    for role in ("o", "v", "k", "q"):  # later assignments win: q, then k, v, o
+        for attention in attentions:
+            for node in attention.members[role]:
+                layers[node].role = role
+    for node in _find_mlps(layers, lambda n: n in layers, {n for n, lay in layers.items() if lay.role != "other"}):
+        layers[node].role = "mlp"
+    structural = any(layer.role != "other" for layer in layers.values())
+    overridden = False
+    for layer in layers.values():
+        for pattern, role in overrides:
+            if fnmatch.fnmatchcase(layer.name, pattern) or fnmatch.fnmatchcase(layer.node.name or "", pattern):
+                layer.role, overridden = role, True
+    if not structural and not overridden:
+        raise LayerRoleError(f"no Softmax attention or MLP block found among {len(layers)} linear layers: "
+                             "cannot tell q/k/v/o/mlp apart; use --role-override")
+    images, tokens, chain = _chain(graph, noise_input)
+    seeds = {v: _IMAGE for v in images} | {v: _TOKENS for v in tokens}
+    seeds.update({x: 1 << (_NOISE_SHIFT + i) for i, x in enumerate(chain)})
+    masks = g.reachability(graph, seeds)
+    for layer in layers.values():
+        layer.region, layer.step = _region_step(layer, masks, attentions)
+    return list(layers.values())
+
+
+class FindLayerRoles(ir.passes.InPlacePass):
+    """Annotate each linear node's metadata_props with qvla.role / qvla.region / qvla.step /
+    qvla.name. The found layers are kept in `self.layers` after the call."""
+
+    def __init__(self, overrides: Sequence[tuple[str, str]] = (), noise_input: str | None = None):
+        super().__init__()
+        self.overrides, self.noise_input = tuple(overrides), noise_input
+        self.layers: list[LinearLayer] = []
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        self.layers = find_layer_roles(model, self.overrides, noise_input=self.noise_input)
+        modified = False
+        for layer in self.layers:
+            props = layer.node.metadata_props
+            wanted = {"qvla.role": layer.role, "qvla.region": layer.region, "qvla.name": layer.name}
+            if layer.step is not None:
+                wanted["qvla.step"] = str(layer.step)
+            elif props.pop("qvla.step", None) is not None:
+                modified = True
+            for key, value in wanted.items():
+                if props.get(key) != value:
+                    props[key] = value
+                    modified = True
+        return ir.passes.PassResult(model, modified)
