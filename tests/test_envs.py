@@ -77,7 +77,7 @@ def test_expert_solves_and_idle_fails(suite):
     assert max(lengths) < envs.MAX_EPISODE_STEPS[suite]
     # exploration noise does not break it (the expert re-plans from the state each step)
     rng = np.random.default_rng(0)
-    noisy = [_rollout(env, lambda e, o: expert_action(e, rng), seed)[0] for seed in range(4)]
+    noisy = [_rollout(env, lambda e, o: expert_action(e, rng, noise=0.3), seed)[0] for seed in range(4)]
     assert sum(noisy) >= 3
     idle = [_rollout(env, lambda e, o: np.zeros(4, np.float32), seed, max_steps=40)[0] for seed in range(2)]
     assert not any(idle)

@@ -17,7 +17,12 @@ from .tabletop import BIN_INNER_HALF, CUBE_HALF, MAX_DELTA, PLATE_RADIUS, PLATE_
 
 APPROACH_Z = 0.12  # gripper height when travelling empty (cube tops are at 0.06)
 CARRY_Z = 0.17  # gripper height when carrying: the held cube clears the bin walls and other cubes
-XY_TOL = 0.008  # horizontal error below which the gripper descends
+# Tolerances are a fraction of the grasp radius (3 cm), loose enough that noisy execution
+# (demonstrations add up to ~1 cm of noise per step) does not dither around a way-point forever.
+DESCEND_TOL = 0.015  # horizontal error below which the gripper descends (correcting xy on the way)
+ACT_TOL = 0.01  # horizontal error below which it grasps / releases
+Z_TOL = 0.008  # height error below which it grasps / releases
+FAR = 0.03  # when lower than the travel height and farther than this, rise vertically first
 BIN_FLOOR_TOP = 0.008
 
 
@@ -50,7 +55,7 @@ def _step_toward(pos: np.ndarray, target, grip: float) -> np.ndarray:
 
 def _travel(pos: np.ndarray, dest_xy, height: float, grip: float) -> np.ndarray:
     """Go to `height` above dest_xy; when low and still far away, rise vertically first."""
-    far = np.linalg.norm(np.asarray(dest_xy) - pos[:2]) > 3 * XY_TOL
+    far = np.linalg.norm(np.asarray(dest_xy) - pos[:2]) > FAR
     if far and pos[2] < height - 0.01:
         return _step_toward(pos, [pos[0], pos[1], height], grip)
     return _step_toward(pos, [dest_xy[0], dest_xy[1], height], grip)
@@ -66,18 +71,20 @@ def _plan(env: TabletopEnv) -> np.ndarray:
     if env.holding == goal.obj:
         offset = env.object_pos(goal.obj) - pos  # the held cube's centre relative to the gripper
         dest = np.asarray(_release_pos(env, goal)) - offset
-        if np.linalg.norm(dest[:2] - pos[:2]) > XY_TOL:
+        err = np.linalg.norm(dest[:2] - pos[:2])
+        if err > DESCEND_TOL:
             return _travel(pos, dest[:2], CARRY_Z, 1.0)
-        if pos[2] > dest[2] + 0.005:
+        if err > ACT_TOL or pos[2] > dest[2] + Z_TOL:
             return _step_toward(pos, dest, 1.0)
         return np.array([0.0, 0.0, 0.0, -1.0], dtype=np.float32)  # release
     # Not holding the cube of the current sub-goal.
     if _at_target_xy(env, goal) and env.object_speed(goal.obj) > 0.02:
         return _step_toward(pos, [pos[0], pos[1], APPROACH_Z], -1.0)  # let it settle
     cube = env.object_pos(goal.obj)
-    if np.linalg.norm(cube[:2] - pos[:2]) > XY_TOL:
+    err = np.linalg.norm(cube[:2] - pos[:2])
+    if err > DESCEND_TOL:
         return _travel(pos, cube[:2], APPROACH_Z, -1.0)
-    if pos[2] > cube[2] + 0.005:
+    if err > ACT_TOL or pos[2] > cube[2] + Z_TOL:
         return _step_toward(pos, cube, -1.0)
     return np.array([0.0, 0.0, 0.0, 1.0], dtype=np.float32)  # grasp
 

@@ -16,7 +16,8 @@ policy has to read the spatial word and compare the cubes' positions in the imag
 ## Action Space
 `Box(-1, 1, (4,), float32)` = (dx, dy, dz, grip). The gripper's target moves by 0.025 m per step
 per unit of dx/dy/dz (clipped to the workspace); grip > 0 closes the gripper and holds a cube that
-is within 3 cm of the grasp point, grip <= 0 opens it and releases the cube.
+is within 3 cm of the grasp point, grip <= 0 opens it and releases the cube (it drops straight
+down).
 
 ## Observation Space
 `Dict(image=Box(0, 255, (64, 64, 3), uint8), wrist=Box(0, 255, (64, 64, 3), uint8),

@@ -7,8 +7,8 @@ target by ``MAX_DELTA * (dx, dy, dz)`` metres per control step (linearly interpo
 grip > 0 and no cube is held, the first cube whose centre is within ``GRASP_RADIUS``
 horizontally and ``GRASP_HEIGHT`` vertically of the gripper's grasp point is welded to the gripper
 (a weld equality constraint whose relative pose is the current one, so nothing jumps);
-grip <= 0 releases it. This avoids finger contact physics, which a 64x64 behaviour-cloned policy
-cannot control precisely.
+grip <= 0 releases it, and the cube drops straight down. This avoids finger contact physics,
+which a 64x64 behaviour-cloned policy cannot control precisely.
 
 A suite (one file per gymnasium id) subclasses ``TabletopEnv`` and supplies: which cubes it uses
 and their colours, whether the plate/bin are on the table, the task list (instruction + sub-goals)
@@ -44,8 +44,9 @@ ACTION_DIM = 4
 
 N_SUBSTEPS = 10  # physics steps (5 ms) per control step -> 20 Hz control
 MAX_DELTA = 0.025  # metres the gripper moves per control step at |action| = 1
-WORKSPACE_LOW = np.array([-0.30, -0.22, 0.03])
-WORKSPACE_HIGH = np.array([0.30, 0.22, 0.30])
+# A held cube stays over the table (0.36 x 0.24 half-extents) wherever the gripper goes.
+WORKSPACE_LOW = np.array([-0.30, -0.20, 0.03])
+WORKSPACE_HIGH = np.array([0.30, 0.20, 0.30])
 
 CUBE_HALF = 0.03
 PLATE_RADIUS = 0.08
@@ -214,7 +215,11 @@ class TabletopEnv(gym.Env):
         m, d = self.model, self.data
         self.grip_closed = bool(a[3] > 0.0)
         if not self.grip_closed and self.holding is not None:
+            # Released cubes drop straight down: they do not keep the gripper's momentum (a cube
+            # let go while moving would otherwise be thrown, possibly off the table).
             d.eq_active[self._weld[self.holding]] = 0
+            v = self._vadr[self.holding]
+            d.qvel[v:v + 6] = 0.0
             self.holding = None
         start = d.mocap_pos[self._mocap].copy()
         goal = np.clip(start + MAX_DELTA * a[:3], WORKSPACE_LOW, WORKSPACE_HIGH)
