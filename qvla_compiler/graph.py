@@ -22,10 +22,10 @@ import onnx_ir as ir
 # Ops whose output carries only the input's shape, never its contents.
 SHAPE_ONLY_OPS = frozenset({"Shape", "Size"})
 # Ops a weight may pass through between its constant and the MatMul/Gemm that reads it.
-WEIGHT_PASS_OPS = frozenset({"Identity", "Cast"})
+WEIGHT_PASS_OPS = frozenset({"Identity", "Cast", "CastLike"})
 
 # Ops whose inputs after the first are shapes, axes, indices or bounds, not data.
-_FIRST_INPUT_DATA_OPS = frozenset({"Reshape", "Expand", "Tile", "Slice", "Split", "Unsqueeze", "Squeeze", "Pad",
+_FIRST_INPUT_DATA_OPS = frozenset({"CastLike", "Reshape", "Expand", "Tile", "Slice", "Split", "Unsqueeze", "Squeeze", "Pad",
                                    "Clip", "Resize", "ReduceMean", "ReduceSum", "ReduceMax", "ReduceMin",
                                    "LayerNormalization", "SimplifiedLayerNormalization", "RMSNormalization"})
 

@@ -1,0 +1,171 @@
+import numpy as np
+import onnx_ir as ir
+import pytest
+
+from qvla_compiler.passes.find_layer_roles import FindLayerRoles, LayerRoleError, find_layer_roles
+
+D = 8
+
+
+class _Builder:
+    """Tiny graph builder: inputs, initializers and single-output nodes named after their weight."""
+
+    def __init__(self):
+        self.graph = ir.Graph([], [], nodes=[], opset_imports={"": 18}, name="g")
+        self.rng = np.random.default_rng(0)
+
+    def input(self, name, shape, dtype=ir.DataType.FLOAT):
+        value = ir.Value(name=name, shape=ir.Shape(shape), type=ir.TensorType(dtype))
+        self.graph.inputs.append(value)
+        return value
+
+    def const(self, name, array, dtype=np.float32):
+        if name in self.graph.initializers:
+            return self.graph.initializers[name]
+        tensor = ir.tensor(np.asarray(array, dtype=dtype), name=name)
+        value = ir.Value(name=name, shape=tensor.shape, type=ir.TensorType(tensor.dtype), const_value=tensor)
+        self.graph.register_initializer(value)
+        return value
+
+    def op(self, op_type, inputs, name=None, **attrs):
+        node = ir.node(op_type, inputs, attrs, name=name or f"{op_type}_{len(self.graph)}")
+        self.graph.append(node)
+        return node.outputs[0]
+
+    def linear(self, x, name, k=D, n=D, bias=False):
+        y = self.op("MatMul", [x, self.const(f"{name}.weight", self.rng.standard_normal((k, n)))], name=name)
+        return self.op("Add", [y, self.const(f"{name}.bias", np.zeros(n))], name=f"{name}.add") if bias else y
+
+    def attention(self, x, prefix, ctx=None, cache=None):
+        """Single-head attention: q from x, k/v from ctx (or x); k optionally appended to a cache."""
+        ctx = x if ctx is None else ctx
+        q, k, v = (self.linear(src, f"{prefix}{r}_proj", bias=True) for r, src in (("q", x), ("k", ctx), ("v", ctx)))
+        if cache is not None:
+            k = self.op("Concat", [cache, k], axis=1)
+        scores = self.op("MatMul", [q, self.op("Transpose", [k], perm=[0, 2, 1])])
+        probs = self.op("Softmax", [self.op("Div", [scores, self.const(f"{prefix}scale", np.sqrt(D))])], axis=-1)
+        return self.linear(self.op("MatMul", [probs, v]), f"{prefix}o_proj")
+
+    def model(self, *outputs):
+        self.graph.outputs.extend(outputs)
+        return ir.Model(self.graph, ir_version=10)
+
+
+def _roles(layers):
+    return {layer.name: layer.role for layer in layers}
+
+
+def test_single_attention_block_has_q_k_v_o_and_no_activation_matmul():
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    layers = find_layer_roles(b.model(b.op("Add", [x, b.attention(x, "")])))
+    assert _roles(layers) == {"q_proj": "q", "k_proj": "k", "v_proj": "v", "o_proj": "o"}  # QK^T, PV excluded
+    q = next(layer for layer in layers if layer.role == "q")
+    assert q.bias is not None and q.bias_add is not None and q.output is q.bias_add.outputs[0]
+    assert not q.transposed and (q.in_features, q.out_features) == (D, D)
+    assert {layer.region for layer in layers} == {"io"} and all(layer.step is None for layer in layers)
+
+
+def test_multi_head_rope_mask_and_prefix_cache_concat():
+    b = _Builder()
+    x, cache = b.input("x", ["B", 4, D]), b.input("past_k", ["B", 2, 4, 4])
+    heads = lambda v: b.op("Transpose", [b.op("Reshape", [v, b.const("hs", [0, 0, 2, 4], np.int64)])], perm=[0, 2, 1, 3])
+    q, k, v = (heads(b.linear(x, f"{r}_proj")) for r in "qkv")
+    q = b.op("Add", [b.op("Mul", [q, b.const("cos", np.ones(4))]), b.op("Neg", [q])])  # RoPE-like arithmetic
+    k = b.op("Concat", [cache, k], axis=2)
+    scores = b.op("Add", [b.op("MatMul", [q, b.op("Transpose", [k], perm=[0, 1, 3, 2])]), b.const("mask", np.zeros((4, 6)))])
+    attn = b.op("MatMul", [b.op("Softmax", [scores], axis=-1), b.op("Concat", [cache, v], axis=2)])
+    merged = b.op("Reshape", [b.op("Transpose", [attn], perm=[0, 2, 1, 3]), b.const("ms", [0, 0, D], np.int64)])
+    layers = find_layer_roles(b.model(b.linear(merged, "o_proj")))
+    assert _roles(layers) == {"q_proj": "q", "k_proj": "k", "v_proj": "v", "o_proj": "o"}
+
+
+def _mlp(b, x, up_weight):
+    """x -> MatMul(x, W) -> Relu -> Gemm(h, W2, b2, transB=1) -> Add(x, .)"""
+    h = b.op("Relu", [b.op("MatMul", [x, up_weight], name="fc1")])
+    y = b.op("Gemm", [h, b.const("fc2.weight", np.ones((D, 2 * D))), b.const("fc2.bias", np.zeros(D))],
+             name="fc2", transB=1)
+    return b.op("Add", [x, y])
+
+
+def test_weight_through_one_shared_transpose_and_gemm_transb():
+    b = _Builder()
+    x = b.input("x", ["B", D])
+    w_t = b.op("Transpose", [b.const("fc1.weight", np.ones((2 * D, D)))], perm=[1, 0], name="fc1.t")
+    layers = find_layer_roles(b.model(_mlp(b, _mlp(b, x, w_t), w_t)))
+    assert [layer.role for layer in layers] == ["mlp"] * 4
+    fc1a, fc2, fc1b, _ = layers
+    assert fc1a.weight is fc1b.weight and fc1a.weight.name == "fc1.weight"
+    assert fc1a.weight_transpose is fc1b.weight_transpose is w_t.producer()
+    assert fc1a.transposed and (fc1a.in_features, fc1a.out_features) == (D, 2 * D)
+    assert fc2.transposed and fc2.weight_transpose is None and fc2.bias.name == "fc2.bias" and fc2.bias_add is None
+    assert (fc2.in_features, fc2.out_features) == (2 * D, D)
+
+
+def test_swiglu_gate_up_down_are_mlp():
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    gate, up = b.linear(x, "gate_proj", n=2 * D), b.linear(x, "up_proj", n=2 * D)
+    hidden = b.op("Mul", [b.op("Mul", [gate, b.op("Sigmoid", [gate])]), up])
+    layers = find_layer_roles(b.model(b.op("Add", [x, b.linear(hidden, "down_proj", k=2 * D)])))
+    assert _roles(layers) == {"gate_proj": "mlp", "up_proj": "mlp", "down_proj": "mlp"}
+
+
+def test_activation_chain_without_residual_is_not_an_mlp():
+    b = _Builder()
+    x = b.input("x", ["B", D])
+    model = b.model(b.linear(b.op("Relu", [b.linear(x, "fc_in")]), "fc_out"))
+    with pytest.raises(LayerRoleError, match="no Softmax attention or MLP.*--role-override"):
+        find_layer_roles(model)
+    layers = find_layer_roles(model, overrides=[("fc_in", "mlp"), ("fc_o*", "mlp"), ("fc_out", "other")])
+    assert _roles(layers) == {"fc_in": "mlp", "fc_out": "other"}  # later overrides win
+
+
+def test_matmul_of_two_activations_is_not_a_linear():
+    b = _Builder()
+    x, y = b.input("x", ["B", 4, D]), b.input("y", ["B", D, 4])
+    with pytest.raises(LayerRoleError, match="no linear layer"):
+        find_layer_roles(b.model(b.op("MatMul", [x, y])))
+
+
+def test_unknown_override_role_and_noise_input_are_rejected():
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    model = b.model(b.op("Add", [x, b.attention(x, "")]))
+    with pytest.raises(LayerRoleError, match="unknown role 'qkv'"):
+        find_layer_roles(model, [("*", "qkv")])
+    with pytest.raises(LayerRoleError, match="'noise' is not a graph input"):
+        find_layer_roles(model, noise_input="noise")
+
+
+def _cross_attention_policy(steps=2):
+    """tokens -> Gather -> ctx linear (llm); per Euler step: noise-side q/o, ctx-side k/v."""
+    b = _Builder()
+    tokens, x = b.input("tokens", ["B", 3], ir.DataType.INT64), b.input("noise", ["B", 4, D])
+    ctx = b.linear(b.op("Gather", [b.const("embed", np.ones((16, D))), tokens]), "ctx_proj")
+    for step in range(steps):
+        h = b.linear(x, f"in_proj{step}")
+        v = b.linear(b.op("Add", [h, b.attention(h, f"s{step}.", ctx=ctx)]), f"out_proj{step}")
+        x = b.op("Add", [x, b.op("Mul", [v, b.const(f"dt{step}", 0.5)])])
+    return b.model(x)
+
+
+def test_regions_and_steps_follow_the_euler_chain():
+    layers = {layer.name: layer for layer in find_layer_roles(_cross_attention_policy())}
+    assert (layers["ctx_proj"].role, layers["ctx_proj"].region, layers["ctx_proj"].step) == ("other", "llm", None)
+    for step in range(2):
+        for name, role in (("in_proj", "other"), ("s.q_proj", "q"), ("s.k_proj", "k"), ("s.v_proj", "v"),
+                           ("s.o_proj", "o"), ("out_proj", "other")):
+            full = name.replace("s.", f"s{step}.") if name.startswith("s.") else f"{name}{step}"
+            # k/v read only the token context, yet they serve action queries: cross-attention
+            assert (layers[full].role, layers[full].region, layers[full].step) == (role, "action", step), full
+
+
+def test_pass_writes_metadata_once():
+    model = _cross_attention_policy(steps=1)
+    first = FindLayerRoles()(model)
+    assert first.modified
+    props = {n.name: dict(n.metadata_props) for n in model.graph if "qvla.role" in n.metadata_props}
+    assert props["s0.k_proj"] == {"qvla.role": "k", "qvla.region": "action", "qvla.step": "0", "qvla.name": "s0.k_proj"}
+    assert props["ctx_proj"] == {"qvla.role": "other", "qvla.region": "llm", "qvla.name": "ctx_proj"}
+    assert not FindLayerRoles()(model).modified
