@@ -1,0 +1,168 @@
+"""Demonstrations for the bundled policy: scripted-expert rollouts over all four suites.
+
+Every step records the observation (front + wrist image uint8, state), the instruction and the
+expert's clean action for that state. Episodes use training seeds (>= 1_000_000, never used for
+evaluation) and one of three execution modes, so the dataset also covers recovery states:
+- ``clean``: the expert's action is executed;
+- ``noisy``: Gaussian noise (std drawn per episode) is added to the executed motion;
+- ``burst``: one or two short bursts of a random constant motion (sometimes with the gripper
+  opened, which drops a held cube) interrupt the expert. Burst steps are recorded but marked
+  untrainable; the expert's recovery afterwards is the interesting part.
+Only successful episodes are kept. The label for step i is always the clean expert action, and
+the training chunk for step i is labels[i : i + H] (padded at the episode end, see train.py).
+
+    python -m qvla_compiler.models.demos -o data/demos --episodes-per-task 150
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from multiprocessing import Pool
+from pathlib import Path
+
+import numpy as np
+
+TRAIN_SEED_BASE = 1_000_000
+MODES = ("clean", "noisy", "burst")
+MODE_PROBS = (0.4, 0.3, 0.3)
+
+
+def _burst_schedule(rng: np.random.Generator, horizon: int) -> dict[int, np.ndarray]:
+    """step -> perturbing action for one or two bursts of 3-10 steps."""
+    plan: dict[int, np.ndarray] = {}
+    for _ in range(int(rng.integers(1, 3))):
+        start = int(rng.integers(0, max(horizon, 2)))
+        length = int(rng.integers(3, 11))
+        direction = rng.normal(size=3)
+        direction *= rng.uniform(0.4, 1.0) / (np.abs(direction).max() + 1e-9)
+        drop = rng.random() < 0.25
+        for k in range(start, start + length):
+            plan[k] = np.array([*direction, -1.0 if drop else np.nan], dtype=np.float32)
+    return plan
+
+
+def rollout(env, expert_action, seed: int, mode: str, perturber=None,
+            burst_window: int = 40) -> dict | None:
+    """One episode; returns per-step arrays, or None if the task was not solved.
+
+    ``perturber(obs, instruction) -> action`` optionally replaces the random bursts by another
+    controller (e.g. a policy for DAgger-style takeover): it drives until a random switch step.
+    """
+    rng = np.random.default_rng(seed + 7)
+    obs, info = env.reset(seed=seed)
+    instruction = info["instruction"]
+    noise_std = rng.uniform(0.1, 0.4) if mode == "noisy" else 0.0
+    bursts = _burst_schedule(rng, burst_window) if mode == "burst" else {}
+    switch = int(rng.integers(4, 40)) if perturber is not None else 0
+    rec = {k: [] for k in ("image", "wrist", "state", "action", "trainable")}
+    done = False
+    t = 0
+    while not done:
+        label = expert_action(env)
+        act = label.copy()
+        trainable = True
+        if t < switch:
+            act = np.asarray(perturber(obs, instruction), dtype=np.float32)
+            trainable = False
+        elif t in bursts:
+            b = bursts[t]
+            act[:3] = b[:3]
+            if not np.isnan(b[3]):
+                act[3] = b[3]
+            trainable = False
+        elif noise_std > 0:
+            act[:3] += rng.normal(0.0, noise_std, 3).astype(np.float32)
+        rec["image"].append(obs["image"])
+        rec["wrist"].append(obs["wrist"])
+        rec["state"].append(obs["state"])
+        rec["action"].append(label)
+        rec["trainable"].append(trainable)
+        obs, _, terminated, truncated, info = env.step(np.clip(act, -1.0, 1.0))
+        done = terminated or truncated
+        t += 1
+    if not info["is_success"]:
+        return None
+    out = {k: np.asarray(v) for k, v in rec.items()}
+    out["instruction"] = instruction
+    out["task_id"] = int(info["task_id"])
+    return out
+
+
+def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0) -> dict[str, np.ndarray]:
+    """Roll out the expert over every task of ``suite``; returns concatenated step arrays."""
+    from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
+    from qvla_compiler.runtime.envs.expert import expert_action
+
+    suite_idx = SUITES.index(suite)
+    n_tasks = len(suite_instructions(suite))
+    steps: dict[str, list] = {k: [] for k in ("image", "wrist", "state", "action", "trainable",
+                                              "episode", "step", "task", "suite")}
+    instructions: list[str] = []
+    failed = 0
+    episode = 0
+    for task in range(n_tasks):
+        env = make_env(suite, task=task)
+        i = 0
+        attempts = 0
+        while i < episodes_per_task and attempts < 3 * episodes_per_task:
+            seed = TRAIN_SEED_BASE + seed_offset + suite_idx * 100_000 + task * 10_000 + attempts
+            mode_rng = np.random.default_rng(seed)
+            mode = MODES[int(mode_rng.choice(len(MODES), p=MODE_PROBS))]
+            attempts += 1
+            ep = rollout(env, expert_action, seed, mode, burst_window=70 if suite == "long" else 35)
+            if ep is None:
+                failed += 1
+                continue
+            n = len(ep["action"])
+            for k in ("image", "wrist", "state", "action", "trainable"):
+                steps[k].append(ep[k])
+            steps["episode"].append(np.full(n, episode, np.int32))
+            steps["step"].append(np.arange(n, dtype=np.int32))
+            steps["task"].append(np.full(n, task, np.int16))
+            steps["suite"].append(np.full(n, suite_idx, np.int16))
+            instructions.append(ep["instruction"])
+            episode += 1
+            i += 1
+        env.close()
+    out = {k: np.concatenate(v) for k, v in steps.items()}
+    out["instructions"] = np.asarray(instructions)  # per episode
+    out["failed"] = np.asarray(failed)
+    return out
+
+
+def _job(args):
+    suite, n, offset, out_dir = args
+    t0 = time.time()
+    data = collect_suite(suite, n, offset)
+    path = Path(out_dir) / f"{suite}.npz"
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **data)
+    os.replace(tmp, path)
+    return suite, len(data["action"]), int(data["episode"].max()) + 1, int(data["failed"]), time.time() - t0
+
+
+def main(argv=None) -> int:
+    from qvla_compiler.runtime.envs import SUITES
+
+    p = argparse.ArgumentParser(description="Collect scripted-expert demonstrations (one npz per suite).")
+    p.add_argument("-o", "--out", default="data/demos")
+    p.add_argument("--episodes-per-task", type=int, default=150)
+    p.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(SUITES))
+    p.add_argument("--seed-offset", type=int, default=0, help="added to the training seeds (>= 0)")
+    p.add_argument("--workers", type=int, default=2)
+    args = p.parse_args(argv)
+    if args.seed_offset < 0:
+        p.error("--seed-offset must be >= 0 (training seeds start at 1_000_000)")
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    jobs = [(s, args.episodes_per_task, args.seed_offset, args.out) for s in args.suites]
+    with Pool(min(args.workers, len(jobs))) as pool:
+        for suite, n, eps, failed, dt in pool.imap_unordered(_job, jobs):
+            print(f"{suite}: {eps} episodes, {n} steps, {failed} failed, {dt:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

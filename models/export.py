@@ -1,0 +1,135 @@
+"""Export the bundled VLA policy to ONNX.
+
+The graph takes raw observations plus the flow-matching start noise and returns the action chunk
+in env units: inputs ``image`` (B,3,64,64) float32 in [0,1], ``tokens`` (B,T) int64, ``state``
+(B,STATE_DIM) float32, ``noise`` (B,H,4) float32 (and ``wrist`` (B,3,64,64) when the model uses the
+wrist view); output ``actions`` (B,H,4). The N Euler steps are unrolled, so every DiT weight is one
+initializer consumed N times. Batch (axis 0) is dynamic.
+
+    qvla-export [--checkpoint models/checkpoints/vla.pt] -o build/vla.onnx [--steps N] [--legacy]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .vla import VLA, ExportPolicy, load_checkpoint
+
+DEFAULT_CHECKPOINT = Path(__file__).with_name("checkpoints") / "vla.pt"
+
+
+def input_names(model: VLA) -> list[str]:
+    names = ["image", "tokens", "state", "noise"]
+    return names + (["wrist"] if model.cfg.use_wrist else [])
+
+
+def example_inputs(model: VLA, batch: int = 2, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random inputs of the right shapes/dtypes (word ids avoid the pad id in the first half)."""
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    tokens = torch.randint(2, cfg.vocab_size, (batch, cfg.max_tokens), generator=g)
+    tokens[:, cfg.max_tokens // 2:] = 0
+    inputs = {
+        "image": torch.rand(batch, 3, cfg.image_size, cfg.image_size, generator=g),
+        "tokens": tokens,
+        "state": torch.randn(batch, cfg.state_dim, generator=g),
+        "noise": torch.randn(batch, cfg.horizon, cfg.action_dim, generator=g),
+    }
+    if cfg.use_wrist:
+        inputs["wrist"] = torch.rand(batch, 3, cfg.image_size, cfg.image_size, generator=g)
+    return inputs
+
+
+def export_onnx(model: VLA, path: str | Path, steps: int | None = None, legacy: bool = False,
+                opset: int = 18) -> Path:
+    """Write the unrolled policy to ``path`` (temp file + rename); returns the path."""
+    model = model.eval()
+    steps = model.cfg.num_steps if steps is None else int(steps)
+    if steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {steps}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    policy = ExportPolicy(model, steps).eval()
+    names = input_names(model)
+    ex = example_inputs(model)
+    args = tuple(ex[n] for n in names)
+    fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=path.parent, prefix=f".{path.stem}.")
+    os.close(fd)
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if legacy:
+                torch.onnx.export(
+                    policy, args, tmp, dynamo=False, opset_version=opset,
+                    input_names=names, output_names=["actions"],
+                    dynamic_axes={n: {0: "batch"} for n in names + ["actions"]})
+            else:
+                batch = torch.export.Dim("batch", min=1, max=4096)
+                dyn = {n: {0: batch} for n in names}
+                onnx_program = torch.onnx.export(
+                    policy, args, dynamo=True, opset_version=opset, input_names=names,
+                    output_names=["actions"], dynamic_shapes=dyn, optimize=True,
+                    verbose=False)
+                onnx_program.save(tmp, external_data=False)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path
+
+
+def check_onnx(model: VLA, path: str | Path, steps: int | None = None, batch: int = 3,
+               rtol: float = 1e-4) -> float:
+    """Run ``path`` in ONNX Runtime against the PyTorch model; returns the max relative error."""
+    import onnxruntime as ort
+
+    steps = model.cfg.num_steps if steps is None else steps
+    ex = example_inputs(model, batch=batch, seed=1)
+    with torch.no_grad():
+        ref = model.sample(ex["image"], ex["tokens"], ex["state"], ex["noise"], steps=steps,
+                           wrist=ex.get("wrist")).numpy()
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    feed = {i.name: ex[i.name].numpy() for i in sess.get_inputs()}
+    out = sess.run(["actions"], feed)[0]
+    err = float(np.max(np.abs(out - ref)) / (np.max(np.abs(ref)) + 1e-12))
+    if not err <= rtol:
+        raise RuntimeError(f"{path}: ONNX Runtime output differs from PyTorch (max rel error {err:.2e})")
+    return err
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="qvla-export", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="checkpoint (.pt) to export")
+    p.add_argument("-o", "--output", required=True, help="output .onnx path")
+    p.add_argument("--steps", type=int, default=None, help="Euler steps to unroll (default: the model's, 4)")
+    p.add_argument("--legacy", action="store_true", help="use the TorchScript exporter instead of dynamo")
+    p.add_argument("--opset", type=int, default=18)
+    p.add_argument("--no-check", action="store_true", help="skip the ONNX Runtime comparison")
+    args = p.parse_args(argv)
+    if not os.path.isfile(args.checkpoint):
+        print(f"qvla-export: checkpoint not found: {args.checkpoint}", file=sys.stderr)
+        return 2
+    try:
+        model = load_checkpoint(args.checkpoint)
+        out = export_onnx(model, args.output, steps=args.steps, legacy=args.legacy, opset=args.opset)
+        msg = f"wrote {out} ({model.num_parameters() / 1e6:.2f}M params, {args.steps or model.cfg.num_steps} steps)"
+        if not args.no_check:
+            err = check_onnx(model, out, steps=args.steps)
+            msg += f"; ONNX Runtime matches PyTorch (max rel error {err:.1e})"
+    except (ValueError, RuntimeError) as e:
+        print(f"qvla-export: {e}", file=sys.stderr)
+        return 1
+    print(msg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,272 @@
+"""Train the bundled VLA policy by flow matching on expert demonstrations (CPU, resumable).
+
+Loss, with a = the normalised expert chunk (H, 4), e ~ N(0, I), t = 0.999 (1 - u), u ~ Beta(1.5, 1)
+(more weight on noisy times, as in GR00T) and m the chunk's valid-step mask:
+    x_t = (1 - t) e + t a,   L = sum m * || v_theta(x_t, t | obs) - (a - e) ||^2 / sum m
+The backbone runs once per sample and the DiT ``--flow-samples`` times (different t and e), which
+trains the action head more per backbone pass. AdamW, linear warm-up + cosine decay, bf16 autocast
+(AMX on this CPU), an EMA of the weights is what gets exported.
+
+Every ``--save-every`` steps the run writes ``<run>/last.pt`` (model, EMA, optimiser, step, RNG) and
+``<run>/policy.pt`` (EMA weights in the bundled-checkpoint format); restarting the same command
+resumes from ``last.pt``.
+
+    nohup nice qvla-train --data data/demos --run runs/vla --steps 6000 > runs/vla.out 2>&1 &
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import glob
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .tokenizer import default_tokenizer
+from .vla import VLA, VLAConfig, save_checkpoint
+
+
+class DemoDataset:
+    """All demonstration steps in memory, with chunk labels built on the fly."""
+
+    def __init__(self, files: list[str], horizon: int, max_tokens: int, use_wrist: bool = False):
+        if not files:
+            raise ValueError("no demonstration files found")
+        tok = default_tokenizer()
+        parts = {k: [] for k in ("image", "wrist", "state", "action", "trainable", "episode", "step")}
+        tokens_per_ep: list[np.ndarray] = []
+        ep_offset = 0
+        for f in sorted(files):
+            with np.load(f) as d:
+                keys = ["image", "state", "action", "trainable", "episode", "step"] + (["wrist"] if use_wrist else [])
+                for k in keys:
+                    parts[k].append(d[k])
+                parts["episode"][-1] = parts["episode"][-1].astype(np.int64) + ep_offset
+                tokens_per_ep += [tok.encode(str(s), max_tokens) for s in d["instructions"]]
+                ep_offset += len(d["instructions"])
+        self.image = np.concatenate(parts["image"])
+        self.wrist = np.concatenate(parts["wrist"]) if use_wrist else None
+        self.state = np.concatenate(parts["state"]).astype(np.float32)
+        self.action = np.concatenate(parts["action"]).astype(np.float32)
+        self.trainable = np.concatenate(parts["trainable"]).astype(bool)
+        self.episode = np.concatenate(parts["episode"])
+        self.ep_tokens = np.stack(tokens_per_ep)
+        self.horizon = horizon
+        n = len(self.action)
+        # chunk[i, j] = i + j if that step is in the same episode, else the episode's last step
+        idx = np.arange(n)[:, None] + np.arange(horizon)[None]
+        same = (idx < n) & (self.episode[np.minimum(idx, n - 1)] == self.episode[:, None])
+        last = np.zeros(n, dtype=np.int64)
+        ends = np.r_[np.nonzero(np.diff(self.episode))[0], n - 1]
+        starts = np.r_[0, ends[:-1] + 1]
+        for s, e in zip(starts, ends):
+            last[s:e + 1] = e
+        self.chunk_idx = np.where(same, idx, last[:, None])
+        self.chunk_mask = (same & self.trainable[np.minimum(idx, n - 1)]).astype(np.float32)
+        self.sample_idx = np.nonzero(self.trainable)[0]
+
+    def __len__(self) -> int:
+        return len(self.sample_idx)
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.ep_tokens)
+
+    def stats(self) -> dict[str, np.ndarray]:
+        a = self.action[self.trainable]
+        return {"state_mean": self.state.mean(0), "state_std": np.maximum(self.state.std(0), 1e-2),
+                "action_mean": a.mean(0), "action_std": np.maximum(a.std(0), 1e-2)}
+
+    def batch(self, rng: np.random.Generator, size: int, shift: int = 0) -> dict[str, torch.Tensor]:
+        i = self.sample_idx[rng.integers(0, len(self.sample_idx), size)]
+        out = {
+            "image": _augment(self.image[i], rng, shift),
+            "tokens": torch.from_numpy(self.ep_tokens[self.episode[i]]),
+            "state": torch.from_numpy(self.state[i]),
+            "actions": torch.from_numpy(self.action[self.chunk_idx[i]]),
+            "mask": torch.from_numpy(self.chunk_mask[i]),
+        }
+        if self.wrist is not None:
+            out["wrist"] = _augment(self.wrist[i], rng, shift)
+        return out
+
+
+def _augment(images: np.ndarray, rng: np.random.Generator, shift: int) -> torch.Tensor:
+    """uint8 (B,H,W,3) -> float (B,3,H,W) in [0,1], randomly shifted by up to ``shift`` pixels."""
+    x = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
+    if shift <= 0:
+        return x.contiguous()
+    b, _, h, w = x.shape
+    padded = torch.nn.functional.pad(x, (shift,) * 4, mode="replicate")
+    dx, dy = rng.integers(0, 2 * shift + 1, (2, b))
+    return torch.stack([padded[k, :, dy[k]:dy[k] + h, dx[k]:dx[k] + w] for k in range(b)])
+
+
+def flow_matching_loss(model: VLA, batch: dict, flow_samples: int, gen: torch.Generator) -> torch.Tensor:
+    context = model.encode(batch["image"], batch["tokens"], batch["state"], batch.get("wrist"))
+    a = model.normalize_actions(batch["actions"])
+    mask = batch["mask"]
+    if flow_samples > 1:
+        context = context.repeat_interleave(flow_samples, 0)
+        a = a.repeat_interleave(flow_samples, 0)
+        mask = mask.repeat_interleave(flow_samples, 0)
+    n = a.shape[0]
+    noise = torch.randn(a.shape, generator=gen)
+    u = torch.distributions.Beta(1.5, 1.0).sample((n,))
+    t = 0.999 * (1.0 - u)
+    tt = t[:, None, None]
+    x_t = (1.0 - tt) * noise + tt * a
+    v = model.velocity(x_t, t, context).float()
+    err = ((v - (a - noise)) ** 2).mean(-1)
+    return (err * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def lr_at(step: int, total: int, peak: float, warmup: int, floor: float = 0.05) -> float:
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    p = min(1.0, (step - warmup) / max(1, total - warmup))
+    return peak * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * p)))
+
+
+def _param_groups(model: torch.nn.Module, weight_decay: float):
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (decay if p.ndim >= 2 and "embed" not in name else no_decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def build_config(args, vocab_size: int) -> VLAConfig:
+    overrides = json.loads(args.config) if args.config else {}
+    return VLAConfig(vocab_size=vocab_size, use_wrist=args.wrist, **overrides)
+
+
+def train(args) -> Path:
+    torch.set_num_threads(args.threads)
+    run = Path(args.run)
+    run.mkdir(parents=True, exist_ok=True)
+    log = open(run / "train.log", "a", buffering=1)
+
+    def say(msg: str) -> None:
+        line = f"{time.strftime('%H:%M:%S')} {msg}"
+        print(line, flush=True)
+        log.write(line + "\n")
+
+    files = sorted(glob.glob(os.path.join(args.data, "*.npz")))
+    last_path = run / "last.pt"
+    resume = torch.load(last_path, weights_only=False) if last_path.exists() else None
+    cfg = VLAConfig.from_dict(resume["config"]) if resume else build_config(args, len(default_tokenizer()))
+    t0 = time.time()
+    data = DemoDataset(files, cfg.horizon, cfg.max_tokens, cfg.use_wrist)
+    say(f"data: {len(files)} files, {data.num_episodes} episodes, {len(data.action)} steps, "
+        f"{len(data)} trainable ({time.time() - t0:.0f} s to load)")
+
+    model = VLA(cfg)
+    ema = copy.deepcopy(model).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.AdamW(_param_groups(model, args.weight_decay), lr=args.lr, betas=(0.9, 0.95))
+    rng = np.random.default_rng(args.seed)
+    gen = torch.Generator().manual_seed(args.seed)
+    step = 0
+    if resume:
+        model.load_state_dict(resume["model"])
+        ema.load_state_dict(resume["ema"])
+        opt.load_state_dict(resume["optimizer"])
+        step = resume["step"]
+        rng.bit_generator.state = resume["np_rng"]
+        gen.set_state(resume["torch_rng"])
+        torch.set_rng_state(resume["torch_global_rng"])
+        say(f"resumed from {last_path} at step {step}")
+    else:
+        torch.manual_seed(args.seed)
+        stats = data.stats()
+        for m in (model, ema):
+            m.set_normalization(**stats)
+        ema.load_state_dict(model.state_dict())
+        say(f"config: {json.dumps(cfg.to_dict())}")
+        say(f"params: {model.num_parameters() / 1e6:.3f}M; total steps {args.steps}, batch {args.batch}")
+
+    def save() -> None:
+        tmp = run / "last.pt.tmp"
+        torch.save({"config": cfg.to_dict(), "model": model.state_dict(), "ema": ema.state_dict(),
+                    "optimizer": opt.state_dict(), "step": step, "np_rng": rng.bit_generator.state,
+                    "torch_rng": gen.get_state(), "torch_global_rng": torch.get_rng_state(),
+                    "args": vars(args)}, tmp)
+        os.replace(tmp, last_path)
+        save_checkpoint(run / "policy.pt", ema, step=step)
+        if args.keep_every and step % args.keep_every == 0:
+            save_checkpoint(run / f"policy_{step:06d}.pt", ema, step=step)
+
+    model.train()
+    t_last, loss_acc, n_acc = time.time(), 0.0, 0
+    while step < args.steps:
+        lr = lr_at(step, args.steps, args.lr, args.warmup)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        batch = data.batch(rng, args.batch, args.shift)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            loss = flow_matching_loss(model, batch, args.flow_samples, gen)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        with torch.no_grad():
+            decay = min(args.ema, (1 + step) / (10 + step))
+            for pe, pm in zip(ema.parameters(), model.parameters()):
+                pe.lerp_(pm, 1.0 - decay)
+        step += 1
+        loss_acc += loss.detach().item()
+        n_acc += 1
+        if step % args.log_every == 0 or step == args.steps:
+            dt = time.time() - t_last
+            say(f"step {step} loss {loss_acc / n_acc:.4f} lr {lr:.2e} "
+                f"{n_acc * args.batch / dt:.1f} samples/s")
+            t_last, loss_acc, n_acc = time.time(), 0.0, 0
+        if step % args.save_every == 0 or step == args.steps:
+            save()
+    say(f"done at step {step}")
+    log.close()
+    return run / "policy.pt"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="qvla-train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", default="data/demos", help="folder of demonstration .npz files (models/demos.py)")
+    p.add_argument("--run", default="runs/vla", help="run folder (logs, last.pt, policy.pt); resumed if present")
+    p.add_argument("--steps", type=int, default=6000)
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--flow-samples", type=int, default=4, help="DiT passes (t, noise) per backbone pass")
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--warmup", type=int, default=300)
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--ema", type=float, default=0.999)
+    p.add_argument("--shift", type=int, default=2, help="random image shift augmentation (pixels)")
+    p.add_argument("--wrist", action="store_true", help="also feed the wrist camera")
+    p.add_argument("--config", default="", help="JSON overrides of VLAConfig fields")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-bf16", dest="bf16", action="store_false")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=25)
+    p.add_argument("--save-every", type=int, default=200)
+    p.add_argument("--keep-every", type=int, default=1000, help="also keep policy_<step>.pt (0: never)")
+    args = p.parse_args(argv)
+    if not os.path.isdir(args.data):
+        print(f"qvla-train: demonstration folder not found: {args.data}", file=sys.stderr)
+        return 2
+    try:
+        train(args)
+    except ValueError as e:
+        print(f"qvla-train: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

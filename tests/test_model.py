@@ -1,0 +1,200 @@
+"""The bundled VLA policy: size budget, tokenizer, ONNX export parity, policy I/O contract."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from qvla_compiler.models import CHUNK, EXECUTE, policy_inputs
+from qvla_compiler.models import export as vla_export
+from qvla_compiler.models.tokenizer import PAD_ID, UNK_ID, Tokenizer, default_tokenizer, words
+from qvla_compiler.models.vla import VLA, VLAConfig, load_checkpoint, save_checkpoint
+
+ort = pytest.importorskip("onnxruntime")
+
+BUNDLED = Path(vla_export.DEFAULT_CHECKPOINT)
+MAX_PARAMS = 8_000_000
+
+
+def tiny_config(**kw) -> VLAConfig:
+    base = dict(vocab_size=len(default_tokenizer()), vision_dim=32, vision_layers=1, vision_heads=2,
+                vision_mlp=64, llm_dim=32, llm_layers=2, llm_heads=2, llm_mlp=64, dit_dim=32,
+                dit_blocks=2, dit_heads=2, dit_mlp=64, horizon=4)
+    base.update(kw)
+    return VLAConfig(**base)
+
+
+def random_model(cfg: VLAConfig, seed: int = 0) -> VLA:
+    """Randomly initialised model with a non-trivial output head and normalisation constants."""
+    torch.manual_seed(seed)
+    model = VLA(cfg)
+    torch.nn.init.normal_(model.dit.action_out.weight, std=0.2)
+    g = torch.Generator().manual_seed(seed)
+    model.set_normalization(torch.randn(cfg.state_dim, generator=g) * 0.1,
+                            torch.rand(cfg.state_dim, generator=g) + 0.5,
+                            torch.randn(cfg.action_dim, generator=g) * 0.1,
+                            torch.rand(cfg.action_dim, generator=g) * 0.3 + 0.2)
+    return model.eval()
+
+
+# ----- size budget ---------------------------------------------------------------------------
+
+def test_default_config_within_parameter_budget():
+    model = VLA(VLAConfig(vocab_size=len(default_tokenizer())))
+    n = model.num_parameters()
+    assert 4_000_000 <= n <= MAX_PARAMS, n
+    cfg = model.cfg
+    assert cfg.llm_layers >= 4 and cfg.dit_blocks >= 4
+    assert min(cfg.vision_dim, cfg.llm_dim, cfg.dit_dim) >= 128
+
+
+@pytest.mark.skipif(not BUNDLED.exists(), reason="no bundled checkpoint")
+def test_bundled_checkpoint_budget():
+    assert BUNDLED.stat().st_size <= 35 * 2**20
+    model = load_checkpoint(BUNDLED)
+    assert model.num_parameters() <= MAX_PARAMS
+    assert model.cfg.horizon == CHUNK and 1 <= EXECUTE <= CHUNK
+    assert all(p.dtype == torch.float32 for p in model.state_dict().values() if p.is_floating_point())
+
+
+def test_bad_config_rejected():
+    with pytest.raises(ValueError, match="divisible"):
+        VLAConfig(llm_dim=100, llm_heads=3)
+    with pytest.raises(ValueError, match="patch_size"):
+        VLAConfig(patch_size=7)
+
+
+# ----- tokenizer -----------------------------------------------------------------------------
+
+def suite_instructions_all() -> list[str]:
+    envs = pytest.importorskip("qvla_compiler.runtime.envs")
+    return [s for suite in envs.SUITES for s in envs.suite_instructions(suite)]
+
+
+def test_tokenizer_round_trip_covers_every_instruction():
+    tok = default_tokenizer()
+    for text in suite_instructions_all():
+        ids = tok.encode(text, VLAConfig.max_tokens)
+        assert ids.dtype == np.int64 and ids.shape == (VLAConfig.max_tokens,)
+        assert UNK_ID not in ids, text
+        assert tok.decode(ids) == " ".join(words(text))
+
+
+def test_tokenizer_unknown_words_padding_and_truncation():
+    tok = Tokenizer.build(["put the red cube"])
+    ids = tok.encode("Put the PURPLE cube!", 6)
+    assert ids.tolist()[:4] == [tok.index["put"], tok.index["the"], UNK_ID, tok.index["cube"]]
+    assert ids.tolist()[4:] == [PAD_ID, PAD_ID]
+    assert tok.decode(ids) == "put the <unk> cube"
+    assert tok.encode("put the red cube", 2).tolist() == [tok.index["put"], tok.index["the"]]
+    with pytest.raises(ValueError, match="must start"):
+        Tokenizer(["put", "<pad>", "<unk>"])
+
+
+def test_tokenizer_save_load(tmp_path):
+    tok = Tokenizer.build(["pick the left cube", "put it in the bin"])
+    tok.save(tmp_path / "vocab.txt")
+    assert Tokenizer.load(tmp_path / "vocab.txt").vocab == tok.vocab
+
+
+# ----- ONNX export ---------------------------------------------------------------------------
+
+def run_onnx(path, inputs: dict[str, torch.Tensor]) -> np.ndarray:
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return sess.run(["actions"], {i.name: inputs[i.name].numpy() for i in sess.get_inputs()})[0]
+
+
+@pytest.mark.parametrize("legacy", [False, True], ids=["dynamo", "legacy"])
+def test_export_matches_pytorch(tmp_path, legacy):
+    model = random_model(tiny_config())
+    path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=legacy)
+    assert not [p for p in tmp_path.iterdir() if p.name != "vla.onnx"], "temp file left behind"
+    ex = vla_export.example_inputs(model, batch=3, seed=5)  # batch differs from the export's 2
+    with torch.no_grad():
+        ref = model.sample(ex["image"], ex["tokens"], ex["state"], ex["noise"]).numpy()
+    out = run_onnx(path, ex)
+    assert out.shape == (3, model.cfg.horizon, 4)
+    assert np.max(np.abs(out - ref)) <= 1e-4 * np.max(np.abs(ref))
+    assert np.std(ref) > 1e-3  # a non-trivial output, so the comparison means something
+
+
+@pytest.mark.parametrize("steps", [8, 16])
+def test_more_euler_steps_export_and_run(tmp_path, steps):
+    import onnx
+
+    model = random_model(tiny_config(), seed=steps)
+    path = vla_export.export_onnx(model, tmp_path / "vla.onnx", steps=steps, legacy=True)
+    ops = [n.op_type for n in onnx.load(path).graph.node]
+    cfg = model.cfg
+    # one Softmax per attention: vision + LLM layers once, DiT blocks once per Euler step
+    assert ops.count("Softmax") == cfg.vision_layers + cfg.llm_layers + cfg.dit_blocks * steps
+    assert vla_export.check_onnx(model, path, steps=steps) <= 1e-4
+
+
+def test_wrist_view_is_an_extra_input(tmp_path):
+    model = random_model(tiny_config(use_wrist=True))
+    path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=True)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert sorted(i.name for i in sess.get_inputs()) == ["image", "noise", "state", "tokens", "wrist"]
+    assert vla_export.check_onnx(model, path) <= 1e-4
+
+
+def test_policy_inputs_match_onnx_inputs(tmp_path):
+    envs = pytest.importorskip("qvla_compiler.runtime.envs")
+    model = random_model(tiny_config(horizon=CHUNK))
+    path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=True)
+    env = envs.make_env("object")
+    obs, info = env.reset(seed=3)
+    env.close()
+    inputs = policy_inputs(obs, info["instruction"])
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    expected = {i.name: i for i in sess.get_inputs() if i.name != "noise"}
+    assert sorted(inputs) == sorted(expected)
+    np_type = {"tensor(float)": np.float32, "tensor(int64)": np.int64}
+    for name, arr in inputs.items():
+        assert arr.dtype == np_type[expected[name].type], name
+        assert arr.shape[0] == 1
+        assert list(arr.shape[1:]) == list(expected[name].shape[1:]), name
+    assert inputs["image"].min() >= 0.0 and inputs["image"].max() <= 1.0
+    noise = np.zeros((1, CHUNK, 4), np.float32)
+    actions = sess.run(["actions"], {**inputs, "noise": noise})[0]
+    assert actions.shape == (1, CHUNK, 4) and np.all(np.abs(actions) <= 1.0)
+
+
+def test_policy_inputs_rejects_bad_observation():
+    with pytest.raises(ValueError, match="state"):
+        policy_inputs({"image": np.zeros((64, 64, 3), np.uint8)}, "put the red cube on the plate")
+    with pytest.raises(ValueError, match="image must be"):
+        policy_inputs({"image": np.zeros((64, 64), np.uint8), "state": np.zeros(8)}, "x")
+
+
+def test_export_cli_errors_and_round_trip(tmp_path, capsys):
+    out = tmp_path / "out.onnx"
+    assert vla_export.main(["--checkpoint", str(tmp_path / "missing.pt"), "-o", str(out)]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err and not out.exists()
+    bogus = tmp_path / "bogus.pt"
+    torch.save({"weights": 1}, bogus)
+    assert vla_export.main(["--checkpoint", str(bogus), "-o", str(out)]) == 1
+    assert "not a qvla checkpoint" in capsys.readouterr().err and not out.exists()
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, random_model(tiny_config()))
+    assert vla_export.main(["--checkpoint", str(ckpt), "-o", str(out), "--legacy", "--steps", "2"]) == 0
+    assert out.exists() and "matches PyTorch" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(not BUNDLED.exists(), reason="no bundled checkpoint")
+def test_bundled_checkpoint_export_matches_pytorch(tmp_path):
+    model = load_checkpoint(BUNDLED)
+    path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=True)
+    assert vla_export.check_onnx(model, path) <= 1e-4
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not BUNDLED.exists(), reason="no bundled checkpoint")
+def test_bundled_checkpoint_dynamo_export_matches_pytorch(tmp_path):
+    model = load_checkpoint(BUNDLED)
+    path = vla_export.export_onnx(model, tmp_path / "vla.onnx")
+    assert vla_export.check_onnx(model, path) <= 1e-4
