@@ -12,6 +12,8 @@ Only successful episodes are kept. The label for step i is always the clean expe
 the training chunk for step i is labels[i : i + H] (padded at the episode end, see train.py).
 
     python -m qvla_compiler.models.demos -o data/demos --episodes-per-task 150
+    python -m qvla_compiler.models.demos -o data/demos --episodes-per-task 30 \
+        --policy runs/vla/policy.pt --seed-offset 5000 --tag _dagger1
 """
 
 from __future__ import annotations
@@ -53,10 +55,12 @@ def rollout(env, expert_action, seed: int, mode: str, perturber=None,
     """
     rng = np.random.default_rng(seed + 7)
     obs, info = env.reset(seed=seed)
+    if hasattr(perturber, "reset"):
+        perturber.reset()
     instruction = info["instruction"]
     noise_std = rng.uniform(0.1, 0.4) if mode == "noisy" else 0.0
     bursts = _burst_schedule(rng, burst_window) if mode == "burst" else {}
-    switch = int(rng.integers(4, 40)) if perturber is not None else 0
+    switch = int(rng.integers(4, burst_window + 5)) if perturber is not None else 0
     rec = {k: [] for k in ("image", "wrist", "state", "action", "trainable")}
     done = False
     t = 0
@@ -91,10 +95,24 @@ def rollout(env, expert_action, seed: int, mode: str, perturber=None,
     return out
 
 
-def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0) -> dict[str, np.ndarray]:
-    """Roll out the expert over every task of ``suite``; returns concatenated step arrays."""
+def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0,
+                  policy_checkpoint: str | None = None) -> dict[str, np.ndarray]:
+    """Roll out the expert over every task of ``suite``; returns concatenated step arrays.
+
+    With ``policy_checkpoint`` every episode starts under that policy and the expert takes over
+    at a random step (DAgger-lite: the expert's recovery from the policy's own states).
+    """
     from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
     from qvla_compiler.runtime.envs.expert import expert_action
+
+    perturber = None
+    if policy_checkpoint:
+        import torch
+
+        from .rollout import TorchPolicy
+        from .vla import load_checkpoint
+        torch.set_num_threads(1)
+        perturber = TorchPolicy(load_checkpoint(policy_checkpoint), seed=seed_offset)
 
     suite_idx = SUITES.index(suite)
     n_tasks = len(suite_instructions(suite))
@@ -110,9 +128,10 @@ def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0) -> d
         while i < episodes_per_task and attempts < 3 * episodes_per_task:
             seed = TRAIN_SEED_BASE + seed_offset + suite_idx * 100_000 + task * 10_000 + attempts
             mode_rng = np.random.default_rng(seed)
-            mode = MODES[int(mode_rng.choice(len(MODES), p=MODE_PROBS))]
+            mode = MODES[int(mode_rng.choice(len(MODES), p=MODE_PROBS))] if perturber is None else "clean"
             attempts += 1
-            ep = rollout(env, expert_action, seed, mode, burst_window=70 if suite == "long" else 35)
+            ep = rollout(env, expert_action, seed, mode, perturber=perturber,
+                         burst_window=70 if suite == "long" else 35)
             if ep is None:
                 failed += 1
                 continue
@@ -134,10 +153,10 @@ def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0) -> d
 
 
 def _job(args):
-    suite, n, offset, out_dir = args
+    suite, n, offset, out_dir, policy, tag = args
     t0 = time.time()
-    data = collect_suite(suite, n, offset)
-    path = Path(out_dir) / f"{suite}.npz"
+    data = collect_suite(suite, n, offset, policy)
+    path = Path(out_dir) / f"{suite}{tag}.npz"
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, **data)
     os.replace(tmp, path)
@@ -153,11 +172,14 @@ def main(argv=None) -> int:
     p.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(SUITES))
     p.add_argument("--seed-offset", type=int, default=0, help="added to the training seeds (>= 0)")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--policy", default=None,
+                   help="checkpoint that drives each episode until the expert takes over (DAgger-lite)")
+    p.add_argument("--tag", default="", help="suffix of the output file names (<suite><tag>.npz)")
     args = p.parse_args(argv)
     if args.seed_offset < 0:
         p.error("--seed-offset must be >= 0 (training seeds start at 1_000_000)")
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    jobs = [(s, args.episodes_per_task, args.seed_offset, args.out) for s in args.suites]
+    jobs = [(s, args.episodes_per_task, args.seed_offset, args.out, args.policy, args.tag) for s in args.suites]
     with Pool(min(args.workers, len(jobs))) as pool:
         for suite, n, eps, failed, dt in pool.imap_unordered(_job, jobs):
             print(f"{suite}: {eps} episodes, {n} steps, {failed} failed, {dt:.0f} s", flush=True)
