@@ -23,7 +23,7 @@ import onnx_ir as ir
 
 from qvla_compiler.linear_fold import _scaled, scale_input_channels, scale_output_channels, weight_matrix
 from qvla_compiler.passes.find_layer_roles import LinearLayer
-from qvla_compiler.producers import Producer, find_producer
+from qvla_compiler.producers import Producer, data_uses, find_producer
 
 
 def smoothing_factors(act_absmax: np.ndarray, weight_absmax: np.ndarray, alpha: float) -> np.ndarray:
@@ -66,7 +66,7 @@ def input_groups(layers: Sequence[LinearLayer], all_layers: Sequence[LinearLayer
 
 def _why_not(group: InputGroup, by_output) -> str | None:
     members = {id(l.node) for l in group.linears}
-    if any(id(use.node) not in members for use in group.x.uses()):
+    if any(id(use.node) not in members for use in data_uses(group.x)):
         return "its input also feeds ops that are not smoothed with it"
     group.producer = find_producer(group.x, group.linears[0].in_features, by_output)
     p = group.producer
@@ -74,7 +74,7 @@ def _why_not(group: InputGroup, by_output) -> str | None:
         return p.reason
     if p.kind == "norm" and len(p.gamma.uses()) != 1:
         return "the norm weight is shared with other nodes"
-    if p.kind in ("linear", "gate") and len((p.linear.bias_add or p.linear.node).outputs[0].uses()) != 1:
+    if p.kind in ("linear", "gate") and len(data_uses((p.linear.bias_add or p.linear.node).outputs[0])) != 1:
         return f"the output of {p.linear.name} has other consumers"
     return None
 

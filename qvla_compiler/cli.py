@@ -32,6 +32,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-step-scales", action=argparse.BooleanOptionalAction, default=False,
                    help="one static activation scale per denoising step instead of one per layer")
     p.add_argument("--act-percentile", type=float, default=99.9)
+    p.add_argument("--smooth", type=float, default=0.5, metavar="ALPHA", help="SmoothQuant strength (0 = off)")
+    p.add_argument("--rotate", action=argparse.BooleanOptionalAction, default=True,
+                   help="rotate O-projection inputs (folded into V and W_o)")
+    p.add_argument("--rotate-block", type=int, choices=(64, 128), default=64)
+    p.add_argument("--atm", action=argparse.BooleanOptionalAction, default=True, help="attention temperature matching")
+    p.add_argument("--ohb", action=argparse.BooleanOptionalAction, default=True, help="output head balancing")
     p.add_argument("--role-override", action="append", default=[], metavar="PATTERN=ROLE",
                    help="force the role of linears whose name matches the fnmatch PATTERN")
     p.add_argument("--report", help="write the compile report (JSON) here")
@@ -59,7 +65,8 @@ def explain_table(layers) -> str:
 def run(args: argparse.Namespace) -> int:
     overrides = _overrides(args.role_override)
     config = QuantConfig(bits=args.bits, layout=args.layout, weight_block=args.weight_block, target=args.target,
-                         per_step_scales=args.per_step_scales, act_percentile=args.act_percentile)
+                         per_step_scales=args.per_step_scales, act_percentile=args.act_percentile,
+                         smooth=args.smooth, rotate=args.rotate, rotate_block=args.rotate_block, atm=args.atm, ohb=args.ohb)
     model = load_model(args.model)
     if args.explain:
         layers = analyze(model, overrides)

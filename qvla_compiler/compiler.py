@@ -2,6 +2,7 @@
 
     layers   = find_layer_roles(model)                      structural roles and regions
     selected = layers the layout quantizes                  (config.selects(region, role))
+    X W      = (X L^-1 R)(R^T L W)                          smoothing + rotation folded, exact in float
     s_x      = percentile(|x|) / qmax per activation         streamed over the calibration buffer
     W_q      = MSE-searched symmetric weights                one per stored weight (shared by steps)
     QDQ      = InsertQdqPass                                 canonical, any runtime (--target qdq)
@@ -31,6 +32,7 @@ from qvla_compiler.passes.fold_attention_temperature import FoldAttentionTempera
 from qvla_compiler.passes.fold_output_balance import FoldOutputBalancePass, LayerGain, output_balance
 from qvla_compiler.passes.insert_qdq import InsertQdqPass, LinearQuantPlan
 from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
+from qvla_compiler.reparameterize import reparameterize
 from qvla_compiler.scale_calibration import ScaleStats, Sites, find_sites, measure, weight_key
 from qvla_compiler.quant_math import StreamingAbsHistogram, activation_scale, quantize_weight
 
@@ -65,6 +67,7 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
         raise QvlaInputError(f"layout {config.layout!r} selects none of the {len(layers)} linears found")
     if config.act_bits is not None and buffer is None:
         raise QvlaInputError(f"{config.bits} quantizes activations: a calibration buffer (--calib) is required")
+    transforms = reparameterize(model, layers, selected, buffer, config)
     sites = find_sites(layers) if buffer is not None and (config.atm or config.ohb) else find_sites([])
     # One teacher pass: activation ranges for the scales, and the float logit/output statistics.
     hists = {l.node.inputs[0].name: StreamingAbsHistogram() for l in selected} if config.act_bits else {}
@@ -83,7 +86,7 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
         lowering(model)
         skipped = lowering.skipped
     report = _report(model, layers, outputs, selected, act_scales, config, skipped)
-    report.update(calibration)
+    report.update(calibration, transforms=transforms)
     report.update(nodes_before=nodes_before, nodes_after=model.graph.num_nodes(), compile_seconds=round(time.perf_counter() - start, 3))
     return CompileResult(model, report)
 

@@ -38,6 +38,9 @@ class QuantConfig:
     # Weight scale = maxabs / qmax / d, the d with least MSE wins (the official code's grid).
     clip_divisors: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
     per_step_scales: bool = False
+    smooth: float = 0.5  # SmoothQuant migration strength a; 0 = off
+    rotate: bool = True  # block-diagonal rotation of O-projection inputs, folded into V and W_o
+    rotate_block: int = 64
     atm: bool = True  # attention temperature matching on the action head's heads
     ohb: bool = True  # output head balancing on the action head's O projections
     calib_batch: int = 8
@@ -54,6 +57,10 @@ class QuantConfig:
             raise QvlaInputError(
                 "w4a4 with --weight-block has no ONNX Runtime CPU integer kernel; use --weight-block 0 or --target qdq"
             )
+        if not 0.0 <= self.smooth <= 1.0:
+            raise QvlaInputError(f"smooth must be in [0, 1], got {self.smooth}")
+        if self.rotate_block not in (16, 32, 64, 128):
+            raise QvlaInputError(f"rotate_block must be one of 16, 32, 64, 128, got {self.rotate_block}")
         if self.calib_batch < 1:
             raise QvlaInputError("calib_batch must be >= 1")
 

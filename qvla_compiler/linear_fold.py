@@ -19,31 +19,39 @@ def _scaled(value: ir.Value, factor: np.ndarray) -> None:
 def scale_output_channels(node: ir.Node, bias: ir.Value | None, factor: np.ndarray) -> None:
     """Multiply output channel j of the linear `node` (MatMul or Gemm) and its bias by factor[j]."""
     factor = np.asarray(factor, np.float32)
-    b_in = node.inputs[1]
-    trans_b = node.op_type == "Gemm" and node.attributes.get_int("transB", 0)
-    producer = b_in.producer()
-    if b_in.const_value is not None:
-        _scaled(b_in, factor[:, None] if trans_b else factor[None, :])
-    elif producer is not None and producer.op_type == "Transpose" and producer.inputs[0].const_value is not None:
-        _scaled(producer.inputs[0], factor[:, None])  # stored (N, K)
-    elif producer is not None and producer.op_type == "DequantizeLinear":
-        scale = producer.inputs[1]
+    value, transposed, dq = _weight_source(node)
+    if dq is not None:  # scale the column's dequantize scale(s): the integer weight is untouched
+        scale = dq.inputs[1]
         _scaled(scale, factor if scale.const_value.numpy().ndim == 1 else factor[None, :])
     else:
-        raise ValueError(f"cannot fold a channel factor into the weight of {node.name}")
+        _scaled(value, factor[:, None] if transposed else factor[None, :])
     if bias is not None:
         _scaled(bias, factor)
 
 
+def _weight_source(node: ir.Node) -> tuple[ir.Value, bool, ir.Node | None]:
+    """Walk the weight operand back through Identity / one Transpose: (value, stored (N, K)?, DQ node)."""
+    value = node.inputs[1]
+    transposed = bool(node.op_type == "Gemm" and node.attributes.get_int("transB", 0))
+    while value.const_value is None and value.producer() is not None:
+        producer = value.producer()
+        if producer.op_type == "DequantizeLinear":
+            return value, transposed, producer
+        if producer.op_type not in ("Identity", "Transpose"):
+            break
+        transposed ^= producer.op_type == "Transpose"
+        value = producer.inputs[0]
+    if value.const_value is None:
+        raise ValueError(f"the weight of {node.name} is not a constant")
+    return value, transposed, None
+
+
 def _weight_value(node: ir.Node) -> tuple[ir.Value, bool]:
     """The float constant holding the linear's weight and whether it is stored (N, K)."""
-    b_in = node.inputs[1]
-    if b_in.const_value is not None:
-        return b_in, bool(node.op_type == "Gemm" and node.attributes.get_int("transB", 0))
-    producer = b_in.producer()
-    if producer is not None and producer.op_type == "Transpose" and producer.inputs[0].const_value is not None:
-        return producer.inputs[0], True
-    raise ValueError(f"the weight of {node.name} is not a float constant")
+    value, transposed, dq = _weight_source(node)
+    if dq is not None:
+        raise ValueError(f"the weight of {node.name} is already quantized")
+    return value, transposed
 
 
 def scale_input_channels(node: ir.Node, factor: np.ndarray) -> None:

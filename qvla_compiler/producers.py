@@ -35,10 +35,20 @@ class Producer:
     heads_value: ir.Value | None = None  # through attention: V split into heads, (B, H, T, head_dim)
 
 
-def _through_shape_ops(value: ir.Value) -> ir.Value:
+def data_uses(value: ir.Value) -> list:
+    """Uses that read the values (a Shape or Size node only reads the shape)."""
+    return [u for u in value.uses() if u.node.op_type not in ("Shape", "Size")]
+
+
+def _through_shape_ops(value: ir.Value) -> ir.Value | None:
+    """Walk back through reshaping ops; None if a value on the way also feeds something else
+    (a fold upstream would then change that other consumer too, e.g. pi0's prefix V read by the
+    action expert)."""
     node = value.producer()
     while node is not None and node.op_type in _SHAPE_OPS:
         value = node.inputs[0]
+        if len(data_uses(value)) != 1:
+            return None
         node = value.producer()
     return value
 
@@ -69,12 +79,19 @@ def find_producer(x: ir.Value, channels: int, by_output: dict[str, LinearLayer])
         bias = node.inputs[2] if len(node.inputs) > 2 else None
         return Producer("norm", f"folded into LayerNormalization scale {node.inputs[1].name}", gamma=node.inputs[1], beta=bias)
     source = _through_shape_ops(x)
+    if source is None:
+        return Producer("none", "the input's producer chain also feeds other consumers")
     if source.name in by_output:
         return Producer("linear", f"folded into {by_output[source.name].name}", linear=by_output[source.name])
     mm = source.producer()
     if mm is not None and mm.op_type == "MatMul" and mm.inputs[0].producer() is not None \
             and mm.inputs[0].producer().op_type == "Softmax":
-        v = by_output.get(_through_shape_ops(mm.inputs[1]).name)
+        heads = _through_shape_ops(mm.inputs[1]) if len(data_uses(mm.inputs[1])) == 1 else None
+        v = by_output.get(heads.name) if heads is not None else None
+        if v is not None and len(data_uses((v.bias_add or v.node).outputs[0])) != 1:
+            return Producer("none", f"the output of {v.name} also feeds another attention")
+        if heads is None:
+            return Producer("none", "V also feeds another attention (e.g. a prefix cache read by the action expert)")
         if v is not None and v.out_features == channels:
             return Producer("linear", f"folded through attention into {v.name}", linear=v, through_attention=True,
                             heads_value=mm.inputs[1])

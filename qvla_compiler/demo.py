@@ -1,0 +1,91 @@
+"""qvla-demo: the README's main job on the bundled policy.
+
+    export the bundled checkpoint to ONNX  ->  record a calibration buffer from float rollouts
+    ->  qvla-compile (default W4A8, llm+dit-mlp)  ->  qvla-eval float and compiled on the same
+    seeds  ->  one side-by-side table.
+
+Artifacts go to --build (default build/), reused when present. If the compile fails the float
+model is still evaluated and the table says why the compiled column is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _step(title: str) -> None:
+    print(f"\n== {title}", flush=True)
+
+
+def _row(name: str, result: dict | None, suites) -> str:
+    if result is None:
+        return f"{name:<22}" + "".join(f"{'-':>22}" for _ in suites)
+    cells = []
+    for s in suites:
+        r = result["suites"][s]
+        cells.append(f"{r['successes']:>3}/{r['episodes']:<3} [{r['ci95'][0]:.2f},{r['ci95'][1]:.2f}]".rjust(22))
+    return f"{name:<22}" + "".join(cells)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="qvla-demo", description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=20, help="episodes per suite (default 20)")
+    p.add_argument("--bits", default="w4a8")
+    p.add_argument("--build", default="build")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+
+    from qvla_compiler import cli
+    from qvla_compiler.models import export
+    from qvla_compiler.runtime import calibrate, evaluate
+
+    build = Path(args.build)
+    build.mkdir(parents=True, exist_ok=True)
+    float_model, buffer = build / "vla.onnx", build / "calib.npz"
+    quant_model, report = build / f"vla.{args.bits}.onnx", build / f"vla.{args.bits}.report.json"
+    if not float_model.exists():
+        _step("export the bundled checkpoint")
+        if export.main(["-o", str(float_model)]) != 0:
+            return 1
+    if not buffer.exists():
+        _step("record the calibration buffer (float rollouts)")
+        if calibrate.main([str(float_model), "-o", str(buffer), "--no-progress"]) != 0:
+            return 1
+    _step(f"qvla-compile {args.bits}")
+    compile_cmd = [str(float_model), "--calib", str(buffer), "-o", str(quant_model), "--bits", args.bits, "--report", str(report)]
+    print("qvla-compile " + " ".join(compile_cmd))
+    compiled = cli.main(compile_cmd) == 0
+    results = {}
+    for name, model, ref in (("float", float_model, None), (args.bits, quant_model, float_model)):
+        if name != "float" and not compiled:
+            print(f"\n(compile failed: no {args.bits} column)")
+            results[name] = None
+            continue
+        _step(f"qvla-eval {name}")
+        out = build / f"eval.{name}.json"
+        cmd = [str(model), "--episodes", str(args.episodes), "--seed", str(args.seed), "--out", str(out)]
+        cmd += ["--reference", str(ref)] if ref else []
+        print("qvla-eval " + " ".join(cmd))
+        if evaluate.main(cmd) != 0:
+            return 1
+        results[name] = json.loads(out.read_text())
+    suites = list(results["float"]["suites"])
+    print(f"\n== success per suite ({args.episodes} episodes each, seeds {args.seed}..{args.seed + args.episodes - 1}, 95% Wilson CI)")
+    print(f"{'model':<22}" + "".join(f"{s:>22}" for s in suites) + f"{'average':>10}{'|a - a_float|':>15}{'chunk ms':>10}")
+    for name, r in results.items():
+        if r is None:
+            print(_row(name, None, suites))
+            continue
+        err = r["action_error"]["mean_abs"] if r.get("action_error") else 0.0
+        print(_row(name, r, suites) + f"{r['average_success_rate']:>10.3f}{err:>15.4f}{r['latency_ms']['mean_chunk']:>10.2f}")
+    if compiled:
+        census = json.loads(report.read_text())["census"]
+        print(f"\n{census['on_integer_kernel']}/{census['selected']} quantized linears on ORT integer kernels; report: {report}")
+    return 0 if compiled else 3
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""qvla-compile on torch-exported VLA-shaped models (GR00T- and pi0-style, dynamo and legacy)."""
+
+from collections import Counter
+
+import numpy as np
+import onnx
+import onnx_ir as ir
+import pytest
+import tiny_vla
+
+from qvla_compiler.calib_buffer import CalibrationBuffer
+from qvla_compiler.compiler import analyze, compile_model
+from qvla_compiler.config import QuantConfig
+from qvla_compiler.model_io import load_model
+from qvla_compiler.reparameterize import reparameterize
+from qvla_compiler.testing import run_ort
+
+INTEGER_ROLES = {("llm", r) for r in ("q", "k", "v", "o", "mlp")} | {("action", "mlp")}
+
+
+def _buffer(path, n=16):
+    return CalibrationBuffer(tiny_vla.make_inputs(path, batch=n, seed=1))
+
+
+def _rel(y, ref):
+    return float(np.abs(y - ref).mean() / np.abs(ref).mean())
+
+
+@pytest.mark.parametrize("bits", ["w8a8", "w4a8"])
+def test_default_layout_quantizes_llm_and_dit_mlp_on_integer_kernels(vla_onnx, bits):
+    buf = _buffer(vla_onnx)
+    result = compile_model(load_model(vla_onnx), buf, QuantConfig(bits=bits))
+    proto = ir.serde.serialize_model(result.model)
+    onnx.checker.check_model(proto)
+    layers = result.report["layers"]
+    for layer in layers:
+        expected = (layer["region"], layer["role"]) in INTEGER_ROLES
+        assert layer["quantized"] == expected, layer
+        assert layer["on_integer_kernel"] == expected, layer
+    assert not [l for l in layers if l["region"] == "action" and l["role"] in "qkvo" and l["quantized"]]
+    census = result.report["census"]
+    assert census["selected"] == census["on_integer_kernel"] > 0
+    ref = run_ort(load_model(vla_onnx), buf.arrays)[0]
+    y = run_ort(result.model, buf.arrays, optimize=True)[0]
+    assert _rel(y, ref) < (0.02 if bits == "w8a8" else 0.15)
+
+
+def test_reparameterization_is_exact_in_float(vla_onnx):
+    buf = _buffer(vla_onnx)
+    model = load_model(vla_onnx)
+    ref = run_ort(model, buf.arrays)[0]
+    layers = analyze(model)
+    config = QuantConfig(layout="all")
+    selected = [l for l in layers if config.selects(l.region, l.role)]
+    transforms = reparameterize(model, layers, selected, buf, config)
+    assert any(t["smoothed"] for t in transforms.values())
+    if "gr00t" in vla_onnx.name:  # pi0's prefix V is also read by the expert: no rotation folds there
+        assert any(t["rotated"] for t in transforms.values())
+    y = run_ort(model, buf.arrays)[0]
+    assert float(np.abs(y - ref).max() / np.abs(ref).max()) < 1e-5
+
+
+def test_quantvla_passes_add_no_node(gr00t_dynamo_onnx):
+    buf = _buffer(gr00t_dynamo_onnx)
+    on = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig())
+    off = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(smooth=0, rotate=False, atm=False, ohb=False))
+    assert Counter(n.op_type for n in on.model.graph) == Counter(n.op_type for n in off.model.graph)
+    for name, alphas in on.report["atm"].items():
+        assert all(a == 1.0 or 0.8 <= a <= 1.25 for a in alphas), name
+    assert all(b == 1.0 or abs(np.log(b)) <= 0.3 + 1e-6 for b in on.report["ohb"].values())
+
+
+@pytest.mark.parametrize("bits,block", [("w4a8", 0), ("w4a8", 32), ("w8a16", 0)])
+def test_qdq_target_is_valid_onnx(pi0_dynamo_onnx, bits, block):
+    buf = _buffer(pi0_dynamo_onnx, n=4)
+    result = compile_model(load_model(pi0_dynamo_onnx), buf, QuantConfig(bits=bits, weight_block=block, target="qdq"))
+    ops = Counter(n.op_type for n in result.model.graph)
+    assert ops["DequantizeLinear"] > 0 and "MatMulIntegerToFloat" not in ops
+    onnx.checker.check_model(ir.serde.serialize_model(result.model))
+    assert np.isfinite(run_ort(result.model, buf.arrays)[0]).all()
+
+
+@pytest.mark.parametrize("layout", ["llm", "dit-mlp", "all"])
+def test_ablation_layouts_select_what_they_say(gr00t_legacy_onnx, layout):
+    buf = _buffer(gr00t_legacy_onnx, n=4)
+    result = compile_model(load_model(gr00t_legacy_onnx), buf, QuantConfig(bits="w8a8", layout=layout))
+    regions = {(l["region"], l["role"]) for l in result.report["layers"] if l["quantized"]}
+    wanted = {"llm": {("llm", r) for r in ("q", "k", "v", "o", "mlp")}, "dit-mlp": {("action", "mlp")},
+              "all": INTEGER_ROLES | {("action", r) for r in "qkvo"}}[layout]
+    assert regions == wanted
+    assert result.report["census"]["selected"] == result.report["census"]["on_integer_kernel"]
