@@ -113,6 +113,10 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
     from qvla_compiler.models import EXECUTE
 
     execute = EXECUTE if execute is None else execute
+    uneven = [s for s in suites if episodes % len(suite_instructions(s))]
+    if uneven:
+        print(f"qvla-eval: warning: {episodes} episodes is not a multiple of the task count of "
+              f"{', '.join(uneven)}; tasks get unequal episode counts", file=sys.stderr)
     bar = tqdm(total=len(suites) * episodes, desc="qvla-eval", unit="ep", disable=not progress, file=sys.stderr)
     per_suite, records, all_results = {}, [], []
     for suite in suites:
