@@ -19,7 +19,7 @@ Roles
   reaches, through bias/gate/Cast/Reshape ops, an Add whose other operand is a value A's input
   is normalized from (the residual stream). A and B are `mlp`. All other linears are `other`.
 
-Regions, by data dependence on classified graph inputs (Shape/Size cut dependence):
+Regions, by data dependence (Shape/Size cut it) on the inputs `graph.policy_inputs` classifies:
 - images: float inputs of rank 4/5; tokens: integer inputs feeding a Gather's indices; noise:
   the input a graph output is reached from by an Euler chain x_{i+1} = x_i +/- c*v_i (c a scalar
   constant), else, if images or tokens exist, the only other float input with an output's shape;
@@ -61,9 +61,6 @@ _SCORE_OPS = frozenset({"Mul", "Div", "Add", "Sub", "Where", "Cast", "Identity",
 _PROJ_OPS = _SHAPING | _NORMS | {"Mul", "Div", "Add", "Sub", "Neg"}
 _MERGE_OPS = _SHAPING - {"Expand", "Tile"}
 _RESIDUAL_PATH = frozenset({"Mul", "Div", "Cast", "Identity", "Reshape", "Transpose", "Add", "Sub"})
-_FLOATS = frozenset({ir.DataType.FLOAT, ir.DataType.FLOAT16, ir.DataType.BFLOAT16, ir.DataType.DOUBLE})
-_INTS = frozenset({ir.DataType.INT64, ir.DataType.INT32, ir.DataType.INT16, ir.DataType.INT8,
-                   ir.DataType.UINT64, ir.DataType.UINT32, ir.DataType.UINT16, ir.DataType.UINT8})
 _IMAGE, _TOKENS, _NOISE_SHIFT = 1, 2, 2  # dependence bits; x_i of the Euler chain is bit 2 + i
 
 
@@ -104,28 +101,26 @@ def _ops(names):
     return lambda node: node.op_type in names
 
 
-def _as_linear(node: ir.Node, name: str) -> LinearLayer | None:
+def _as_linear(node: ir.Node, name: str | None) -> LinearLayer | None:
     if node.op_type not in ("MatMul", "Gemm") or node.domain not in ("", "ai.onnx") or len(node.inputs) < 2:
         return None
     src = g.trace_weight(node.inputs[1])
-    if src is None or node.inputs[0] is None or g.is_constant(node.inputs[0]):
+    if src is None or node.inputs[0] is None or g.is_constant(node.inputs[0]) or _int_attr(node, "transA"):
         return None
-    attr = node.attributes.get("transB") if node.op_type == "Gemm" else None
-    transposed = (src.transpose is not None) != bool(attr is not None and attr.as_int())
+    transposed = (src.transpose is not None) != bool(_int_attr(node, "transB"))
     rows, cols = (int(d) for d in src.tensor.shape)
     in_f, out_f = (cols, rows) if transposed else (rows, cols)
-    bias = bias_add = None
     if node.op_type == "Gemm":
-        bias = node.inputs[2] if len(node.inputs) > 2 and g.is_constant(node.inputs[2]) else None
+        bias_add, bias = None, node.inputs[2] if len(node.inputs) > 2 and g.is_constant(node.inputs[2]) else None
     else:
-        users = g.consumers(node.outputs[0])
-        if len(users) == 1 and users[0].op_type == "Add" and len(users[0].inputs) == 2:
-            other = [v for v in users[0].inputs if v is not node.outputs[0]]
-            tensor = g.constant_tensor(other[0]) if len(other) == 1 else None
-            if tensor is not None and tensor.size == out_f and tensor.shape and tensor.shape[-1] == out_f:
-                bias, bias_add = other[0], users[0]
+        bias, bias_add = g.following_bias(node.outputs[0], out_f)
     return LinearLayer(node, src.constant, src.transpose, transposed, bias, bias_add, "other", "io", None,
-                       name, in_f, out_f)
+                       name or src.constant.name or "", in_f, out_f)
+
+
+def _int_attr(node: ir.Node, name: str) -> int:
+    attr = node.attributes.get(name)
+    return attr.as_int() if attr is not None else 0
 
 
 def _find_attentions(graph: ir.Graph, is_linear) -> list[_Attention]:
@@ -177,30 +172,6 @@ def _find_mlps(layers: dict[ir.Node, LinearLayer], is_linear, taken: set[ir.Node
     return found
 
 
-def _chain(graph: ir.Graph, noise_input: str | None) -> tuple[list[ir.Value], list[ir.Value], list[ir.Value]]:
-    """(image inputs, token inputs, [x_0 = noise, x_1, ...]) of the graph."""
-    images = [v for v in graph.inputs if v.dtype in _FLOATS and v.shape is not None and len(v.shape) in (4, 5)]
-    tokens = []
-    for value in graph.inputs:
-        if value.dtype in _INTS:
-            walk = g.walk_forward([value], _ops(_SHAPING | {"Add", "Sub", "Mul", "Clip"}),
-                                  lambda n: n.op_type == "Gather", max_depth=4)
-            if any(n.inputs[1] in walk.reached for n in walk.hits):
-                tokens.append(value)
-    named = None
-    if noise_input is not None:
-        named = next((v for v in graph.inputs if v.name == noise_input), None)
-        if named is None:
-            raise LayerRoleError(f"noise input {noise_input!r} is not a graph input "
-                                 f"(inputs: {', '.join(str(v.name) for v in graph.inputs)})")
-    chain = g.euler_chain(graph, named)
-    if not chain and named is None and (images or tokens):
-        same = [v for v in graph.inputs if v.dtype in _FLOATS and v not in images
-                and any(g.same_shape(v, out) for out in graph.outputs)]
-        named = same[0] if len(same) == 1 else None
-    return images, tokens, chain or ([named] if named is not None else [])
-
-
 def _region_step(layer: LinearLayer, masks, attentions: list[_Attention]) -> tuple[str, int | None]:
     mask = masks.get(layer.node.inputs[0], 0)
     if mask >> _NOISE_SHIFT:
@@ -227,7 +198,7 @@ def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (),
             raise LayerRoleError(f"role override {pattern!r}: unknown role {role!r} (expected one of {ROLES})")
     graph = model.graph
     namer = g.scope_namer(graph)
-    layers = {n: layer for n in graph if (layer := _as_linear(n, namer(n) or n.name or "")) is not None}
+    layers = {n: layer for n in graph if (layer := _as_linear(n, namer(n) or n.name)) is not None}
     if not layers:
         raise LayerRoleError("no linear layer (MatMul/Gemm with a constant weight) in the graph")
     attentions = _find_attentions(graph, lambda n: n in layers)
@@ -246,9 +217,12 @@ def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (),
     if not structural and not overridden:
         raise LayerRoleError(f"no Softmax attention or MLP block found among {len(layers)} linear layers: "
                              "cannot tell q/k/v/o/mlp apart; use --role-override")
-    images, tokens, chain = _chain(graph, noise_input)
-    seeds = {v: _IMAGE for v in images} | {v: _TOKENS for v in tokens}
-    seeds.update({x: 1 << (_NOISE_SHIFT + i) for i, x in enumerate(chain)})
+    try:
+        inputs = g.policy_inputs(graph, noise_input)
+    except ValueError as exc:
+        raise LayerRoleError(str(exc)) from None
+    seeds = {v: _IMAGE for v in inputs.images} | {v: _TOKENS for v in inputs.tokens}
+    seeds.update({x: 1 << (_NOISE_SHIFT + i) for i, x in enumerate(inputs.chain)})
     masks = g.reachability(graph, seeds)
     for layer in layers.values():
         layer.region, layer.step = _region_step(layer, masks, attentions)

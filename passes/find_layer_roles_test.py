@@ -80,6 +80,17 @@ def test_multi_head_rope_mask_and_prefix_cache_concat():
     assert _roles(layers) == {"q_proj": "q", "k_proj": "k", "v_proj": "v", "o_proj": "o"}
 
 
+def test_fused_qkv_projection_is_q():
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    qkv = b.linear(x, "qkv", n=3 * D)
+    q, k, v = (b.op("Slice", [qkv, b.const(f"s{i}", [i * D], np.int64),
+                              b.const(f"e{i}", [(i + 1) * D], np.int64), b.const("axis", [2], np.int64)]) for i in range(3))
+    probs = b.op("Softmax", [b.op("MatMul", [q, b.op("Transpose", [k], perm=[0, 2, 1])])], axis=-1)
+    layers = find_layer_roles(b.model(b.linear(b.op("MatMul", [probs, v]), "proj")))
+    assert _roles(layers) == {"qkv": "q", "proj": "o"}  # one role per linear: q wins over k and v
+
+
 def _mlp(b, x, up_weight):
     """x -> MatMul(x, W) -> Relu -> Gemm(h, W2, b2, transB=1) -> Add(x, .)"""
     h = b.op("Relu", [b.op("MatMul", [x, up_weight], name="fc1")])
@@ -143,8 +154,14 @@ def _cross_attention_policy(steps=2):
     b = _Builder()
     tokens, x = b.input("tokens", ["B", 3], ir.DataType.INT64), b.input("noise", ["B", 4, D])
     ctx = b.linear(b.op("Gather", [b.const("embed", np.ones((16, D))), tokens]), "ctx_proj")
+    # positions from the noise's shape only: Range(0, H) -> sinusoid -> linear stays io
+    length = b.op("Gather", [b.op("Shape", [x]), b.const("axis1", 1, np.int64)])
+    positions = b.op("Range", [b.const("zero", 0, np.int64), length, b.const("one", 1, np.int64)])
+    angles = b.op("Mul", [b.op("Unsqueeze", [b.op("Cast", [positions], to=ir.DataType.FLOAT), b.const("ax", [1], np.int64)]),
+                          b.const("freqs", np.ones((1, D)))])
+    pos = b.linear(b.op("Sin", [angles]), "pos_proj")
     for step in range(steps):
-        h = b.linear(x, f"in_proj{step}")
+        h = b.op("Add", [b.linear(x, f"in_proj{step}"), pos])
         v = b.linear(b.op("Add", [h, b.attention(h, f"s{step}.", ctx=ctx)]), f"out_proj{step}")
         x = b.op("Add", [x, b.op("Mul", [v, b.const(f"dt{step}", 0.5)])])
     return b.model(x)
@@ -153,6 +170,7 @@ def _cross_attention_policy(steps=2):
 def test_regions_and_steps_follow_the_euler_chain():
     layers = {layer.name: layer for layer in find_layer_roles(_cross_attention_policy())}
     assert (layers["ctx_proj"].role, layers["ctx_proj"].region, layers["ctx_proj"].step) == ("other", "llm", None)
+    assert (layers["pos_proj"].role, layers["pos_proj"].region, layers["pos_proj"].step) == ("other", "io", None)
     for step in range(2):
         for name, role in (("in_proj", "other"), ("s.q_proj", "q"), ("s.k_proj", "k"), ("s.v_proj", "v"),
                            ("s.o_proj", "o"), ("out_proj", "other")):

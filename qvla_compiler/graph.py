@@ -15,6 +15,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import re
+from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import onnx_ir as ir
@@ -115,6 +116,19 @@ def trace_weight(value: ir.Value | None) -> WeightSource | None:
     return None
 
 
+def following_bias(value: ir.Value, channels: int) -> tuple[ir.Value | None, ir.Node | None]:
+    """(bias, Add) when `value` is read only by an Add whose other operand is a constant of
+    `channels` elements along the last axis (a MatMul's bias); else (None, None)."""
+    users = consumers(value)
+    if len(users) != 1 or users[0].op_type != "Add" or len(users[0].inputs) != 2:
+        return None, None
+    other = [v for v in users[0].inputs if v is not value]
+    tensor = constant_tensor(other[0]) if len(other) == 1 else None
+    if tensor is None or tensor.size != channels or not tensor.shape or tensor.shape[-1] != channels:
+        return None, None
+    return other[0], users[0]
+
+
 @dataclasses.dataclass
 class Walk:
     """Result of a walk: nodes it stopped at, nodes it passed, values where it was blocked."""
@@ -131,9 +145,9 @@ def walk_back(starts: Iterable[ir.Value | None], through: NodePredicate, stop: N
     (graph inputs are recorded as blocked)."""
     walk = Walk([], [], [], set())
     seen: set[int] = set()
-    frontier = [(v, 0) for v in starts if v is not None]
+    frontier = deque((v, 0) for v in starts if v is not None)
     while frontier:
-        value, depth = frontier.pop(0)
+        value, depth = frontier.popleft()
         if value in walk.reached:
             continue
         walk.reached.add(value)
@@ -160,9 +174,9 @@ def walk_forward(starts: Iterable[ir.Value], through: NodePredicate, stop: NodeP
     """Walk consumers from `starts` (graph outputs end a branch)."""
     walk = Walk([], [], [], set())
     seen: set[int] = set()
-    frontier = [(v, 0) for v in starts]
+    frontier = deque((v, 0) for v in starts)
     while frontier:
-        value, depth = frontier.pop(0)
+        value, depth = frontier.popleft()
         if value in walk.reached:
             continue
         walk.reached.add(value)
@@ -219,6 +233,48 @@ def euler_chain(graph: ir.Graph, noise: ir.Value | None = None) -> list[ir.Value
         if len(chain) >= 2 and is_graph_input(start) and (noise is None or start is noise):
             return chain[::-1]
     return []
+
+
+_FLOATS = frozenset({ir.DataType.FLOAT, ir.DataType.FLOAT16, ir.DataType.BFLOAT16, ir.DataType.DOUBLE})
+_INTS = frozenset({ir.DataType.INT64, ir.DataType.INT32, ir.DataType.INT16, ir.DataType.INT8,
+                   ir.DataType.UINT64, ir.DataType.UINT32, ir.DataType.UINT16, ir.DataType.UINT8})
+_INDEX_PATH_OPS = frozenset({"Cast", "Identity", "Reshape", "Unsqueeze", "Squeeze", "Flatten", "Concat", "Slice",
+                             "Add", "Sub", "Mul", "Clip"})
+
+
+@dataclasses.dataclass
+class PolicyInputs:
+    """A policy graph's inputs by kind; chain = [x_0 = noise, x_1, ..., x_N] of the integrator
+    (just [noise] when no Euler chain is found, [] when there is no noise input)."""
+
+    images: list[ir.Value]
+    tokens: list[ir.Value]
+    chain: list[ir.Value]
+
+
+def policy_inputs(graph: ir.Graph, noise_input: str | None = None) -> PolicyInputs:
+    """images: float rank-4/5 inputs; tokens: integer inputs that reach a Gather's indices;
+    noise: `noise_input` if named, else the start of the Euler chain to an output, else (only
+    when images or tokens exist) the one other float input shaped like an output."""
+    images = [v for v in graph.inputs if v.dtype in _FLOATS and v.shape is not None and len(v.shape) in (4, 5)]
+    tokens = []
+    for value in graph.inputs:
+        if value.dtype in _INTS:
+            walk = walk_forward([value], lambda n: n.op_type in _INDEX_PATH_OPS, lambda n: n.op_type == "Gather", 4)
+            if any(n.inputs[1] in walk.reached for n in walk.hits):
+                tokens.append(value)
+    noise = None
+    if noise_input is not None:
+        noise = next((v for v in graph.inputs if v.name == noise_input), None)
+        if noise is None:
+            names = ", ".join(str(v.name) for v in graph.inputs)
+            raise ValueError(f"noise input {noise_input!r} is not a graph input (inputs: {names})")
+    chain = euler_chain(graph, noise)
+    if not chain and noise is None and (images or tokens):
+        same = [v for v in graph.inputs if v.dtype in _FLOATS and v not in images
+                and any(same_shape(v, out) for out in graph.outputs)]
+        noise = same[0] if len(same) == 1 else None
+    return PolicyInputs(images, tokens, chain or ([noise] if noise is not None else []))
 
 
 def _is_scaled(value: ir.Value | None) -> bool:

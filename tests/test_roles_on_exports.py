@@ -50,24 +50,25 @@ def test_roles_regions_and_steps_match_module_paths(tiny_vla_export, kind, dynam
     wrong = [(p, layer.role, layer.region, tiny_vla.true_role_region(p)) for p, layer in zip(paths, layers)
              if (layer.role, layer.region) != tiny_vla.true_role_region(p)]
     assert not wrong
-    # each denoising step has its own copy of every per-step action linear; only noise-free
-    # cross-attention K/V (computed once) may lack a step
+    # each denoising step has its own copy of every action linear, except cross-attention K/V
+    # (noise-free): computed once (step None) or, without CSE, once per step like the rest
     steps = torch_model.cfg.num_steps
     action = [(p, layer) for p, layer in zip(paths, layers) if layer.region == "action"]
-    per_step = {p for p, layer in action if layer.step is not None}
-    assert {layer.step for _, layer in action} - {None} == set(range(steps))
+    cross = {f"action_head.dit.blocks.{i}.attn.{r}_proj" for i in range(0, torch_model.cfg.expert_blocks, 2)
+             for r in "kv"} if kind == "gr00t" else set()
+    per_step = {p for p, _ in action} - cross
     for step in range(steps):
-        assert sorted(p for p, layer in action if layer.step == step) == sorted(per_step)
-    no_step = {p for p, layer in action if layer.step is None}
-    assert all(layer.role in ("k", "v") for p, layer in action if p in no_step)
-    # every DiT / expert attention projection is there, in every step
+        assert sorted(p for p, layer in action if layer.step == step and p not in cross) == sorted(per_step)
+    assert all(layer.step is not None for p, layer in action if p not in cross)
+    for p in cross:
+        assert [layer.step for q, layer in action if q == p] in ([None], list(range(steps))), p
+    if kwargs.get("precompute_cross_kv"):
+        assert all(layer.step is None for p, layer in action if p in cross)
+    # every DiT / expert attention projection is there
     expected = {p for p in tiny_vla.live_linear_paths(torch_model)
                 if tiny_vla.true_role_region(p) in {(r, "action") for r in ATTENTION}}
     assert {p for p, layer in action if layer.role in ATTENTION} == expected
-    if kind == "gr00t":  # cross-attention blocks: K/V read only backbone features, yet are action
-        assert no_step == {f"action_head.dit.blocks.0.attn.{r}_proj" for r in "kv"}
-    else:  # pi0: the LLM prefix K/V the expert attends to stay llm
-        assert not no_step
+    if kind == "pi0":  # the LLM prefix K/V the expert attends to stay llm
         last = torch_model.cfg.llm_layers - 1
         assert {(layer.role, layer.region) for p, layer in zip(paths, layers) if p.startswith(f"llm.layers.{last}.")} \
             == {("k", "llm"), ("v", "llm")}
