@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--role-override", action="append", default=[], metavar="PATTERN=ROLE",
                    help="force the role of linears whose name matches the fnmatch PATTERN")
     p.add_argument("--report", help="write the compile report (JSON) here")
+    p.add_argument("--plot", metavar="DIR", help="write PNGs of ATM alpha, OHB beta and logit std to DIR")
     p.add_argument("--explain", action="store_true", help="print the layer-role table and exit without writing a model")
     return p
 
@@ -83,6 +84,10 @@ def run(args: argparse.Namespace) -> int:
     census = result.report["census"]
     if args.report:
         _write_json(args.report, result.report)
+    if args.plot:
+        from qvla_compiler.plots import write_plots
+
+        write_plots(result.report, args.plot)
     print(f"qvla-compile: {census['selected']} of {census['linears']} linears quantized ({config.bits}, {config.layout}); "
           f"{census['on_integer_kernel']} on an ORT integer kernel; {result.report['nodes_before']} -> "
           f"{result.report['nodes_after']} nodes in {result.report['compile_seconds']:.1f} s")
@@ -100,6 +105,9 @@ def _write_json(path: str, data: dict) -> None:
     fd, tmp = tempfile.mkstemp(prefix=".qvla-", suffix=".json", dir=path.parent)
     with os.fdopen(fd, "w") as f:
         json.dump(data, f, indent=1)
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(tmp, 0o666 & ~mask)
     os.replace(tmp, path)
 
 

@@ -21,6 +21,7 @@ from collections import defaultdict
 
 import numpy as np
 import onnx_ir as ir
+import onnx_ir.passes.common  # noqa: F401  (registers ir.passes.common)
 
 from qvla_compiler.calib_buffer import CalibrationBuffer
 from qvla_compiler.census import INTEGER_KERNELS, kernels_in_ort
@@ -59,6 +60,11 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
     nodes_before = model.graph.num_nodes()
     if _needs_opset_21(config) and opset_version(model) < 21:
         _convert_opset(model, 21)
+    # Weights stored as Constant nodes become initializers, so every pass sees one kind of constant.
+    ir.passes.common.LiftConstantsToInitializersPass(lift_all_constants=False, size_limit=16)(model)
+    # Exporters may fold a shared weight's Transpose once per unrolled step; identical copies are
+    # merged so every step's linear sees the same weight (quantized once, one scale group).
+    ir.passes.common.DeduplicateHashedInitializersPass()(model)
     layers = analyze(model, overrides)
     # Rewrites keep each linear's final output tensor name; record it before they run.
     outputs = {l.node.name: (l.bias_add or l.node).outputs[0].name for l in layers}
@@ -85,6 +91,8 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
         lowering = LowerToOrtCpuPass()
         lowering(model)
         skipped = lowering.skipped
+    ir.passes.common.RemoveUnusedNodesPass()(model)
+    ir.passes.common.TopologicalSortPass()(model)
     report = _report(model, layers, outputs, selected, act_scales, config, skipped)
     report.update(calibration, transforms=transforms)
     report.update(nodes_before=nodes_before, nodes_after=model.graph.num_nodes(), compile_seconds=round(time.perf_counter() - start, 3))

@@ -1,9 +1,12 @@
-"""Run a model in ONNX Runtime with extra outputs ("probes") on intermediate values.
+"""ONNX Runtime sessions on an ir.Model, optionally with extra outputs ("probes").
 
 Calibration needs intermediate activations (inputs of linears, attention logits, O-projection
-outputs). They are measured on a copy of the graph whose outputs are extended with the probed
-values; the model being compiled never gains an output. Results are streamed batch by batch to a
-callback so no activation of the whole buffer is ever held in memory.
+outputs). They are measured by temporarily adding the probed values to the graph's outputs while
+the session is built; the model being compiled never keeps an output it did not have. Results are
+streamed batch by batch to a callback so no activation of the whole buffer is ever held in memory.
+
+Small models go to ORT as bytes; a model with external data or over protobuf's 2 GB limit is
+written to a temporary folder (weights as external data) and loaded from there.
 """
 
 from __future__ import annotations
@@ -13,7 +16,6 @@ import tempfile
 from collections.abc import Callable, Sequence
 
 import numpy as np
-import onnx
 import onnx_ir as ir
 import onnxruntime as ort
 
@@ -22,21 +24,42 @@ from qvla_compiler.calib_buffer import CalibrationBuffer
 _PROTO_LIMIT = 2**31 - 2**26
 
 
-def make_session(model: ir.Model | onnx.ModelProto, threads: int = 0, optimized_path: str | None = None,
-                 level: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL) -> ort.InferenceSession:
+def _needs_files(model: ir.Model) -> bool:
+    total = 0
+    for v in model.graph.initializers.values():
+        if isinstance(v.const_value, ir.ExternalTensor):
+            return True
+        total += v.const_value.nbytes if v.const_value is not None else 0
+    return total > _PROTO_LIMIT
+
+
+def make_session(model: ir.Model, threads: int = 0, optimized_path: str | None = None,
+                 level: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+                 extra_outputs: Sequence[str] = ()) -> ort.InferenceSession:
     opts = ort.SessionOptions()
     opts.graph_optimization_level = level
     opts.intra_op_num_threads = threads
     opts.log_severity_level = 3  # the optimized-model dump warns about hardware-specific ops; we know
     if optimized_path:
         opts.optimized_model_filepath = optimized_path
-    proto = ir.serde.serialize_model(model) if isinstance(model, ir.Model) else model
-    if proto.ByteSize() < _PROTO_LIMIT:
-        return ort.InferenceSession(proto.SerializeToString(), opts, providers=["CPUExecutionProvider"])
-    with tempfile.TemporaryDirectory(prefix="qvla-session-") as tmp:
-        path = os.path.join(tmp, "model.onnx")
-        onnx.save_model(proto, path, save_as_external_data=True, location="model.onnx.data")
-        return ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+        opts.add_session_config_entry("session.optimized_model_external_initializers_file_name",
+                                      os.path.basename(optimized_path) + ".data")
+    graph = model.graph
+    current = {v.name for v in graph.outputs}
+    by_name = {v.name: v for n in graph for v in n.outputs}
+    added = [by_name[name] for name in dict.fromkeys(extra_outputs) if name not in current and name in by_name]
+    graph.outputs.extend(added)
+    try:
+        if not _needs_files(model):
+            data = ir.serde.serialize_model(model).SerializeToString()
+            return ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+        with tempfile.TemporaryDirectory(prefix="qvla-session-") as tmp:
+            path = os.path.join(tmp, "model.onnx")
+            ir.save(model, path, external_data="model.onnx.data")
+            return ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+    finally:
+        for v in added:
+            graph.outputs.remove(v)
 
 
 def run_with_probes(
@@ -48,14 +71,12 @@ def run_with_probes(
     threads: int = 0,
 ) -> None:
     """Call `on_batch({probe: value, ...})` for each batch of the buffer."""
-    proto = ir.serde.serialize_model(model)
-    existing = {o.name for o in proto.graph.output}
-    for name in probes:
-        if name not in existing:
-            proto.graph.output.append(onnx.ValueInfoProto(name=name))  # ORT infers the type
-    # Basic level only: fusions must not swallow the probed intermediate values.
-    session = make_session(proto, threads, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC)
     names = list(dict.fromkeys(probes))
+    from_feeds = [n for n in names if n in buffer.arrays]  # a probe on a graph input is the feed itself
+    computed = [n for n in names if n not in buffer.arrays]
+    # Basic level only: fusions must not swallow the probed intermediate values.
+    session = make_session(model, threads, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC, extra_outputs=computed)
     for feeds in buffer.batches(batch_size):
-        values = session.run(names, feeds)
-        on_batch(dict(zip(names, values)))
+        values = dict(zip(computed, session.run(computed, feeds))) if computed else {}
+        values.update({n: feeds[n] for n in from_feeds})
+        on_batch(values)

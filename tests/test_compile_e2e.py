@@ -89,3 +89,41 @@ def test_ablation_layouts_select_what_they_say(gr00t_legacy_onnx, layout):
               "all": INTEGER_ROLES | {("action", r) for r in "qkvo"}}[layout]
     assert regions == wanted
     assert result.report["census"]["selected"] == result.report["census"]["on_integer_kernel"]
+
+
+def test_per_step_scales_give_each_step_its_own_activation_scale(gr00t_dynamo_onnx):
+    buf = _buffer(gr00t_dynamo_onnx, n=8)
+    shared = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits="w8a8"))
+    per_step = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits="w8a8", per_step_scales=True))
+
+    def scales(report):
+        out = {}
+        for l in report["layers"]:
+            if l["quantized"] and l["region"] == "action":
+                out.setdefault(l["name"], set()).add(l["act_scale"])
+        return out
+
+    assert all(len(s) == 1 for s in scales(shared.report).values())
+    assert any(len(s) > 1 for s in scales(per_step.report).values())
+    assert per_step.report["census"]["selected"] == per_step.report["census"]["on_integer_kernel"]
+
+
+def test_external_data_in_and_out(gr00t_legacy_onnx, tmp_path, monkeypatch, capsys):
+    from qvla_compiler import cli, model_io
+
+    src = tmp_path / "in" / "model.onnx"
+    src.parent.mkdir()
+    onnx.save_model(onnx.load(gr00t_legacy_onnx), src, save_as_external_data=True, location="model.onnx.data",
+                    size_threshold=0)
+    buf = tmp_path / "buf.npz"
+    np.savez(buf, **tiny_vla.make_inputs(src, batch=4, seed=1))
+    monkeypatch.setattr(model_io, "_EXTERNAL_DATA_THRESHOLD", 0)  # what a > 2 GB model takes
+    out = tmp_path / "out" / "model.w8a8.onnx"
+    assert cli.main([str(src), "--calib", str(buf), "-o", str(out), "--bits", "w8a8"]) == 0
+    assert sorted(p.name for p in out.parent.iterdir()) == ["model.w8a8.onnx", "model.w8a8.onnx.data"]
+    feeds = tiny_vla.make_inputs(src, batch=2, seed=3)
+    import onnxruntime as ort
+
+    y = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    ref = ort.InferenceSession(str(src), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    assert _rel(y, ref) < 0.02
