@@ -1,0 +1,42 @@
+"""The qvla-compile command line on an exported VLA-shaped model."""
+
+import json
+
+import numpy as np
+import onnx
+import tiny_vla
+
+from qvla_compiler.cli import main
+
+
+def test_explain_prints_roles_and_writes_nothing(gr00t_dynamo_onnx, tmp_path, capsys):
+    out = tmp_path / "o.onnx"
+    assert main([str(gr00t_dynamo_onnx), "--explain", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "action_head.dit.blocks.0.attn.q_proj" in text and " q " in text and "llm" in text
+    assert not out.exists()
+
+
+def test_compile_writes_model_and_report(gr00t_dynamo_onnx, tmp_path, capsys):
+    buf = tmp_path / "buf.npz"
+    np.savez(buf, **tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=4, seed=1))
+    out, report = tmp_path / "m.w4a8.onnx", tmp_path / "r.json"
+    plots = tmp_path / "plots"
+    assert main([str(gr00t_dynamo_onnx), "--calib", str(buf), "-o", str(out), "--report", str(report), "--plot", str(plots)]) == 0
+    onnx.checker.check_model(str(out))
+    r = json.loads(report.read_text())
+    assert {"layers", "nodes_before", "nodes_after", "census", "atm", "ohb", "transforms"} <= set(r)
+    assert {"name", "role", "region", "quantized", "bits", "kernel"} <= set(r["layers"][0])
+    assert r["census"]["selected"] == r["census"]["on_integer_kernel"] > 0
+    assert sorted(p.name for p in plots.iterdir()) == ["atm_alpha.png", "logit_std.png", "ohb_beta.png"]
+
+
+def test_role_override_changes_selection(gr00t_dynamo_onnx, tmp_path, capsys):
+    assert main([str(gr00t_dynamo_onnx), "--explain", "--role-override", "action_head.dit.blocks.*.attn.q_proj=mlp"]) == 0
+    lines = [l for l in capsys.readouterr().out.splitlines() if "dit.blocks.0.attn.q_proj" in l]
+    assert lines and all(" mlp " in l for l in lines)
+
+
+def test_bad_override_is_a_one_line_error(gr00t_dynamo_onnx, capsys):
+    assert main([str(gr00t_dynamo_onnx), "--explain", "--role-override", "nonsense"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
