@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
+from qvla_compiler.atomic import write_text_atomic
 from qvla_compiler.calib_buffer import load_calibration_buffer
 from qvla_compiler.compiler import analyze, compile_model
 from qvla_compiler.config import BITS, LAYOUTS, TARGETS, WEIGHT_BLOCKS, QuantConfig
@@ -100,15 +99,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _write_json(path: str, data: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".qvla-", suffix=".json", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=1)
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(tmp, 0o666 & ~mask)
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=1))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,6 +17,7 @@ from pathlib import Path
 import onnx
 import onnx_ir as ir
 
+from qvla_compiler.atomic import umask
 from qvla_compiler.errors import QvlaInputError
 
 SUPPORTED_OPSETS = range(17, 22)  # 17..21; 21 is what --target qdq writes
@@ -72,12 +73,6 @@ def _all_tensors(graph: onnx.GraphProto):
                 yield from _all_tensors(sub)
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def model_bytes(model: ir.Model) -> int:
     """Bytes of all initializers (the weights), as stored."""
     return sum(v.const_value.nbytes for v in model.graph.initializers.values() if v.const_value is not None)
@@ -93,7 +88,7 @@ def save_model(model: ir.Model, path: str | os.PathLike) -> None:
     try:
         ir.save(model, staging / path.name, external_data=data_name if external else None)
         for f in staging.iterdir():  # mkdtemp's 0700 folder must not make the outputs private
-            os.chmod(f, 0o666 & ~_umask())
+            os.chmod(f, 0o666 & ~umask())
         if external:
             os.replace(staging / data_name, path.parent / data_name)
         os.replace(staging / path.name, path)
