@@ -41,6 +41,7 @@ class QuantConfig:
     smooth: float = 0.5  # SmoothQuant migration strength a; 0 = off
     rotate: bool = True  # block-diagonal rotation of O-projection inputs, folded into V and W_o
     rotate_block: int = 64
+    rotate_residual: bool = False  # QuaRot rotation of the backbone's residual stream (exact; off: see README)
     atm: bool = True  # attention temperature matching on the action head's heads
     ohb: bool = True  # output head balancing on the action head's O projections
     calib_batch: int = 8

@@ -1,7 +1,9 @@
-"""DuQuant-style reparameterization before rounding: smoothing, then per-head rotation.
+"""DuQuant-style reparameterization before rounding: residual rotation, smoothing, head rotation.
 
-Both are exact in floating point and fold into constants (passes/smooth_linear_inputs.py,
-passes/rotate_head_channels.py). Their statistics (per-channel max|X| of each smoothed input, and
+All are exact in floating point and fold into constants (passes/rotate_residual_stream.py,
+passes/smooth_linear_inputs.py, passes/rotate_head_channels.py). The residual rotation is checked
+in ORT on a few buffer samples and undone if the outputs move (a stream that is not purely
+RMS-normed). Their statistics (per-channel max|X| of each smoothed input, and
 the head size of each rotated attention, read from the shape of V split into heads) come from one
 ORT pass over the calibration buffer. The returned `transforms` say, for each quantized linear,
 what it got and why not the rest.
@@ -13,16 +15,57 @@ import math
 
 import numpy as np
 import onnx_ir as ir
+import onnxruntime as ort
 
 from qvla_compiler.calib_buffer import CalibrationBuffer
 from qvla_compiler.config import QuantConfig
 from qvla_compiler.passes.find_layer_roles import LinearLayer
-from qvla_compiler.passes.rotate_head_channels import HeadRotation, RotateHeadChannelsPass
+from qvla_compiler.passes.rotate_head_channels import HeadRotation, RotateHeadChannelsPass, block_diagonal_rotation
+from qvla_compiler.passes.rotate_residual_stream import (
+    CannotRotate, RotateResidualStreamPass, _rms_source, plan_residual_rotation)
+from qvla_compiler.probes import make_session
 from qvla_compiler.passes.smooth_linear_inputs import SmoothLinearInputsPass, input_groups
 from qvla_compiler.probes import run_with_probes
 from qvla_compiler.producers import find_producer
 
-_NO_ROTATION = "no foldable rotation: only an O projection's input (via V) is rotated; residual-stream rotation is not implemented"
+_NO_ROTATION = "no foldable rotation: neither on a rotated residual stream nor an O projection's input (via V)"
+_VERIFY_SAMPLES = 4
+_VERIFY_TOL = 1e-4
+
+
+def rotate_residual_streams(model: ir.Model, layers: list[LinearLayer], selected: list[LinearLayer],
+                            buffer: CalibrationBuffer, seed: int = 0) -> tuple[set[str], str | None]:
+    """QuaRot rotation of the stream the selected backbone linears read; verified in ORT, else undone.
+
+    Returns the names of linears now reading the rotated stream, or the reason nothing was rotated.
+    """
+    by_output = {l.output.name: l for l in layers}
+    seeds = []
+    for l in selected:
+        p = find_producer(l.node.inputs[0], l.in_features, by_output)
+        if l.region == "llm" and p.kind == "norm" and p.beta is None:
+            mul = l.node.inputs[0].producer()
+            normed = next(i for i in mul.inputs if i is not p.gamma)
+            seeds.append((l.in_features, _rms_source(normed)))
+    seeds = [(c, h) for c, h in seeds if h is not None]
+    if not seeds:
+        return set(), "no RMS-normed backbone stream found"
+    channels, stream = seeds[0]
+    try:
+        plan = plan_residual_rotation(stream, layers, channels)
+    except CannotRotate as exc:
+        return set(), f"residual stream not rotated: {exc}"
+    feeds = next(buffer.batches(_VERIFY_SAMPLES))
+    before = make_session(model, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC).run(None, feeds)
+    saved = {name: v.const_value for name, v in model.graph.initializers.items()}
+    RotateResidualStreamPass(plan, block_diagonal_rotation(channels, channels, seed))(model)
+    after = make_session(model, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC).run(None, feeds)
+    err = max(float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-12)) for a, b in zip(after, before))
+    if err > _VERIFY_TOL:
+        for name, tensor in saved.items():
+            model.graph.initializers[name].const_value = tensor
+        return set(), f"residual rotation changed the outputs by {err:.1e} (not a pure RMS-norm stream): undone"
+    return {l.name for l, _ in plan.readers}, None
 
 
 def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[LinearLayer],
@@ -30,6 +73,13 @@ def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[Li
     transforms = {l.name: {"smoothed": False, "rotated": False} for l in selected}
     if buffer is None or (config.smooth <= 0 and not config.rotate):
         return transforms
+    if config.rotate_residual:
+        on_stream, why = rotate_residual_streams(model, layers, selected, buffer)
+        for name, t in transforms.items():
+            if name in on_stream:
+                t.update(rotated=True, rotate_into="residual stream")
+        if why:
+            transforms = {n: {**t, "residual_rotation": why} for n, t in transforms.items()}
     groups, skipped = input_groups(selected, layers) if config.smooth > 0 else ([], {})
     for name, why in skipped.items():
         transforms[name]["smooth_skipped"] = why

@@ -127,3 +127,13 @@ def attention_graph(heads: int = 2, head_dim: int = 8, k_scale: float = 1.0, see
         node, add = g.node(f"{name}_proj"), g.node(f"{name}_bias")
         layers[name] = LinearLayer(node, node.inputs[1], None, False, add.inputs[1], add, name, "action", None, f"{name}_proj", c, c)
     return model, layers
+
+
+def linear_layer(model: ir.Model, node_name: str, role: str = "mlp", region: str = "llm") -> LinearLayer:
+    """A LinearLayer for a hand-built MatMul(x, W) [+ Add(b)] named `node_name`."""
+    node = model.graph.node(node_name)
+    users = node.outputs[0].uses()
+    add = users[0].node if len(users) == 1 and users[0].node.op_type == "Add" else None
+    bias = next((i for i in add.inputs if i is not None and i.const_value is not None), None) if add else None
+    k, n = node.inputs[1].const_value.shape
+    return LinearLayer(node, node.inputs[1], None, False, bias, add, role, region, None, node_name, k, n)

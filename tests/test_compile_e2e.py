@@ -50,10 +50,11 @@ def test_reparameterization_is_exact_in_float(vla_onnx):
     model = load_model(vla_onnx)
     ref = run_ort(model, buf.arrays)[0]
     layers = analyze(model)
-    config = QuantConfig(layout="all")
+    config = QuantConfig(layout="all", rotate_residual=True)
     selected = [l for l in layers if config.selects(l.region, l.role)]
     transforms = reparameterize(model, layers, selected, buf, config)
     assert any(t["smoothed"] for t in transforms.values())
+    assert any(t.get("rotate_into") == "residual stream" for t in transforms.values()), transforms
     if "gr00t" in vla_onnx.name:  # pi0's prefix V is also read by the expert: no rotation folds there
         assert any(t["rotated"] for t in transforms.values())
     y = run_ort(model, buf.arrays)[0]
