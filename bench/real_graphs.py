@@ -1,0 +1,798 @@
+"""Compile real VLA graphs: LeRobot's pi0, pi0.5, SmolVLA and GR00T, built offline with random weights.
+
+For each policy this script
+1. builds the LeRobot model from config objects only (no hub, no tokenizer: token ids are fed
+   directly), at a reduced depth and small vocabulary, or at the default size (`--full`);
+2. exports two graphs with the dynamo exporter: the one-step denoise graph (the action head given
+   the backbone's prefix K/V or features as inputs) and the full sampling loop (all Euler steps
+   unrolled) and checks each against eager PyTorch in ONNX Runtime;
+3. runs `qvla-compile --explain`, then compiles at w8a8 and w4a8 with the default layout
+   (llm+dit-mlp) on a calibration buffer of random inputs;
+4. checks the compile report against the module inventory: each linear's module path is read
+   from the node's `pkg.torch.onnx.name_scopes` (ground truth, never used by the compiler's role
+   finding) and mapped to the role/region the module has in the policy. Every LLM linear and every
+   action-expert MLP linear must be quantized and on an integer kernel; every action-expert
+   q/k/v/o must stay float;
+5. runs the compiled graph in ONNX Runtime and records the output error against the float graph
+   on random inputs, the compile time and the compiler's peak memory (max RSS of the
+   `qvla-compile` process).
+
+Results: bench/results/real_graphs.json and bench/results/real_graphs.md.
+
+    nice -n 19 python bench/real_graphs.py --policy pi0 [--full] [--graph denoise|loop|both]
+
+Install (the policies' extra dependencies; never part of the default install):
+    pip install -r bench/requirements-real-graphs.txt && pip install --no-deps lerobot==0.4.4
+
+Two pieces of LeRobot's environment cannot be installed here and are supplied by this script:
+- pi0/pi0.5 need transformers patched by openpi's `transformers_replace` (a git branch, not on
+  PyPI): adaptive RMSNorm with a conditioning Linear (scale, shift, gate), gated residuals, and
+  attention that concatenates a prefix K/V cache without updating it. `install_openpi_gemma`
+  adds exactly these to transformers' Gemma classes while a pi model is built.
+- lerobot imports torchvision at module level (datasets, transforms), but the only torchvision
+  wheels reachable are CUDA builds that do not load against the CPU torch. None of the four
+  policies calls torchvision on these paths, so an import stub stands in for it; any call into
+  it raises.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import contextlib
+import dataclasses
+import importlib.abc
+import importlib.machinery
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import types
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+RESULTS = REPO / "bench" / "results"
+LEROBOT_VERSION = "0.4.4"
+
+
+# ----------------------------------------------------------------------------------------------
+# Offline environment
+# ----------------------------------------------------------------------------------------------
+
+
+class _StubModule(types.ModuleType):
+    """A module whose every attribute is a sub-module or a class that raises when instantiated."""
+
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        if name[:1].isupper():
+            def unavailable(*_args, _where=f"{self.__name__}.{name}", **_kwargs):
+                raise RuntimeError(f"{_where} is not available: torchvision is stubbed (see bench/real_graphs.py)")
+            value = type(name, (), {"__init__": unavailable})
+        else:
+            value = _StubModule(f"{self.__name__}.{name}")
+            value.__path__ = []
+        setattr(self, name, value)
+        return value
+
+
+class _StubFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    def __init__(self, root: str):
+        self.root = root
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname == self.root or fullname.startswith(self.root + "."):
+            return importlib.machinery.ModuleSpec(fullname, self, is_package=True)
+        return None
+
+    def create_module(self, spec):
+        module = _StubModule(spec.name)
+        module.__path__ = []
+        return module
+
+    def exec_module(self, module):
+        pass
+
+
+def prepare_offline_imports() -> None:
+    """No hub access; a torchvision stub when the installed one cannot load (or none is)."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+    if any(isinstance(f, _StubFinder) for f in sys.meta_path):
+        return
+    try:
+        import torchvision  # noqa: F401
+    except Exception:  # missing, or a CUDA build failing to register its ops on the CPU torch
+        for name in [m for m in sys.modules if m == "torchvision" or m.startswith("torchvision.")]:
+            del sys.modules[name]
+        sys.meta_path.insert(0, _StubFinder("torchvision"))
+
+
+def lerobot_available() -> str | None:
+    """None when lerobot (the version this bench targets) imports, else the reason it does not."""
+    prepare_offline_imports()
+    try:
+        import lerobot
+    except Exception as exc:
+        return f"lerobot is not importable: {type(exc).__name__}: {exc}"
+    version = getattr(lerobot, "__version__", None)
+    if version is None:
+        from importlib.metadata import version as dist_version
+        version = dist_version("lerobot")
+    if version != LEROBOT_VERSION:
+        return f"lerobot {version} is installed; this bench targets {LEROBOT_VERSION}"
+    return None
+
+
+# ----------------------------------------------------------------------------------------------
+# openpi's Gemma extensions (transformers_replace), added to stock transformers
+# ----------------------------------------------------------------------------------------------
+
+
+def _gated_residual(x, y, gate):
+    if x is None or y is None:
+        return x if y is None else y
+    return x + y if gate is None else x + y * gate
+
+
+def install_openpi_gemma() -> None:
+    """Give transformers' Gemma what openpi's patched copy has and LeRobot's pi0/pi0.5 call:
+    norm(x, cond) -> (y, gate) with y = rms(x) * (1 + scale) + shift and (scale, shift, gate) =
+    Linear(cond) when the config has use_adarms (else y = rms(x) * (1 + w), gate None); residuals
+    x + y * gate; `adarms_cond` threaded through model and layers; a prefix K/V cache read by
+    concatenation when use_cache is False; no sqrt(hidden) scaling of inputs_embeds (the caller
+    scales token embeddings). Idempotent."""
+    import torch
+    from torch import nn
+    from transformers.cache_utils import DynamicCache
+    from transformers.modeling_outputs import BaseModelOutputWithPast
+    from transformers.models.gemma import modeling_gemma as mg
+
+    if getattr(mg, "_qvla_openpi", False):
+        return
+
+    class GemmaAdaNorm(nn.Module):  # no "RMSNorm" in the name: GemmaPreTrainedModel would zero .weight
+        def __init__(self, dim: int, eps: float = 1e-6, cond_dim: int | None = None):
+            super().__init__()
+            self.eps, self.dim, self.cond_dim = eps, dim, cond_dim
+            if cond_dim is None:
+                self.weight = nn.Parameter(torch.zeros(dim))
+                self.dense = None
+            else:
+                self.dense = nn.Linear(cond_dim, 3 * dim, bias=True)
+
+        def forward(self, x, cond=None):
+            dtype = x.dtype
+            var = torch.mean(torch.square(x.float()), dim=-1, keepdim=True)
+            normed = x * torch.rsqrt(var + self.eps)
+            if cond is None or self.dense is None:
+                return (normed * (1.0 + self.weight.float())).type_as(x), None
+            modulation = self.dense(cond)
+            if x.dim() == 3:
+                modulation = modulation.unsqueeze(1)
+            scale, shift, gate = torch.chunk(modulation, 3, dim=-1)
+            return (normed * (1 + scale.float()) + shift.float()).to(dtype), gate.to(dtype)
+
+    # GemmaDecoderLayer/GemmaModel construct GemmaRMSNorm(hidden, eps): while one of them is being
+    # built, that name makes the norm its config asks for (adaptive when config.use_adarms).
+    building: list = []
+    decoder_init, model_init = mg.GemmaDecoderLayer.__init__, mg.GemmaModel.__init__
+
+    def make_norm(dim, eps=1e-6):
+        config = building[-1]
+        cond_dim = getattr(config, "adarms_cond_dim", None) if getattr(config, "use_adarms", False) else None
+        return GemmaAdaNorm(dim, eps=eps, cond_dim=cond_dim)
+
+    def decoder_layer_init(self, config, layer_idx):
+        building.append(config)
+        try:
+            decoder_init(self, config, layer_idx)
+        finally:
+            building.pop()
+
+    def model_init_(self, config):
+        vocab = getattr(config, "qvla_vocab_size", None)
+        if vocab is not None:  # the bench's small vocabulary (a 257k-row random init is slow)
+            config.vocab_size = vocab
+        building.append(config)
+        try:
+            model_init(self, config)
+        finally:
+            building.pop()
+
+    def attention_forward(self, hidden_states, position_embeddings, attention_mask, past_key_values=None,
+                          cache_position=None, use_cache=False, **kwargs):
+        input_shape = hidden_states.shape[:-1]
+        hidden_shape = (*input_shape, -1, self.head_dim)
+        q = self.q_proj(hidden_states).view(hidden_shape).transpose(1, 2)
+        k = self.k_proj(hidden_states).view(hidden_shape).transpose(1, 2)
+        v = self.v_proj(hidden_states).view(hidden_shape).transpose(1, 2)
+        cos, sin = position_embeddings
+        q, k = mg.apply_rotary_pos_emb(q, k, cos, sin)
+        if past_key_values is not None:
+            if use_cache:
+                k, v = past_key_values.update(k, v, self.layer_idx, {"sin": sin, "cos": cos, "cache_position": cache_position})
+            else:
+                prefix_k, prefix_v = past_key_values[self.layer_idx]
+                k, v = torch.cat([prefix_k, k], dim=2), torch.cat([prefix_v, v], dim=2)
+        out, weights = mg.eager_attention_forward(self, q, k, v, attention_mask, dropout=0.0, scaling=self.scaling)
+        return self.o_proj(out.reshape(*input_shape, -1).contiguous()), weights
+
+    def decoder_forward(self, hidden_states, attention_mask=None, position_ids=None, past_key_values=None,
+                        use_cache=False, cache_position=None, position_embeddings=None, adarms_cond=None, **kwargs):
+        residual = hidden_states
+        hidden_states, gate = self.input_layernorm(hidden_states, cond=adarms_cond)
+        hidden_states, _ = self.self_attn(hidden_states=hidden_states, position_embeddings=position_embeddings,
+                                          attention_mask=attention_mask, past_key_values=past_key_values,
+                                          cache_position=cache_position, use_cache=use_cache)
+        hidden_states = _gated_residual(residual, hidden_states, gate)
+        residual = hidden_states
+        hidden_states, gate = self.post_attention_layernorm(hidden_states, cond=adarms_cond)
+        return _gated_residual(residual, self.mlp(hidden_states), gate)
+
+    def model_forward(self, input_ids=None, attention_mask=None, position_ids=None, past_key_values=None,
+                      inputs_embeds=None, use_cache=None, cache_position=None, adarms_cond=None, **kwargs):
+        if inputs_embeds is None:
+            inputs_embeds = self.embed_tokens(input_ids)
+        if use_cache and past_key_values is None:
+            past_key_values = DynamicCache(config=self.config)
+        if position_ids is None:
+            position_ids = torch.arange(inputs_embeds.shape[1], device=inputs_embeds.device)[None]
+        hidden = inputs_embeds
+        position_embeddings = self.rotary_emb(hidden, position_ids)
+        for layer in self.layers[: self.config.num_hidden_layers]:
+            hidden = layer(hidden, attention_mask=attention_mask, position_ids=position_ids,
+                           past_key_values=past_key_values, use_cache=use_cache, cache_position=cache_position,
+                           position_embeddings=position_embeddings, adarms_cond=adarms_cond)
+        hidden, _ = self.norm(hidden, cond=adarms_cond)
+        return BaseModelOutputWithPast(last_hidden_state=hidden, past_key_values=past_key_values if use_cache else None)
+
+    mg.GemmaRMSNorm = make_norm
+    mg.GemmaDecoderLayer.__init__ = decoder_layer_init
+    mg.GemmaModel.__init__ = model_init_
+    mg.GemmaAttention.forward = attention_forward
+    mg.GemmaDecoderLayer.forward = decoder_forward
+    mg.GemmaModel.forward = model_forward
+    mg._gated_residual = _gated_residual
+    check = types.ModuleType("transformers.models.siglip.check")
+    check.check_whether_transformers_replace_is_installed_correctly = lambda: True
+    sys.modules[check.__name__] = check
+    import transformers.models.siglip as siglip
+    siglip.check = check
+    mg._qvla_openpi = True
+
+
+# ----------------------------------------------------------------------------------------------
+# Sizes
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Scale:
+    """How big a policy is built. None = the policy's default. Widths, heads, KV heads and head
+    dims always stay at the default: they are what makes the graphs real."""
+
+    llm_layers: int | None = 2
+    expert_layers: int | None = 2
+    vision_layers: int | None = 1
+    vocab: int = 1024
+    image_size: int | None = 112
+    cameras: int = 1
+    lang_tokens: int = 8
+    chunk: int | None = None
+    steps: int | None = 2
+    batch: int = 1
+
+    @property
+    def label(self) -> str:
+        return "full" if self == FULL else "reduced"
+
+
+REDUCED = Scale()
+# Default config throughout except the vocabulary (not in the denoise graph) and the vision/LLM
+# depth, which the denoise graph does not contain either (their K/V or features are its inputs).
+FULL = Scale(llm_layers=1, expert_layers=None, vision_layers=1, vocab=1024, image_size=None, cameras=2,
+             lang_tokens=16, chunk=None, steps=None)
+# Only the denoise graph is built at FULL: its backbone enters as inputs, so the backbone's own
+# depth (kept at 1 here) does not change the graph; the full loop is exported at REDUCED.
+
+
+# ----------------------------------------------------------------------------------------------
+# pi0 / pi0.5 (PaliGemma + Gemma expert)
+# ----------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _patched(obj, name, value):
+    old = getattr(obj, name)
+    setattr(obj, name, value)
+    try:
+        yield
+    finally:
+        setattr(obj, name, old)
+
+
+def build_pi(kind: str, scale: Scale, seed: int = 0):
+    """LeRobot's PI0Pytorch / PI05Pytorch from config objects, random weights, float32, eval."""
+    import torch
+
+    prepare_offline_imports()
+    install_openpi_gemma()
+    if kind == "pi0":
+        from lerobot.policies.pi0 import modeling_pi0 as mod
+        from lerobot.policies.pi0.configuration_pi0 import PI0Config as Config
+        core = mod.PI0Pytorch
+    else:
+        from lerobot.policies.pi05 import modeling_pi05 as mod
+        from lerobot.policies.pi05.configuration_pi05 import PI05Config as Config
+        core = mod.PI05Pytorch
+    kwargs = {"dtype": "float32", "device": "cpu"}
+    if scale.image_size:
+        kwargs["image_resolution"] = (scale.image_size, scale.image_size)
+    if scale.chunk:
+        kwargs.update(chunk_size=scale.chunk, n_action_steps=scale.chunk)
+    if scale.steps:
+        kwargs["num_inference_steps"] = scale.steps
+    config = Config(**kwargs)
+    real_gemma_config, real_mapping = mod.get_gemma_config, mod.CONFIG_MAPPING
+
+    def gemma_config(variant):
+        c = real_gemma_config(variant)
+        depth = scale.llm_layers if variant == config.paligemma_variant else scale.expert_layers
+        if variant == config.paligemma_variant == config.action_expert_variant:
+            raise ValueError("LLM and expert share a variant: depths cannot be told apart")
+        if depth is not None:
+            c.depth = depth
+        return c
+
+    class Mapping:  # CONFIG_MAPPING with the bench's vocabulary and vision depth
+        def __getitem__(self, key):
+            maker = real_mapping[key]
+
+            def make(*args, **kw):
+                cfg = maker(*args, **kw)
+                text = getattr(cfg, "text_config", cfg)
+                text.qvla_vocab_size = scale.vocab
+                if scale.vision_layers is not None and hasattr(cfg, "vision_config"):
+                    cfg.vision_config.num_hidden_layers = scale.vision_layers
+                return cfg
+            return make
+
+    torch.manual_seed(seed)
+    with _patched(mod, "get_gemma_config", gemma_config), _patched(mod, "CONFIG_MAPPING", Mapping()):
+        model = core(config)
+    return model.float().eval()
+
+
+class PiDenoiseStep:
+    """nn.Module factory: one denoise step of pi0/pi0.5 given the prefix K/V of every layer.
+    Inputs: [state (pi0 only)], x_t, timestep, prefix_pad_mask, past_k_0, past_v_0, ..."""
+
+    @staticmethod
+    def make(model, kind: str):
+        from torch import nn
+
+        class DenoiseStep(nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.model = model
+
+            def forward(self, *args):
+                if kind == "pi0":
+                    state, x_t, timestep, prefix_pad_mask, *kv = args
+                else:
+                    x_t, timestep, prefix_pad_mask, *kv = args
+                cache = [(kv[2 * i], kv[2 * i + 1]) for i in range(len(kv) // 2)]
+                common = dict(prefix_pad_masks=prefix_pad_mask, past_key_values=cache, x_t=x_t, timestep=timestep)
+                if kind == "pi0":
+                    return self.model.denoise_step(state=state, **common)
+                return self.model.denoise_step(**common)
+
+        return DenoiseStep().eval()
+
+
+def pi_denoise_inputs(model, kind: str, scale: Scale, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    cfg = model.config
+    expert = model.paligemma_with_expert.gemma_expert.config
+    image_tokens = (cfg.image_resolution[0] // 14) ** 2
+    prefix = scale.cameras * image_tokens + scale.lang_tokens
+    rng = np.random.default_rng(seed)
+    inputs = {}
+    if kind == "pi0":
+        inputs["state"] = rng.standard_normal((batch, cfg.max_state_dim), dtype=np.float32)
+    inputs["x_t"] = rng.standard_normal((batch, cfg.chunk_size, cfg.max_action_dim), dtype=np.float32)
+    inputs["timestep"] = rng.uniform(0.05, 1.0, batch).astype(np.float32)
+    mask = np.ones((batch, prefix), dtype=bool)
+    mask[:, prefix - max(1, scale.lang_tokens // 4):] = False  # padded language tail
+    inputs["prefix_pad_mask"] = mask
+    for i in range(expert.num_hidden_layers):
+        for name in ("k", "v"):
+            inputs[f"past_{name}_{i}"] = rng.standard_normal(
+                (batch, expert.num_key_value_heads, prefix, expert.head_dim), dtype=np.float32)
+    return inputs
+
+
+class PiSampleLoop:
+    """nn.Module factory: LeRobot's sample_actions (prefix pass, then every Euler step unrolled).
+    Inputs: image_0..image_{C-1}, image_masks (B, C) bool, lang_tokens, lang_masks, [state], noise."""
+
+    @staticmethod
+    def make(model, kind: str, cameras: int):
+        from torch import nn
+
+        class SampleLoop(nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.model = model
+
+            def forward(self, *args):
+                images, (image_masks, lang_tokens, lang_masks, *rest) = list(args[:cameras]), args[cameras:]
+                masks = [image_masks[:, i] for i in range(cameras)]
+                if kind == "pi0":
+                    state, noise = rest
+                    return self.model.sample_actions(images, masks, lang_tokens, lang_masks, state, noise=noise)
+                (noise,) = rest
+                return self.model.sample_actions(images, masks, lang_tokens, lang_masks, noise=noise)
+
+        return SampleLoop().eval()
+
+
+def pi_loop_inputs(model, kind: str, scale: Scale, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    cfg = model.config
+    rng = np.random.default_rng(seed)
+    res = cfg.image_resolution[0]
+    inputs = {f"image_{i}": rng.uniform(-1, 1, (batch, 3, res, res)).astype(np.float32) for i in range(scale.cameras)}
+    inputs["image_masks"] = np.ones((batch, scale.cameras), dtype=bool)
+    inputs["lang_tokens"] = rng.integers(0, scale.vocab, (batch, scale.lang_tokens), dtype=np.int64)
+    lang_masks = np.ones((batch, scale.lang_tokens), dtype=bool)
+    lang_masks[:, scale.lang_tokens - max(1, scale.lang_tokens // 4):] = False
+    inputs["lang_masks"] = lang_masks
+    if kind == "pi0":
+        inputs["state"] = rng.standard_normal((batch, cfg.max_state_dim), dtype=np.float32)
+    inputs["noise"] = rng.standard_normal((batch, cfg.chunk_size, cfg.max_action_dim), dtype=np.float32)
+    return inputs
+
+
+# ----------------------------------------------------------------------------------------------
+# Export
+# ----------------------------------------------------------------------------------------------
+
+
+def export_onnx(module, inputs: dict[str, np.ndarray], path: Path, output_name: str = "actions",
+                dynamic_batch: bool = True, optimize: bool = True) -> dict:
+    """Dynamo export with named inputs and a dynamic batch axis; weights go to external data
+    (`<name>.data` beside the model) when the model is over 2 GB. Written to a temporary name first."""
+    import torch
+
+    args = tuple(torch.from_numpy(v) for v in inputs.values())
+    names = list(inputs)
+    dynamic = None
+    if dynamic_batch:
+        batch = torch.export.Dim("batch", min=1, max=1024)
+        dynamic = (tuple({0: batch} for _ in names),)  # the wrappers take *args
+    size = sum(p.numel() * p.element_size() for p in module.parameters())
+    external = size > 1.8 * 2**30
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.onnx")
+    start = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(module, args, dynamo=True, input_names=names, output_names=[output_name],
+                                    dynamic_shapes=dynamic, optimize=optimize, verbose=False)
+        program.save(str(tmp), external_data=external)
+    seconds = time.perf_counter() - start
+    data_tmp = tmp.with_name(tmp.name + ".data")
+    if data_tmp.exists():
+        _rewrite_external_location(tmp, data_tmp.name, path.name + ".data")
+        data_tmp.replace(path.with_name(path.name + ".data"))
+    tmp.replace(path)
+    return {"export_seconds": round(seconds, 1), "weights_bytes": int(size), "external_data": external}
+
+
+def _rewrite_external_location(model_path: Path, old: str, new: str) -> None:
+    import onnx
+
+    model = onnx.load(str(model_path), load_external_data=False)
+    for tensor in model.graph.initializer:
+        for entry in tensor.external_data:
+            if entry.key == "location" and entry.value == old:
+                entry.value = new
+    onnx.save(model, str(model_path))
+
+
+# ----------------------------------------------------------------------------------------------
+# Module inventory: the ground truth the compile report is checked against
+# ----------------------------------------------------------------------------------------------
+
+_ATTN_LEAF = {"q_proj": "q", "k_proj": "k", "v_proj": "v", "o_proj": "o", "out_proj": "o",
+              "to_q": "q", "to_k": "k", "to_v": "v", "to_out.0": "o"}
+
+
+def module_paths(model_path: Path) -> dict[str, str]:
+    """ONNX node name -> module path of every MatMul/Gemm, from the dynamo exporter's
+    pkg.torch.onnx.name_scopes (the innermost scope is the op; the one above it the module)."""
+    import onnx
+
+    model = onnx.load(str(model_path), load_external_data=False)
+    paths = {}
+    for node in model.graph.node:
+        if node.op_type not in ("MatMul", "Gemm"):
+            continue
+        props = {p.key: p.value for p in node.metadata_props}
+        scopes = [s for s in ast.literal_eval(props.get("pkg.torch.onnx.name_scopes", "[]")) if s]
+        if len(scopes) >= 2:
+            paths[node.name] = scopes[-2]
+    return paths
+
+
+def _strip(path: str) -> str:
+    """The wrapper adds a leading `model.`; LeRobot's own module path starts after it."""
+    return path[len("model."):] if path.startswith("model.") else path
+
+
+def expected_pi(path: str, kind: str) -> tuple[str, str]:
+    """(role, region) of a pi0/pi0.5 linear at module `path`."""
+    p = _strip(path)
+    leaf = p.rsplit(".", 1)[-1]
+    if ".vision_tower." in p or ".multi_modal_projector" in p:
+        return ("mlp" if leaf in ("fc1", "fc2") else _ATTN_LEAF.get(leaf, "other")), "vision"
+    for stack, region in ((".gemma_expert.", "action"), (".language_model.", "llm")):
+        if stack in p:
+            if p.endswith(".dense") and "layernorm" in p or p.endswith("norm.dense"):
+                return "other", "io"  # adaRMS modulation of the time embedding (pi0.5)
+            if ".self_attn." in p:
+                return _ATTN_LEAF[leaf], region
+            if ".mlp." in p:
+                return "mlp", region
+    if leaf in ("action_in_proj", "action_out_proj"):
+        return "other", "action"
+    if leaf in ("action_time_mlp_in", "action_time_mlp_out"):  # pi0: mixes the noisy action with time
+        return "other", "action"
+    if leaf in ("state_proj", "time_mlp_in", "time_mlp_out"):
+        return "other", "io"
+    return "other", "unknown"
+
+
+EXPECTED = {"pi0": lambda p: expected_pi(p, "pi0"), "pi05": lambda p: expected_pi(p, "pi05")}
+
+
+def check_report(report: dict, paths: dict[str, str], expected) -> dict:
+    """Compare every linear of the report with the inventory. Required: each llm linear and each
+    action mlp is quantized on an integer kernel; each action q/k/v/o is float; nothing else is
+    quantized. Role/region disagreements with the inventory are listed as well."""
+    failures, mismatches = [], []
+    counts = {"llm_linears": 0, "action_mlp": 0, "action_attn": 0}
+    for layer in report["layers"]:
+        path = paths.get(layer["node"])
+        if path is None:
+            failures.append(f"{layer['node']}: no module path in name_scopes")
+            continue
+        role, region = expected(path)
+        if (role, region) != (layer["role"], layer["region"]):
+            mismatches.append({"module": _strip(path), "node": layer["node"], "expected": f"{region}/{role}",
+                               "found": f"{layer['region']}/{layer['role']}"})
+        must_quantize = region == "llm" or (region == "action" and role == "mlp")
+        counts["llm_linears"] += region == "llm"
+        counts["action_mlp"] += region == "action" and role == "mlp"
+        counts["action_attn"] += region == "action" and role in "qkvo"
+        name = f"{_strip(path)} [{region}/{role}]"
+        if must_quantize and not (layer["quantized"] and layer["on_integer_kernel"]):
+            failures.append(f"{name}: expected quantized on an integer kernel, got quantized={layer['quantized']} "
+                            f"kernel={layer['kernel']}")
+        elif not must_quantize and layer["quantized"]:
+            failures.append(f"{name}: expected float, got quantized ({layer['kernel']})")
+    return {"passed": not failures and not mismatches, "failures": failures, "role_mismatches": mismatches,
+            "inventory": counts}
+
+
+# ----------------------------------------------------------------------------------------------
+# Compiling with the command line, and running the result
+# ----------------------------------------------------------------------------------------------
+
+
+def run_cli(args: list[str]) -> dict:
+    """Run `qvla-compile ARGS` at the lowest priority; wall time and the process's max RSS."""
+    cmd = ["nice", "-n", "19", sys.executable, "-m", "qvla_compiler.cli", *args]
+    start = time.perf_counter()
+    with tempfile.TemporaryFile() as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        text = out.read().decode(errors="replace")
+    return {"returncode": proc.returncode, "seconds": round(time.perf_counter() - start, 1),
+            "peak_rss_mb": round(usage.ru_maxrss / 1024), "output": text}
+
+
+def ort_session(path: Path):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def output_error(reference: np.ndarray, value: np.ndarray) -> dict:
+    ref, val = reference.astype(np.float64), value.astype(np.float64)
+    return {"rel_l2": float(np.linalg.norm(val - ref) / (np.linalg.norm(ref) + 1e-30)),
+            "max_abs": float(np.abs(val - ref).max()), "ref_max_abs": float(np.abs(ref).max())}
+
+
+# ----------------------------------------------------------------------------------------------
+# Policies and the driver
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """How to build one policy and its two graphs. `graphs[name](model, scale)` returns
+    (nn.Module, inputs(batch, seed) -> dict of numpy arrays)."""
+
+    name: str
+    build: object
+    graphs: dict
+    expected: object
+
+
+def _pi_policy(kind: str) -> Policy:
+    return Policy(
+        kind,
+        build=lambda scale: build_pi(kind, scale),
+        graphs={
+            "denoise": lambda m, s: (PiDenoiseStep.make(m, kind), lambda b, seed: pi_denoise_inputs(m, kind, s, b, seed)),
+            "loop": lambda m, s: (PiSampleLoop.make(m, kind, s.cameras), lambda b, seed: pi_loop_inputs(m, kind, s, b, seed)),
+        },
+        expected=EXPECTED[kind],
+    )
+
+
+POLICIES = {"pi0": _pi_policy("pi0"), "pi05": _pi_policy("pi05")}
+CALIB_SAMPLES = 8
+BITS = ("w8a8", "w4a8")
+
+
+def run_graph(policy: Policy, model, scale: Scale, graph: str, workdir: Path, bits=BITS) -> dict:
+    """Export one graph, check it against eager, explain it, compile it and check the result."""
+    import torch
+
+    module, make_inputs = policy.graphs[graph](model, scale)
+    onnx_path = workdir / f"{policy.name}-{scale.label}-{graph}.onnx"
+    entry: dict = {"scale": dataclasses.asdict(scale)}
+    entry["export"] = export_onnx(module, make_inputs(2, 0), onnx_path)
+    entry["onnx_bytes"] = onnx_path.stat().st_size + sum(
+        p.stat().st_size for p in workdir.glob(onnx_path.name + ".data"))
+    test_inputs = make_inputs(2, 100)
+    with torch.no_grad():
+        eager = module(*[torch.from_numpy(v) for v in test_inputs.values()]).numpy()
+    floating = ort_session(onnx_path).run(None, test_inputs)[0]
+    entry["export"]["vs_eager"] = output_error(eager, floating)
+    paths = module_paths(onnx_path)
+    explain = run_cli([str(onnx_path), "--explain"])
+    entry["explain"] = {k: explain[k] for k in ("returncode", "seconds", "peak_rss_mb")}
+    entry["explain"]["table"] = explain["output"].strip().splitlines()
+    calib = workdir / f"{onnx_path.stem}.calib.npz"
+    samples = [make_inputs(1, 1000 + i) for i in range(CALIB_SAMPLES)]
+    np.savez(calib, **{k: np.concatenate([s[k] for s in samples]) for k in samples[0]})
+    entry["compiles"] = {}
+    for b in bits:
+        out = workdir / f"{onnx_path.stem}.{b}.onnx"
+        report_path = workdir / f"{onnx_path.stem}.{b}.report.json"
+        run = run_cli([str(onnx_path), "--calib", str(calib), "-o", str(out), "--bits", b, "--report", str(report_path)])
+        result = {k: run[k] for k in ("returncode", "seconds", "peak_rss_mb")}
+        if run["returncode"] != 0 or not report_path.exists():
+            result["error"] = run["output"].strip().splitlines()[-20:]
+            entry["compiles"][b] = result
+            continue
+        report = json.loads(report_path.read_text())
+        result.update(roles=report["roles"], census=report["census"], compile_seconds=report.get("compile_seconds"),
+                      nodes_before=report["nodes_before"], nodes_after=report["nodes_after"])
+        result["check"] = check_report(report, paths, policy.expected)
+        result["vs_float"] = output_error(floating, ort_session(out).run(None, test_inputs)[0])
+        result["output_bytes"] = out.stat().st_size + sum(p.stat().st_size for p in workdir.glob(out.name + ".data"))
+        entry["compiles"][b] = result
+    return entry
+
+
+def versions() -> dict:
+    from importlib.metadata import version
+
+    out = {"python": sys.version.split()[0]}
+    for dist in ("torch", "onnx", "onnxruntime", "onnxscript", "onnx-ir", "transformers", "lerobot"):
+        try:
+            out[dist] = version(dist)
+        except Exception:
+            out[dist] = None
+    return out
+
+
+def save_results(update: dict, path: Path = RESULTS / "real_graphs.json") -> dict:
+    """Merge `update` ({policy: {scale: {graph: entry}}}) into the results file; rewrite the table."""
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data["environment"] = versions()
+    policies = data.setdefault("policies", {})
+    for name, scales in update.items():
+        for scale, graphs in scales.items():
+            policies.setdefault(name, {}).setdefault(scale, {}).update(graphs)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    tmp.replace(path)
+    markdown = path.with_suffix(".md")
+    tmp = markdown.with_suffix(".md.tmp")
+    tmp.write_text(results_table(data))
+    tmp.replace(markdown)
+    return data
+
+
+def results_table(data: dict) -> str:
+    lines = ["# Real VLA graphs through qvla-compile", "",
+             "Written by `bench/real_graphs.py` (see its docstring for the method). Random weights; errors are the",
+             "compiled graph's actions vs the float graph's on random inputs (relative L2). `check` = every LLM",
+             "linear and action-expert MLP quantized on an integer kernel, every action q/k/v/o float, nothing",
+             "else quantized, and every linear's role/region equal to the module inventory's.", "",
+             "| policy | size | graph | linears (llm / action mlp / action attn) | bits | check | rel err | compile s | peak MB | onnx MB |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, scales in data.get("policies", {}).items():
+        for scale, graphs in scales.items():
+            for graph, entry in graphs.items():
+                if "compiles" not in entry:
+                    lines.append(f"| {name} | {scale} | {graph} | - | - | not run: {entry.get('error', '?')} | | | | |")
+                    continue
+                for b, c in entry["compiles"].items():
+                    if "check" not in c:
+                        lines.append(f"| {name} | {scale} | {graph} | - | {b} | compile failed (exit {c['returncode']}) "
+                                     f"| | {c['seconds']} | {c['peak_rss_mb']} | {entry['onnx_bytes'] / 2**20:.0f} |")
+                        continue
+                    inv = c["check"]["inventory"]
+                    status = "pass" if c["check"]["passed"] else (
+                        f"FAIL ({len(c['check']['failures'])} failures, {len(c['check']['role_mismatches'])} role mismatches)")
+                    lines.append(f"| {name} | {scale} | {graph} | {inv['llm_linears']} / {inv['action_mlp']} / "
+                                 f"{inv['action_attn']} | {b} | {status} | {c['vs_float']['rel_l2']:.3g} | {c['seconds']} "
+                                 f"| {c['peak_rss_mb']} | {entry['onnx_bytes'] / 2**20:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", action="append", choices=sorted(POLICIES), help="default: all")
+    parser.add_argument("--full", action="store_true", help="the denoise graph at the policy's default size")
+    parser.add_argument("--graph", choices=("denoise", "loop", "both"), default="both")
+    parser.add_argument("--bits", action="append", choices=BITS)
+    parser.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "qvla-real-graphs")
+    args = parser.parse_args(argv)
+    reason = lerobot_available()
+    if reason:
+        print(f"real_graphs: {reason}", file=sys.stderr)
+        return 2
+    scale = FULL if args.full else REDUCED
+    graphs = ["denoise"] if args.full else (["denoise", "loop"] if args.graph == "both" else [args.graph])
+    for name in args.policy or sorted(POLICIES):
+        policy = POLICIES[name]
+        start = time.perf_counter()
+        model = policy.build(scale)
+        built = {"build_seconds": round(time.perf_counter() - start, 1),
+                 "parameters": int(sum(p.numel() for p in model.parameters()))}
+        for graph in graphs:
+            print(f"[{name} {scale.label} {graph}] exporting and compiling ...", flush=True)
+            try:
+                entry = run_graph(policy, model, scale, graph, args.workdir, tuple(args.bits or BITS))
+            except Exception as exc:  # recorded, not hidden: the table says where it stopped
+                entry = {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"[:300]}
+            entry["model"] = built
+            save_results({name: {scale.label: {graph: entry}}})
+            print(json.dumps({k: v for k, v in entry.items() if k != "explain"}, indent=1)[:3000], flush=True)
+        del model
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
