@@ -1,0 +1,207 @@
+"""bench/run.py end to end on a freshly initialised tiny VLA (models/vla.py), plus its accounting.
+
+The end-to-end run is the real pipeline at toy size: qvla-export -> qvla-calib -> qvla-compile
+(W4A8) and ORT's int4 quantizer -> interleaved latency -> qvla-eval (2 short episodes of one
+suite) -> summary, RESULTS.md and PNGs; then --resume must skip what is still valid and redo what
+changed.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto as T
+from onnx import helper as h
+from onnx import numpy_helper as nh
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIGS = "fp32,qv-w4a8,ort-int4"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def run_module():
+    return _load("run")
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    import torch
+
+    from qvla_compiler.models.vla import VLA, VLAConfig, save_checkpoint
+
+    cfg = VLAConfig(vision_dim=32, vision_layers=1, vision_heads=2, vision_mlp=64, llm_dim=32, llm_layers=1,
+                    llm_heads=2, llm_mlp=64, dit_dim=32, dit_blocks=2, dit_heads=2, dit_mlp=64, num_steps=2)
+    torch.manual_seed(0)
+    model = VLA(cfg)
+    torch.nn.init.normal_(model.dit.action_out.weight, std=0.1)  # else the actions ignore the input
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    save_checkpoint(path, model)
+    return path
+
+
+def _argv(ckpt, out, build, episodes=2):
+    return ["--checkpoint", str(ckpt), "--configs", CONFIGS, "--episodes", str(episodes), "--suites", "spatial",
+            "--max-steps", "12", "--calib-samples", "8", "--calib-per-task", "1", "--latency-reps", "3",
+            "--out", str(out), "--build", str(build), "--stages", "export,calib,compile,latency,eval,report"]
+
+
+@pytest.fixture(scope="module")
+def bench_run(run_module, tiny_checkpoint, tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
+    out, build = root / "results", root / "build"
+    assert run_module.main(_argv(tiny_checkpoint, out, build)) == 0
+    return out, build
+
+
+def _json(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+def test_every_stage_writes_its_json(bench_run):
+    out, build = bench_run
+    export = _json(out / "export.sdefault.json")
+    assert export["command"][0] == "qvla-export" and len(export["model_sha256"]) == 64
+    assert _json(out / "calib.json")["command"][0] == "qvla-calib"
+    comp = _json(out / "compile" / "qv-w4a8.json")
+    assert comp["ok"] and comp["command"][0] == "qvla-compile"
+    assert comp["census"]["selected"] == comp["census"]["on_integer_kernel"] > 0
+    assert comp["bytes"]["matches_report"], comp["bytes"]
+    assert 0.125 < comp["bytes"]["quantized_parts_vs_fp32"] < 0.25  # int4 + per-channel scales + bias
+    assert comp["bytes"]["model_bytes"] < comp["bytes"]["fp32_model_bytes"]
+    base = _json(out / "compile" / "ort-int4.json")
+    assert base["ok"] and base["bytes"]["quantized_kernels"] == {"MatMulNBits": base["bytes"]["quantized_weights"]}
+    lat = _json(out / "latency.json")
+    rows = {(r["config"], r["threads"]): r for r in lat["rows"]}
+    assert set(rows) == {(c, t) for c in CONFIGS.split(",") for t in (1, 2)}
+    assert all(r["median_ms"] > 0 and r["calls"] == 3 for r in rows.values())
+    assert rows[("fp32", 1)]["ratio_to_fp32"] == 1.0
+
+
+def test_eval_json_has_success_interval_and_per_step_error(bench_run):
+    from qvla_compiler.runtime.stats import wilson_interval
+
+    out, _ = bench_run
+    fp32 = _json(out / "eval" / "fp32" / "spatial.json")
+    assert fp32["episodes"] == 2 and "per_step_error" not in fp32 and "--reference" not in fp32["command"]
+    q = _json(out / "eval" / "qv-w4a8" / "spatial.json")
+    assert q["ci95"] == pytest.approx(list(wilson_interval(q["successes"], q["episodes"])))
+    assert q["command"][q["command"].index("--reference") + 1].endswith("fp32.onnx")
+    err = q["per_step_error"]
+    assert err["count"] == sum(e["steps"] for e in q["episode_records"]) and 0 < err["mean"] <= err["p95"] * 10
+    assert err["mean"] == pytest.approx(q["action_error"]["mean_abs"], rel=1e-6)
+    pooled = _json(out / "eval" / "qv-w4a8" / "pooled.json")
+    assert pooled["per_step_error"]["count"] == err["count"] and pooled["episodes"] == 2
+
+
+def test_results_markdown_and_plots(bench_run):
+    out, _ = bench_run
+    md = (out / "RESULTS.md").read_text()
+    for needle in ("| config | spatial |", "| qv-w4a8 |", "| ort-int4 |", "## Targets", "qvla-compile ",
+                   "qvla-eval ", "python bench/run.py"):
+        assert needle in md, needle
+    summary = _json(out / "summary.json")
+    assert {c["name"] for c in summary["configs"]} == set(CONFIGS.split(","))
+    assert any(t["target"].startswith("W4 quantized parts") and t["met"] is not None for t in summary["targets"])
+    for png in ("success.png", "latency.png", "atm_ohb.png", "logit_std.png"):
+        data = (out / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, png
+
+
+def test_resume_skips_valid_stages_and_redoes_changed_ones(run_module, bench_run, tiny_checkpoint):
+    out, build = bench_run
+    files = {p: p.stat().st_mtime_ns for p in out.rglob("*.json")}
+    assert run_module.main(_argv(tiny_checkpoint, out, build) + ["--resume"]) == 0
+    same = [p for p in files if p.name != "summary.json"]
+    assert all(p.stat().st_mtime_ns == files[p] for p in same), "a valid stage was redone"
+    # one episode instead of two: the eval stages' keys change, the export/compile ones do not
+    assert run_module.main(_argv(tiny_checkpoint, out, build, episodes=1) + ["--resume"]) == 0
+    assert _json(out / "eval" / "qv-w4a8" / "spatial.json")["episodes"] == 1
+    assert _json(out / "eval" / "qv-w4a8" / "pooled.json")["episodes"] == 1
+    for p in (out / "compile" / "qv-w4a8.json", out / "calib.json", out / "latency.json"):
+        assert p.stat().st_mtime_ns == files[p], p
+
+
+def test_unknown_config_is_a_usage_error(run_module):
+    with pytest.raises(SystemExit) as exc:
+        run_module.parse_args(["--configs", "fp32,nope"])
+    assert exc.value.code == 2
+
+
+def test_per_step_errors_follow_the_executed_actions(run_module):
+    # two episodes of 5 and 3 steps, 4 actions executed per chunk: chunks execute 4+1 and 3 actions
+    result = {"execute": 4, "episodes": [{"steps": 5}, {"steps": 3}]}
+    chunks = [np.full((8, 4), v, dtype=np.float64) for v in (1.0, 2.0, 3.0)]
+    refs = [np.zeros((8, 4))] * 3
+    err = run_module.per_step_errors(result, chunks, refs)
+    assert err.tolist() == [1, 1, 1, 1, 2, 3, 3, 3]
+    with pytest.raises(RuntimeError):
+        run_module.per_step_errors(result, chunks[:2], refs[:2])
+
+
+def _int4(name, q):
+    return h.make_tensor(name, T.INT4, list(q.shape), q.flatten().tolist())
+
+
+def test_weight_accounting_counts_int4_scales_and_bias(tmp_path):
+    baselines = _load("baselines")
+    k, n = 64, 32
+    rng = np.random.default_rng(0)
+    q = rng.integers(-8, 8, (k, n)).astype(np.int8)
+    inits = [_int4("W4", q), nh.from_array(np.ones(n, np.float32), "sw"), nh.from_array(np.float32(0.1), "sx"),
+             nh.from_array(np.uint8(128), "zx"), nh.from_array(np.zeros(n, np.float32), "b"),
+             # a second linear in QDQ form: int8 weight DQ -> MatMul -> Add(bias)
+             nh.from_array(q, "W8"), nh.from_array(np.ones(n, np.float32), "s8"),
+             nh.from_array(np.zeros((n, n), np.float32), "Wf"), nh.from_array(np.zeros(n, np.float32), "b2")]
+    nodes = [h.make_node("QuantizeLinear", ["x", "sx", "zx"], ["xq"]), h.make_node("Cast", ["W4"], ["W4i8"], to=T.INT8),
+             h.make_node("MatMulIntegerToFloat", ["xq", "W4i8", "sx", "sw", "zx", "", "b"], ["y1"], domain="com.microsoft"),
+             h.make_node("DequantizeLinear", ["W8", "s8"], ["W8f"], axis=1), h.make_node("MatMul", ["x", "W8f"], ["t"]),
+             h.make_node("Add", ["t", "b2"], ["y2"]), h.make_node("MatMul", ["y2", "Wf"], ["y3"])]
+    graph = h.make_graph(nodes, "g", [h.make_tensor_value_info("x", T.FLOAT, [1, k])],
+                         [h.make_tensor_value_info(y, T.FLOAT, [1, n]) for y in ("y1", "y3")], inits)
+    path = tmp_path / "m.onnx"
+    onnx.save(h.make_model(graph, opset_imports=[h.make_opsetid("", 21), h.make_opsetid("com.microsoft", 1)]), path)
+    acc = baselines.weight_accounting(path)
+    assert acc["quantized_weights"] == 2
+    assert acc["quantized_parts_fp32_bytes"] == 2 * (4 * k * n + 4 * n)
+    # int4 weight 0.5 B + scales + bias  |  int8 weight 1 B + scales + bias (the float Wf is not quantized)
+    assert acc["quantized_parts_bytes"] == (k * n / 2 + 4 * n + 4 * n) + (k * n + 4 * n + 4 * n)
+    whole = k * n / 2 + 4 * n + 4 + 1 + 4 * n + k * n + 4 * n + 4 * n * n + 4 * n
+    assert acc["model_bytes"] == whole
+
+
+def test_targets_report_met_missed_and_pending(run_module):
+    def cfg(name, avg=None, err=None, lat=None, part=None, secs=None, ms=None):
+        return {"name": name, "latency": {t: {"ratio_to_fp32": lat, "median_ms": ms} for t in ("1", "2")} if lat else {},
+                "pooled": {"average_success_rate": avg, "per_step_error": {"mean": err}} if avg is not None else None,
+                "compile": {"seconds": secs, "bytes": {"quantized_parts_vs_fp32": part}}}
+
+    summary = {"configs": [cfg("fp32", avg=0.80, lat=1.0, ms=10.0), cfg("qv-w4a8", avg=0.795, err=0.01, lat=0.4, part=0.13,
+                                                                           secs=70.0, ms=4.0),
+                           cfg("ort-static-w8a8", avg=0.7, err=0.02, lat=2.0, ms=20.0),
+                           cfg("duquant-w4a8-all", avg=0.5, err=0.05), cfg("ort-int4", avg=0.78, err=0.009)],
+               "calib": None, "scale": None}
+    t = {r["target"].split(" (")[0]: r for r in run_module.targets(summary)}
+    by_start = lambda s: next(r for k, r in t.items() if k.startswith(s))  # noqa: E731
+    assert by_start("qv-w4a8 chunk latency")["met"] is True
+    assert by_start("qv-w8a8 chunk latency")["met"] is None
+    assert by_start("qv-w4a8 >= 3x faster")["measured"] == [5.0, 5.0] and by_start("qv-w4a8 >= 3x faster")["met"]
+    assert by_start("W4 quantized parts")["met"] is True
+    assert by_start("compile of the bundled model")["met"] is False
+    assert by_start("qv-w4a8 average success")["measured"] == pytest.approx(-0.5) and by_start("qv-w4a8 average")["met"]
+    assert by_start("W4: qv-w4a8 per-step")["met"] is False  # ort-int4's 0.009 < 0.01
+    assert math.isclose(by_start("W4: qv-w4a8 per-step")["measured"][0], 0.01)
