@@ -696,7 +696,11 @@ def run_graph(policy: Policy, model, scale: Scale, graph: str, workdir: Path, bi
         result.update(roles=report["roles"], census=report["census"], compile_seconds=report.get("compile_seconds"),
                       nodes_before=report["nodes_before"], nodes_after=report["nodes_after"])
         result["check"] = check_report(report, paths, policy.expected)
-        result["vs_float"] = output_error(floating, ort_session(out).run(None, test_inputs)[0])
+        compiled = ort_session(out)
+        result["vs_float"] = output_error(floating, compiled.run(None, test_inputs)[0])
+        calib_inputs = dict(np.load(calib))  # the samples the scales were fitted on, for contrast
+        result["vs_float_on_calib"] = output_error(ort_session(onnx_path).run(None, calib_inputs)[0],
+                                                   compiled.run(None, calib_inputs)[0])
         result["output_bytes"] = out.stat().st_size + sum(p.stat().st_size for p in workdir.glob(out.name + ".data"))
         entry["compiles"][b] = result
     return entry
@@ -736,27 +740,29 @@ def save_results(update: dict, path: Path = RESULTS / "real_graphs.json") -> dic
 def results_table(data: dict) -> str:
     lines = ["# Real VLA graphs through qvla-compile", "",
              "Written by `bench/real_graphs.py` (see its docstring for the method). Random weights; errors are the",
-             "compiled graph's actions vs the float graph's on random inputs (relative L2). `check` = every LLM",
+             "compiled graph's actions vs the float graph's on held-out random inputs (relative L2; `on calib`: on the",
+             "calibration samples themselves). `check` = every LLM",
              "linear and action-expert MLP quantized on an integer kernel, every action q/k/v/o float, nothing",
              "else quantized, and every linear's role/region equal to the module inventory's.", "",
-             "| policy | size | graph | linears (llm / action mlp / action attn) | bits | check | rel err | compile s | peak MB | onnx MB |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| policy | size | graph | linears (llm / action mlp / action attn) | bits | check | rel err | on calib | compile s | peak MB | onnx MB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, scales in data.get("policies", {}).items():
         for scale, graphs in scales.items():
             for graph, entry in graphs.items():
                 if "compiles" not in entry:
-                    lines.append(f"| {name} | {scale} | {graph} | - | - | not run: {entry.get('error', '?')} | | | | |")
+                    lines.append(f"| {name} | {scale} | {graph} | - | - | not run: {entry.get('error', '?')} | | | | | |")
                     continue
                 for b, c in entry["compiles"].items():
                     if "check" not in c:
                         lines.append(f"| {name} | {scale} | {graph} | - | {b} | compile failed (exit {c['returncode']}) "
-                                     f"| | {c['seconds']} | {c['peak_rss_mb']} | {entry['onnx_bytes'] / 2**20:.0f} |")
+                                     f"| | | {c['seconds']} | {c['peak_rss_mb']} | {entry['onnx_bytes'] / 2**20:.0f} |")
                         continue
                     inv = c["check"]["inventory"]
                     status = "pass" if c["check"]["passed"] else (
                         f"FAIL ({len(c['check']['failures'])} failures, {len(c['check']['role_mismatches'])} role mismatches)")
                     lines.append(f"| {name} | {scale} | {graph} | {inv['llm_linears']} / {inv['action_mlp']} / "
-                                 f"{inv['action_attn']} | {b} | {status} | {c['vs_float']['rel_l2']:.3g} | {c['seconds']} "
+                                 f"{inv['action_attn']} | {b} | {status} | {c['vs_float']['rel_l2']:.3g} | "
+                                 f"{c.get('vs_float_on_calib', {}).get('rel_l2', float('nan')):.3g} | {c['seconds']} "
                                  f"| {c['peak_rss_mb']} | {entry['onnx_bytes'] / 2**20:.0f} |")
     return "\n".join(lines) + "\n"
 
