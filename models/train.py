@@ -189,6 +189,15 @@ def train(args) -> Path:
         stats = data.stats()
         for m in (model, ema):
             m.set_normalization(**stats)
+        if args.init:
+            # Warm start: weights (the EMA if present) of another run; buffers stay this run's.
+            src = torch.load(args.init, weights_only=False)
+            weights = src.get("ema") or src.get("state_dict") or src["model"]
+            own = model.state_dict()
+            weights = {k: v for k, v in weights.items() if k in own and own[k].shape == v.shape
+                       and not k.startswith(("state_", "action_"))}
+            model.load_state_dict(weights, strict=False)
+            say(f"initialised {len(weights)}/{len(own)} tensors from {args.init}")
         ema.load_state_dict(model.state_dict())
         say(f"config: {json.dumps(cfg.to_dict())}")
         say(f"params: {model.num_parameters() / 1e6:.3f}M; total steps {args.steps}, batch {args.batch}")
@@ -249,6 +258,7 @@ def main(argv=None) -> int:
     p.add_argument("--ema", type=float, default=0.999)
     p.add_argument("--shift", type=int, default=2, help="random image shift augmentation (pixels)")
     p.add_argument("--wrist", action="store_true", help="also feed the wrist camera")
+    p.add_argument("--init", default="", help="warm-start weights from this checkpoint (new runs only)")
     p.add_argument("--config", default="", help="JSON overrides of VLAConfig fields")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-bf16", dest="bf16", action="store_false")

@@ -55,8 +55,15 @@ class VLAConfig:
     dit_heads: int = 4
     dit_mlp: int = 768
     num_steps: int = 4
+    # State entries the policy does not see (multiplied by 0 after normalisation): the gripper
+    # velocity (3, 4, 5) is the previous action in disguise, and a behaviour-cloned policy that
+    # sees it learns to repeat its last motion instead of looking at the image (copycat problem).
+    drop_state_dims: tuple[int, ...] = (3, 4, 5)
 
     def __post_init__(self):
+        self.drop_state_dims = tuple(int(i) for i in self.drop_state_dims)
+        if any(not 0 <= i < self.state_dim for i in self.drop_state_dims):
+            raise ValueError(f"drop_state_dims {self.drop_state_dims} out of range for state_dim {self.state_dim}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         for dim, heads, name in ((self.vision_dim, self.vision_heads, "vision"),
@@ -298,6 +305,9 @@ class VLA(nn.Module):
         self.register_buffer("state_std", torch.ones(cfg.state_dim))
         self.register_buffer("action_mean", torch.zeros(cfg.action_dim))
         self.register_buffer("action_std", torch.ones(cfg.action_dim))
+        keep = torch.ones(cfg.state_dim)
+        keep[list(cfg.drop_state_dims)] = 0.0
+        self.register_buffer("state_keep", keep)
 
     def set_normalization(self, state_mean, state_std, action_mean, action_std) -> None:
         for name, value in (("state_mean", state_mean), ("state_std", state_std),
@@ -309,7 +319,7 @@ class VLA(nn.Module):
         vis = self.vision(image)
         if self.cfg.use_wrist:
             vis = torch.cat([vis, self.vision(wrist)], dim=1)
-        state_n = (state - self.state_mean) / self.state_std
+        state_n = (state - self.state_mean) / self.state_std * self.state_keep
         return self.llm(vis, tokens, state_n)
 
     def velocity(self, x, t, context):
