@@ -292,16 +292,18 @@ class Scale:
     steps: int | None = 2
     batch: int = 1
 
+    full_size: bool = False  # the denoise graph at the policy's default size
+
     @property
     def label(self) -> str:
-        return "full" if self == FULL else "reduced"
+        return "full" if self.full_size else "reduced"
 
 
 REDUCED = Scale()
 # Default config throughout except the vocabulary (not in the denoise graph) and the vision/LLM
 # depth, which the denoise graph does not contain either (their K/V or features are its inputs).
 FULL = Scale(llm_layers=1, expert_layers=None, vision_layers=1, vocab=1024, image_size=None, cameras=2,
-             lang_tokens=16, chunk=None, steps=None)
+             lang_tokens=16, chunk=None, steps=None, full_size=True)
 # Only the denoise graph is built at FULL: its backbone enters as inputs, so the backbone's own
 # depth (kept at 1 here) does not change the graph; the full loop is exported at REDUCED.
 
@@ -463,6 +465,142 @@ def pi_loop_inputs(model, kind: str, scale: Scale, batch: int, seed: int = 0) ->
 
 
 # ----------------------------------------------------------------------------------------------
+# SmolVLA (SmolVLM2-500M + interleaved self/cross-attention expert)
+# ----------------------------------------------------------------------------------------------
+
+# HuggingFaceTB/SmolVLM2-500M-Video-Instruct: SmolLM2-360M text model (960 wide, 15 heads, 5 KV
+# heads of 64) and a SigLIP base-patch16-512 vision tower, pixel shuffle by 4. LeRobot reads this
+# config from the hub even without weights; here it is a config object.
+SMOLVLM2_500M_TEXT = dict(hidden_size=960, intermediate_size=2560, num_hidden_layers=32, num_attention_heads=15,
+                          num_key_value_heads=5, head_dim=64, vocab_size=49280, rms_norm_eps=1e-5,
+                          rope_theta=100000.0, max_position_embeddings=8192, hidden_act="silu",
+                          tie_word_embeddings=False)
+SMOLVLM2_500M_VISION = dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
+                            patch_size=16, image_size=512, num_channels=3)
+
+
+def smolvlm_config(scale: Scale):
+    from transformers import SmolVLMConfig
+
+    text = dict(SMOLVLM2_500M_TEXT, vocab_size=scale.vocab)
+    # LeRobot keeps the first num_vlm_layers (16) text layers; the rest are never run, so they are
+    # not built. The reduced bench keeps scale.llm_layers.
+    text["num_hidden_layers"] = scale.llm_layers or 16
+    vision = dict(SMOLVLM2_500M_VISION)
+    if scale.vision_layers is not None:
+        vision["num_hidden_layers"] = scale.vision_layers
+    if scale.image_size is not None:
+        vision["image_size"] = scale.image_size
+    return SmolVLMConfig(text_config=text, vision_config=vision, scale_factor=4, image_token_id=scale.vocab - 3)
+
+
+def build_smolvla(scale: Scale, seed: int = 0):
+    """LeRobot's VLAFlowMatching (SmolVLA's core) from a config object, random weights, float32.
+    The tokenizer's two special-token ids it reads are set to ids inside the small vocabulary
+    (they are embedded only with add_image_special_tokens, off by default)."""
+    import torch
+
+    prepare_offline_imports()
+    from lerobot.policies.smolvla import smolvlm_with_expert as swe
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import VLAFlowMatching
+
+    vlm_config = smolvlm_config(scale)
+    tokenizer = types.SimpleNamespace(fake_image_token_id=scale.vocab - 2, global_image_token_id=scale.vocab - 1)
+    kwargs = {"load_vlm_weights": False, "device": "cpu", "num_vlm_layers": vlm_config.text_config.num_hidden_layers}
+    if scale.chunk:
+        kwargs.update(chunk_size=scale.chunk, n_action_steps=scale.chunk)
+    if scale.steps:
+        kwargs["num_steps"] = scale.steps
+    config = SmolVLAConfig(**kwargs)
+    auto_config = types.SimpleNamespace(from_pretrained=lambda *a, **k: vlm_config)
+    auto_processor = types.SimpleNamespace(from_pretrained=lambda *a, **k: types.SimpleNamespace(tokenizer=tokenizer))
+    torch.manual_seed(seed)
+    with _patched(swe, "AutoConfig", auto_config), _patched(swe, "AutoProcessor", auto_processor):
+        model = VLAFlowMatching(config)
+    return model.float().eval()
+
+
+class SmolDenoiseStep:
+    """nn.Module factory: one SmolVLA denoise step given every VLM layer's K/V (B, P, KV heads, 64).
+    Inputs: x_t, timestep, prefix_pad_mask, past_k_0, past_v_0, ..."""
+
+    @staticmethod
+    def make(model):
+        from torch import nn
+
+        class DenoiseStep(nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.model = model
+
+            def forward(self, *args):
+                x_t, timestep, prefix_pad_mask, *kv = args
+                cache = {i: {"key_states": kv[2 * i], "value_states": kv[2 * i + 1]} for i in range(len(kv) // 2)}
+                return self.model.denoise_step(prefix_pad_masks=prefix_pad_mask, past_key_values=cache, x_t=x_t,
+                                               timestep=timestep)
+
+        return DenoiseStep().eval()
+
+
+def _smol_image_tokens(model) -> int:
+    vision = model.vlm_with_expert.config.vision_config
+    return (vision.image_size // vision.patch_size) ** 2 // model.vlm_with_expert.config.scale_factor ** 2
+
+
+def smol_denoise_inputs(model, scale: Scale, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    cfg, text = model.config, model.vlm_with_expert.config.text_config
+    prefix = scale.cameras * _smol_image_tokens(model) + scale.lang_tokens + 1  # + the state token
+    rng = np.random.default_rng(seed)
+    inputs = {"x_t": rng.standard_normal((batch, cfg.chunk_size, cfg.max_action_dim), dtype=np.float32),
+              "timestep": rng.uniform(0.05, 1.0, batch).astype(np.float32)}
+    mask = np.ones((batch, prefix), dtype=bool)
+    mask[:, scale.lang_tokens - max(1, scale.lang_tokens // 4) + scale.cameras * _smol_image_tokens(model):-1] = False
+    inputs["prefix_pad_mask"] = mask
+    for i in range(model.vlm_with_expert.num_vlm_layers):
+        for name in ("k", "v"):
+            inputs[f"past_{name}_{i}"] = rng.standard_normal(
+                (batch, prefix, text.num_key_value_heads, text.head_dim), dtype=np.float32)
+    return inputs
+
+
+class SmolSampleLoop:
+    """nn.Module factory: SmolVLA's sample_actions. Inputs: image_0.., image_masks (B, C) bool,
+    lang_tokens, lang_masks, state, noise."""
+
+    @staticmethod
+    def make(model, cameras: int):
+        from torch import nn
+
+        class SampleLoop(nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.model = model
+
+            def forward(self, *args):
+                images, (image_masks, lang_tokens, lang_masks, state, noise) = list(args[:cameras]), args[cameras:]
+                masks = [image_masks[:, i] for i in range(cameras)]
+                return self.model.sample_actions(images, masks, lang_tokens, lang_masks, state, noise=noise)
+
+        return SampleLoop().eval()
+
+
+def smol_loop_inputs(model, scale: Scale, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    cfg = model.config
+    res = model.vlm_with_expert.config.vision_config.image_size
+    rng = np.random.default_rng(seed)
+    inputs = {f"image_{i}": rng.uniform(-1, 1, (batch, 3, res, res)).astype(np.float32) for i in range(scale.cameras)}
+    inputs["image_masks"] = np.ones((batch, scale.cameras), dtype=bool)
+    inputs["lang_tokens"] = rng.integers(0, scale.vocab - 3, (batch, scale.lang_tokens), dtype=np.int64)
+    lang_masks = np.ones((batch, scale.lang_tokens), dtype=bool)
+    lang_masks[:, scale.lang_tokens - max(1, scale.lang_tokens // 4):] = False
+    inputs["lang_masks"] = lang_masks
+    inputs["state"] = rng.standard_normal((batch, cfg.max_state_dim), dtype=np.float32)
+    inputs["noise"] = rng.standard_normal((batch, cfg.chunk_size, cfg.max_action_dim), dtype=np.float32)
+    return inputs
+
+
+# ----------------------------------------------------------------------------------------------
 # Export
 # ----------------------------------------------------------------------------------------------
 
@@ -495,7 +633,14 @@ def export_onnx(module, inputs: dict[str, np.ndarray], path: Path, output_name: 
         _rewrite_external_location(tmp, data_tmp.name, path.name + ".data")
         data_tmp.replace(path.with_name(path.name + ".data"))
     tmp.replace(path)
-    return {"export_seconds": round(seconds, 1), "weights_bytes": int(size), "external_data": external}
+    return {"export_seconds": round(seconds, 1), "external_data": external, "dynamic_batch": _has_dynamic_batch(path)}
+
+
+def _has_dynamic_batch(path: Path) -> bool:
+    import onnx
+
+    graph = onnx.load(str(path), load_external_data=False).graph
+    return all(bool(v.type.tensor_type.shape.dim[0].dim_param) for v in graph.input if v.type.tensor_type.shape.dim)
 
 
 def _rewrite_external_location(model_path: Path, old: str, new: str) -> None:
@@ -562,13 +707,34 @@ def expected_pi(path: str, kind: str) -> tuple[str, str]:
     return "other", "unknown"
 
 
-EXPECTED = {"pi0": lambda p: expected_pi(p, "pi0"), "pi05": lambda p: expected_pi(p, "pi05")}
+def expected_smolvla(path: str) -> tuple[str, str]:
+    """(role, region) of a SmolVLA linear at module `path`."""
+    p = _strip(path)
+    leaf = p.rsplit(".", 1)[-1]
+    if ".vision_model." in p or ".connector." in p:
+        return ("mlp" if leaf in ("fc1", "fc2") else _ATTN_LEAF.get(leaf, "other")), "vision"
+    for stack, region in ("lm_expert.", "action"), (".text_model.", "llm"):
+        if stack in p:
+            if ".self_attn." in p:
+                return _ATTN_LEAF[leaf], region
+            if ".mlp." in p:
+                return "mlp", region
+    if leaf in ("action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out"):
+        return "other", "action"
+    if leaf == "state_proj":
+        return "other", "io"
+    return "other", "unknown"
+
+
+EXPECTED = {"pi0": lambda p: expected_pi(p, "pi0"), "pi05": lambda p: expected_pi(p, "pi05"),
+            "smolvla": expected_smolvla}
 
 
 def check_report(report: dict, paths: dict[str, str], expected) -> dict:
-    """Compare every linear of the report with the inventory. Required: each llm linear and each
-    action mlp is quantized on an integer kernel; each action q/k/v/o is float; nothing else is
-    quantized. Role/region disagreements with the inventory are listed as well."""
+    """Compare every linear of the report with the inventory. `passed` (the required checks): each
+    llm linear and each action mlp is quantized on an integer kernel, each action q/k/v/o is float,
+    nothing else is quantized. `roles_match`: every linear's role/region equals the inventory's
+    (a q_proj found as `other` still stays float, so it fails only this)."""
     failures, mismatches = [], []
     counts = {"llm_linears": 0, "action_mlp": 0, "action_attn": 0}
     for layer in report["layers"]:
@@ -590,8 +756,8 @@ def check_report(report: dict, paths: dict[str, str], expected) -> dict:
                             f"kernel={layer['kernel']}")
         elif not must_quantize and layer["quantized"]:
             failures.append(f"{name}: expected float, got quantized ({layer['kernel']})")
-    return {"passed": not failures and not mismatches, "failures": failures, "role_mismatches": mismatches,
-            "inventory": counts}
+    return {"passed": not failures, "roles_match": not mismatches, "failures": failures,
+            "role_mismatches": mismatches, "inventory": counts}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -601,7 +767,11 @@ def check_report(report: dict, paths: dict[str, str], expected) -> dict:
 
 def run_cli(args: list[str]) -> dict:
     """Run `qvla-compile ARGS` at the lowest priority; wall time and the process's max RSS."""
-    cmd = ["nice", "-n", "19", sys.executable, "-m", "qvla_compiler.cli", *args]
+    return run_command([sys.executable, "-m", "qvla_compiler.cli", *args])
+
+
+def run_command(cmd: list[str]) -> dict:
+    cmd = ["nice", "-n", "19", *cmd]
     start = time.perf_counter()
     with tempfile.TemporaryFile() as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
@@ -641,6 +811,8 @@ class Policy:
     build: object
     graphs: dict
     expected: object
+    reduced: Scale = REDUCED
+    full: Scale = FULL
 
 
 def _pi_policy(kind: str) -> Policy:
@@ -655,7 +827,21 @@ def _pi_policy(kind: str) -> Policy:
     )
 
 
-POLICIES = {"pi0": _pi_policy("pi0"), "pi05": _pi_policy("pi05")}
+POLICIES = {
+    "pi0": _pi_policy("pi0"),
+    "pi05": _pi_policy("pi05"),
+    "smolvla": Policy(
+        "smolvla",
+        build=build_smolvla,
+        graphs={
+            "denoise": lambda m, s: (SmolDenoiseStep.make(m), lambda b, seed: smol_denoise_inputs(m, s, b, seed)),
+            "loop": lambda m, s: (SmolSampleLoop.make(m, s.cameras), lambda b, seed: smol_loop_inputs(m, s, b, seed)),
+        },
+        expected=EXPECTED["smolvla"],
+        # SigLIP patch 16 and a pixel shuffle by 4: the image side must be a multiple of 64
+        reduced=dataclasses.replace(REDUCED, image_size=256),
+    ),
+}
 CALIB_SAMPLES = 8
 BITS = ("w8a8", "w4a8")
 
@@ -668,12 +854,16 @@ def run_graph(policy: Policy, model, scale: Scale, graph: str, workdir: Path, bi
     onnx_path = workdir / f"{policy.name}-{scale.label}-{graph}.onnx"
     entry: dict = {"scale": dataclasses.asdict(scale)}
     entry["export"] = export_onnx(module, make_inputs(2, 0), onnx_path)
-    entry["onnx_bytes"] = onnx_path.stat().st_size + sum(
-        p.stat().st_size for p in workdir.glob(onnx_path.name + ".data"))
-    test_inputs = make_inputs(2, 100)
+    if not entry["export"]["dynamic_batch"]:
+        # The exporter specialized the batch (model code loops over it in Python): export what a
+        # user deploying at batch 1 would have.
+        entry["export"] = export_onnx(module, make_inputs(1, 0), onnx_path, dynamic_batch=False)
+        entry["export"]["batch_specialized"] = "torch.export specialized the batch axis; exported at batch 1"
+    entry["onnx_bytes"] = _file_bytes(onnx_path)
+    held_out = [make_inputs(1, 100 + i) for i in range(4)]
     with torch.no_grad():
-        eager = module(*[torch.from_numpy(v) for v in test_inputs.values()]).numpy()
-    floating = ort_session(onnx_path).run(None, test_inputs)[0]
+        eager = np.concatenate([module(*[torch.from_numpy(v) for v in x.values()]).numpy() for x in held_out])
+    floating = run_samples(onnx_path, held_out)
     entry["export"]["vs_eager"] = output_error(eager, floating)
     paths = module_paths(onnx_path)
     explain = run_cli([str(onnx_path), "--explain"])
@@ -682,12 +872,22 @@ def run_graph(policy: Policy, model, scale: Scale, graph: str, workdir: Path, bi
     calib = workdir / f"{onnx_path.stem}.calib.npz"
     samples = [make_inputs(1, 1000 + i) for i in range(CALIB_SAMPLES)]
     np.savez(calib, **{k: np.concatenate([s[k] for s in samples]) for k in samples[0]})
+    floating_calib = run_samples(onnx_path, samples)
     entry["compiles"] = {}
     for b in bits:
         out = workdir / f"{onnx_path.stem}.{b}.onnx"
         report_path = workdir / f"{onnx_path.stem}.{b}.report.json"
+        report_path.unlink(missing_ok=True)
         run = run_cli([str(onnx_path), "--calib", str(calib), "-o", str(out), "--bits", b, "--report", str(report_path)])
         result = {k: run[k] for k in ("returncode", "seconds", "peak_rss_mb")}
+        result["via"] = "qvla-compile"
+        if run["returncode"] != 0 and not entry["export"]["dynamic_batch"]:
+            # qvla-compile feeds calibration batches of 8; a batch-1 graph needs calib_batch=1,
+            # which only the Python API exposes. Recorded as a CLI failure, compiled through the API.
+            result["cli_error"] = run["output"].strip().splitlines()[-3:]
+            run = run_api_compile(onnx_path, calib, out, b, report_path, calib_batch=1)
+            result.update({k: run[k] for k in ("returncode", "seconds", "peak_rss_mb")})
+            result["via"] = "compile_model(QuantConfig(calib_batch=1))"
         if run["returncode"] != 0 or not report_path.exists():
             result["error"] = run["output"].strip().splitlines()[-20:]
             entry["compiles"][b] = result
@@ -696,14 +896,37 @@ def run_graph(policy: Policy, model, scale: Scale, graph: str, workdir: Path, bi
         result.update(roles=report["roles"], census=report["census"], compile_seconds=report.get("compile_seconds"),
                       nodes_before=report["nodes_before"], nodes_after=report["nodes_after"])
         result["check"] = check_report(report, paths, policy.expected)
-        compiled = ort_session(out)
-        result["vs_float"] = output_error(floating, compiled.run(None, test_inputs)[0])
-        calib_inputs = dict(np.load(calib))  # the samples the scales were fitted on, for contrast
-        result["vs_float_on_calib"] = output_error(ort_session(onnx_path).run(None, calib_inputs)[0],
-                                                   compiled.run(None, calib_inputs)[0])
-        result["output_bytes"] = out.stat().st_size + sum(p.stat().st_size for p in workdir.glob(out.name + ".data"))
+        result["vs_float"] = output_error(floating, run_samples(out, held_out))
+        # on the samples the scales were fitted on, for contrast with the held-out error
+        result["vs_float_on_calib"] = output_error(floating_calib, run_samples(out, samples))
+        result["output_bytes"] = _file_bytes(out)
         entry["compiles"][b] = result
     return entry
+
+
+def _file_bytes(path: Path) -> int:
+    return path.stat().st_size + sum(p.stat().st_size for p in path.parent.glob(path.name + ".data"))
+
+
+def run_samples(path: Path, samples: list[dict]) -> np.ndarray:
+    session = ort_session(path)
+    return np.concatenate([session.run(None, x)[0] for x in samples])
+
+
+def run_api_compile(model: Path, calib: Path, out: Path, bits: str, report: Path, calib_batch: int) -> dict:
+    """The CLI's compile through the Python API with a calibration batch size, in a subprocess
+    (so its time and peak memory are measured like the CLI's)."""
+    code = ("import json, sys\n"
+            "from qvla_compiler.calib_buffer import load_calibration_buffer\n"
+            "from qvla_compiler.compiler import compile_model\n"
+            "from qvla_compiler.config import QuantConfig\n"
+            "from qvla_compiler.model_io import load_model, save_model\n"
+            "model_path, calib, out, bits, report, batch = sys.argv[1:]\n"
+            "model = load_model(model_path)\n"
+            "result = compile_model(model, load_calibration_buffer(calib, model), QuantConfig(bits=bits, calib_batch=int(batch)))\n"
+            "open(report, 'w').write(json.dumps(result.report, indent=1))\n"
+            "sys.exit(3) if result.left_float else save_model(result.model, out)\n")
+    return run_command([sys.executable, "-c", code, str(model), str(calib), str(out), bits, str(report), str(calib_batch)])
 
 
 def versions() -> dict:
@@ -743,7 +966,7 @@ def results_table(data: dict) -> str:
              "compiled graph's actions vs the float graph's on held-out random inputs (relative L2; `on calib`: on the",
              "calibration samples themselves). `check` = every LLM",
              "linear and action-expert MLP quantized on an integer kernel, every action q/k/v/o float, nothing",
-             "else quantized, and every linear's role/region equal to the module inventory's.", "",
+             "else quantized; `roles exact` = every linear's role/region equals the module inventory's.", "",
              "| policy | size | graph | linears (llm / action mlp / action attn) | bits | check | rel err | on calib | compile s | peak MB | onnx MB |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, scales in data.get("policies", {}).items():
@@ -758,8 +981,12 @@ def results_table(data: dict) -> str:
                                      f"| | | {c['seconds']} | {c['peak_rss_mb']} | {entry['onnx_bytes'] / 2**20:.0f} |")
                         continue
                     inv = c["check"]["inventory"]
-                    status = "pass" if c["check"]["passed"] else (
-                        f"FAIL ({len(c['check']['failures'])} failures, {len(c['check']['role_mismatches'])} role mismatches)")
+                    chk = c["check"]
+                    status = "pass" if chk["passed"] else f"FAIL ({len(chk['failures'])} linears)"
+                    status += "; roles exact" if chk.get("roles_match", not chk["role_mismatches"]) else \
+                        f"; {len(chk['role_mismatches'])} roles differ"
+                    if c.get("via", "qvla-compile") != "qvla-compile":
+                        status += "; CLI failed, compiled via API"
                     lines.append(f"| {name} | {scale} | {graph} | {inv['llm_linears']} / {inv['action_mlp']} / "
                                  f"{inv['action_attn']} | {b} | {status} | {c['vs_float']['rel_l2']:.3g} | "
                                  f"{c.get('vs_float_on_calib', {}).get('rel_l2', float('nan')):.3g} | {c['seconds']} "
@@ -779,10 +1006,10 @@ def main(argv: list[str] | None = None) -> int:
     if reason:
         print(f"real_graphs: {reason}", file=sys.stderr)
         return 2
-    scale = FULL if args.full else REDUCED
     graphs = ["denoise"] if args.full else (["denoise", "loop"] if args.graph == "both" else [args.graph])
     for name in args.policy or sorted(POLICIES):
         policy = POLICIES[name]
+        scale = policy.full if args.full else policy.reduced
         start = time.perf_counter()
         model = policy.build(scale)
         built = {"build_seconds": round(time.perf_counter() - start, 1),
