@@ -388,6 +388,76 @@ def stage_latency(b: Bench) -> None:
                               "feed = sample 0 of the calibration buffer (batch 1)"})
 
 
+def stage_latency_all(b: Bench) -> None:
+    stage_latency(b)
+    stage_latency_breakdown(b)
+
+
+def profile_ops(path: Path, feed: dict, reps: int) -> dict:
+    """Per-call time by op type of one model in ORT's own profiler (1 thread)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1
+    opts.enable_profiling = True
+    opts.profile_file_prefix = str(path.parent / f".profile-{path.stem}")
+    s = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    feed = {i.name: feed[i.name] for i in s.get_inputs()}
+    for _ in range(3):
+        s.run(None, feed)
+    profile = Path(s.end_profiling())
+    s = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    profile.unlink(missing_ok=True)
+    for _ in range(reps):
+        s.run(None, feed)
+    profile = Path(s.end_profiling())
+    events = json.loads(profile.read_text())
+    profile.unlink(missing_ok=True)
+    by_op: dict[str, float] = {}
+    for e in events:
+        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
+            op = e.get("args", {}).get("op_name", "?")
+            by_op[op] = by_op.get(op, 0.0) + e["dur"] / reps
+    return {"us_per_call": round(sum(by_op.values()), 1),
+            "by_op_us": {k: round(v, 1) for k, v in sorted(by_op.items(), key=lambda kv: -kv[1])}}
+
+
+INTEGER_PATH_OPS = ("MatMulIntegerToFloat", "QuantizeLinear", "MatMulNBits", "QLinearMatMul", "DynamicQuantizeLinear",
+                    "MatMulInteger", "DequantizeLinear", "Clip")
+
+
+def stage_latency_breakdown(b: Bench, names=("fp32", "qv-w4a8", "qv-w8a8", "ort-static-w8a8"), reps: int = 20) -> None:
+    """Where a chunk's time goes (ORT profiler, 1 thread): the floor a quantized model cannot go below.
+
+    floor = (time outside the integer-path ops of the quantized model) / FP32 time: the latency
+    ratio it would have if its integer kernels (and their activation quantization) took no time.
+    """
+    configs = [CONFIGS[n] for n in names if n in CONFIGS and CONFIGS[n] in b.configs and built(b, CONFIGS[n])]
+    if not configs or configs[0].name != "fp32":
+        return
+    models = {c.name: b.model_path(c) for c in configs}
+    command = ["python", "bench/run.py", "--stages", "latency", "--configs", ",".join(models)]
+    inputs = {n: sha256(p) for n, p in models.items()} | {"feed": sha256(b.calib_path)}
+    key = stage_key(command + ["breakdown", str(reps)], inputs)
+    path = b.out / "latency_breakdown.json"
+    if b.done(path, key):
+        return
+    log(f"latency breakdown (ORT profiler, 1 thread, {reps} calls): {', '.join(models)}")
+    with np.load(b.calib_path) as data:
+        feed = {k: data[k][:1] for k in data.files}
+    rows = {n: profile_ops(p, feed, reps) for n, p in models.items()}
+    fp32_us = rows["fp32"]["us_per_call"]
+    for n, r in rows.items():
+        integer = sum(v for k, v in r["by_op_us"].items() if k in INTEGER_PATH_OPS)
+        r["integer_path_us"] = round(integer, 1)
+        r["ratio_to_fp32"] = round(r["us_per_call"] / fp32_us, 4)
+        r["floor_ratio_to_fp32"] = round((r["us_per_call"] - integer) / fp32_us, 4)
+    write_json(path, {"stage": "latency_breakdown", "key": key, "command": command, "inputs_sha256": inputs,
+                      "reps": reps, "rows": rows, "integer_path_ops": list(INTEGER_PATH_OPS), "revision": b.revision,
+                      "note": "sums of ORT profiler kernel times per call (1 thread); floor = the ratio if the "
+                              "integer-path ops were free"})
+
+
 # ------------------------------------------------------------------------------------------------
 # stage: closed-loop evaluation
 
@@ -486,8 +556,8 @@ def stage_eval(b: Bench) -> None:
 
 
 def stage_scale(b: Bench) -> None:
-    command = [sys.executable, str(BENCH / "scale.py"), "--out", str(b.out / "scale.json"),
-               "--build", str(b.build / "scale")] + (["--resume"] if b.args.resume else [])
+    command = [sys.executable, str(BENCH / "scale.py"), "--out", rel(b.out / "scale.json"),
+               "--build", rel(b.build / "scale")] + (["--resume"] if b.args.resume else [])
     log("scale: " + " ".join(command))
     rc = subprocess.run(command, cwd=REPO).returncode
     if rc != 0:
@@ -532,34 +602,81 @@ def _latency_rows(out: Path) -> tuple[dict, dict | None]:
     return rows, lat
 
 
+def current_chain(out: Path) -> tuple[dict, dict]:
+    """sha256 of each config's current model, following export -> calib -> compile; and the exports'.
+
+    A compile result counts only if its inputs are the current export and buffer, so results left
+    over from an earlier checkpoint (a resumed run redoes them one by one) never mix into the table.
+    """
+    exports = {}
+    for path in out.glob("export.s*.json"):
+        e = read_json(path)
+        if e:
+            exports[None if path.stem == "export.sdefault" else int(path.stem.split(".s")[1])] = e["model_sha256"]
+    calib = (read_json(out / "calib.json") or {}).get("buffer_sha256")
+    models = {}
+    for name, c in CONFIGS.items():
+        src = exports.get(c.steps)
+        if c.kind == "fp32":
+            models[name] = src
+            continue
+        comp = read_json(out / "compile" / f"{name}.json")
+        if comp and comp.get("ok") and comp["inputs_sha256"].get("model") == src and \
+                comp["inputs_sha256"].get("calib", calib) == calib:
+            models[name] = comp["output_sha256"]
+    return models, exports
+
+
 def summarize(b: Bench) -> dict:
-    """Everything the table, the targets and the plots need, read back from the stage JSONs."""
+    """Everything the table, the targets and the plots need, read back from the (current) stage JSONs."""
     out = b.out
+    models, exports = current_chain(out)
     lat_rows, lat = _latency_rows(out)
-    configs = []
+    lat_inputs = (lat or {}).get("inputs_sha256", {})
+    configs, stale = [], []
     for c in CONFIGS.values():
         comp = read_json(out / "compile" / f"{c.name}.json")
-        suites = {s: read_json(out / "eval" / c.name / f"{s}.json") for s in b.args.suites}
-        suites = {s: v for s, v in suites.items() if v is not None}
-        pooled = read_json(out / "eval" / c.name / "pooled.json")
         if c.kind == "fp32":
             exp = read_json(out / f"export.s{c.steps or 'default'}.json")
             comp = None if exp is None else {"ok": True, "command": exp["command"], "seconds": exp["seconds"],
                                              "bytes": {"model_bytes": exp.get("model_bytes")}}
-        if comp is None and not suites and c.name not in lat_rows:
+        elif comp is not None and comp.get("ok") and c.name not in models:
+            stale.append(f"compile/{c.name}.json")
+            comp = None
+        sha = models.get(c.name)
+        ref = b.reference_of(c)
+        ref_sha = None if ref is None else exports.get(None if c.kind == "fp32" else c.steps)
+        suites = {}
+        for s in b.args.suites:
+            v = read_json(out / "eval" / c.name / f"{s}.json")
+            if v is None:
+                continue
+            if sha is None or v["inputs_sha256"].get("model") != sha or v["inputs_sha256"].get("reference") != ref_sha:
+                stale.append(f"eval/{c.name}/{s}.json")
+                continue
+            suites[s] = v
+        pooled = read_json(out / "eval" / c.name / "pooled.json")
+        if pooled and (set(pooled.get("suites", [])) != set(suites) or set(suites) != set(b.args.suites) or
+                       pooled["key"] != stage_key(["pool", *b.args.suites], {s: v["key"] for s, v in suites.items()})):
+            pooled = None
+        latency = lat_rows.get(c.name, {}) if sha is not None and lat_inputs.get(c.name) == sha else {}
+        if comp is None and not suites and not latency:
             continue
         configs.append({
             "name": c.name, "label": c.label, "group": c.group, "kind": c.kind, "steps": c.steps,
-            "weight_bits": c.weight_bits, "compile": comp, "latency": lat_rows.get(c.name, {}),
+            "weight_bits": c.weight_bits, "compile": comp, "latency": latency,
             "suites": {s: {k: v[k] for k in ("successes", "episodes", "success_rate", "ci95", "command", "per_step_error")
                            if k in v} for s, v in suites.items()},
-            "pooled": pooled if pooled and set(pooled["suites"]) == set(b.args.suites) else None,
+            "pooled": pooled,
         })
     summary = {"suites": b.args.suites, "configs": configs, "calib": read_json(out / "calib.json"),
                "export": read_json(out / "export.sdefault.json"),
                "latency_command": lat["command"] if lat else None,
                "latency_load_average": lat.get("load_average") if lat else None,
-               "scale": read_json(out / "scale.json"), "revision": b.revision}
+               "scale": read_json(out / "scale.json"), "revision": b.revision, "stale": stale}
+    bd = read_json(out / "latency_breakdown.json")
+    if bd and all(models.get(n) == sha for n, sha in bd["inputs_sha256"].items() if n != "feed"):
+        summary["latency_breakdown"] = bd
     summary["targets"] = targets(summary)
     return summary
 
@@ -591,10 +708,13 @@ def targets(summary: dict) -> list[dict]:
                      "met": None if measured is None or any(m is None for m in np.atleast_1d(measured)) else bool(ok),
                      "detail": detail})
 
+    breakdown = (summary.get("latency_breakdown") or {}).get("rows", {})
     for cfg, limit in (("qv-w4a8", 0.5), ("qv-w8a8", 0.35)):
         r = [_lat_ratio(f(cfg), t) for t in ("1", "2")]
+        floor = breakdown.get(cfg, {}).get("floor_ratio_to_fp32")
         add(f"{cfg} chunk latency <= {limit}x FP32 (1 thread, 2 threads)", r, limit,
-            None not in r and max(r) <= limit)
+            None not in r and max(r) <= limit,
+            "" if floor is None else f"profiler: with free integer kernels it would still be {floor:.3f}x FP32")
     qs, qv = f("ort-static-w8a8"), f("qv-w4a8")
     speed = []
     for t in ("1", "2"):
@@ -707,6 +827,16 @@ def markdown(summary: dict) -> str:
         shown = "-" if m is None else (", ".join(_num(x, "{:.4g}") for x in m) if isinstance(m, list) else _num(m, "{:.4g}"))
         met = {True: "**met**", False: "**missed**", None: "not measured yet"}[t["met"]]
         L.append(f"| {t['target']} | {shown}{' (' + t['detail'] + ')' if t['detail'] else ''} | {met} |")
+    bd = summary.get("latency_breakdown")
+    if bd:
+        L += ["", "## Where a chunk's time goes (ORT profiler, 1 thread)", "",
+              f"Command: `{' '.join(bd['command'])}`; {bd['reps']} calls. Kernel time per call; *floor* = the latency "
+              "ratio if the integer-path ops (" + ", ".join(bd["integer_path_ops"]) + ") took no time.", "",
+              "| config | ms per call | x FP32 | integer-path ms | floor x FP32 | largest ops (ms) |", "|---|---|---|---|---|---|"]
+        for n, r in bd["rows"].items():
+            top = ", ".join(f"{k} {v / 1e3:.2f}" for k, v in list(r["by_op_us"].items())[:5])
+            L.append(f"| {n} | {r['us_per_call'] / 1e3:.2f} | {r['ratio_to_fp32']:.3f} | {r['integer_path_us'] / 1e3:.2f} | "
+                     f"{r['floor_ratio_to_fp32']:.3f} | {top} |")
     sc = summary.get("scale")
     if sc:
         L += ["", "## Scale (random weights, no closed loop)", "", f"Command: `{sc['command']}`", "",
@@ -725,6 +855,9 @@ def markdown(summary: dict) -> str:
         L.append(f"- **{c['name']}** ({c['label']}): build `{' '.join(comp['command']) if comp.get('command') else '-'}`")
         for s, v in c["suites"].items():
             L.append(f"  - {s}: `{' '.join(v['command'])}`")
+    if summary.get("stale"):
+        L += ["", f"Left out as stale (inputs are not the current export/buffer/model; a resumed run redoes them): "
+                  f"{', '.join(summary['stale'])}"]
     L += ["", "Plots: success.png, latency.png, atm_ohb.png, logit_std.png (bench/plots.py)."]
     return "\n".join(L) + "\n"
 
@@ -737,7 +870,9 @@ def stage_report(b: Bench) -> None:
     summary = summarize(b)
     summary["bench_command"] = b.args.command
     write_json(b.out / "summary.json", summary)
-    (b.out / "RESULTS.md").write_text(markdown(summary))
+    tmp = b.out / ".RESULTS.md.tmp"
+    tmp.write_text(markdown(summary))
+    os.replace(tmp, b.out / "RESULTS.md")
     plots.make_all(summary, b.out)
     log(f"report: {b.out / 'RESULTS.md'}")
 
@@ -801,7 +936,7 @@ def main(argv=None) -> int:
     b = Bench(args)
     log(args.command)
     for name, fn in (("export", stage_export), ("calib", stage_calib), ("compile", stage_compile),
-                     ("latency", stage_latency), ("scale", stage_scale), ("eval", stage_eval), ("report", stage_report)):
+                     ("latency", stage_latency_all), ("scale", stage_scale), ("eval", stage_eval), ("report", stage_report)):
         if name in args.stages:
             fn(b)
     return 0

@@ -205,3 +205,19 @@ def test_targets_report_met_missed_and_pending(run_module):
     assert by_start("qv-w4a8 average success")["measured"] == pytest.approx(-0.5) and by_start("qv-w4a8 average")["met"]
     assert by_start("W4: qv-w4a8 per-step")["met"] is False  # ort-int4's 0.009 < 0.01
     assert math.isclose(by_start("W4: qv-w4a8 per-step")["measured"][0], 0.01)
+
+
+def test_results_of_an_older_model_are_left_out_as_stale(run_module, bench_run, tiny_checkpoint, tmp_path):
+    import shutil
+
+    out, build = bench_run
+    copy = tmp_path / "results"
+    shutil.copytree(out, copy)
+    comp = _json(copy / "compile" / "qv-w4a8.json")
+    comp["inputs_sha256"]["model"] = "0" * 64  # as if compiled from an earlier export
+    (copy / "compile" / "qv-w4a8.json").write_text(json.dumps(comp))
+    args = run_module.parse_args(_argv(tiny_checkpoint, copy, build) + ["--stages", "report"])
+    summary = run_module.summarize(run_module.Bench(args))
+    names = {c["name"]: c for c in summary["configs"]}
+    assert "qv-w4a8" not in names and names["ort-int4"]["suites"]
+    assert "compile/qv-w4a8.json" in summary["stale"] and "eval/qv-w4a8/spatial.json" in summary["stale"]
