@@ -86,6 +86,7 @@ class LowerToOrtCpuPass(ir.passes.InPlacePass):
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         graph = model.graph
         matches = [m for m in map(match_qdq_linear, list(graph)) if m is not None]
+        shared: dict = {}
         for m in matches:
             reason = check(m)
             if reason:
@@ -93,7 +94,7 @@ class LowerToOrtCpuPass(ir.passes.InPlacePass):
                 continue
             name, out_name = m.matmul.name, m.output.name
             if m.act_bits is not None and m.block == 0:
-                new_out = _rewrite_integer_to_float(graph, m)
+                new_out = _rewrite_integer_to_float(graph, m, shared)
             else:
                 new_out = _rewrite_nbits(graph, m)
             old = m.output
@@ -123,22 +124,35 @@ def check(m: QdqLinear) -> str | None:
     return None
 
 
-def _rewrite_integer_to_float(graph: ir.Graph, m: QdqLinear) -> ir.Value:
+def _rewrite_integer_to_float(graph: ir.Graph, m: QdqLinear, shared: dict) -> ir.Value:
+    """`shared` caches what several linears can read once: the uint8 zero point, one quantized
+    activation per (input, scale) (q/k/v reading one norm output), one int8 widening per INT4
+    weight (steps sharing a weight: one constant-folded copy in ORT, not one per step)."""
     base = m.matmul.name
-    zp = add_initializer(graph, f"{base}_act_zp_u8", np.array(_ZP_U8, np.uint8))
-    q = ir.node("QuantizeLinear", [m.x, m.act_scale, zp], name=f"{base}_quant")
-    nodes = [q]
-    xq = q.outputs[0]
-    if m.act_bits == 4:  # int8 QuantizeLinear saturates at +-127; A4 must saturate at [-8, 7]
-        lo = add_initializer(graph, f"{base}_a4_lo", np.array(_ZP_U8 - 8, np.uint8))
-        hi = add_initializer(graph, f"{base}_a4_hi", np.array(_ZP_U8 + 7, np.uint8))
-        nodes.append(ir.node("Clip", [xq, lo, hi], name=f"{base}_a4_clip"))
-        xq = nodes[-1].outputs[0]
+    nodes = []
+    if "zp" not in shared:
+        shared["zp"] = add_initializer(graph, "qvla_act_zp_u8", np.array(_ZP_U8, np.uint8))
+    zp = shared["zp"]
+    akey = ("x", m.x.name, m.act_scale.name, m.act_bits)
+    if akey not in shared:
+        q = ir.node("QuantizeLinear", [m.x, m.act_scale, zp], name=f"{base}_quant")
+        nodes.append(q)
+        xq = q.outputs[0]
+        if m.act_bits == 4:  # int8 QuantizeLinear saturates at +-127; A4 must saturate at [-8, 7]
+            lo = add_initializer(graph, f"{base}_a4_lo", np.array(_ZP_U8 - 8, np.uint8))
+            hi = add_initializer(graph, f"{base}_a4_hi", np.array(_ZP_U8 + 7, np.uint8))
+            nodes.append(ir.node("Clip", [xq, lo, hi], name=f"{base}_a4_clip"))
+            xq = nodes[-1].outputs[0]
+        shared[akey] = xq
     w = m.weight_q
     if w.dtype == ir.DataType.INT4:
-        nodes.insert(0, ir.node("Cast", [w], {"to": ir.DataType.INT8}, name=f"{base}_w_int8"))
-        w = nodes[0].outputs[0]
-    mm = ir.node("MatMulIntegerToFloat", trim_optional([xq, w, m.act_scale, m.weight_scale, zp, None, m.bias]), domain=MS)
+        wkey = ("w", w.name)
+        if wkey not in shared:
+            cast = ir.node("Cast", [w], {"to": ir.DataType.INT8}, name=f"{base}_w_int8")
+            nodes.insert(0, cast)
+            shared[wkey] = cast.outputs[0]
+        w = shared[wkey]
+    mm = ir.node("MatMulIntegerToFloat", trim_optional([shared[akey], w, m.act_scale, m.weight_scale, zp, None, m.bias]), domain=MS)
     graph.insert_before(m.matmul, [*nodes, mm])
     return mm.outputs[0]
 

@@ -51,9 +51,16 @@ def test_qdq_linear_lowers_to_one_integer_kernel(bits, act_bits, block):
 def test_steps_sharing_weight_all_lowered_and_transpose_gone():
     model = _qdq_model(8, 8, 0, opset=18, transposed=True, steps=3)
     LowerToOrtCpuPass()(model)
-    assert op_types(model) == ["MatMulIntegerToFloat"] * 3 + ["QuantizeLinear"] * 3
+    # one quantized activation serves the three steps reading the same input
+    assert op_types(model) == ["MatMulIntegerToFloat"] * 3 + ["QuantizeLinear"]
     kernels = kernels_in_ort(model, {f"y{s}": f"y{s}" for s in range(3)})
     assert set(kernels.values()) == {"MatMulIntegerToFloat"}
+
+
+def test_int4_weight_shared_by_steps_is_widened_once():
+    model = _qdq_model(4, 8, 0, opset=21, transposed=True, steps=3)
+    LowerToOrtCpuPass()(model)
+    assert op_types(model) == ["Cast"] + ["MatMulIntegerToFloat"] * 3 + ["QuantizeLinear"]
 
 
 def test_float_graph_is_left_alone():
