@@ -294,7 +294,7 @@ def compile_one(b: Bench, config: Config) -> None:
         stale.unlink(missing_ok=True)
     start = time.perf_counter()
     payload = {"stage": "compile", "config": config.name, "label": config.label, "key": key, "command": command,
-               "inputs_sha256": inputs, "revision": b.revision}
+               "inputs_sha256": inputs, "revision": b.revision, "load_average": list(os.getloadavg())}
     if config.kind == "qvla":
         rc = cli.main(command[1:])
         payload["seconds"] = round(time.perf_counter() - start, 2)
@@ -795,7 +795,13 @@ def markdown(summary: dict) -> str:
           "interleaved calls as a ratio to FP32 with the same steps (ms in brackets). Census: selected linears on an "
           "integer kernel / selected (qvla report; per unrolled node), or for ORT baselines quantized weights on an "
           "integer kernel / quantized weights, from ORT's optimized graph.", "",
-          "| config | quant. parts MB (x FP32, x FP16) | model MB (x FP32) | latency 1T | latency 2T | compile s | census |",
+    ]
+    load = summary.get("latency_load_average")
+    if load and load[0] > 0.5 * (os.cpu_count() or 1):
+        L += [f"**Caveat:** the latency stage ran with a 1-minute load average of {load[0]:.2f} on {os.cpu_count()} cores "
+              "(other jobs running); the timings are interleaved so the ratios share the load, but the 2-thread "
+              "numbers compete for cores and are not representative of an idle machine.", ""]
+    L += ["| config | quant. parts MB (x FP32, x FP16) | model MB (x FP32) | latency 1T | latency 2T | compile s | census |",
           "|---|---|---|---|---|---|---|"]
     fp32_bytes = next(((c["compile"] or {}).get("bytes", {}).get("model_bytes") for c in summary["configs"]
                        if c["name"] == "fp32"), None)
@@ -846,6 +852,14 @@ def markdown(summary: dict) -> str:
               f"{_num(sc.get('peak_rss_bytes') and sc['peak_rss_bytes'] / 1e6, '{:.0f}')} | {_num(sc.get('peak_rss_ratio'))} | "
               f"{_num((sc.get('error') or {}).get('mean_rel'))} | "
               f"{(sc.get('census') or {}).get('on_integer_kernel', '-')}/{(sc.get('census') or {}).get('selected', '-')} |"]
+        if sc.get("peak_rss_ratio_by_phase"):
+            L += ["", "Peak RSS inside each compile phase, x the model's bytes (a second, instrumented compile; "
+                      "bench/scale.py `rss_phases`): " + ", ".join(f"{k} {v}" for k, v in sc["peak_rss_ratio_by_phase"].items())]
+        if sc.get("error"):
+            e = sc["error"]
+            L += ["", f"Output error vs float on {e['batch']} random inputs: mean |y - y_fp32| / mean |y_fp32| = "
+                      f"{e['mean_rel']:.3g}; relative to what the network adds to the start noise: "
+                      f"{e['mean_rel_to_signal']:.3g}; max |y - y_fp32| = {e['max_abs']:.3g}."]
     L += ["", "## Commands", ""]
     if summary.get("latency_command"):
         L += [f"Latency (all rows, one process, round-robin): `{' '.join(summary['latency_command'])}` "

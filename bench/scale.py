@@ -109,6 +109,55 @@ def compile_subprocess(command: list[str]) -> dict:
             "peak_rss_bytes": int(usage.ru_maxrss) * 1024, "output": output.strip().splitlines()[-3:]}
 
 
+# The compile's phases whose resident-size high-water mark is attributed (functions of the pipeline,
+# looked up by name; one that no longer exists is simply not attributed). "measure" runs ORT
+# sessions over the buffer (teacher, student, student after ATM); "kernels_in_ort" builds the
+# session whose optimized graph the census reads.
+PHASES = (("qvla_compiler.cli", "load_model"), ("qvla_compiler.compiler", "reparameterize"),
+          ("qvla_compiler.compiler", "measure"), ("qvla_compiler.compiler", "_plan"),
+          ("qvla_compiler.compiler", "kernels_in_ort"), ("qvla_compiler.cli", "save_model"))
+
+
+def rss_phases(compile_argv: list[str]) -> dict:
+    """(child process) qvla-compile's cli.main in this process, with the peak RSS seen inside each phase.
+
+    A sampling thread reads VmRSS every 20 ms and credits it to the innermost PHASES function
+    running (else "other"). Diagnostic only: the headline number is the separate run's ru_maxrss.
+    """
+    import functools
+    import importlib
+    import threading
+
+    stack, peaks = ["other"], {}
+
+    def sample():
+        while True:
+            r = _rss_self()
+            peaks[stack[-1]] = max(peaks.get(stack[-1], 0), r)
+            time.sleep(0.02)
+
+    def wrap(fn, name):
+        @functools.wraps(fn)
+        def wrapped(*a, **k):
+            stack.append(name)
+            try:
+                return fn(*a, **k)
+            finally:
+                stack.pop()
+        return wrapped
+
+    for module_name, name in PHASES:
+        module = importlib.import_module(module_name)
+        if callable(getattr(module, name, None)):
+            setattr(module, name, wrap(getattr(module, name), name))
+    threading.Thread(target=sample, daemon=True).start()
+    from qvla_compiler import cli
+
+    rc = cli.main(compile_argv)
+    time.sleep(0.05)
+    return {"rc": rc, "peak_rss_bytes_by_phase": dict(sorted(peaks.items(), key=lambda kv: -kv[1]))}
+
+
 def output_error(fp32: Path, compiled: Path, feeds: dict[str, np.ndarray]) -> dict:
     import onnxruntime as ort
 
@@ -139,6 +188,7 @@ def main(argv=None) -> int:
     p.add_argument("--resume", action="store_true", help="skip when --out exists with the same key")
     p.add_argument("--compile-args", default="", help="extra qvla-compile arguments (default: none = W4A8 default)")
     p.add_argument("--export-only", action="store_true", help=argparse.SUPPRESS)  # the export child
+    p.add_argument("--rss-phases", action="store_true", help=argparse.SUPPRESS)  # the phase-attribution child
     args = p.parse_args(argv)
     out, build = Path(args.out), Path(args.build)
     build.mkdir(parents=True, exist_ok=True)
@@ -147,12 +197,18 @@ def main(argv=None) -> int:
         export_stage(model_path, buffer_path, test_path)
         return 0
     compiled, report_path = build / "vla_large.w4a8.onnx", build / "vla_large.w4a8.report.json"
+    if args.rss_phases:
+        phase_out = build / "phases.w4a8.onnx"
+        result = rss_phases([str(model_path), "--calib", str(buffer_path), "-o", str(phase_out), *args.compile_args.split()])
+        phase_out.unlink(missing_ok=True)
+        print("RSS_PHASES " + json.dumps(result))
+        return 0
     exe = shutil.which("qvla-compile")
     base = [exe] if exe else [sys.executable, "-m", "qvla_compiler.cli"]
     compile_cmd = [*base, str(model_path), "--calib", str(buffer_path), "-o", str(compiled), "--report", str(report_path),
                    *args.compile_args.split()]
     key = _key({"large": LARGE, "seed": SEED, "samples": CALIB_SAMPLES, "action_std": ACTION_STD,
-                "compile_args": args.compile_args})
+                "compile_args": args.compile_args, "measurements": ["rss_by_phase"]})
     if args.resume and out.exists() and json.loads(out.read_text()).get("key") == key:
         print(f"scale: {out} is up to date")
         return 0
@@ -186,6 +242,12 @@ def main(argv=None) -> int:
             feeds = {k: t[k] for k in t.files}
         payload.update(report_compile_seconds=report.get("compile_seconds"), census=report["census"],
                        compiled_bytes=compiled.stat().st_size, error=output_error(model_path, compiled, feeds))
+        phases = subprocess.run([sys.executable, __file__, "--build", str(build), "--rss-phases",
+                                 "--compile-args", args.compile_args], cwd=REPO, capture_output=True, text=True)
+        line = next((ln for ln in phases.stdout.splitlines() if ln.startswith("RSS_PHASES ")), None)
+        if line:
+            by_phase = json.loads(line[len("RSS_PHASES "):])["peak_rss_bytes_by_phase"]
+            payload["peak_rss_ratio_by_phase"] = {k: round(v / model_bytes, 3) for k, v in by_phase.items()}
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out, payload)
     print(json.dumps({k: v for k, v in payload.items() if k not in ("config",)}, indent=1))
