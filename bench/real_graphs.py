@@ -691,13 +691,13 @@ class GrootDenoiseStep:
         class DenoiseStep(nn.Module):
             def __init__(self):
                 super().__init__()
-                self.head = head
+                self.action_head = head
 
             def forward(self, *args):
                 import torch
 
                 vl_embs, state, embodiment_id, actions, timesteps = args
-                h = self.head
+                h = self.action_head
                 state_features = h.state_encoder(state, embodiment_id)
                 action_features = h.action_encoder(actions, timesteps, embodiment_id)
                 if h.config.add_pos_embed:
@@ -967,22 +967,32 @@ def check_report(report: dict, paths: dict[str, str], expected) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 
+# A child's ru_maxrss includes the RSS of the parent it was forked from (Linux keeps the max across
+# exec), so the child reports its own peak instead: VmHWM of its post-exec address space, at exit.
+_PEAK_PREFIX = ("import atexit, os, sys\n"
+                "def _peak():\n"
+                "    line = next(l for l in open('/proc/self/status') if l.startswith('VmHWM'))\n"
+                "    open(os.environ['QVLA_BENCH_PEAK_FILE'], 'w').write(line.split()[1])\n"
+                "atexit.register(_peak)\n")
+
+
 def run_cli(args: list[str]) -> dict:
-    """Run `qvla-compile ARGS` at the lowest priority; wall time and the process's max RSS."""
-    return run_command([sys.executable, "-m", "qvla_compiler.cli", *args])
+    """Run `qvla-compile ARGS` at the lowest priority; wall time and the process's peak RSS."""
+    return run_python(_PEAK_PREFIX + "from qvla_compiler.cli import main\nsys.exit(main(sys.argv[1:]))\n", args)
 
 
-def run_command(cmd: list[str]) -> dict:
-    cmd = ["nice", "-n", "19", *cmd]
-    start = time.perf_counter()
-    with tempfile.TemporaryFile() as out:
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
+def run_python(code: str, args: list[str]) -> dict:
+    with tempfile.TemporaryFile() as out, tempfile.NamedTemporaryFile("r", suffix=".peak") as peak:
+        env = dict(os.environ, QVLA_BENCH_PEAK_FILE=peak.name)
+        start = time.perf_counter()
+        proc = subprocess.run(["nice", "-n", "19", sys.executable, "-c", code, *args], stdout=out,
+                              stderr=subprocess.STDOUT, cwd=REPO, env=env)
+        seconds = time.perf_counter() - start
         out.seek(0)
         text = out.read().decode(errors="replace")
-    return {"returncode": proc.returncode, "seconds": round(time.perf_counter() - start, 1),
-            "peak_rss_mb": round(usage.ru_maxrss / 1024), "output": text}
+        kb = peak.read().strip()
+    return {"returncode": proc.returncode, "seconds": round(seconds, 1),
+            "peak_rss_mb": round(int(kb) / 1024) if kb else None, "output": text}
 
 
 def ort_session(path: Path):
@@ -1042,6 +1052,9 @@ POLICIES = {
         expected=EXPECTED["smolvla"],
         # SigLIP patch 16 and a pixel shuffle by 4: the image side must be a multiple of 64
         reduced=dataclasses.replace(REDUCED, image_size=256),
+        # the expert has one layer per VLM layer (16) and reads each one's K/V: the VLM's depth is
+        # the expert's, so it stays at the default
+        full=dataclasses.replace(FULL, llm_layers=None),
     ),
     "groot": Policy(
         "groot",
@@ -1128,7 +1141,7 @@ def run_samples(path: Path, samples: list[dict]) -> np.ndarray:
 def run_api_compile(model: Path, calib: Path, out: Path, bits: str, report: Path, calib_batch: int) -> dict:
     """The CLI's compile through the Python API with a calibration batch size, in a subprocess
     (so its time and peak memory are measured like the CLI's)."""
-    code = ("import json, sys\n"
+    code = _PEAK_PREFIX + ("import json\n"
             "from qvla_compiler.calib_buffer import load_calibration_buffer\n"
             "from qvla_compiler.compiler import compile_model\n"
             "from qvla_compiler.config import QuantConfig\n"
@@ -1138,7 +1151,7 @@ def run_api_compile(model: Path, calib: Path, out: Path, bits: str, report: Path
             "result = compile_model(model, load_calibration_buffer(calib, model), QuantConfig(bits=bits, calib_batch=int(batch)))\n"
             "open(report, 'w').write(json.dumps(result.report, indent=1))\n"
             "sys.exit(3) if result.left_float else save_model(result.model, out)\n")
-    return run_command([sys.executable, "-c", code, str(model), str(calib), str(out), bits, str(report), str(calib_batch)])
+    return run_python(code, [str(model), str(calib), str(out), bits, str(report), str(calib_batch)])
 
 
 def versions() -> dict:

@@ -1,0 +1,103 @@
+"""LeRobot's pi0, pi0.5, SmolVLA and GR00T N1.5 through export and qvla-compile (bench/real_graphs.py).
+
+Slow (minutes per policy) and skipped unless the optional packages are installed:
+    pip install -r bench/requirements-real-graphs.txt && pip install --no-deps lerobot==0.4.4
+
+Each case builds the policy offline with random weights at the bench's reduced depth, exports one
+graph with the dynamo exporter, checks it against eager PyTorch in ONNX Runtime, compiles it with
+the command line and checks the report against the module inventory (name_scopes). Cases the
+compiler does not handle yet are strict xfails naming the reason: when a fix lands they XPASS and
+fail, so the marker is removed with the fix.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("lerobot")
+pytest.importorskip("transformers")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+
+import real_graphs as rg  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+_reason = rg.lerobot_available()
+if _reason:
+    pytest.skip(_reason, allow_module_level=True)
+
+ROPE_SCATTER = ("SmolVLA's RoPE writes halves into torch.empty_like (ScatterND): q_proj/k_proj are not traced "
+                "to QK^T and come out 'other' (repro: rope_scatter in the bench README)")
+STATIC_BATCH = ("SmolVLM's vision embeddings loop over the batch, so the export has a static batch of 1 and "
+                "qvla-compile feeds calibration batches of 8 (ORT error); and the last VLM layer's k/v_proj feed "
+                "only the expert's k/v_proj, so they are 'other' and stay float")
+NO_NOISE = ("GR00T's denoise graph has float backbone features and no image/token input: no noise input is "
+            "inferred, every linear is 'io' and the layout selects none (exit 2)")
+
+CASES = [
+    pytest.param("pi0", "denoise", "w4a8", id="pi0-denoise-w4a8"),
+    pytest.param("pi0", "loop", "w8a8", id="pi0-loop-w8a8"),
+    pytest.param("pi05", "denoise", "w4a8", id="pi05-denoise-w4a8"),
+    pytest.param("pi05", "loop", "w8a8", id="pi05-loop-w8a8"),
+    pytest.param("smolvla", "denoise", "w8a8", id="smolvla-denoise-w8a8",
+                 marks=pytest.mark.xfail(strict=True, reason=ROPE_SCATTER)),
+    pytest.param("smolvla", "loop", "w8a8", id="smolvla-loop-w8a8",
+                 marks=pytest.mark.xfail(strict=True, reason=STATIC_BATCH)),
+    pytest.param("groot", "denoise", "w8a8", id="groot-denoise-w8a8",
+                 marks=pytest.mark.xfail(strict=True, reason=NO_NOISE)),
+]
+
+_models: dict = {}
+
+
+def _model(name: str):
+    """One build per policy for the session (a build takes 10-30 s); the previous one is dropped."""
+    if name not in _models:
+        _models.clear()
+        policy = rg.POLICIES[name]
+        _models[name] = policy.build(policy.reduced)
+    return _models[name]
+
+
+@pytest.mark.parametrize("name, graph, bits", CASES)
+def test_policy_graph_compiles_with_the_selective_layout(name, graph, bits, tmp_path):
+    policy = rg.POLICIES[name]
+    entry = rg.run_graph(policy, _model(name), policy.reduced, graph, tmp_path, bits=(bits,))
+    assert entry["export"]["vs_eager"]["rel_l2"] < 1e-4, "the exported graph does not match eager PyTorch"
+    assert entry["explain"]["returncode"] == 0, entry["explain"]["table"][-3:]
+    result = entry["compiles"][bits]
+    assert result["returncode"] == 0 and result["via"] == "qvla-compile", result.get("cli_error") or result.get("error")
+    check = result["check"]
+    inventory = check["inventory"]
+    assert inventory["action_mlp"] > 0 and inventory["action_attn"] > 0
+    if graph == "loop":
+        assert inventory["llm_linears"] > 0
+    assert check["passed"], check["failures"]
+    assert check["roles_match"], check["role_mismatches"]
+    assert result["census"]["selected"] == result["census"]["on_integer_kernel"] > 0
+    err = result["vs_float"]["rel_l2"]
+    assert math.isfinite(err) and err < 1.0, f"compiled output error {err} vs float"
+
+
+def test_module_inventory_maps_the_real_module_paths():
+    """The ground-truth mapping itself, on module paths as LeRobot names them."""
+    pi = rg.EXPECTED["pi05"]
+    assert pi("model.paligemma_with_expert.gemma_expert.model.layers.3.self_attn.q_proj") == ("q", "action")
+    assert pi("model.paligemma_with_expert.gemma_expert.model.layers.3.input_layernorm.dense") == ("other", "io")
+    assert pi("model.paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.down_proj") == ("mlp", "llm")
+    assert pi("model.paligemma_with_expert.paligemma.model.vision_tower.vision_model.encoder.layers.0.mlp.fc1") == \
+        ("mlp", "vision")
+    assert pi("model.action_in_proj") == ("other", "action")
+    smol = rg.EXPECTED["smolvla"]
+    assert smol("model.vlm_with_expert.lm_expert.layers.1.self_attn.k_proj") == ("k", "action")
+    assert smol("model.vlm_with_expert.vlm.model.text_model.layers.1.self_attn.v_proj") == ("v", "llm")
+    groot = rg.EXPECTED["groot"]
+    assert groot("model.action_head.model.transformer_blocks.0.attn1.to_out.0") == ("o", "action")
+    assert groot("model.action_head.model.transformer_blocks.2.ff.net.0.proj") == ("mlp", "action")
+    assert groot("model.action_head.vl_self_attention.transformer_blocks.0.attn1.to_k") == ("k", "llm")
+    assert groot("model.backbone.eagle_model.language_model.model.layers.0.self_attn.o_proj") == ("o", "llm")
+    assert groot("model.action_head.model.transformer_blocks.0.norm1.linear") == ("other", "io")
