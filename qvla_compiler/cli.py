@@ -31,6 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-step-scales", action=argparse.BooleanOptionalAction, default=False,
                    help="one static activation scale per denoising step instead of one per layer")
     p.add_argument("--act-percentile", type=float, default=99.9)
+    p.add_argument("--calib-batch", type=int, default=QuantConfig.calib_batch,
+                   help="samples per ORT run during calibration (memory grows with it)")
     p.add_argument("--smooth", type=float, default=0.5, metavar="ALPHA", help="SmoothQuant strength (0 = off)")
     p.add_argument("--rotate", action=argparse.BooleanOptionalAction, default=True,
                    help="rotate O-projection inputs (folded into V and W_o)")
@@ -68,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = _overrides(args.role_override)
     config = QuantConfig(bits=args.bits, layout=args.layout, weight_block=args.weight_block, target=args.target,
                          per_step_scales=args.per_step_scales, act_percentile=args.act_percentile,
-                         smooth=args.smooth, rotate=args.rotate, rotate_block=args.rotate_block, rotate_residual=args.rotate_residual, atm=args.atm, ohb=args.ohb)
+                         smooth=args.smooth, calib_batch=args.calib_batch, rotate=args.rotate, rotate_block=args.rotate_block, rotate_residual=args.rotate_residual, atm=args.atm, ohb=args.ohb)
     model = load_model(args.model)
     if args.explain:
         layers = analyze(model, overrides)

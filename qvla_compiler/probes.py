@@ -5,8 +5,9 @@ outputs). They are measured by temporarily adding the probed values to the graph
 the session is built; the model being compiled never keeps an output it did not have. Results are
 streamed batch by batch to a callback so no activation of the whole buffer is ever held in memory.
 
-Small models go to ORT as bytes; a model with external data or over protobuf's 2 GB limit is
-written to a temporary folder (weights as external data) and loaded from there.
+Small models go to ORT as bytes; a model with external data or over 256 MB is written to a
+temporary folder (weights as external data) and loaded from there, which keeps the compiler's
+peak memory near the model's size plus ORT's own copy.
 """
 
 from __future__ import annotations
@@ -21,7 +22,9 @@ import onnxruntime as ort
 
 from qvla_compiler.calib_buffer import CalibrationBuffer
 
-_PROTO_LIMIT = 2**31 - 2**26
+# Above this, sessions load from a temporary file with external data: handing ORT bytes would
+# hold the model three times at once (ir tensors, the proto, its serialized bytes).
+_IN_MEMORY_LIMIT = 2**28
 
 
 def _needs_files(model: ir.Model) -> bool:
@@ -30,7 +33,7 @@ def _needs_files(model: ir.Model) -> bool:
         if isinstance(v.const_value, ir.ExternalTensor):
             return True
         total += v.const_value.nbytes if v.const_value is not None else 0
-    return total > _PROTO_LIMIT
+    return total > _IN_MEMORY_LIMIT
 
 
 def make_session(model: ir.Model, threads: int = 0, optimized_path: str | None = None,
