@@ -61,7 +61,7 @@ def rollout(env, expert_action, seed: int, mode: str, perturber=None,
     noise_std = rng.uniform(0.1, 0.4) if mode == "noisy" else 0.0
     bursts = _burst_schedule(rng, burst_window) if mode == "burst" else {}
     switch = int(rng.integers(4, burst_window + 5)) if perturber is not None else 0
-    rec = {k: [] for k in ("image", "wrist", "state", "action", "trainable")}
+    rec = {k: [] for k in ("image", "wrist", "state", "action", "trainable", "goal_pos")}
     done = False
     t = 0
     while not done:
@@ -84,6 +84,7 @@ def rollout(env, expert_action, seed: int, mode: str, perturber=None,
         rec["state"].append(obs["state"])
         rec["action"].append(label)
         rec["trainable"].append(trainable)
+        rec["goal_pos"].append(goal_positions(env.unwrapped))
         obs, _, terminated, truncated, info = env.step(np.clip(act, -1.0, 1.0))
         done = terminated or truncated
         t += 1
@@ -93,6 +94,15 @@ def rollout(env, expert_action, seed: int, mode: str, perturber=None,
     out["instruction"] = instruction
     out["task_id"] = int(info["task_id"])
     return out
+
+
+def goal_positions(env) -> np.ndarray:
+    """(6,) float32: the current sub-goal's cube centre and its destination (plate, bin or cube).
+
+    Privileged information (not in the observation), recorded only as an auxiliary training target.
+    """
+    goal = next((g for g in env.subgoals if not env.subgoal_holds(g)), env.subgoals[-1])
+    return np.concatenate([env.object_pos(goal.obj), env.object_pos(goal.target)]).astype(np.float32)
 
 
 def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0,
@@ -117,7 +127,7 @@ def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0,
     suite_idx = SUITES.index(suite)
     n_tasks = len(suite_instructions(suite))
     steps: dict[str, list] = {k: [] for k in ("image", "wrist", "state", "action", "trainable",
-                                              "episode", "step", "task", "suite")}
+                                              "goal_pos", "episode", "step", "task", "suite")}
     instructions: list[str] = []
     failed = 0
     episode = 0
@@ -136,7 +146,7 @@ def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0,
                 failed += 1
                 continue
             n = len(ep["action"])
-            for k in ("image", "wrist", "state", "action", "trainable"):
+            for k in ("image", "wrist", "state", "action", "trainable", "goal_pos"):
                 steps[k].append(ep[k])
             steps["episode"].append(np.full(n, episode, np.int32))
             steps["step"].append(np.arange(n, dtype=np.int32))

@@ -40,12 +40,13 @@ class DemoDataset:
         if not files:
             raise ValueError("no demonstration files found")
         tok = default_tokenizer()
-        parts = {k: [] for k in ("image", "wrist", "state", "action", "trainable", "episode", "step")}
+        parts = {k: [] for k in ("image", "wrist", "state", "action", "trainable", "episode", "step", "goal_pos")}
         tokens_per_ep: list[np.ndarray] = []
         ep_offset = 0
         for f in sorted(files):
             with np.load(f) as d:
                 keys = ["image", "state", "action", "trainable", "episode", "step"] + (["wrist"] if use_wrist else [])
+                keys += ["goal_pos"] if "goal_pos" in d.files else []
                 for k in keys:
                     parts[k].append(d[k])
                 parts["episode"][-1] = parts["episode"][-1].astype(np.int64) + ep_offset
@@ -58,6 +59,8 @@ class DemoDataset:
         self.trainable = np.concatenate(parts["trainable"]).astype(bool)
         self.episode = np.concatenate(parts["episode"])
         self.ep_tokens = np.stack(tokens_per_ep)
+        has_goal = len(parts["goal_pos"]) == len(parts["action"])
+        self.goal_pos = np.concatenate(parts["goal_pos"]).astype(np.float32) if has_goal else None
         self.horizon = horizon
         n = len(self.action)
         # chunk[i, j] = i + j if that step is in the same episode, else the episode's last step
@@ -95,6 +98,8 @@ class DemoDataset:
         }
         if self.wrist is not None:
             out["wrist"] = _augment(self.wrist[i], rng, shift)
+        if self.goal_pos is not None:
+            out["goal_pos"] = torch.from_numpy(self.goal_pos[i])
         return out
 
 
@@ -109,8 +114,26 @@ def _augment(images: np.ndarray, rng: np.random.Generator, shift: int) -> torch.
     return torch.stack([padded[k, :, dy[k]:dy[k] + h, dx[k]:dx[k] + w] for k in range(b)])
 
 
-def flow_matching_loss(model: VLA, batch: dict, flow_samples: int, gen: torch.Generator) -> torch.Tensor:
+class GoalHead(torch.nn.Module):
+    """Auxiliary training-only readout: the current sub-goal's cube and destination positions
+    (privileged, from the simulator) regressed from the backbone's state-token feature. It gives
+    the vision/language grounding a dense signal; it is not part of the policy or its export."""
+
+    def __init__(self, dim: int, mean: np.ndarray, std: np.ndarray):
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(dim, dim), torch.nn.GELU(), torch.nn.Linear(dim, len(mean)))
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+
+    def loss(self, context: torch.Tensor, goal_pos: torch.Tensor) -> torch.Tensor:
+        pred = self.net(context[:, -1]).float()
+        return ((pred - (goal_pos - self.mean) / self.std) ** 2).mean()
+
+
+def flow_matching_loss(model: VLA, batch: dict, flow_samples: int, gen: torch.Generator,
+                       goal_head: GoalHead | None = None, aux_weight: float = 0.0) -> torch.Tensor:
     context = model.encode(batch["image"], batch["tokens"], batch["state"], batch.get("wrist"))
+    aux = goal_head.loss(context, batch["goal_pos"]) if goal_head is not None and aux_weight > 0 else None
     a = model.normalize_actions(batch["actions"])
     mask = batch["mask"]
     if flow_samples > 1:
@@ -125,7 +148,8 @@ def flow_matching_loss(model: VLA, batch: dict, flow_samples: int, gen: torch.Ge
     x_t = (1.0 - tt) * noise + tt * a
     v = model.velocity(x_t, t, context).float()
     err = ((v - (a - noise)) ** 2).mean(-1)
-    return (err * mask).sum() / mask.sum().clamp_min(1.0)
+    loss = (err * mask).sum() / mask.sum().clamp_min(1.0)
+    return loss if aux is None else loss + aux_weight * aux
 
 
 def lr_at(step: int, total: int, peak: float, warmup: int, floor: float = 0.05) -> float:
@@ -171,13 +195,19 @@ def train(args) -> Path:
     ema = copy.deepcopy(model).eval()
     for p in ema.parameters():
         p.requires_grad_(False)
-    opt = torch.optim.AdamW(_param_groups(model, args.weight_decay), lr=args.lr, betas=(0.9, 0.95))
+    goal_head = None
+    if data.goal_pos is not None and args.aux_weight > 0:
+        goal_head = GoalHead(cfg.llm_dim, data.goal_pos.mean(0), np.maximum(data.goal_pos.std(0), 1e-3))
+    params = torch.nn.ModuleList([model] + ([goal_head] if goal_head is not None else []))
+    opt = torch.optim.AdamW(_param_groups(params, args.weight_decay), lr=args.lr, betas=(0.9, 0.95))
     rng = np.random.default_rng(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
     step = 0
     if resume:
         model.load_state_dict(resume["model"])
         ema.load_state_dict(resume["ema"])
+        if goal_head is not None and resume.get("goal_head"):
+            goal_head.load_state_dict(resume["goal_head"])
         opt.load_state_dict(resume["optimizer"])
         step = resume["step"]
         rng.bit_generator.state = resume["np_rng"]
@@ -205,7 +235,8 @@ def train(args) -> Path:
     def save() -> None:
         tmp = run / "last.pt.tmp"
         torch.save({"config": cfg.to_dict(), "model": model.state_dict(), "ema": ema.state_dict(),
-                    "optimizer": opt.state_dict(), "step": step, "np_rng": rng.bit_generator.state,
+                    "optimizer": opt.state_dict(), "step": step,
+                    "goal_head": goal_head.state_dict() if goal_head is not None else None, "np_rng": rng.bit_generator.state,
                     "torch_rng": gen.get_state(), "torch_global_rng": torch.get_rng_state(),
                     "args": vars(args)}, tmp)
         os.replace(tmp, last_path)
@@ -221,10 +252,10 @@ def train(args) -> Path:
             g["lr"] = lr
         batch = data.batch(rng, args.batch, args.shift)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
-            loss = flow_matching_loss(model, batch, args.flow_samples, gen)
+            loss = flow_matching_loss(model, batch, args.flow_samples, gen, goal_head, args.aux_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        torch.nn.utils.clip_grad_norm_(params.parameters(), 1.0)
         opt.step()
         with torch.no_grad():
             decay = min(args.ema, (1 + step) / (10 + step))
@@ -257,6 +288,8 @@ def main(argv=None) -> int:
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--ema", type=float, default=0.999)
     p.add_argument("--shift", type=int, default=2, help="random image shift augmentation (pixels)")
+    p.add_argument("--aux-weight", type=float, default=1.0,
+                   help="weight of the auxiliary goal-position loss (needs goal_pos in the demos; 0: off)")
     p.add_argument("--wrist", action="store_true", help="also feed the wrist camera")
     p.add_argument("--init", default="", help="warm-start weights from this checkpoint (new runs only)")
     p.add_argument("--config", default="", help="JSON overrides of VLAConfig fields")
