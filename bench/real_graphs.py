@@ -2,10 +2,13 @@
 
 For each policy this script
 1. builds the LeRobot model from config objects only (no hub, no tokenizer: token ids are fed
-   directly), at a reduced depth and small vocabulary, or at the default size (`--full`);
+   directly), at a reduced depth and small vocabulary, or with the action expert at its default
+   size (`--full`, denoise graph only);
 2. exports two graphs with the dynamo exporter: the one-step denoise graph (the action head given
    the backbone's prefix K/V or features as inputs) and the full sampling loop (all Euler steps
-   unrolled) and checks each against eager PyTorch in ONNX Runtime;
+   unrolled) and checks each against eager PyTorch in ONNX Runtime. The batch axis is dynamic;
+   where torch.export specializes it (model code looping over the batch) the graph is exported at
+   batch 1, as a deployment would have it, and weights go to external data past 2 GB;
 3. runs `qvla-compile --explain`, then compiles at w8a8 and w4a8 with the default layout
    (llm+dit-mlp) on a calibration buffer of random inputs;
 4. checks the compile report against the module inventory: each linear's module path is read
@@ -1107,12 +1110,17 @@ def run_graph(policy: Policy, model, scale: Scale, graph: str, workdir: Path, bi
         result = {k: run[k] for k in ("returncode", "seconds", "peak_rss_mb")}
         result["via"] = "qvla-compile"
         if run["returncode"] != 0 and not entry["export"]["dynamic_batch"]:
-            # qvla-compile feeds calibration batches of 8; a batch-1 graph needs calib_batch=1,
-            # which only the Python API exposes. Recorded as a CLI failure, compiled through the API.
+            # By default qvla-compile feeds calibration batches of 8; a batch-1 graph needs batches
+            # of 1: `--calib-batch 1` where the CLI has it, else the Python API's calib_batch.
             result["cli_error"] = run["output"].strip().splitlines()[-3:]
-            run = run_api_compile(onnx_path, calib, out, b, report_path, calib_batch=1)
+            if _cli_has_option("--calib-batch"):
+                run = run_cli([str(onnx_path), "--calib", str(calib), "-o", str(out), "--bits", b, "--report",
+                               str(report_path), "--calib-batch", "1"])
+                result["via"] = "qvla-compile --calib-batch 1"
+            else:
+                run = run_api_compile(onnx_path, calib, out, b, report_path, calib_batch=1)
+                result["via"] = "compile_model(QuantConfig(calib_batch=1))"
             result.update({k: run[k] for k in ("returncode", "seconds", "peak_rss_mb")})
-            result["via"] = "compile_model(QuantConfig(calib_batch=1))"
         if run["returncode"] != 0 or not report_path.exists():
             result["error"] = run["output"].strip().splitlines()[-20:]
             entry["compiles"][b] = result
@@ -1127,6 +1135,10 @@ def run_graph(policy: Policy, model, scale: Scale, graph: str, workdir: Path, bi
         result["output_bytes"] = _file_bytes(out)
         entry["compiles"][b] = result
     return entry
+
+
+def _cli_has_option(option: str) -> bool:
+    return option in run_cli(["--help"])["output"]
 
 
 def _file_bytes(path: Path) -> int:
@@ -1185,37 +1197,103 @@ def save_results(update: dict, path: Path = RESULTS / "real_graphs.json") -> dic
     return data
 
 
+# Causes recognized in a result, so the report says why a graph is not handled (each test reads the
+# recorded data; none is asserted by hand).
+def _known_causes(name: str, graph: str, entry: dict, result: dict) -> list[str]:
+    causes = []
+    mismatches = result.get("check", {}).get("role_mismatches", [])
+    if name == "smolvla" and any(m["module"].endswith(("q_proj", "k_proj")) and m["found"].endswith("/other")
+                                 for m in mismatches):
+        causes.append("SmolVLA's RoPE (`apply_rope`) writes both halves into `torch.empty_like(x)`, which exports "
+                      "as ScatterND; find_layer_roles does not walk through ScatterND from the QK^T MatMul, so "
+                      "q_proj/k_proj are `other` (the expert's stay float by luck; the VLM's are not quantized).")
+    if any(m["module"].endswith(("k_proj", "v_proj")) and m["expected"].startswith("llm/") and m["found"] == "llm/other"
+           and m["module"].rsplit(".self_attn", 1)[0].endswith(f"layers.{(entry['scale']['llm_layers'] or 16) - 1}")
+           for m in mismatches):
+        causes.append("The last VLM layer's k_proj/v_proj only feed the expert's cross-attention k_proj/v_proj "
+                      "(SmolVLA projects the VLM's K/V cache again), never an attention of their own: `other`, "
+                      "so not quantized.")
+    if result.get("via", "qvla-compile") != "qvla-compile":
+        causes.append("torch.export specialized the batch axis (SmolVLM's vision embeddings loop over the batch in "
+                      "Python), so the graph has a static batch of 1; qvla-compile feeds calibration batches of 8 "
+                      "and dies in ONNX Runtime (exit 1, traceback) instead of using the model's batch or saying so in "
+                      f"one line. Compiled with `{result['via']}` instead.")
+    if any("selects none" in line for line in result.get("error", [])):
+        causes.append("No image (rank 4/5) or token input: the graph's conditioning is a float feature input, so no "
+                      "noise input is inferred, every linear is region `io` and the layout selects none (exit 2). "
+                      "find_layer_roles(noise_input=) would fix it but neither the CLI nor compile_model passes it.")
+    return causes
+
+
 def results_table(data: dict) -> str:
+    env = data.get("environment", {})
     lines = ["# Real VLA graphs through qvla-compile", "",
-             "Written by `bench/real_graphs.py` (see its docstring for the method). Random weights; errors are the",
-             "compiled graph's actions vs the float graph's on held-out random inputs (relative L2; `on calib`: on the",
-             "calibration samples themselves). `check` = every LLM",
-             "linear and action-expert MLP quantized on an integer kernel, every action q/k/v/o float, nothing",
-             "else quantized; `roles exact` = every linear's role/region equals the module inventory's.", "",
-             "| policy | size | graph | linears (llm / action mlp / action attn) | bits | check | rel err | on calib | compile s | peak MB | onnx MB |",
+             "Written by `bench/real_graphs.py` (method in its docstring); do not edit by hand. LeRobot "
+             f"{env.get('lerobot')}, transformers {env.get('transformers')}, torch {env.get('torch')}, onnxruntime "
+             f"{env.get('onnxruntime')}. Random weights, built offline.", "",
+             "- `reduced`: 2 LLM and 2 expert layers (GR00T: select_layer 2, 2 DiT blocks), 1 vision layer, vocabulary "
+             "1024, 2 Euler steps; widths, heads, KV heads and head dims at the default.",
+             "- `full`: the denoise graph with the action expert at its default depth and size (pi0/pi0.5: Gemma 300M, "
+             "18 layers; SmolVLA: 16 layers, 720 wide); the backbone enters as its K/V, so its depth does not change "
+             "the graph.",
+             "- `check`: every LLM linear and action-expert MLP quantized on an integer kernel, every action q/k/v/o "
+             "float, nothing else quantized (the issue's checks). `roles exact`: every linear's role and region equal "
+             "the module inventory's (module path from `pkg.torch.onnx.name_scopes`).",
+             "- `rel err`: relative L2 of the compiled graph's output vs the float graph's on 4 held-out random "
+             "inputs; `on calib`: on the 8 calibration samples. `peak MB`: the compiler process's VmHWM.", "",
+             "| policy | size | graph | linears (llm / action mlp / action attn) | bits | check | rel err | on calib "
+             "| compile s | peak MB | onnx MB |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    notes: dict[tuple, list[str]] = {}  # (graph, lines) -> the bits they hold for
+    roles = []
     for name, scales in data.get("policies", {}).items():
         for scale, graphs in scales.items():
             for graph, entry in graphs.items():
+                where = f"{name} {scale} {graph}"
                 if "compiles" not in entry:
-                    lines.append(f"| {name} | {scale} | {graph} | - | - | not run: {entry.get('error', '?')} | | | | | |")
+                    lines.append(f"| {name} | {scale} | {graph} | - | - | not run | | | | | |")
+                    notes.setdefault((where, (entry.get("error", "unknown error"),)), [])
                     continue
+                size = f"{entry['onnx_bytes'] / 2**20:.0f}" + (" (external data)" if entry["export"]["external_data"] else "")
                 for b, c in entry["compiles"].items():
+                    causes = _known_causes(name, graph, entry, c)
                     if "check" not in c:
                         lines.append(f"| {name} | {scale} | {graph} | - | {b} | compile failed (exit {c['returncode']}) "
-                                     f"| | | {c['seconds']} | {c['peak_rss_mb']} | {entry['onnx_bytes'] / 2**20:.0f} |")
+                                     f"| | | {c['seconds']} | {c['peak_rss_mb']} | {size} |")
+                        text = (f"exit {c['returncode']}: `{(c.get('error') or ['?'])[-1]}`", *causes)
+                        notes.setdefault((where, text), []).append(b)
                         continue
-                    inv = c["check"]["inventory"]
-                    chk = c["check"]
+                    chk, inv = c["check"], c["check"]["inventory"]
                     status = "pass" if chk["passed"] else f"FAIL ({len(chk['failures'])} linears)"
-                    status += "; roles exact" if chk.get("roles_match", not chk["role_mismatches"]) else \
-                        f"; {len(chk['role_mismatches'])} roles differ"
-                    if c.get("via", "qvla-compile") != "qvla-compile":
-                        status += "; CLI failed, compiled via API"
+                    status += "; roles exact" if chk["roles_match"] else f"; {len(chk['role_mismatches'])} roles differ"
+                    if c["via"] != "qvla-compile":
+                        status += f"; default CLI failed, compiled with `{c['via']}`"
                     lines.append(f"| {name} | {scale} | {graph} | {inv['llm_linears']} / {inv['action_mlp']} / "
                                  f"{inv['action_attn']} | {b} | {status} | {c['vs_float']['rel_l2']:.3g} | "
-                                 f"{c.get('vs_float_on_calib', {}).get('rel_l2', float('nan')):.3g} | {c['seconds']} "
-                                 f"| {c['peak_rss_mb']} | {entry['onnx_bytes'] / 2**20:.0f} |")
+                                 f"{c['vs_float_on_calib']['rel_l2']:.3g} | {c['seconds']} | {c['peak_rss_mb']} | {size} |")
+                    if b == next(iter(entry["compiles"])):
+                        roles.append(f"| {name} | {scale} | {graph} | {entry['model']['parameters'] / 1e6:.0f}M | "
+                                     f"{entry['export']['export_seconds']} | {entry['export']['vs_eager']['rel_l2']:.1e} | "
+                                     + ", ".join(f"{k} {v}" for k, v in c["roles"].items()) + " |")
+                    if not chk["passed"] or not chk["roles_match"] or causes:
+                        summary = {}
+                        for m in chk["role_mismatches"]:
+                            key = f"{m['module'].split('.layers.')[0].rsplit('.', 1)[-1]} {m['module'].rsplit('.', 1)[-1]}: " \
+                                  f"expected {m['expected']}, found {m['found']}"
+                            summary[key] = summary.get(key, 0) + 1
+                        text = (f"{len(chk['failures'])} check failures, {len(chk['role_mismatches'])} role mismatches"
+                                + (f" ({'; '.join(f'{k} x{v}' for k, v in summary.items())})" if summary else ""),
+                                *(f"failing: {f}" for f in chk["failures"][:6]), *causes)
+                        notes.setdefault((where, text), []).append(b)
+    lines += ["", "## Roles found (first bits of each graph)", "",
+              "| policy | size | graph | parameters | export s | export vs eager | region/role counts |",
+              "|---|---|---|---|---|---|---|", *roles]
+    lines += ["", "## Not handled, and why", ""]
+    for (where, text), bits in notes.items():
+        lines.append(f"- **{where}{' ' + ', '.join(bits) if bits else ''}**: {text[0]}")
+        lines += [f"  - {t}" for t in text[1:]]
+    if not notes:
+        lines.append("Every graph passes every check.")
     return "\n".join(lines) + "\n"
 
 
