@@ -945,9 +945,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def _log_termination(signum, frame):
+    log(f"terminated by signal {signum}; rerun the same command with --resume to continue")
+    raise SystemExit(128 + signum)
+
+
 def main(argv=None) -> int:
+    import signal
+
     args = parse_args(argv)
     b = Bench(args)
+    if __name__ == "__main__":  # a background run says why it stopped
+        for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
+            signal.signal(sig, _log_termination)
     log(args.command)
     for name, fn in (("export", stage_export), ("calib", stage_calib), ("compile", stage_compile),
                      ("latency", stage_latency_all), ("scale", stage_scale), ("eval", stage_eval), ("report", stage_report)):
