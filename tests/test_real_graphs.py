@@ -31,7 +31,7 @@ if _reason:
     pytest.skip(_reason, allow_module_level=True)
 
 ROPE_SCATTER = ("SmolVLA's RoPE writes halves into torch.empty_like (ScatterND): q_proj/k_proj are not traced "
-                "to QK^T and come out 'other' (repro: rope_scatter in the bench README)")
+                "to QK^T and come out 'other'")
 STATIC_BATCH = ("SmolVLM's vision embeddings loop over the batch, so the export has a static batch of 1 and "
                 "qvla-compile feeds calibration batches of 8 (ORT error); and the last VLM layer's k/v_proj feed "
                 "only the expert's k/v_proj, so they are 'other' and stay float")
@@ -44,11 +44,11 @@ CASES = [
     pytest.param("pi05", "denoise", "w4a8", id="pi05-denoise-w4a8"),
     pytest.param("pi05", "loop", "w8a8", id="pi05-loop-w8a8"),
     pytest.param("smolvla", "denoise", "w8a8", id="smolvla-denoise-w8a8",
-                 marks=pytest.mark.xfail(strict=True, reason=ROPE_SCATTER)),
+                 marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=ROPE_SCATTER)),
     pytest.param("smolvla", "loop", "w8a8", id="smolvla-loop-w8a8",
-                 marks=pytest.mark.xfail(strict=True, reason=STATIC_BATCH)),
+                 marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=STATIC_BATCH)),
     pytest.param("groot", "denoise", "w8a8", id="groot-denoise-w8a8",
-                 marks=pytest.mark.xfail(strict=True, reason=NO_NOISE)),
+                 marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=NO_NOISE)),
 ]
 
 _models: dict = {}
