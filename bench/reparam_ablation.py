@@ -65,7 +65,10 @@ def main(argv=None) -> int:
                 print(f"{bits:6} {name:40} {err if err is None else round(err, 5)}", flush=True)
     write_text_atomic(args.out, json.dumps({"command": command, "heldout_samples": int(reference.shape[0]), "rows": rows}, indent=1))
     lines = [f"Command: `{command}`", "", "| bits | options | flags | rel. action error (held-out) |", "|---|---|---|---|"]
-    lines += [f"| {r['bits']} | {r['options']} | `{r['flags']}` | {r['rel_error'] if r['rel_error'] is None else f'{r['rel_error']:.4f}'} |" for r in rows]
+    def cell(err):
+        return "failed" if err is None else f"{err:.4f}"
+
+    lines += [f"| {r['bits']} | {r['options']} | `{r['flags']}` | {cell(r['rel_error'])} |" for r in rows]
     write_text_atomic(Path(args.out).with_suffix(".md"), "\n".join(lines) + "\n")
     return 0
 

@@ -71,7 +71,7 @@ def rotate_residual_streams(model: ir.Model, layers: list[LinearLayer], selected
 def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[LinearLayer],
                    buffer: CalibrationBuffer | None, config: QuantConfig) -> dict[str, dict]:
     transforms = {l.name: {"smoothed": False, "rotated": False} for l in selected}
-    if buffer is None or (config.smooth <= 0 and not config.rotate):
+    if buffer is None or (config.smooth <= 0 and not config.rotate and not config.rotate_residual):
         return transforms
     if config.rotate_residual:
         on_stream, why = rotate_residual_streams(model, layers, selected, buffer)
