@@ -190,7 +190,11 @@ def install_openpi_gemma() -> None:
     building: list = []
     decoder_init, model_init = mg.GemmaDecoderLayer.__init__, mg.GemmaModel.__init__
 
+    stock_norm = mg.GemmaRMSNorm
+
     def make_norm(dim, eps=1e-6):
+        if not building:  # built outside a Gemma layer/model: the stock norm
+            return stock_norm(dim, eps=eps)
         config = building[-1]
         cond_dim = getattr(config, "adarms_cond_dim", None) if getattr(config, "use_adarms", False) else None
         return GemmaAdaNorm(dim, eps=eps, cond_dim=cond_dim)
