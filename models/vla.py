@@ -46,6 +46,10 @@ class VLAConfig:
     vision_layers: int = 2
     vision_heads: int = 4
     vision_mlp: int = 512
+    # >0: a small convolutional stem of this many channels (3x3 conv, 3x3 stride-2 conv, GELU)
+    # before the patch embedding, which then patchifies the half-resolution map with
+    # patch_size/2. Same 64 tokens; a stronger bias for locating small objects. 0: plain ViT.
+    vision_stem: int = 0
     llm_dim: int = 256
     llm_layers: int = 4
     llm_heads: int = 4
@@ -64,6 +68,8 @@ class VLAConfig:
         self.drop_state_dims = tuple(int(i) for i in self.drop_state_dims)
         if any(not 0 <= i < self.state_dim for i in self.drop_state_dims):
             raise ValueError(f"drop_state_dims {self.drop_state_dims} out of range for state_dim {self.state_dim}")
+        if self.vision_stem and self.patch_size % 2:
+            raise ValueError(f"vision_stem needs an even patch_size, got {self.patch_size}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         for dim, heads, name in ((self.vision_dim, self.vision_heads, "vision"),
@@ -180,7 +186,14 @@ class VisionEncoder(nn.Module):
     def __init__(self, cfg: VLAConfig):
         super().__init__()
         d = cfg.vision_dim
-        self.patch_embed = nn.Conv2d(3, d, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        if cfg.vision_stem:
+            c = cfg.vision_stem
+            self.stem = nn.Sequential(nn.Conv2d(3, c, 3, padding=1), nn.GELU(),
+                                      nn.Conv2d(c, c, 3, stride=2, padding=1), nn.GELU())
+            self.patch_embed = nn.Conv2d(c, d, kernel_size=cfg.patch_size // 2, stride=cfg.patch_size // 2)
+        else:
+            self.stem = nn.Identity()
+            self.patch_embed = nn.Conv2d(3, d, kernel_size=cfg.patch_size, stride=cfg.patch_size)
         self.pos_embed = nn.Parameter(torch.randn(1, cfg.num_patches, d) * 0.02)
         self.layers = nn.ModuleList(VisionLayer(d, cfg.vision_heads, cfg.vision_mlp)
                                     for _ in range(cfg.vision_layers))
@@ -188,7 +201,7 @@ class VisionEncoder(nn.Module):
         self.proj = nn.Linear(d, cfg.llm_dim)
 
     def forward(self, image):
-        x = self.patch_embed(image * 2.0 - 1.0).flatten(2).transpose(1, 2) + self.pos_embed
+        x = self.patch_embed(self.stem(image * 2.0 - 1.0)).flatten(2).transpose(1, 2) + self.pos_embed
         for layer in self.layers:
             x = layer(x)
         return self.proj(self.norm(x))

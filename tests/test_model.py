@@ -134,6 +134,12 @@ def test_more_euler_steps_export_and_run(tmp_path, steps):
     assert vla_export.check_onnx(model, path, steps=steps) <= 1e-4
 
 
+def test_conv_stem_option_exports(tmp_path):
+    model = random_model(tiny_config(vision_stem=8))
+    path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=True)
+    assert vla_export.check_onnx(model, path) <= 1e-4
+
+
 def test_wrist_view_is_an_extra_input(tmp_path):
     model = random_model(tiny_config(use_wrist=True))
     path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=True)
