@@ -110,11 +110,12 @@ def run_onnx(path, inputs: dict[str, torch.Tensor]) -> np.ndarray:
 @pytest.mark.parametrize("legacy", [False, True], ids=["dynamo", "legacy"])
 def test_export_matches_pytorch(tmp_path, legacy):
     model = random_model(tiny_config())
-    path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=legacy)
+    steps = 2  # fewer unrolled DiT copies keep the dynamo export quick; 8/16 steps are tested below
+    path = vla_export.export_onnx(model, tmp_path / "vla.onnx", steps=steps, legacy=legacy)
     assert not [p for p in tmp_path.iterdir() if p.name != "vla.onnx"], "temp file left behind"
     ex = vla_export.example_inputs(model, batch=3, seed=5)  # batch differs from the export's 2
     with torch.no_grad():
-        ref = model.sample(ex["image"], ex["tokens"], ex["state"], ex["noise"]).numpy()
+        ref = model.sample(ex["image"], ex["tokens"], ex["state"], ex["noise"], steps=steps).numpy()
     out = run_onnx(path, ex)
     assert out.shape == (3, model.cfg.horizon, 4)
     assert np.max(np.abs(out - ref)) <= 1e-4 * np.max(np.abs(ref))
