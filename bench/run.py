@@ -791,8 +791,8 @@ def markdown(summary: dict) -> str:
     L += ["", "## Deployment (ONNX Runtime CPU)", "",
           "Quantized parts: the weights of the linears quantized (report-marked for qvla rows; for ORT's baselines the "
           "MatMuls their tools quantized), FP32 = 4KN (+4N bias), quantized = integer weights (INT4 = 0.5 byte) + scales "
-          "+ zero points (+ float bias). Model = all initializers as stored. Latency: median chunk latency over the "
-          "interleaved calls as a ratio to FP32 with the same steps (ms in brackets). Census: selected linears on an "
+          "+ zero points (+ float bias). Model = all initializers as stored (x FP16 = against the FP32 model's "
+          "bytes / 2). Latency: median chunk latency over the interleaved calls as a ratio to FP32 with the same steps (ms in brackets). Census: selected linears on an "
           "integer kernel / selected (qvla report; per unrolled node), or for ORT baselines quantized weights on an "
           "integer kernel / quantized weights, from ORT's optimized graph.", "",
     ]
@@ -801,7 +801,7 @@ def markdown(summary: dict) -> str:
         L += [f"**Caveat:** the latency stage ran with a 1-minute load average of {load[0]:.2f} on {os.cpu_count()} cores "
               "(other jobs running); the timings are interleaved so the ratios share the load, but the 2-thread "
               "numbers compete for cores and are not representative of an idle machine.", ""]
-    L += ["| config | quant. parts MB (x FP32, x FP16) | model MB (x FP32) | latency 1T | latency 2T | compile s | census |",
+    L += ["| config | quant. parts MB (x FP32, x FP16) | model MB (x FP32, x FP16) | latency 1T | latency 2T | compile s | census |",
           "|---|---|---|---|---|---|---|"]
     fp32_bytes = next(((c["compile"] or {}).get("bytes", {}).get("model_bytes") for c in summary["configs"]
                        if c["name"] == "fp32"), None)
@@ -812,7 +812,8 @@ def markdown(summary: dict) -> str:
         parts = "-" if not qp else (f"{qp / 1e6:.2f} ({by['quantized_parts_vs_fp32']:.3f}, "
                                     f"{by['quantized_parts_vs_fp16']:.3f})")
         mb = by.get("model_bytes")
-        model = "-" if mb is None else f"{mb / 1e6:.2f} ({mb / fp32_bytes:.3f})" if fp32_bytes else f"{mb / 1e6:.2f}"
+        model = "-" if mb is None else (f"{mb / 1e6:.2f} ({mb / fp32_bytes:.3f}, {2 * mb / fp32_bytes:.3f})" if fp32_bytes
+                                        else f"{mb / 1e6:.2f}")
         lats = []
         for t in ("1", "2"):
             r = c["latency"].get(t)
