@@ -320,6 +320,23 @@ FULL = Scale(llm_layers=1, expert_layers=None, vision_layers=1, vocab=1024, imag
 # ----------------------------------------------------------------------------------------------
 
 
+def randomize_norms(model, seed: int = 0, std: float = 0.1):
+    """Random init leaves every norm's affine weight at its constant default (ones, or zeros for
+    Gemma's 1 + w), so all norms of a graph hold one identical tensor, which dedup merges into a
+    single shared initializer: nothing a trained policy has, and it stops smoothing from folding
+    into them. Each norm parameter gets N(0, std) added."""
+    import torch
+
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for module in model.modules():
+            if "norm" not in type(module).__name__.lower():
+                continue
+            for param in module.parameters(recurse=False):
+                param.add_(torch.randn(param.shape, generator=gen) * std)
+    return model
+
+
 @contextlib.contextmanager
 def _patched(obj, name, value):
     old = getattr(obj, name)
@@ -379,7 +396,7 @@ def build_pi(kind: str, scale: Scale, seed: int = 0):
     torch.manual_seed(seed)
     with _patched(mod, "get_gemma_config", gemma_config), _patched(mod, "CONFIG_MAPPING", Mapping()):
         model = core(config)
-    return model.float().eval()
+    return randomize_norms(model.float().eval(), seed)
 
 
 class PiDenoiseStep:
@@ -525,7 +542,7 @@ def build_smolvla(scale: Scale, seed: int = 0):
     torch.manual_seed(seed)
     with _patched(swe, "AutoConfig", auto_config), _patched(swe, "AutoProcessor", auto_processor):
         model = VLAFlowMatching(config)
-    return model.float().eval()
+    return randomize_norms(model.float().eval(), seed)
 
 
 class SmolDenoiseStep:
@@ -681,7 +698,7 @@ def build_groot(scale: Scale, seed: int = 0):
     with contextlib.redirect_stdout(io.StringIO()), _patched(groot_n1, "ensure_eagle_cache_ready", lambda *a: None), \
             _patched(groot_n1, "AutoConfig", auto_config), _patched(groot_n1, "AutoModel", auto_model):
         model = groot_n1.GR00TN15(config, local_model_path="")
-    return model.float().eval()
+    return randomize_norms(model.float().eval(), seed)
 
 
 class GrootDenoiseStep:
@@ -1290,7 +1307,7 @@ def results_table(data: dict) -> str:
                                 *(f"failing: {f}" for f in chk["failures"][:6]), *causes)
                         notes.setdefault((where, text), []).append(b)
     lines += ["", "## Roles found (first bits of each graph)", "",
-              "| policy | size | graph | parameters | export s | export vs eager | region/role counts |",
+              "| policy | size | graph | built model params | export s | export vs eager | region/role counts |",
               "|---|---|---|---|---|---|---|", *roles]
     lines += ["", "## Not handled, and why", ""]
     for (where, text), bits in notes.items():
