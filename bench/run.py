@@ -112,7 +112,7 @@ def read_json(path: Path) -> dict | None:
 
 
 def write_json(path: Path, payload: dict) -> None:
-    from qvla_compiler.runtime.evaluate import write_json_atomic
+    from qvla_compiler.atomic import write_json_atomic
 
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, payload)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import tempfile
 from collections.abc import Iterator
@@ -37,3 +38,16 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+def write_json_atomic(path: str | os.PathLike, payload: dict) -> None:
+    """`payload` as indented JSON with a trailing newline, all or nothing."""
+    write_text_atomic(path, json.dumps(payload, indent=2) + "\n")
+
+
+def save_npz_atomic(path: str | os.PathLike, arrays: dict) -> None:
+    """`arrays` as an uncompressed .npz, all or nothing."""
+    import numpy as np
+
+    with atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)

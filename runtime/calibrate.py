@@ -14,13 +14,12 @@ Exit status: 0 on success; 2 with one line on stderr for bad input.
 
 from __future__ import annotations
 
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from qvla_compiler.atomic import save_npz_atomic
 from qvla_compiler.errors import QvlaInputError
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
 from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
@@ -75,17 +74,6 @@ def select_samples(feeds: list[dict[str, np.ndarray]], samples: int, seed: int) 
     return {k: np.concatenate([feeds[i][k] for i in idx], axis=0) for k in feeds[0]}
 
 
-def save_npz_atomic(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.resolve().parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def run(args) -> int:

@@ -15,15 +15,13 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
-import json
-import os
 import platform
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from qvla_compiler.atomic import write_json_atomic
 from qvla_compiler.errors import QvlaInputError
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
 from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
@@ -91,18 +89,6 @@ def _rate(successes: int, episodes: int) -> dict:
             "success_rate": successes / episodes if episodes else 0.0, "ci95": [low, high]}
 
 
-def write_json_atomic(path: str | os.PathLike, payload: dict) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.resolve().parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: OnnxPolicy | None = None,
