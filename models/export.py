@@ -14,12 +14,13 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from qvla_compiler.atomic import atomic_path
 
 from .vla import VLA, ExportPolicy, load_checkpoint
 
@@ -61,14 +62,12 @@ def export_onnx(model: VLA, path: str | Path, steps: int | None = None, legacy: 
     names = input_names(model)
     ex = example_inputs(model)
     args = tuple(ex[n] for n in names)
-    fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=path.parent, prefix=f".{path.stem}.")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if legacy:
                 torch.onnx.export(
-                    policy, args, tmp, dynamo=False, opset_version=opset,
+                    policy, args, str(tmp), dynamo=False, opset_version=opset,
                     input_names=names, output_names=["actions"],
                     dynamic_axes={n: {0: "batch"} for n in names + ["actions"]})
             else:
@@ -78,11 +77,7 @@ def export_onnx(model: VLA, path: str | Path, steps: int | None = None, legacy: 
                     policy, args, dynamo=True, opset_version=opset, input_names=names,
                     output_names=["actions"], dynamic_shapes=dyn, optimize=True,
                     verbose=False)
-                onnx_program.save(tmp, external_data=False)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+                onnx_program.save(str(tmp), external_data=False)
     return path
 
 
