@@ -1241,8 +1241,8 @@ def _known_causes(name: str, graph: str, entry: dict, result: dict) -> list[str]
                       f"one line. Compiled with `{result['via']}` instead.")
     if any("selects none" in line for line in result.get("error", [])):
         causes.append("No image (rank 4/5) or token input: the graph's conditioning is a float feature input, so no "
-                      "noise input is inferred, every linear is region `io` and the layout selects none (exit 2). "
-                      "find_layer_roles(noise_input=) would fix it but neither the CLI nor compile_model passes it.")
+                      "noise input is inferred, every linear is region `io` and the layout selects none (exit 2); "
+                      "the noise input can be named with `qvla-compile --noise-input NAME`.")
     return causes
 
 

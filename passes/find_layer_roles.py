@@ -8,12 +8,17 @@ Bias: Gemm's constant C, or the constant operand of the single Add that follows 
 Roles
 - Attention, per Softmax: walk back through score ops (scale Mul/Div, mask Add/Where, Cast,
   reshapes, soft-capping Tanh) to the QK^T MatMul (a MatMul of two activations). Walking its
-  left operand back through head split/merge reshapes, RoPE arithmetic, Concat/Split/Slice,
-  GQA Expand/Tile and QK-norms gives the `q` linears, its right operand the `k` linears (a Concat
+  left operand back through head split/merge reshapes, RoPE arithmetic (also when it writes its
+  halves with ScatterND: data and updates), Concat/Split/Slice, GQA Expand/Tile and QK-norms
+  gives the `q` linears, its right operand the `k` linears (a Concat
   of a prefix cache with the expert's own K gives both; a cache that is a graph input gives
   none). The MatMul reading the Softmax output has the V side -> `v`; linears reading that
   MatMul's output through the head merge -> `o`. A linear on several sides keeps the first of
   q, k, v, o (so a fused QKV projection is `q`).
+- Re-projected K/V: a linear whose output reaches, through the same projection ops, only `k`
+  linears (resp. only `v`), each of which reads that linear alone, computes the K (V) that
+  reader projects again: it is `k` (`v`) too. SmolVLA's expert reads a VLM layer's K/V cache
+  through its own k_proj/v_proj; the VLM's k_proj/v_proj keep the region of their own input.
 - MLP: linear B is a down/fc2 when its input is a pointwise function, containing an activation
   (Gelu, Erf, Tanh, Sigmoid, Relu, ...), of linear outputs A only (gate/up/fc1), and B's output
   reaches, through bias/gate/Cast/Reshape ops, an Add whose other operand is a value A's input
@@ -22,7 +27,8 @@ Roles
 Regions, by data dependence (Shape/Size cut it) on the inputs `graph.policy_inputs` classifies:
 - images: float inputs of rank 4/5; tokens: integer inputs feeding a Gather's indices; noise:
   the input a graph output is reached from by an Euler chain x_{i+1} = x_i +/- c*v_i (c a scalar
-  constant), else, if images or tokens exist, the only other float input with an output's shape;
+  constant), else, if the graph is conditioned (images, tokens or any second input), the only
+  other float input with an output's shape (a denoise step's velocity is shaped like x_t);
   `noise_input=` names it.
 - `action`: the linear's input depends on the noise; or the linear is k/v and every attention
   it feeds has noise-dependent queries and a noise-free K (resp. V) side (cross-attention over
@@ -58,7 +64,7 @@ _NORMS = frozenset({"ReduceMean", "LayerNormalization", "SimplifiedLayerNormaliz
                     "Reciprocal", "Pow", "Sqrt"})
 _SCORE_OPS = frozenset({"Mul", "Div", "Add", "Sub", "Where", "Cast", "Identity", "Reshape", "Transpose",
                         "Unsqueeze", "Squeeze", "Expand", "Tanh", "Clip", "Min", "Max", "Neg"})
-_PROJ_OPS = _SHAPING | _NORMS | {"Mul", "Div", "Add", "Sub", "Neg"}
+_PROJ_OPS = _SHAPING | _NORMS | {"Mul", "Div", "Add", "Sub", "Neg", "ScatterND"}
 _MERGE_OPS = _SHAPING - {"Expand", "Tile"}
 _RESIDUAL_PATH = frozenset({"Mul", "Div", "Cast", "Identity", "Reshape", "Transpose", "Add", "Sub"})
 _IMAGE, _TOKENS, _NOISE_SHIFT = 1, 2, 2  # dependence bits; x_i of the Euler chain is bit 2 + i
@@ -148,6 +154,24 @@ def _find_attentions(graph: ir.Graph, is_linear) -> list[_Attention]:
     return found
 
 
+def _reprojected_kv(layers: dict[ir.Node, LinearLayer], is_linear) -> dict[ir.Node, str]:
+    """Linears still `other` whose output only k (only v) linears read, each reading nothing else
+    (shape reads aside): {node: "k" | "v"}."""
+    found = {}
+    for node, layer in layers.items():
+        if layer.role != "other":
+            continue
+        fwd = g.walk_forward([layer.output], _ops(_PROJ_OPS),
+                             lambda n: is_linear(n) or n.op_type in g.SHAPE_ONLY_OPS, max_depth=24)
+        readers = [n for n in fwd.hits if is_linear(n)]
+        roles = {layers[n].role for n in readers}
+        if fwd.blocked or len(roles) != 1 or not roles <= {"k", "v"}:
+            continue
+        if all(g.walk_back([n.inputs[0]], _ops(_PROJ_OPS), is_linear, max_depth=24).hits == [node] for n in readers):
+            found[node] = roles.pop()
+    return found
+
+
 def _is_residual_add(node: ir.Node) -> bool:
     return node.op_type == "Add" and not any(g.is_constant(v) for v in node.inputs)
 
@@ -206,6 +230,8 @@ def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (),
         for attention in attentions:
             for node in attention.members[role]:
                 layers[node].role = role
+    for node, role in _reprojected_kv(layers, lambda n: n in layers).items():
+        layers[node].role = role
     for node in _find_mlps(layers, lambda n: n in layers, {n for n, lay in layers.items() if lay.role != "other"}):
         layers[node].role = "mlp"
     structural = any(layer.role != "other" for layer in layers.values())

@@ -187,3 +187,64 @@ def test_pass_writes_metadata_once():
     assert props["s0.k_proj"] == {"qvla.role": "k", "qvla.region": "action", "qvla.step": "0", "qvla.name": "s0.k_proj"}
     assert props["ctx_proj"] == {"qvla.role": "other", "qvla.region": "llm", "qvla.name": "ctx_proj"}
     assert not FindLayerRoles()(model).modified
+
+
+def _rope_scatter(b, x, name):
+    """SmolVLA's apply_rope: both rotated halves written into an empty tensor with ScatterND."""
+    half = [b.op("Slice", [x, b.const(f"{name}s{i}", [i * D // 2], np.int64), b.const(f"{name}e{i}", [(i + 1) * D // 2], np.int64),
+                           b.const("last", [-1], np.int64)]) for i in range(2)]
+    first = b.op("Sub", [b.op("Mul", [half[0], b.const("cos", np.ones(D // 2))]), b.op("Mul", [half[1], b.const("sin", np.ones(D // 2))])])
+    second = b.op("Add", [b.op("Mul", [half[1], b.const("cos", 0)]), b.op("Mul", [half[0], b.const("sin", 0)])])
+    out = b.const("empty", np.zeros((1, 4, D)))
+    for i, update in enumerate((first, second)):
+        out = b.op("ScatterND", [out, b.const(f"idx{i}", np.zeros((1, 4, D // 2, 3)), np.int64), update])
+    return out
+
+
+def test_rope_written_with_scatternd_is_walked_through():
+    b = _Builder()
+    x = b.input("x", [1, 4, D])
+    q, k = (_rope_scatter(b, b.linear(x, f"{r}_proj"), r) for r in "qk")
+    probs = b.op("Softmax", [b.op("MatMul", [q, b.op("Transpose", [k], perm=[0, 2, 1])])], axis=-1)
+    layers = find_layer_roles(b.model(b.linear(b.op("MatMul", [probs, b.linear(x, "v_proj")]), "o_proj")))
+    assert _roles(layers) == {"q_proj": "q", "k_proj": "k", "v_proj": "v", "o_proj": "o"}
+
+
+def _reprojected_cache(extra_k_reader=False):
+    """The VLM layer's K/V (from tokens) are read only by the expert's k/v projections (SmolVLA's cross-attention
+    layer); extra_k_reader adds a second linear into the expert's K input, so vlm_k is not its sole source."""
+    b = _Builder()
+    tokens, x = b.input("tokens", ["B", 3], ir.DataType.INT64), b.input("noise", ["B", 4, D])
+    ctx = b.op("Gather", [b.const("embed", np.ones((16, D))), tokens])
+    vlm_k, vlm_v = b.linear(ctx, "vlm_k", bias=True), b.linear(ctx, "vlm_v")
+    if extra_k_reader:
+        vlm_k = b.op("Add", [vlm_k, b.linear(ctx, "side")])
+    k = b.linear(b.op("Reshape", [vlm_k, b.const("flat", [0, 0, D], np.int64)]), "exp_k")
+    scores = b.op("MatMul", [b.linear(x, "exp_q"), b.op("Transpose", [k], perm=[0, 2, 1])])
+    attn = b.op("MatMul", [b.op("Softmax", [scores], axis=-1), b.linear(vlm_v, "exp_v")])
+    out = b.linear(attn, "exp_o")
+    out.dtype, out.shape = ir.DataType.FLOAT, ir.Shape(["B", 4, D])  # the velocity, shaped like the noise
+    return {layer.name: (layer.role, layer.region) for layer in find_layer_roles(b.model(out))}
+
+
+def test_kv_projected_again_by_the_expert_keeps_its_k_v_role():
+    assert _reprojected_cache() == {"vlm_k": ("k", "llm"), "vlm_v": ("v", "llm"), "exp_k": ("k", "action"),
+                                    "exp_v": ("v", "action"), "exp_q": ("q", "action"), "exp_o": ("o", "action")}
+    mixed = _reprojected_cache(extra_k_reader=True)
+    assert mixed["vlm_k"] == mixed["side"] == ("other", "llm") and mixed["vlm_v"] == ("v", "llm")
+
+
+def _denoise_step(*float_inputs):
+    """velocity = o(attention(q(x_t), k/v(features))) + x_t, with no image or token input."""
+    b = _Builder()
+    inputs = {name: b.input(name, shape) for name, shape in float_inputs}
+    x_t = inputs["x_t"]
+    out = b.op("Add", [x_t, b.attention(x_t, "", ctx=inputs.get("features"))])
+    out.dtype, out.shape = ir.DataType.FLOAT, ir.Shape(["B", 4, D])
+    return {layer.name: layer.region for layer in find_layer_roles(b.model(out))}
+
+
+def test_noise_of_a_denoise_step_without_context_is_the_input_shaped_like_the_output():
+    assert set(_denoise_step(("features", ["B", 5, D]), ("x_t", ["B", 4, D])).values()) == {"action"}
+    assert set(_denoise_step(("x_t", ["B", 4, D])).values()) == {"io"}  # one input: a plain block, not a policy
+    assert set(_denoise_step(("features", ["B", 4, D]), ("x_t", ["B", 4, D])).values()) == {"io"}  # ambiguous

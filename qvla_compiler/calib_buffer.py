@@ -3,6 +3,9 @@
 Format: an `.npz` whose keys are the model's input names; axis 0 of every array concatenates the
 samples along the model's batch axis, so sample i is `arr[i:i+1]` for every key. A folder of such
 files is read as their concatenation, in sorted file-name order.
+
+A graph exported with a fixed batch (axis 0 a number, e.g. 1, on its inputs) only accepts feeds of
+exactly that many samples: the buffer then runs at that batch size whatever size is asked for.
 """
 
 from __future__ import annotations
@@ -18,13 +21,16 @@ from qvla_compiler.errors import QvlaInputError
 
 
 class CalibrationBuffer:
-    """Validated calibration samples; `batches(n)` yields ORT feed dicts of up to n samples."""
+    """Validated calibration samples; `batches(n)` yields ORT feed dicts of up to n samples
+    (exactly `fixed_batch` samples when the model's batch axis is fixed)."""
 
-    def __init__(self, arrays: dict[str, np.ndarray]):
+    def __init__(self, arrays: dict[str, np.ndarray], fixed_batch: int | None = None):
         self.arrays = arrays
         self.num_samples = next(iter(arrays.values())).shape[0] if arrays else 0
+        self.fixed_batch = fixed_batch
 
     def batches(self, batch_size: int) -> Iterator[dict[str, np.ndarray]]:
+        batch_size = self.fixed_batch or batch_size
         for start in range(0, self.num_samples, batch_size):
             yield {k: v[start : start + batch_size] for k, v in self.arrays.items()}
 
@@ -46,7 +52,25 @@ def load_calibration_buffer(path: str | os.PathLike, model: ir.Model) -> Calibra
             raise QvlaInputError(f"calibration file {f} has keys {sorted(p)}, expected {sorted(keys)}")
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in sorted(keys)}
     _validate(arrays, model, path)
-    return CalibrationBuffer(arrays)
+    fixed = fixed_batch(model)
+    samples = next(iter(arrays.values())).shape[0]
+    if fixed is not None and samples % fixed:
+        raise QvlaInputError(f"calibration buffer {path} has {samples} samples; the model's batch axis is fixed at "
+                             f"{fixed}, so it needs a multiple of {fixed}")
+    return CalibrationBuffer(arrays, fixed)
+
+
+def fixed_batch(model: ir.Model) -> int | None:
+    """The batch size the model's inputs fix on axis 0 (None when no input fixes it)."""
+    sizes = {}
+    for value in model.graph.inputs:
+        if value.name not in model.graph.initializers and value.shape is not None and len(value.shape) > 0:
+            if isinstance(value.shape[0], int):
+                sizes[value.name] = value.shape[0]
+    if len(set(sizes.values())) > 1:
+        raise QvlaInputError(f"model inputs fix different sizes on axis 0 {sizes}: the calibration buffer's axis 0 "
+                             "must be the batch axis of every input")
+    return next(iter(sizes.values()), None)
 
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from qvla_compiler.atomic import write_text_atomic
 from qvla_compiler.calib_buffer import load_calibration_buffer
-from qvla_compiler.compiler import analyze, compile_model
+from qvla_compiler.compiler import analyze, compile_model, no_noise_hint
 from qvla_compiler.config import BITS, LAYOUTS, TARGETS, WEIGHT_BLOCKS, QuantConfig
 from qvla_compiler.errors import QvlaInputError
 from qvla_compiler.model_io import load_model, save_model
@@ -43,6 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ohb", action=argparse.BooleanOptionalAction, default=True, help="output head balancing")
     p.add_argument("--role-override", action="append", default=[], metavar="PATTERN=ROLE",
                    help="force the role of linears whose name matches the fnmatch PATTERN")
+    p.add_argument("--noise-input", metavar="NAME",
+                   help="the graph input carrying the noisy action x_t (default: found from the graph's structure)")
     p.add_argument("--report", help="write the compile report (JSON) here")
     p.add_argument("--plot", metavar="DIR", help="write PNGs of ATM alpha, OHB beta and logit std to DIR")
     p.add_argument("--explain", action="store_true", help="print the layer-role table and exit without writing a model")
@@ -73,17 +75,21 @@ def run(args: argparse.Namespace) -> int:
                          smooth=args.smooth, calib_batch=args.calib_batch, rotate=args.rotate, rotate_block=args.rotate_block, rotate_residual=args.rotate_residual, atm=args.atm, ohb=args.ohb)
     model = load_model(args.model)
     if args.explain:
-        layers = analyze(model, overrides)
+        layers = analyze(model, overrides, args.noise_input)
         print(explain_table(layers))
         selected = sum(config.selects(l.region, l.role) for l in layers)
-        print(f"\n{len(layers)} linears; layout {config.layout} selects {selected} for {config.bits}")
+        hint = "" if args.noise_input else no_noise_hint(model, layers)
+        print(f"\n{len(layers)} linears; layout {config.layout} selects {selected} for {config.bits}{hint}")
         return 0
     if not args.output:
         raise QvlaInputError("an output path is required (-o OUT.onnx)")
     if Path(args.output).resolve() == Path(args.model).resolve():
         raise QvlaInputError("the output path is the input model; refusing to overwrite the input")
     buffer = load_calibration_buffer(args.calib, model) if args.calib else None
-    result = compile_model(model, buffer, config, overrides)
+    if buffer is not None and buffer.fixed_batch not in (None, config.calib_batch):
+        print(f"qvla-compile: the model's batch axis is fixed at {buffer.fixed_batch}: calibrating {buffer.fixed_batch} "
+              "sample(s) per run")
+    result = compile_model(model, buffer, config, overrides, noise_input=args.noise_input)
     census = result.report["census"]
     if args.report:
         _write_json(args.report, result.report)

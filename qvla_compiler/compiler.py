@@ -48,14 +48,24 @@ class CompileResult:
         return [l["name"] for l in self.report["layers"] if l["quantized"] and not l["on_integer_kernel"]]
 
 
-def analyze(model: ir.Model, overrides=()) -> list[LinearLayer]:
+def analyze(model: ir.Model, overrides=(), noise_input: str | None = None) -> list[LinearLayer]:
     try:
-        return find_layer_roles(model, overrides)
+        return find_layer_roles(model, overrides, noise_input=noise_input)
     except LayerRoleError as exc:
         raise QvlaInputError(str(exc)) from exc
 
 
-def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: QuantConfig, overrides=()) -> CompileResult:
+def no_noise_hint(model: ir.Model, layers: list[LinearLayer]) -> str:
+    """Why nothing may be in the action region: no input was recognised as the noise x_t."""
+    if any(l.region == "action" for l in layers):
+        return ""
+    names = ", ".join(str(v.name) for v in model.graph.inputs if v.name not in model.graph.initializers)
+    return f"; no linear reads a noise input (none recognised among {names}): name it with --noise-input NAME"
+
+
+def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: QuantConfig, overrides=(), *,
+                  noise_input: str | None = None) -> CompileResult:
+    """`noise_input` names the graph input carrying the noisy action x_t (default: found from the graph)."""
     start = time.perf_counter()
     nodes_before = model.graph.num_nodes()
     if _needs_opset_21(config) and opset_version(model) < 21:
@@ -65,12 +75,13 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
     # Exporters may fold a shared weight's Transpose once per unrolled step; identical copies are
     # merged so every step's linear sees the same weight (quantized once, one scale group).
     ir.passes.common.DeduplicateHashedInitializersPass()(model)
-    layers = analyze(model, overrides)
+    layers = analyze(model, overrides, noise_input)
     # Rewrites keep each linear's final output tensor name; record it before they run.
     outputs = {l.node.name: (l.bias_add or l.node).outputs[0].name for l in layers}
     selected = [l for l in layers if config.selects(l.region, l.role)]
     if not selected:
-        raise QvlaInputError(f"layout {config.layout!r} selects none of the {len(layers)} linears found")
+        raise QvlaInputError(f"layout {config.layout!r} selects none of the {len(layers)} linears found"
+                             + ("" if noise_input else no_noise_hint(model, layers)))
     if config.act_bits is not None and buffer is None:
         raise QvlaInputError(f"{config.bits} quantizes activations: a calibration buffer (--calib) is required")
     transforms = reparameterize(model, layers, selected, buffer, config)

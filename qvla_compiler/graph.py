@@ -29,6 +29,8 @@ WEIGHT_PASS_OPS = frozenset({"Identity", "Cast", "CastLike"})
 _FIRST_INPUT_DATA_OPS = frozenset({"CastLike", "Reshape", "Expand", "Tile", "Slice", "Split", "Unsqueeze", "Squeeze", "Pad",
                                    "Clip", "Resize", "ReduceMean", "ReduceSum", "ReduceMax", "ReduceMin",
                                    "LayerNormalization", "SimplifiedLayerNormalization", "RMSNormalization"})
+# Ops writing `updates` (input 2) into `data` (input 0) at `indices` (input 1).
+_SCATTER_OPS = frozenset({"ScatterND", "ScatterElements"})
 
 NodePredicate = Callable[[ir.Node], bool]
 
@@ -39,6 +41,8 @@ def data_inputs(node: ir.Node) -> list[ir.Value]:
         values = node.inputs[:1]
     elif node.op_type == "Where":
         values = node.inputs[1:3]
+    elif node.op_type in _SCATTER_OPS:  # data and updates; the indices are positions
+        values = (node.inputs[0], node.inputs[2]) if len(node.inputs) > 2 else node.inputs[:1]
     elif node.op_type == "ConstantOfShape":
         values = ()
     else:
@@ -254,8 +258,10 @@ class PolicyInputs:
 
 def policy_inputs(graph: ir.Graph, noise_input: str | None = None) -> PolicyInputs:
     """images: float rank-4/5 inputs; tokens: integer inputs that reach a Gather's indices;
-    noise: `noise_input` if named, else the start of the Euler chain to an output, else (only
-    when images or tokens exist) the one other float input shaped like an output."""
+    noise: `noise_input` if named, else the start of the Euler chain to an output, else the one
+    other float input shaped like an output (a denoise step maps x_t to a velocity of x_t's
+    shape), provided the graph is conditioned: it has images, tokens or any other input (a
+    graph of one input is not told apart from a plain residual block)."""
     images = [v for v in graph.inputs if v.dtype in _FLOATS and v.shape is not None and len(v.shape) in (4, 5)]
     tokens = []
     for value in graph.inputs:
@@ -270,8 +276,9 @@ def policy_inputs(graph: ir.Graph, noise_input: str | None = None) -> PolicyInpu
             names = ", ".join(str(v.name) for v in graph.inputs)
             raise ValueError(f"noise input {noise_input!r} is not a graph input (inputs: {names})")
     chain = euler_chain(graph, noise)
-    if not chain and noise is None and (images or tokens):
-        same = [v for v in graph.inputs if v.dtype in _FLOATS and v not in images
+    fed = [v for v in graph.inputs if v.name not in graph.initializers]
+    if not chain and noise is None and (images or tokens or len(fed) > 1):
+        same = [v for v in fed if v.dtype in _FLOATS and v not in images
                 and any(same_shape(v, out) for out in graph.outputs)]
         noise = same[0] if len(same) == 1 else None
     return PolicyInputs(images, tokens, chain or ([noise] if noise is not None else []))

@@ -1,6 +1,7 @@
 """Bad input: one line on stderr, exit 2, no output file, input untouched."""
 
 import hashlib
+import json
 import os
 
 import numpy as np
@@ -125,3 +126,54 @@ def test_graph_without_linears(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "linear" in err
     assert not (tmp_path / "o.onnx").exists()
+
+
+def _mlp_policy(path, batch="B", noise=False):
+    """A 5-node residual MLP. noise=False: tokens (batch, 3) -> Gather -> x (llm). noise=True: x = x_t + cond,
+    two float inputs shaped like the output, so which one is the noise cannot be told from the graph."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    inits = [numpy_helper.from_array((rng.standard_normal(shape) * 0.2).astype(np.float32), name)
+             for name, shape in (("embed", (16, 32)), ("W1", (32, 64)), ("W2", (64, 32)))]
+    if noise:
+        inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, [batch, 3, 32]) for n in ("cond", "x_t")]
+        first = helper.make_node("Add", ["x_t", "cond"], ["x"])
+    else:
+        inputs = [helper.make_tensor_value_info("tokens", TensorProto.INT64, [batch, 3])]
+        first = helper.make_node("Gather", ["embed", "tokens"], ["x"])
+    nodes = [first, helper.make_node("MatMul", ["x", "W1"], ["h"], name="fc1"), helper.make_node("Relu", ["h"], ["a"]),
+             helper.make_node("MatMul", ["a", "W2"], ["m"], name="fc2"), helper.make_node("Add", ["x", "m"], ["y"])]
+    graph = helper.make_graph(nodes, "mlp", inputs, [helper.make_tensor_value_info("y", TensorProto.FLOAT, [batch, 3, 32])],
+                              inits)
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=10), path)
+    return path
+
+
+def test_fixed_batch_model_calibrates_at_its_batch(tmp_path, capsys):
+    model = _mlp_policy(tmp_path / "b1.onnx", batch=1)
+    buf = _buffer(tmp_path, tokens=np.random.default_rng(0).integers(0, 16, (5, 3)))
+    out = tmp_path / "o.onnx"
+    assert main([str(model), "--calib", str(buf), "-o", str(out), "--bits", "w8a8"]) == 0  # default calib batch 8
+    assert "fixed at 1" in capsys.readouterr().out and out.exists()
+
+
+def test_fixed_batch_needs_a_multiple_of_it(tmp_path, capsys):
+    model = _mlp_policy(tmp_path / "b2.onnx", batch=2)
+    buf = _buffer(tmp_path, tokens=np.zeros((3, 3), np.int64))
+    _expect_error(capsys, [str(model), "--calib", str(buf), "-o", str(tmp_path / "o.onnx")], "multiple of 2", [model, buf])
+
+
+def test_noise_input_is_named_when_the_graph_cannot_tell(tmp_path, capsys):
+    model = _mlp_policy(tmp_path / "dit.onnx", noise=True)
+    rng = np.random.default_rng(0)
+    buf = _buffer(tmp_path, cond=rng.standard_normal((4, 3, 32)).astype(np.float32),
+                  x_t=rng.standard_normal((4, 3, 32)).astype(np.float32))
+    out, report = tmp_path / "o.onnx", tmp_path / "r.json"
+    argv = [str(model), "--calib", str(buf), "-o", str(out), "--bits", "w8a8"]
+    _expect_error(capsys, argv, "name it with --noise-input NAME", [model, buf])
+    _expect_error(capsys, argv + ["--noise-input", "noise"], "'noise' is not a graph input", [model, buf])
+    assert main(argv + ["--noise-input", "x_t", "--report", str(report)]) == 0 and out.exists()
+    layers = json.loads(report.read_text())["layers"]
+    assert {(l["name"], l["role"], l["region"], l["quantized"]) for l in layers} == {
+        ("fc1", "mlp", "action", True), ("fc2", "mlp", "action", True)}

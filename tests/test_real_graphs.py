@@ -30,25 +30,14 @@ _reason = rg.lerobot_available()
 if _reason:
     pytest.skip(_reason, allow_module_level=True)
 
-ROPE_SCATTER = ("SmolVLA's RoPE writes halves into torch.empty_like (ScatterND): q_proj/k_proj are not traced "
-                "to QK^T and come out 'other'")
-STATIC_BATCH = ("SmolVLM's vision embeddings loop over the batch, so the export has a static batch of 1 and "
-                "qvla-compile feeds calibration batches of 8 (ORT error); and the last VLM layer's k/v_proj feed "
-                "only the expert's k/v_proj, so they are 'other' and stay float")
-NO_NOISE = ("GR00T's denoise graph has float backbone features and no image/token input: no noise input is "
-            "inferred, every linear is 'io' and the layout selects none (exit 2)")
-
 CASES = [
     pytest.param("pi0", "denoise", "w4a8", id="pi0-denoise-w4a8"),
     pytest.param("pi0", "loop", "w8a8", id="pi0-loop-w8a8"),
     pytest.param("pi05", "denoise", "w4a8", id="pi05-denoise-w4a8"),
     pytest.param("pi05", "loop", "w8a8", id="pi05-loop-w8a8"),
-    pytest.param("smolvla", "denoise", "w8a8", id="smolvla-denoise-w8a8",
-                 marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=ROPE_SCATTER)),
-    pytest.param("smolvla", "loop", "w8a8", id="smolvla-loop-w8a8",
-                 marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=STATIC_BATCH)),
-    pytest.param("groot", "denoise", "w8a8", id="groot-denoise-w8a8",
-                 marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=NO_NOISE)),
+    pytest.param("smolvla", "denoise", "w8a8", id="smolvla-denoise-w8a8"),
+    pytest.param("smolvla", "loop", "w8a8", id="smolvla-loop-w8a8"),
+    pytest.param("groot", "denoise", "w8a8", id="groot-denoise-w8a8"),
 ]
 
 _models: dict = {}
