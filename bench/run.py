@@ -54,7 +54,7 @@ class Config:
     group: str = ""
 
 
-SQ = ("--bits", "w8a8", "--no-rotate", "--no-atm", "--no-ohb", "--smooth", "0.5")
+SQ = ("--bits", "w8a8", "--no-rotate", "--no-atm", "--no-ohb", "--smooth", "0.5", "--no-smooth-heldout")
 CONFIGS = {c.name: c for c in [
     Config("fp32", "FP32 (teacher)", "fp32", group="reference"),
     Config("qv-w4a8", "QuantVLA W4A8 llm+dit-mlp (default)", "qvla", (), weight_bits=4, group="quantvla"),

@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calib-batch", type=int, default=QuantConfig.calib_batch,
                    help="samples per ORT run during calibration (memory grows with it)")
     p.add_argument("--smooth", type=float, default=0.5, metavar="ALPHA", help="SmoothQuant strength (0 = off)")
+    p.add_argument("--smooth-heldout", action=argparse.BooleanOptionalAction, default=True,
+                   help="choose each layer's smoothing strength in [0, ALPHA] by a held-out split of the buffer "
+                        "(--no-smooth-heldout: plain SmoothQuant at ALPHA everywhere)")
     p.add_argument("--rotate", action=argparse.BooleanOptionalAction, default=True,
                    help="rotate O-projection inputs (folded into V and W_o)")
     p.add_argument("--rotate-block", type=int, choices=(64, 128), default=64)
@@ -72,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = _overrides(args.role_override)
     config = QuantConfig(bits=args.bits, layout=args.layout, weight_block=args.weight_block, target=args.target,
                          per_step_scales=args.per_step_scales, act_percentile=args.act_percentile,
-                         smooth=args.smooth, calib_batch=args.calib_batch, rotate=args.rotate, rotate_block=args.rotate_block, rotate_residual=args.rotate_residual, atm=args.atm, ohb=args.ohb)
+                         smooth=args.smooth, smooth_heldout=args.smooth_heldout, calib_batch=args.calib_batch, rotate=args.rotate, rotate_block=args.rotate_block, rotate_residual=args.rotate_residual, atm=args.atm, ohb=args.ohb)
     model = load_model(args.model)
     if args.explain:
         layers = analyze(model, overrides, args.noise_input)

@@ -39,6 +39,9 @@ class QuantConfig:
     clip_divisors: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
     per_step_scales: bool = False
     smooth: float = 0.5  # SmoothQuant migration strength a; 0 = off
+    # Choose alpha per layer in {0, a/4, a/2, 3a/4, a} by two-fold held-out error on the buffer
+    # (passes/smooth_linear_inputs.py); False = plain SmoothQuant at alpha = a everywhere.
+    smooth_heldout: bool = True
     rotate: bool = True  # block-diagonal rotation of O-projection inputs, folded into V and W_o
     rotate_block: int = 64
     rotate_residual: bool = False  # QuaRot rotation of the backbone's residual stream (exact; off: see README)

@@ -3,9 +3,10 @@
 All are exact in floating point and fold into constants (passes/rotate_residual_stream.py,
 passes/smooth_linear_inputs.py, passes/rotate_head_channels.py). The residual rotation is checked
 in ORT on a few buffer samples and undone if the outputs move (a stream that is not purely
-RMS-normed). Their statistics (per-channel max|X| of each smoothed input, and
-the head size of each rotated attention, read from the shape of V split into heads) come from one
-ORT pass over the calibration buffer. The returned `transforms` say, for each quantized linear,
+RMS-normed). Their statistics (per-channel max|X| of each smoothed input per fold of the buffer
+and a bounded sample of its rows, for the held-out choice of the smoothing strength; the head size
+of each rotated attention, read from the shape of V split into heads) come from one ORT pass over
+the calibration buffer. The returned `transforms` say, for each quantized linear,
 what it got and why not the rest.
 """
 
@@ -19,13 +20,14 @@ import onnxruntime as ort
 
 from qvla_compiler.calib_buffer import CalibrationBuffer
 from qvla_compiler.config import QuantConfig
+from qvla_compiler.linear_fold import weight_matrix
 from qvla_compiler.passes.find_layer_roles import LinearLayer
 from qvla_compiler.passes.rotate_head_channels import HeadRotation, RotateHeadChannelsPass, block_diagonal_rotation
 from qvla_compiler.passes.rotate_residual_stream import (
     CannotRotate, RotateResidualStreamPass, _rms_source, plan_residual_rotation)
-from qvla_compiler.probes import make_session
-from qvla_compiler.passes.smooth_linear_inputs import SmoothLinearInputsPass, input_groups
-from qvla_compiler.probes import run_with_probes
+from qvla_compiler.passes.smooth_linear_inputs import (
+    ChannelStats, InputGroup, SmoothingChoice, SmoothLinearInputsPass, choose_smoothing, input_groups, smoothing_factors)
+from qvla_compiler.probes import make_session, run_with_probes
 from qvla_compiler.producers import find_producer
 
 _NO_ROTATION = "no foldable rotation: neither on a rotated residual stream nor an O projection's input (via V)"
@@ -68,6 +70,68 @@ def rotate_residual_streams(model: ir.Model, layers: list[LinearLayer], selected
     return {l.name for l, _ in plan.readers}, None
 
 
+class _Observer:
+    """Per-batch callback of the statistics pass: each smoothing group's ChannelStats (every step
+    copy of its input pooled; fold = sample index mod 2, or batch index mod 2 for a value without a
+    per-sample leading axis) and the last axis of every probed value."""
+
+    def __init__(self, groups: list[InputGroup], buffer: CalibrationBuffer, batch: int):
+        self.stats = {g.key: ChannelStats(g.linears[0].in_features, buffer.num_samples * len(g.xs)) for g in groups}
+        self.readers: dict[str, list[ChannelStats]] = {}
+        for g in groups:
+            for x in g.xs:
+                self.readers.setdefault(x.name, []).append(self.stats[g.key])
+        self.last_axis: dict[str, int] = {}
+        self.batch, self.num_samples, self.start = batch, buffer.num_samples, 0
+
+    def __call__(self, values: dict[str, np.ndarray]) -> None:
+        samples = min(self.batch, self.num_samples - self.start)
+        for name, v in values.items():
+            for s in self.readers.get(name, ()):
+                if v.ndim >= 2 and v.shape[0] == samples:
+                    s.add(v, (self.start + np.arange(samples)) % 2)
+                else:
+                    s.add(v, (self.start // self.batch) % 2, samples)
+            self.last_axis[name] = v.shape[-1]
+        self.start += self.batch
+
+
+def _choose_factors(groups: list[InputGroup], stats: dict[str, ChannelStats], config: QuantConfig,
+                    transforms: dict[str, dict]) -> dict[str, np.ndarray]:
+    """lambda per group key, for the groups that get smoothing; each choice recorded in transforms."""
+    factors = {}
+    for g in groups:
+        weight = np.concatenate([weight_matrix(l.node) for l in g.linears], axis=1)
+        if config.smooth_heldout:
+            choice = choose_smoothing(stats[g.key], weight, config.smooth, config)
+        else:
+            lam = smoothing_factors(stats[g.key].total_absmax, np.abs(weight).max(axis=1), config.smooth)
+            choice = SmoothingChoice(config.smooth, {}, lam)
+        _record_smoothing(transforms, g, choice)
+        if choice.factors is not None:
+            factors[g.key] = choice.factors
+    return factors
+
+
+def _record_smoothing(transforms: dict[str, dict], group: InputGroup, choice: SmoothingChoice) -> None:
+    entry = {"smooth_alpha": choice.alpha}
+    if choice.validated:
+        entry["smooth_heldout_error"] = {str(a): round(e, 5) for a, e in choice.heldout_error.items()}
+    else:
+        entry["smooth_validation"] = "alpha not validated: no held-out calibration samples (a single one), or smooth_heldout is off"
+    if len(group.xs) > 1:
+        entry["smooth_steps"] = len(group.xs)
+    if choice.factors is not None:
+        entry.update(smoothed=True, smooth_into=group.producer.reason)
+    else:
+        errors = choice.heldout_error
+        best = min((a for a in errors if a > 0), key=errors.get)
+        entry["smooth_skipped"] = (f"smoothing did not lower the held-out error on both folds ({errors[0.0]:.4f} "
+                                   f"unsmoothed, {errors[best]:.4f} at the best alpha {best})")
+    for l in group.members:
+        transforms[l.name].update(entry)
+
+
 def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[LinearLayer],
                    buffer: CalibrationBuffer | None, config: QuantConfig) -> dict[str, dict]:
     transforms = {l.name: {"smoothed": False, "rotated": False} for l in selected}
@@ -90,24 +154,12 @@ def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[Li
             p = find_producer(o.node.inputs[0], o.in_features, by_output)
             if p.through_attention:
                 candidates.append((o, p.linear, p.heads_value.name))
-    absmax = {g.x.name: np.zeros(g.linears[0].in_features) for g in groups}
-    head_dim = {}
-
-    def observe(values):
-        for name, v in values.items():
-            if name in absmax:
-                absmax[name] = np.maximum(absmax[name], np.abs(v).reshape(-1, v.shape[-1]).max(axis=0))
-            head_dim[name] = v.shape[-1]
-
-    probes = [*absmax, *(c[2] for c in candidates)]
+    observed = _Observer(groups, buffer, config.calib_batch)
+    probes = [*observed.readers, *(c[2] for c in candidates)]
     if probes:
-        run_with_probes(model, probes, buffer, config.calib_batch, observe)
-    if groups:
-        smoothing = SmoothLinearInputsPass(groups, absmax, config.smooth)
-        smoothing(model)
-        for g in groups:
-            for l in g.linears:
-                transforms[l.name].update(smoothed=True, smooth_into=g.producer.reason)
+        run_with_probes(model, probes, buffer, config.calib_batch, observed)
+    head_dim = observed.last_axis
+    SmoothLinearInputsPass(groups, _choose_factors(groups, observed.stats, config, transforms))(model)
     # Steps that share V's and O's weights share one rotation: fold it once per weight.
     unique = {(v.weight.name, o.weight.name): (o, v, hv) for o, v, hv in candidates}
     rotations = [HeadRotation(v, o, math.gcd(config.rotate_block, head_dim[hv])) for o, v, hv in unique.values()]

@@ -50,7 +50,9 @@ def test_reparameterization_is_exact_in_float(vla_onnx):
     model = load_model(vla_onnx)
     ref = run_ort(model, buf.arrays)[0]
     layers = analyze(model)
-    config = QuantConfig(layout="all", rotate_residual=True)
+    # Plain SmoothQuant: the held-out choice may keep alpha = 0 for a layer, and this test is
+    # about the exactness of the folds, so every layer must be smoothed.
+    config = QuantConfig(layout="all", rotate_residual=True, smooth_heldout=False)
     selected = [l for l in layers if config.selects(l.region, l.role)]
     transforms = reparameterize(model, layers, selected, buf, config)
     assert any(t["smoothed"] for t in transforms.values())
