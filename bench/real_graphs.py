@@ -1220,32 +1220,6 @@ def save_results(update: dict, path: Path = RESULTS / "real_graphs.json") -> dic
 
 # Causes recognized in a result, so the report says why a graph is not handled (each test reads the
 # recorded data; none is asserted by hand).
-def _known_causes(name: str, graph: str, entry: dict, result: dict) -> list[str]:
-    causes = []
-    mismatches = result.get("check", {}).get("role_mismatches", [])
-    if name == "smolvla" and any(m["module"].endswith(("q_proj", "k_proj")) and m["found"].endswith("/other")
-                                 for m in mismatches):
-        causes.append("SmolVLA's RoPE (`apply_rope`) writes both halves into `torch.empty_like(x)`, which exports "
-                      "as ScatterND; find_layer_roles does not walk through ScatterND from the QK^T MatMul, so "
-                      "q_proj/k_proj are `other` (the expert's stay float by luck; the VLM's are not quantized).")
-    if any(m["module"].endswith(("k_proj", "v_proj")) and m["expected"].startswith("llm/") and m["found"] == "llm/other"
-           and m["module"].rsplit(".self_attn", 1)[0].endswith(f"layers.{(entry['scale']['llm_layers'] or 16) - 1}")
-           for m in mismatches):
-        causes.append("The last VLM layer's k_proj/v_proj only feed the expert's cross-attention k_proj/v_proj "
-                      "(SmolVLA projects the VLM's K/V cache again), never an attention of their own: `other`, "
-                      "so not quantized.")
-    if result.get("via", "qvla-compile") != "qvla-compile":
-        causes.append("torch.export specialized the batch axis (SmolVLM's vision embeddings loop over the batch in "
-                      "Python), so the graph has a static batch of 1; qvla-compile feeds calibration batches of 8 "
-                      "and dies in ONNX Runtime (exit 1, traceback) instead of using the model's batch or saying so in "
-                      f"one line. Compiled with `{result['via']}` instead.")
-    if any("selects none" in line for line in result.get("error", [])):
-        causes.append("No image (rank 4/5) or token input: the graph's conditioning is a float feature input, so no "
-                      "noise input is inferred, every linear is region `io` and the layout selects none (exit 2); "
-                      "the noise input can be named with `qvla-compile --noise-input NAME`.")
-    return causes
-
-
 def results_table(data: dict) -> str:
     env = data.get("environment", {})
     lines = ["# Real VLA graphs through qvla-compile", "",
@@ -1277,11 +1251,10 @@ def results_table(data: dict) -> str:
                     continue
                 size = f"{entry['onnx_bytes'] / 2**20:.0f}" + (" (external data)" if entry["export"]["external_data"] else "")
                 for b, c in entry["compiles"].items():
-                    causes = _known_causes(name, graph, entry, c)
                     if "check" not in c:
                         lines.append(f"| {name} | {scale} | {graph} | - | {b} | compile failed (exit {c['returncode']}) "
                                      f"| | | {c['seconds']} | {c['peak_rss_mb']} | {size} |")
-                        text = (f"exit {c['returncode']}: `{(c.get('error') or ['?'])[-1]}`", *causes)
+                        text = (f"exit {c['returncode']}: `{(c.get('error') or ['?'])[-1]}`",)
                         notes.setdefault((where, text), []).append(b)
                         continue
                     chk, inv = c["check"], c["check"]["inventory"]
@@ -1296,7 +1269,7 @@ def results_table(data: dict) -> str:
                         roles.append(f"| {name} | {scale} | {graph} | {entry['model']['parameters'] / 1e6:.0f}M | "
                                      f"{entry['export']['export_seconds']} | {entry['export']['vs_eager']['rel_l2']:.1e} | "
                                      + ", ".join(f"{k} {v}" for k, v in c["roles"].items()) + " |")
-                    if not chk["passed"] or not chk["roles_match"] or causes:
+                    if not chk["passed"] or not chk["roles_match"]:
                         summary = {}
                         for m in chk["role_mismatches"]:
                             key = f"{m['module'].split('.layers.')[0].rsplit('.', 1)[-1]} {m['module'].rsplit('.', 1)[-1]}: " \
@@ -1304,7 +1277,7 @@ def results_table(data: dict) -> str:
                             summary[key] = summary.get(key, 0) + 1
                         text = (f"{len(chk['failures'])} check failures, {len(chk['role_mismatches'])} role mismatches"
                                 + (f" ({'; '.join(f'{k} x{v}' for k, v in summary.items())})" if summary else ""),
-                                *(f"failing: {f}" for f in chk["failures"][:6]), *causes)
+                                *(f"failing: {f}" for f in chk["failures"][:6]))
                         notes.setdefault((where, text), []).append(b)
     lines += ["", "## Roles found (first bits of each graph)", "",
               "| policy | size | graph | built model params | export s | export vs eager | region/role counts |",
