@@ -856,6 +856,9 @@ def markdown(summary: dict) -> str:
         if sc.get("peak_rss_ratio_by_phase"):
             L += ["", "Peak RSS inside each compile phase, x the model's bytes (a second, instrumented compile; "
                       "bench/scale.py `rss_phases`): " + ", ".join(f"{k} {v}" for k, v in sc["peak_rss_ratio_by_phase"].items())]
+        if sc.get("peak_weight_file_ratio") is not None:
+            L += ["", f"Between ORT sessions the compiler keeps its weights in temporary files (page cache and disk, "
+                      f"not RSS): at most {sc['peak_weight_file_ratio']}x the model's bytes."]
         if sc.get("error"):
             e = sc["error"]
             L += ["", f"Output error vs float on {e['batch']} random inputs: mean |y - y_fp32| / mean |y_fp32| = "

@@ -13,6 +13,9 @@ size (ru_maxrss from os.wait4 on that very child) as a ratio to the float model'
 ONNX Runtime: mean |y - y_fp32| / mean |y_fp32|, and relative to what the network adds to the
 start noise, mean |y - y_fp32| / mean |y_fp32 - y_0| with y_0 = clip(noise * std + mean) the output
 of a zero velocity field (the output is noise + integrated velocity, so |y| alone flatters).
+RSS counts file pages only while they are mapped and resident, and the compiler keeps its weights
+in temporary files between ORT sessions (qvla_compiler/probes.py), so the peak size of those
+files is reported beside it (peak_weight_file_ratio, from the instrumented run).
 
 Why the export runs in its own process: Linux carries a process's resident high-water mark across
 fork and exec, so a compile forked from a process holding the exported model would report that
@@ -32,6 +35,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from qvla_compiler.atomic import write_json_atomic
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -122,18 +127,23 @@ def rss_phases(compile_argv: list[str]) -> dict:
     """(child process) qvla-compile's cli.main in this process, with the peak RSS seen inside each phase.
 
     A sampling thread reads VmRSS every 20 ms and credits it to the innermost PHASES function
-    running (else "other"). Diagnostic only: the headline number is the separate run's ru_maxrss.
+    running (else "other"); it also records the peak size of the weight files the compiler keeps
+    in its temporary folder (qvla_compiler/probes.py: page cache and disk, not RSS). Diagnostic
+    only: the headline number is the separate run's ru_maxrss.
     """
     import functools
     import importlib
     import threading
 
-    stack, peaks = ["other"], {}
+    from qvla_compiler.probes import weight_file_bytes
+
+    stack, peaks, files = ["other"], {}, [0]
 
     def sample():
         while True:
             r = _rss_self()
             peaks[stack[-1]] = max(peaks.get(stack[-1], 0), r)
+            files[0] = max(files[0], weight_file_bytes())
             time.sleep(0.02)
 
     def wrap(fn, name):
@@ -155,7 +165,8 @@ def rss_phases(compile_argv: list[str]) -> dict:
 
     rc = cli.main(compile_argv)
     time.sleep(0.05)
-    return {"rc": rc, "peak_rss_bytes_by_phase": dict(sorted(peaks.items(), key=lambda kv: -kv[1]))}
+    return {"rc": rc, "peak_rss_bytes_by_phase": dict(sorted(peaks.items(), key=lambda kv: -kv[1])),
+            "peak_weight_file_bytes": files[0]}
 
 
 def output_error(fp32: Path, compiled: Path, feeds: dict[str, np.ndarray]) -> dict:
@@ -246,18 +257,14 @@ def main(argv=None) -> int:
                                  "--compile-args", args.compile_args], cwd=REPO, capture_output=True, text=True)
         line = next((ln for ln in phases.stdout.splitlines() if ln.startswith("RSS_PHASES ")), None)
         if line:
-            by_phase = json.loads(line[len("RSS_PHASES "):])["peak_rss_bytes_by_phase"]
-            payload["peak_rss_ratio_by_phase"] = {k: round(v / model_bytes, 3) for k, v in by_phase.items()}
+            result = json.loads(line[len("RSS_PHASES "):])
+            payload["peak_rss_ratio_by_phase"] = {k: round(v / model_bytes, 3)
+                                                  for k, v in result["peak_rss_bytes_by_phase"].items()}
+            payload["peak_weight_file_ratio"] = round(result["peak_weight_file_bytes"] / model_bytes, 3)
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out, payload)
     print(json.dumps({k: v for k, v in payload.items() if k not in ("config",)}, indent=1))
     return 0 if run["rc"] == 0 else 1
-
-
-def write_json_atomic(path: Path, payload: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(payload, indent=1) + "\n")
-    os.replace(tmp, path)
 
 
 def _rss_self() -> int:

@@ -41,8 +41,10 @@ def load_model(path: str | os.PathLike) -> ir.Model:
             f"{SUPPORTED_OPSETS.start}-{SUPPORTED_OPSETS.stop - 1}"
         )
     _check_external_data(proto, path.parent)
-    try:
-        return ir.load(str(path))
+    try:  # what ir.load does, on the proto already parsed (a big inline model is parsed once, not twice)
+        model = ir.serde.deserialize_model(proto)
+        ir.external_data.set_base_dir(model.graph, str(path.parent))
+        return model
     except Exception as exc:
         raise QvlaInputError(f"{path} could not be loaded: {exc}") from exc
 
@@ -79,10 +81,13 @@ def model_bytes(model: ir.Model) -> int:
 
 
 def save_model(model: ir.Model, path: str | os.PathLike) -> None:
-    """Atomically write `model` to `path`; weights go to `<name>.data` beside it when > ~2 GB."""
+    """Atomically write `model` to `path`, self-contained; weights go to `<name>.data` beside it when
+    > ~2 GB. Tensors still read from the input's external data are loaded into `model` first."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     external = model_bytes(model) >= _EXTERNAL_DATA_THRESHOLD
+    if not external:  # else a tensor still read from the input's data file is saved as a reference to it
+        ir.external_data.load_to_model(model)
     data_name = path.name + ".data"
     staging = Path(tempfile.mkdtemp(prefix=".qvla-", dir=path.parent))
     try:

@@ -1,19 +1,45 @@
 """ONNX Runtime sessions on an ir.Model, optionally with extra outputs ("probes").
 
 Calibration needs intermediate activations (inputs of linears, attention logits, O-projection
-outputs). They are measured by temporarily adding the probed values to the graph's outputs while
-the session is built; the model being compiled never keeps an output it did not have. Results are
-streamed batch by batch to a callback so no activation of the whole buffer is ever held in memory.
+outputs). They are measured by adding the probed values to the outputs of a throwaway clone of the
+graph (tensors shared, not copied), so the model being compiled never gains an output. Results are
+streamed batch by batch to a callback, one batch alive at a time, so no activation of the whole
+buffer is ever held in memory.
 
-Small models go to ORT as bytes; a model with external data or over 256 MB is written to a
-temporary folder (weights as external data) and loaded from there, which keeps the compiler's
-peak memory near the model's size plus ORT's own copy.
+Memory. A session costs ORT's own weights (prepacked for its MatMuls) plus one batch of
+activations; the IR's weights live in files (page cache) meanwhile. Measured on bench/scale.py
+(426 MB model), the compile's peak RSS went from 3.06x to 1.86x the model's bytes:
+- File-backed weights. Before each session, IR weights not yet in one of our files are written
+  to a new file in a private temporary folder, and their tensors become LazyTensors that read a
+  fresh read-only array from it on each access (same values, dtype and shape). So a pass that
+  reads a weight holds it only while it uses it, and the IR holds nothing resident; a file is
+  deleted when the last tensor reading from it is gone.
+- The model handed to ORT is written beside those files and refers to them as external data, so
+  no proto ever holds the weights and ORT reads each tensor itself (prepacks it, drops the
+  original) instead of copying it out of our memory. What is not in one of our files (INT4, whose
+  array is unpacked) goes to a per-session data file; tensors under 1 KiB stay inline. ORT keeps
+  its prepacked copy: MatMul without prepacking sums in another order, which would change the
+  calibration statistics in the last bits and so the compiled model.
+- Execution order (sessions that run). ORT's default order runs a node whose inputs are all
+  constant (the DequantizeLinear of a QDQ weight) as early as its node index allows, and gives a
+  DQ feeding several MatMuls (denoising steps sharing a weight) high-index duplicates; measured
+  on bench/scale.py, all dequantized weights were then alive at once (+280 MB). The session's
+  graph lists constant-only nodes first and gives each consumer its own DQ, so each DQ runs right
+  before its MatMul. Values are unchanged; only order and lifetimes are.
+- ORT's CPU memory arena is off: it grows by doubling and keeps its high-water mark.
 """
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import dataclasses
+import math
 import os
+import shutil
 import tempfile
+import uuid
+import weakref
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -22,47 +48,201 @@ import onnxruntime as ort
 
 from qvla_compiler.calib_buffer import CalibrationBuffer
 
-# Above this, sessions load from a temporary file with external data: handing ORT bytes would
-# hold the model three times at once (ir tensors, the proto, its serialized bytes).
-_IN_MEMORY_LIMIT = 2**28
-
-
-def _needs_files(model: ir.Model) -> bool:
-    total = 0
-    for v in model.graph.initializers.values():
-        if isinstance(v.const_value, ir.ExternalTensor):
-            return True
-        total += v.const_value.nbytes if v.const_value is not None else 0
-    return total > _IN_MEMORY_LIMIT
+_INLINE_LIMIT = 1024  # smaller tensors (shapes, scalars, scales) stay in the proto for ORT's checks
+_ALIGN = 64
 
 
 def make_session(model: ir.Model, threads: int = 0, optimized_path: str | None = None,
                  level: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
                  extra_outputs: Sequence[str] = ()) -> ort.InferenceSession:
+    """A CPU session on `model`; the model's graph and values are unchanged.
+
+    Its weights of 1 KiB or more come back as LazyTensors reading from our files (module docstring).
+    """
+    folder = _weights.path()
+    _weights.back_with_files(model)
     opts = ort.SessionOptions()
     opts.graph_optimization_level = level
     opts.intra_op_num_threads = threads
     opts.log_severity_level = 3  # the optimized-model dump warns about hardware-specific ops; we know
+    opts.enable_cpu_mem_arena = False
     if optimized_path:
         opts.optimized_model_filepath = optimized_path
         opts.add_session_config_entry("session.optimized_model_external_initializers_file_name",
                                       os.path.basename(optimized_path) + ".data")
-    graph = model.graph
-    current = {v.name for v in graph.outputs}
+    view = model.clone()
+    graph = view.graph
+    present = {v.name for v in graph.outputs}
     by_name = {v.name: v for n in graph for v in n.outputs}
-    added = [by_name[name] for name in dict.fromkeys(extra_outputs) if name not in current and name in by_name]
-    graph.outputs.extend(added)
+    graph.outputs.extend(by_name[n] for n in dict.fromkeys(extra_outputs) if n not in present and n in by_name)
+    if not optimized_path:  # census sessions never run
+        _dequantize_just_in_time(graph)
+    stem = os.path.join(folder, f"session-{uuid.uuid4().hex}")
     try:
-        if not _needs_files(model):
-            data = ir.serde.serialize_model(model).SerializeToString()
-            return ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
-        with tempfile.TemporaryDirectory(prefix="qvla-session-") as tmp:
-            path = os.path.join(tmp, "model.onnx")
-            ir.save(model, path, external_data="model.onnx.data")
-            return ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+        _externalize(view, stem + ".data")
+        with open(stem + ".onnx", "wb") as f:
+            f.write(ir.serde.serialize_model(view).SerializeToString())
+        return ort.InferenceSession(stem + ".onnx", opts, providers=["CPUExecutionProvider"])
     finally:
-        for v in added:
-            graph.outputs.remove(v)
+        for suffix in (".onnx", ".data"):
+            _remove(stem + suffix, os.getpid())
+
+
+class _WeightFolder:
+    """The private folder of weight files, one per process (a forked child makes its own)."""
+
+    def __init__(self):
+        self._path, self._pid = None, None
+        self.files: weakref.WeakSet[_WeightFile] = weakref.WeakSet()
+
+    def path(self) -> str:
+        if self._pid != os.getpid():
+            self._path, self._pid, self.files = tempfile.mkdtemp(prefix="qvla-weights-"), os.getpid(), weakref.WeakSet()
+            atexit.register(_remove, self._path, self._pid)
+        return self._path
+
+    def back_with_files(self, model: ir.Model) -> None:
+        """Move every weight of `model` of `_INLINE_LIMIT` bytes or more that is not yet read from
+        one of our files into a new one, and make its tensor read from there (module docstring)."""
+        moving = []
+        for g in model.graphs():
+            for value in g.initializers.values():
+                tensor = value.const_value
+                if (tensor is None or tensor.dtype == ir.DataType.STRING or tensor.nbytes < _INLINE_LIMIT
+                        or _file_slice(tensor) is not None):
+                    continue
+                array = tensor.numpy()  # INT4 too: its unpacked array is what the IR holds
+                if array.dtype.isnative:
+                    moving.append((value, np.ascontiguousarray(array)))
+        if not moving:
+            return
+        file = _WeightFile(os.path.join(self.path(), f"weights-{uuid.uuid4().hex}.bin"))
+        self.files.add(file)
+        with open(file.path, "wb") as f:
+            for value, array in moving:
+                offset = -(-f.tell() // _ALIGN) * _ALIGN
+                f.seek(offset)
+                f.write(array.reshape(-1).view(np.uint8).data)  # as bytes: ml_dtypes (INT4) export no buffer
+                old = value.const_value
+                value.const_value = ir.LazyTensor(_FileSlice(file, offset, array.dtype, array.shape), old.dtype,
+                                                  old.shape, name=old.name, doc_string=old.doc_string,
+                                                  metadata_props=dict(old.metadata_props))
+
+    def file_bytes(self) -> int:
+        total = 0
+        for file in list(self.files) if self._pid == os.getpid() else ():
+            with contextlib.suppress(FileNotFoundError):  # a file may go while we count
+                total += os.path.getsize(file.path)
+        return total
+
+
+class _WeightFile:
+    """One weight file; deleted when the last tensor reading from it is gone."""
+
+    def __init__(self, path: str):
+        self.path = path
+        weakref.finalize(self, _remove, path, os.getpid())
+
+
+@dataclasses.dataclass(frozen=True)
+class _FileSlice:
+    """A LazyTensor's source: a fresh read-only array read from our file on every access, so
+    nothing stays resident after a pass is done with it (read-only: an in-place write would be
+    lost, so it must fail)."""
+
+    file: _WeightFile
+    offset: int
+    dtype: np.dtype
+    shape: tuple[int, ...]
+
+    def __call__(self) -> ir.Tensor:
+        nbytes = self.dtype.itemsize * math.prod(self.shape)
+        with open(self.file.path, "rb") as f:
+            f.seek(self.offset)
+            data = np.fromfile(f, np.uint8, count=nbytes)
+        array = data.view(self.dtype).reshape(self.shape)
+        array.flags.writeable = False
+        return ir.Tensor(array)
+
+
+def _file_slice(tensor: ir.TensorProtocol) -> _FileSlice | None:
+    return tensor.raw if isinstance(tensor, ir.LazyTensor) and isinstance(tensor.raw, _FileSlice) else None
+
+
+def _remove(path: str, pid: int) -> None:
+    """Delete a file or folder of ours; never from a forked child, whose parent still uses it."""
+    if os.getpid() != pid:
+        return
+    if os.path.isdir(path):
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(path)
+
+
+_weights = _WeightFolder()
+
+
+def weight_file_bytes() -> int:
+    """Bytes of the weight files this process holds (disk and page cache, not resident memory)."""
+    return _weights.file_bytes()
+
+
+def _byte_addressable(tensor: ir.TensorProtocol) -> bool:
+    """Stored as ONNX raw data byte for byte like its numpy array (not INT4, not strings)."""
+    return tensor.dtype != ir.DataType.STRING and tensor.dtype.bitwidth % 8 == 0
+
+
+def _externalize(view: ir.Model, data_path: str) -> None:
+    """Point the clone's weights at our files as external data; what is not in one yet (INT4,
+    ...) of `_INLINE_LIMIT` bytes or more goes to `data_path`, the rest stays inline."""
+    folder, data_name = os.path.split(data_path)
+    with open(data_path, "wb") as data:
+        for g in view.graphs():
+            for value in g.initializers.values():
+                tensor = value.const_value
+                if tensor is None or tensor.dtype == ir.DataType.STRING:
+                    continue
+                piece = _file_slice(tensor) if _byte_addressable(tensor) else None
+                where = None if piece is None else (os.path.basename(piece.file.path), piece.offset)
+                if where is None and (tensor.nbytes >= _INLINE_LIMIT or isinstance(tensor, ir.ExternalTensor)):
+                    where = (data_name, data.tell())
+                    data.write(tensor.tobytes())
+                if where is not None:
+                    value.const_value = ir.ExternalTensor(where[0], where[1], tensor.nbytes, tensor.dtype,
+                                                          shape=tensor.shape, name=value.name, base_dir=folder)
+    for node in ir.traversal.RecursiveGraphIterator(view.graph):  # Constant values read from a file
+        for name, attr in node.attributes.items():
+            if attr.type == ir.AttributeType.TENSOR and isinstance(attr.value, ir.ExternalTensor):
+                node.attributes[name] = ir.AttrTensor(name, ir.tensor(attr.value.numpy(), name=attr.value.name))
+
+
+def _runtime_values(graph: ir.Graph) -> set[int]:
+    """ids of the values that depend on a graph input (the rest are constants). A node with a
+    subgraph counts as runtime: its body may read outer values that are."""
+    runtime = {id(v) for v in graph.inputs if v.name not in graph.initializers}
+    for node in graph:  # topological order
+        if any(v is not None and id(v) in runtime for v in node.inputs) or any(
+                a.type in (ir.AttributeType.GRAPH, ir.AttributeType.GRAPHS) for a in node.attributes.values()):
+            runtime.update(id(o) for o in node.outputs)
+    return runtime
+
+
+def _dequantize_just_in_time(graph: ir.Graph) -> None:
+    """Constant-only nodes first, one DequantizeLinear per consumer (module docstring)."""
+    runtime = _runtime_values(graph)
+    for node in [n for n in graph if n.op_type == "DequantizeLinear" and id(n.outputs[0]) not in runtime]:
+        uses = [u for u in node.outputs[0].uses() if u.node.graph is graph]
+        for k, use in enumerate(uses[1:], start=1):
+            copy = ir.Node(node.domain, node.op_type, node.inputs, node.attributes.values(), overload=node.overload,
+                           version=node.version, name=f"{node.name}/qvla_copy_{k}")
+            copy.outputs[0].name = f"{node.outputs[0].name}/qvla_copy_{k}"
+            copy.outputs[0].type, copy.outputs[0].shape = node.outputs[0].type, node.outputs[0].shape
+            graph.insert_after(node, copy)
+            use.node.replace_input_with(use.idx, copy.outputs[0])
+    later = [n for n in graph if any(id(o) in runtime for o in n.outputs)]
+    graph.remove(later)
+    graph.extend(later)
 
 
 def run_with_probes(
@@ -83,3 +263,4 @@ def run_with_probes(
         values = dict(zip(computed, session.run(computed, feeds))) if computed else {}
         values.update({n: feeds[n] for n in from_feeds})
         on_batch(values)
+        del values  # the next run must not overlap this batch's outputs
