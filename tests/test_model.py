@@ -60,6 +60,25 @@ def test_bundled_checkpoint_budget():
     assert all(p.dtype == torch.float32 for p in model.state_dict().values() if p.is_floating_point())
 
 
+def test_bundle_stores_float16_weights_and_float32_normalisation(tmp_path):
+    from qvla_compiler.models.bundle import bundle
+
+    model = random_model(tiny_config())
+    save_checkpoint(tmp_path / "policy.pt", model, step=7)
+    bundle(str(tmp_path / "policy.pt"), str(tmp_path / "vla.pt"))
+    stored = torch.load(tmp_path / "vla.pt", weights_only=False)
+    params = {n for n, _ in model.named_parameters()}
+    assert stored["step"] == 7 and stored["weights_dtype"] == "float16"
+    assert all(v.dtype == (torch.float16 if k in params else torch.float32)
+               for k, v in stored["state_dict"].items() if v.is_floating_point())
+    loaded = load_checkpoint(tmp_path / "vla.pt")
+    for (k, a), b in zip(model.state_dict().items(), loaded.state_dict().values()):
+        assert b.dtype == a.dtype
+        tol = 1e-3 * float(a.abs().max()) if k in params else 0.0
+        assert float((a - b).abs().max()) <= tol, k
+    assert not list(tmp_path.glob(".*"))  # no temp file left behind
+
+
 def test_bad_config_rejected():
     with pytest.raises(ValueError, match="divisible"):
         VLAConfig(llm_dim=100, llm_heads=3)
