@@ -39,17 +39,25 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     from qvla_compiler import cli
+    from qvla_compiler.atomic import write_text_atomic
     from qvla_compiler.models import export
+    from qvla_compiler.runtime.policy import file_sha256
     from qvla_compiler.runtime import calibrate, evaluate
 
     build = Path(args.build)
     build.mkdir(parents=True, exist_ok=True)
     float_model, buffer = build / "vla.onnx", build / "calib.npz"
     quant_model, report = build / f"vla.{args.bits}.onnx", build / f"vla.{args.bits}.report.json"
-    if not float_model.exists():
+    # The build folder is a cache keyed by the checkpoint's digest: a changed checkpoint (a new
+    # bundled policy after `git pull`) must not be evaluated through a stale export and buffer.
+    source = build / "vla.onnx.source"
+    digest = file_sha256(export.DEFAULT_CHECKPOINT)
+    if not float_model.exists() or not source.exists() or source.read_text().strip() != digest:
         _step("export the bundled checkpoint")
         if export.main(["-o", str(float_model)]) != 0:
             return 1
+        buffer.unlink(missing_ok=True)
+        write_text_atomic(source, digest + "\n")
     if not buffer.exists():
         _step("record the calibration buffer (float rollouts)")
         if calibrate.main([str(float_model), "-o", str(buffer), "--no-progress"]) != 0:
