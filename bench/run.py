@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from qvla_compiler.atomic import write_text_atomic
+
 BENCH = Path(__file__).resolve().parent
 REPO = BENCH.parent
 sys.path.insert(0, str(BENCH))
@@ -888,9 +890,7 @@ def stage_report(b: Bench) -> None:
     summary = summarize(b)
     summary["bench_command"] = b.args.command
     write_json(b.out / "summary.json", summary)
-    tmp = b.out / ".RESULTS.md.tmp"
-    tmp.write_text(markdown(summary))
-    os.replace(tmp, b.out / "RESULTS.md")
+    write_text_atomic(b.out / "RESULTS.md", markdown(summary))
     plots.make_all(summary, b.out)
     log(f"report: {b.out / 'RESULTS.md'}")
 

@@ -19,13 +19,14 @@ the training chunk for step i is labels[i : i + H] (padded at the episode end, s
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
+
+from qvla_compiler.atomic import save_npz_atomic
 
 TRAIN_SEED_BASE = 1_000_000
 MODES = ("clean", "noisy", "burst")
@@ -167,9 +168,7 @@ def _job(args):
     t0 = time.time()
     data = collect_suite(suite, n, offset, policy)
     path = Path(out_dir) / f"{suite}{tag}.npz"
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **data)
-    os.replace(tmp, path)
+    save_npz_atomic(path, data)
     return suite, len(data["action"]), int(data["episode"].max()) + 1, int(data["failed"]), time.time() - t0
 
 

@@ -29,6 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from qvla_compiler.atomic import atomic_path
+
 from .tokenizer import default_tokenizer
 from .vla import VLA, VLAConfig, save_checkpoint
 
@@ -233,13 +235,12 @@ def train(args) -> Path:
         say(f"params: {model.num_parameters() / 1e6:.3f}M; total steps {args.steps}, batch {args.batch}")
 
     def save() -> None:
-        tmp = run / "last.pt.tmp"
-        torch.save({"config": cfg.to_dict(), "model": model.state_dict(), "ema": ema.state_dict(),
-                    "optimizer": opt.state_dict(), "step": step,
-                    "goal_head": goal_head.state_dict() if goal_head is not None else None, "np_rng": rng.bit_generator.state,
-                    "torch_rng": gen.get_state(), "torch_global_rng": torch.get_rng_state(),
-                    "args": vars(args)}, tmp)
-        os.replace(tmp, last_path)
+        with atomic_path(last_path, suffix=".pt") as tmp:
+            torch.save({"config": cfg.to_dict(), "model": model.state_dict(), "ema": ema.state_dict(),
+                        "optimizer": opt.state_dict(), "step": step,
+                        "goal_head": goal_head.state_dict() if goal_head is not None else None,
+                        "np_rng": rng.bit_generator.state, "torch_rng": gen.get_state(),
+                        "torch_global_rng": torch.get_rng_state(), "args": vars(args)}, tmp)
         save_checkpoint(run / "policy.pt", ema, step=step)
         if args.keep_every and step % args.keep_every == 0:
             save_checkpoint(run / f"policy_{step:06d}.pt", ema, step=step)

@@ -371,10 +371,10 @@ class ExportPolicy(nn.Module):
 
 def save_checkpoint(path, model: VLA, **extra) -> None:
     """fp32 state dict + config dict (+ extra metadata), written via a temp file + rename."""
-    import os
-    tmp = f"{path}.tmp"
-    torch.save({"config": model.cfg.to_dict(), "state_dict": model.state_dict(), **extra}, tmp)
-    os.replace(tmp, path)
+    from qvla_compiler.atomic import atomic_path
+
+    with atomic_path(path, suffix=".pt") as tmp:
+        torch.save({"config": model.cfg.to_dict(), "state_dict": model.state_dict(), **extra}, tmp)
 
 
 def load_checkpoint(path, map_location="cpu") -> VLA:
