@@ -11,7 +11,7 @@ Every ``--save-every`` steps the run writes ``<run>/last.pt`` (model, EMA, optim
 ``<run>/policy.pt`` (EMA weights in the bundled-checkpoint format); restarting the same command
 resumes from ``last.pt``.
 
-    nohup nice qvla-train --data data/demos --run runs/vla --steps 6000 > runs/vla.out 2>&1 &
+    nohup qvla-train --data data/demos --run runs/vla --steps 8000 > runs/vla.out 2>&1 &
 """
 
 from __future__ import annotations
@@ -281,14 +281,14 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="qvla-train", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", default="data/demos", help="folder of demonstration .npz files (models/demos.py)")
     p.add_argument("--run", default="runs/vla", help="run folder (logs, last.pt, policy.pt); resumed if present")
-    p.add_argument("--steps", type=int, default=6000)
+    p.add_argument("--steps", type=int, default=8000)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--flow-samples", type=int, default=4, help="DiT passes (t, noise) per backbone pass")
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--warmup", type=int, default=300)
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--ema", type=float, default=0.999)
-    p.add_argument("--shift", type=int, default=2, help="random image shift augmentation (pixels)")
+    p.add_argument("--shift", type=int, default=0, help="random image shift augmentation (pixels; 0: off)")
     p.add_argument("--aux-weight", type=float, default=1.0,
                    help="weight of the auxiliary goal-position loss (needs goal_pos in the demos; 0: off)")
     p.add_argument("--wrist", action="store_true", help="also feed the wrist camera")

@@ -48,8 +48,9 @@ class VLAConfig:
     vision_mlp: int = 512
     # >0: a small convolutional stem of this many channels (3x3 conv, 3x3 stride-2 conv, GELU)
     # before the patch embedding, which then patchifies the half-resolution map with
-    # patch_size/2. Same 64 tokens; a stronger bias for locating small objects. 0: plain ViT.
-    vision_stem: int = 0
+    # patch_size/2. Same 64 tokens; a stronger bias for locating small objects (the bundled policy
+    # uses it). 0: plain ViT.
+    vision_stem: int = 32
     llm_dim: int = 256
     llm_layers: int = 4
     llm_heads: int = 4

@@ -26,7 +26,8 @@ from qvla_compiler.passes.rotate_head_channels import HeadRotation, RotateHeadCh
 from qvla_compiler.passes.rotate_residual_stream import (
     CannotRotate, RotateResidualStreamPass, _rms_source, plan_residual_rotation)
 from qvla_compiler.passes.smooth_linear_inputs import (
-    ChannelStats, InputGroup, SmoothingChoice, SmoothLinearInputsPass, choose_smoothing, input_groups, smoothing_factors)
+    InputGroup, SmoothLinearInputsPass, input_groups)
+from qvla_compiler.smoothing_choice import ChannelStats, SmoothingChoice, choose_smoothing, smoothing_factors
 from qvla_compiler.probes import make_session, run_with_probes
 from qvla_compiler.producers import find_producer
 
