@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 import tempfile
 from collections import Counter
@@ -34,6 +33,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto
 
+from qvla_compiler.atomic import atomic_path
 from qvla_compiler.census import INTEGER_KERNELS
 
 INT4_TYPES = {TensorProto.INT4, TensorProto.UINT4}
@@ -71,29 +71,18 @@ class BufferReader:
         self.index = 0
 
 
-def _atomic_output(out: Path):
-    """A temp folder beside ``out``; the caller writes ``tmp/out.name`` and we rename it into place."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=".bench-", dir=out.parent))
-
-
 def ort_quantize_static(fp32: str | os.PathLike, buffer: str | os.PathLike, out: str | os.PathLike) -> dict:
     """ORT's static QDQ W8A8 of every MatMul; returns the settings used."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_static
 
-    out = Path(out)
-    tmp = _atomic_output(out)
-    try:
-        pre = tmp / "preprocessed.onnx"
+    with tempfile.TemporaryDirectory(prefix="bench-ort-static-") as work, atomic_path(out) as tmp:
+        pre = Path(work) / "preprocessed.onnx"
         quant_pre_process(str(fp32), str(pre))
         names = [i.name for i in onnx.load(str(pre), load_external_data=False).graph.input]
-        quantize_static(str(pre), str(tmp / out.name), BufferReader(buffer, names),
+        quantize_static(str(pre), str(tmp), BufferReader(buffer, names),
                         quant_format=QuantFormat.QDQ, per_channel=True, op_types_to_quantize=["MatMul"],
                         activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
                         calibrate_method=CalibrationMethod.MinMax)
-        os.replace(tmp / out.name, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return dict(ORT_STATIC_SETTINGS)
 
 
@@ -104,18 +93,13 @@ def ort_int4_weight_only(fp32: str | os.PathLike, out: str | os.PathLike) -> dic
     from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
 
     logging.getLogger("onnxruntime.quantization.matmul_nbits_quantizer").setLevel(logging.WARNING)
-    out = Path(out)
-    tmp = _atomic_output(out)
-    try:
-        s = ORT_INT4_SETTINGS
-        quantizer = MatMulNBitsQuantizer(onnx.load(str(fp32)), bits=s["bits"], block_size=s["block_size"],
-                                         is_symmetric=s["is_symmetric"], accuracy_level=s["accuracy_level"],
-                                         op_types_to_quantize=s["op_types_to_quantize"])
-        quantizer.process()
-        quantizer.model.save_model_to_file(str(tmp / out.name), use_external_data_format=False)
-        os.replace(tmp / out.name, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    s = ORT_INT4_SETTINGS
+    quantizer = MatMulNBitsQuantizer(onnx.load(str(fp32)), bits=s["bits"], block_size=s["block_size"],
+                                     is_symmetric=s["is_symmetric"], accuracy_level=s["accuracy_level"],
+                                     op_types_to_quantize=s["op_types_to_quantize"])
+    quantizer.process()
+    with atomic_path(out) as tmp:
+        quantizer.model.save_model_to_file(str(tmp), use_external_data_format=False)
     return {k: list(v) if isinstance(v, tuple) else v for k, v in ORT_INT4_SETTINGS.items()}
 
 

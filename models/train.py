@@ -5,7 +5,7 @@ Loss, with a = the normalised expert chunk (H, 4), e ~ N(0, I), t = 0.999 (1 - u
     x_t = (1 - t) e + t a,   L = sum m * || v_theta(x_t, t | obs) - (a - e) ||^2 / sum m
 The backbone runs once per sample and the DiT ``--flow-samples`` times (different t and e), which
 trains the action head more per backbone pass. AdamW, linear warm-up + cosine decay, bf16 autocast
-(AMX on this CPU), an EMA of the weights is what gets exported.
+(only where the CPU has native bf16: AMX or AVX512-BF16), an EMA of the weights is what gets exported.
 
 Every ``--save-every`` steps the run writes ``<run>/last.pt`` (model, EMA, optimiser, step, RNG) and
 ``<run>/policy.pt`` (EMA weights in the bundled-checkpoint format); restarting the same command
@@ -138,8 +138,7 @@ def flow_matching_loss(model: VLA, batch: dict, flow_samples: int, gen: torch.Ge
     aux = goal_head.loss(context, batch["goal_pos"]) if goal_head is not None and aux_weight > 0 else None
     a = model.normalize_actions(batch["actions"])
     mask = batch["mask"]
-    if flow_samples > 1:
-        context = context.repeat_interleave(flow_samples, 0)
+    if flow_samples > 1:  # the DiT's cross-attention repeats its K/V over the flow samples
         a = a.repeat_interleave(flow_samples, 0)
         mask = mask.repeat_interleave(flow_samples, 0)
     n = a.shape[0]
@@ -173,8 +172,16 @@ def build_config(args, vocab_size: int) -> VLAConfig:
     return VLAConfig(vocab_size=vocab_size, use_wrist=args.wrist, **overrides)
 
 
+def native_bf16() -> bool:
+    """Whether this CPU has bf16 matrix instructions (AMX tiles or AVX512-BF16)."""
+    cpu = torch.cpu
+    return any(getattr(cpu, f, lambda: False)() for f in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+
+
 def train(args) -> Path:
     torch.set_num_threads(args.threads)
+    if args.bf16 is None:
+        args.bf16 = native_bf16()
     run = Path(args.run)
     run.mkdir(parents=True, exist_ok=True)
     log = open(run / "train.log", "a", buffering=1)
@@ -232,7 +239,8 @@ def train(args) -> Path:
             say(f"initialised {len(weights)}/{len(own)} tensors from {args.init}")
         ema.load_state_dict(model.state_dict())
         say(f"config: {json.dumps(cfg.to_dict())}")
-        say(f"params: {model.num_parameters() / 1e6:.3f}M; total steps {args.steps}, batch {args.batch}")
+        say(f"params: {model.num_parameters() / 1e6:.3f}M; total steps {args.steps}, batch {args.batch}, "
+            f"{'bf16 autocast' if args.bf16 else 'float32'}")
 
     def save() -> None:
         with atomic_path(last_path, suffix=".pt") as tmp:
@@ -295,7 +303,9 @@ def main(argv=None) -> int:
     p.add_argument("--init", default="", help="warm-start weights from this checkpoint (new runs only)")
     p.add_argument("--config", default="", help="JSON overrides of VLAConfig fields")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--no-bf16", dest="bf16", action="store_false")
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                   help="bf16 autocast (default: only on a CPU with native bf16, AMX or AVX512-BF16; "
+                        "emulated bf16 is ~3x slower than float32)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-every", type=int, default=25)
     p.add_argument("--save-every", type=int, default=200)

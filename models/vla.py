@@ -131,8 +131,15 @@ class Attention(nn.Module):
 
     def forward(self, x, context=None, bias=None):
         context = x if context is None else context
-        out = attention(self.q_proj(x), self.k_proj(context), self.v_proj(context), self.heads, bias)
-        return self.o_proj(out)
+        k, v = self.k_proj(context), self.v_proj(context)
+        if k.shape[0] != x.shape[0]:
+            # training: several (t, noise) draws per context (x's batch is a multiple of the
+            # context's), so K/V are projected once per context and repeated
+            if x.shape[0] % k.shape[0]:
+                raise ValueError(f"query batch {x.shape[0]} is not a multiple of the context batch {k.shape[0]}")
+            r = x.shape[0] // k.shape[0]
+            k, v = k.repeat_interleave(r, 0), v.repeat_interleave(r, 0)
+        return self.o_proj(attention(self.q_proj(x), k, v, self.heads, bias))
 
 
 class RMSNorm(nn.Module):

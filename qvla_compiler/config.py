@@ -44,6 +44,9 @@ class QuantConfig:
     smooth_heldout: bool = True
     rotate: bool = True  # block-diagonal rotation of O-projection inputs, folded into V and W_o
     rotate_block: int = 64
+    # Keep each head rotation only where it lowers the two-fold held-out error of the O projection
+    # (qvla_compiler/smoothing_choice.py); False = rotate every O projection that can be rotated.
+    rotate_heldout: bool = True
     rotate_residual: bool = False  # QuaRot rotation of the backbone's residual stream (exact; off: see README)
     atm: bool = True  # attention temperature matching on the action head's heads
     ohb: bool = True  # output head balancing on the action head's O projections

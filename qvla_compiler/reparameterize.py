@@ -4,9 +4,11 @@ All are exact in floating point and fold into constants (passes/rotate_residual_
 passes/smooth_linear_inputs.py, passes/rotate_head_channels.py). The residual rotation is checked
 in ORT on a few buffer samples and undone if the outputs move (a stream that is not purely
 RMS-normed). Their statistics (per-channel max|X| of each smoothed input per fold of the buffer
-and a bounded sample of its rows, for the held-out choice of the smoothing strength; the head size
-of each rotated attention, read from the shape of V split into heads) come from one ORT pass over
-the calibration buffer. The returned `transforms` say, for each quantized linear,
+and a bounded sample of its rows, for the held-out choices of the smoothing strength and of each
+head rotation, qvla_compiler/smoothing_choice.py; the head size of each rotated attention, read
+from the shape of V split into heads) come from one ORT pass over the calibration buffer, on the
+model before smoothing: every choice is made on original weights and statistics, and only then
+are the smoothing and rotation passes applied (in that order: a rotation acts on smoothed X). The returned `transforms` say, for each quantized linear,
 what it got and why not the rest.
 """
 
@@ -27,11 +29,13 @@ from qvla_compiler.passes.rotate_residual_stream import (
     CannotRotate, RotateResidualStreamPass, _rms_source, plan_residual_rotation)
 from qvla_compiler.passes.smooth_linear_inputs import (
     InputGroup, SmoothLinearInputsPass, input_groups)
-from qvla_compiler.smoothing_choice import ChannelStats, SmoothingChoice, choose_smoothing, smoothing_factors
+from qvla_compiler.smoothing_choice import (
+    ChannelStats, SmoothingChoice, choose_rotation, choose_smoothing, smoothing_factors)
 from qvla_compiler.probes import make_session, run_with_probes
 from qvla_compiler.producers import find_producer
 
 _NO_ROTATION = "no foldable rotation: neither on a rotated residual stream nor an O projection's input (via V)"
+_ROTATION_NOT_VALIDATED = "rotation not validated: no held-out calibration samples (a single one)"
 _VERIFY_SAMPLES = 4
 _VERIFY_TOL = 1e-4
 
@@ -76,12 +80,15 @@ class _Observer:
     copy of its input pooled; fold = sample index mod 2, or batch index mod 2 for a value without a
     per-sample leading axis) and the last axis of every probed value."""
 
-    def __init__(self, groups: list[InputGroup], buffer: CalibrationBuffer, batch: int):
-        self.stats = {g.key: ChannelStats(g.linears[0].in_features, buffer.num_samples * len(g.xs)) for g in groups}
+    def __init__(self, groups: list[InputGroup], buffer: CalibrationBuffer, batch: int,
+                 extra: dict[str, tuple[int, list[ir.Value]]] | None = None):
+        """`extra`: more ChannelStats to collect, key -> (channels, the values pooled into them)."""
+        pooled = {g.key: (g.linears[0].in_features, g.xs) for g in groups} | (extra or {})
+        self.stats = {k: ChannelStats(c, buffer.num_samples * len(xs)) for k, (c, xs) in pooled.items()}
         self.readers: dict[str, list[ChannelStats]] = {}
-        for g in groups:
-            for x in g.xs:
-                self.readers.setdefault(x.name, []).append(self.stats[g.key])
+        for k, (_, xs) in pooled.items():
+            for x in xs:
+                self.readers.setdefault(x.name, []).append(self.stats[k])
         self.last_axis: dict[str, int] = {}
         self.batch, self.num_samples, self.start = batch, buffer.num_samples, 0
 
@@ -155,22 +162,60 @@ def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[Li
             p = find_producer(o.node.inputs[0], o.in_features, by_output)
             if p.through_attention:
                 candidates.append((o, p.linear, p.heads_value.name))
-    observed = _Observer(groups, buffer, config.calib_batch)
+    # Steps that share V's and O's weights share one rotation: fold it once per weight.
+    unique: dict[tuple[str, str], list[tuple]] = {}
+    for o, v, hv in candidates:
+        unique.setdefault((v.weight.name, o.weight.name), []).append((o, v, hv))
+    heldout_rotation = config.rotate_heldout and buffer.num_samples > 1
+    if config.rotate_heldout and not heldout_rotation:
+        for o, _, _ in candidates:
+            transforms[o.name]["rotate_validation"] = _ROTATION_NOT_VALIDATED
+    extra = {}  # O's and (where quantized) V's inputs, pooled over the step copies
+    for k, c in unique.items() if heldout_rotation else ():
+        o, v, _ = c[0]
+        extra[f"rotation-o:{k}"] = (o.in_features, [o.node.inputs[0] for o, _, _ in c])
+        if v.name in transforms:
+            extra[f"rotation-v:{k}"] = (v.in_features, [v.node.inputs[0] for _, v, _ in c])
+    observed = _Observer(groups, buffer, config.calib_batch, extra)
     probes = [*observed.readers, *(c[2] for c in candidates)]
     if probes:
         run_with_probes(model, probes, buffer, config.calib_batch, observed)
     head_dim = observed.last_axis
-    SmoothLinearInputsPass(groups, _choose_factors(groups, observed.stats, config, transforms))(model)
-    # Steps that share V's and O's weights share one rotation: fold it once per weight.
-    unique = {(v.weight.name, o.weight.name): (o, v, hv) for o, v, hv in candidates}
-    rotations = [HeadRotation(v, o, math.gcd(config.rotate_block, head_dim[hv])) for o, v, hv in unique.values()]
+    factors = _choose_factors(groups, observed.stats, config, transforms)
+    lam_of = {l.name: factors[g.key] for g in groups if g.key in factors for l in g.members}
+    rotations = []
+    for key, copies in unique.items():
+        o, v, hv = copies[0]
+        rot = HeadRotation(v, o, math.gcd(config.rotate_block, head_dim[hv]))
+        if heldout_rotation:
+            r = block_diagonal_rotation(o.in_features, rot.block)
+            v_term = None
+            if f"rotation-v:{key}" in observed.stats:
+                w_v = weight_matrix(v.node)
+                if o.name in lam_of:  # the O smoothing's 1/lambda lands on V's output columns
+                    w_v = w_v / lam_of[o.name][None, :]
+                v_term = (observed.stats[f"rotation-v:{key}"], w_v, lam_of.get(v.name))
+            choice = choose_rotation(observed.stats[f"rotation-o:{key}"], weight_matrix(o.node), lam_of.get(o.name),
+                                     r, config, v=v_term)
+            for c in copies:
+                if choice.validated:
+                    transforms[c[0].name]["rotate_heldout_error"] = {k: round(e, 5) for k, e in choice.heldout_error.items()}
+                else:
+                    transforms[c[0].name]["rotate_validation"] = _ROTATION_NOT_VALIDATED
+            if not choice.rotate:
+                for c in copies:
+                    transforms[c[0].name]["rotate_skipped"] = (
+                        f"head rotation did not lower the held-out error (O, plus V where quantized) on both folds "
+                        f"({choice.heldout_error['none']:.4f} without, {choice.heldout_error['rotated']:.4f} with)")
+                continue
+        rotations.append(rot)
+    SmoothLinearInputsPass(groups, factors)(model)
     RotateHeadChannelsPass(rotations)(model)
     for rot in rotations:
-        for o, v, _ in candidates:
-            if (v.weight.name, o.weight.name) == (rot.v.weight.name, rot.o.weight.name):
-                transforms[o.name].update(rotated=True, rotate_block=rot.block, rotate_into=v.name)
+        for o, v, _ in unique[(rot.v.weight.name, rot.o.weight.name)]:
+            transforms[o.name].update(rotated=True, rotate_block=rot.block, rotate_into=v.name)
     if config.rotate:
         for name, t in transforms.items():
             if not t["rotated"]:
-                t["rotate_skipped"] = _NO_ROTATION
+                t.setdefault("rotate_skipped", _NO_ROTATION)
     return transforms

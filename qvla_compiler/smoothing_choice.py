@@ -1,5 +1,6 @@
-"""Per-layer SmoothQuant strength, chosen on held-out calibration samples (used by
-qvla_compiler.reparameterize for passes/smooth_linear_inputs.py).
+"""Per-layer reparameterization choices on held-out calibration samples: the SmoothQuant strength
+(passes/smooth_linear_inputs.py) and whether to keep a head rotation (passes/rotate_head_channels.py);
+used by qvla_compiler.reparameterize.
 
     lambda_j = max(a_j^alpha / w_j^(1-alpha), rho * median_k lambda_k),   rho = 1/2
     a_j = max over the calibration buffer of |X_j|,   w_j = max over the group's weights of |W_j,:|
@@ -36,8 +37,8 @@ on all of it, so the check errs toward less smoothing. E is estimated on a bound
 per calibration sample and a fixed subset of output columns: the weight quantizer acts per
 column, so the error is a sum over columns, and every alpha is compared on the same rows and
 columns. With a single sample nothing is held out: alpha = a, recorded as not validated. The
-choice ignores a later head rotation of O inputs and uses one activation scale per weight (as
-without --per-step-scales).
+choice ignores a later head rotation of O inputs (that one is checked next, on the same folds,
+by choose_rotation) and uses one activation scale per weight (as without --per-step-scales).
 """
 
 from __future__ import annotations
@@ -139,14 +140,78 @@ def choose_smoothing(stats: ChannelStats, weight: np.ndarray, strength: float, c
     return SmoothingChoice(best, {a: float(np.sqrt(e)) for a, e in errors.items()}, factors)
 
 
-def _quantized_error(fit: np.ndarray, held: np.ndarray, w: np.ndarray, ref: np.ndarray, lam: np.ndarray, config) -> float:
-    """|| Q_x(held / lam) Q_w(lam W) - held W ||^2 with Q_x's scale fitted on `fit`."""
+def _quantized_error(fit: np.ndarray, held: np.ndarray, w: np.ndarray, ref: np.ndarray, lam: np.ndarray, config,
+                     rotation: np.ndarray | None = None) -> float:
+    """|| Q_x(held / lam R) Q_w(R^T lam W) - held W ||^2 with Q_x's scale fitted on `fit`
+    (R = identity without `rotation`)."""
     lam = lam.astype(np.float32)
-    wq = quantize_weight(lam[:, None] * w, config.weight_bits, config.weight_block, config.clip_divisors).dequantize()
-    x = held / lam
+    w = lam[:, None] * w
+    fit, x = fit / lam, held / lam
+    if rotation is not None:
+        r = rotation.astype(np.float32)
+        w, fit, x = r.T @ w, fit @ r, x @ r
+    wq = quantize_weight(w, config.weight_bits, config.weight_block, config.clip_divisors).dequantize()
     if config.act_bits is not None:
         lo, hi = qrange(config.act_bits)
-        s = float(activation_scale(np.percentile(np.abs(fit / lam), config.act_percentile), config.act_bits))
+        s = float(activation_scale(np.percentile(np.abs(fit), config.act_percentile), config.act_bits))
         x = np.clip(np.round(x / s), lo, hi) * s
     d = (x @ wq - ref).astype(np.float64)
     return float((d * d).sum())
+
+
+@dataclasses.dataclass
+class RotationChoice:
+    rotate: bool
+    heldout_error: dict[str, float]  # "none" / "rotated" -> E; empty when not validated
+
+    @property
+    def validated(self) -> bool:
+        return bool(self.heldout_error)
+
+
+def choose_rotation(stats: ChannelStats, weight: np.ndarray, lam: np.ndarray | None, rotation: np.ndarray,
+                    config, v: tuple[ChannelStats, np.ndarray, np.ndarray | None] | None = None,
+                    seed: int = 0) -> RotationChoice:
+    """Keep a head rotation R of an O projection's input only if, after the smoothing `lam` the
+    layer got (None: none), it lowers the two-fold held-out error on both folds:
+
+        E_f(R) = || Q_x(X'_f Lambda^-1 R) Q_w(R^T Lambda W) - X'_f W ||^2 / || X'_f W ||^2
+               + the same for V where V is quantized: || Q_x(X'_v Lambda_v^-1) Q_w(Lambda_v W_v R) - X'_v W_v R ||^2 / ...
+
+    with Q_x's scale fitted on fold f and X'_f the other fold's rows, as for the smoothing
+    strength. The rotation is folded into W_v's columns too, so a quantized V (the backbone's)
+    pays for it in its own per-column weight scales: `v` = (its input's stats, W_v with the O
+    smoothing's 1/lambda already on its columns, V's own smoothing lambda). The two relative
+    errors add (V's error reaches O's input through the softmax average, to first order with its
+    relative size). A rotation spreads an outlier channel over its block, which helps when X has
+    outlier channels and costs weight resolution when it has none (README: head rotation alone
+    raised the bundled policy's W4A8 action error)."""
+    terms = [(stats, weight, lam, False)] + ([(*v, True)] if v is not None else [])
+    errors = {}
+    for name, r in (("none", None), ("rotated", rotation)):
+        per_term = [_fold_errors(s, w, l, config, r, columns, seed) for s, w, l, columns in terms]
+        if any(e is None for e in per_term):
+            return RotationChoice(True, {})
+        errors[name] = [sum(e[f] for e in per_term) for f in range(_FOLDS)]
+    keep = all(a < b for a, b in zip(errors["rotated"], errors["none"]))
+    return RotationChoice(keep, {k: float(np.sqrt(np.mean(e))) for k, e in errors.items()})
+
+
+def _fold_errors(stats: ChannelStats, weight: np.ndarray, lam: np.ndarray | None, config,
+                 rotation: np.ndarray | None, rotate_columns: bool, seed: int) -> list[float] | None:
+    """Relative squared quantized error of X W on each fold (Q_x fitted on the other), with R on
+    X's channels (X R, R^T W) or on W's output columns (W R); None without rows in both folds."""
+    fits = [stats.fold_rows(f) for f in range(_FOLDS)]
+    if min(len(r) for r in fits) == 0:
+        return None
+    lam = np.ones(weight.shape[0], np.float32) if lam is None else np.asarray(lam, np.float32)
+    w = weight @ rotation if rotation is not None and rotate_columns else weight
+    rng = np.random.default_rng(seed)
+    columns = np.sort(rng.choice(w.shape[1], min(w.shape[1], _CHECK_COLUMNS), replace=False))
+    w = w[:, columns].astype(np.float32)
+    out = []
+    for f in range(_FOLDS):
+        ref = fits[1 - f] @ w  # X W = (X R)(R^T W): the reference does not depend on an input rotation
+        err = _quantized_error(fits[f], fits[1 - f], w, ref, lam, config, None if rotate_columns else rotation)
+        out.append(err / max(float((ref.astype(np.float64) ** 2).sum()), 1e-30))
+    return out

@@ -51,14 +51,33 @@ def test_reparameterization_is_exact_in_float(vla_onnx):
     ref = run_ort(model, buf.arrays)[0]
     layers = analyze(model)
     # Plain SmoothQuant: the held-out choice may keep alpha = 0 for a layer, and this test is
-    # about the exactness of the folds, so every layer must be smoothed.
-    config = QuantConfig(layout="all", rotate_residual=True, smooth_heldout=False)
+    # about the exactness of the folds, so every layer must be smoothed (and every O input rotated).
+    config = QuantConfig(layout="all", rotate_residual=True, smooth_heldout=False, rotate_heldout=False)
     selected = [l for l in layers if config.selects(l.region, l.role)]
     transforms = reparameterize(model, layers, selected, buf, config)
     assert any(t["smoothed"] for t in transforms.values())
     assert any(t.get("rotate_into") == "residual stream" for t in transforms.values()), transforms
     if "gr00t" in vla_onnx.name:  # pi0's prefix V is also read by the expert: no rotation folds there
         assert any(t["rotated"] for t in transforms.values())
+    y = run_ort(model, buf.arrays)[0]
+    assert float(np.abs(y - ref).max() / np.abs(ref).max()) < 1e-5
+
+
+def test_default_reparameterization_is_exact_and_says_why_per_o_projection(vla_onnx):
+    """The default held-out choices (some layers unsmoothed, some rotations dropped) still fold
+    exactly, and every O projection is either rotated or carries the reason it is not."""
+    buf = _buffer(vla_onnx)
+    model = load_model(vla_onnx)
+    ref = run_ort(model, buf.arrays)[0]
+    layers = analyze(model)
+    config = QuantConfig(layout="all")
+    selected = [l for l in layers if config.selects(l.region, l.role)]
+    transforms = reparameterize(model, layers, selected, buf, config)
+    o_layers = [l.name for l in selected if l.role == "o"]
+    assert o_layers and all(transforms[n]["rotated"] or transforms[n].get("rotate_skipped") for n in o_layers)
+    checked = [n for n in o_layers if "rotate_heldout_error" in transforms[n]]
+    if "gr00t" in vla_onnx.name:
+        assert checked
     y = run_ort(model, buf.arrays)[0]
     assert float(np.abs(y - ref).max() / np.abs(ref).max()) < 1e-5
 

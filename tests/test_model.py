@@ -86,6 +86,19 @@ def test_bad_config_rejected():
         VLAConfig(patch_size=7)
 
 
+def test_velocity_repeats_cross_attention_kv_over_flow_samples():
+    """Training passes one context for several (t, noise) draws: the same as repeating it."""
+    model = random_model(tiny_config())
+    b, r, cfg = 3, 4, model.cfg
+    context = torch.randn(b, cfg.prefix_len, cfg.llm_dim)
+    x = torch.randn(b * r, cfg.horizon, cfg.action_dim)
+    t = torch.rand(b * r)
+    with torch.no_grad():
+        once = model.velocity(x, t, context)
+        repeated = model.velocity(x, t, context.repeat_interleave(r, 0))
+    torch.testing.assert_close(once, repeated, rtol=1e-5, atol=1e-6)
+
+
 # ----- tokenizer -----------------------------------------------------------------------------
 
 def suite_instructions_all() -> list[str]:

@@ -1,0 +1,75 @@
+"""qvla-demo's build folder is a cache keyed by the checkpoint's digest (qvla_compiler/demo.py).
+
+The export, calibration, compile and evaluation steps are replaced by recorders: this is about
+which steps run when, not about their results (tests/test_model.py, tests/test_runtime.py and
+tests/test_cli.py cover those)."""
+
+import json
+
+import pytest
+
+from qvla_compiler import cli, demo
+from qvla_compiler.models import export
+from qvla_compiler.runtime import calibrate, evaluate
+
+
+@pytest.fixture
+def steps(tmp_path, monkeypatch):
+    checkpoint = tmp_path / "vla.pt"
+    checkpoint.write_bytes(b"policy one")
+    monkeypatch.setattr(export, "DEFAULT_CHECKPOINT", checkpoint)
+    ran = []
+
+    def fake_export(argv):
+        ran.append("export")
+        open(argv[argv.index("-o") + 1], "w").write(checkpoint.read_text())
+        return 0
+
+    def fake_calibrate(argv):
+        ran.append("calib")
+        open(argv[argv.index("-o") + 1], "w").write("buffer")
+        return 0
+
+    def fake_evaluate(argv):
+        ran.append("eval")
+        suite = {"successes": 1, "episodes": 2, "ci95": [0.1, 0.9]}
+        result = {"suites": {"spatial": suite}, "average_success_rate": 0.5, "latency_ms": {"mean_chunk": 1.0}}
+        open(argv[argv.index("--out") + 1], "w").write(json.dumps(result))
+        return 0
+
+    monkeypatch.setattr(export, "main", fake_export)
+    monkeypatch.setattr(calibrate, "main", fake_calibrate)
+    monkeypatch.setattr(evaluate, "main", fake_evaluate)
+    monkeypatch.setattr(cli, "main", lambda argv: ran.append("compile") or 3)  # no compiled column
+    return checkpoint, ran
+
+
+def test_export_and_buffer_are_reused_for_the_same_checkpoint(steps, tmp_path):
+    _, ran = steps
+    build = tmp_path / "build"
+    assert demo.main(["--build", str(build), "--episodes", "2"]) == 3
+    assert ran == ["export", "calib", "compile", "eval"]
+    ran.clear()
+    assert demo.main(["--build", str(build), "--episodes", "2"]) == 3
+    assert ran == ["compile", "eval"]
+
+
+def test_a_new_checkpoint_is_exported_and_recalibrated(steps, tmp_path):
+    checkpoint, ran = steps
+    build = tmp_path / "build"
+    demo.main(["--build", str(build), "--episodes", "2"])
+    checkpoint.write_bytes(b"policy two")
+    ran.clear()
+    demo.main(["--build", str(build), "--episodes", "2"])
+    assert ran == ["export", "calib", "compile", "eval"]
+    assert (build / "vla.onnx").read_text() == "policy two"
+
+
+def test_a_build_folder_without_its_digest_is_rebuilt(steps, tmp_path):
+    _, ran = steps
+    build = tmp_path / "build"
+    demo.main(["--build", str(build), "--episodes", "2"])
+    (build / "vla.onnx.source").unlink()
+    ran.clear()
+    demo.main(["--build", str(build), "--episodes", "2"])
+    assert ran[:2] == ["export", "calib"]
