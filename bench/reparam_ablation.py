@@ -26,10 +26,10 @@ from qvla_compiler.atomic import write_text_atomic
 OPTIONS = {
     "none": ["--smooth", "0", "--no-rotate", "--no-atm", "--no-ohb"],
     "smooth": ["--no-rotate", "--no-atm", "--no-ohb"],
-    "rotate-heads (every O input)": ["--smooth", "0", "--no-rotate-heldout", "--no-atm", "--no-ohb"],
+    "rotate-heads": ["--smooth", "0", "--no-atm", "--no-ohb"],
     "rotate-residual": ["--smooth", "0", "--no-rotate", "--rotate-residual", "--no-atm", "--no-ohb"],
-    "smooth+rotate-heads (every O input)": ["--no-rotate-heldout", "--no-atm", "--no-ohb"],
-    "smooth+rotate-heads (held-out choice: default reparam.)": ["--no-atm", "--no-ohb"],
+    "smooth+rotate-heads (default reparam.)": ["--no-atm", "--no-ohb"],
+    "smooth+rotate-heads, held-out choice per O": ["--rotate-heldout", "--no-atm", "--no-ohb"],
     "default reparam. + residual": ["--rotate-residual", "--no-atm", "--no-ohb"],
     "default (+ATM+OHB)": [],
     "default + per-step scales": ["--per-step-scales"],

@@ -40,9 +40,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rotate", action=argparse.BooleanOptionalAction, default=True,
                    help="rotate O-projection inputs (folded into V and W_o)")
     p.add_argument("--rotate-block", type=int, choices=(64, 128), default=64)
-    p.add_argument("--rotate-heldout", action=argparse.BooleanOptionalAction, default=True,
-                   help="keep each head rotation only where it lowers a held-out split's error "
-                        "(--no-rotate-heldout: rotate every O projection)")
+    p.add_argument("--reduce-range", action=argparse.BooleanOptionalAction, default=None,
+                   help="7-bit int8 weights for ORT's U8S8 GEMM (default: on for x86 CPUs without VNNI, where "
+                        "full-range weights saturate)")
+    p.add_argument("--rotate-heldout", action=argparse.BooleanOptionalAction, default=QuantConfig.rotate_heldout,
+                   help="keep each head rotation only where it lowers a held-out split's layer error "
+                        "(default off: rotate every O projection)")
     p.add_argument("--rotate-residual", action=argparse.BooleanOptionalAction, default=False,
                    help="QuaRot rotation of the backbone's residual stream (folded into every linear around it)")
     p.add_argument("--atm", action=argparse.BooleanOptionalAction, default=True, help="attention temperature matching")
@@ -78,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = _overrides(args.role_override)
     config = QuantConfig(bits=args.bits, layout=args.layout, weight_block=args.weight_block, target=args.target,
                          per_step_scales=args.per_step_scales, act_percentile=args.act_percentile,
-                         smooth=args.smooth, smooth_heldout=args.smooth_heldout, calib_batch=args.calib_batch, rotate=args.rotate, rotate_block=args.rotate_block, rotate_heldout=args.rotate_heldout, rotate_residual=args.rotate_residual, atm=args.atm, ohb=args.ohb)
+                         smooth=args.smooth, smooth_heldout=args.smooth_heldout, calib_batch=args.calib_batch, rotate=args.rotate, rotate_block=args.rotate_block, rotate_heldout=args.rotate_heldout, reduce_range=args.reduce_range, rotate_residual=args.rotate_residual, atm=args.atm, ohb=args.ohb)
     model = load_model(args.model)
     if args.explain:
         layers = analyze(model, overrides, args.noise_input)

@@ -173,7 +173,7 @@ def _plan(selected: list[LinearLayer], act_scales: dict[str, float], config: Qua
         if key not in quantized:
             w = layer.weight.const_value.numpy().astype(np.float32)
             quantized[key] = quantize_weight(w.T if layer.transposed else w, config.weight_bits,
-                                             config.weight_block, config.clip_divisors)
+                                             config.weight_block, config.clip_divisors, config.weight_qmax)
         plans.append(LinearQuantPlan(layer, quantized[key], act_scales.get(layer.node.name), config.act_bits))
     return plans
 

@@ -9,6 +9,7 @@ action head's attention projections q/k/v/o stay floating point.
 from __future__ import annotations
 
 import dataclasses
+import platform
 
 from qvla_compiler.errors import QvlaInputError
 
@@ -28,6 +29,18 @@ _LAYOUT_SELECTION = {
 _LAYOUT_SELECTION["llm+dit-mlp"] = _LAYOUT_SELECTION["llm"] | _LAYOUT_SELECTION["dit-mlp"]
 
 
+def u8s8_saturates() -> bool:
+    """Whether this CPU is x86 without VNNI/AMX-INT8, where ORT's U8S8 GEMM saturates int16 pairs."""
+    machine = platform.machine().lower()
+    if machine not in ("x86_64", "amd64", "i686", "x86"):
+        return False
+    try:
+        flags = next((l for l in open("/proc/cpuinfo") if l.startswith("flags")), "").split()
+    except OSError:
+        return False
+    return not {"avx512_vnni", "avx_vnni", "amx_int8"} & set(flags)
+
+
 @dataclasses.dataclass(frozen=True)
 class QuantConfig:
     bits: str = "w4a8"
@@ -44,13 +57,18 @@ class QuantConfig:
     smooth_heldout: bool = True
     rotate: bool = True  # block-diagonal rotation of O-projection inputs, folded into V and W_o
     rotate_block: int = 64
-    # Keep each head rotation only where it lowers the two-fold held-out error of the O projection
-    # (qvla_compiler/smoothing_choice.py); False = rotate every O projection that can be rotated.
-    rotate_heldout: bool = True
+    # Keep each head rotation only where it lowers the two-fold held-out layer error (O, plus V where
+    # quantized; qvla_compiler/smoothing_choice.py). Off by default until measured end to end
+    # (README, reparameterization ablation).
+    rotate_heldout: bool = False
     rotate_residual: bool = False  # QuaRot rotation of the backbone's residual stream (exact; off: see README)
     atm: bool = True  # attention temperature matching on the action head's heads
     ohb: bool = True  # output head balancing on the action head's O projections
     calib_batch: int = 8
+    # 7-bit int8 weights (|q| <= 63) for ORT's U8S8 integer GEMM: on x86 CPUs without VNNI it sums
+    # pairs of u8 x s8 products in int16 with saturation (255 * 127 * 2 > 32767), which distorts
+    # W8A8 outputs; 255 * 63 * 2 fits. None = decide from the compiling CPU (reduce without VNNI).
+    reduce_range: bool | None = None
 
     def __post_init__(self):
         for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS)):
@@ -70,6 +88,12 @@ class QuantConfig:
             raise QvlaInputError(f"rotate_block must be one of 16, 32, 64, 128, got {self.rotate_block}")
         if self.calib_batch < 1:
             raise QvlaInputError("calib_batch must be >= 1")
+
+    @property
+    def weight_qmax(self) -> int | None:
+        """The weight grid's limit when narrower than the bits' own (None: the full range)."""
+        reduce = u8s8_saturates() if self.reduce_range is None else self.reduce_range
+        return 63 if reduce and self.weight_bits == 8 and self.target == "ort-cpu" else None
 
     @property
     def weight_bits(self) -> int:

@@ -36,10 +36,14 @@ class QuantizedWeight:
         return self.q.astype(np.float32) * rows
 
 
-def quantize_weight(w: np.ndarray, bits: int, block: int = 0, divisors=(0.5, 0.75, 1.0, 1.25, 1.5)) -> QuantizedWeight:
+def quantize_weight(w: np.ndarray, bits: int, block: int = 0, divisors=(0.5, 0.75, 1.0, 1.25, 1.5),
+                    qmax: int | None = None) -> QuantizedWeight:
+    """Symmetric per-channel/per-block weights; `qmax` narrows the grid to [-qmax, qmax]."""
     w = np.asarray(w, dtype=np.float32)
     k, n = w.shape
     lo, hi = qrange(bits)
+    if qmax is not None:
+        lo, hi = -qmax, qmax
     group = k if block == 0 else block
     groups = -(-k // group)
     padded = np.zeros((groups * group, n), np.float32)

@@ -150,7 +150,7 @@ def _quantized_error(fit: np.ndarray, held: np.ndarray, w: np.ndarray, ref: np.n
     if rotation is not None:
         r = rotation.astype(np.float32)
         w, fit, x = r.T @ w, fit @ r, x @ r
-    wq = quantize_weight(w, config.weight_bits, config.weight_block, config.clip_divisors).dequantize()
+    wq = quantize_weight(w, config.weight_bits, config.weight_block, config.clip_divisors, config.weight_qmax).dequantize()
     if config.act_bits is not None:
         lo, hi = qrange(config.act_bits)
         s = float(activation_scale(np.percentile(np.abs(fit), config.act_percentile), config.act_bits))

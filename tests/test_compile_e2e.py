@@ -63,14 +63,14 @@ def test_reparameterization_is_exact_in_float(vla_onnx):
     assert float(np.abs(y - ref).max() / np.abs(ref).max()) < 1e-5
 
 
-def test_default_reparameterization_is_exact_and_says_why_per_o_projection(vla_onnx):
-    """The default held-out choices (some layers unsmoothed, some rotations dropped) still fold
-    exactly, and every O projection is either rotated or carries the reason it is not."""
+def test_heldout_reparameterization_is_exact_and_says_why_per_o_projection(vla_onnx):
+    """The held-out choices (some layers unsmoothed, some rotations dropped) still fold exactly,
+    and every O projection is either rotated or carries the reason it is not."""
     buf = _buffer(vla_onnx)
     model = load_model(vla_onnx)
     ref = run_ort(model, buf.arrays)[0]
     layers = analyze(model)
-    config = QuantConfig(layout="all")
+    config = QuantConfig(layout="all", rotate_heldout=True)
     selected = [l for l in layers if config.selects(l.region, l.role)]
     transforms = reparameterize(model, layers, selected, buf, config)
     o_layers = [l.name for l in selected if l.role == "o"]

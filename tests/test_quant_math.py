@@ -44,3 +44,16 @@ def test_streaming_percentile_matches_numpy_and_merge_is_exact():
 def test_activation_scale_maps_percentile_to_qmax():
     assert activation_scale(12.7, 8) == pytest.approx(0.1)
     assert activation_scale(0.0, 8) > 0
+
+
+def test_reduced_range_weights_stay_within_7_bits():
+    from qvla_compiler.config import QuantConfig
+
+    w = np.random.default_rng(0).standard_normal((64, 16)).astype(np.float32)
+    q = quantize_weight(w, 8, qmax=63)
+    assert np.abs(q.q).max() == 63
+    np.testing.assert_allclose(q.dequantize(), w, atol=np.abs(w).max() / 63)
+    assert QuantConfig(bits="w8a8", reduce_range=True).weight_qmax == 63
+    assert QuantConfig(bits="w8a8", reduce_range=False).weight_qmax is None
+    assert QuantConfig(bits="w4a8", reduce_range=True).weight_qmax is None  # 7 * 255 * 2 fits int16
+    assert QuantConfig(bits="w8a8", reduce_range=True, target="qdq").weight_qmax is None

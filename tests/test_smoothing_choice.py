@@ -6,8 +6,8 @@ from qvla_compiler.config import QuantConfig
 from qvla_compiler.passes.rotate_head_channels import block_diagonal_rotation
 from qvla_compiler.smoothing_choice import ChannelStats, choose_rotation
 
-W4A8 = QuantConfig(bits="w4a8")
-W8A8 = QuantConfig(bits="w8a8")  # weight error small enough for the activation range to matter
+W4A8 = QuantConfig(bits="w4a8", reduce_range=False)
+W8A8 = QuantConfig(bits="w8a8", reduce_range=False)  # weight error small enough for the activation range to matter; machine-independent
 
 
 def _stats(x: np.ndarray) -> ChannelStats:
