@@ -9,6 +9,7 @@ action head's attention projections q/k/v/o stay floating point.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import platform
 
 from qvla_compiler.errors import QvlaInputError
@@ -29,6 +30,7 @@ _LAYOUT_SELECTION = {
 _LAYOUT_SELECTION["llm+dit-mlp"] = _LAYOUT_SELECTION["llm"] | _LAYOUT_SELECTION["dit-mlp"]
 
 
+@functools.cache
 def u8s8_saturates() -> bool:
     """Whether this CPU is x86 without VNNI/AMX-INT8, where ORT's U8S8 GEMM saturates int16 pairs."""
     machine = platform.machine().lower()

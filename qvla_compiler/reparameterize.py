@@ -8,8 +8,8 @@ and a bounded sample of its rows, for the held-out choices of the smoothing stre
 head rotation, qvla_compiler/smoothing_choice.py; the head size of each rotated attention, read
 from the shape of V split into heads) come from one ORT pass over the calibration buffer, on the
 model before smoothing: every choice is made on original weights and statistics, and only then
-are the smoothing and rotation passes applied (in that order: a rotation acts on smoothed X). The returned `transforms` say, for each quantized linear,
-what it got and why not the rest.
+are the smoothing and rotation passes applied (in that order: a rotation acts on smoothed X).
+The returned `transforms` say, for each quantized linear, what it got and why not the rest.
 """
 
 from __future__ import annotations
@@ -140,6 +140,43 @@ def _record_smoothing(transforms: dict[str, dict], group: InputGroup, choice: Sm
         transforms[l.name].update(entry)
 
 
+def _rotation_stats_values(unique: dict[tuple[str, str], list[tuple]], transforms: dict[str, dict]):
+    """The extra statistics the rotation check needs: O's input, and V's where V is quantized
+    (in `transforms`), each pooled over the step copies sharing the weights."""
+    extra = {}
+    for key, copies in unique.items():
+        o, v, _ = copies[0]
+        extra[f"rotation-o:{key}"] = (o.in_features, [c[0].node.inputs[0] for c in copies])
+        if v.name in transforms:
+            extra[f"rotation-v:{key}"] = (v.in_features, [c[1].node.inputs[0] for c in copies])
+    return extra
+
+
+def _keep_rotation(rot: HeadRotation, copies: list[tuple], stats: dict[str, ChannelStats],
+                   lam_of: dict[str, np.ndarray], config: QuantConfig, transforms: dict[str, dict]) -> bool:
+    """The held-out check of one shared rotation (smoothing_choice.choose_rotation), recorded on
+    every step copy's O projection."""
+    o, v = rot.o, rot.v
+    key = (v.weight.name, o.weight.name)
+    v_term = None
+    if f"rotation-v:{key}" in stats:
+        w_v = weight_matrix(v.node)
+        if o.name in lam_of:  # the O smoothing's 1/lambda lands on V's output columns
+            w_v = w_v / lam_of[o.name][None, :]
+        v_term = (stats[f"rotation-v:{key}"], w_v, lam_of.get(v.name))
+    choice = choose_rotation(stats[f"rotation-o:{key}"], weight_matrix(o.node), lam_of.get(o.name),
+                             block_diagonal_rotation(o.in_features, rot.block), config, v=v_term)
+    entry = ({"rotate_heldout_error": {k: round(e, 5) for k, e in choice.heldout_error.items()}}
+             if choice.validated else {"rotate_validation": _ROTATION_NOT_VALIDATED})
+    if not choice.rotate:
+        entry["rotate_skipped"] = (
+            "head rotation did not lower the held-out error (O, plus V where quantized) on both folds "
+            f"({choice.heldout_error['none']:.4f} without, {choice.heldout_error['rotated']:.4f} with)")
+    for c in copies:
+        transforms[c[0].name].update(entry)
+    return choice.rotate
+
+
 def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[LinearLayer],
                    buffer: CalibrationBuffer | None, config: QuantConfig) -> dict[str, dict]:
     transforms = {l.name: {"smoothed": False, "rotated": False} for l in selected}
@@ -170,12 +207,7 @@ def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[Li
     if config.rotate_heldout and not heldout_rotation:
         for o, _, _ in candidates:
             transforms[o.name]["rotate_validation"] = _ROTATION_NOT_VALIDATED
-    extra = {}  # O's and (where quantized) V's inputs, pooled over the step copies
-    for k, c in unique.items() if heldout_rotation else ():
-        o, v, _ = c[0]
-        extra[f"rotation-o:{k}"] = (o.in_features, [o.node.inputs[0] for o, _, _ in c])
-        if v.name in transforms:
-            extra[f"rotation-v:{k}"] = (v.in_features, [v.node.inputs[0] for _, v, _ in c])
+    extra = _rotation_stats_values(unique, transforms) if heldout_rotation else {}
     observed = _Observer(groups, buffer, config.calib_batch, extra)
     probes = [*observed.readers, *(c[2] for c in candidates)]
     if probes:
@@ -183,32 +215,11 @@ def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[Li
     head_dim = observed.last_axis
     factors = _choose_factors(groups, observed.stats, config, transforms)
     lam_of = {l.name: factors[g.key] for g in groups if g.key in factors for l in g.members}
-    rotations = []
-    for key, copies in unique.items():
-        o, v, hv = copies[0]
-        rot = HeadRotation(v, o, math.gcd(config.rotate_block, head_dim[hv]))
-        if heldout_rotation:
-            r = block_diagonal_rotation(o.in_features, rot.block)
-            v_term = None
-            if f"rotation-v:{key}" in observed.stats:
-                w_v = weight_matrix(v.node)
-                if o.name in lam_of:  # the O smoothing's 1/lambda lands on V's output columns
-                    w_v = w_v / lam_of[o.name][None, :]
-                v_term = (observed.stats[f"rotation-v:{key}"], w_v, lam_of.get(v.name))
-            choice = choose_rotation(observed.stats[f"rotation-o:{key}"], weight_matrix(o.node), lam_of.get(o.name),
-                                     r, config, v=v_term)
-            for c in copies:
-                if choice.validated:
-                    transforms[c[0].name]["rotate_heldout_error"] = {k: round(e, 5) for k, e in choice.heldout_error.items()}
-                else:
-                    transforms[c[0].name]["rotate_validation"] = _ROTATION_NOT_VALIDATED
-            if not choice.rotate:
-                for c in copies:
-                    transforms[c[0].name]["rotate_skipped"] = (
-                        f"head rotation did not lower the held-out error (O, plus V where quantized) on both folds "
-                        f"({choice.heldout_error['none']:.4f} without, {choice.heldout_error['rotated']:.4f} with)")
-                continue
-        rotations.append(rot)
+    rotations = [HeadRotation(v, o, math.gcd(config.rotate_block, head_dim[hv])) for o, v, hv in
+                 (copies[0] for copies in unique.values())]
+    if heldout_rotation:
+        rotations = [rot for rot, copies in zip(rotations, unique.values())
+                     if _keep_rotation(rot, copies, observed.stats, lam_of, config, transforms)]
     SmoothLinearInputsPass(groups, factors)(model)
     RotateHeadChannelsPass(rotations)(model)
     for rot in rotations:

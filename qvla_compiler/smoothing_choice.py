@@ -117,12 +117,10 @@ def choose_smoothing(stats: ChannelStats, weight: np.ndarray, strength: float, c
     is the group's weights side by side (K, sum N); `config` a QuantConfig (bits, block, divisors,
     act bits and percentile)."""
     w_absmax = np.abs(weight).max(axis=1)
-    fits = [stats.fold_rows(f) for f in range(_FOLDS)]
-    if min(len(r) for r in fits) == 0:
+    fits = _fold_rows(stats)
+    if fits is None:
         return SmoothingChoice(strength, {}, smoothing_factors(stats.total_absmax, w_absmax, strength))
-    rng = np.random.default_rng(seed)
-    columns = np.sort(rng.choice(weight.shape[1], min(weight.shape[1], _CHECK_COLUMNS), replace=False))
-    w = weight[:, columns].astype(np.float32)
+    w = _check_columns(weight, seed)
     refs = [fits[1 - f] @ w for f in range(_FOLDS)]
     norms = [float((r.astype(np.float64) ** 2).sum()) for r in refs]
     fold_errors = {}  # alpha -> squared error on each fold
@@ -138,6 +136,19 @@ def choose_smoothing(stats: ChannelStats, weight: np.ndarray, strength: float, c
     best = min([0.0, *wins], key=lambda a: (errors[a], a))
     factors = smoothing_factors(stats.total_absmax, w_absmax, best) if best > 0 else None
     return SmoothingChoice(best, {a: float(np.sqrt(e)) for a, e in errors.items()}, factors)
+
+
+def _fold_rows(stats: ChannelStats) -> list[np.ndarray] | None:
+    """Each fold's sampled rows of X, or None when a fold is empty (nothing is held out)."""
+    fits = [stats.fold_rows(f) for f in range(_FOLDS)]
+    return None if min(len(r) for r in fits) == 0 else fits
+
+
+def _check_columns(weight: np.ndarray, seed: int) -> np.ndarray:
+    """The fixed subset of output columns every candidate is compared on (float32)."""
+    rng = np.random.default_rng(seed)
+    columns = np.sort(rng.choice(weight.shape[1], min(weight.shape[1], _CHECK_COLUMNS), replace=False))
+    return weight[:, columns].astype(np.float32)
 
 
 def _quantized_error(fit: np.ndarray, held: np.ndarray, w: np.ndarray, ref: np.ndarray, lam: np.ndarray, config,
@@ -201,14 +212,11 @@ def _fold_errors(stats: ChannelStats, weight: np.ndarray, lam: np.ndarray | None
                  rotation: np.ndarray | None, rotate_columns: bool, seed: int) -> list[float] | None:
     """Relative squared quantized error of X W on each fold (Q_x fitted on the other), with R on
     X's channels (X R, R^T W) or on W's output columns (W R); None without rows in both folds."""
-    fits = [stats.fold_rows(f) for f in range(_FOLDS)]
-    if min(len(r) for r in fits) == 0:
+    fits = _fold_rows(stats)
+    if fits is None:
         return None
     lam = np.ones(weight.shape[0], np.float32) if lam is None else np.asarray(lam, np.float32)
-    w = weight @ rotation if rotation is not None and rotate_columns else weight
-    rng = np.random.default_rng(seed)
-    columns = np.sort(rng.choice(w.shape[1], min(w.shape[1], _CHECK_COLUMNS), replace=False))
-    w = w[:, columns].astype(np.float32)
+    w = _check_columns(weight @ rotation if rotation is not None and rotate_columns else weight, seed)
     out = []
     for f in range(_FOLDS):
         ref = fits[1 - f] @ w  # X W = (X R)(R^T W): the reference does not depend on an input rotation
