@@ -191,7 +191,7 @@ def train(args) -> Path:
         print(line, flush=True)
         log.write(line + "\n")
 
-    files = sorted(glob.glob(os.path.join(args.data, "*.npz")))
+    files = sorted(f for folder in args.data for f in glob.glob(os.path.join(folder, "*.npz")))
     last_path = run / "last.pt"
     resume = torch.load(last_path, weights_only=False) if last_path.exists() else None
     cfg = VLAConfig.from_dict(resume["config"]) if resume else build_config(args, len(default_tokenizer()))
@@ -200,6 +200,7 @@ def train(args) -> Path:
     say(f"data: {len(files)} files, {data.num_episodes} episodes, {len(data.action)} steps, "
         f"{len(data)} trainable ({time.time() - t0:.0f} s to load)")
 
+    torch.manual_seed(args.seed)  # the initial weights (a resumed run then restores its RNG state)
     model = VLA(cfg)
     ema = copy.deepcopy(model).eval()
     for p in ema.parameters():
@@ -211,7 +212,7 @@ def train(args) -> Path:
     opt = torch.optim.AdamW(_param_groups(params, args.weight_decay), lr=args.lr, betas=(0.9, 0.95))
     rng = np.random.default_rng(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
-    step = 0
+    step, elapsed = 0, 0.0  # elapsed: training wall seconds summed over every resume of the run
     if resume:
         model.load_state_dict(resume["model"])
         ema.load_state_dict(resume["ema"])
@@ -219,12 +220,12 @@ def train(args) -> Path:
             goal_head.load_state_dict(resume["goal_head"])
         opt.load_state_dict(resume["optimizer"])
         step = resume["step"]
+        elapsed = resume.get("elapsed", 0.0)
         rng.bit_generator.state = resume["np_rng"]
         gen.set_state(resume["torch_rng"])
         torch.set_rng_state(resume["torch_global_rng"])
         say(f"resumed from {last_path} at step {step}")
     else:
-        torch.manual_seed(args.seed)
         stats = data.stats()
         for m in (model, ema):
             m.set_normalization(**stats)
@@ -245,7 +246,7 @@ def train(args) -> Path:
     def save() -> None:
         with atomic_path(last_path, suffix=".pt") as tmp:
             torch.save({"config": cfg.to_dict(), "model": model.state_dict(), "ema": ema.state_dict(),
-                        "optimizer": opt.state_dict(), "step": step,
+                        "optimizer": opt.state_dict(), "step": step, "elapsed": elapsed,
                         "goal_head": goal_head.state_dict() if goal_head is not None else None,
                         "np_rng": rng.bit_generator.state, "torch_rng": gen.get_state(),
                         "torch_global_rng": torch.get_rng_state(), "args": vars(args)}, tmp)
@@ -255,6 +256,7 @@ def train(args) -> Path:
 
     model.train()
     t_last, loss_acc, n_acc = time.time(), 0.0, 0
+    t_seg = time.time()
     while step < args.steps:
         lr = lr_at(step, args.steps, args.lr, args.warmup)
         for g in opt.param_groups:
@@ -279,15 +281,17 @@ def train(args) -> Path:
                 f"{n_acc * args.batch / dt:.1f} samples/s")
             t_last, loss_acc, n_acc = time.time(), 0.0, 0
         if step % args.save_every == 0 or step == args.steps:
+            elapsed, t_seg = elapsed + time.time() - t_seg, time.time()
             save()
-    say(f"done at step {step}")
+    say(f"done at step {step} ({elapsed / 3600:.2f} h of training over all resumes)")
     log.close()
     return run / "policy.pt"
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="qvla-train", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", default="data/demos", help="folder of demonstration .npz files (models/demos.py)")
+    p.add_argument("--data", nargs="+", default=["data/demos"],
+                   help="folder(s) of demonstration .npz files (models/demos.py)")
     p.add_argument("--run", default="runs/vla", help="run folder (logs, last.pt, policy.pt); resumed if present")
     p.add_argument("--steps", type=int, default=8000)
     p.add_argument("--batch", type=int, default=64)
@@ -311,8 +315,9 @@ def main(argv=None) -> int:
     p.add_argument("--save-every", type=int, default=200)
     p.add_argument("--keep-every", type=int, default=1000, help="also keep policy_<step>.pt (0: never)")
     args = p.parse_args(argv)
-    if not os.path.isdir(args.data):
-        print(f"qvla-train: demonstration folder not found: {args.data}", file=sys.stderr)
+    missing = [d for d in args.data if not os.path.isdir(d)]
+    if missing:
+        print(f"qvla-train: demonstration folder not found: {missing[0]}", file=sys.stderr)
         return 2
     try:
         train(args)

@@ -102,13 +102,20 @@ class VLAConfig:
 
 def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int,
               bias: torch.Tensor | None = None) -> torch.Tensor:
-    """softmax(Q K^T / sqrt(d) + bias) V over (B, L, D) tensors split into ``heads`` heads."""
+    """softmax(Q K^T / sqrt(d) + bias) V over (B, L, D) tensors split into ``heads`` heads.
+
+    With autograd on (training) the same math runs through PyTorch's fused SDPA kernel (forward +
+    backward of a batch-64 training step: 1.8-1.9 s vs 2.1-2.5 s on a 2-core CPU); export and
+    inference keep the explicit MatMul/Softmax/MatMul, the pattern the compiler's passes match."""
     b, lq, d = q.shape
     lk = k.shape[1]
     hd = d // heads
     q = q.reshape(b, lq, heads, hd).transpose(1, 2)
     k = k.reshape(b, lk, heads, hd).transpose(1, 2)
     v = v.reshape(b, lk, heads, hd).transpose(1, 2)
+    if torch.is_grad_enabled():
+        out = torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=bias)
+        return out.transpose(1, 2).reshape(b, lq, d)
     logits = torch.matmul(q, k.transpose(-1, -2)) * (1.0 / math.sqrt(hd))
     if bias is not None:
         logits = logits + bias

@@ -99,6 +99,27 @@ def test_velocity_repeats_cross_attention_kv_over_flow_samples():
     torch.testing.assert_close(once, repeated, rtol=1e-5, atol=1e-6)
 
 
+def test_training_attention_kernel_matches_the_exported_math():
+    """With autograd on, attention runs through the fused SDPA kernel; the encoder (additive
+    attention mask in the backbone) and the velocity must equal the no-grad path that is exported."""
+    model = random_model(tiny_config())
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(1)
+    image = torch.rand(2, 3, cfg.image_size, cfg.image_size, generator=g)
+    tokens = torch.randint(1, cfg.vocab_size, (2, cfg.max_tokens), generator=g)
+    tokens[:, -5:] = PAD_ID  # padded instruction: the backbone's additive mask is exercised
+    state = torch.randn(2, cfg.state_dim, generator=g)
+    x, t = torch.randn(2, cfg.horizon, cfg.action_dim, generator=g), torch.rand(2, generator=g)
+    with torch.no_grad():
+        ctx_ref = model.encode(image, tokens, state)
+        v_ref = model.velocity(x, t, ctx_ref)
+    ctx = model.encode(image, tokens, state)
+    v = model.velocity(x, t, ctx)
+    assert ctx.requires_grad
+    torch.testing.assert_close(ctx, ctx_ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(v, v_ref, rtol=1e-5, atol=1e-5)
+
+
 # ----- tokenizer -----------------------------------------------------------------------------
 
 def suite_instructions_all() -> list[str]:

@@ -1,0 +1,189 @@
+"""qvla-reproduce: the bundled policy from scripted demonstrations, as one resumable command.
+
+The recipe is behaviour cloning followed by one DAgger round (Ross et al., 2011), whose labels
+also come from the scripted expert:
+
+1. ``demos``:    2400 expert demonstrations with noise and recovery bursts (models/demos.py);
+2. ``train``:    ``qvla-train`` from scratch on them (``--steps1``, cosine schedule);
+3. ``dagger``:   480 episodes in which the stage-2 policy drives for a random number of steps and
+                 the expert then takes over; only the expert's recovery is trained on, i.e. the
+                 states the policy itself reaches are labelled by the expert;
+4. ``finetune``: ``qvla-train --init`` on the union (``--steps2``, re-warmed lower learning rate);
+5. ``bundle``:   the fine-tune's EMA weights in float16 (models/bundle.py) -> ``RUN/vla.pt``;
+6. ``eval``:     its ONNX export, 100 episodes per suite on seeds 0-99 (training uses >= 1e6),
+                 two suites at a time on the two cores; the table goes to ``RUN/REPRODUCE.md``.
+
+Every stage is skipped when its output exists and the training stages resume from their
+``last.pt``, so after an interruption the same command carries on. Each stage's command is
+printed before it runs (``--plan`` prints them all and runs nothing).
+
+    nohup qvla-reproduce > runs/repro.out 2>&1 &
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from qvla_compiler.atomic import write_json_atomic, write_text_atomic
+
+SUITES = ("spatial", "object", "goal", "long")
+# eval runs two processes on one core each, process k taking EVAL_ORDER[k::2]: (long, goal) and
+# (spatial, object), which balances them (long's episodes are the slowest)
+EVAL_ORDER = ("long", "spatial", "goal", "object")
+PY = [sys.executable, "-m"]
+
+
+def stage_commands(args) -> dict[str, list[list[str]]]:
+    """Each stage's commands, in order (the eval stage's two commands run side by side)."""
+    data, run = Path(args.data), Path(args.run)
+    demos, dagger = str(data / "demos"), str(data / "dagger1")
+    s1, s2 = run / "stage1", run / "stage2"
+    onnx = str(run / "fp32.onnx")
+    evals = [PY + ["qvla_compiler.runtime.evaluate", onnx, "--suite", suite, "--episodes", str(args.episodes),
+                   "--seed", "0", "--threads", "1", "--no-progress", "--out", str(run / "eval" / f"{suite}.json")]
+             for suite in EVAL_ORDER]
+    return {
+        "demos": [PY + ["qvla_compiler.models.demos", "-o", demos]],
+        "train": [PY + ["qvla_compiler.models.train", "--data", demos, "--run", str(s1),
+                        "--steps", str(args.steps1)]],
+        "dagger": [PY + ["qvla_compiler.models.demos", "-o", dagger, "--episodes-per-task", "30",
+                         "--policy", str(s1 / "policy.pt"), "--seed-offset", "5000", "--tag", "_dagger1"]],
+        "finetune": [PY + ["qvla_compiler.models.train", "--data", demos, dagger, "--run", str(s2),
+                           "--init", str(s1 / "policy.pt"), "--lr", "1.5e-4", "--warmup", "100",
+                           "--steps", str(args.steps2)]],
+        "bundle": [PY + ["qvla_compiler.models.bundle", str(s2 / "policy.pt"), str(run / "vla.pt")],
+                   PY + ["qvla_compiler.models.export", "--checkpoint", str(run / "vla.pt"), "-o", onnx]],
+        "eval": evals,
+    }
+
+
+def _train_done(run: Path, steps: int) -> bool:
+    """A training stage is done when its last.pt reached the stage's step budget."""
+    last = run / "last.pt"
+    if not last.exists():
+        return False
+    import torch  # only here: --plan and the other stages need no torch
+
+    return torch.load(last, map_location="cpu", weights_only=False)["step"] >= steps
+
+
+def stage_done(name: str, args) -> bool:
+    data, run = Path(args.data), Path(args.run)
+    if name == "demos":
+        return all((data / "demos" / f"{s}.npz").exists() for s in SUITES)
+    if name == "train":
+        return _train_done(run / "stage1", args.steps1)
+    if name == "dagger":
+        return all((data / "dagger1" / f"{s}_dagger1.npz").exists() for s in SUITES)
+    if name == "finetune":
+        return _train_done(run / "stage2", args.steps2)
+    if name == "bundle":
+        onnx, policy = run / "fp32.onnx", run / "stage2" / "policy.pt"
+        return onnx.exists() and policy.exists() and onnx.stat().st_mtime > policy.stat().st_mtime
+    if name == "eval":
+        return all((run / "eval" / f"{s}.json").exists() for s in SUITES)
+    raise ValueError(name)
+
+
+def shell_line(cmd: list[str]) -> str:
+    return " ".join(cmd).replace(f"{sys.executable} -m ", "python -m ")
+
+
+def _run_in_turn(commands: list[list[str]], log: Path) -> int:
+    with open(log, "ab") as f:
+        for c in commands:
+            code = subprocess.call(c, stdout=f, stderr=subprocess.STDOUT)
+            if code:
+                return code
+    return 0
+
+
+def run_stage(name: str, commands: list[list[str]], run: Path) -> None:
+    if name == "eval":
+        (run / "eval").mkdir(parents=True, exist_ok=True)
+        todo = [c for c in commands if not Path(c[-1]).exists()]  # a finished suite is not re-run
+        with ThreadPoolExecutor(2) as pool:
+            codes = list(pool.map(_run_in_turn, [todo[0::2], todo[1::2]],
+                                  [run / "eval.0.log", run / "eval.1.log"]))
+    else:
+        codes = [_run_in_turn(commands, run / f"{name}.log")]
+    if any(codes):
+        raise RuntimeError(f"stage {name} failed (exit {max(codes)}); see {run}/{name}*.log")
+
+
+def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, float]) -> Path:
+    """RUN/REPRODUCE.md: the success table, each stage's command and wall time."""
+    import torch
+
+    from qvla_compiler.runtime.stats import wilson_interval
+
+    run = Path(args.run)
+    rows, total = [], 0.0
+    for s in SUITES:
+        r = json.loads((run / "eval" / f"{s}.json").read_text())["suites"][s]
+        lo, hi = wilson_interval(r["successes"], r["episodes"])
+        rate = 100.0 * r["successes"] / r["episodes"]
+        total += rate
+        rows.append(f"| {s} | {r['successes']}/{r['episodes']} | [{100 * lo:.1f}, {100 * hi:.1f}] |")
+    hours = {k: torch.load(run / k / "last.pt", map_location="cpu", weights_only=False).get("elapsed", 0.0) / 3600
+             for k in ("stage1", "stage2")}
+    lines = ["# qvla-reproduce", "", "| suite | success | 95% Wilson interval |", "|---|---|---|", *rows,
+             f"| average | {total / len(SUITES):.1f}% | |", "",
+             f"Training wall time over all resumes: stage 1 {hours['stage1']:.2f} h, stage 2 {hours['stage2']:.2f} h.",
+             "", "| stage | wall time of completed runs | command |", "|---|---|---|"]
+    for name, cmds in commands.items():
+        shown = " && ".join(shell_line(c) for c in cmds)
+        lines.append(f"| {name} | {times.get(name, 0.0) / 60:.1f} min | `{shown}` |")
+    out = run / "REPRODUCE.md"
+    write_text_atomic(out, "\n".join(lines) + "\n")
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="qvla-reproduce", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", default="data", help="demonstrations go to DATA/demos and DATA/dagger1")
+    p.add_argument("--run", default="runs/repro", help="training runs, the bundled weights, the evaluation")
+    p.add_argument("--steps1", type=int, default=5000, help="from-scratch training steps")
+    p.add_argument("--steps2", type=int, default=1200, help="fine-tuning steps after the DAgger round")
+    p.add_argument("--episodes", type=int, default=100, help="evaluation episodes per suite")
+    p.add_argument("--plan", action="store_true", help="print every stage's command and whether it is done")
+    args = p.parse_args(argv)
+    if min(args.steps1, args.steps2, args.episodes) < 1:
+        p.error("--steps1, --steps2 and --episodes must be >= 1")
+    commands = stage_commands(args)
+    run = Path(args.run)
+    if args.plan:
+        for name, cmds in commands.items():
+            state = "done" if stage_done(name, args) else "to do"
+            for c in cmds:
+                print(f"[{name}: {state}] {shell_line(c)}")
+        return 0
+    run.mkdir(parents=True, exist_ok=True)
+    times_path = run / "reproduce.json"
+    times = json.loads(times_path.read_text()) if times_path.exists() else {}
+    for name, cmds in commands.items():
+        if stage_done(name, args):
+            print(f"{name}: done", flush=True)
+            continue
+        for c in cmds:
+            print(f"{time.strftime('%H:%M:%S')} {name}: {shell_line(c)}", flush=True)
+        t0 = time.time()
+        try:
+            run_stage(name, cmds, run)
+        except RuntimeError as e:
+            print(f"qvla-reproduce: {e}", file=sys.stderr)
+            return 1
+        times[name] = times.get(name, 0.0) + time.time() - t0
+        write_json_atomic(times_path, times)
+    print(f"wrote {write_report(args, commands, times)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

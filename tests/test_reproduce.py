@@ -1,0 +1,104 @@
+"""qvla-reproduce: stage plan, skip/resume logic, failure handling and the report (no training)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import pytest
+import torch
+
+from qvla_compiler.models import reproduce
+
+SUITES = reproduce.SUITES
+
+
+def namespace(tmp_path) -> argparse.Namespace:
+    return argparse.Namespace(data=str(tmp_path / "data"), run=str(tmp_path / "run"), steps1=5000, steps2=1200)
+
+
+def done_run(tmp_path, successes=(90, 80, 85, 70), episodes=100):
+    """A data/run layout in which every stage's output exists."""
+    data, run = tmp_path / "data", tmp_path / "run"
+    for s in SUITES:
+        for folder, name in ((data / "demos", s), (data / "dagger1", f"{s}_dagger1")):
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / f"{name}.npz").write_bytes(b"")
+    for stage, steps, hours in (("stage1", 5000, 2.5), ("stage2", 1200, 0.6)):
+        (run / stage).mkdir(parents=True)
+        torch.save({"step": steps, "elapsed": hours * 3600}, run / stage / "last.pt")
+    (run / "stage2" / "policy.pt").write_bytes(b"")
+    old = time.time() - 100
+    os.utime(run / "stage2" / "policy.pt", (old, old))
+    (run / "fp32.onnx").write_bytes(b"")
+    (run / "eval").mkdir()
+    for s, k in zip(SUITES, successes):
+        (run / "eval" / f"{s}.json").write_text(json.dumps({"suites": {s: {"successes": k, "episodes": episodes}}}))
+    return ["--data", str(data), "--run", str(run)]
+
+
+def test_plan_lists_every_stage_in_order_and_runs_nothing(tmp_path, capsys):
+    args = ["--data", str(tmp_path / "data"), "--run", str(tmp_path / "run")]
+    assert reproduce.main(args + ["--plan"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    stages = [line.split(":")[0].lstrip("[") for line in lines]
+    assert list(dict.fromkeys(stages)) == ["demos", "train", "dagger", "finetune", "bundle", "eval"]
+    assert all("to do" in line for line in lines)
+    assert not (tmp_path / "run").exists()
+    text = "\n".join(lines)
+    # the fine-tune starts from stage 1's EMA and trains on both demonstration folders
+    assert f"--init {tmp_path}/run/stage1/policy.pt" in text
+    assert f"--data {tmp_path}/data/demos {tmp_path}/data/dagger1" in text
+    assert f"--policy {tmp_path}/run/stage1/policy.pt" in text
+
+
+def test_train_stage_is_done_only_at_its_step_budget(tmp_path):
+    ns = namespace(tmp_path)
+    (tmp_path / "run" / "stage1").mkdir(parents=True)
+    assert not reproduce.stage_done("train", ns)
+    torch.save({"step": 4800}, tmp_path / "run" / "stage1" / "last.pt")
+    assert not reproduce.stage_done("train", ns)
+    torch.save({"step": 5000}, tmp_path / "run" / "stage1" / "last.pt")
+    assert reproduce.stage_done("train", ns)
+
+
+def test_finished_run_writes_the_report_without_running_a_stage(tmp_path, capsys, monkeypatch):
+    args = done_run(tmp_path)
+    monkeypatch.setattr(reproduce, "run_stage", lambda *a: (_ for _ in ()).throw(AssertionError("ran a stage")))
+    assert reproduce.main(args) == 0
+    report = (tmp_path / "run" / "REPRODUCE.md").read_text()
+    assert "| spatial | 90/100 | [82.6, 94.5] |" in report
+    assert "| average | 81.2% |" in report
+    assert "stage 1 2.50 h, stage 2 0.60 h" in report
+    assert "python -m qvla_compiler.models.train" in report
+
+
+def test_stale_export_is_redone(tmp_path):
+    done_run(tmp_path)
+    assert reproduce.stage_done("bundle", namespace(tmp_path))
+    new = time.time() + 10  # a fine-tune checkpoint newer than the export
+    os.utime(tmp_path / "run" / "stage2" / "policy.pt", (new, new))
+    assert not reproduce.stage_done("bundle", namespace(tmp_path))
+
+
+def test_failing_stage_exits_1_with_one_line_and_keeps_earlier_stages(tmp_path, capsys, monkeypatch):
+    args = done_run(tmp_path)
+    (tmp_path / "run" / "eval" / "goal.json").unlink()
+    fail = [[sys.executable, "-c", "raise SystemExit(3)"]]
+    real = reproduce.stage_commands
+    monkeypatch.setattr(reproduce, "stage_commands", lambda a: {**real(a), "eval": fail})
+    assert reproduce.main(args) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "stage eval failed (exit 3)" in err
+    assert not (tmp_path / "run" / "REPRODUCE.md").exists()
+
+
+def test_bad_step_count_is_rejected(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        reproduce.main(["--run", str(tmp_path / "run"), "--steps1", "0"])
+    assert e.value.code == 2
+    assert "--steps1" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

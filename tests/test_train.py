@@ -1,0 +1,98 @@
+"""qvla-train: a tiny run on synthetic demonstrations trains, checkpoints and resumes exactly."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from qvla_compiler.models import train as vla_train
+from qvla_compiler.models.vla import load_checkpoint
+
+TINY = json.dumps(dict(vision_dim=32, vision_layers=1, vision_heads=2, vision_mlp=64, vision_stem=8,
+                       llm_dim=32, llm_layers=1, llm_heads=2, llm_mlp=64, dit_dim=32, dit_blocks=2,
+                       dit_heads=2, dit_mlp=64))
+
+
+def write_demos(folder, name: str, episodes: int = 3, steps: int = 12, seed: int = 0) -> None:
+    """A demonstration file in models/demos.py's format, with random content."""
+    rng = np.random.default_rng(seed)
+    n = episodes * steps
+    folder.mkdir(parents=True, exist_ok=True)
+    np.savez(folder / f"{name}.npz",
+             image=rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8),
+             wrist=rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8),
+             state=rng.normal(size=(n, 8)).astype(np.float32),
+             action=rng.normal(size=(n, 4)).astype(np.float32),
+             trainable=rng.random(n) > 0.2,
+             goal_pos=rng.normal(size=(n, 6)).astype(np.float32),
+             episode=np.repeat(np.arange(episodes), steps).astype(np.int32),
+             step=np.tile(np.arange(steps), episodes).astype(np.int32),
+             instructions=np.asarray(["pick up the red cube and place it on the plate"] * episodes))
+
+
+def run_train(data, run, steps: int) -> int:
+    return vla_train.main(["--data", *map(str, data), "--run", str(run), "--steps", str(steps),
+                           "--batch", "4", "--flow-samples", "2", "--warmup", "2", "--threads", "1",
+                           "--save-every", "2", "--log-every", "1", "--keep-every", "0", "--config", TINY])
+
+
+def test_resumed_run_equals_uninterrupted_run(tmp_path, monkeypatch):
+    data = tmp_path / "demos"
+    write_demos(data, "spatial")
+    assert run_train([data], tmp_path / "straight", 6) == 0
+
+    saves = []
+    real_save = vla_train.save_checkpoint
+
+    def killed_after_two_saves(*args, **kw):  # the process dies right after step 4's checkpoint
+        real_save(*args, **kw)
+        saves.append(kw.get("step"))
+        if len(saves) == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(vla_train, "save_checkpoint", killed_after_two_saves)
+    with pytest.raises(KeyboardInterrupt):
+        run_train([data], tmp_path / "resumed", 6)
+    monkeypatch.setattr(vla_train, "save_checkpoint", real_save)
+    assert saves == [2, 4]
+    assert torch.load(tmp_path / "resumed" / "last.pt", weights_only=False)["step"] == 4
+    assert run_train([data], tmp_path / "resumed", 6) == 0
+    log = (tmp_path / "resumed" / "train.log").read_text()
+    assert "resumed from" in log and "done at step 6" in log
+    a = load_checkpoint(tmp_path / "straight" / "policy.pt").state_dict()
+    b = load_checkpoint(tmp_path / "resumed" / "policy.pt").state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    last = torch.load(tmp_path / "resumed" / "last.pt", weights_only=False)
+    assert last["step"] == 6 and last["elapsed"] > 0
+
+
+def test_several_data_folders_are_one_dataset(tmp_path):
+    write_demos(tmp_path / "demos", "spatial", episodes=2, seed=0)
+    write_demos(tmp_path / "dagger1", "spatial_dagger1", episodes=3, seed=1)
+    assert run_train([tmp_path / "demos", tmp_path / "dagger1"], tmp_path / "run", 1) == 0
+    assert "data: 2 files, 5 episodes" in (tmp_path / "run" / "train.log").read_text()
+
+
+def test_missing_data_folder_is_a_one_line_error(tmp_path, capsys):
+    write_demos(tmp_path / "demos", "spatial")
+    assert run_train([tmp_path / "demos", tmp_path / "nope"], tmp_path / "run", 1) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "demonstration folder not found" in err and "nope" in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_training_lowers_the_flow_matching_loss(tmp_path):
+    """Ten steps on one repeated batch-sized dataset: the loss must fall (the loop really learns)."""
+    data = tmp_path / "demos"
+    write_demos(data, "spatial", episodes=1, steps=4)
+    assert vla_train.main(["--data", str(data), "--run", str(tmp_path / "run"), "--steps", "30",
+                           "--batch", "4", "--flow-samples", "2", "--warmup", "1", "--lr", "3e-3",
+                           "--threads", "1", "--log-every", "10", "--keep-every", "0", "--config", TINY]) == 0
+    losses = [float(line.split(" loss ")[1].split()[0])
+              for line in (tmp_path / "run" / "train.log").read_text().splitlines() if " loss " in line]
+    assert len(losses) == 3 and losses[-1] < 0.7 * losses[0], losses
