@@ -22,17 +22,23 @@ import onnxruntime as ort
 
 from qvla_compiler import cli
 from qvla_compiler.atomic import write_text_atomic
+from qvla_compiler.config import u8s8_saturates
 
-OPTIONS = {
+OPTIONS = {  # head rotation's default depends on the weight bits, so every row but the defaults names it
     "none": ["--smooth", "0", "--no-rotate", "--no-atm", "--no-ohb"],
     "smooth": ["--no-rotate", "--no-atm", "--no-ohb"],
-    "rotate-heads": ["--smooth", "0", "--no-atm", "--no-ohb"],
+    "rotate-heads": ["--smooth", "0", "--rotate", "--no-atm", "--no-ohb"],
     "rotate-residual": ["--smooth", "0", "--no-rotate", "--rotate-residual", "--no-atm", "--no-ohb"],
-    "smooth+rotate-heads (default reparam.)": ["--no-atm", "--no-ohb"],
-    "smooth+rotate-heads, held-out choice per O": ["--rotate-heldout", "--no-atm", "--no-ohb"],
-    "default reparam. + residual": ["--rotate-residual", "--no-atm", "--no-ohb"],
+    "smooth+rotate-heads": ["--rotate", "--no-atm", "--no-ohb"],
+    "smooth+rotate-heads, held-out choice per O": ["--rotate", "--rotate-heldout", "--no-atm", "--no-ohb"],
+    "smooth+rotate-heads+residual": ["--rotate", "--rotate-residual", "--no-atm", "--no-ohb"],
+    "default reparam. (head rotation for 8-bit weights only)": ["--no-atm", "--no-ohb"],
     "default (+ATM+OHB)": [],
     "default + per-step scales": ["--per-step-scales"],
+    # 8-bit weights on the full int8 grid even where the auto default limits them to +-63 (x86
+    # without VNNI, where ORT's U8S8 GEMM saturates int16 pair sums); no effect on 4-bit weights
+    "default, full-range 8-bit weights": ["--no-reduce-range"],
+    "default, 8-bit weights on +-63": ["--reduce-range"],
 }
 
 
@@ -64,8 +70,11 @@ def main(argv=None) -> int:
                 rows.append({"bits": bits, "options": name, "flags": " ".join(opts), "rel_error": err,
                              "compile_seconds": round(seconds, 1)})
                 print(f"{bits:6} {name:40} {err if err is None else round(err, 5)}", flush=True)
-    write_text_atomic(args.out, json.dumps({"command": command, "heldout_samples": int(reference.shape[0]), "rows": rows}, indent=1))
-    lines = [f"Command: `{command}`", "", "| bits | options | flags | rel. action error (held-out) |", "|---|---|---|---|"]
+    saturates = u8s8_saturates()  # what the reduce-range default resolved to on this CPU
+    write_text_atomic(args.out, json.dumps({"command": command, "heldout_samples": int(reference.shape[0]),
+                                            "u8s8_saturates": saturates, "rows": rows}, indent=1))
+    default = "on (+-63)" if saturates else "off (+-127)"
+    lines = [f"Command: `{command}`", "", f"8-bit weight grid by default on this CPU: reduce-range {default}.", "", "| bits | options | flags | rel. action error (held-out) |", "|---|---|---|---|"]
     def cell(err):
         return "failed" if err is None else f"{err:.4f}"
 

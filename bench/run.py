@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -74,7 +75,7 @@ CONFIGS = {c.name: c for c in [
     Config("qv-w8a8", "QuantVLA W8A8 llm+dit-mlp", "qvla", ("--bits", "w8a8"), weight_bits=8, group="quantvla"),
     Config("qv-w4a8-no-atm", "default, no ATM", "qvla", ("--no-atm",), weight_bits=4, group="ablation"),
     Config("qv-w4a8-no-ohb", "default, no OHB", "qvla", ("--no-ohb",), weight_bits=4, group="ablation"),
-    Config("qv-w4a8-no-rotate", "default, no rotation", "qvla", ("--no-rotate",), weight_bits=4, group="ablation"),
+    Config("qv-w4a8-rotate", "default + head rotation", "qvla", ("--rotate",), weight_bits=4, group="ablation"),
     Config("qv-w4a8-per-step", "default, per-step scales", "qvla", ("--per-step-scales",), weight_bits=4,
            group="ablation"),
     Config("fp32-s8", "FP32, 8 steps", "fp32", steps=8, group="steps"),
@@ -99,6 +100,17 @@ def sha256(path) -> str:
         from qvla_compiler.runtime.policy import file_sha256
         _SHA_CACHE[key] = file_sha256(path)
     return _SHA_CACHE[key]
+
+
+@functools.cache
+def compiler_digest() -> str:
+    """sha256 of the compiler's sources (qvla_compiler/, passes/, bench/baselines.py): a compiled
+    model is redone when the code that made it changes, e.g. a default such as head rotation."""
+    h = hashlib.sha256()
+    for f in sorted([*(REPO / "qvla_compiler").glob("*.py"), *(REPO / "passes").glob("*.py"), BENCH / "baselines.py"]):
+        if not f.name.endswith("_test.py"):
+            h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()[:20]
 
 
 def stage_key(command: list[str], inputs: dict[str, str]) -> str:
@@ -286,7 +298,8 @@ def compile_one(b: Bench, config: Config) -> None:
         command = ["python", "bench/baselines.py", "static", rel(src), "--calib", rel(calib), "-o", rel(out)]
     else:
         command = ["python", "bench/baselines.py", "int4", rel(src), "-o", rel(out)]
-    inputs = {"model": sha256(src)} | ({"calib": sha256(calib)} if "--calib" in command else {})
+    inputs = {"model": sha256(src), "compiler": compiler_digest()} | (
+        {"calib": sha256(calib)} if "--calib" in command else {})
     key = stage_key(command, inputs)
     path = b.out / "compile" / f"{config.name}.json"
     if b.done(path, key, [out]):

@@ -117,7 +117,11 @@ def main(argv=None) -> int:
         out = export_onnx(model, args.output, steps=args.steps, legacy=args.legacy, opset=args.opset)
         msg = f"wrote {out} ({model.num_parameters() / 1e6:.2f}M params, {args.steps or model.cfg.num_steps} steps)"
         if not args.no_check:
-            err = check_onnx(model, out, steps=args.steps)
+            try:
+                err = check_onnx(model, out, steps=args.steps)
+            except RuntimeError:
+                Path(out).unlink()  # an export that fails its check is not left behind as a result
+                raise
             msg += f"; ONNX Runtime matches PyTorch (max rel error {err:.1e})"
     except (ValueError, RuntimeError) as e:
         print(f"qvla-export: {e}", file=sys.stderr)

@@ -23,11 +23,12 @@ printed before it runs (``--plan`` prints them all and runs nothing).
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import signal
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from qvla_compiler.atomic import write_json_atomic, write_text_atomic
@@ -39,32 +40,80 @@ EVAL_ORDER = ("long", "spatial", "goal", "object")
 PY = [sys.executable, "-m"]
 
 
+class Layout:
+    """Where each stage's files live: DATA/{demos,dagger1}/, RUN/{stage1,stage2,eval}/, RUN/vla.pt."""
+
+    def __init__(self, args):
+        self.data, self.run = Path(args.data), Path(args.run)
+        self.demos_dir, self.dagger_dir = self.data / "demos", self.data / "dagger1"
+        self.stage1, self.stage2 = self.run / "stage1", self.run / "stage2"
+        self.bundle, self.onnx = self.run / "vla.pt", self.run / "fp32.onnx"
+
+    def demos(self, suite: str) -> Path:
+        return self.demos_dir / f"{suite}.npz"
+
+    def dagger(self, suite: str) -> Path:
+        return self.dagger_dir / f"{suite}_dagger1.npz"
+
+    def eval(self, suite: str) -> Path:
+        return self.run / "eval" / f"{suite}.json"
+
+
+def _newer(path: Path, source: Path) -> bool:
+    """``path`` exists and was written after ``source`` (a missing source counts as older)."""
+    return path.exists() and (not source.exists() or path.stat().st_mtime > source.stat().st_mtime)
+
+
+def _eval_current(lay: Layout, suite: str, episodes: int) -> bool:
+    """A suite's result is current if it is newer than the export and has the asked episodes."""
+    if not _newer(lay.eval(suite), lay.onnx):
+        return False
+    result = json.loads(lay.eval(suite).read_text())["suites"][suite]
+    return result["episodes"] == episodes
+
+
+def suites_to_do(name: str, args) -> list[str]:
+    """The suites a per-suite stage still has to (re)make; [] when it is done."""
+    lay = Layout(args)
+    if name == "demos":
+        return [s for s in SUITES if not lay.demos(s).exists()]
+    if name == "dagger":  # DAgger data belongs to the stage-1 policy that drove it
+        return [s for s in SUITES if not _newer(lay.dagger(s), lay.stage1 / "policy.pt")]
+    if name == "eval":
+        return [s for s in EVAL_ORDER if not _eval_current(lay, s, args.episodes)]
+    raise ValueError(name)
+
+
 def stage_commands(args) -> dict[str, list[list[str]]]:
-    """Each stage's commands, in order (the eval stage's two commands run side by side)."""
-    data, run = Path(args.data), Path(args.run)
-    demos, dagger = str(data / "demos"), str(data / "dagger1")
-    s1, s2 = run / "stage1", run / "stage2"
-    onnx = str(run / "fp32.onnx")
-    evals = [PY + ["qvla_compiler.runtime.evaluate", onnx, "--suite", suite, "--episodes", str(args.episodes),
-                   "--seed", "0", "--threads", "1", "--no-progress", "--out", str(run / "eval" / f"{suite}.json")]
-             for suite in EVAL_ORDER]
+    """Each stage's commands, in order; per-suite stages list only the suites left to do."""
+    lay = Layout(args)
+    demos, dagger = str(lay.demos_dir), str(lay.dagger_dir)
+
+    def suites(name: str, order=SUITES) -> list[str]:
+        return suites_to_do(name, args) or list(order)
+
+    evals = [PY + ["qvla_compiler.runtime.evaluate", str(lay.onnx), "--suite", s, "--episodes", str(args.episodes),
+                   "--seed", "0", "--threads", "1", "--no-progress", "--out", str(lay.eval(s))]
+             for s in suites("eval", EVAL_ORDER)]
     return {
-        "demos": [PY + ["qvla_compiler.models.demos", "-o", demos]],
-        "train": [PY + ["qvla_compiler.models.train", "--data", demos, "--run", str(s1),
+        "demos": [PY + ["qvla_compiler.models.demos", "-o", demos, "--suites", *suites("demos")]],
+        "train": [PY + ["qvla_compiler.models.train", "--data", demos, "--run", str(lay.stage1),
                         "--steps", str(args.steps1)]],
         "dagger": [PY + ["qvla_compiler.models.demos", "-o", dagger, "--episodes-per-task", "30",
-                         "--policy", str(s1 / "policy.pt"), "--seed-offset", "5000", "--tag", "_dagger1"]],
-        "finetune": [PY + ["qvla_compiler.models.train", "--data", demos, dagger, "--run", str(s2),
-                           "--init", str(s1 / "policy.pt"), "--lr", "1.5e-4", "--warmup", "100",
+                         "--policy", str(lay.stage1 / "policy.pt"), "--seed-offset", "5000", "--tag", "_dagger1",
+                         "--suites", *suites("dagger")]],
+        "finetune": [PY + ["qvla_compiler.models.train", "--data", demos, dagger, "--run", str(lay.stage2),
+                           "--init", str(lay.stage1 / "policy.pt"), "--lr", "1.5e-4", "--warmup", "100",
                            "--steps", str(args.steps2)]],
-        "bundle": [PY + ["qvla_compiler.models.bundle", str(s2 / "policy.pt"), str(run / "vla.pt")],
-                   PY + ["qvla_compiler.models.export", "--checkpoint", str(run / "vla.pt"), "-o", onnx]],
+        "bundle": [PY + ["qvla_compiler.models.bundle", str(lay.stage2 / "policy.pt"), str(lay.bundle)],
+                   PY + ["qvla_compiler.models.export", "--checkpoint", str(lay.bundle), "-o", str(lay.onnx)]],
         "eval": evals,
     }
 
 
 def _train_done(run: Path, steps: int) -> bool:
-    """A training stage is done when its last.pt reached the stage's step budget."""
+    """A training stage is done when its last.pt reached the stage's step budget (train.py writes
+    policy.pt before last.pt, so that policy is the final one)."""
     last = run / "last.pt"
     if not last.exists():
         return False
@@ -74,20 +123,15 @@ def _train_done(run: Path, steps: int) -> bool:
 
 
 def stage_done(name: str, args) -> bool:
-    data, run = Path(args.data), Path(args.run)
-    if name == "demos":
-        return all((data / "demos" / f"{s}.npz").exists() for s in SUITES)
+    lay = Layout(args)
+    if name in ("demos", "dagger", "eval"):
+        return not suites_to_do(name, args)
     if name == "train":
-        return _train_done(run / "stage1", args.steps1)
-    if name == "dagger":
-        return all((data / "dagger1" / f"{s}_dagger1.npz").exists() for s in SUITES)
+        return _train_done(lay.stage1, args.steps1)
     if name == "finetune":
-        return _train_done(run / "stage2", args.steps2)
-    if name == "bundle":
-        onnx, policy = run / "fp32.onnx", run / "stage2" / "policy.pt"
-        return onnx.exists() and policy.exists() and onnx.stat().st_mtime > policy.stat().st_mtime
-    if name == "eval":
-        return all((run / "eval" / f"{s}.json").exists() for s in SUITES)
+        return _train_done(lay.stage2, args.steps2)
+    if name == "bundle":  # the export is checked against PyTorch by qvla-export, or not written
+        return _newer(lay.onnx, lay.stage2 / "policy.pt")
     raise ValueError(name)
 
 
@@ -95,26 +139,41 @@ def shell_line(cmd: list[str]) -> str:
     return " ".join(cmd).replace(f"{sys.executable} -m ", "python -m ")
 
 
-def _run_in_turn(commands: list[list[str]], log: Path) -> int:
-    with open(log, "ab") as f:
-        for c in commands:
-            code = subprocess.call(c, stdout=f, stderr=subprocess.STDOUT)
-            if code:
-                return code
-    return 0
+def run_in_lanes(lanes: list[list[list[str]]], logs: list[Path]) -> int:
+    """Run each lane's commands one after the other, the lanes side by side; the first failure's
+    exit code (0 if none). On any exception (SIGTERM included) the running children are killed."""
+    files = [open(log, "ab") for log in logs]
+    queues = [list(lane) for lane in lanes]
+    running: dict[int, subprocess.Popen] = {}
+    code = 0
+    try:
+        while code == 0 and (running or any(queues)):
+            for i, q in enumerate(queues):
+                if i not in running and q:
+                    running[i] = subprocess.Popen(q.pop(0), stdout=files[i], stderr=subprocess.STDOUT)
+            for i, proc in list(running.items()):
+                if proc.poll() is not None:
+                    code = code or proc.returncode
+                    del running[i]
+            time.sleep(0.2)
+    finally:
+        for proc in running.values():
+            proc.kill()
+            proc.wait()
+        for f in files:
+            f.close()
+    return code
 
 
 def run_stage(name: str, commands: list[list[str]], run: Path) -> None:
+    """Run one stage; eval's suites go to two processes on one core each."""
     if name == "eval":
         (run / "eval").mkdir(parents=True, exist_ok=True)
-        todo = [c for c in commands if not Path(c[-1]).exists()]  # a finished suite is not re-run
-        with ThreadPoolExecutor(2) as pool:
-            codes = list(pool.map(_run_in_turn, [todo[0::2], todo[1::2]],
-                                  [run / "eval.0.log", run / "eval.1.log"]))
+        code = run_in_lanes([commands[0::2], commands[1::2]], [run / "eval.0.log", run / "eval.1.log"])
     else:
-        codes = [_run_in_turn(commands, run / f"{name}.log")]
-    if any(codes):
-        raise RuntimeError(f"stage {name} failed (exit {max(codes)}); see {run}/{name}*.log")
+        code = run_in_lanes([commands], [run / f"{name}.log"])
+    if code:
+        raise RuntimeError(f"stage {name} failed (exit {code}); see {run}/{name}*.log")
 
 
 def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, float]) -> Path:
@@ -165,6 +224,14 @@ def main(argv=None) -> int:
                 print(f"[{name}: {state}] {shell_line(c)}")
         return 0
     run.mkdir(parents=True, exist_ok=True)
+    lock = open(run / ".lock", "w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        print(f"qvla-reproduce: another qvla-reproduce is running on {run}", file=sys.stderr)
+        return 1
+    # SIGTERM (kill, a session's end) unwinds like Ctrl-C, so the running stage's children die too
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     times_path = run / "reproduce.json"
     times = json.loads(times_path.read_text()) if times_path.exists() else {}
     for name, cmds in commands.items():

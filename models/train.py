@@ -244,13 +244,15 @@ def train(args) -> Path:
             f"{'bf16 autocast' if args.bf16 else 'float32'}")
 
     def save() -> None:
+        # policy.pt first: a run killed between the two writes then redoes this save on resume,
+        # while last.pt at the final step with an older policy.pt would never be repaired
+        save_checkpoint(run / "policy.pt", ema, step=step)
         with atomic_path(last_path, suffix=".pt") as tmp:
             torch.save({"config": cfg.to_dict(), "model": model.state_dict(), "ema": ema.state_dict(),
                         "optimizer": opt.state_dict(), "step": step, "elapsed": elapsed,
                         "goal_head": goal_head.state_dict() if goal_head is not None else None,
                         "np_rng": rng.bit_generator.state, "torch_rng": gen.get_state(),
                         "torch_global_rng": torch.get_rng_state(), "args": vars(args)}, tmp)
-        save_checkpoint(run / "policy.pt", ema, step=step)
         if args.keep_every and step % args.keep_every == 0:
             save_checkpoint(run / f"policy_{step:06d}.pt", ema, step=step)
 

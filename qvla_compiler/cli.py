@@ -37,15 +37,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--smooth-heldout", action=argparse.BooleanOptionalAction, default=True,
                    help="choose each layer's smoothing strength in [0, ALPHA] by a held-out split of the buffer "
                         "(--no-smooth-heldout: plain SmoothQuant at ALPHA everywhere)")
-    p.add_argument("--rotate", action=argparse.BooleanOptionalAction, default=True,
-                   help="rotate O-projection inputs (folded into V and W_o)")
+    p.add_argument("--rotate", action=argparse.BooleanOptionalAction, default=None,
+                   help="rotate O-projection inputs (folded into V and W_o; default: for 8-bit weights only)")
     p.add_argument("--rotate-block", type=int, choices=(64, 128), default=64)
     p.add_argument("--reduce-range", action=argparse.BooleanOptionalAction, default=None,
                    help="7-bit int8 weights for ORT's U8S8 GEMM (default: on for x86 CPUs without VNNI, where "
                         "full-range weights saturate)")
     p.add_argument("--rotate-heldout", action=argparse.BooleanOptionalAction, default=QuantConfig.rotate_heldout,
                    help="keep each head rotation only where it lowers a held-out split's layer error "
-                        "(default off: rotate every O projection)")
+                        "(default off: keep every rotation --rotate makes)")
     p.add_argument("--rotate-residual", action=argparse.BooleanOptionalAction, default=False,
                    help="QuaRot rotation of the backbone's residual stream (folded into every linear around it)")
     p.add_argument("--atm", action=argparse.BooleanOptionalAction, default=True, help="attention temperature matching")

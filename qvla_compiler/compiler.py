@@ -199,7 +199,8 @@ def _report(model, layers, outputs, selected, act_scales, config, skipped) -> di
     for e in entries:
         roles[f"{e['region']}/{e['role']}"] += 1
     return {
-        "config": dataclasses.asdict(config) | {"weight_qmax": config.weight_qmax},  # reduce_range=None resolved
+        # the auto options (None) as this compile resolved them
+        "config": dataclasses.asdict(config) | {"weight_qmax": config.weight_qmax, "rotate_heads": config.rotate_heads},
         "layers": entries,
         "roles": dict(sorted(roles.items())),
         "census": {

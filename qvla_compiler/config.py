@@ -57,7 +57,11 @@ class QuantConfig:
     # Choose alpha per layer in {0, a/4, a/2, 3a/4, a} by two-fold held-out error on the buffer
     # (passes/smooth_linear_inputs.py); False = plain SmoothQuant at alpha = a everywhere.
     smooth_heldout: bool = True
-    rotate: bool = True  # block-diagonal rotation of O-projection inputs, folded into V and W_o
+    # Block-diagonal rotation of O-projection inputs, folded into V and W_o. None = by weight bits:
+    # on for 8-bit weights, off for 4-bit ones, where the rotated weights fit the int4 grid worse
+    # (README, reparameterization ablation: higher held-out error on two policies, and on the
+    # earlier one a higher closed-loop action error).
+    rotate: bool | None = None
     rotate_block: int = 64
     # Keep each head rotation only where it lowers the two-fold held-out layer error (O, plus V where
     # quantized; qvla_compiler/smoothing_choice.py). Off by default until measured end to end
@@ -96,6 +100,11 @@ class QuantConfig:
         """The weight grid's limit when narrower than the bits' own (None: the full range)."""
         reduce = u8s8_saturates() if self.reduce_range is None else self.reduce_range
         return 63 if reduce and self.weight_bits == 8 and self.target == "ort-cpu" else None
+
+    @property
+    def rotate_heads(self) -> bool:
+        """Whether O-projection inputs are rotated (``rotate`` resolved by the weight bits)."""
+        return self.weight_bits == 8 if self.rotate is None else self.rotate
 
     @property
     def weight_bits(self) -> int:

@@ -35,6 +35,7 @@ from qvla_compiler.probes import make_session, run_with_probes
 from qvla_compiler.producers import find_producer
 
 _NO_ROTATION = "no foldable rotation: neither on a rotated residual stream nor an O projection's input (via V)"
+_NO_ROTATION_AT_W4 = "head rotation is off by default for 4-bit weights (--rotate turns it on)"
 _ROTATION_NOT_VALIDATED = "rotation not validated: no held-out calibration samples (a single one)"
 _VERIFY_SAMPLES = 4
 _VERIFY_TOL = 1e-4
@@ -180,7 +181,7 @@ def _keep_rotation(rot: HeadRotation, copies: list[tuple], stats: dict[str, Chan
 def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[LinearLayer],
                    buffer: CalibrationBuffer | None, config: QuantConfig) -> dict[str, dict]:
     transforms = {l.name: {"smoothed": False, "rotated": False} for l in selected}
-    if buffer is None or (config.smooth <= 0 and not config.rotate and not config.rotate_residual):
+    if buffer is None or (config.smooth <= 0 and not config.rotate_heads and not config.rotate_residual):
         return transforms
     if config.rotate_residual:
         on_stream, why = rotate_residual_streams(model, layers, selected, buffer)
@@ -194,7 +195,7 @@ def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[Li
         transforms[name]["smooth_skipped"] = why
     by_output = {(l.bias_add or l.node).outputs[0].name: l for l in layers}
     candidates = []
-    if config.rotate:
+    if config.rotate_heads:
         for o in (l for l in selected if l.role == "o"):
             p = find_producer(o.node.inputs[0], o.in_features, by_output)
             if p.through_attention:
@@ -225,8 +226,12 @@ def reparameterize(model: ir.Model, layers: list[LinearLayer], selected: list[Li
     for rot in rotations:
         for o, v, _ in unique[(rot.v.weight.name, rot.o.weight.name)]:
             transforms[o.name].update(rotated=True, rotate_block=rot.block, rotate_into=v.name)
-    if config.rotate:
+    if config.rotate_heads:
         for name, t in transforms.items():
             if not t["rotated"]:
                 t.setdefault("rotate_skipped", _NO_ROTATION)
+    elif config.rotate is None:
+        for l in selected:
+            if l.role == "o" and not transforms[l.name]["rotated"]:
+                transforms[l.name]["rotate_skipped"] = _NO_ROTATION_AT_W4
     return transforms

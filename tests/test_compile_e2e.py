@@ -45,6 +45,15 @@ def test_default_layout_quantizes_llm_and_dit_mlp_on_integer_kernels(vla_onnx, b
     assert _rel(y, ref) < (0.02 if bits == "w8a8" else 0.15)
 
 
+    # head rotation follows the weight bits by default, and the report says so for 4-bit weights
+    transforms = result.report["transforms"]
+    o_layers = [l["name"] for l in layers if l["role"] == "o" and l["quantized"]]
+    assert result.report["config"]["rotate_heads"] == (bits == "w8a8")
+    if bits == "w4a8":
+        assert o_layers and not any(transforms[n]["rotated"] for n in o_layers)
+        assert all("off by default for 4-bit" in transforms[n]["rotate_skipped"] for n in o_layers)
+
+
 def test_reparameterization_is_exact_in_float(vla_onnx):
     buf = _buffer(vla_onnx)
     model = load_model(vla_onnx)
@@ -52,7 +61,7 @@ def test_reparameterization_is_exact_in_float(vla_onnx):
     layers = analyze(model)
     # Plain SmoothQuant: the held-out choice may keep alpha = 0 for a layer, and this test is
     # about the exactness of the folds, so every layer must be smoothed (and every O input rotated).
-    config = QuantConfig(layout="all", rotate_residual=True, smooth_heldout=False, rotate_heldout=False)
+    config = QuantConfig(layout="all", rotate=True, rotate_residual=True, smooth_heldout=False, rotate_heldout=False)
     selected = [l for l in layers if config.selects(l.region, l.role)]
     transforms = reparameterize(model, layers, selected, buf, config)
     assert any(t["smoothed"] for t in transforms.values())
@@ -70,7 +79,7 @@ def test_heldout_reparameterization_is_exact_and_says_why_per_o_projection(vla_o
     model = load_model(vla_onnx)
     ref = run_ort(model, buf.arrays)[0]
     layers = analyze(model)
-    config = QuantConfig(layout="all", rotate_heldout=True)
+    config = QuantConfig(layout="all", rotate=True, rotate_heldout=True)
     selected = [l for l in layers if config.selects(l.region, l.role)]
     transforms = reparameterize(model, layers, selected, buf, config)
     o_layers = [l.name for l in selected if l.role == "o"]
@@ -84,7 +93,7 @@ def test_heldout_reparameterization_is_exact_and_says_why_per_o_projection(vla_o
 
 def test_quantvla_passes_add_no_node(gr00t_dynamo_onnx):
     buf = _buffer(gr00t_dynamo_onnx)
-    on = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig())
+    on = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(rotate=True))
     off = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(smooth=0, rotate=False, atm=False, ohb=False))
     assert Counter(n.op_type for n in on.model.graph) == Counter(n.op_type for n in off.model.graph)
     for name, alphas in on.report["atm"].items():

@@ -57,3 +57,13 @@ def test_reduced_range_weights_stay_within_7_bits():
     assert QuantConfig(bits="w8a8", reduce_range=False).weight_qmax is None
     assert QuantConfig(bits="w4a8", reduce_range=True).weight_qmax is None  # 7 * 255 * 2 fits int16
     assert QuantConfig(bits="w8a8", reduce_range=True, target="qdq").weight_qmax is None
+
+
+def test_head_rotation_defaults_by_weight_bits():
+    """rotate=None: 8-bit weights get the head rotation, 4-bit ones do not; explicit values win."""
+    from qvla_compiler.config import QuantConfig
+
+    assert [QuantConfig(bits=b).rotate_heads for b in ("w4a8", "w4a4", "w4a16", "w8a8", "w8a16")] == \
+        [False, False, False, True, True]
+    assert QuantConfig(bits="w4a8", rotate=True).rotate_heads
+    assert not QuantConfig(bits="w8a8", rotate=False).rotate_heads

@@ -17,7 +17,8 @@ SUITES = reproduce.SUITES
 
 
 def namespace(tmp_path) -> argparse.Namespace:
-    return argparse.Namespace(data=str(tmp_path / "data"), run=str(tmp_path / "run"), steps1=5000, steps2=1200)
+    return argparse.Namespace(data=str(tmp_path / "data"), run=str(tmp_path / "run"), steps1=5000, steps2=1200,
+                              episodes=100)
 
 
 def done_run(tmp_path, successes=(90, 80, 85, 70), episodes=100):
@@ -34,6 +35,7 @@ def done_run(tmp_path, successes=(90, 80, 85, 70), episodes=100):
     old = time.time() - 100
     os.utime(run / "stage2" / "policy.pt", (old, old))
     (run / "fp32.onnx").write_bytes(b"")
+    os.utime(run / "fp32.onnx", (old + 50, old + 50))  # newer than the fine-tune, older than the results
     (run / "eval").mkdir()
     for s, k in zip(SUITES, successes):
         (run / "eval" / f"{s}.json").write_text(json.dumps({"suites": {s: {"successes": k, "episodes": episodes}}}))
@@ -84,7 +86,7 @@ def test_stale_export_is_redone(tmp_path):
     assert not reproduce.stage_done("bundle", namespace(tmp_path))
 
 
-def test_failing_stage_exits_1_with_one_line_and_keeps_earlier_stages(tmp_path, capsys, monkeypatch):
+def test_failing_stage_exits_1_with_one_line_and_no_report(tmp_path, capsys, monkeypatch):
     args = done_run(tmp_path)
     (tmp_path / "run" / "eval" / "goal.json").unlink()
     fail = [[sys.executable, "-c", "raise SystemExit(3)"]]
@@ -102,3 +104,65 @@ def test_bad_step_count_is_rejected(tmp_path, capsys):
     assert e.value.code == 2
     assert "--steps1" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_results_of_an_older_export_or_another_episode_count_are_redone(tmp_path):
+    done_run(tmp_path)
+    ns = namespace(tmp_path)
+    assert reproduce.stage_done("eval", ns)
+    new = time.time() + 10  # re-exported after the goal suite was evaluated
+    os.utime(tmp_path / "run" / "fp32.onnx", (new, new))
+    for s in ("spatial", "object", "long"):
+        os.utime(tmp_path / "run" / "eval" / f"{s}.json", (new + 1, new + 1))
+    assert reproduce.suites_to_do("eval", ns) == ["goal"]
+    evals = reproduce.stage_commands(ns)["eval"]
+    assert len(evals) == 1 and evals[0][evals[0].index("--suite") + 1] == "goal"
+    ns.episodes = 50
+    assert reproduce.suites_to_do("eval", ns) == list(reproduce.EVAL_ORDER)
+
+
+def test_dagger_data_of_an_older_stage1_policy_is_redone(tmp_path):
+    done_run(tmp_path)
+    ns = namespace(tmp_path)
+    policy = tmp_path / "run" / "stage1" / "policy.pt"
+    policy.write_bytes(b"")
+    old = time.time() - 1000
+    os.utime(policy, (old, old))
+    assert reproduce.stage_done("dagger", ns)
+    new = time.time() + 10
+    os.utime(policy, (new, new))
+    os.utime(tmp_path / "data" / "dagger1" / "long_dagger1.npz", (new + 1, new + 1))
+    assert reproduce.suites_to_do("dagger", ns) == ["spatial", "object", "goal"]
+    cmd = reproduce.stage_commands(ns)["dagger"][0]
+    assert cmd[cmd.index("--suites") + 1:] == ["spatial", "object", "goal"]
+
+
+def test_second_driver_on_the_same_run_is_refused(tmp_path, capsys):
+    import fcntl
+
+    args = done_run(tmp_path)
+    with open(tmp_path / "run" / ".lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert reproduce.main(args) == 1
+    assert "another qvla-reproduce is running" in capsys.readouterr().err
+
+
+def test_lanes_kill_running_children_when_interrupted(tmp_path, monkeypatch):
+    """An exception while a stage runs (SIGTERM becomes SystemExit) kills the stage's children."""
+    started = []
+    real_popen = reproduce.subprocess.Popen
+
+    def popen(*a, **kw):
+        started.append(real_popen(*a, **kw))
+        return started[-1]
+
+    def interrupted(_):
+        if started:
+            raise SystemExit(143)
+
+    monkeypatch.setattr(reproduce.subprocess, "Popen", popen)
+    monkeypatch.setattr(reproduce.time, "sleep", interrupted)
+    sleeper = [sys.executable, "-c", "import time; time.sleep(60)"]
+    with pytest.raises(SystemExit):
+        reproduce.run_in_lanes([[sleeper], [sleeper]], [tmp_path / "a.log", tmp_path / "b.log"])
+    assert len(started) == 2 and all(p.poll() is not None for p in started)

@@ -47,17 +47,17 @@ def test_resumed_run_equals_uninterrupted_run(tmp_path, monkeypatch):
     saves = []
     real_save = vla_train.save_checkpoint
 
-    def killed_after_two_saves(*args, **kw):  # the process dies right after step 4's checkpoint
+    def killed_between_the_final_writes(*args, **kw):  # dies after policy.pt at step 6, before last.pt
         real_save(*args, **kw)
         saves.append(kw.get("step"))
-        if len(saves) == 2:
+        if len(saves) == 3:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(vla_train, "save_checkpoint", killed_after_two_saves)
+    monkeypatch.setattr(vla_train, "save_checkpoint", killed_between_the_final_writes)
     with pytest.raises(KeyboardInterrupt):
         run_train([data], tmp_path / "resumed", 6)
     monkeypatch.setattr(vla_train, "save_checkpoint", real_save)
-    assert saves == [2, 4]
+    assert saves == [2, 4, 6]
     assert torch.load(tmp_path / "resumed" / "last.pt", weights_only=False)["step"] == 4
     assert run_train([data], tmp_path / "resumed", 6) == 0
     log = (tmp_path / "resumed" / "train.log").read_text()
@@ -87,7 +87,7 @@ def test_missing_data_folder_is_a_one_line_error(tmp_path, capsys):
 
 
 def test_training_lowers_the_flow_matching_loss(tmp_path):
-    """Ten steps on one repeated batch-sized dataset: the loss must fall (the loop really learns)."""
+    """30 steps on a 4-step dataset: the loss must fall (the loop really learns)."""
     data = tmp_path / "demos"
     write_demos(data, "spatial", episodes=1, steps=4)
     assert vla_train.main(["--data", str(data), "--run", str(tmp_path / "run"), "--steps", "30",
