@@ -111,15 +111,20 @@ def stage_commands(args) -> dict[str, list[list[str]]]:
     }
 
 
+def trained_steps(run: Path) -> int:
+    """The step a training stage's last.pt reached (0 before its first save)."""
+    last = run / "last.pt"
+    if not last.exists():
+        return 0
+    import torch  # only here: --plan and the other stages need no torch
+
+    return int(torch.load(last, map_location="cpu", weights_only=False)["step"])
+
+
 def _train_done(run: Path, steps: int) -> bool:
     """A training stage is done when its last.pt reached the stage's step budget (train.py writes
     policy.pt before last.pt, so that policy is the final one)."""
-    last = run / "last.pt"
-    if not last.exists():
-        return False
-    import torch  # only here: --plan and the other stages need no torch
-
-    return torch.load(last, map_location="cpu", weights_only=False)["step"] >= steps
+    return trained_steps(run) >= steps
 
 
 def stage_done(name: str, args) -> bool:
@@ -218,8 +223,11 @@ def main(argv=None) -> int:
     commands = stage_commands(args)
     run = Path(args.run)
     if args.plan:
+        progress = {"train": (Layout(args).stage1, args.steps1), "finetune": (Layout(args).stage2, args.steps2)}
         for name, cmds in commands.items():
             state = "done" if stage_done(name, args) else "to do"
+            if name in progress and state != "done":
+                state += f", step {trained_steps(progress[name][0])}/{progress[name][1]}"
             for c in cmds:
                 print(f"[{name}: {state}] {shell_line(c)}")
         return 0
