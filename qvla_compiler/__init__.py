@@ -1,1 +1,40 @@
+"""qvla: QuantVLA post-training quantization of VLA policies as ONNX graph passes.
 
+The Python entry point mirrors ``qvla-compile``::
+
+    from qvla_compiler import QuantConfig, compile_model, load_calibration_buffer, load_model, save_model
+
+    model = load_model("model.onnx")
+    buffer = load_calibration_buffer("buffer.npz", model)
+    result = compile_model(model, buffer, QuantConfig(bits="w4a8"))
+    save_model(result.model, "model.w4a8.onnx")  # result.report is what --report writes
+
+Names are imported on first use, so ``import qvla_compiler.atomic`` (training, envs) does not pull
+in ONNX, onnx-ir and ONNX Runtime.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+
+__version__ = importlib.metadata.version("qvla")  # one version, pyproject.toml's
+
+_PUBLIC = {
+    "QuantConfig": "qvla_compiler.config",
+    "QvlaInputError": "qvla_compiler.errors",
+    "CompileResult": "qvla_compiler.compiler",
+    "compile_model": "qvla_compiler.compiler",
+    "analyze": "qvla_compiler.compiler",
+    "CalibrationBuffer": "qvla_compiler.calib_buffer",
+    "load_calibration_buffer": "qvla_compiler.calib_buffer",
+    "load_model": "qvla_compiler.model_io",
+    "save_model": "qvla_compiler.model_io",
+}
+__all__ = ["__version__", *_PUBLIC]
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        return getattr(importlib.import_module(_PUBLIC[name]), name)
+    raise AttributeError(f"module 'qvla_compiler' has no attribute {name!r}")
