@@ -221,3 +221,28 @@ def test_results_of_an_older_model_are_left_out_as_stale(run_module, bench_run, 
     names = {c["name"]: c for c in summary["configs"]}
     assert "qv-w4a8" not in names and names["ort-int4"]["suites"]
     assert "compile/qv-w4a8.json" in summary["stale"] and "eval/qv-w4a8/spatial.json" in summary["stale"]
+
+
+def test_compile_key_follows_the_compiler_source(run_module, tmp_path, monkeypatch):
+    """A compiled model is redone when the compiler's code changes (e.g. a default), not otherwise."""
+    for sub in ("qvla_compiler", "passes", "bench"):
+        (tmp_path / sub).mkdir()
+    (tmp_path / "qvla_compiler" / "config.py").write_text("ROTATE = True\n")
+    (tmp_path / "passes" / "insert_qdq.py").write_text("pass\n")
+    (tmp_path / "passes" / "insert_qdq_test.py").write_text("pass\n")
+    (tmp_path / "bench" / "baselines.py").write_text("pass\n")
+    monkeypatch.setattr(run_module, "REPO", tmp_path)
+    monkeypatch.setattr(run_module, "BENCH", tmp_path / "bench")
+
+    def digest():
+        run_module.compiler_digest.cache_clear()
+        return run_module.compiler_digest()
+
+    try:
+        first = digest()
+        (tmp_path / "passes" / "insert_qdq_test.py").write_text("changed tests do not count\n")
+        assert digest() == first
+        (tmp_path / "qvla_compiler" / "config.py").write_text("ROTATE = None\n")
+        assert digest() != first
+    finally:
+        run_module.compiler_digest.cache_clear()  # later tests digest the real sources again
