@@ -1,7 +1,7 @@
 """The qvla benchmark: every configuration on the same seeds and the same calibration buffer.
 
     python bench/run.py [--episodes 100] [--suites all] [--configs a,b,...] [--checkpoint PATH]
-                        [--out bench/results] [--build build/bench] [--resume] [--stages ...]
+                        [--out bench/results] [--build build/bench] [--resume] [--stages ...] [--jobs 2]
 
 Stages, each writing its own small JSON under --out (models and buffers go to --build):
     export    qvla-export of the checkpoint (once per denoising-step count)   export.sN.json
@@ -550,17 +550,60 @@ def eval_one(b: Bench, config: Config, suite: str) -> None:
     log(f"  {config.name} {suite}: {s['successes']}/{s['episodes']} in {s['seconds']:.0f} s")
 
 
+def _evaluable(b: Bench, config: Config) -> bool:
+    if not built(b, config):
+        log(f"eval: {config.name} has no model (compile failed or not run); skipped")
+        return False
+    ref = b.reference_of(config)
+    if ref is not None and not ref.exists():
+        log(f"eval: reference {ref} of {config.name} is missing; skipped")
+        return False
+    return True
+
+
+def eval_lanes(configs: list[Config], jobs: int) -> list[list[Config]]:
+    """Configs split over ``jobs`` processes, longest first onto the least-loaded lane (an episode
+    costs about its denoising steps: 16-step configs are ~4x the 4-step ones)."""
+    lanes: list[list[Config]] = [[] for _ in range(jobs)]
+    load = [0] * jobs
+    for c in sorted(configs, key=lambda c: -(c.steps or 4)):
+        i = load.index(min(load))
+        lanes[i].append(c)
+        load[i] += c.steps or 4
+    return [lane for lane in lanes if lane]
+
+
+def _eval_in_workers(b: Bench, configs: list[Config]) -> None:
+    """--jobs N: N worker processes of this script (one ORT thread each), each evaluating its lane;
+    the results are the same files a single process writes (same keys, same seeds)."""
+    a = b.args
+    common = ["--checkpoint", a.checkpoint, "--episodes", str(a.episodes), "--suites", ",".join(a.suites),
+              "--configs", ",".join(c.name for c in b.configs), "--out", str(a.out), "--build", str(a.build),
+              "--seed", str(a.seed), "--threads", str(a.threads), "--stages", "eval", "--jobs", "1"]
+    common += ["--max-steps", str(a.max_steps)] if a.max_steps else []
+    common += ["--resume"] if a.resume else []
+    procs = [subprocess.Popen([sys.executable, str(BENCH / "run.py"), *common, "--lane", ",".join(c.name for c in lane)],
+                              cwd=REPO) for lane in eval_lanes(configs, a.jobs)]
+    try:
+        codes = [p.wait() for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    if any(codes):
+        log(f"eval: a worker failed (exit {max(codes)}); rerun with --resume to continue")
+        raise SystemExit(1)
+
+
 def stage_eval(b: Bench) -> None:
-    for config in b.configs:
-        if not built(b, config):
-            log(f"eval: {config.name} has no model (compile failed or not run); skipped")
-            continue
-        ref = b.reference_of(config)
-        if ref is not None and not ref.exists():
-            log(f"eval: reference {ref} of {config.name} is missing; skipped")
-            continue
-        for suite in b.args.suites:
-            eval_one(b, config, suite)
+    lane = set(b.args.lane.split(",")) if b.args.lane else None
+    configs = [c for c in b.configs if (lane is None or c.name in lane) and _evaluable(b, c)]
+    if b.args.jobs > 1:
+        _eval_in_workers(b, configs)
+    for config in configs:
+        if b.args.jobs == 1:
+            for suite in b.args.suites:
+                eval_one(b, config, suite)
         pool_one(b, config)
         if "report" in b.args.stages:
             stage_report(b)
@@ -929,6 +972,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stages", default=",".join(STAGES), help="comma list of " + ",".join(STAGES))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="ORT threads for calibration rollouts and evaluation")
+    p.add_argument("--jobs", type=int, default=1, help="eval stage: configs split over this many processes "
+                                                       "(2 on a 2-core machine with --threads 1)")
+    p.add_argument("--lane", default="", help=argparse.SUPPRESS)  # a --jobs worker's configs
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: each suite's)")
     p.add_argument("--calib-samples", type=int, default=128)
     p.add_argument("--calib-per-task", type=int, default=5)
@@ -953,8 +999,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         bad = [v for v in values if v not in allowed]
         if bad:
             p.error(f"unknown {what}(s) {', '.join(bad)}; choose from {', '.join(allowed)}")
-    if args.episodes < 1 or args.latency_reps < 1:
-        p.error("--episodes and --latency-reps must be >= 1")
+    if args.episodes < 1 or args.latency_reps < 1 or args.jobs < 1:
+        p.error("--episodes, --latency-reps and --jobs must be >= 1")
     if "fp32" not in args.configs:  # every ratio and every reference needs the teacher
         args.configs.insert(0, "fp32")
     if "export" in args.stages and not Path(args.checkpoint).is_file():

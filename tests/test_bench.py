@@ -246,3 +246,33 @@ def test_compile_key_follows_the_compiler_source(run_module, tmp_path, monkeypat
         assert digest() != first
     finally:
         run_module.compiler_digest.cache_clear()  # later tests digest the real sources again
+
+
+def test_eval_lanes_balance_denoising_steps(run_module):
+    c = run_module.CONFIGS
+    lanes = run_module.eval_lanes([c["fp32"], c["qv-w4a8"], c["fp32-s16"], c["qv-w4a8-s16"], c["qv-w8a8"]], 2)
+    loads = [sum(x.steps or 4 for x in lane) for lane in lanes]
+    assert sorted(loads) == [20, 24] and sum(map(len, lanes)) == 5
+    assert run_module.eval_lanes([c["fp32"]], 2) == [[c["fp32"]]]
+
+
+def test_eval_in_two_processes_writes_the_same_results(run_module, bench_run, tiny_checkpoint, tmp_path):
+    """--jobs 2 re-creates deleted results exactly as one process does (same seeds, same keys)."""
+    import shutil
+
+    out, build = bench_run
+    results = {}
+    for jobs in (1, 2):
+        copy = tmp_path / f"results{jobs}"
+        shutil.copytree(out, copy)
+        for n in ("qv-w4a8", "ort-int4"):
+            (copy / "eval" / n / "spatial.json").unlink()
+            (copy / "eval" / n / "pooled.json").unlink()
+        argv = _argv(tiny_checkpoint, copy, build) + ["--stages", "eval", "--resume", "--jobs", str(jobs)]
+        assert run_module.main(argv) == 0
+        results[jobs] = {n: _json(copy / "eval" / n / "spatial.json") for n in ("qv-w4a8", "ort-int4")}
+        assert all((copy / "eval" / n / "pooled.json").exists() for n in results[jobs])
+    for n, one in results[1].items():
+        two = results[2][n]
+        assert two["key"] == one["key"] and two["successes"] == one["successes"]
+        assert two["per_step_error"]["mean"] == pytest.approx(one["per_step_error"]["mean"], rel=1e-6)
