@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qvla_compiler.atomic import write_text_atomic
+from qvla_compiler.atomic import atomic_path, write_text_atomic
 
 BENCH = Path(__file__).resolve().parent
 REPO = BENCH.parent
@@ -102,13 +102,16 @@ def sha256(path) -> str:
     return _SHA_CACHE[key]
 
 
+_NOT_COMPILER = {"__init__.py", "demo.py", "plots.py", "testing.py"}  # no effect on a compiled model
+
+
 @functools.cache
 def compiler_digest() -> str:
     """sha256 of the compiler's sources (qvla_compiler/, passes/, bench/baselines.py): a compiled
     model is redone when the code that made it changes, e.g. a default such as head rotation."""
     h = hashlib.sha256()
     for f in sorted([*(REPO / "qvla_compiler").glob("*.py"), *(REPO / "passes").glob("*.py"), BENCH / "baselines.py"]):
-        if not f.name.endswith("_test.py"):
+        if not f.name.endswith("_test.py") and f.name not in _NOT_COMPILER:
             h.update(f.name.encode() + f.read_bytes())
     return h.hexdigest()[:20]
 
@@ -541,8 +544,8 @@ def eval_one(b: Bench, config: Config, suite: str) -> None:
         expected = result["action_error"]
         if err.size != expected["count"] or not np.isclose(err.mean(), expected["mean_abs"], rtol=1e-9, atol=1e-15):
             raise RuntimeError(f"per-step errors disagree with qvla-eval's: {err.mean()} vs {expected['mean_abs']}")
-        errors_path.parent.mkdir(parents=True, exist_ok=True)
-        np.save(errors_path, err.astype(np.float32))
+        with atomic_path(errors_path, suffix=".npy") as tmp:
+            np.save(tmp, err.astype(np.float32))
         payload["per_step_error"] = {"mean": float(err.mean()), "p95": float(np.percentile(err, 95)),
                                      "count": int(err.size), "file": rel(errors_path)}
     write_json(path, payload)
@@ -577,8 +580,9 @@ def _eval_in_workers(b: Bench, configs: list[Config]) -> None:
     """--jobs N: N worker processes of this script (one ORT thread each), each evaluating its lane;
     the results are the same files a single process writes (same keys, same seeds)."""
     a = b.args
-    common = ["--checkpoint", a.checkpoint, "--episodes", str(a.episodes), "--suites", ",".join(a.suites),
-              "--configs", ",".join(c.name for c in b.configs), "--out", str(a.out), "--build", str(a.build),
+    common = ["--checkpoint", str(Path(a.checkpoint).resolve()), "--episodes", str(a.episodes),
+              "--suites", ",".join(a.suites), "--configs", ",".join(c.name for c in b.configs),
+              "--out", str(Path(a.out).resolve()), "--build", str(Path(a.build).resolve()),
               "--seed", str(a.seed), "--threads", str(a.threads), "--stages", "eval", "--jobs", "1"]
     common += ["--max-steps", str(a.max_steps)] if a.max_steps else []
     common += ["--resume"] if a.resume else []
@@ -587,11 +591,17 @@ def _eval_in_workers(b: Bench, configs: list[Config]) -> None:
     try:
         codes = [p.wait() for p in procs]
     finally:
-        for p in procs:
+        for p in procs:  # SIGTERM first: a worker logs it and its files are written atomically
             if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
                 p.kill()
-    if any(codes):
-        log(f"eval: a worker failed (exit {max(codes)}); rerun with --resume to continue")
+    failed = next((c for c in codes if c != 0), 0)
+    if failed:
+        log(f"eval: a worker failed (exit {failed}); rerun with --resume to continue")
         raise SystemExit(1)
 
 
@@ -605,7 +615,7 @@ def stage_eval(b: Bench) -> None:
             for suite in b.args.suites:
                 eval_one(b, config, suite)
         pool_one(b, config)
-        if "report" in b.args.stages:
+        if "report" in b.args.stages and b.args.jobs == 1:  # a readable partial report per config
             stage_report(b)
 
 

@@ -116,7 +116,7 @@ def trained_steps(run: Path) -> int:
     last = run / "last.pt"
     if not last.exists():
         return 0
-    import torch  # only here: --plan and the other stages need no torch
+    import torch  # only here: the driver's other work needs no torch
 
     return int(torch.load(last, map_location="cpu", weights_only=False)["step"])
 

@@ -6,7 +6,9 @@ The Python entry point mirrors ``qvla-compile``::
 
     model = load_model("model.onnx")
     buffer = load_calibration_buffer("buffer.npz", model)
-    result = compile_model(model, buffer, QuantConfig(bits="w4a8"))
+    result = compile_model(model, buffer, QuantConfig(bits="w4a8"))  # rewrites `model` in place
+    if result.left_float:  # selected linears that did not land on an integer kernel (CLI: exit 3)
+        raise RuntimeError(result.left_float)
     save_model(result.model, "model.w4a8.onnx")  # result.report is what --report writes
 
 Names are imported on first use, so ``import qvla_compiler.atomic`` (training, envs) does not pull
@@ -18,7 +20,10 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 
-__version__ = importlib.metadata.version("qvla")  # one version, pyproject.toml's
+try:
+    __version__ = importlib.metadata.version("qvla")  # one version: pyproject.toml's
+except importlib.metadata.PackageNotFoundError:  # a source tree on sys.path, not installed
+    __version__ = "0+unknown"
 
 _PUBLIC = {
     "QuantConfig": "qvla_compiler.config",
@@ -32,6 +37,10 @@ _PUBLIC = {
     "save_model": "qvla_compiler.model_io",
 }
 __all__ = ["__version__", *_PUBLIC]
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_PUBLIC])
 
 
 def __getattr__(name: str):

@@ -27,7 +27,7 @@ def test_docstring_flow_compiles_and_saves(gr00t_dynamo_onnx, tmp_path):
 def test_public_names_and_lazy_import():
     assert set(qvla_compiler.__all__) >= {"QuantConfig", "compile_model", "load_model", "save_model",
                                           "load_calibration_buffer", "QvlaInputError", "__version__"}
-    assert qvla_compiler.__version__.count(".") == 2
+    assert qvla_compiler.__version__ and "compile_model" in dir(qvla_compiler)
     try:
         qvla_compiler.no_such_name
     except AttributeError as e:

@@ -260,11 +260,12 @@ def test_eval_in_two_processes_writes_the_same_results(run_module, bench_run, ti
     """--jobs 2 re-creates deleted results exactly as one process does (same seeds, same keys)."""
     import shutil
 
-    out, build = bench_run
+    out, shared_build = bench_run
     results = {}
     for jobs in (1, 2):
-        copy = tmp_path / f"results{jobs}"
+        copy, build = tmp_path / f"results{jobs}", tmp_path / f"build{jobs}"  # own models and error files
         shutil.copytree(out, copy)
+        shutil.copytree(shared_build, build)
         for n in ("qv-w4a8", "ort-int4"):
             (copy / "eval" / n / "spatial.json").unlink()
             (copy / "eval" / n / "pooled.json").unlink()
@@ -274,5 +275,8 @@ def test_eval_in_two_processes_writes_the_same_results(run_module, bench_run, ti
         assert all((copy / "eval" / n / "pooled.json").exists() for n in results[jobs])
     for n, one in results[1].items():
         two = results[2][n]
-        assert two["key"] == one["key"] and two["successes"] == one["successes"]
+        # keys differ only through the two build folders' paths; the episodes must not
+        assert two["successes"] == one["successes"] and two["episode_records"] == one["episode_records"]
         assert two["per_step_error"]["mean"] == pytest.approx(one["per_step_error"]["mean"], rel=1e-6)
+        np.testing.assert_array_equal(np.load(tmp_path / "build2" / "eval" / f"{n}.spatial.npy"),
+                                      np.load(tmp_path / "build1" / "eval" / f"{n}.spatial.npy"))
