@@ -564,15 +564,20 @@ def _evaluable(b: Bench, config: Config) -> bool:
     return True
 
 
+def eval_cost(config: Config) -> int:
+    """Relative cost of a config's evaluation: its denoising steps, twice for a quantized config,
+    which also runs its fp32 reference on every chunk."""
+    return (config.steps or 4) * (1 if config.kind == "fp32" else 2)
+
+
 def eval_lanes(configs: list[Config], jobs: int) -> list[list[Config]]:
-    """Configs split over ``jobs`` processes, longest first onto the least-loaded lane (an episode
-    costs about its denoising steps: 16-step configs are ~4x the 4-step ones)."""
+    """Configs split over ``jobs`` processes, costliest first onto the least-loaded lane."""
     lanes: list[list[Config]] = [[] for _ in range(jobs)]
     load = [0] * jobs
-    for c in sorted(configs, key=lambda c: -(c.steps or 4)):
+    for c in sorted(configs, key=lambda c: -eval_cost(c)):
         i = load.index(min(load))
         lanes[i].append(c)
-        load[i] += c.steps or 4
+        load[i] += eval_cost(c)
     return [lane for lane in lanes if lane]
 
 

@@ -251,8 +251,9 @@ def test_compile_key_follows_the_compiler_source(run_module, tmp_path, monkeypat
 def test_eval_lanes_balance_denoising_steps(run_module):
     c = run_module.CONFIGS
     lanes = run_module.eval_lanes([c["fp32"], c["qv-w4a8"], c["fp32-s16"], c["qv-w4a8-s16"], c["qv-w8a8"]], 2)
-    loads = [sum(x.steps or 4 for x in lane) for lane in lanes]
-    assert sorted(loads) == [20, 24] and sum(map(len, lanes)) == 5
+    assert [run_module.eval_cost(c[n]) for n in ("fp32", "qv-w4a8", "fp32-s16", "qv-w4a8-s16")] == [4, 8, 16, 32]
+    loads = [sum(map(run_module.eval_cost, lane)) for lane in lanes]
+    assert sorted(loads) == [32, 36] and sum(map(len, lanes)) == 5
     assert run_module.eval_lanes([c["fp32"]], 2) == [[c["fp32"]]]
 
 
