@@ -13,8 +13,9 @@ also come from the scripted expert:
 6. ``eval``:     its ONNX export, 100 episodes per suite on seeds 0-99 (training uses >= 1e6),
                  two suites at a time on the two cores; the table goes to ``RUN/REPRODUCE.md``.
 
-Every stage is skipped when its output exists and the training stages resume from their
-``last.pt``, so after an interruption the same command carries on. Each stage's command is
+Every stage is skipped when its outputs are current and the training stages resume from their
+``last.pt``, so after an interruption the same command carries on. A finished training stage is
+not redone because an earlier stage changed (it cannot resume into new data): delete its folder. Each stage's command is
 printed before it runs (``--plan`` prints them all and runs nothing).
 
     nohup qvla-reproduce > runs/repro.out 2>&1 &
@@ -242,10 +243,11 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     times_path = run / "reproduce.json"
     times = json.loads(times_path.read_text()) if times_path.exists() else {}
-    for name, cmds in commands.items():
+    for name in commands:
         if stage_done(name, args):
             print(f"{name}: done", flush=True)
             continue
+        cmds = stage_commands(args)[name]  # now: which suites are left depends on the stages before
         for c in cmds:
             print(f"{time.strftime('%H:%M:%S')} {name}: {shell_line(c)}", flush=True)
         t0 = time.time()
@@ -256,7 +258,7 @@ def main(argv=None) -> int:
             return 1
         times[name] = times.get(name, 0.0) + time.time() - t0
         write_json_atomic(times_path, times)
-    print(f"wrote {write_report(args, commands, times)}")
+    print(f"wrote {write_report(args, stage_commands(args), times)}")
     return 0
 
 

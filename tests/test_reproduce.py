@@ -166,3 +166,39 @@ def test_lanes_kill_running_children_when_interrupted(tmp_path, monkeypatch):
     with pytest.raises(SystemExit):
         reproduce.run_in_lanes([[sleeper], [sleeper]], [tmp_path / "a.log", tmp_path / "b.log"])
     assert len(started) == 2 and all(p.poll() is not None for p in started)
+
+
+def test_suites_left_are_decided_when_the_stage_starts(tmp_path, monkeypatch):
+    """One DAgger file older than stage 1's policy when the driver starts, then stage 1 finishes and
+    writes a newer policy: the DAgger stage must redo every suite, not the one listed at the start."""
+    args = done_run(tmp_path)
+    data, run = tmp_path / "data", tmp_path / "run"
+    (run / "eval" / "goal.json").unlink()
+    torch.save({"step": 4000, "elapsed": 1.0}, run / "stage1" / "last.pt")  # stage 1 not done yet
+    old = time.time() - 500
+    (run / "stage1" / "policy.pt").write_bytes(b"")
+    os.utime(run / "stage1" / "policy.pt", (old, old))
+    older = old - 100  # at the start only this suite's DAgger file is older than the policy
+    os.utime(data / "dagger1" / "long_dagger1.npz", (older, older))
+    assert reproduce.suites_to_do("dagger", namespace(tmp_path)) == ["long"]
+    ran = {}
+
+    def fake_stage(name, cmds, run_dir):
+        ran[name] = cmds
+        if name == "train":  # stage 1 finishes: a newer policy, the step budget reached
+            torch.save({"step": 5000, "elapsed": 2.0}, run / "stage1" / "last.pt")
+            new = time.time() + 50
+            os.utime(run / "stage1" / "policy.pt", (new, new))
+        if name == "dagger":
+            cmd = cmds[0]
+            assert cmd[cmd.index("--suites") + 1:] == list(SUITES)
+            for s in SUITES:
+                later = time.time() + 100
+                os.utime(data / "dagger1" / f"{s}_dagger1.npz", (later, later))
+        if name == "eval":
+            (run / "eval" / "goal.json").write_text(
+                json.dumps({"suites": {"goal": {"successes": 85, "episodes": 100}}}))
+
+    monkeypatch.setattr(reproduce, "run_stage", fake_stage)
+    assert reproduce.main(args) == 0
+    assert list(ran) == ["train", "dagger", "eval"]
