@@ -33,8 +33,8 @@ import time
 from pathlib import Path
 
 from qvla_compiler.atomic import write_json_atomic, write_text_atomic
+from qvla_compiler.runtime.envs import SUITES
 
-SUITES = ("spatial", "object", "goal", "long")
 # eval runs two processes on one core each, process k taking EVAL_ORDER[k::2]: (long, goal) and
 # (spatial, object), which balances them (long's episodes are the slowest)
 EVAL_ORDER = ("long", "spatial", "goal", "object")
@@ -119,7 +119,8 @@ def trained_steps(run: Path) -> int:
         return 0
     import torch  # only here: the driver's other work needs no torch
 
-    return int(torch.load(last, map_location="cpu", weights_only=False)["step"])
+    # mmap: only the step is read, not the 100 MB of weights and optimizer state
+    return int(torch.load(last, map_location="cpu", weights_only=False, mmap=True)["step"])
 
 
 def _train_done(run: Path, steps: int) -> bool:
@@ -226,9 +227,11 @@ def main(argv=None) -> int:
     if args.plan:
         progress = {"train": (Layout(args).stage1, args.steps1), "finetune": (Layout(args).stage2, args.steps2)}
         for name, cmds in commands.items():
-            state = "done" if stage_done(name, args) else "to do"
-            if name in progress and state != "done":
-                state += f", step {trained_steps(progress[name][0])}/{progress[name][1]}"
+            if name in progress:
+                step, budget = trained_steps(progress[name][0]), progress[name][1]
+                state = "done" if step >= budget else f"to do, step {step}/{budget}"
+            else:
+                state = "done" if stage_done(name, args) else "to do"
             for c in cmds:
                 print(f"[{name}: {state}] {shell_line(c)}")
         return 0

@@ -104,9 +104,9 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int,
               bias: torch.Tensor | None = None) -> torch.Tensor:
     """softmax(Q K^T / sqrt(d) + bias) V over (B, L, D) tensors split into ``heads`` heads.
 
-    With autograd on (training) the same math runs through PyTorch's fused SDPA kernel (forward +
-    backward of a batch-64 training step: 1.8-1.9 s vs 2.1-2.5 s on a 2-core CPU); export and
-    inference keep the explicit MatMul/Softmax/MatMul, the pattern the compiler's passes match."""
+    With autograd on (training) the same math runs through PyTorch's fused SDPA kernel, which saves
+    the explicit path's intermediate copies; export and inference keep the explicit
+    MatMul/Softmax/MatMul, the pattern the compiler's passes match."""
     b, lq, d = q.shape
     lk = k.shape[1]
     hd = d // heads
