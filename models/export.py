@@ -52,33 +52,44 @@ def example_inputs(model: VLA, batch: int = 2, seed: int = 0) -> dict[str, torch
 def export_onnx(model: VLA, path: str | Path, steps: int | None = None, legacy: bool = False,
                 opset: int = 18) -> Path:
     """Write the unrolled policy to ``path`` (temp file + rename); returns the path."""
+    with atomic_path(path) as tmp:
+        _write_onnx(model, tmp, steps, legacy, opset)
+    return Path(path)
+
+
+def export_checked(model: VLA, path: str | Path, steps: int | None = None, legacy: bool = False,
+                   opset: int = 18, rtol: float = 1e-4) -> float:
+    """Export, then compare with PyTorch before the file is renamed into place: an export that
+    fails its check never appears at ``path`` (nor replaces what was there). Returns the max rel. error."""
+    with atomic_path(path) as tmp:
+        _write_onnx(model, tmp, steps, legacy, opset)
+        return check_onnx(model, tmp, steps=steps, rtol=rtol)
+
+
+def _write_onnx(model: VLA, out: Path, steps: int | None, legacy: bool, opset: int) -> None:
     model = model.eval()
     steps = model.cfg.num_steps if steps is None else int(steps)
     if steps < 1:
         raise ValueError(f"--steps must be >= 1, got {steps}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     policy = ExportPolicy(model, steps).eval()
     names = input_names(model)
     ex = example_inputs(model)
     args = tuple(ex[n] for n in names)
-    with atomic_path(path) as tmp:
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            if legacy:
-                torch.onnx.export(
-                    policy, args, str(tmp), dynamo=False, opset_version=opset,
-                    input_names=names, output_names=["actions"],
-                    dynamic_axes={n: {0: "batch"} for n in names + ["actions"]})
-            else:
-                batch = torch.export.Dim("batch", min=1, max=4096)
-                dyn = {n: {0: batch} for n in names}
-                onnx_program = torch.onnx.export(
-                    policy, args, dynamo=True, opset_version=opset, input_names=names,
-                    output_names=["actions"], dynamic_shapes=dyn, optimize=True,
-                    verbose=False)
-                onnx_program.save(str(tmp), external_data=False)
-    return path
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if legacy:
+            torch.onnx.export(
+                policy, args, str(out), dynamo=False, opset_version=opset,
+                input_names=names, output_names=["actions"],
+                dynamic_axes={n: {0: "batch"} for n in names + ["actions"]})
+        else:
+            batch = torch.export.Dim("batch", min=1, max=4096)
+            dyn = {n: {0: batch} for n in names}
+            onnx_program = torch.onnx.export(
+                policy, args, dynamo=True, opset_version=opset, input_names=names,
+                output_names=["actions"], dynamic_shapes=dyn, optimize=True,
+                verbose=False)
+            onnx_program.save(str(out), external_data=False)
 
 
 def check_onnx(model: VLA, path: str | Path, steps: int | None = None, batch: int = 3,
@@ -114,14 +125,11 @@ def main(argv=None) -> int:
         return 2
     try:
         model = load_checkpoint(args.checkpoint)
-        out = export_onnx(model, args.output, steps=args.steps, legacy=args.legacy, opset=args.opset)
-        msg = f"wrote {out} ({model.num_parameters() / 1e6:.2f}M params, {args.steps or model.cfg.num_steps} steps)"
-        if not args.no_check:
-            try:
-                err = check_onnx(model, out, steps=args.steps)
-            except RuntimeError:
-                Path(out).unlink()  # an export that fails its check is not left behind as a result
-                raise
+        msg = f"wrote {args.output} ({model.num_parameters() / 1e6:.2f}M params, {args.steps or model.cfg.num_steps} steps)"
+        if args.no_check:
+            export_onnx(model, args.output, steps=args.steps, legacy=args.legacy, opset=args.opset)
+        else:
+            err = export_checked(model, args.output, steps=args.steps, legacy=args.legacy, opset=args.opset)
             msg += f"; ONNX Runtime matches PyTorch (max rel error {err:.1e})"
     except (ValueError, RuntimeError) as e:
         print(f"qvla-export: {e}", file=sys.stderr)

@@ -14,9 +14,21 @@ from pathlib import Path
 from qvla_compiler.atomic import write_text_atomic
 from qvla_compiler.calib_buffer import load_calibration_buffer
 from qvla_compiler.compiler import analyze, compile_model, no_noise_hint
-from qvla_compiler.config import BITS, LAYOUTS, TARGETS, WEIGHT_BLOCKS, QuantConfig
+from qvla_compiler.config import BITS, LAYOUTS, ROTATE_BLOCKS, TARGETS, WEIGHT_BLOCKS, QuantConfig
 from qvla_compiler.errors import QvlaInputError
 from qvla_compiler.model_io import load_model, save_model
+
+
+# QuantConfig fields the command line sets; each option's default is the dataclass's own, so the CLI
+# and the Python API compile the same model when nothing is given.
+CONFIG_OPTIONS = ("bits", "layout", "weight_block", "target", "per_step_scales", "act_percentile", "calib_batch",
+                  "smooth", "smooth_heldout", "rotate", "rotate_block", "reduce_range", "rotate_heldout",
+                  "rotate_residual", "atm", "ohb")
+_DEFAULT = QuantConfig()
+
+
+def config_from_args(args: argparse.Namespace) -> QuantConfig:
+    return QuantConfig(**{name: getattr(args, name) for name in CONFIG_OPTIONS})
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,32 +36,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model", help="input ONNX model (never modified)")
     p.add_argument("--calib", help="calibration buffer: .npz keyed by input name, or a folder of them")
     p.add_argument("-o", "--output", help="output ONNX model")
-    p.add_argument("--bits", choices=BITS, default="w4a8")
-    p.add_argument("--layout", choices=LAYOUTS, default="llm+dit-mlp")
-    p.add_argument("--weight-block", type=int, choices=WEIGHT_BLOCKS, default=0, help="0 = per output channel")
-    p.add_argument("--target", choices=TARGETS, default="ort-cpu")
-    p.add_argument("--per-step-scales", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--bits", choices=BITS, default=_DEFAULT.bits)
+    p.add_argument("--layout", choices=LAYOUTS, default=_DEFAULT.layout)
+    p.add_argument("--weight-block", type=int, choices=WEIGHT_BLOCKS, default=_DEFAULT.weight_block, help="0 = per output channel")
+    p.add_argument("--target", choices=TARGETS, default=_DEFAULT.target)
+    p.add_argument("--per-step-scales", action=argparse.BooleanOptionalAction, default=_DEFAULT.per_step_scales,
                    help="one static activation scale per denoising step instead of one per layer")
-    p.add_argument("--act-percentile", type=float, default=99.9)
-    p.add_argument("--calib-batch", type=int, default=QuantConfig.calib_batch,
+    p.add_argument("--act-percentile", type=float, default=_DEFAULT.act_percentile)
+    p.add_argument("--calib-batch", type=int, default=_DEFAULT.calib_batch,
                    help="samples per ORT run during calibration (memory grows with it)")
-    p.add_argument("--smooth", type=float, default=0.5, metavar="ALPHA", help="SmoothQuant strength (0 = off)")
-    p.add_argument("--smooth-heldout", action=argparse.BooleanOptionalAction, default=True,
+    p.add_argument("--smooth", type=float, default=_DEFAULT.smooth, metavar="ALPHA", help="SmoothQuant strength (0 = off)")
+    p.add_argument("--smooth-heldout", action=argparse.BooleanOptionalAction, default=_DEFAULT.smooth_heldout,
                    help="choose each layer's smoothing strength in [0, ALPHA] by a held-out split of the buffer "
                         "(--no-smooth-heldout: plain SmoothQuant at ALPHA everywhere)")
-    p.add_argument("--rotate", action=argparse.BooleanOptionalAction, default=None,
+    p.add_argument("--rotate", action=argparse.BooleanOptionalAction, default=_DEFAULT.rotate,
                    help="rotate O-projection inputs (folded into V and W_o; default: for 8-bit weights only)")
-    p.add_argument("--rotate-block", type=int, choices=(64, 128), default=64)
-    p.add_argument("--reduce-range", action=argparse.BooleanOptionalAction, default=None,
+    p.add_argument("--rotate-block", type=int, choices=ROTATE_BLOCKS, default=_DEFAULT.rotate_block)
+    p.add_argument("--reduce-range", action=argparse.BooleanOptionalAction, default=_DEFAULT.reduce_range,
                    help="7-bit int8 weights for ORT's U8S8 GEMM (default: on for x86 CPUs without VNNI, where "
                         "full-range weights saturate)")
-    p.add_argument("--rotate-heldout", action=argparse.BooleanOptionalAction, default=QuantConfig.rotate_heldout,
+    p.add_argument("--rotate-heldout", action=argparse.BooleanOptionalAction, default=_DEFAULT.rotate_heldout,
                    help="keep each head rotation only where it lowers a held-out split's layer error "
                         "(default off: keep every rotation --rotate makes)")
-    p.add_argument("--rotate-residual", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--rotate-residual", action=argparse.BooleanOptionalAction, default=_DEFAULT.rotate_residual,
                    help="QuaRot rotation of the backbone's residual stream (folded into every linear around it)")
-    p.add_argument("--atm", action=argparse.BooleanOptionalAction, default=True, help="attention temperature matching")
-    p.add_argument("--ohb", action=argparse.BooleanOptionalAction, default=True, help="output head balancing")
+    p.add_argument("--atm", action=argparse.BooleanOptionalAction, default=_DEFAULT.atm, help="attention temperature matching")
+    p.add_argument("--ohb", action=argparse.BooleanOptionalAction, default=_DEFAULT.ohb, help="output head balancing")
     p.add_argument("--role-override", action="append", default=[], metavar="PATTERN=ROLE",
                    help="force the role of linears whose name matches the fnmatch PATTERN")
     p.add_argument("--noise-input", metavar="NAME",
@@ -79,9 +91,7 @@ def explain_table(layers) -> str:
 
 def run(args: argparse.Namespace) -> int:
     overrides = _overrides(args.role_override)
-    config = QuantConfig(bits=args.bits, layout=args.layout, weight_block=args.weight_block, target=args.target,
-                         per_step_scales=args.per_step_scales, act_percentile=args.act_percentile,
-                         smooth=args.smooth, smooth_heldout=args.smooth_heldout, calib_batch=args.calib_batch, rotate=args.rotate, rotate_block=args.rotate_block, rotate_heldout=args.rotate_heldout, reduce_range=args.reduce_range, rotate_residual=args.rotate_residual, atm=args.atm, ohb=args.ohb)
+    config = config_from_args(args)
     model = load_model(args.model)
     if args.explain:
         layers = analyze(model, overrides, args.noise_input)

@@ -18,6 +18,7 @@ BITS = ("w4a8", "w8a8", "w4a4", "w4a16", "w8a16")
 LAYOUTS = ("llm+dit-mlp", "llm", "dit-mlp", "all")
 TARGETS = ("ort-cpu", "qdq")
 WEIGHT_BLOCKS = (0, 32, 64, 128)
+ROTATE_BLOCKS = (16, 32, 64, 128)  # Hadamard block sizes (a power of two dividing the head dim)
 ATTENTION_ROLES = ("q", "k", "v", "o")
 
 # (region, role) pairs each layout quantizes. Roles "other" (embeddings, input/output projections,
@@ -90,8 +91,8 @@ class QuantConfig:
             )
         if not 0.0 <= self.smooth <= 1.0:
             raise QvlaInputError(f"smooth must be in [0, 1], got {self.smooth}")
-        if self.rotate_block not in (16, 32, 64, 128):
-            raise QvlaInputError(f"rotate_block must be one of 16, 32, 64, 128, got {self.rotate_block}")
+        if self.rotate_block not in ROTATE_BLOCKS:
+            raise QvlaInputError(f"rotate_block must be one of {', '.join(map(str, ROTATE_BLOCKS))}, got {self.rotate_block}")
         if self.calib_batch < 1:
             raise QvlaInputError("calib_batch must be >= 1")
 

@@ -1,12 +1,14 @@
 """The qvla-compile command line on an exported VLA-shaped model."""
 
+import dataclasses
 import json
 
 import numpy as np
 import onnx
 import tiny_vla
 
-from qvla_compiler.cli import main
+from qvla_compiler.cli import CONFIG_OPTIONS, build_parser, config_from_args, main
+from qvla_compiler.config import QuantConfig
 
 
 def test_explain_prints_roles_and_writes_nothing(gr00t_dynamo_onnx, tmp_path, capsys):
@@ -40,3 +42,20 @@ def test_role_override_changes_selection(gr00t_dynamo_onnx, tmp_path, capsys):
 def test_bad_override_is_a_one_line_error(gr00t_dynamo_onnx, capsys):
     assert main([str(gr00t_dynamo_onnx), "--explain", "--role-override", "nonsense"]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_cli_defaults_are_the_config_defaults():
+    # With no options the CLI compiles what QuantConfig() compiles from Python.
+    args = build_parser().parse_args(["model.onnx"])
+    assert config_from_args(args) == QuantConfig()
+    # Every field but the weight-clip grid is reachable from the command line.
+    fields = {f.name for f in dataclasses.fields(QuantConfig)}
+    assert fields - set(CONFIG_OPTIONS) == {"clip_divisors"}
+
+
+def test_cli_options_reach_the_config():
+    args = build_parser().parse_args(["m.onnx", "--bits", "w8a8", "--no-atm", "--rotate", "--rotate-block", "32",
+                                      "--smooth", "0.25", "--no-smooth-heldout", "--calib-batch", "2"])
+    config = config_from_args(args)
+    assert (config.bits, config.atm, config.rotate, config.rotate_block, config.smooth, config.smooth_heldout,
+            config.calib_batch) == ("w8a8", False, True, 32, 0.25, False, 2)

@@ -245,6 +245,17 @@ def test_export_cli_errors_and_round_trip(tmp_path, capsys):
     assert out.exists() and "matches PyTorch" in capsys.readouterr().out
 
 
+def test_export_failing_its_check_leaves_the_previous_file(tmp_path):
+    out = tmp_path / "vla.onnx"
+    out.write_bytes(b"previous export")
+    model = random_model(tiny_config())
+    with pytest.raises(RuntimeError, match="differs from PyTorch"):
+        vla_export.export_checked(model, out, steps=1, legacy=True, rtol=-1.0)  # no error passes rtol < 0
+    assert out.read_bytes() == b"previous export" and [p.name for p in tmp_path.iterdir()] == ["vla.onnx"]
+    assert vla_export.export_checked(model, out, steps=1, legacy=True) <= 1e-4
+    run_onnx(out, vla_export.example_inputs(model))  # the checked export replaced it
+
+
 @pytest.mark.skipif(not BUNDLED.exists(), reason="no bundled checkpoint")
 def test_bundled_checkpoint_export_matches_pytorch(tmp_path):
     model = load_checkpoint(BUNDLED)
