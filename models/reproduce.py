@@ -202,10 +202,11 @@ def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, fl
     lines = ["# qvla-reproduce", "", "| suite | success | 95% Wilson interval |", "|---|---|---|", *rows,
              f"| average | {total / len(SUITES):.1f}% | |", "",
              f"Training wall time over all resumes: stage 1 {hours['stage1']:.2f} h, stage 2 {hours['stage2']:.2f} h.",
-             "", "| stage | wall time of completed runs | command |", "|---|---|---|"]
+             "", "| stage | wall time logged by the driver | command |", "|---|---|---|"]
     for name, cmds in commands.items():
         shown = " && ".join(shell_line(c) for c in cmds)
-        lines.append(f"| {name} | {times.get(name, 0.0) / 60:.1f} min | `{shown}` |")
+        took = f"{times[name] / 60:.1f} min" if name in times else "not timed (its outputs predate the driver's log)"
+        lines.append(f"| {name} | {took} | `{shown}` |")
     out = run / "REPRODUCE.md"
     write_text_atomic(out, "\n".join(lines) + "\n")
     return out
@@ -259,8 +260,9 @@ def main(argv=None) -> int:
         except RuntimeError as e:
             print(f"qvla-reproduce: {e}", file=sys.stderr)
             return 1
-        times[name] = times.get(name, 0.0) + time.time() - t0
-        write_json_atomic(times_path, times)
+        finally:  # an interrupted attempt's time counts too: the stage resumes where it stopped
+            times[name] = times.get(name, 0.0) + time.time() - t0
+            write_json_atomic(times_path, times)
     print(f"wrote {write_report(args, stage_commands(args), times)}")
     return 0
 

@@ -76,6 +76,8 @@ def test_finished_run_writes_the_report_without_running_a_stage(tmp_path, capsys
     assert "| average | 81.2% |" in report
     assert "stage 1 2.50 h, stage 2 0.60 h" in report
     assert "python -m qvla_compiler.models.train" in report
+    # no driver ran a stage here: no time is made up for them
+    assert report.count("not timed") == 6 and " min |" not in report
 
 
 def test_stale_export_is_redone(tmp_path):
@@ -96,6 +98,8 @@ def test_failing_stage_exits_1_with_one_line_and_no_report(tmp_path, capsys, mon
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "stage eval failed (exit 3)" in err
     assert not (tmp_path / "run" / "REPRODUCE.md").exists()
+    # the failed attempt's wall time is logged, as an interrupted one's is
+    assert set(json.loads((tmp_path / "run" / "reproduce.json").read_text())) == {"eval"}
 
 
 def test_bad_step_count_is_rejected(tmp_path, capsys):
