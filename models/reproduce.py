@@ -196,11 +196,12 @@ def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, fl
         lo, hi = wilson_interval(r["successes"], r["episodes"])
         rate = 100.0 * r["successes"] / r["episodes"]
         total += rate
-        rows.append(f"| {s} | {r['successes']}/{r['episodes']} | [{100 * lo:.1f}, {100 * hi:.1f}] |")
+        per_episode = f"{r['seconds_per_episode']:.2f} s" if "seconds_per_episode" in r else "not recorded"
+        rows.append(f"| {s} | {r['successes']}/{r['episodes']} | [{100 * lo:.1f}, {100 * hi:.1f}] | {per_episode} |")
     hours = {k: torch.load(run / k / "last.pt", map_location="cpu", weights_only=False).get("elapsed", 0.0) / 3600
              for k in ("stage1", "stage2")}
-    lines = ["# qvla-reproduce", "", "| suite | success | 95% Wilson interval |", "|---|---|---|", *rows,
-             f"| average | {total / len(SUITES):.1f}% | |", "",
+    lines = ["# qvla-reproduce", "", "| suite | success | 95% Wilson interval | wall time per episode |", "|---|---|---|---|",
+             *rows, f"| average | {total / len(SUITES):.1f}% | | |", "",
              f"Training wall time over all resumes: stage 1 {hours['stage1']:.2f} h, stage 2 {hours['stage2']:.2f} h.",
              "", "| stage | wall time logged by the driver | command |", "|---|---|---|"]
     for name, cmds in commands.items():

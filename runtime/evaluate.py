@@ -17,6 +17,7 @@ import argparse
 import importlib.metadata
 import platform
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +111,7 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
         n_tasks = len(instructions)
         env_kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
         env = make_env(suite, **env_kwargs)
+        start = time.perf_counter()
         results: list[EpisodeResult] = []
         for i in range(episodes):
             task = i % n_tasks
@@ -120,6 +122,7 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
             bar.update(1)
             bar.set_postfix_str(f"{suite} {sum(x.success for x in results)}/{len(results)}")
         env.close()
+        seconds = time.perf_counter() - start  # rendering, physics, the policy and the reference
         tasks = {}
         for t, text in enumerate(instructions):
             rs = [r for j, r in enumerate(results) if j % n_tasks == t]
@@ -130,6 +133,8 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
             "mean_steps": float(np.mean([r.steps for r in results])),
             "tasks": tasks,
             "action_error": _error_summary([e for r in results for e in r.abs_errors]),
+            "seconds": seconds,
+            "seconds_per_episode": seconds / len(results),
         }
         all_results += results
     bar.close()

@@ -38,7 +38,8 @@ def done_run(tmp_path, successes=(90, 80, 85, 70), episodes=100):
     os.utime(run / "fp32.onnx", (old + 50, old + 50))  # newer than the fine-tune, older than the results
     (run / "eval").mkdir()
     for s, k in zip(SUITES, successes):
-        (run / "eval" / f"{s}.json").write_text(json.dumps({"suites": {s: {"successes": k, "episodes": episodes}}}))
+        result = {"successes": k, "episodes": episodes, "seconds_per_episode": 0.5}
+        (run / "eval" / f"{s}.json").write_text(json.dumps({"suites": {s: result}}))
     return ["--data", str(data), "--run", str(run)]
 
 
@@ -72,7 +73,7 @@ def test_finished_run_writes_the_report_without_running_a_stage(tmp_path, capsys
     monkeypatch.setattr(reproduce, "run_stage", lambda *a: (_ for _ in ()).throw(AssertionError("ran a stage")))
     assert reproduce.main(args) == 0
     report = (tmp_path / "run" / "REPRODUCE.md").read_text()
-    assert "| spatial | 90/100 | [82.6, 94.5] |" in report
+    assert "| spatial | 90/100 | [82.6, 94.5] | 0.50 s |" in report
     assert "| average | 81.2% |" in report
     assert "stage 1 2.50 h, stage 2 0.60 h" in report
     assert "python -m qvla_compiler.models.train" in report

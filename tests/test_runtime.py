@@ -116,6 +116,7 @@ def test_eval_writes_result_json_and_zero_error_against_itself(tmp_path, models)
     assert res["latency_ms"]["mean_chunk"] > 0 and res["latency_ms"]["chunks"] == 2 * 3  # ceil(10 / 4)
     assert s["action_error"]["mean_abs"] == 0.0 and s["action_error"]["count"] == 20
     assert res["action_error"]["max_abs"] == 0.0
+    assert s["seconds"] > 0 and s["seconds_per_episode"] == s["seconds"] / 2
 
 
 def test_eval_reference_error_is_positive_and_runs_are_repeatable(tmp_path, models):
