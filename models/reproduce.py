@@ -5,12 +5,16 @@ also come from the scripted expert:
 
 1. ``demos``:    2400 expert demonstrations with noise and recovery bursts (models/demos.py);
 2. ``train``:    ``qvla-train`` from scratch on them (``--steps1``, cosine schedule);
-3. ``dagger``:   480 episodes in which the stage-2 policy drives for a random number of steps and
+3. ``restart``:  a second cosine cycle on the same data from stage 1's EMA (``--steps1b``; a warm
+                 restart as in SGDR, Loshchilov & Hutter 2017). The bundled lineage trained ~9700
+                 behaviour-cloning steps in several such cycles; one 5000-step cycle followed by
+                 the DAgger fine-tune reached only 27.5% (README);
+4. ``dagger``:   480 episodes in which the restart's policy drives for a random number of steps and
                  the expert then takes over; only the expert's recovery is trained on, i.e. the
                  states the policy itself reaches are labelled by the expert;
-4. ``finetune``: ``qvla-train --init`` on the union (``--steps2``, re-warmed lower learning rate);
-5. ``bundle``:   the fine-tune's EMA weights in float16 (models/bundle.py) -> ``RUN/vla.pt``;
-6. ``eval``:     its ONNX export, 100 episodes per suite on seeds 0-99 (training uses >= 1e6),
+5. ``finetune``: ``qvla-train --init`` on the union (``--steps2``, re-warmed lower learning rate);
+6. ``bundle``:   the fine-tune's EMA weights in float16 (models/bundle.py) -> ``RUN/vla.pt``;
+7. ``eval``:     its ONNX export, 100 episodes per suite on seeds 0-99 (training uses >= 1e6),
                  two suites at a time on the two cores; the table goes to ``RUN/REPRODUCE.md``.
 
 Every stage is skipped when its outputs are current and the training stages resume from their
@@ -42,12 +46,12 @@ PY = [sys.executable, "-m"]
 
 
 class Layout:
-    """Where each stage's files live: DATA/{demos,dagger1}/, RUN/{stage1,stage2,eval}/, RUN/vla.pt."""
+    """Where each stage's files live: DATA/{demos,dagger1}/, RUN/{stage1,stage1b,stage2,eval}/, RUN/vla.pt."""
 
     def __init__(self, args):
         self.data, self.run = Path(args.data), Path(args.run)
         self.demos_dir, self.dagger_dir = self.data / "demos", self.data / "dagger1"
-        self.stage1, self.stage2 = self.run / "stage1", self.run / "stage2"
+        self.stage1, self.stage1b, self.stage2 = self.run / "stage1", self.run / "stage1b", self.run / "stage2"
         self.bundle, self.onnx = self.run / "vla.pt", self.run / "fp32.onnx"
 
     def demos(self, suite: str) -> Path:
@@ -78,8 +82,8 @@ def suites_to_do(name: str, args) -> list[str]:
     lay = Layout(args)
     if name == "demos":
         return [s for s in SUITES if not lay.demos(s).exists()]
-    if name == "dagger":  # DAgger data belongs to the stage-1 policy that drove it
-        return [s for s in SUITES if not _newer(lay.dagger(s), lay.stage1 / "policy.pt")]
+    if name == "dagger":  # DAgger data belongs to the policy that drove it
+        return [s for s in SUITES if not _newer(lay.dagger(s), lay.stage1b / "policy.pt")]
     if name == "eval":
         return [s for s in EVAL_ORDER if not _eval_current(lay, s, args.episodes)]
     raise ValueError(name)
@@ -100,11 +104,13 @@ def stage_commands(args) -> dict[str, list[list[str]]]:
         "demos": [PY + ["qvla_compiler.models.demos", "-o", demos, "--suites", *suites("demos")]],
         "train": [PY + ["qvla_compiler.models.train", "--data", demos, "--run", str(lay.stage1),
                         "--steps", str(args.steps1)]],
+        "restart": [PY + ["qvla_compiler.models.train", "--data", demos, "--run", str(lay.stage1b),
+                          "--init", str(lay.stage1 / "policy.pt"), "--steps", str(args.steps1b)]],
         "dagger": [PY + ["qvla_compiler.models.demos", "-o", dagger, "--episodes-per-task", "30",
-                         "--policy", str(lay.stage1 / "policy.pt"), "--seed-offset", "5000", "--tag", "_dagger1",
+                         "--policy", str(lay.stage1b / "policy.pt"), "--seed-offset", "5000", "--tag", "_dagger1",
                          "--suites", *suites("dagger")]],
         "finetune": [PY + ["qvla_compiler.models.train", "--data", demos, dagger, "--run", str(lay.stage2),
-                           "--init", str(lay.stage1 / "policy.pt"), "--lr", "1.5e-4", "--warmup", "100",
+                           "--init", str(lay.stage1b / "policy.pt"), "--lr", "1.5e-4", "--warmup", "100",
                            "--steps", str(args.steps2)]],
         "bundle": [PY + ["qvla_compiler.models.bundle", str(lay.stage2 / "policy.pt"), str(lay.bundle)],
                    PY + ["qvla_compiler.models.export", "--checkpoint", str(lay.bundle), "-o", str(lay.onnx)]],
@@ -135,6 +141,8 @@ def stage_done(name: str, args) -> bool:
         return not suites_to_do(name, args)
     if name == "train":
         return _train_done(lay.stage1, args.steps1)
+    if name == "restart":
+        return _train_done(lay.stage1b, args.steps1b)
     if name == "finetune":
         return _train_done(lay.stage2, args.steps2)
     if name == "bundle":  # the export is checked against PyTorch by qvla-export, or not written
@@ -199,10 +207,11 @@ def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, fl
         per_episode = f"{r['seconds_per_episode']:.2f} s" if "seconds_per_episode" in r else "not recorded"
         rows.append(f"| {s} | {r['successes']}/{r['episodes']} | [{100 * lo:.1f}, {100 * hi:.1f}] | {per_episode} |")
     hours = {k: torch.load(run / k / "last.pt", map_location="cpu", weights_only=False).get("elapsed", 0.0) / 3600
-             for k in ("stage1", "stage2")}
+             for k in ("stage1", "stage1b", "stage2")}
     lines = ["# qvla-reproduce", "", "| suite | success | 95% Wilson interval | wall time per episode |", "|---|---|---|---|",
              *rows, f"| average | {total / len(SUITES):.1f}% | | |", "",
-             f"Training wall time over all resumes: stage 1 {hours['stage1']:.2f} h, stage 2 {hours['stage2']:.2f} h.",
+             f"Training wall time over all resumes: stage 1 {hours['stage1']:.2f} h, restart {hours['stage1b']:.2f} h, "
+             f"fine-tune {hours['stage2']:.2f} h.",
              "", "| stage | wall time logged by the driver | command |", "|---|---|---|"]
     for name, cmds in commands.items():
         shown = " && ".join(shell_line(c) for c in cmds)
@@ -218,16 +227,19 @@ def main(argv=None) -> int:
     p.add_argument("--data", default="data", help="demonstrations go to DATA/demos and DATA/dagger1")
     p.add_argument("--run", default="runs/repro", help="training runs, the bundled weights, the evaluation")
     p.add_argument("--steps1", type=int, default=5000, help="from-scratch training steps")
+    p.add_argument("--steps1b", type=int, default=4500, help="steps of the second cosine cycle (warm restart)")
     p.add_argument("--steps2", type=int, default=1200, help="fine-tuning steps after the DAgger round")
     p.add_argument("--episodes", type=int, default=100, help="evaluation episodes per suite")
     p.add_argument("--plan", action="store_true", help="print every stage's command and whether it is done")
     args = p.parse_args(argv)
-    if min(args.steps1, args.steps2, args.episodes) < 1:
-        p.error("--steps1, --steps2 and --episodes must be >= 1")
+    if min(args.steps1, args.steps1b, args.steps2, args.episodes) < 1:
+        p.error("--steps1, --steps1b, --steps2 and --episodes must be >= 1")
     commands = stage_commands(args)
     run = Path(args.run)
     if args.plan:
-        progress = {"train": (Layout(args).stage1, args.steps1), "finetune": (Layout(args).stage2, args.steps2)}
+        lay = Layout(args)
+        progress = {"train": (lay.stage1, args.steps1), "restart": (lay.stage1b, args.steps1b),
+                    "finetune": (lay.stage2, args.steps2)}
         for name, cmds in commands.items():
             if name in progress:
                 step, budget = trained_steps(progress[name][0]), progress[name][1]

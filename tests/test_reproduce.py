@@ -17,7 +17,7 @@ SUITES = reproduce.SUITES
 
 
 def namespace(tmp_path) -> argparse.Namespace:
-    return argparse.Namespace(data=str(tmp_path / "data"), run=str(tmp_path / "run"), steps1=5000, steps2=1200,
+    return argparse.Namespace(data=str(tmp_path / "data"), run=str(tmp_path / "run"), steps1=5000, steps1b=4500, steps2=1200,
                               episodes=100)
 
 
@@ -28,7 +28,7 @@ def done_run(tmp_path, successes=(90, 80, 85, 70), episodes=100):
         for folder, name in ((data / "demos", s), (data / "dagger1", f"{s}_dagger1")):
             folder.mkdir(parents=True, exist_ok=True)
             (folder / f"{name}.npz").write_bytes(b"")
-    for stage, steps, hours in (("stage1", 5000, 2.5), ("stage2", 1200, 0.6)):
+    for stage, steps, hours in (("stage1", 5000, 2.5), ("stage1b", 4500, 2.2), ("stage2", 1200, 0.6)):
         (run / stage).mkdir(parents=True)
         torch.save({"step": steps, "elapsed": hours * 3600}, run / stage / "last.pt")
     (run / "stage2" / "policy.pt").write_bytes(b"")
@@ -48,14 +48,16 @@ def test_plan_lists_every_stage_in_order_and_runs_nothing(tmp_path, capsys):
     assert reproduce.main(args + ["--plan"]) == 0
     lines = capsys.readouterr().out.splitlines()
     stages = [line.split(":")[0].lstrip("[") for line in lines]
-    assert list(dict.fromkeys(stages)) == ["demos", "train", "dagger", "finetune", "bundle", "eval"]
+    assert list(dict.fromkeys(stages)) == ["demos", "train", "restart", "dagger", "finetune", "bundle", "eval"]
     assert all("to do" in line for line in lines)
     assert not (tmp_path / "run").exists()
     text = "\n".join(lines)
     # the fine-tune starts from stage 1's EMA and trains on both demonstration folders
-    assert f"--init {tmp_path}/run/stage1/policy.pt" in text
+    # the restart continues stage 1; DAgger and the fine-tune start from the restart's EMA
+    assert f"--run {tmp_path}/run/stage1b --init {tmp_path}/run/stage1/policy.pt" in text
+    assert f"--init {tmp_path}/run/stage1b/policy.pt" in text
     assert f"--data {tmp_path}/data/demos {tmp_path}/data/dagger1" in text
-    assert f"--policy {tmp_path}/run/stage1/policy.pt" in text
+    assert f"--policy {tmp_path}/run/stage1b/policy.pt" in text
 
 
 def test_train_stage_is_done_only_at_its_step_budget(tmp_path):
@@ -75,10 +77,10 @@ def test_finished_run_writes_the_report_without_running_a_stage(tmp_path, capsys
     report = (tmp_path / "run" / "REPRODUCE.md").read_text()
     assert "| spatial | 90/100 | [82.6, 94.5] | 0.50 s |" in report
     assert "| average | 81.2% |" in report
-    assert "stage 1 2.50 h, stage 2 0.60 h" in report
+    assert "stage 1 2.50 h, restart 2.20 h, fine-tune 0.60 h" in report
     assert "python -m qvla_compiler.models.train" in report
     # no driver ran a stage here: no time is made up for them
-    assert report.count("not timed") == 6 and " min |" not in report
+    assert report.count("not timed") == 7 and " min |" not in report
 
 
 def test_stale_export_is_redone(tmp_path):
@@ -126,10 +128,10 @@ def test_results_of_an_older_export_or_another_episode_count_are_redone(tmp_path
     assert reproduce.suites_to_do("eval", ns) == list(reproduce.EVAL_ORDER)
 
 
-def test_dagger_data_of_an_older_stage1_policy_is_redone(tmp_path):
+def test_dagger_data_of_an_older_restart_policy_is_redone(tmp_path):
     done_run(tmp_path)
     ns = namespace(tmp_path)
-    policy = tmp_path / "run" / "stage1" / "policy.pt"
+    policy = tmp_path / "run" / "stage1b" / "policy.pt"
     policy.write_bytes(b"")
     old = time.time() - 1000
     os.utime(policy, (old, old))
@@ -174,15 +176,15 @@ def test_lanes_kill_running_children_when_interrupted(tmp_path, monkeypatch):
 
 
 def test_suites_left_are_decided_when_the_stage_starts(tmp_path, monkeypatch):
-    """One DAgger file older than stage 1's policy when the driver starts, then stage 1 finishes and
+    """One DAgger file older than the restart's policy when the driver starts, then the restart finishes and
     writes a newer policy: the DAgger stage must redo every suite, not the one listed at the start."""
     args = done_run(tmp_path)
     data, run = tmp_path / "data", tmp_path / "run"
     (run / "eval" / "goal.json").unlink()
-    torch.save({"step": 4000, "elapsed": 1.0}, run / "stage1" / "last.pt")  # stage 1 not done yet
+    torch.save({"step": 4000, "elapsed": 1.0}, run / "stage1b" / "last.pt")  # the restart is not done yet
     old = time.time() - 500
-    (run / "stage1" / "policy.pt").write_bytes(b"")
-    os.utime(run / "stage1" / "policy.pt", (old, old))
+    (run / "stage1b" / "policy.pt").write_bytes(b"")
+    os.utime(run / "stage1b" / "policy.pt", (old, old))
     older = old - 100  # at the start only this suite's DAgger file is older than the policy
     os.utime(data / "dagger1" / "long_dagger1.npz", (older, older))
     assert reproduce.suites_to_do("dagger", namespace(tmp_path)) == ["long"]
@@ -190,10 +192,10 @@ def test_suites_left_are_decided_when_the_stage_starts(tmp_path, monkeypatch):
 
     def fake_stage(name, cmds, run_dir):
         ran[name] = cmds
-        if name == "train":  # stage 1 finishes: a newer policy, the step budget reached
-            torch.save({"step": 5000, "elapsed": 2.0}, run / "stage1" / "last.pt")
+        if name == "restart":  # the restart finishes: a newer policy, the step budget reached
+            torch.save({"step": 4500, "elapsed": 2.0}, run / "stage1b" / "last.pt")
             new = time.time() + 50
-            os.utime(run / "stage1" / "policy.pt", (new, new))
+            os.utime(run / "stage1b" / "policy.pt", (new, new))
         if name == "dagger":
             cmd = cmds[0]
             assert cmd[cmd.index("--suites") + 1:] == list(SUITES)
@@ -206,4 +208,4 @@ def test_suites_left_are_decided_when_the_stage_starts(tmp_path, monkeypatch):
 
     monkeypatch.setattr(reproduce, "run_stage", fake_stage)
     assert reproduce.main(args) == 0
-    assert list(ran) == ["train", "dagger", "eval"]
+    assert list(ran) == ["restart", "dagger", "eval"]
