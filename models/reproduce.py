@@ -43,6 +43,8 @@ from qvla_compiler.runtime.envs import SUITES
 # (spatial, object), which balances them (long's episodes are the slowest)
 EVAL_ORDER = ("long", "spatial", "goal", "object")
 PY = [sys.executable, "-m"]
+# each training stage: its run folder under RUN and the argument holding its step budget
+TRAINING = {"train": ("stage1", "steps1"), "restart": ("stage1b", "steps1b"), "finetune": ("stage2", "steps2")}
 
 
 class Layout:
@@ -139,12 +141,9 @@ def stage_done(name: str, args) -> bool:
     lay = Layout(args)
     if name in ("demos", "dagger", "eval"):
         return not suites_to_do(name, args)
-    if name == "train":
-        return _train_done(lay.stage1, args.steps1)
-    if name == "restart":
-        return _train_done(lay.stage1b, args.steps1b)
-    if name == "finetune":
-        return _train_done(lay.stage2, args.steps2)
+    if name in TRAINING:
+        folder, budget = TRAINING[name]
+        return _train_done(lay.run / folder, getattr(args, budget))
     if name == "bundle":  # the export is checked against PyTorch by qvla-export, or not written
         return _newer(lay.onnx, lay.stage2 / "policy.pt")
     raise ValueError(name)
@@ -207,7 +206,7 @@ def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, fl
         per_episode = f"{r['seconds_per_episode']:.2f} s" if "seconds_per_episode" in r else "not recorded"
         rows.append(f"| {s} | {r['successes']}/{r['episodes']} | [{100 * lo:.1f}, {100 * hi:.1f}] | {per_episode} |")
     hours = {k: torch.load(run / k / "last.pt", map_location="cpu", weights_only=False).get("elapsed", 0.0) / 3600
-             for k in ("stage1", "stage1b", "stage2")}
+             for k, _ in TRAINING.values()}
     lines = ["# qvla-reproduce", "", "| suite | success | 95% Wilson interval | wall time per episode |", "|---|---|---|---|",
              *rows, f"| average | {total / len(SUITES):.1f}% | | |", "",
              f"Training wall time over all resumes: stage 1 {hours['stage1']:.2f} h, restart {hours['stage1b']:.2f} h, "
@@ -237,12 +236,10 @@ def main(argv=None) -> int:
     commands = stage_commands(args)
     run = Path(args.run)
     if args.plan:
-        lay = Layout(args)
-        progress = {"train": (lay.stage1, args.steps1), "restart": (lay.stage1b, args.steps1b),
-                    "finetune": (lay.stage2, args.steps2)}
         for name, cmds in commands.items():
-            if name in progress:
-                step, budget = trained_steps(progress[name][0]), progress[name][1]
+            if name in TRAINING:
+                folder, budget_arg = TRAINING[name]
+                step, budget = trained_steps(run / folder), getattr(args, budget_arg)
                 state = "done" if step >= budget else f"to do, step {step}/{budget}"
             else:
                 state = "done" if stage_done(name, args) else "to do"
