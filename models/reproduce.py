@@ -120,15 +120,20 @@ def stage_commands(args) -> dict[str, list[list[str]]]:
     }
 
 
-def trained_steps(run: Path) -> int:
-    """The step a training stage's last.pt reached (0 before its first save)."""
+def _last_checkpoint_field(run: Path, key: str, default):
+    """One field of a training stage's last.pt (`default` before its first save)."""
     last = run / "last.pt"
     if not last.exists():
-        return 0
+        return default
     import torch  # only here: the driver's other work needs no torch
 
-    # mmap: only the step is read, not the 100 MB of weights and optimizer state
-    return int(torch.load(last, map_location="cpu", weights_only=False, mmap=True)["step"])
+    # mmap: only the field is read, not the 100 MB of weights and optimizer state
+    return torch.load(last, map_location="cpu", weights_only=False, mmap=True).get(key, default)
+
+
+def trained_steps(run: Path) -> int:
+    """The step a training stage's last.pt reached (0 before its first save)."""
+    return int(_last_checkpoint_field(run, "step", 0))
 
 
 def _train_done(run: Path, steps: int) -> bool:
@@ -192,8 +197,6 @@ def run_stage(name: str, commands: list[list[str]], run: Path) -> None:
 
 def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, float]) -> Path:
     """RUN/REPRODUCE.md: the success table, each stage's command and wall time."""
-    import torch
-
     from qvla_compiler.runtime.stats import wilson_interval
 
     run = Path(args.run)
@@ -205,8 +208,7 @@ def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, fl
         total += rate
         per_episode = f"{r['seconds_per_episode']:.2f} s" if "seconds_per_episode" in r else "not recorded"
         rows.append(f"| {s} | {r['successes']}/{r['episodes']} | [{100 * lo:.1f}, {100 * hi:.1f}] | {per_episode} |")
-    hours = {k: torch.load(run / k / "last.pt", map_location="cpu", weights_only=False).get("elapsed", 0.0) / 3600
-             for k, _ in TRAINING.values()}
+    hours = {k: _last_checkpoint_field(run / k, "elapsed", 0.0) / 3600 for k, _ in TRAINING.values()}
     lines = ["# qvla-reproduce", "", "| suite | success | 95% Wilson interval | wall time per episode |", "|---|---|---|---|",
              *rows, f"| average | {total / len(SUITES):.1f}% | | |", "",
              f"Training wall time over all resumes: stage 1 {hours['stage1']:.2f} h, restart {hours['stage1b']:.2f} h, "
