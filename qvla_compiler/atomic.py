@@ -45,9 +45,9 @@ def write_json_atomic(path: str | os.PathLike, payload: dict) -> None:
     write_text_atomic(path, json.dumps(payload, indent=2) + "\n")
 
 
-def save_npz_atomic(path: str | os.PathLike, arrays: dict) -> None:
-    """`arrays` as an uncompressed .npz, all or nothing."""
+def save_npz_atomic(path: str | os.PathLike, arrays: dict, compressed: bool = False) -> None:
+    """`arrays` as an .npz (deflated if `compressed`), all or nothing."""
     import numpy as np
 
     with atomic_path(path, suffix=".npz") as tmp:
-        np.savez(tmp, **arrays)
+        (np.savez_compressed if compressed else np.savez)(tmp, **arrays)

@@ -1,8 +1,8 @@
 """qvla-demo: the README's main job on the bundled policy.
 
-    export the bundled checkpoint to ONNX  ->  record a calibration buffer from float rollouts
-    ->  qvla-compile (default W4A8, llm+dit-mlp)  ->  qvla-eval float and compiled on the same
-    seeds  ->  one side-by-side table.
+    export the bundled checkpoint to ONNX  ->  the bundled calibration buffer (float rollouts of
+    this checkpoint; recorded afresh for any other)  ->  qvla-compile (default W4A8, llm+dit-mlp)
+    ->  qvla-eval float and compiled on the same seeds  ->  one side-by-side table.
 
 Artifacts go to --build (default build/), reused when present. If the compile fails the float
 model is still evaluated and the table says why the compiled column is missing.
@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from qvla_compiler import cli
     from qvla_compiler.atomic import write_text_atomic
-    from qvla_compiler.models import export
+    from qvla_compiler.models import bundle_calib, export
     from qvla_compiler.runtime.policy import file_sha256
     from qvla_compiler.runtime import calibrate, evaluate
 
@@ -58,8 +58,12 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         buffer.unlink(missing_ok=True)
         write_text_atomic(source, digest + "\n")
-    if not buffer.exists():
-        _step("record the calibration buffer (float rollouts)")
+    bundled = bundle_calib.bundled_buffer_for(digest)
+    if bundled is not None:
+        _step(f"calibration buffer: the bundled {bundled}, recorded from this checkpoint")
+        buffer = bundled
+    elif not buffer.exists():
+        _step("record the calibration buffer (float rollouts; none is bundled for this checkpoint)")
         if calibrate.main([str(float_model), "-o", str(buffer), "--no-progress"]) != 0:
             return 1
     _step(f"qvla-compile {args.bits}")

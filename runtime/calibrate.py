@@ -6,8 +6,8 @@ training demonstrations' seeds >= 1000000). Every chunk's complete feed dict (ob
 *and* the noise the model was given) is a candidate sample; ``--samples`` of them are drawn
 without replacement (seeded) and written, in the order they were recorded, as an .npz whose keys
 are the model's input names and whose axis 0 concatenates the samples along the batch axis
-(the format qvla_compiler.calib_buffer reads). The file is written to a temporary name beside the
-destination and renamed into place when complete.
+(the format qvla_compiler.calib_buffer reads), deflated. The file is written to a temporary name
+beside the destination and renamed into place when complete.
 
 Exit status: 0 on success; 2 with one line on stderr for bad input.
 """
@@ -94,7 +94,7 @@ def run(args) -> int:
     feeds = record_feeds(policy, suites_arg(args.suite), args.per_task, args.seed, args.max_steps,
                          progress=not args.no_progress)
     arrays = select_samples(feeds, args.samples, args.seed)
-    save_npz_atomic(out, arrays)
+    save_npz_atomic(out, arrays, compressed=True)  # rendered frames deflate ~40x: a buffer to keep or ship
     shapes = ", ".join(f"{k} {tuple(v.shape)} {v.dtype}" for k, v in arrays.items())
     print(f"wrote {out}: {args.samples} samples of {len(feeds)} recorded ({shapes})")
     return 0

@@ -9,8 +9,9 @@ import json
 import pytest
 
 from qvla_compiler import cli, demo
-from qvla_compiler.models import export
+from qvla_compiler.models import bundle_calib, export
 from qvla_compiler.runtime import calibrate, evaluate
+from qvla_compiler.runtime.policy import file_sha256
 
 
 @pytest.fixture
@@ -18,6 +19,7 @@ def steps(tmp_path, monkeypatch):
     checkpoint = tmp_path / "vla.pt"
     checkpoint.write_bytes(b"policy one")
     monkeypatch.setattr(export, "DEFAULT_CHECKPOINT", checkpoint)
+    monkeypatch.setattr(bundle_calib, "DEFAULT_CALIBRATION", tmp_path / "calib.npz")  # none bundled
     ran = []
 
     def fake_export(argv):
@@ -40,18 +42,22 @@ def steps(tmp_path, monkeypatch):
     monkeypatch.setattr(export, "main", fake_export)
     monkeypatch.setattr(calibrate, "main", fake_calibrate)
     monkeypatch.setattr(evaluate, "main", fake_evaluate)
-    monkeypatch.setattr(cli, "main", lambda argv: ran.append("compile") or 3)  # no compiled column
+    monkeypatch.setattr(cli, "main", lambda argv: ran.append(("compile", argv[argv.index("--calib") + 1])) or 3)
     return checkpoint, ran
+
+
+def _names(ran):
+    return [r if isinstance(r, str) else r[0] for r in ran]  # compile is logged with its --calib
 
 
 def test_export_and_buffer_are_reused_for_the_same_checkpoint(steps, tmp_path):
     _, ran = steps
     build = tmp_path / "build"
     assert demo.main(["--build", str(build), "--episodes", "2"]) == 3
-    assert ran == ["export", "calib", "compile", "eval"]
+    assert _names(ran) == ["export", "calib", "compile", "eval"]
     ran.clear()
     assert demo.main(["--build", str(build), "--episodes", "2"]) == 3
-    assert ran == ["compile", "eval"]
+    assert _names(ran) == ["compile", "eval"]
 
 
 def test_a_new_checkpoint_is_exported_and_recalibrated(steps, tmp_path):
@@ -61,7 +67,7 @@ def test_a_new_checkpoint_is_exported_and_recalibrated(steps, tmp_path):
     checkpoint.write_bytes(b"policy two")
     ran.clear()
     demo.main(["--build", str(build), "--episodes", "2"])
-    assert ran == ["export", "calib", "compile", "eval"]
+    assert _names(ran) == ["export", "calib", "compile", "eval"]
     assert (build / "vla.onnx").read_text() == "policy two"
 
 
@@ -72,4 +78,24 @@ def test_a_build_folder_without_its_digest_is_rebuilt(steps, tmp_path):
     (build / "vla.onnx.source").unlink()
     ran.clear()
     demo.main(["--build", str(build), "--episodes", "2"])
-    assert ran[:2] == ["export", "calib"]
+    assert _names(ran)[:2] == ["export", "calib"]
+
+
+def _bundle_buffer(tmp_path, digest: str):
+    (tmp_path / "calib.npz").write_text("bundled buffer")
+    (tmp_path / "calib.json").write_text(json.dumps({"checkpoint_sha256": digest}))
+
+
+def test_the_bundled_buffer_of_this_checkpoint_is_used_without_recording(steps, tmp_path):
+    checkpoint, ran = steps
+    _bundle_buffer(tmp_path, file_sha256(checkpoint))
+    demo.main(["--build", str(tmp_path / "build"), "--episodes", "2"])
+    assert ran == ["export", ("compile", str(tmp_path / "calib.npz")), "eval"]
+
+
+def test_a_bundled_buffer_of_another_checkpoint_is_not_used(steps, tmp_path):
+    _, ran = steps
+    _bundle_buffer(tmp_path, "0" * 64)
+    build = tmp_path / "build"
+    demo.main(["--build", str(build), "--episodes", "2"])
+    assert ran == ["export", "calib", ("compile", str(build / "calib.npz")), "eval"]

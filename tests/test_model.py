@@ -257,10 +257,21 @@ def test_export_failing_its_check_leaves_the_previous_file(tmp_path):
 
 
 @pytest.mark.skipif(not BUNDLED.exists(), reason="no bundled checkpoint")
-def test_bundled_checkpoint_export_matches_pytorch(tmp_path):
+def test_bundled_checkpoint_export_matches_pytorch_and_fits_the_bundled_buffer(tmp_path):
+    import onnx_ir as ir
+
+    from qvla_compiler import load_calibration_buffer
+    from qvla_compiler.models import bundle_calib
+    from qvla_compiler.runtime.policy import file_sha256
+
     model = load_checkpoint(BUNDLED)
     path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=True)
     assert vla_export.check_onnx(model, path) <= 1e-4
+    # qvla-demo compiles with the bundled buffer only if it was recorded from this checkpoint
+    assert bundle_calib.bundled_buffer_for(file_sha256(BUNDLED)) == bundle_calib.DEFAULT_CALIBRATION, \
+        "the bundled buffer is not from this checkpoint: python -m qvla_compiler.models.bundle_calib"
+    buffer = load_calibration_buffer(bundle_calib.DEFAULT_CALIBRATION, ir.load(str(path)))
+    assert buffer.num_samples == 128
 
 
 @pytest.mark.slow
