@@ -1,9 +1,9 @@
 """Record the bundled calibration buffer beside the bundled checkpoint.
 
 qvla-demo compiles the bundled policy with this buffer instead of recording one from rollouts, so
-the main job's scales do not depend on the machine's renderer and the step costs nothing. The
+the main job's scales do not depend on the machine's renderer and no rollouts are recorded. The
 buffer is what `qvla-calib` records with its defaults (128 samples, at most 5 episodes per task,
-seeds from 500000) on the checkpoint's export, deflated (~150 KB). ``calib.json`` beside it names
+seeds from 500000) on the checkpoint's export, deflated (142 KB for the bundled policy). ``calib.json`` beside it names
 the checkpoint's sha256: qvla-demo takes the buffer only for that checkpoint and records a fresh
 one otherwise, and tests/test_model.py fails when the checkpoint changes without it.
 

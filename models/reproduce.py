@@ -53,7 +53,7 @@ class Layout:
     def __init__(self, args):
         self.data, self.run = Path(args.data), Path(args.run)
         self.demos_dir, self.dagger_dir = self.data / "demos", self.data / "dagger1"
-        self.stage1, self.stage1b, self.stage2 = self.run / "stage1", self.run / "stage1b", self.run / "stage2"
+        self.stage1, self.stage1b, self.stage2 = (self.run / TRAINING[k][0] for k in ("train", "restart", "finetune"))
         self.bundle, self.onnx = self.run / "vla.pt", self.run / "fp32.onnx"
 
     def demos(self, suite: str) -> Path:
