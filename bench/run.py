@@ -369,6 +369,7 @@ def stage_latency(b: Bench) -> None:
     if b.done(path, key):
         return
     log(f"latency: {len(models)} models x threads {threads}, {reps} interleaved calls each")
+    load_before = list(os.getloadavg())  # before timing: afterwards it counts this stage's own threads
     with np.load(b.calib_path) as data:
         feed_all = {k: data[k][:1] for k in data.files}
     rows = []
@@ -401,7 +402,7 @@ def stage_latency(b: Bench) -> None:
     import onnxruntime
     write_json(path, {"stage": "latency", "key": key, "command": command, "inputs_sha256": inputs,
                       "onnxruntime": onnxruntime.__version__, "cpu_count": os.cpu_count(),
-                      "load_average": list(os.getloadavg()), "rows": rows, "revision": b.revision,
+                      "load_average": load_before, "rows": rows, "revision": b.revision,
                       "note": "ratio_to_fp32 is against the FP32 export with the same denoising steps; "
                               "feed = sample 0 of the calibration buffer (batch 1)"})
 
@@ -940,7 +941,7 @@ def markdown(summary: dict) -> str:
     L += ["", "## Commands", ""]
     if summary.get("latency_command"):
         L += [f"Latency (all rows, one process, round-robin): `{' '.join(summary['latency_command'])}` "
-              f"(load average at the time: {summary.get('latency_load_average')})", ""]
+              f"(load average when it started: {summary.get('latency_load_average')})", ""]
     for c in summary["configs"]:
         comp = c["compile"] or {}
         L.append(f"- **{c['name']}** ({c['label']}): build `{' '.join(comp['command']) if comp.get('command') else '-'}`")
