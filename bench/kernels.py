@@ -23,6 +23,8 @@ from onnx import TensorProto as T
 from onnx import helper as h
 from onnx import numpy_helper as nh
 
+from qvla_compiler.config import u8s8_saturates
+
 SHAPES = [(32, 256, 256), (160, 256, 1024), (160, 1024, 256), (32, 2048, 2048)]
 
 
@@ -121,10 +123,13 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     command = "python " + " ".join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
     rows = [r for t in args.threads for shape in SHAPES for r in measure(shape, t, args.reps)]
-    result = {"command": command, "onnxruntime": ort.__version__, "machine": platform.processor() or platform.machine(), "rows": rows}
+    # the U8S8 timings depend on whether the CPU has an int8 dot product (VNNI / AMX-INT8)
+    cpu = "x86 without VNNI/AMX-INT8" if u8s8_saturates() else "VNNI, AMX-INT8 or not x86"
+    result = {"command": command, "onnxruntime": ort.__version__, "machine": platform.processor() or platform.machine(),
+              "int8_dot_product": cpu, "rows": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1))
-    lines = [f"Command: `{command}` (onnxruntime {ort.__version__})", "",
+    lines = [f"Command: `{command}` (onnxruntime {ort.__version__}; CPU: {cpu})", "",
              "| M x K x N | threads | variant | median us | x fp32 | max rel err |", "|---|---|---|---|---|---|"]
     lines += [f"| {r['M']}x{r['K']}x{r['N']} | {r['threads']} | {r['variant']} | {r['median_us']} | {r['ratio_to_fp32']} | {r['max_rel_err']} |" for r in rows]
     Path(args.out).with_suffix(".md").write_text("\n".join(lines) + "\n")
