@@ -378,6 +378,8 @@ def stage_latency(b: Bench) -> None:
         for name, p in models.items():
             opts = ort.SessionOptions()
             opts.intra_op_num_threads, opts.inter_op_num_threads = t, 1
+            # round-robin over many sessions: a spinning pool would steal the cores from the next one
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
             sessions[name] = ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"])
         feeds = {n: {i.name: feed_all[i.name] for i in s.get_inputs()} for n, s in sessions.items()}
         times = {n: [] for n in sessions}
@@ -404,7 +406,7 @@ def stage_latency(b: Bench) -> None:
                       "onnxruntime": onnxruntime.__version__, "cpu_count": os.cpu_count(),
                       "load_average": load_before, "rows": rows, "revision": b.revision,
                       "note": "ratio_to_fp32 is against the FP32 export with the same denoising steps; "
-                              "feed = sample 0 of the calibration buffer (batch 1)"})
+                              "feed = sample 0 of the calibration buffer (batch 1); ORT thread spinning off"})
 
 
 def stage_latency_all(b: Bench) -> None:
@@ -866,7 +868,7 @@ def markdown(summary: dict) -> str:
           "Quantized parts: the weights of the linears quantized (report-marked for qvla rows; for ORT's baselines the "
           "MatMuls their tools quantized), FP32 = 4KN (+4N bias), quantized = integer weights (INT4 = 0.5 byte) + scales "
           "+ zero points (+ float bias). Model = all initializers as stored (x FP16 = against the FP32 model's "
-          "bytes / 2). Latency: median chunk latency over the interleaved calls as a ratio to FP32 with the same steps (ms in brackets). Census: selected linears on an "
+          "bytes / 2). Latency: median chunk latency over the interleaved calls (ORT thread spinning off, as in qvla-eval) as a ratio to FP32 with the same steps (ms in brackets). Census: selected linears on an "
           "integer kernel / selected (qvla report; per unrolled node), or for ORT baselines quantized weights on an "
           "integer kernel / quantized weights, from ORT's optimized graph.", "",
     ]
