@@ -868,7 +868,7 @@ def markdown(summary: dict) -> str:
           "Quantized parts: the weights of the linears quantized (report-marked for qvla rows; for ORT's baselines the "
           "MatMuls their tools quantized), FP32 = 4KN (+4N bias), quantized = integer weights (INT4 = 0.5 byte) + scales "
           "+ zero points (+ float bias). Model = all initializers as stored (x FP16 = against the FP32 model's "
-          "bytes / 2). Latency: median chunk latency over the interleaved calls (ORT thread spinning off, as in qvla-eval) as a ratio to FP32 with the same steps (ms in brackets). Census: selected linears on an "
+          "bytes / 2). Latency: median chunk latency over the interleaved calls (ORT thread spinning off: the sessions are timed in turn) as a ratio to FP32 with the same steps (ms in brackets). Census: selected linears on an "
           "integer kernel / selected (qvla report; per unrolled node), or for ORT baselines quantized weights on an "
           "integer kernel / quantized weights, from ORT's optimized graph.", "",
     ]

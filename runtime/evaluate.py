@@ -175,7 +175,10 @@ def run(args) -> int:
     policy = OnnxPolicy(args.model, threads=args.threads)
     reference = None
     if args.reference:
-        reference = OnnxPolicy(args.reference, threads=args.threads)
+        # One thread: a pool of the reference's own would still be spinning when the policy runs next
+        # and take its cores (two 2-thread sessions called in turn on 2 cores: 37.9 ms per W4A8 chunk
+        # against 18.9 ms alone). A 1-thread session has no pool; only the reference's time grows.
+        reference = OnnxPolicy(args.reference, threads=1)
         if reference.horizon != policy.horizon:
             raise QvlaInputError(f"reference horizon {reference.horizon} differs from the model's {policy.horizon}")
     import onnxruntime
@@ -191,7 +194,7 @@ def run(args) -> int:
         "seed": args.seed,
         "episodes_per_suite": args.episodes,
         "max_steps": args.max_steps,
-        "threads": args.threads,
+        "threads": args.threads, "reference_threads": 1 if args.reference else None,
         "versions": {"onnxruntime": onnxruntime.__version__, "mujoco": importlib.metadata.version("mujoco"),
                      "numpy": np.__version__, "python": platform.python_version()},
         **result,

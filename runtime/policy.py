@@ -50,10 +50,6 @@ class OnnxPolicy:
         if threads:
             options.intra_op_num_threads = int(threads)
             options.inter_op_num_threads = 1
-        # The closed loop runs this policy, the reference policy and MuJoCo in turn on the same cores;
-        # ORT's pool threads spin after each run and take the cores from whatever runs next (two
-        # 2-thread sessions called in turn on 2 cores: 37.9 ms per W4A8 chunk spinning, 23.2 ms not).
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         except Exception as exc:  # ORT raises its own exception types for unreadable models
