@@ -354,6 +354,11 @@ def built(b: Bench, config: Config) -> bool:
 # stage: latency
 
 
+# Round-robin over many sessions: a spinning pool would take the cores from the session timed next
+# (bench/thread_spinning.py).
+LATENCY_SESSION_CONFIG = {"session.intra_op.allow_spinning": "0"}
+
+
 def stage_latency(b: Bench) -> None:
     """Median chunk latency of every model, all sessions in this process, timed round-robin."""
     import onnxruntime as ort
@@ -364,7 +369,7 @@ def stage_latency(b: Bench) -> None:
     command = ["python", "bench/run.py", "--stages", "latency", "--configs", ",".join(models), "--latency-reps", str(reps),
                "--latency-threads", *map(str, threads)]
     inputs = {name: sha256(p) for name, p in models.items()} | {"feed": sha256(b.calib_path)}
-    key = stage_key(command, inputs)
+    key = stage_key(command, inputs | LATENCY_SESSION_CONFIG)  # a result timed otherwise is not resumed
     path = b.out / "latency.json"
     if b.done(path, key):
         return
@@ -378,8 +383,8 @@ def stage_latency(b: Bench) -> None:
         for name, p in models.items():
             opts = ort.SessionOptions()
             opts.intra_op_num_threads, opts.inter_op_num_threads = t, 1
-            # round-robin over many sessions: a spinning pool would steal the cores from the next one
-            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            for entry, value in LATENCY_SESSION_CONFIG.items():
+                opts.add_session_config_entry(entry, value)
             sessions[name] = ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"])
         feeds = {n: {i.name: feed_all[i.name] for i in s.get_inputs()} for n, s in sessions.items()}
         times = {n: [] for n in sessions}

@@ -176,8 +176,9 @@ def run(args) -> int:
     reference = None
     if args.reference:
         # One thread: a pool of the reference's own would still be spinning when the policy runs next
-        # and take its cores (two 2-thread sessions called in turn on 2 cores: 37.9 ms per W4A8 chunk
-        # against 18.9 ms alone). A 1-thread session has no pool; only the reference's time grows.
+        # and take its cores. A 1-thread session has no pool; only the reference's time grows
+        # (bench/thread_spinning.py: W4A8 at 2 threads 17.1 ms alone, 38.7 in turn with a 2-thread
+        # reference, 18.3 with a 1-thread one).
         reference = OnnxPolicy(args.reference, threads=1)
         if reference.horizon != policy.horizon:
             raise QvlaInputError(f"reference horizon {reference.horizon} differs from the model's {policy.horizon}")
