@@ -33,7 +33,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto
 
-from qvla_compiler.atomic import atomic_path
+from qvla_compiler.core.atomic import atomic_path
 from qvla_compiler.census import INTEGER_KERNELS
 
 INT4_TYPES = {TensorProto.INT4, TensorProto.UINT4}

@@ -23,7 +23,7 @@ from onnx import TensorProto as T
 from onnx import helper as h
 from onnx import numpy_helper as nh
 
-from qvla_compiler.config import u8s8_saturates
+from qvla_compiler.core.config import u8s8_saturates
 
 SHAPES = [(32, 256, 256), (160, 256, 1024), (160, 1024, 256), (32, 2048, 2048)]
 

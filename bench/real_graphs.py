@@ -1175,10 +1175,10 @@ def run_api_compile(model: Path, calib: Path, out: Path, bits: str, report: Path
     """The CLI's compile through the Python API with a calibration batch size, in a subprocess
     (so its time and peak memory are measured like the CLI's)."""
     code = _PEAK_PREFIX + ("import json\n"
-            "from qvla_compiler.calib_buffer import load_calibration_buffer\n"
+            "from qvla_compiler.core.calib_buffer import load_calibration_buffer\n"
             "from qvla_compiler.compiler import compile_model\n"
-            "from qvla_compiler.config import QuantConfig\n"
-            "from qvla_compiler.model_io import load_model, save_model\n"
+            "from qvla_compiler.core.config import QuantConfig\n"
+            "from qvla_compiler.core.model_io import load_model, save_model\n"
             "model_path, calib, out, bits, report, batch = sys.argv[1:]\n"
             "model = load_model(model_path)\n"
             "result = compile_model(model, load_calibration_buffer(calib, model), QuantConfig(bits=bits, calib_batch=int(batch)))\n"

@@ -21,8 +21,8 @@ import numpy as np
 import onnxruntime as ort
 
 from qvla_compiler import cli
-from qvla_compiler.atomic import write_text_atomic
-from qvla_compiler.config import u8s8_saturates
+from qvla_compiler.core.atomic import write_text_atomic
+from qvla_compiler.core.config import u8s8_saturates
 
 OPTIONS = {  # head rotation's default depends on the weight bits, so every row but the defaults names it
     "none": ["--smooth", "0", "--no-rotate", "--no-atm", "--no-ohb"],

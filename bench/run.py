@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qvla_compiler.atomic import atomic_path, write_text_atomic
+from qvla_compiler.core.atomic import atomic_path, write_text_atomic
 
 BENCH = Path(__file__).resolve().parent
 REPO = BENCH.parent
@@ -129,7 +129,7 @@ def read_json(path: Path) -> dict | None:
 
 
 def write_json(path: Path, payload: dict) -> None:
-    from qvla_compiler.atomic import write_json_atomic
+    from qvla_compiler.core.atomic import write_json_atomic
 
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, payload)

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qvla_compiler.atomic import write_json_atomic
+from qvla_compiler.core.atomic import write_json_atomic
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -135,7 +135,7 @@ def rss_phases(compile_argv: list[str]) -> dict:
     import importlib
     import threading
 
-    from qvla_compiler.probes import weight_file_bytes
+    from qvla_compiler.core.probes import weight_file_bytes
 
     stack, peaks, files = ["other"], {}, [0]
 

@@ -17,7 +17,7 @@ import sys
 
 import torch
 
-from qvla_compiler.atomic import atomic_path
+from qvla_compiler.core.atomic import atomic_path
 
 from .vla import load_checkpoint
 

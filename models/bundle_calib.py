@@ -18,7 +18,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from qvla_compiler.atomic import write_json_atomic
+from qvla_compiler.core.atomic import write_json_atomic
 
 from .export import DEFAULT_CHECKPOINT
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from qvla_compiler.atomic import save_npz_atomic
+from qvla_compiler.core.atomic import save_npz_atomic
 
 TRAIN_SEED_BASE = 1_000_000
 MODES = ("clean", "noisy", "burst")

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from qvla_compiler.atomic import atomic_path
+from qvla_compiler.core.atomic import atomic_path
 
 from .vla import VLA, ExportPolicy, load_checkpoint
 

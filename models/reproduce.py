@@ -36,7 +36,7 @@ import sys
 import time
 from pathlib import Path
 
-from qvla_compiler.atomic import write_json_atomic, write_text_atomic
+from qvla_compiler.core.atomic import write_json_atomic, write_text_atomic
 from qvla_compiler.runtime.envs import SUITES
 
 # eval runs two processes on one core each, process k taking EVAL_ORDER[k::2]: (long, goal) and

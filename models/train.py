@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from qvla_compiler.atomic import atomic_path
+from qvla_compiler.core.atomic import atomic_path
 
 from .tokenizer import default_tokenizer
 from .vla import VLA, VLAConfig, save_checkpoint

@@ -386,7 +386,7 @@ class ExportPolicy(nn.Module):
 
 def save_checkpoint(path, model: VLA, **extra) -> None:
     """fp32 state dict + config dict (+ extra metadata), written via a temp file + rename."""
-    from qvla_compiler.atomic import atomic_path
+    from qvla_compiler.core.atomic import atomic_path
 
     with atomic_path(path, suffix=".pt") as tmp:
         torch.save({"config": model.cfg.to_dict(), "state_dict": model.state_dict(), **extra}, tmp)

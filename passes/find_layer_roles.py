@@ -48,10 +48,9 @@ from collections.abc import Sequence
 
 import onnx_ir as ir
 
-from qvla_compiler import graph as g
+from qvla_compiler.ir import graph as g
+from qvla_compiler.ir.linear import REGIONS, ROLES, LinearLayer
 
-ROLES = ("q", "k", "v", "o", "mlp", "other")
-REGIONS = ("vision", "llm", "action", "io")
 
 _ACTIVATIONS = frozenset({"Erf", "Tanh", "Sigmoid", "Gelu", "FastGelu", "BiasGelu", "QuickGelu", "Relu",
                           "LeakyRelu", "Elu", "Selu", "Celu", "Softplus", "Softsign", "HardSigmoid",
@@ -72,27 +71,6 @@ _IMAGE, _TOKENS, _NOISE_SHIFT = 1, 2, 2  # dependence bits; x_i of the Euler cha
 
 class LayerRoleError(ValueError):
     """Roles cannot be found from the graph's structure."""
-
-
-@dataclasses.dataclass
-class LinearLayer:
-    node: ir.Node
-    weight: ir.Value
-    weight_transpose: ir.Node | None
-    transposed: bool
-    bias: ir.Value | None
-    bias_add: ir.Node | None
-    role: str
-    region: str
-    step: int | None
-    name: str
-    in_features: int
-    out_features: int
-
-    @property
-    def output(self) -> ir.Value:
-        """The linear's result, after its bias Add when there is one."""
-        return (self.bias_add or self.node).outputs[0]
 
 
 @dataclasses.dataclass

@@ -19,8 +19,8 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.linear_fold import scale_output_channels
-from qvla_compiler.passes.find_layer_roles import LinearLayer
+from qvla_compiler.ir.fold import scale_output_channels
+from qvla_compiler.ir.linear import LinearLayer
 
 ALPHA_CLIP = (0.8, 1.25)
 ALPHA_NEUTRAL = 0.05

@@ -3,11 +3,12 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from qvla_compiler.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.passes.fold_attention_temperature import (
     ALPHA_CLIP, FoldAttentionTemperaturePass, HeadScale, attention_temperature)
-from qvla_compiler.scale_calibration import find_sites, measure, weight_key
-from qvla_compiler.testing import attention_graph, run_ort
+from qvla_compiler.ir.attention_sites import find_sites, measure
+from qvla_compiler.ir.linear import weight_key
+from ir_testing import attention_graph, run_ort
 
 
 def _buffer(c=16, n=6, seed=3):

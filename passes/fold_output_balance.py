@@ -18,8 +18,8 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.linear_fold import scale_output_channels
-from qvla_compiler.passes.find_layer_roles import LinearLayer
+from qvla_compiler.ir.fold import scale_output_channels
+from qvla_compiler.ir.linear import LinearLayer
 
 LOG_BETA_CLAMP = 0.3
 LOG_BETA_NEUTRAL = 0.03

@@ -3,10 +3,11 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from qvla_compiler.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.passes.fold_output_balance import LOG_BETA_CLAMP, FoldOutputBalancePass, LayerGain, output_balance
-from qvla_compiler.scale_calibration import find_sites, measure, weight_key
-from qvla_compiler.testing import attention_graph, rel_err, run_ort
+from qvla_compiler.ir.attention_sites import find_sites, measure
+from qvla_compiler.ir.linear import weight_key
+from ir_testing import attention_graph, rel_err, run_ort
 
 
 def test_beta_clamped_and_neutral():

@@ -21,9 +21,9 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.ir_build import add_initializer, remove_dead
-from qvla_compiler.passes.find_layer_roles import LinearLayer
-from qvla_compiler.quant_math import QuantizedWeight
+from qvla_compiler.ir.build import add_initializer, remove_dead
+from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.core.quant_math import QuantizedWeight
 
 _INT_TYPES = {4: ir.DataType.INT4, 8: ir.DataType.INT8}
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from qvla_compiler.passes.insert_qdq import InsertQdqPass, LinearQuantPlan
-from qvla_compiler.quant_math import quantize_weight
-from qvla_compiler.testing import check_model, linear_graph, op_types, rel_err, run_ort
+from qvla_compiler.core.quant_math import quantize_weight
+from ir_testing import check_model, linear_graph, op_types, rel_err, run_ort
 
 
 def _plans(layers, bits=8, act_bits=8, block=0, scale=0.05):

@@ -26,7 +26,7 @@ import dataclasses
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.ir_build import add_initializer, remove_dead, trim_optional
+from qvla_compiler.ir.build import add_initializer, remove_dead, trim_optional
 
 MS = "com.microsoft"
 _ZP_U8 = 128

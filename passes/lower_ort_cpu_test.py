@@ -4,8 +4,8 @@ import pytest
 from qvla_compiler.census import INTEGER_KERNELS, kernels_in_ort
 from qvla_compiler.passes.insert_qdq import InsertQdqPass, LinearQuantPlan
 from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
-from qvla_compiler.quant_math import quantize_weight
-from qvla_compiler.testing import check_model, linear_graph, op_types, rel_err, run_ort
+from qvla_compiler.core.quant_math import quantize_weight
+from ir_testing import check_model, linear_graph, op_types, rel_err, run_ort
 
 
 def _qdq_model(bits, act_bits, block, opset=21, **kw):

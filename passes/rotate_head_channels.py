@@ -18,8 +18,8 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.linear_fold import rotate_input_channels, rotate_output_channels
-from qvla_compiler.passes.find_layer_roles import LinearLayer
+from qvla_compiler.ir.fold import rotate_input_channels, rotate_output_channels
+from qvla_compiler.ir.linear import LinearLayer
 
 
 def orthogonal_block(size: int, seed: int = 0) -> np.ndarray:

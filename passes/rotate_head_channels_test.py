@@ -5,7 +5,7 @@ import pytest
 
 from qvla_compiler.passes.rotate_head_channels import (
     HeadRotation, RotateHeadChannelsPass, block_diagonal_rotation, orthogonal_block)
-from qvla_compiler.testing import attention_graph, rel_err, run_ort
+from ir_testing import attention_graph, rel_err, run_ort
 
 
 @pytest.mark.parametrize("size", [4, 8, 6])

@@ -21,10 +21,10 @@ import dataclasses
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.graph import is_constant
-from qvla_compiler.linear_fold import rotate_input_channels, rotate_output_channels, scale_input_channels
-from qvla_compiler.passes.find_layer_roles import LinearLayer
-from qvla_compiler.producers import data_uses
+from qvla_compiler.ir.graph import is_constant
+from qvla_compiler.ir.fold import rotate_input_channels, rotate_output_channels, scale_input_channels
+from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.ir.producers import data_uses
 
 _RMS_OPS = {"Pow", "Mul", "ReduceMean", "Add", "Sqrt", "Reciprocal", "Div", "Cast", "Identity"}
 _TOKEN_OPS = {"Concat", "Slice", "Gather"}  # along a token axis: channels pass through unchanged

@@ -8,7 +8,7 @@ from onnx import TensorProto, helper, numpy_helper
 from qvla_compiler.compiler import analyze
 from qvla_compiler.passes.rotate_head_channels import block_diagonal_rotation
 from qvla_compiler.passes.rotate_residual_stream import CannotRotate, RotateResidualStreamPass, plan_residual_rotation
-from qvla_compiler.testing import rel_err, run_ort
+from ir_testing import rel_err, run_ort
 
 C = 16
 
@@ -56,7 +56,7 @@ def _stream_model(layer_norm: bool = False):
 
 
 def _layers(model):
-    from qvla_compiler.testing import linear_layer
+    from ir_testing import linear_layer
 
     return [linear_layer(model, name) for name in ("fc1", "fc2", "head")]
 

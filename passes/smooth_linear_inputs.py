@@ -7,7 +7,7 @@ For linears reading one input X (q/k/v after a norm, gate/up after a norm, ...):
     a_j = max over the calibration buffer of |X_j|,   w_j = max over the group's weights of |W_j,:|
 
 moves activation outliers into the weights before both are quantized. diag(lambda) W is folded
-into each weight's rows; X diag(1/lambda) into X's producer (qvla_compiler.producers): a norm's
+into each weight's rows; X diag(1/lambda) into X's producer (qvla_compiler.ir.producers): a norm's
 weight, a preceding linear's output channels (also `v` for the O projection and `up` through a
 SwiGLU/GeGLU gate). In floating point the rewritten model computes the same function (tested to
 ~1e-5). A channel never active on the buffer (a_j = 0) gets the median lambda: nothing is known
@@ -34,9 +34,9 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.linear_fold import _scaled, scale_input_channels, scale_output_channels
-from qvla_compiler.passes.find_layer_roles import LinearLayer
-from qvla_compiler.producers import Producer, data_uses, find_producer
+from qvla_compiler.ir.fold import _scaled, scale_input_channels, scale_output_channels
+from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.ir.producers import Producer, data_uses, find_producer
 
 
 @dataclasses.dataclass

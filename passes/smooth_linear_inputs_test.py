@@ -5,14 +5,14 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 import onnx_ir as ir
 
-from qvla_compiler.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
 import qvla_compiler.smoothing_choice as smoothing_choice
-from qvla_compiler.config import QuantConfig
+from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.passes.smooth_linear_inputs import SmoothLinearInputsPass, input_groups
 from qvla_compiler.smoothing_choice import LAMBDA_FLOOR, ChannelStats, choose_smoothing, smoothing_factors
-from qvla_compiler.quant_math import activation_scale, quantize_weight
+from qvla_compiler.core.quant_math import activation_scale, quantize_weight
 from qvla_compiler.reparameterize import reparameterize
-from qvla_compiler.testing import attention_graph, linear_graph, linear_layer, rel_err, run_ort
+from ir_testing import attention_graph, linear_graph, linear_layer, rel_err, run_ort
 
 W8A8 = QuantConfig(bits="w8a8")
 

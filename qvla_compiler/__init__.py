@@ -11,7 +11,7 @@ The Python entry point mirrors ``qvla-compile``::
         raise RuntimeError(result.left_float)
     save_model(result.model, "model.w4a8.onnx")  # result.report is what --report writes
 
-Names are imported on first use, so ``import qvla_compiler.atomic`` (training, envs) does not pull
+Names are imported on first use, so ``import qvla_compiler.core.atomic`` (training, envs) does not pull
 in ONNX, onnx-ir and ONNX Runtime.
 """
 
@@ -26,15 +26,15 @@ except importlib.metadata.PackageNotFoundError:  # a source tree on sys.path, no
     __version__ = "0+unknown"
 
 _PUBLIC = {
-    "QuantConfig": "qvla_compiler.config",
-    "QvlaInputError": "qvla_compiler.errors",
+    "QuantConfig": "qvla_compiler.core.config",
+    "QvlaInputError": "qvla_compiler.core.errors",
     "CompileResult": "qvla_compiler.compiler",
     "compile_model": "qvla_compiler.compiler",
     "analyze": "qvla_compiler.compiler",
-    "CalibrationBuffer": "qvla_compiler.calib_buffer",
-    "load_calibration_buffer": "qvla_compiler.calib_buffer",
-    "load_model": "qvla_compiler.model_io",
-    "save_model": "qvla_compiler.model_io",
+    "CalibrationBuffer": "qvla_compiler.core.calib_buffer",
+    "load_calibration_buffer": "qvla_compiler.core.calib_buffer",
+    "load_model": "qvla_compiler.core.model_io",
+    "save_model": "qvla_compiler.core.model_io",
 }
 __all__ = ["__version__", *_PUBLIC]
 

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 import onnx
 import onnx_ir as ir
 
-from qvla_compiler.probes import make_session
+from qvla_compiler.core.probes import make_session
 
 INTEGER_KERNELS = frozenset(
     {"MatMulIntegerToFloat", "QLinearMatMul", "MatMulInteger", "MatMulNBits", "DynamicQuantizeMatMul", "QGemm"}

@@ -11,12 +11,12 @@ import json
 import sys
 from pathlib import Path
 
-from qvla_compiler.atomic import write_text_atomic
-from qvla_compiler.calib_buffer import load_calibration_buffer
+from qvla_compiler.core.atomic import write_text_atomic
+from qvla_compiler.core.calib_buffer import load_calibration_buffer
 from qvla_compiler.compiler import analyze, compile_model, no_noise_hint
-from qvla_compiler.config import BITS, LAYOUTS, ROTATE_BLOCKS, TARGETS, WEIGHT_BLOCKS, QuantConfig
-from qvla_compiler.errors import QvlaInputError
-from qvla_compiler.model_io import load_model, save_model
+from qvla_compiler.core.config import BITS, LAYOUTS, ROTATE_BLOCKS, TARGETS, WEIGHT_BLOCKS, QuantConfig
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.model_io import load_model, save_model
 
 
 # QuantConfig fields the command line sets; each option's default is the dataclass's own, so the CLI

@@ -23,19 +23,21 @@ import numpy as np
 import onnx_ir as ir
 import onnx_ir.passes.common  # noqa: F401  (registers ir.passes.common)
 
-from qvla_compiler.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.census import INTEGER_KERNELS, kernels_in_ort
-from qvla_compiler.config import QuantConfig
-from qvla_compiler.errors import QvlaInputError
-from qvla_compiler.ir_build import opset_version
-from qvla_compiler.passes.find_layer_roles import LayerRoleError, LinearLayer, find_layer_roles
+from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.ir.build import opset_version
+from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.passes.find_layer_roles import LayerRoleError, find_layer_roles
 from qvla_compiler.passes.fold_attention_temperature import FoldAttentionTemperaturePass, HeadScale, attention_temperature
 from qvla_compiler.passes.fold_output_balance import FoldOutputBalancePass, LayerGain, output_balance
 from qvla_compiler.passes.insert_qdq import InsertQdqPass, LinearQuantPlan
 from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
 from qvla_compiler.reparameterize import reparameterize
-from qvla_compiler.scale_calibration import ScaleStats, Sites, find_sites, measure, weight_key
-from qvla_compiler.quant_math import StreamingAbsHistogram, activation_scale, quantize_weight
+from qvla_compiler.ir.attention_sites import ScaleStats, Sites, find_sites, measure
+from qvla_compiler.ir.linear import weight_key
+from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_scale, quantize_weight
 
 
 @dataclasses.dataclass

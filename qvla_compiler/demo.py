@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     from qvla_compiler import cli
-    from qvla_compiler.atomic import write_text_atomic
+    from qvla_compiler.core.atomic import write_text_atomic
     from qvla_compiler.models import bundle_calib, export
     from qvla_compiler.runtime.policy import file_sha256
     from qvla_compiler.runtime import calibrate, evaluate

@@ -20,10 +20,10 @@ import numpy as np
 import onnx_ir as ir
 import onnxruntime as ort
 
-from qvla_compiler.calib_buffer import CalibrationBuffer
-from qvla_compiler.config import QuantConfig
-from qvla_compiler.linear_fold import weight_matrix
-from qvla_compiler.passes.find_layer_roles import LinearLayer
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.ir.fold import weight_matrix
+from qvla_compiler.ir.linear import LinearLayer
 from qvla_compiler.passes.rotate_head_channels import HeadRotation, RotateHeadChannelsPass, block_diagonal_rotation
 from qvla_compiler.passes.rotate_residual_stream import (
     CannotRotate, RotateResidualStreamPass, _rms_source, plan_residual_rotation)
@@ -31,8 +31,8 @@ from qvla_compiler.passes.smooth_linear_inputs import (
     InputGroup, SmoothLinearInputsPass, input_groups)
 from qvla_compiler.smoothing_choice import (
     ChannelStats, SmoothingChoice, choose_rotation, choose_smoothing, smoothing_factors)
-from qvla_compiler.probes import make_session, run_with_probes
-from qvla_compiler.producers import find_producer
+from qvla_compiler.core.probes import make_session, run_with_probes
+from qvla_compiler.ir.producers import find_producer
 
 _NO_ROTATION = "no foldable rotation: neither on a rotated residual stream nor an O projection's input (via V)"
 _NO_ROTATION_AT_W4 = "head rotation is off by default for 4-bit weights (--rotate turns it on)"

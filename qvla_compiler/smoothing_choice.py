@@ -47,7 +47,7 @@ import dataclasses
 
 import numpy as np
 
-from qvla_compiler.quant_math import activation_scale, qrange, quantize_weight
+from qvla_compiler.core.quant_math import activation_scale, qrange, quantize_weight
 
 LAMBDA_FLOOR = 0.5  # rho: lambda_j >= rho * median(lambda)
 ALPHA_FRACTIONS = (0.0, 0.25, 0.5, 0.75, 1.0)  # the grid, as fractions of the configured strength

@@ -6,7 +6,7 @@ training demonstrations' seeds >= 1000000). Every chunk's complete feed dict (ob
 *and* the noise the model was given) is a candidate sample; ``--samples`` of them are drawn
 without replacement (seeded) and written, in the order they were recorded, as an .npz whose keys
 are the model's input names and whose axis 0 concatenates the samples along the batch axis
-(the format qvla_compiler.calib_buffer reads), deflated. The file is written to a temporary name
+(the format qvla_compiler.core.calib_buffer reads), deflated. The file is written to a temporary name
 beside the destination and renamed into place when complete.
 
 Exit status: 0 on success; 2 with one line on stderr for bad input.
@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from qvla_compiler.atomic import save_npz_atomic
-from qvla_compiler.errors import QvlaInputError
+from qvla_compiler.core.atomic import save_npz_atomic
+from qvla_compiler.core.errors import QvlaInputError
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
 from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
 from qvla_compiler.runtime.evaluate import OneLineParser, suites_arg

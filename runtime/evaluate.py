@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from qvla_compiler.atomic import write_json_atomic
-from qvla_compiler.errors import QvlaInputError
+from qvla_compiler.core.atomic import write_json_atomic
+from qvla_compiler.core.errors import QvlaInputError
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
 from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
 from qvla_compiler.runtime.policy import EpisodeResult, OnnxPolicy, file_sha256, run_episode

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from qvla_compiler.errors import QvlaInputError
+from qvla_compiler.core.errors import QvlaInputError
 
 ACTION_DIM = 4
 REQUIRED_INPUTS = ("image", "tokens", "state", "noise")

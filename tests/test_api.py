@@ -35,6 +35,6 @@ def test_public_names_and_lazy_import():
     else:
         raise AssertionError("unknown attribute did not raise")
     # importing a light submodule must not import the ONNX stack
-    code = "import sys, qvla_compiler.atomic; print('onnx' in sys.modules or 'onnxruntime' in sys.modules)"
+    code = "import sys, qvla_compiler.core.atomic; print('onnx' in sys.modules or 'onnxruntime' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"

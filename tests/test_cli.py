@@ -8,7 +8,7 @@ import onnx
 import tiny_vla
 
 from qvla_compiler.cli import CONFIG_OPTIONS, build_parser, config_from_args, main
-from qvla_compiler.config import QuantConfig
+from qvla_compiler.core.config import QuantConfig
 
 
 def test_explain_prints_roles_and_writes_nothing(gr00t_dynamo_onnx, tmp_path, capsys):

@@ -10,7 +10,7 @@ import onnx_ir as ir
 import pytest
 
 from qvla_compiler.cli import main
-from qvla_compiler.testing import linear_graph
+from ir_testing import linear_graph
 
 
 def _digest(path):

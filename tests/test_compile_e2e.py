@@ -8,12 +8,12 @@ import onnx_ir as ir
 import pytest
 import tiny_vla
 
-from qvla_compiler.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.compiler import analyze, compile_model
-from qvla_compiler.config import QuantConfig
-from qvla_compiler.model_io import load_model
+from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.core.model_io import load_model
 from qvla_compiler.reparameterize import reparameterize
-from qvla_compiler.testing import run_ort
+from ir_testing import run_ort
 
 INTEGER_ROLES = {("llm", r) for r in ("q", "k", "v", "o", "mlp")} | {("action", "mlp")}
 
@@ -140,7 +140,8 @@ def test_per_step_scales_give_each_step_its_own_activation_scale(gr00t_dynamo_on
 
 
 def test_external_data_in_and_out(gr00t_legacy_onnx, tmp_path, monkeypatch, capsys):
-    from qvla_compiler import cli, model_io
+    from qvla_compiler import cli
+    from qvla_compiler.core import model_io
 
     src = tmp_path / "in" / "model.onnx"
     src.parent.mkdir()

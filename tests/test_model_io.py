@@ -1,11 +1,11 @@
-"""qvla_compiler.model_io: what is saved stands on its own."""
+"""qvla_compiler.core.model_io: what is saved stands on its own."""
 
 import numpy as np
 import onnx
 import onnx_ir as ir
 import onnxruntime as ort
 
-from qvla_compiler.model_io import load_model, save_model
+from qvla_compiler.core.model_io import load_model, save_model
 
 
 def _linear(k=32, n=16) -> ir.Model:

@@ -1,4 +1,4 @@
-"""qvla_compiler.probes: sessions share nothing with the IR but files, and change no value."""
+"""qvla_compiler.core.probes: sessions share nothing with the IR but files, and change no value."""
 
 import gc
 import os
@@ -7,9 +7,9 @@ import numpy as np
 import onnx_ir as ir
 import onnxruntime as ort
 
-from qvla_compiler import probes
-from qvla_compiler.calib_buffer import CalibrationBuffer
-from qvla_compiler.model_io import load_model
+from qvla_compiler.core import probes
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.model_io import load_model
 
 BASIC = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
 K, N = 64, 48

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from qvla_compiler.quant_math import StreamingAbsHistogram, activation_scale, qrange, quantize_weight
+from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_scale, qrange, quantize_weight
 
 
 @pytest.mark.parametrize("bits,block", [(8, 0), (4, 0), (4, 32), (4, 64), (8, 128)])
@@ -47,7 +47,7 @@ def test_activation_scale_maps_percentile_to_qmax():
 
 
 def test_reduced_range_weights_stay_within_7_bits():
-    from qvla_compiler.config import QuantConfig
+    from qvla_compiler.core.config import QuantConfig
 
     w = np.random.default_rng(0).standard_normal((64, 16)).astype(np.float32)
     q = quantize_weight(w, 8, qmax=63)
@@ -61,7 +61,7 @@ def test_reduced_range_weights_stay_within_7_bits():
 
 def test_head_rotation_defaults_by_weight_bits():
     """rotate=None: 8-bit weights get the head rotation, 4-bit ones do not; explicit values win."""
-    from qvla_compiler.config import QuantConfig
+    from qvla_compiler.core.config import QuantConfig
 
     assert [QuantConfig(bits=b).rotate_heads for b in ("w4a8", "w4a4", "w4a16", "w8a8", "w8a16")] == \
         [False, False, False, True, True]

@@ -8,7 +8,7 @@ import onnx_ir as ir
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from qvla_compiler.calib_buffer import load_calibration_buffer
+from qvla_compiler.core.calib_buffer import load_calibration_buffer
 from qvla_compiler.runtime import calibrate, evaluate
 from qvla_compiler.runtime.envs import STATE_DIM
 from qvla_compiler.runtime.policy import OnnxPolicy, chunk_noise, file_sha256

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from qvla_compiler.config import QuantConfig
+from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.passes.rotate_head_channels import block_diagonal_rotation
 from qvla_compiler.smoothing_choice import ChannelStats, choose_rotation
 

@@ -46,7 +46,7 @@ import numpy as np
 import onnx_ir as ir
 import onnxruntime as ort
 
-from qvla_compiler.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
 
 _INLINE_LIMIT = 1024  # smaller tensors (shapes, scalars, scales) stay in the proto for ORT's checks
 _ALIGN = 64

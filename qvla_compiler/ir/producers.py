@@ -19,7 +19,7 @@ import dataclasses
 
 import onnx_ir as ir
 
-from qvla_compiler.passes.find_layer_roles import LinearLayer
+from qvla_compiler.ir.linear import LinearLayer
 
 _SHAPE_OPS = {"Reshape", "Transpose", "Squeeze", "Unsqueeze", "Identity"}
 

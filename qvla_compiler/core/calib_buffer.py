@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.errors import QvlaInputError
+from qvla_compiler.core.errors import QvlaInputError
 
 
 class CalibrationBuffer:

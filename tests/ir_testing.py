@@ -7,8 +7,8 @@ import onnx
 import onnx_ir as ir
 import onnxruntime as ort
 
-from qvla_compiler.passes.find_layer_roles import LinearLayer
-from qvla_compiler.probes import make_session
+from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.core.probes import make_session
 
 
 def linear_graph(k: int = 64, n: int = 32, *, bias: bool = True, transposed: bool = False, steps: int = 1,

@@ -18,20 +18,12 @@ from collections import defaultdict, deque
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.calib_buffer import CalibrationBuffer
-from qvla_compiler.passes.find_layer_roles import LinearLayer
-from qvla_compiler.probes import run_with_probes
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
+from qvla_compiler.ir.linear import LinearLayer, weight_key
+from qvla_compiler.core.probes import run_with_probes
 
 _MASKED = -1e4
 _MAX_HOPS = 24
-
-
-def weight_key(layer: LinearLayer) -> str:
-    return layer.weight.name or layer.node.name
-
-
-def output_of(layer: LinearLayer) -> ir.Value:
-    return (layer.bias_add or layer.node).outputs[0]
 
 
 def softmax_reached_from(value: ir.Value) -> ir.Node | None:
@@ -71,13 +63,13 @@ def find_sites(layers: list[LinearLayer]) -> Sites:
             continue
         key = weight_key(layer)
         if layer.role == "q":
-            softmax = softmax_reached_from(output_of(layer))
+            softmax = softmax_reached_from(layer.output)
             if softmax is not None:
                 sites.q.setdefault(key, layer)
                 sites.logits[key].append(softmax.inputs[0].name)
         elif layer.role == "o":
             sites.o.setdefault(key, layer)
-            sites.o_outputs[key].append(output_of(layer).name)
+            sites.o_outputs[key].append(layer.output.name)
     return sites
 
 

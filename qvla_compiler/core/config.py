@@ -12,7 +12,7 @@ import dataclasses
 import functools
 import platform
 
-from qvla_compiler.errors import QvlaInputError
+from qvla_compiler.core.errors import QvlaInputError
 
 BITS = ("w4a8", "w8a8", "w4a4", "w4a16", "w8a16")
 LAYOUTS = ("llm+dit-mlp", "llm", "dit-mlp", "all")

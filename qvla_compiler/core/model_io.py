@@ -17,8 +17,8 @@ from pathlib import Path
 import onnx
 import onnx_ir as ir
 
-from qvla_compiler.atomic import umask
-from qvla_compiler.errors import QvlaInputError
+from qvla_compiler.core.atomic import umask
+from qvla_compiler.core.errors import QvlaInputError
 
 SUPPORTED_OPSETS = range(17, 22)  # 17..21; 21 is what --target qdq writes
 _EXTERNAL_DATA_THRESHOLD = 2**31 - 2**26  # leave protobuf headroom below its 2 GiB limit
