@@ -14,7 +14,7 @@ ONNX Runtime: mean |y - y_fp32| / mean |y_fp32|, and relative to what the networ
 start noise, mean |y - y_fp32| / mean |y_fp32 - y_0| with y_0 = clip(noise * std + mean) the output
 of a zero velocity field (the output is noise + integrated velocity, so |y| alone flatters).
 RSS counts file pages only while they are mapped and resident, and the compiler keeps its weights
-in temporary files between ORT sessions (qvla_compiler/probes.py), so the peak size of those
+in temporary files between ORT sessions (qvla_compiler/core/probes.py), so the peak size of those
 files is reported beside it (peak_weight_file_ratio, from the instrumented run).
 
 Why the export runs in its own process: Linux carries a process's resident high-water mark across
@@ -114,12 +114,19 @@ def compile_subprocess(command: list[str]) -> dict:
             "peak_rss_bytes": int(usage.ru_maxrss) * 1024, "output": output.strip().splitlines()[-3:]}
 
 
-# The compile's phases whose resident-size high-water mark is attributed (functions of the pipeline,
-# looked up by name; one that no longer exists is simply not attributed). "measure" runs ORT
-# sessions over the buffer (teacher, student, student after ATM); "kernels_in_ort" builds the
-# session whose optimized graph the census reads.
-PHASES = (("qvla_compiler.cli", "load_model"), ("qvla_compiler.compiler", "reparameterize"),
-          ("qvla_compiler.compiler", "measure"), ("qvla_compiler.compiler", "_plan"),
+# The compile's phases whose resident-size high-water mark is attributed: functions, or a pass's
+# `Class.call`, looked up by name (one that no longer exists is simply not attributed). The
+# reparameterization passes run ORT statistics over the buffer; "CalibrateActivations" the
+# teacher; ATM/OHB the student; "kernels_in_ort" builds the session whose optimized graph the
+# census reads.
+PHASES = (("qvla_compiler.cli", "load_model"),
+          ("qvla_compiler.passes.rotate_residual_stream", "RotateResidual.call"),
+          ("qvla_compiler.passes.smooth_linear_inputs", "SmoothActivations.call"),
+          ("qvla_compiler.passes.rotate_head_channels", "RotateHeads.call"),
+          ("qvla_compiler.passes.calibrate_activations", "CalibrateActivations.call"),
+          ("qvla_compiler.passes.insert_qdq", "QuantizeLinears.call"),
+          ("qvla_compiler.passes.fold_attention_temperature", "MatchAttentionTemperature.call"),
+          ("qvla_compiler.passes.fold_output_balance", "BalanceOutputHeads.call"),
           ("qvla_compiler.compiler", "kernels_in_ort"), ("qvla_compiler.cli", "save_model"))
 
 
@@ -128,7 +135,7 @@ def rss_phases(compile_argv: list[str]) -> dict:
 
     A sampling thread reads VmRSS every 20 ms and credits it to the innermost PHASES function
     running (else "other"); it also records the peak size of the weight files the compiler keeps
-    in its temporary folder (qvla_compiler/probes.py: page cache and disk, not RSS). Diagnostic
+    in its temporary folder (qvla_compiler/core/probes.py: page cache and disk, not RSS). Diagnostic
     only: the headline number is the separate run's ru_maxrss.
     """
     import functools
@@ -157,9 +164,12 @@ def rss_phases(compile_argv: list[str]) -> dict:
         return wrapped
 
     for module_name, name in PHASES:
-        module = importlib.import_module(module_name)
-        if callable(getattr(module, name, None)):
-            setattr(module, name, wrap(getattr(module, name), name))
+        owner = importlib.import_module(module_name)
+        *path, attr = name.split(".")
+        for part in path:
+            owner = getattr(owner, part, None)
+        if callable(getattr(owner, attr, None)):
+            setattr(owner, attr, wrap(getattr(owner, attr), name.split(".")[0]))
     threading.Thread(target=sample, daemon=True).start()
     from qvla_compiler import cli
 

@@ -1,46 +1,13 @@
-"""The bundled VLA policy (GR00T-N1.5-shaped, PyTorch), its training and its ONNX export.
+"""The bundled VLA policy (GR00T-N1.5-shaped, PyTorch), its training, its ONNX export and the
+``qvla-demo`` app.
 
-ONNX policy I/O (batch axis 0 dynamic): inputs ``image`` float32 (B,3,64,64) in [0,1],
-``tokens`` int64 (B,T) word ids (pad 0), ``state`` float32 (B,STATE_DIM), ``noise`` float32
-(B,H,4) (and ``wrist`` float32 (B,3,64,64) if the model uses the wrist view); output ``actions``
-float32 (B,H,4) in env units. ``policy_inputs`` builds everything except ``noise``.
+The ONNX policy I/O contract (inputs, chunk length H, executed steps, ``policy_inputs``) belongs
+to the runtime that runs it: qvla_compiler.runtime.contract (runtime/contract.py). Its names are
+re-exported here for the model code.
 """
 
 from __future__ import annotations
 
-import numpy as np
+from qvla_compiler.runtime.contract import CHUNK, EXECUTE, MAX_TOKENS, USE_WRIST, image_to_input, policy_inputs
 
-from .tokenizer import default_tokenizer
-from .vla import VLAConfig
-
-CHUNK = VLAConfig.horizon  # H: actions predicted per call
-EXECUTE = 4  # actions of each chunk executed before re-planning
-MAX_TOKENS = VLAConfig.max_tokens
-USE_WRIST = VLAConfig.use_wrist
-
-
-def image_to_input(image: np.ndarray) -> np.ndarray:
-    """(64,64,3) uint8 HWC -> (1,3,64,64) float32 in [0, 1]."""
-    image = np.asarray(image)
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"image must be (H, W, 3), got shape {image.shape}")
-    return (image.astype(np.float32) / 255.0).transpose(2, 0, 1)[None].copy()
-
-
-def policy_inputs(obs: dict, instruction: str, max_tokens: int = MAX_TOKENS,
-                  use_wrist: bool = USE_WRIST) -> dict[str, np.ndarray]:
-    """Every ONNX input except ``noise``, batch 1, from an env observation and its instruction."""
-    for key in ("image", "state") + (("wrist",) if use_wrist else ()):
-        if key not in obs:
-            raise ValueError(f"observation has no {key!r} entry (keys: {sorted(obs)})")
-    inputs = {
-        "image": image_to_input(obs["image"]),
-        "tokens": default_tokenizer().encode(instruction, max_tokens)[None],
-        "state": np.asarray(obs["state"], dtype=np.float32).reshape(1, -1),
-    }
-    if use_wrist:
-        inputs["wrist"] = image_to_input(obs["wrist"])
-    return inputs
-
-
-__all__ = ["CHUNK", "EXECUTE", "policy_inputs", "image_to_input"]
+__all__ = ["CHUNK", "EXECUTE", "MAX_TOKENS", "USE_WRIST", "policy_inputs", "image_to_input"]

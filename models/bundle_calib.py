@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 from qvla_compiler.core.atomic import write_json_atomic
+from qvla_compiler.core.hashing import file_sha256
 
 from .export import DEFAULT_CHECKPOINT
 
@@ -45,7 +46,6 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from qvla_compiler.models import export
     from qvla_compiler.runtime import calibrate
-    from qvla_compiler.runtime.policy import file_sha256
 
     digest = file_sha256(args.checkpoint)
     with tempfile.TemporaryDirectory() as tmp:

@@ -11,7 +11,6 @@ initializer consumed N times. Batch (axis 0) is dynamic.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import warnings
@@ -112,17 +111,32 @@ def check_onnx(model: VLA, path: str | Path, steps: int | None = None, batch: in
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="qvla-export", description=__doc__.split("\n\n")[0])
+    """Exit status: 0; 2 bad input or usage (one line); 1 when the export or its check fails, or on an
+    internal error (one line, --debug for the traceback); 143 / 130 on SIGTERM / SIGINT."""
+    from qvla_compiler.core.cli_guard import OneLineParser, parse_args, run_guarded
+
+    p = OneLineParser(prog="qvla-export", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="checkpoint (.pt) to export")
     p.add_argument("-o", "--output", required=True, help="output .onnx path")
     p.add_argument("--steps", type=int, default=None, help="Euler steps to unroll (default: the model's, 4)")
     p.add_argument("--legacy", action="store_true", help="use the TorchScript exporter instead of dynamo")
     p.add_argument("--opset", type=int, default=18)
     p.add_argument("--no-check", action="store_true", help="skip the ONNX Runtime comparison")
-    args = p.parse_args(argv)
+    args = parse_args(p, argv)
+    return run_guarded("qvla-export", lambda: run(args), debug=args.debug)
+
+
+def run(args) -> int:
+    from qvla_compiler.core import io_contract
+    from qvla_compiler.core.cli_guard import one_line
+    from qvla_compiler.core.errors import QvlaInputError
+
     if not os.path.isfile(args.checkpoint):
-        print(f"qvla-export: checkpoint not found: {args.checkpoint}", file=sys.stderr)
-        return 2
+        raise QvlaInputError(f"checkpoint not found: {args.checkpoint}")
+    if args.steps is not None and args.steps < 1:
+        raise QvlaInputError(f"--steps must be >= 1, got {args.steps}")
+    io_contract.check_output_paths({"-o": args.output}, io_contract.protected_inputs(
+        others=[("the checkpoint", args.checkpoint)]))
     try:
         model = load_checkpoint(args.checkpoint)
         msg = f"wrote {args.output} ({model.num_parameters() / 1e6:.2f}M params, {args.steps or model.cfg.num_steps} steps)"
@@ -132,7 +146,7 @@ def main(argv=None) -> int:
             err = export_checked(model, args.output, steps=args.steps, legacy=args.legacy, opset=args.opset)
             msg += f"; ONNX Runtime matches PyTorch (max rel error {err:.1e})"
     except (ValueError, RuntimeError) as e:
-        print(f"qvla-export: {e}", file=sys.stderr)
+        print(f"qvla-export: {one_line(e)}", file=sys.stderr)
         return 1
     print(msg)
     return 0

@@ -17,7 +17,8 @@ import time
 import numpy as np
 import torch
 
-from . import EXECUTE, policy_inputs
+from qvla_compiler.runtime.contract import EXECUTE, policy_inputs
+
 from .vla import VLA, load_checkpoint
 
 

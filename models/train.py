@@ -30,8 +30,8 @@ import numpy as np
 import torch
 
 from qvla_compiler.core.atomic import atomic_path
+from qvla_compiler.runtime.tokenizer import default_tokenizer
 
-from .tokenizer import default_tokenizer
 from .vla import VLA, VLAConfig, save_checkpoint
 
 

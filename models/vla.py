@@ -29,19 +29,21 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from qvla_compiler.runtime.contract import CHUNK, MAX_TOKENS, USE_WRIST
+
 
 @dataclass
 class VLAConfig:
     """Sizes of the policy. Defaults are the bundled model's."""
 
     vocab_size: int = 64
-    max_tokens: int = 20
+    max_tokens: int = MAX_TOKENS  # the I/O contract's defaults (runtime/contract.py)
     state_dim: int = 8
     action_dim: int = 4
-    horizon: int = 8
+    horizon: int = CHUNK
     image_size: int = 64
     patch_size: int = 8
-    use_wrist: bool = False
+    use_wrist: bool = USE_WRIST
     vision_dim: int = 128
     vision_layers: int = 2
     vision_heads: int = 4

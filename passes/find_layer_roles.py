@@ -48,28 +48,17 @@ from collections.abc import Sequence
 
 import onnx_ir as ir
 
+from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.ir import graph as g
+from qvla_compiler.ir import ops
+from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.linear import REGIONS, ROLES, LinearLayer
 
 
-_ACTIVATIONS = frozenset({"Erf", "Tanh", "Sigmoid", "Gelu", "FastGelu", "BiasGelu", "QuickGelu", "Relu",
-                          "LeakyRelu", "Elu", "Selu", "Celu", "Softplus", "Softsign", "HardSigmoid",
-                          "HardSwish", "Mish", "PRelu"})
-_POINTWISE = _ACTIVATIONS | {"Mul", "Add", "Sub", "Div", "Pow", "Sqrt", "Neg", "Abs", "Exp", "Log", "Cast",
-                             "Identity", "Min", "Max", "Clip", "Split", "Slice"}
-_SHAPING = frozenset({"Reshape", "Transpose", "Unsqueeze", "Squeeze", "Expand", "Tile", "Flatten", "Identity",
-                      "Cast", "Concat", "Split", "Slice"})
-_NORMS = frozenset({"ReduceMean", "LayerNormalization", "SimplifiedLayerNormalization", "RMSNormalization",
-                    "Reciprocal", "Pow", "Sqrt"})
-_SCORE_OPS = frozenset({"Mul", "Div", "Add", "Sub", "Where", "Cast", "Identity", "Reshape", "Transpose",
-                        "Unsqueeze", "Squeeze", "Expand", "Tanh", "Clip", "Min", "Max", "Neg"})
-_PROJ_OPS = _SHAPING | _NORMS | {"Mul", "Div", "Add", "Sub", "Neg", "ScatterND"}
-_MERGE_OPS = _SHAPING - {"Expand", "Tile"}
-_RESIDUAL_PATH = frozenset({"Mul", "Div", "Cast", "Identity", "Reshape", "Transpose", "Add", "Sub"})
 _IMAGE, _TOKENS, _NOISE_SHIFT = 1, 2, 2  # dependence bits; x_i of the Euler chain is bit 2 + i
 
 
-class LayerRoleError(ValueError):
+class LayerRoleError(QvlaInputError):
     """Roles cannot be found from the graph's structure."""
 
 
@@ -112,21 +101,21 @@ def _find_attentions(graph: ir.Graph, is_linear) -> list[_Attention]:
         return node.op_type == "MatMul" and not is_linear(node)
 
     def side(value):
-        return g.walk_back([value], _ops(_PROJ_OPS), is_linear, max_depth=24).hits if value is not None else []
+        return g.walk_back([value], _ops(ops.PROJECTION_OPS), is_linear, max_depth=24).hits if value is not None else []
 
     found = []
     for softmax in graph:
         if softmax.op_type != "Softmax":
             continue
-        qk = g.walk_back([softmax.inputs[0]], _ops(_SCORE_OPS), act_matmul, max_depth=12).hits
+        qk = g.walk_back([softmax.inputs[0]], _ops(ops.SCORE_OPS), act_matmul, max_depth=12).hits
         if not qk:
             continue
-        fwd = g.walk_forward(softmax.outputs, _ops(_SCORE_OPS), act_matmul, max_depth=6)
+        fwd = g.walk_forward(softmax.outputs, _ops(ops.SCORE_OPS), act_matmul, max_depth=6)
         av = next((n for n in fwd.hits if n.inputs[0] in fwd.reached), None)
         v_side = av.inputs[1] if av is not None else None
         members = {"q": side(qk[0].inputs[0]), "k": side(qk[0].inputs[1]), "v": side(v_side), "o": []}
         if av is not None:
-            merge = g.walk_forward(av.outputs, _ops(_MERGE_OPS), is_linear, max_depth=8)
+            merge = g.walk_forward(av.outputs, _ops(ops.HEAD_MERGE_OPS), is_linear, max_depth=8)
             members["o"] = [n for n in merge.hits if n.inputs[0] in merge.reached]
         found.append(_Attention(qk[0].inputs[0], qk[0].inputs[1], v_side, members))
     return found
@@ -139,13 +128,13 @@ def _reprojected_kv(layers: dict[ir.Node, LinearLayer], is_linear) -> dict[ir.No
     for node, layer in layers.items():
         if layer.role != "other":
             continue
-        fwd = g.walk_forward([layer.output], _ops(_PROJ_OPS),
-                             lambda n: is_linear(n) or n.op_type in g.SHAPE_ONLY_OPS, max_depth=24)
+        fwd = g.walk_forward([layer.output], _ops(ops.PROJECTION_OPS),
+                             lambda n: is_linear(n) or n.op_type in ops.SHAPE_ONLY_OPS, max_depth=24)
         readers = [n for n in fwd.hits if is_linear(n)]
         roles = {layers[n].role for n in readers}
         if fwd.blocked or len(roles) != 1 or not roles <= {"k", "v"}:
             continue
-        if all(g.walk_back([n.inputs[0]], _ops(_PROJ_OPS), is_linear, max_depth=24).hits == [node] for n in readers):
+        if all(g.walk_back([n.inputs[0]], _ops(ops.PROJECTION_OPS), is_linear, max_depth=24).hits == [node] for n in readers):
             found[node] = roles.pop()
     return found
 
@@ -159,15 +148,15 @@ def _find_mlps(layers: dict[ir.Node, LinearLayer], is_linear, taken: set[ir.Node
     for node, layer in layers.items():
         if node in taken:
             continue
-        hidden = g.walk_back([node.inputs[0]], _ops(_POINTWISE), is_linear, max_depth=24)
+        hidden = g.walk_back([node.inputs[0]], _ops(ops.POINTWISE_OPS), is_linear, max_depth=24)
         ups = [n for n in hidden.hits if n not in taken]
         if hidden.blocked or not ups or len(ups) != len(hidden.hits):
             continue
-        if not any(n.op_type in _ACTIVATIONS for n in hidden.passed):
+        if not any(n.op_type in ops.ACTIVATION_OPS for n in hidden.passed):
             continue
-        stream = g.walk_back([u.inputs[0] for u in ups], _ops(_POINTWISE | _NORMS | _SHAPING), lambda n: False,
+        stream = g.walk_back([u.inputs[0] for u in ups], _ops(ops.POINTWISE_OPS | ops.NORM_OPS | ops.SHAPING_OPS), lambda n: False,
                              max_depth=16).reached
-        residual = g.walk_forward([layer.output], lambda n: n.op_type in _RESIDUAL_PATH and not _is_residual_add(n),
+        residual = g.walk_forward([layer.output], lambda n: n.op_type in ops.RESIDUAL_PATH_OPS and not _is_residual_add(n),
                                   _is_residual_add, max_depth=4)
         if any(v in stream and v not in residual.reached for add in residual.hits for v in add.inputs):
             found.update([node, *ups])
@@ -235,16 +224,26 @@ def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (),
 
 class FindLayerRoles(ir.passes.InPlacePass):
     """Annotate each linear node's metadata_props with qvla.role / qvla.region / qvla.step /
-    qvla.name. The found layers are kept in `self.layers` after the call."""
+    qvla.name. The found layers are kept in `self.layers` after the call, and in a compile's
+    `context` (with each linear's output tensor name) when one is given; `annotate=False` leaves
+    the nodes as they are (a compile's output carries no qvla metadata)."""
 
-    def __init__(self, overrides: Sequence[tuple[str, str]] = (), noise_input: str | None = None):
+    def __init__(self, overrides: Sequence[tuple[str, str]] = (), noise_input: str | None = None, *,
+                 context: CompileContext | None = None, annotate: bool = True):
         super().__init__()
         self.overrides, self.noise_input = tuple(overrides), noise_input
+        self.context, self.annotate = context, annotate
         self.layers: list[LinearLayer] = []
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         self.layers = find_layer_roles(model, self.overrides, noise_input=self.noise_input)
+        if self.context is not None:
+            self.context.layers = list(self.layers)
+            # rewrites keep each linear's final output tensor name: the census finds it by that
+            self.context.outputs = {l.node.name: l.output.name for l in self.layers}
         modified = False
+        if not self.annotate:
+            return ir.passes.PassResult(model, modified)
         for layer in self.layers:
             props = layer.node.metadata_props
             wanted = {"qvla.role": layer.role, "qvla.region": layer.region, "qvla.name": layer.name}

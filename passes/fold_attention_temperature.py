@@ -9,6 +9,11 @@ so the softmax temperature. On the calibration buffer, per head h,
 with masked logits excluded. Multiplying head h's logits by alpha_h is exactly multiplying the
 q projection's output channels of head h (columns h*d .. (h+1)*d - 1 of W_q, and b_q) by alpha_h,
 because L is linear in q. So the fold changes constants only: no node is added or reordered.
+
+On a compile (MatchAttentionTemperature): the teacher is the float model's statistics
+(context.teacher, from CalibrateActivations), the student the QDQ model measured here; the logit
+std of teacher, student and student after the fold go to the report for every q site, also with
+ATM off (then nothing folds), so OHB and the plots see the drift either way.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
+from qvla_compiler.ir.attention_sites import measure
+from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.fold import scale_output_channels
 from qvla_compiler.ir.linear import LinearLayer
 
@@ -56,3 +63,34 @@ class FoldAttentionTemperaturePass(ir.passes.InPlacePass):
             scale_output_channels(fold.q.node, fold.q.bias, factor)
             modified = True
         return ir.passes.PassResult(model, modified=modified)
+
+
+class MatchAttentionTemperature(ir.passes.InPlacePass):
+    """ATM on a compile: alpha per head of every action-head q weight, from the teacher's and the
+    QDQ student's logit std; the student statistics after the fold go to `context.student`."""
+
+    def __init__(self, context: CompileContext):
+        super().__init__()
+        self.context = context
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        ctx = self.context
+        if ctx.teacher is None or not (ctx.sites.q or ctx.sites.o):
+            return ir.passes.PassResult(model, modified=False)
+        batch = ctx.config.calib_batch
+        report = ctx.calibration = {"atm": {}, "ohb": {}, "logit_std": {}}
+        student = measure(model, ctx.sites, ctx.buffer, batch)
+        result = ir.passes.PassResult(model, modified=False)
+        after = student
+        if ctx.config.atm:
+            folds = [HeadScale(ctx.sites.q[k], attention_temperature(ctx.teacher.logit_std[k], student.logit_std[k]))
+                     for k in ctx.sites.q]
+            result = FoldAttentionTemperaturePass(folds)(model)
+            report["atm"] = {f.q.name: f.alpha.tolist() for f in folds}
+            after = measure(model, ctx.sites, ctx.buffer, batch)
+        for k, q in ctx.sites.q.items():
+            report["logit_std"][q.name] = {"teacher": ctx.teacher.logit_std[k].tolist(),
+                                           "student": student.logit_std[k].tolist(),
+                                           "student_atm": after.logit_std[k].tolist()}
+        ctx.student = after
+        return result

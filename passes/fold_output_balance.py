@@ -8,6 +8,9 @@ calibration buffer, per DiT attention layer, with y the O projection's output,
 
 and y' = beta * y is folded into the O projection's weight and bias (or its dequantize scale):
 constants only, no node added.
+
+On a compile (BalanceOutputHeads) the student is the QDQ model after ATM (context.student, which
+MatchAttentionTemperature measured after its fold), so beta corrects what ATM left.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
+from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.fold import scale_output_channels
 from qvla_compiler.ir.linear import LinearLayer
 
@@ -50,3 +54,21 @@ class FoldOutputBalancePass(ir.passes.InPlacePass):
             scale_output_channels(fold.o.node, fold.o.bias, np.full(fold.o.out_features, fold.beta, np.float32))
             modified = True
         return ir.passes.PassResult(model, modified=modified)
+
+
+class BalanceOutputHeads(ir.passes.InPlacePass):
+    """OHB on a compile: beta per action-head O weight, from the teacher's and the student's
+    output RMS (after ATM); the betas go to the report."""
+
+    def __init__(self, context: CompileContext):
+        super().__init__()
+        self.context = context
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        ctx = self.context
+        if not ctx.config.ohb or ctx.student is None:
+            return ir.passes.PassResult(model, modified=False)
+        gains = [LayerGain(ctx.sites.o[k], output_balance(ctx.teacher.output_rms[k], ctx.student.output_rms[k]))
+                 for k in ctx.sites.o]
+        ctx.calibration["ohb"] = {g.o.name: g.beta for g in gains}
+        return FoldOutputBalancePass(gains)(model)

@@ -7,10 +7,14 @@ For a linear y = x @ W (+ b) the pass writes
     y            = MatMul(x_dq, DequantizeLinear(W_q, s_w)) (+ b)
 
 so the float value of every quantized linear is exactly x_dq @ (s_w * W_q). Gemm linears are first
-rewritten as MatMul(+Add), the form every runtime's QDQ fusion recognises. Weights shared by several
+rewritten as MatMul(+Add) (passes/split_gemm.py), the form every runtime's QDQ fusion recognises. Weights shared by several
 MatMuls (one per unrolled denoising step) get one DequantizeLinear; inputs shared by several
 linears with the same activation scale (q/k/v reading one norm output) get one Q/DQ pair.
 Weight-only schemes (activation bits None) skip the activation pair.
+
+On a compile (QuantizeLinears) each stored weight is rounded once, to nearest on the symmetric
+grid with the MSE-searched clip of core.quant_math.quantize_weight, and every step copy reading it
+shares that one QuantizedWeight; activation scales come from CalibrateActivations.
 """
 
 from __future__ import annotations
@@ -21,9 +25,11 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
+from qvla_compiler.core.quant_math import QuantizedWeight, quantize_weight
 from qvla_compiler.ir.build import add_initializer, remove_dead
+from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.linear import LinearLayer
-from qvla_compiler.core.quant_math import QuantizedWeight
+from qvla_compiler.passes.split_gemm import split_gemm
 
 _INT_TYPES = {4: ir.DataType.INT4, 8: ir.DataType.INT8}
 
@@ -48,7 +54,7 @@ class InsertQdqPass(ir.passes.InPlacePass):
         for plan in self.plans:
             node = plan.layer.node
             if node.op_type == "Gemm":
-                node = gemm_to_matmul(graph, plan.layer)
+                node = split_gemm(graph, plan.layer).node
             key = id(plan.weight)
             if key not in weight_dq:
                 weight_dq[key] = _dequantized_weight(graph, node, plan)
@@ -62,35 +68,6 @@ class InsertQdqPass(ir.passes.InPlacePass):
                     act_dq[akey] = _fake_quant(graph, node, x, plan.act_scale, plan.act_bits)
                 node.replace_input_with(0, act_dq[akey])
         return ir.passes.PassResult(model, modified=bool(self.plans))
-
-
-def gemm_to_matmul(graph: ir.Graph, layer: LinearLayer) -> ir.Node:
-    """Rewrite Gemm(A, B, C) as MatMul(A, B') (+ Add C) in place; B' is B transposed if transB."""
-    gemm = layer.node
-    attrs = {k: a.value for k, a in gemm.attributes.items()}
-    if attrs.get("transA", 0) or attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0:
-        raise ValueError(f"Gemm {gemm.name} with transA/alpha/beta is not a plain linear")
-    a, b = gemm.inputs[0], gemm.inputs[1]
-    c = gemm.inputs[2] if len(gemm.inputs) > 2 else None
-    if attrs.get("transB", 0):
-        b = ir.node("Transpose", [b], {"perm": [1, 0]}, graph=None).outputs[0]
-        graph.insert_before(gemm, b.producer())
-    matmul = ir.node("MatMul", [a, b], name=gemm.name, metadata_props=dict(gemm.metadata_props))
-    graph.insert_before(gemm, matmul)
-    out = matmul.outputs[0]
-    if c is not None:
-        add = ir.node("Add", [out, c], name=f"{gemm.name}_bias")
-        graph.insert_before(gemm, add)
-        layer.bias_add = add
-        out = add.outputs[0]
-    old = gemm.outputs[0]
-    out.type, out.shape = old.type, old.shape
-    old.replace_all_uses_with(out, replace_graph_outputs=True)
-    name, old.name = old.name, None
-    out.name = name
-    graph.remove(gemm, safe=True)
-    layer.node = matmul
-    return matmul
 
 
 def _dequantized_weight(graph: ir.Graph, node: ir.Node, plan: LinearQuantPlan) -> ir.Value:
@@ -117,3 +94,24 @@ def _fake_quant(graph: ir.Graph, node: ir.Node, x: ir.Value, scale: float, bits:
     else:
         graph.insert_after(anchor, [q, dq])
     return dq.outputs[0]
+
+
+class QuantizeLinears(ir.passes.InPlacePass):
+    """QDQ on every selected linear of a compile (its Gemms already split)."""
+
+    def __init__(self, context: CompileContext):
+        super().__init__()
+        self.context = context
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        ctx, config = self.context, self.context.config
+        quantized: dict[str, QuantizedWeight] = {}
+        plans = []
+        for layer in ctx.selected:
+            key = layer.weight_key
+            if key not in quantized:
+                w = layer.weight.const_value.numpy().astype(np.float32)
+                quantized[key] = quantize_weight(w.T if layer.transposed else w, config.weight_bits,
+                                                 config.weight_block, config.clip_divisors, config.weight_qmax)
+            plans.append(LinearQuantPlan(layer, quantized[key], ctx.act_scales.get(layer.node.name), config.act_bits))
+        return InsertQdqPass(plans)(model)

@@ -26,6 +26,7 @@ import dataclasses
 import numpy as np
 import onnx_ir as ir
 
+from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.build import add_initializer, remove_dead, trim_optional
 
 MS = "com.microsoft"
@@ -79,9 +80,10 @@ def match_qdq_linear(node: ir.Node) -> QdqLinear | None:
 class LowerToOrtCpuPass(ir.passes.InPlacePass):
     """Rewrite every QDQ linear into MatMulIntegerToFloat or MatMulNBits (see module docstring)."""
 
-    def __init__(self):
+    def __init__(self, context: CompileContext | None = None):
         super().__init__()
-        self.skipped: dict[str, str] = {}  # linear node name -> reason no rule applied
+        # linear node name -> reason no rule applied (the compile's context.not_lowered, when given)
+        self.skipped: dict[str, str] = {} if context is None else context.not_lowered
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         graph = model.graph

@@ -8,38 +8,44 @@ orthogonal R acting within each head (block diagonal, blocks dividing the head s
 and X W_o = (X R)(R^T W_o) exactly. A rotation spreads an outlier channel over its block, which
 flattens the per-tensor activation range of X before it is quantized (the DuQuant/QuaRot effect).
 R's blocks are normalised Hadamard matrices (power-of-two size) or seeded random orthogonal ones.
+The block is the configured size's gcd with the head size (read from V split into heads). Unrolled
+steps that share V's and O's weights share one rotation, folded once per weight.
+
+Held-out check (`rotate_heldout`, qvla_compiler.core.heldout for the folds): keep R only if it
+lowers the two-fold held-out error on both folds,
+
+    E_f(R) = || Q_x(X'_f R) Q_w(R^T W_o) - X'_f W_o ||^2 / || X'_f W_o ||^2
+           + the same for V where V is quantized: || Q_x(X'_v) Q_w(W_v R) - X'_v W_v R ||^2 / ...
+
+measured on the inputs and weights as smoothing left them (X = the smoothed O input, W_o with
+diag(lambda) on its rows; V's weight with the O smoothing's 1/lambda on its columns). The rotation
+is folded into W_v's columns too, so a quantized V (the backbone's) pays for it in its own
+per-column weight scales. The two relative errors add (V's error reaches O's input through the
+softmax average, to first order with its relative size). A rotation spreads an outlier channel
+over its block, which helps when X has outlier channels and costs weight resolution when it has
+none (README: head rotation alone raised the bundled policy's W4A8 action error).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.ir.fold import rotate_input_channels, rotate_output_channels
-from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.core.heldout import FOLDS, ChannelStats, ChannelStatsObserver, check_columns, fold_rows, quantized_error
+from qvla_compiler.core.probes import run_with_probes
+from qvla_compiler.core.rotation import block_diagonal_rotation
+from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.fold import rotate_input_channels, rotate_output_channels, weight_matrix
+from qvla_compiler.ir.linear import LinearLayer, by_output
+from qvla_compiler.ir.producers import find_producer
 
-
-def orthogonal_block(size: int, seed: int = 0) -> np.ndarray:
-    if size & (size - 1) == 0:
-        h = np.ones((1, 1))
-        while h.shape[0] < size:
-            h = np.block([[h, h], [h, -h]])
-        return h / np.sqrt(size)
-    q, r = np.linalg.qr(np.random.default_rng(seed).standard_normal((size, size)))
-    return q * np.sign(np.diag(r))
-
-
-def block_diagonal_rotation(channels: int, block: int, seed: int = 0) -> np.ndarray:
-    if channels % block:
-        raise ValueError(f"{channels} channels do not split into blocks of {block}")
-    r = np.zeros((channels, channels))
-    b = orthogonal_block(block, seed)
-    for i in range(0, channels, block):
-        r[i : i + block, i : i + block] = b
-    return r
+_NO_ROTATION = "no foldable rotation: neither on a rotated residual stream nor an O projection's input (via V)"
+_NO_ROTATION_AT_W4 = "head rotation is off by default for 4-bit weights (--rotate turns it on)"
+_NOT_VALIDATED = "rotation not validated: no held-out calibration samples (a single one)"
 
 
 @dataclasses.dataclass
@@ -60,3 +66,124 @@ class RotateHeadChannelsPass(ir.passes.InPlacePass):
             rotate_output_channels(rot.v.node, rot.v.bias, r)
             rotate_input_channels(rot.o.node, r)
         return ir.passes.PassResult(model, modified=bool(self.rotations))
+
+
+@dataclasses.dataclass
+class RotationChoice:
+    rotate: bool
+    heldout_error: dict[str, float]  # "none" / "rotated" -> E; empty when not validated
+
+    @property
+    def validated(self) -> bool:
+        return bool(self.heldout_error)
+
+
+def choose_rotation(stats: ChannelStats, weight: np.ndarray, lam: np.ndarray | None, rotation: np.ndarray,
+                    config, v: tuple[ChannelStats, np.ndarray, np.ndarray | None] | None = None,
+                    seed: int = 0) -> RotationChoice:
+    """Keep R only if it lowers E_f(R) on both folds (module docstring). `lam`: a smoothing of X
+    still to apply (None: X and W as given); `v` = (V input's stats, W_v, V's lambda or None)."""
+    terms = [(stats, weight, lam, False)] + ([(*v, True)] if v is not None else [])
+    errors = {}
+    for name, r in (("none", None), ("rotated", rotation)):
+        per_term = [_fold_errors(s, w, l, config, r, columns, seed) for s, w, l, columns in terms]
+        if any(e is None for e in per_term):
+            return RotationChoice(True, {})
+        errors[name] = [sum(e[f] for e in per_term) for f in range(FOLDS)]
+    keep = all(a < b for a, b in zip(errors["rotated"], errors["none"]))
+    return RotationChoice(keep, {k: float(np.sqrt(np.mean(e))) for k, e in errors.items()})
+
+
+def _fold_errors(stats: ChannelStats, weight: np.ndarray, lam: np.ndarray | None, config,
+                 rotation: np.ndarray | None, rotate_columns: bool, seed: int) -> list[float] | None:
+    """Relative squared quantized error of X W on each fold (Q_x fitted on the other), with R on
+    X's channels (X R, R^T W) or on W's output columns (W R); None without rows in both folds."""
+    fits = fold_rows(stats)
+    if fits is None:
+        return None
+    lam = np.ones(weight.shape[0], np.float32) if lam is None else np.asarray(lam, np.float32)
+    w = check_columns(weight @ rotation if rotation is not None and rotate_columns else weight, seed)
+    out = []
+    for f in range(FOLDS):
+        ref = fits[1 - f] @ w  # X W = (X R)(R^T W): the reference does not depend on an input rotation
+        err = quantized_error(fits[f], fits[1 - f], w, ref, lam, config, None if rotate_columns else rotation)
+        out.append(err / max(float((ref.astype(np.float64) ** 2).sum()), 1e-30))
+    return out
+
+
+class RotateHeads(ir.passes.InPlacePass):
+    """The whole transform on a compile: find the O projections whose input is an attention's
+    merged heads over a `v` linear, size each rotation by the head, check it on held-out samples
+    when asked, fold; what each O projection got goes to `context.transforms`."""
+
+    def __init__(self, context: CompileContext, seed: int = 0):
+        super().__init__()
+        self.context, self.seed = context, seed
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        ctx, config = self.context, self.context.config
+        if ctx.buffer is None:
+            return ir.passes.PassResult(model, modified=False)
+        if not config.rotate_heads:
+            if config.rotate is None:
+                for l in ctx.selected:
+                    if l.role == "o" and not ctx.transforms[l.name]["rotated"]:
+                        ctx.transforms[l.name]["rotate_skipped"] = _NO_ROTATION_AT_W4
+            return ir.passes.PassResult(model, modified=False)
+        outputs = by_output(ctx.layers)
+        shared: dict[tuple[str, str], list[tuple]] = {}  # (V weight, O weight) -> every step's (o, v, heads)
+        for o in (l for l in ctx.selected if l.role == "o"):
+            p = find_producer(o.input, o.in_features, outputs)
+            if p.through_attention:
+                shared.setdefault((p.linear.weight.name, o.weight.name), []).append((o, p.linear, p.heads_value))
+        heldout = config.rotate_heldout and ctx.buffer.num_samples > 1
+        if config.rotate_heldout and not heldout:
+            for copies in shared.values():
+                for o, _, _ in copies:
+                    ctx.transforms[o.name]["rotate_validation"] = _NOT_VALIDATED
+        observed = self._measure(model, shared, heldout)
+        rotations = []
+        for copies in shared.values():
+            o, v, heads = copies[0]
+            rot = HeadRotation(v, o, math.gcd(config.rotate_block, observed.last_axis[heads.name]))
+            if not heldout or self._keep(rot, copies, observed.stats):
+                rotations.append(rot)
+                for o, v, _ in copies:
+                    ctx.transforms[o.name].update(rotated=True, rotate_block=rot.block, rotate_into=v.name)
+        for t in ctx.transforms.values():
+            if not t["rotated"]:
+                t.setdefault("rotate_skipped", _NO_ROTATION)
+        return RotateHeadChannelsPass(rotations, self.seed)(model)
+
+    def _measure(self, model: ir.Model, shared: dict, heldout: bool) -> ChannelStatsObserver:
+        """One ORT pass: each head value's last axis, and for the held-out check the O input (and
+        V's, where V is quantized) pooled over the step copies sharing the weights."""
+        ctx = self.context
+        pooled = {}
+        for key, copies in shared.items() if heldout else ():
+            o, v, _ = copies[0]
+            pooled[f"o:{key}"] = (o.in_features, [c[0].input for c in copies])
+            if v.name in ctx.transforms:
+                pooled[f"v:{key}"] = (v.in_features, [c[1].input for c in copies])
+        observed = ChannelStatsObserver(pooled, ctx.buffer, ctx.config.calib_batch)
+        probes = [*observed.readers, *(c[2].name for copies in shared.values() for c in copies)]
+        if probes:
+            run_with_probes(model, list(dict.fromkeys(probes)), ctx.buffer, ctx.config.calib_batch, observed)
+        return observed
+
+    def _keep(self, rot: HeadRotation, copies: list[tuple], stats: dict[str, ChannelStats]) -> bool:
+        """The held-out check of one shared rotation, recorded on every step copy's O projection."""
+        key = (rot.v.weight.name, rot.o.weight.name)
+        v_term = (stats[f"v:{key}"], weight_matrix(rot.v.node), None) if f"v:{key}" in stats else None
+        choice = choose_rotation(stats[f"o:{key}"], weight_matrix(rot.o.node), None,
+                                 block_diagonal_rotation(rot.o.in_features, rot.block, self.seed),
+                                 self.context.config, v=v_term)
+        entry = ({"rotate_heldout_error": {k: round(e, 5) for k, e in choice.heldout_error.items()}}
+                 if choice.validated else {"rotate_validation": _NOT_VALIDATED})
+        if not choice.rotate:
+            entry["rotate_skipped"] = (
+                "head rotation did not lower the held-out error (O, plus V where quantized) on both folds "
+                f"({choice.heldout_error['none']:.4f} without, {choice.heldout_error['rotated']:.4f} with)")
+        for o, _, _ in copies:
+            self.context.transforms[o.name].update(entry)
+        return choice.rotate

@@ -3,8 +3,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from qvla_compiler.passes.rotate_head_channels import (
-    HeadRotation, RotateHeadChannelsPass, block_diagonal_rotation, orthogonal_block)
+from qvla_compiler.core.rotation import block_diagonal_rotation, orthogonal_block
+from qvla_compiler.passes.rotate_head_channels import HeadRotation, RotateHeadChannelsPass
 from ir_testing import attention_graph, rel_err, run_ort
 
 

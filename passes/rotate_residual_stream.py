@@ -11,7 +11,12 @@ by RMS norms and linears:
 The rotated model computes the same function; every reader of the stream now sees rotated,
 outlier-spread channels (the point: flat activation ranges before int4/int8 rounding). A stream
 that reaches anything else (a LayerNorm, which subtracts the mean, a graph output, a non-linear
-op) cannot be rotated; `plan_residual_rotation` then returns the reason instead of a plan.
+op) cannot be rotated; `plan_residual_rotation` then raises CannotRotate with the reason.
+
+On a compile (RotateResidual): the stream is the one the first selected, RMS-normed backbone
+linear reads; Q is block-diagonal over the whole width (one block: a Hadamard or seeded random
+orthogonal C x C). The rotated model is run in ORT on a few buffer samples and the rotation undone
+if the outputs moved (a stream that is not purely RMS-normed), the reason going to the report.
 """
 
 from __future__ import annotations
@@ -20,15 +25,20 @@ import dataclasses
 
 import numpy as np
 import onnx_ir as ir
+import onnxruntime as ort
 
-from qvla_compiler.ir.graph import is_constant
+from qvla_compiler.core.probes import make_session
+from qvla_compiler.core.rotation import block_diagonal_rotation
+from qvla_compiler.ir import graph as g
+from qvla_compiler.ir import ops
+from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.fold import rotate_input_channels, rotate_output_channels, scale_input_channels
-from qvla_compiler.ir.linear import LinearLayer
-from qvla_compiler.ir.producers import data_uses
+from qvla_compiler.ir.linear import LinearLayer, by_output
+from qvla_compiler.ir.producers import data_uses, find_producer
 
-_RMS_OPS = {"Pow", "Mul", "ReduceMean", "Add", "Sqrt", "Reciprocal", "Div", "Cast", "Identity"}
-_TOKEN_OPS = {"Concat", "Slice", "Gather"}  # along a token axis: channels pass through unchanged
-_RESHAPE_OPS = {"Unsqueeze", "Squeeze", "Reshape", "Expand"}  # fine while the channel axis stays last
+_VERIFY_SAMPLES = 4
+_VERIFY_TOL = 1e-4
+
 
 
 def _rank(v: ir.Value) -> int:
@@ -56,19 +66,15 @@ class ResidualRotationPlan:
     channels: int = 0
 
 
-def _is_const(v: ir.Value | None) -> bool:
-    return v is not None and v.const_value is not None and v.producer() is None
-
-
 def _computed_only_from(value: ir.Value, x: ir.Value) -> bool:
     """True when `value` is computed from `x` (and constants) by RMS-norm ops alone."""
     seen, stack = set(), [value]
     while stack:
         v = stack.pop()
-        if v is x or is_constant(v):  # scalars (eps, 1) may be Constant nodes
+        if v is x or g.is_constant(v):  # scalars (eps, 1) may be Constant nodes
             continue
         p = v.producer()
-        if p is None or p.op_type not in _RMS_OPS or len(seen) > 16:
+        if p is None or p.op_type not in ops.RMS_OPS or len(seen) > 16:
             return False
         if id(p) not in seen:
             seen.add(id(p))
@@ -84,7 +90,7 @@ def _rms_source(normed: ir.Value) -> ir.Value | None:
     candidates = [p.inputs[0]] if p.op_type == "Div" else list(p.inputs)
     for x in candidates:
         other = p.inputs[1] if x is p.inputs[0] else p.inputs[0]
-        if x is not None and other is not None and not is_constant(other) and _computed_only_from(other, x):
+        if x is not None and other is not None and not g.is_constant(other) and _computed_only_from(other, x):
             return x
     return None
 
@@ -106,7 +112,7 @@ class _Planner:
         p, c = v.producer(), self.plan.channels
         if v.name in self.by_output and self.by_output[v.name].out_features == c:
             self.plan.writers.append(self.by_output[v.name])
-        elif _is_const(v) and v.const_value.shape[-1] == c:
+        elif g.is_initializer_constant(v) and v.const_value.shape[-1] == c:
             self.plan.constants.append(v)
         elif p is not None and p.op_type == "Add":
             for i in p.inputs:
@@ -114,9 +120,9 @@ class _Planner:
         elif p is not None and p.op_type == "Concat" and p.attributes.get_int("axis", 0) not in (-1, _rank(v) - 1):
             for i in p.inputs:
                 self.produce(i)
-        elif p is not None and p.op_type in _RESHAPE_OPS and _last_dim(p.inputs[0]) == c and _last_dim(v) == c:
+        elif p is not None and p.op_type in ops.CHANNEL_LAST_RESHAPE_OPS and _last_dim(p.inputs[0]) == c and _last_dim(v) == c:
             self.produce(p.inputs[0])
-        elif p is not None and p.op_type == "Gather" and _is_const(p.inputs[0]) and p.attributes.get_int("axis", 0) == 0:
+        elif p is not None and p.op_type == "Gather" and g.is_initializer_constant(p.inputs[0]) and p.attributes.get_int("axis", 0) == 0:
             self.plan.tables.append(p.inputs[0])
         else:
             raise CannotRotate(f"the stream value {v.name} is produced by {p.op_type if p else 'a graph input'}")
@@ -137,11 +143,11 @@ class _Planner:
                 for i in node.inputs:
                     self.produce(i)
                 self.produce(node.outputs[0])
-            elif node.op_type in _TOKEN_OPS and use.idx == 0 and node.attributes.get_int("axis", 0) not in (-1, _rank(v) - 1):
+            elif node.op_type in ops.TOKEN_OPS and use.idx == 0 and node.attributes.get_int("axis", 0) not in (-1, _rank(v) - 1):
                 self.produce_passthrough(node.outputs[0])
-            elif node.op_type in _RESHAPE_OPS and use.idx == 0 and _last_dim(node.outputs[0]) == self.plan.channels:
+            elif node.op_type in ops.CHANNEL_LAST_RESHAPE_OPS and use.idx == 0 and _last_dim(node.outputs[0]) == self.plan.channels:
                 self.produce_passthrough(node.outputs[0])
-            elif node.op_type in _RMS_OPS:
+            elif node.op_type in ops.RMS_OPS:
                 self._norm_readers(v, node)
             else:
                 raise CannotRotate(f"the stream value {v.name} is read by {node.op_type}")
@@ -154,10 +160,10 @@ class _Planner:
     def _norm_readers(self, h: ir.Value, first: ir.Node) -> None:
         # Find the gamma Mul whose other operand is an RMS normalisation of h.
         for out in first.outputs:
-            for node in _downstream(out, 6):
+            for node in g.walk_forward([out], through=lambda n: True, stop=lambda n: False, max_depth=6).passed:
                 if node.op_type != "Mul":
                     continue
-                gamma = next((i for i in node.inputs if _is_const(i) and i.const_value.shape[-1:] == (self.plan.channels,)), None)
+                gamma = next((i for i in node.inputs if g.is_initializer_constant(i) and i.const_value.shape[-1:] == (self.plan.channels,)), None)
                 normed = next((i for i in node.inputs if i is not gamma), None)
                 if gamma is not None and normed is not None and _rms_source(normed) is h:
                     self.plan.gammas.append(gamma)
@@ -168,17 +174,6 @@ class _Planner:
                         self.plan.readers.append((layer, gamma))
                     return
         raise CannotRotate(f"{h.name} is read by a {first.op_type} that is not an RMS norm with a weight")
-
-
-def _downstream(v: ir.Value, depth: int):
-    frontier = [v]
-    for _ in range(depth):
-        nxt = []
-        for x in frontier:
-            for use in x.uses():
-                yield use.node
-                nxt.extend(use.node.outputs)
-        frontier = nxt
 
 
 def plan_residual_rotation(stream: ir.Value, layers: list[LinearLayer], channels: int) -> ResidualRotationPlan:
@@ -213,3 +208,54 @@ class RotateResidualStreamPass(ir.passes.InPlacePass):
             arr = gamma.const_value.numpy()
             gamma.const_value = ir.tensor(np.ones_like(arr), name=gamma.name)
         return ir.passes.PassResult(model, modified=True)
+
+
+class RotateResidual(ir.passes.InPlacePass):
+    """The whole transform on a compile: plan the rotation of the stream the selected backbone
+    linears read, fold it, verify in ORT, undo it if the outputs moved; the report says why not."""
+
+    def __init__(self, context: CompileContext, seed: int = 0):
+        super().__init__()
+        self.context, self.seed = context, seed
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        ctx = self.context
+        if ctx.buffer is None or not ctx.config.rotate_residual:
+            return ir.passes.PassResult(model, modified=False)
+        on_stream, why = self._rotate(model)
+        for name, t in ctx.transforms.items():
+            if name in on_stream:
+                t.update(rotated=True, rotate_into="residual stream")
+            if why:
+                t["residual_rotation"] = why
+        return ir.passes.PassResult(model, modified=bool(on_stream))
+
+    def _rotate(self, model: ir.Model) -> tuple[set[str], str | None]:
+        """The names of linears now reading the rotated stream, or the reason nothing was rotated."""
+        ctx = self.context
+        outputs = by_output(ctx.layers)
+        seeds = []
+        for l in ctx.selected:
+            p = find_producer(l.input, l.in_features, outputs)
+            if l.region == "llm" and p.kind == "norm" and p.beta is None:
+                normed = next(i for i in l.input.producer().inputs if i is not p.gamma)
+                seeds.append((l.in_features, _rms_source(normed)))
+        seeds = [(c, h) for c, h in seeds if h is not None]
+        if not seeds:
+            return set(), "no RMS-normed backbone stream found"
+        channels, stream = seeds[0]
+        try:
+            plan = plan_residual_rotation(stream, ctx.layers, channels)
+        except CannotRotate as exc:
+            return set(), f"residual stream not rotated: {exc}"
+        feeds = next(ctx.buffer.batches(_VERIFY_SAMPLES))
+        before = make_session(model, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC).run(None, feeds)
+        saved = {name: v.const_value for name, v in model.graph.initializers.items()}
+        RotateResidualStreamPass(plan, block_diagonal_rotation(channels, channels, self.seed))(model)
+        after = make_session(model, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC).run(None, feeds)
+        err = max(float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-12)) for a, b in zip(after, before))
+        if err > _VERIFY_TOL:
+            for name, tensor in saved.items():
+                model.graph.initializers[name].const_value = tensor
+            return set(), f"residual rotation changed the outputs by {err:.1e} (not a pure RMS-norm stream): undone"
+        return {l.name for l, _ in plan.readers}, None

@@ -13,9 +13,6 @@ SwiGLU/GeGLU gate). In floating point the rewritten model computes the same func
 ~1e-5). A channel never active on the buffer (a_j = 0) gets the median lambda: nothing is known
 about it, and the median keeps the rule invariant to a global rescaling of X or W.
 
-The strength alpha of each group is chosen on held-out calibration samples
-(qvla_compiler/smoothing_choice.py: plain SmoothQuant overfits a small buffer).
-
 Unrolled denoising steps run one copy of a linear per step, all reading the same stored weight:
 they are smoothed together or not at all. One lambda (statistics pooled over every copy's input)
 is folded once into the shared weights and once into each distinct fold constant, which must be
@@ -23,6 +20,34 @@ used by the copies' producers only (a norm weight shared by the steps' norms, an
 shared by the steps' gates). Inputs whose producer absorbs nothing, that feed other consumers
 too, or whose weights or fold constants are also used outside the group get no smoothing, with
 the reason recorded in `skipped`.
+
+Why plain SmoothQuant overfits a small buffer: a_j is an extreme-value statistic of a few
+samples. Without smoothing, one per-tensor clip range c (the act percentile of |X|) is set by the
+loudest channels, so a quiet channel that exceeds its calibration maximum on a new input still
+mostly fits under c. Smoothing equalizes the channels' calibration maxima a_j / lambda_j, which
+removes that headroom: c now sits near every channel's own calibration maximum, and a channel
+louder on a new input is clipped. On LeRobot pi0's denoise step (random weights, 8 calibration
+samples) GeGLU channels reach 5-14x their calibration maximum on fresh samples: held-out error
+0.17 with alpha = 0.5 against 0.07 unsmoothed (issue 6). A channel nearly silent on the whole
+buffer gets lambda_j -> 0, and a new input that uses it is amplified by 1/lambda_j far past c.
+The floor rho bounds that amplification to 1/rho times the median channel's; with alpha = 1/2
+(and comparable weight rows) a revived channel of median size then still fits under c whenever
+the layer's loudest channel is >= 1/rho^2 = 4x its median one.
+
+Held-out choice of alpha, per group (qvla_compiler.core.heldout: the folds and E_f): for each
+alpha in {0, a/4, a/2, 3a/4, a} (a = the configured strength; alpha = 0 means lambda = 1) and
+each fold f, E_f(alpha) with T = Lambda_f^-1 fitted on fold f (its a_j); E(alpha) pools both
+folds (sum of squared errors over sum of squared references). An alpha > 0 is admissible only if
+it lowers the error on *both* folds (E_f(alpha) < E_f(0) for f = 0, 1): a gain that one lucky fold
+carries is noise. The group gets the admissible alpha (or 0) of least E, refitted on the whole
+buffer; alpha = 0 leaves it unsmoothed, with the errors recorded. Fitting on half the buffer
+overfits more than the final fit on all of it, so the check errs toward less smoothing. With a
+single sample nothing is held out: alpha = a, recorded as not validated. The choice ignores a
+later head rotation of O inputs (passes/rotate_head_channels.py checks that one on the smoothed
+inputs) and uses one activation scale per weight (as without --per-step-scales).
+
+The statistics come from one ORT pass over the calibration buffer on the model as it is before
+this pass (after a residual rotation); every group's choice is made before any group is folded.
 """
 
 from __future__ import annotations
@@ -34,9 +59,66 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.ir.fold import _scaled, scale_input_channels, scale_output_channels
-from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.core.heldout import FOLDS, ChannelStats, ChannelStatsObserver, check_columns, fold_rows, quantized_error
+from qvla_compiler.core.probes import run_with_probes
+from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.fold import scale_constant, scale_input_channels, scale_output_channels, weight_matrix
+from qvla_compiler.ir.linear import LinearLayer, by_output
 from qvla_compiler.ir.producers import Producer, data_uses, find_producer
+
+LAMBDA_FLOOR = 0.5  # rho: lambda_j >= rho * median(lambda)
+ALPHA_FRACTIONS = (0.0, 0.25, 0.5, 0.75, 1.0)  # the grid, as fractions of the configured strength
+
+
+def smoothing_factors(act_absmax: np.ndarray, weight_absmax: np.ndarray, alpha: float,
+                      floor: float | None = None) -> np.ndarray:
+    """lambda_j = a_j^alpha / w_j^(1-alpha), floored at floor (default LAMBDA_FLOOR) * median;
+    silent channels (a_j = 0) get the median of the others (1 if all are silent)."""
+    floor = LAMBDA_FLOOR if floor is None else floor
+    a = np.asarray(act_absmax, np.float64)
+    w = np.maximum(np.asarray(weight_absmax, np.float64), 1e-8)
+    active = a > 0
+    lam = np.maximum(a, 1e-8) ** alpha / w ** (1 - alpha)
+    median = float(np.median(lam[active])) if active.any() else 1.0
+    lam = np.where(active, np.maximum(lam, floor * median), median)
+    return np.clip(lam, 1e-4, 1e4).astype(np.float32)
+
+
+@dataclasses.dataclass
+class SmoothingChoice:
+    alpha: float
+    heldout_error: dict[float, float]  # alpha -> E(alpha); empty when not validated
+    factors: np.ndarray | None  # lambda on the whole buffer; None when alpha = 0
+
+    @property
+    def validated(self) -> bool:
+        return bool(self.heldout_error)
+
+
+def choose_smoothing(stats: ChannelStats, weight: np.ndarray, strength: float, config, seed: int = 0) -> SmoothingChoice:
+    """The admissible alpha of least two-fold held-out error E (module docstring); `weight`
+    is the group's weights side by side (K, sum N); `config` a QuantConfig (bits, block, divisors,
+    act bits and percentile)."""
+    w_absmax = np.abs(weight).max(axis=1)
+    fits = fold_rows(stats)
+    if fits is None:
+        return SmoothingChoice(strength, {}, smoothing_factors(stats.total_absmax, w_absmax, strength))
+    w = check_columns(weight, seed)
+    refs = [fits[1 - f] @ w for f in range(FOLDS)]
+    norms = [float((r.astype(np.float64) ** 2).sum()) for r in refs]
+    fold_errors = {}  # alpha -> squared error on each fold
+    for fraction in ALPHA_FRACTIONS:
+        alpha = round(strength * fraction, 6)
+        fold_errors[alpha] = [
+            quantized_error(fits[f], fits[1 - f], w, refs[f],
+                            np.ones(len(w_absmax)) if alpha == 0 else smoothing_factors(stats.absmax[f], w_absmax, alpha), config)
+            for f in range(FOLDS)]
+    errors = {a: sum(e) / max(sum(norms), 1e-30) for a, e in fold_errors.items()}
+    # a gain must show on every fold, not only on their sum: one lucky fold is noise
+    wins = [a for a, e in fold_errors.items() if a > 0 and all(x < y for x, y in zip(e, fold_errors[0.0]))]
+    best = min([0.0, *wins], key=lambda a: (errors[a], a))
+    factors = smoothing_factors(stats.total_absmax, w_absmax, best) if best > 0 else None
+    return SmoothingChoice(best, {a: float(np.sqrt(e)) for a, e in errors.items()}, factors)
 
 
 @dataclasses.dataclass
@@ -65,7 +147,7 @@ class InputGroup:
 def input_groups(layers: Sequence[LinearLayer], all_layers: Sequence[LinearLayer]) -> tuple[list[InputGroup], dict[str, str]]:
     """Group selected linears by input (merging step copies that share weights); the reason
     string for every linear that cannot be smoothed."""
-    by_output = {l.output.name: l for l in all_layers}
+    outputs = by_output(all_layers)
     weight_users = Counter(id(l.weight) for l in all_layers)
     copies: dict[str, list[LinearLayer]] = {}
     for l in layers:
@@ -81,7 +163,7 @@ def input_groups(layers: Sequence[LinearLayer], all_layers: Sequence[LinearLayer
             reason = "a weight is also used by linears outside this input group (steps that read different inputs)"
         producers = []
         for c in step_copies if reason is None else ():
-            producer = find_producer(c[0].node.inputs[0], c[0].in_features, by_output)
+            producer = find_producer(c[0].node.inputs[0], c[0].in_features, outputs)
             reason = _why_not(c, producer)
             if reason:
                 break
@@ -158,9 +240,66 @@ class SmoothLinearInputsPass(ir.passes.InPlacePass):
                     continue
                 done.add(id(const))
                 if p.kind == "norm":
-                    _scaled(p.gamma, (1.0 / lam).reshape(p.gamma.const_value.shape))
+                    scale_constant(p.gamma, (1.0 / lam).reshape(p.gamma.const_value.shape))
                     if p.beta is not None:
-                        _scaled(p.beta, 1.0 / lam)
+                        scale_constant(p.beta, 1.0 / lam)
                 else:
                     scale_output_channels(p.linear.node, p.linear.bias, 1.0 / lam)
         return ir.passes.PassResult(model, modified=bool(self.groups))
+
+
+_NOT_VALIDATED = "alpha not validated: no held-out calibration samples (a single one), or smooth_heldout is off"
+
+
+class SmoothActivations(ir.passes.InPlacePass):
+    """The whole transform on a compile: group the selected linears by input, measure each group's
+    input on the buffer, choose its strength, fold; what each linear got goes to
+    `context.transforms`, its lambda to `context.smoothing`."""
+
+    def __init__(self, context: CompileContext):
+        super().__init__()
+        self.context = context
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        ctx, config = self.context, self.context.config
+        if ctx.buffer is None or config.smooth <= 0:
+            return ir.passes.PassResult(model, modified=False)
+        groups, skipped = input_groups(ctx.selected, ctx.layers)
+        for name, why in skipped.items():
+            ctx.transforms[name]["smooth_skipped"] = why
+        observed = ChannelStatsObserver({g.key: (g.linears[0].in_features, g.xs) for g in groups}, ctx.buffer,
+                                        config.calib_batch)
+        if observed.readers:
+            run_with_probes(model, list(observed.readers), ctx.buffer, config.calib_batch, observed)
+        factors = {}
+        for g in groups:
+            weight = np.concatenate([weight_matrix(l.node) for l in g.linears], axis=1)
+            if config.smooth_heldout:
+                choice = choose_smoothing(observed.stats[g.key], weight, config.smooth, config)
+            else:
+                lam = smoothing_factors(observed.stats[g.key].total_absmax, np.abs(weight).max(axis=1), config.smooth)
+                choice = SmoothingChoice(config.smooth, {}, lam)
+            _record(ctx.transforms, g, choice)
+            if choice.factors is not None:
+                factors[g.key] = choice.factors
+                ctx.smoothing.update({l.name: choice.factors for l in g.members})
+        return SmoothLinearInputsPass(groups, factors)(model)
+
+
+def _record(transforms: dict[str, dict], group: InputGroup, choice: SmoothingChoice) -> None:
+    entry = {"smooth_alpha": choice.alpha}
+    if choice.validated:
+        entry["smooth_heldout_error"] = {str(a): round(e, 5) for a, e in choice.heldout_error.items()}
+    else:
+        entry["smooth_validation"] = _NOT_VALIDATED
+    if len(group.xs) > 1:
+        entry["smooth_steps"] = len(group.xs)
+    if choice.factors is not None:
+        entry.update(smoothed=True, smooth_into=group.producer.reason)
+    else:
+        errors = choice.heldout_error
+        best = min((a for a in errors if a > 0), key=errors.get)
+        entry["smooth_skipped"] = (f"smoothing did not lower the held-out error on both folds ({errors[0.0]:.4f} "
+                                   f"unsmoothed, {errors[best]:.4f} at the best alpha {best})")
+    for l in group.members:
+        transforms[l.name].update(entry)

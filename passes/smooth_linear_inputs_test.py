@@ -6,13 +6,12 @@ from onnx import TensorProto, helper, numpy_helper
 import onnx_ir as ir
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
-import qvla_compiler.smoothing_choice as smoothing_choice
+import qvla_compiler.passes.smooth_linear_inputs as smoothing
 from qvla_compiler.core.config import QuantConfig
-from qvla_compiler.passes.smooth_linear_inputs import SmoothLinearInputsPass, input_groups
-from qvla_compiler.smoothing_choice import LAMBDA_FLOOR, ChannelStats, choose_smoothing, smoothing_factors
+from qvla_compiler.core.heldout import ChannelStats
+from qvla_compiler.passes.smooth_linear_inputs import LAMBDA_FLOOR, SmoothLinearInputsPass, choose_smoothing, input_groups, smoothing_factors
 from qvla_compiler.core.quant_math import activation_scale, quantize_weight
-from qvla_compiler.reparameterize import reparameterize
-from ir_testing import attention_graph, linear_graph, linear_layer, rel_err, run_ort
+from ir_testing import attention_graph, linear_graph, linear_layer, rel_err, reparameterize, run_ort
 
 W8A8 = QuantConfig(bits="w8a8")
 
@@ -168,7 +167,7 @@ def test_channel_silent_in_calibration_has_bounded_amplification(monkeypatch):
     calib[..., 9] *= 1e-4
     plain = QuantConfig(bits="w8a8", rotate=False, smooth_heldout=False)  # alpha 0.5: the floor alone
     floored, _ = _smoothed_error(calib, held, plain)
-    monkeypatch.setattr(smoothing_choice, "LAMBDA_FLOOR", 0.0)
+    monkeypatch.setattr(smoothing, "LAMBDA_FLOOR", 0.0)
     unfloored, _ = _smoothed_error(calib, held, plain)
     assert unfloored > 0.15  # 1/lambda_9 ~ 100x the median channel's: channel 9 is clipped away
     assert floored < 0.4 * unfloored and floored < 0.08

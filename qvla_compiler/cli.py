@@ -7,28 +7,40 @@ a selected linear did not end on an ONNX Runtime integer kernel (the model is no
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
-from pathlib import Path
 
 from qvla_compiler.core.atomic import write_text_atomic
 from qvla_compiler.core.calib_buffer import load_calibration_buffer
-from qvla_compiler.compiler import analyze, compile_model, no_noise_hint
-from qvla_compiler.core.config import BITS, LAYOUTS, ROTATE_BLOCKS, TARGETS, WEIGHT_BLOCKS, QuantConfig
+from qvla_compiler.compiler import analyze, compile_model
+from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.model_io import load_model, save_model
+from qvla_compiler.passes.select_linears import no_noise_hint
 
 
-# QuantConfig fields the command line sets; each option's default is the dataclass's own, so the CLI
-# and the Python API compile the same model when nothing is given.
-CONFIG_OPTIONS = ("bits", "layout", "weight_block", "target", "per_step_scales", "act_percentile", "calib_batch",
-                  "smooth", "smooth_heldout", "rotate", "rotate_block", "reduce_range", "rotate_heldout",
-                  "rotate_residual", "atm", "ohb")
-_DEFAULT = QuantConfig()
+# QuantConfig fields the command line sets: every field declared with config.option(), each
+# option built from the field (type, default, help), so the CLI and the Python API compile the
+# same model when nothing is given and cannot drift apart.
+_FIELDS = [f for f in dataclasses.fields(QuantConfig) if "help" in f.metadata]
+CONFIG_OPTIONS = tuple(f.name for f in _FIELDS)
+_TYPES = {"str": str, "int": int, "float": float}
 
 
 def config_from_args(args: argparse.Namespace) -> QuantConfig:
     return QuantConfig(**{name: getattr(args, name) for name in CONFIG_OPTIONS})
+
+
+def add_config_options(p: argparse.ArgumentParser) -> None:
+    """One --option per QuantConfig field (bool fields as --x / --no-x)."""
+    for f in _FIELDS:
+        flag = "--" + f.name.replace("_", "-")
+        extra = {k: v for k, v in f.metadata.items() if k != "help"}
+        if str(f.type).startswith("bool"):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=f.metadata["help"])
+        else:
+            p.add_argument(flag, type=_TYPES[str(f.type)], default=f.default, help=f.metadata["help"], **extra)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,32 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model", help="input ONNX model (never modified)")
     p.add_argument("--calib", help="calibration buffer: .npz keyed by input name, or a folder of them")
     p.add_argument("-o", "--output", help="output ONNX model")
-    p.add_argument("--bits", choices=BITS, default=_DEFAULT.bits)
-    p.add_argument("--layout", choices=LAYOUTS, default=_DEFAULT.layout)
-    p.add_argument("--weight-block", type=int, choices=WEIGHT_BLOCKS, default=_DEFAULT.weight_block, help="0 = per output channel")
-    p.add_argument("--target", choices=TARGETS, default=_DEFAULT.target)
-    p.add_argument("--per-step-scales", action=argparse.BooleanOptionalAction, default=_DEFAULT.per_step_scales,
-                   help="one static activation scale per denoising step instead of one per layer")
-    p.add_argument("--act-percentile", type=float, default=_DEFAULT.act_percentile)
-    p.add_argument("--calib-batch", type=int, default=_DEFAULT.calib_batch,
-                   help="samples per ORT run during calibration (memory grows with it)")
-    p.add_argument("--smooth", type=float, default=_DEFAULT.smooth, metavar="ALPHA", help="SmoothQuant strength (0 = off)")
-    p.add_argument("--smooth-heldout", action=argparse.BooleanOptionalAction, default=_DEFAULT.smooth_heldout,
-                   help="choose each layer's smoothing strength in [0, ALPHA] by a held-out split of the buffer "
-                        "(--no-smooth-heldout: plain SmoothQuant at ALPHA everywhere)")
-    p.add_argument("--rotate", action=argparse.BooleanOptionalAction, default=_DEFAULT.rotate,
-                   help="rotate O-projection inputs (folded into V and W_o; default: for 8-bit weights only)")
-    p.add_argument("--rotate-block", type=int, choices=ROTATE_BLOCKS, default=_DEFAULT.rotate_block)
-    p.add_argument("--reduce-range", action=argparse.BooleanOptionalAction, default=_DEFAULT.reduce_range,
-                   help="7-bit int8 weights for ORT's U8S8 GEMM (default: on for x86 CPUs without VNNI, where "
-                        "full-range weights saturate)")
-    p.add_argument("--rotate-heldout", action=argparse.BooleanOptionalAction, default=_DEFAULT.rotate_heldout,
-                   help="keep each head rotation only where it lowers a held-out split's layer error "
-                        "(default off: keep every rotation --rotate makes)")
-    p.add_argument("--rotate-residual", action=argparse.BooleanOptionalAction, default=_DEFAULT.rotate_residual,
-                   help="QuaRot rotation of the backbone's residual stream (folded into every linear around it)")
-    p.add_argument("--atm", action=argparse.BooleanOptionalAction, default=_DEFAULT.atm, help="attention temperature matching")
-    p.add_argument("--ohb", action=argparse.BooleanOptionalAction, default=_DEFAULT.ohb, help="output head balancing")
+    add_config_options(p)
     p.add_argument("--role-override", action="append", default=[], metavar="PATTERN=ROLE",
                    help="force the role of linears whose name matches the fnmatch PATTERN")
     p.add_argument("--noise-input", metavar="NAME",
@@ -90,9 +77,18 @@ def explain_table(layers) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from qvla_compiler.core import io_contract
+
     overrides = _overrides(args.role_override)
     config = config_from_args(args)
+    if not args.explain and not args.output:
+        raise QvlaInputError("an output path is required (-o OUT.onnx)")
     model = load_model(args.model)
+    if not args.explain:  # every output checked before any work: never an input, another output, or unwritable
+        io_contract.check_output_paths(
+            {"-o": args.output, "--report": args.report}, io_contract.protected_inputs(args.model, model, args.calib),
+            folders={"--plot": (args.plot, io_contract.PLOT_FILES)}, companions={"-o": [f"{args.output}.data"]})
+    io_contract.validate_model(args.model, model)
     if args.explain:
         layers = analyze(model, overrides, args.noise_input)
         print(explain_table(layers))
@@ -100,10 +96,6 @@ def run(args: argparse.Namespace) -> int:
         hint = "" if args.noise_input else no_noise_hint(model, layers)
         print(f"\n{len(layers)} linears; layout {config.layout} selects {selected} for {config.bits}{hint}")
         return 0
-    if not args.output:
-        raise QvlaInputError("an output path is required (-o OUT.onnx)")
-    if Path(args.output).resolve() == Path(args.model).resolve():
-        raise QvlaInputError("the output path is the input model; refusing to overwrite the input")
     buffer = load_calibration_buffer(args.calib, model) if args.calib else None
     if buffer is not None and buffer.fixed_batch not in (None, config.calib_batch):
         print(f"qvla-compile: the model's batch axis is fixed at {buffer.fixed_batch}: calibrating {buffer.fixed_batch} "
@@ -132,12 +124,12 @@ def _write_json(path: str, data: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return run(args)
-    except QvlaInputError as exc:
-        print(f"qvla-compile: error: {exc}", file=sys.stderr)
-        return 2
+    """Exit status: 0, 2 (bad input or usage, one line), 3 (see the module docstring), 1 (an internal
+    error, one line; --debug prints its traceback), 143 / 130 (SIGTERM / SIGINT, temporary files removed)."""
+    from qvla_compiler.core.cli_guard import parse_args, run_guarded
+
+    args = parse_args(build_parser(), argv)
+    return run_guarded("qvla-compile", lambda: run(args), debug=args.debug)
 
 
 if __name__ == "__main__":

@@ -1,16 +1,24 @@
-"""The compile pipeline: roles -> selection -> calibration -> QDQ -> lowering -> census.
+"""The compile pipeline: QuantVLA's method as an ordered list of passes over one ONNX model.
 
-    layers   = find_layer_roles(model)                      structural roles and regions
-    selected = layers the layout quantizes                  (config.selects(region, role))
-    X W      = (X L^-1 R)(R^T L W)                          smoothing + rotation folded, exact in float
-    s_x      = percentile(|x|) / qmax per activation         streamed over the calibration buffer
-    W_q      = MSE-searched symmetric weights                one per stored weight (shared by steps)
-    QDQ      = InsertQdqPass                                 canonical, any runtime (--target qdq)
-    ATM, OHB = alpha per head into W_q, beta per layer into W_o, from teacher vs QDQ student
-    ORT CPU  = LowerToOrtCpuPass                             explicit integer kernels (--target ort-cpu)
+    pass                          what it does                                  method
+    ConvertOpset(21)              INT4 tensors / blocked DequantizeLinear need it
+    LiftConstants, Deduplicate    one kind of constant; one copy of a shared weight
+    FindLayerRoles                structural roles and regions of every linear  roles from the graph
+    SelectLinears                 the layout: (region, role) pairs quantized    LLM + DiT MLP, q/k/v/o float
+    RotateResidual                X W = (X Q)(Q^T W) on the backbone stream     QuaRot, verified in ORT
+    SmoothActivations             X W = (X L^-1)(L W), L chosen held-out        SmoothQuant, folded
+    RotateHeads                   X W_o = (X R)(R^T W_o), R into V             DuQuant-style, folded
+    CalibrateActivations          s_x = percentile(|x|) / qmax; teacher stats  static scales
+    SplitGemm                     Gemm -> MatMul + Add on the selected
+    QuantizeLinears               W_q (MSE-clipped RTN), QDQ inserted           --target qdq ends here
+    MatchAttentionTemperature     alpha per head into W_q (teacher vs student) ATM
+    BalanceOutputHeads            beta per layer into W_o                       OHB
+    LowerToOrtCpuPass             QDQ linears -> ORT CPU integer kernels        --target ort-cpu
 
-The report's census is computed from ONNX Runtime's own optimized graph, so "on an integer
-kernel" is what ORT runs, not what we meant to emit.
+Every pass shares one CompileContext (qvla_compiler.ir.context): what a pass finds (layers,
+statistics, what each linear got) goes there, and the report is assembled from it. The report's
+census is computed from ONNX Runtime's own optimized graph, so "on an integer kernel" is what ORT
+runs, not what we meant to emit.
 """
 
 from __future__ import annotations
@@ -19,25 +27,26 @@ import dataclasses
 import time
 from collections import defaultdict
 
-import numpy as np
 import onnx_ir as ir
 import onnx_ir.passes.common  # noqa: F401  (registers ir.passes.common)
 
-from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.census import INTEGER_KERNELS, kernels_in_ort
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
-from qvla_compiler.core.errors import QvlaInputError
-from qvla_compiler.ir.build import opset_version
+from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.linear import LinearLayer
-from qvla_compiler.passes.find_layer_roles import LayerRoleError, find_layer_roles
-from qvla_compiler.passes.fold_attention_temperature import FoldAttentionTemperaturePass, HeadScale, attention_temperature
-from qvla_compiler.passes.fold_output_balance import FoldOutputBalancePass, LayerGain, output_balance
-from qvla_compiler.passes.insert_qdq import InsertQdqPass, LinearQuantPlan
+from qvla_compiler.passes.calibrate_activations import CalibrateActivations
+from qvla_compiler.passes.convert_opset import ConvertOpset
+from qvla_compiler.passes.find_layer_roles import FindLayerRoles, find_layer_roles
+from qvla_compiler.passes.fold_attention_temperature import MatchAttentionTemperature
+from qvla_compiler.passes.fold_output_balance import BalanceOutputHeads
+from qvla_compiler.passes.insert_qdq import QuantizeLinears
 from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
-from qvla_compiler.reparameterize import reparameterize
-from qvla_compiler.ir.attention_sites import ScaleStats, Sites, find_sites, measure
-from qvla_compiler.ir.linear import weight_key
-from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_scale, quantize_weight
+from qvla_compiler.passes.rotate_head_channels import RotateHeads
+from qvla_compiler.passes.rotate_residual_stream import RotateResidual
+from qvla_compiler.passes.select_linears import SelectLinears
+from qvla_compiler.passes.smooth_linear_inputs import SmoothActivations
+from qvla_compiler.passes.split_gemm import SplitGemm
 
 
 @dataclasses.dataclass
@@ -51,18 +60,44 @@ class CompileResult:
 
 
 def analyze(model: ir.Model, overrides=(), noise_input: str | None = None) -> list[LinearLayer]:
-    try:
-        return find_layer_roles(model, overrides, noise_input=noise_input)
-    except LayerRoleError as exc:
-        raise QvlaInputError(str(exc)) from exc
+    """Every linear with its role and region (the roles pass alone; the model is not changed)."""
+    return find_layer_roles(model, overrides, noise_input=noise_input)
 
 
-def no_noise_hint(model: ir.Model, layers: list[LinearLayer]) -> str:
-    """Why nothing may be in the action region: no input was recognised as the noise x_t."""
-    if any(l.region == "action" for l in layers):
-        return ""
-    names = ", ".join(str(v.name) for v in model.graph.inputs if v.name not in model.graph.initializers)
-    return f"; no linear reads a noise input (none recognised among {names}): name it with --noise-input NAME"
+def analysis_passes(ctx: CompileContext) -> list[ir.passes.PassBase]:
+    """Normalize constants, find roles, select: what every later pass reads."""
+    return [
+        *([ConvertOpset(21, ctx)] if _needs_opset_21(ctx.config) else []),
+        # Weights stored as Constant nodes become initializers, so every pass sees one kind of constant.
+        ir.passes.common.LiftConstantsToInitializersPass(lift_all_constants=False, size_limit=16),
+        # Exporters may fold a shared weight's Transpose once per unrolled step; identical copies are
+        # merged so every step's linear sees the same weight (quantized once, one scale group).
+        ir.passes.common.DeduplicateHashedInitializersPass(),
+        FindLayerRoles(ctx.overrides, ctx.noise_input, context=ctx, annotate=False),
+        SelectLinears(ctx),
+    ]
+
+
+def reparameterization_passes(ctx: CompileContext) -> list[ir.passes.PassBase]:
+    """Exact-in-float rewrites before rounding; each decides from the buffer and records why."""
+    return [RotateResidual(ctx), SmoothActivations(ctx), RotateHeads(ctx)]
+
+
+def quantization_passes(ctx: CompileContext) -> list[ir.passes.PassBase]:
+    return [
+        CalibrateActivations(ctx),
+        SplitGemm(ctx),
+        QuantizeLinears(ctx),
+        MatchAttentionTemperature(ctx),
+        BalanceOutputHeads(ctx),
+        *([LowerToOrtCpuPass(ctx)] if ctx.config.target == "ort-cpu" else []),
+        ir.passes.common.RemoveUnusedNodesPass(),
+        ir.passes.common.TopologicalSortPass(),
+    ]
+
+
+def pipeline(ctx: CompileContext) -> list[ir.passes.PassBase]:
+    return [*analysis_passes(ctx), *reparameterization_passes(ctx), *quantization_passes(ctx)]
 
 
 def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: QuantConfig, overrides=(), *,
@@ -70,121 +105,27 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
     """`noise_input` names the graph input carrying the noisy action x_t (default: found from the graph)."""
     start = time.perf_counter()
     nodes_before = model.graph.num_nodes()
-    if _needs_opset_21(config) and opset_version(model) < 21:
-        _convert_opset(model, 21)
-    # Weights stored as Constant nodes become initializers, so every pass sees one kind of constant.
-    ir.passes.common.LiftConstantsToInitializersPass(lift_all_constants=False, size_limit=16)(model)
-    # Exporters may fold a shared weight's Transpose once per unrolled step; identical copies are
-    # merged so every step's linear sees the same weight (quantized once, one scale group).
-    ir.passes.common.DeduplicateHashedInitializersPass()(model)
-    layers = analyze(model, overrides, noise_input)
-    # Rewrites keep each linear's final output tensor name; record it before they run.
-    outputs = {l.node.name: (l.bias_add or l.node).outputs[0].name for l in layers}
-    selected = [l for l in layers if config.selects(l.region, l.role)]
-    if not selected:
-        raise QvlaInputError(f"layout {config.layout!r} selects none of the {len(layers)} linears found"
-                             + ("" if noise_input else no_noise_hint(model, layers)))
-    if config.act_bits is not None and buffer is None:
-        raise QvlaInputError(f"{config.bits} quantizes activations: a calibration buffer (--calib) is required")
-    transforms = reparameterize(model, layers, selected, buffer, config)
-    sites = find_sites(layers) if buffer is not None and (config.atm or config.ohb) else find_sites([])
-    # One teacher pass: activation ranges for the scales, and the float logit/output statistics.
-    hists = {l.node.inputs[0].name: StreamingAbsHistogram() for l in selected} if config.act_bits else {}
-    teacher = None
-    if buffer is not None:
-        teacher = measure(model, sites, buffer, config.calib_batch, extra_probes=list(hists),
-                          on_extra=lambda values: [hists[n].update(v) for n, v in values.items() if n in hists])
-    act_scales = activation_scales(selected, hists, config) if hists else {}
-    InsertQdqPass(_plan(selected, act_scales, config))(model)
-    calibration = {}
-    if teacher is not None and (sites.q or sites.o):
-        calibration = fold_quantvla_scales(model, sites, teacher, buffer, config)
-    skipped = {}
-    if config.target == "ort-cpu":
-        lowering = LowerToOrtCpuPass()
-        lowering(model)
-        skipped = lowering.skipped
-    ir.passes.common.RemoveUnusedNodesPass()(model)
-    ir.passes.common.TopologicalSortPass()(model)
-    report = _report(model, layers, outputs, selected, act_scales, config, skipped)
-    report.update(calibration, transforms=transforms)
+    ctx = CompileContext(config, buffer, tuple(overrides), noise_input)
+    for p in pipeline(ctx):
+        p(model)
+    report = _report(model, ctx)
+    report.update(ctx.calibration, transforms=ctx.transforms)
     report.update(nodes_before=nodes_before, nodes_after=model.graph.num_nodes(), compile_seconds=round(time.perf_counter() - start, 3))
     return CompileResult(model, report)
 
 
-def fold_quantvla_scales(model: ir.Model, sites: Sites, teacher: ScaleStats, buffer: CalibrationBuffer,
-                         config: QuantConfig) -> dict:
-    """ATM, then OHB measured with ATM applied; both fold into constants of the student."""
-    report = {"atm": {}, "ohb": {}, "logit_std": {}}
-    student = measure(model, sites, buffer, config.calib_batch)
-    if config.atm:
-        folds = [HeadScale(sites.q[k], attention_temperature(teacher.logit_std[k], student.logit_std[k])) for k in sites.q]
-        FoldAttentionTemperaturePass(folds)(model)
-        report["atm"] = {f.q.name: f.alpha.tolist() for f in folds}
-        after = measure(model, sites, buffer, config.calib_batch)
-    else:
-        after = student
-    for k, q in sites.q.items():
-        report["logit_std"][q.name] = {"teacher": teacher.logit_std[k].tolist(), "student": student.logit_std[k].tolist(),
-                                       "student_atm": after.logit_std[k].tolist()}
-    if config.ohb:
-        gains = [LayerGain(sites.o[k], output_balance(teacher.output_rms[k], after.output_rms[k])) for k in sites.o]
-        FoldOutputBalancePass(gains)(model)
-        report["ohb"] = {g.o.name: g.beta for g in gains}
-    return report
-
-
 def _needs_opset_21(config: QuantConfig) -> bool:
-    """INT4 tensors and blocked DequantizeLinear exist from opset 21 on."""
-    if config.target == "qdq":
-        return config.weight_bits == 4 or config.act_bits == 4 or config.weight_block > 0
-    # ort-cpu keeps int4 weights as INT4 + Cast for the int8 kernel; MatMulNBits needs nothing new.
-    return config.weight_bits == 4 and config.act_bits is not None and config.weight_block == 0
+    """INT4 tensors and blocked DequantizeLinear exist from opset 21 on. Both targets pass through
+    the QDQ form, which ORT runs for the ATM/OHB student statistics before any lowering."""
+    return config.weight_bits == 4 or config.act_bits == 4 or config.weight_block > 0
 
 
-def _convert_opset(model: ir.Model, version: int) -> None:
-    from onnxscript import version_converter
-
-    try:
-        version_converter.convert_version(model, version)
-    except Exception as exc:
-        raise QvlaInputError(f"could not convert the model to opset {version} for INT4 tensors: {exc}") from exc
-
-
-def activation_scales(selected: list[LinearLayer], hists: dict[str, StreamingAbsHistogram],
-                      config: QuantConfig) -> dict[str, float]:
-    """Static activation scale per selected MatMul node name (shared by a weight's steps unless per-step)."""
-    groups: dict[str, list[LinearLayer]] = defaultdict(list)
-    for l in selected:
-        groups[l.node.name if config.per_step_scales else weight_key(l)].append(l)
-    scales = {}
-    for members in groups.values():
-        merged = StreamingAbsHistogram()
-        for value_name in dict.fromkeys(l.node.inputs[0].name for l in members):
-            merged = merged.merge(hists[value_name])
-        scale = float(activation_scale(merged.percentile(config.act_percentile), config.act_bits))
-        scales.update({l.node.name: scale for l in members})
-    return scales
-
-
-def _plan(selected: list[LinearLayer], act_scales: dict[str, float], config: QuantConfig) -> list[LinearQuantPlan]:
-    quantized = {}
-    plans = []
-    for layer in selected:
-        key = weight_key(layer)
-        if key not in quantized:
-            w = layer.weight.const_value.numpy().astype(np.float32)
-            quantized[key] = quantize_weight(w.T if layer.transposed else w, config.weight_bits,
-                                             config.weight_block, config.clip_divisors, config.weight_qmax)
-        plans.append(LinearQuantPlan(layer, quantized[key], act_scales.get(layer.node.name), config.act_bits))
-    return plans
-
-
-def _report(model, layers, outputs, selected, act_scales, config, skipped) -> dict:
-    chosen = {id(l) for l in selected}
-    kernels = kernels_in_ort(model, outputs)
+def _report(model: ir.Model, ctx: CompileContext) -> dict:
+    config = ctx.config
+    chosen = {id(l) for l in ctx.selected}
+    kernels = kernels_in_ort(model, ctx.outputs)
     entries = []
-    for l in layers:
+    for l in ctx.layers:
         q = id(l) in chosen
         kernel = kernels[l.node.name]
         entries.append({
@@ -192,9 +133,9 @@ def _report(model, layers, outputs, selected, act_scales, config, skipped) -> di
             "in_features": l.in_features, "out_features": l.out_features,
             "quantized": q, "bits": config.bits if q else None,
             "weight_block": config.weight_block if q else None,
-            "act_scale": act_scales.get(l.node.name) if q else None,
+            "act_scale": ctx.act_scales.get(l.node.name) if q else None,
             "kernel": kernel, "on_integer_kernel": kernel in INTEGER_KERNELS,
-            **({"not_lowered": skipped[l.node.name]} if l.node.name in skipped else {}),
+            **({"not_lowered": ctx.not_lowered[l.node.name]} if l.node.name in ctx.not_lowered else {}),
         })
     sel = [e for e in entries if e["quantized"]]
     roles = defaultdict(int)

@@ -23,6 +23,7 @@ from qvla_compiler.core.atomic import save_npz_atomic
 from qvla_compiler.core.errors import QvlaInputError
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
 from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
+from qvla_compiler.runtime.contract import EXECUTE
 from qvla_compiler.runtime.evaluate import OneLineParser, suites_arg
 from qvla_compiler.runtime.policy import OnnxPolicy, run_episode
 
@@ -47,8 +48,6 @@ def record_feeds(policy: OnnxPolicy, suites, per_task: int, seed: int, max_steps
                  progress: bool = True) -> list[dict[str, np.ndarray]]:
     """The feed dict of every chunk of ``per_task`` episodes per task, in rollout order."""
     from tqdm import tqdm
-
-    from qvla_compiler.models import EXECUTE
 
     n_episodes = per_task * sum(len(suite_instructions(s)) for s in suites)
     feeds: list[dict[str, np.ndarray]] = []
@@ -85,11 +84,10 @@ def run(args) -> int:
         raise QvlaInputError(f"--seed must be >= 0, got {args.seed}")
     if args.max_steps is not None and args.max_steps < 1:
         raise QvlaInputError(f"--max-steps must be >= 1, got {args.max_steps}")
+    from qvla_compiler.core import io_contract
+
     out = Path(args.output)
-    if not out.resolve().parent.is_dir():
-        raise QvlaInputError(f"output folder does not exist: {out.parent}")
-    if out.resolve() == Path(args.model).resolve():
-        raise QvlaInputError("the output would overwrite the model")
+    io_contract.check_output_paths({"-o": out}, io_contract.model_files(args.model), create_folders=False)
     policy = OnnxPolicy(args.model, threads=args.threads)
     feeds = record_feeds(policy, suites_arg(args.suite), args.per_task, args.seed, args.max_steps,
                          progress=not args.no_progress)
@@ -101,12 +99,12 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        return run(args)
-    except QvlaInputError as exc:
-        print(f"qvla-calib: error: {exc}", file=sys.stderr)
-        return 2
+    """Exit status: 0; 2 bad input or usage (one line); 1 internal error (one line, --debug for the
+    traceback); 143 / 130 on SIGTERM / SIGINT."""
+    from qvla_compiler.core.cli_guard import parse_args, run_guarded
+
+    args = parse_args(build_parser(), sys.argv[1:] if argv is None else argv)
+    return run_guarded("qvla-calib", lambda: run(args), debug=args.debug)
 
 
 if __name__ == "__main__":

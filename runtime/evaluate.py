@@ -24,17 +24,15 @@ import numpy as np
 
 from qvla_compiler.core.atomic import write_json_atomic
 from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.hashing import file_sha256
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
 from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
-from qvla_compiler.runtime.policy import EpisodeResult, OnnxPolicy, file_sha256, run_episode
+from qvla_compiler.runtime.contract import EXECUTE
+from qvla_compiler.runtime.policy import EpisodeResult, OnnxPolicy, run_episode
 from qvla_compiler.runtime.stats import wilson_interval
 
 
-class OneLineParser(argparse.ArgumentParser):
-    """argparse whose usage errors are one line on stderr (exit 2), like every other bad input."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+from qvla_compiler.core.cli_guard import OneLineParser  # noqa: E402  (moved to core/cli_guard.py; re-exported)
 
 
 def suites_arg(value: str) -> tuple[str, ...]:
@@ -51,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the result JSON here")
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (default 2)")
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
-    p.add_argument("--execute", type=int, default=None, help="actions executed per chunk (default: models.EXECUTE)")
+    p.add_argument("--execute", type=int, default=None, help="actions executed per chunk (default: runtime.contract.EXECUTE)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -67,8 +65,10 @@ def _validate(args) -> None:
         raise QvlaInputError(f"--max-steps must be >= 1, got {args.max_steps}")
     if args.execute is not None and args.execute < 1:
         raise QvlaInputError(f"--execute must be >= 1, got {args.execute}")
-    if args.out and not Path(args.out).resolve().parent.is_dir():
-        raise QvlaInputError(f"output folder does not exist: {Path(args.out).parent}")
+    from qvla_compiler.core import io_contract
+
+    inputs = io_contract.model_files(args.model) + io_contract.model_files(args.reference, "the reference model")
+    io_contract.check_output_paths({"--out": args.out}, inputs, create_folders=False)
 
 
 def _error_summary(errors: list[np.ndarray]) -> dict | None:
@@ -96,8 +96,6 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
              max_steps: int | None = None, execute: int | None = None, progress: bool = True) -> dict:
     """Run the protocol; returns the result dict (without the command-line fields)."""
     from tqdm import tqdm
-
-    from qvla_compiler.models import EXECUTE
 
     execute = EXECUTE if execute is None else execute
     uneven = [s for s in suites if episodes % len(suite_instructions(s))]
@@ -207,14 +205,14 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
+    """Exit status: 0; 2 bad input or usage (one line); 1 internal error (one line, --debug for the
+    traceback); 143 / 130 on SIGTERM / SIGINT."""
+    from qvla_compiler.core.cli_guard import parse_args, run_guarded
+
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    args = parse_args(build_parser(), argv)
     args.argv = argv
-    try:
-        return run(args)
-    except QvlaInputError as exc:
-        print(f"qvla-eval: error: {exc}", file=sys.stderr)
-        return 2
+    return run_guarded("qvla-eval", lambda: run(args), debug=args.debug)
 
 
 if __name__ == "__main__":

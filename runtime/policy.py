@@ -10,7 +10,6 @@ same observations *and* the same noise as the model under test.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -20,17 +19,7 @@ import numpy as np
 import onnxruntime as ort
 
 from qvla_compiler.core.errors import QvlaInputError
-
-ACTION_DIM = 4
-REQUIRED_INPUTS = ("image", "tokens", "state", "noise")
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+from qvla_compiler.runtime.contract import ACTION_DIM, CHUNK, OUTPUT, REQUIRED_INPUTS, policy_inputs
 
 
 def chunk_noise(episode_seed: int, chunk: int, horizon: int, stream: int = 0) -> np.ndarray:
@@ -39,8 +28,40 @@ def chunk_noise(episode_seed: int, chunk: int, horizon: int, stream: int = 0) ->
     return rng.standard_normal((1, horizon, ACTION_DIM)).astype(np.float32)
 
 
+def _fed_inputs() -> dict[str, tuple[str, tuple[int | None, ...]]]:
+    """What the runtime feeds each policy input: its ORT type and the sizes of axes 1.. (None: the
+    policy's own, read from the model); axis 0 is the batch, 1 (runtime/contract.py)."""
+    from qvla_compiler.runtime.envs import IMAGE_SIZE, STATE_DIM  # the observations the feeds come from
+
+    image = ("tensor(float)", (3, IMAGE_SIZE, IMAGE_SIZE))
+    return {"image": image, "wrist": image, "tokens": ("tensor(int64)", (None,)),
+            "state": ("tensor(float)", (STATE_DIM,)), "noise": ("tensor(float)", (None, ACTION_DIM))}
+
+
+def check_input_signature(path: str | os.PathLike, inputs: dict) -> None:
+    """Refuse, in one line, a policy whose declared input dtypes or static sizes cannot take the
+    runtime's feeds (ORT would fail at the first step, with a traceback)."""
+    for name, (dtype, sizes) in _fed_inputs().items():
+        arg = inputs.get(name)
+        if arg is None:
+            continue
+        shape = None if arg.shape is None else list(arg.shape)
+        fed = [1, *sizes]
+        wanted = f"{dtype[7:-1]} [1, {', '.join('*' if d is None else str(d) for d in sizes)}]"
+        declared = f"{arg.type} {shape}"
+        if arg.type != dtype:
+            raise QvlaInputError(f"{path}: policy input {name!r} is declared {declared}; the runtime feeds {wanted}")
+        if shape is not None and len(shape) != len(fed):
+            raise QvlaInputError(f"{path}: policy input {name!r} has rank {len(shape)} ({declared}); the runtime "
+                                 f"feeds {wanted}")
+        for axis, (dim, size) in enumerate(zip(shape or (), fed)):
+            if isinstance(dim, int) and dim > 0 and size is not None and dim != size:
+                raise QvlaInputError(f"{path}: policy input {name!r} has size {dim} on axis {axis} ({declared}); "
+                                     f"the runtime feeds {wanted}")
+
+
 class OnnxPolicy:
-    """An ONNX policy with the qvla I/O contract (see qvla_compiler.models)."""
+    """An ONNX policy with the qvla I/O contract (runtime/contract.py)."""
 
     def __init__(self, path: str | os.PathLike, threads: int | None = None):
         path = Path(path)
@@ -61,8 +82,9 @@ class OnnxPolicy:
         if missing:
             raise QvlaInputError(f"{path} lacks policy input(s) {', '.join(missing)} (has {', '.join(self.inputs)})")
         outputs = [o.name for o in self.session.get_outputs()]
-        if "actions" not in outputs:
-            raise QvlaInputError(f"{path} has no 'actions' output (has {', '.join(outputs)})")
+        if OUTPUT not in outputs:
+            raise QvlaInputError(f"{path} has no {OUTPUT!r} output (has {', '.join(outputs)})")
+        check_input_signature(path, self.inputs)  # dtypes and shapes too, not only names
         self.horizon = self._static_dim("noise", 1)
         tokens = self.inputs["tokens"].shape[1]
         self.max_tokens = tokens if isinstance(tokens, int) else None
@@ -72,13 +94,10 @@ class OnnxPolicy:
         dim = self.inputs[name].shape[axis]
         if isinstance(dim, int) and dim > 0:
             return dim
-        from qvla_compiler.models import CHUNK
         return CHUNK
 
     def feeds(self, obs: dict, instruction: str, noise: np.ndarray) -> dict[str, np.ndarray]:
         """Every model input (batch 1) for one observation, its instruction and the chunk's noise."""
-        from qvla_compiler.models import policy_inputs
-
         kwargs = {"use_wrist": self.use_wrist}
         if self.max_tokens is not None:
             kwargs["max_tokens"] = self.max_tokens
@@ -88,7 +107,7 @@ class OnnxPolicy:
 
     def run(self, feeds: dict[str, np.ndarray]) -> np.ndarray:
         """Actions (B, H, 4) for a feed dict (extra keys are ignored)."""
-        return self.session.run(["actions"], {k: feeds[k] for k in self.inputs})[0]
+        return self.session.run([OUTPUT], {k: feeds[k] for k in self.inputs})[0]
 
     def act_chunk(self, obs: dict, instruction: str, noise: np.ndarray) -> np.ndarray:
         """The (H, 4) action chunk for one observation."""

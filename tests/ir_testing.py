@@ -137,3 +137,18 @@ def linear_layer(model: ir.Model, node_name: str, role: str = "mlp", region: str
     bias = next((i for i in add.inputs if i is not None and i.const_value is not None), None) if add else None
     k, n = node.inputs[1].const_value.shape
     return LinearLayer(node, node.inputs[1], None, False, bias, add, role, region, None, node_name, k, n)
+
+
+def reparameterize(model: ir.Model, layers, selected, buffer, config) -> dict[str, dict]:
+    """The compile's reparameterization passes (residual rotation, smoothing, head rotation) on
+    given layers; returns what each selected linear got (the report's `transforms`)."""
+    from qvla_compiler.compiler import reparameterization_passes
+    from qvla_compiler.ir.context import CompileContext
+    from qvla_compiler.passes.select_linears import SelectLinears
+
+    ctx = CompileContext(config, buffer, layers=list(layers))
+    assert [l.name for l in ctx.selected] == [l.name for l in selected], "selected must be the layout's selection"
+    SelectLinears(ctx)(model)
+    for p in reparameterization_passes(ctx):
+        p(model)
+    return ctx.transforms

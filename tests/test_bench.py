@@ -1,4 +1,5 @@
-"""bench/run.py end to end on a freshly initialised tiny VLA (models/vla.py), plus its accounting.
+"""bench/run.py (its stage_*.py, resume.py, report.py) end to end on a freshly initialised tiny VLA
+(models/vla.py), plus its accounting.
 
 The end-to-end run is the real pipeline at toy size: qvla-export -> qvla-calib -> qvla-compile
 (W4A8) and ORT's int4 quantizer -> interleaved latency -> qvla-eval (2 short episodes of one
@@ -8,10 +9,9 @@ changed.
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -25,17 +25,24 @@ REPO = Path(__file__).resolve().parent.parent
 CONFIGS = "fp32,qv-w4a8,ort-int4"
 
 
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO / "bench" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+def _bench(name: str):
+    """The module bench.<name> (the repository root is on pytest's pythonpath)."""
+    return importlib.import_module(f"bench.{name}")
 
 
 @pytest.fixture(scope="module")
 def run_module():
-    return _load("run")
+    return _bench("run")
+
+
+@pytest.fixture(scope="module")
+def eval_stage():
+    return _bench("stage_eval")
+
+
+@pytest.fixture(scope="module")
+def report_module():
+    return _bench("report")
 
 
 @pytest.fixture(scope="module")
@@ -142,15 +149,15 @@ def test_unknown_config_is_a_usage_error(run_module):
     assert exc.value.code == 2
 
 
-def test_per_step_errors_follow_the_executed_actions(run_module):
+def test_per_step_errors_follow_the_executed_actions(eval_stage):
     # two episodes of 5 and 3 steps, 4 actions executed per chunk: chunks execute 4+1 and 3 actions
     result = {"execute": 4, "episodes": [{"steps": 5}, {"steps": 3}]}
     chunks = [np.full((8, 4), v, dtype=np.float64) for v in (1.0, 2.0, 3.0)]
     refs = [np.zeros((8, 4))] * 3
-    err = run_module.per_step_errors(result, chunks, refs)
+    err = eval_stage.per_step_errors(result, chunks, refs)
     assert err.tolist() == [1, 1, 1, 1, 2, 3, 3, 3]
     with pytest.raises(RuntimeError):
-        run_module.per_step_errors(result, chunks[:2], refs[:2])
+        eval_stage.per_step_errors(result, chunks[:2], refs[:2])
 
 
 def _int4(name, q):
@@ -158,7 +165,7 @@ def _int4(name, q):
 
 
 def test_weight_accounting_counts_int4_scales_and_bias(tmp_path):
-    baselines = _load("baselines")
+    baselines = _bench("baselines")
     k, n = 64, 32
     rng = np.random.default_rng(0)
     q = rng.integers(-8, 8, (k, n)).astype(np.int8)
@@ -184,7 +191,7 @@ def test_weight_accounting_counts_int4_scales_and_bias(tmp_path):
     assert acc["model_bytes"] == whole
 
 
-def test_targets_report_met_missed_and_pending(run_module):
+def test_targets_report_met_missed_and_pending(report_module):
     def cfg(name, avg=None, err=None, lat=None, part=None, secs=None, ms=None):
         return {"name": name, "latency": {t: {"ratio_to_fp32": lat, "median_ms": ms} for t in ("1", "2")} if lat else {},
                 "pooled": {"average_success_rate": avg, "per_step_error": {"mean": err}} if avg is not None else None,
@@ -195,7 +202,7 @@ def test_targets_report_met_missed_and_pending(run_module):
                            cfg("ort-static-w8a8", avg=0.7, err=0.02, lat=2.0, ms=20.0),
                            cfg("duquant-w4a8-all", avg=0.5, err=0.05), cfg("ort-int4", avg=0.78, err=0.009)],
                "calib": None, "scale": None}
-    t = {r["target"].split(" (")[0]: r for r in run_module.targets(summary)}
+    t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
     by_start = lambda s: next(r for k, r in t.items() if k.startswith(s))  # noqa: E731
     assert by_start("qv-w4a8 chunk latency")["met"] is True
     assert by_start("qv-w8a8 chunk latency")["met"] is None
@@ -207,7 +214,8 @@ def test_targets_report_met_missed_and_pending(run_module):
     assert math.isclose(by_start("W4: qv-w4a8 per-step")["measured"][0], 0.01)
 
 
-def test_results_of_an_older_model_are_left_out_as_stale(run_module, bench_run, tiny_checkpoint, tmp_path):
+def test_results_of_an_older_model_are_left_out_as_stale(run_module, report_module, bench_run, tiny_checkpoint,
+                                                         tmp_path):
     import shutil
 
     out, build = bench_run
@@ -217,26 +225,27 @@ def test_results_of_an_older_model_are_left_out_as_stale(run_module, bench_run, 
     comp["inputs_sha256"]["model"] = "0" * 64  # as if compiled from an earlier export
     (copy / "compile" / "qv-w4a8.json").write_text(json.dumps(comp))
     args = run_module.parse_args(_argv(tiny_checkpoint, copy, build) + ["--stages", "report"])
-    summary = run_module.summarize(run_module.Bench(args))
+    summary = report_module.summarize(_bench("context").Bench(args))
     names = {c["name"]: c for c in summary["configs"]}
     assert "qv-w4a8" not in names and names["ort-int4"]["suites"]
     assert "compile/qv-w4a8.json" in summary["stale"] and "eval/qv-w4a8/spatial.json" in summary["stale"]
 
 
-def test_compile_key_follows_the_compiler_source(run_module, tmp_path, monkeypatch):
+def test_compile_key_follows_the_compiler_source(tmp_path, monkeypatch):
     """A compiled model is redone when the compiler's code changes (e.g. a default), not otherwise."""
+    resume = _bench("resume")
     for sub in ("qvla_compiler", "passes", "bench"):
         (tmp_path / sub).mkdir()
     (tmp_path / "qvla_compiler" / "config.py").write_text("ROTATE = True\n")
     (tmp_path / "passes" / "insert_qdq.py").write_text("pass\n")
     (tmp_path / "passes" / "insert_qdq_test.py").write_text("pass\n")
     (tmp_path / "bench" / "baselines.py").write_text("pass\n")
-    monkeypatch.setattr(run_module, "REPO", tmp_path)
-    monkeypatch.setattr(run_module, "BENCH", tmp_path / "bench")
+    monkeypatch.setattr(resume, "REPO", tmp_path)
+    monkeypatch.setattr(resume, "BENCH", tmp_path / "bench")
 
     def digest():
-        run_module.compiler_digest.cache_clear()
-        return run_module.compiler_digest()
+        resume.compiler_digest.cache_clear()
+        return resume.compiler_digest()
 
     try:
         first = digest()
@@ -245,16 +254,35 @@ def test_compile_key_follows_the_compiler_source(run_module, tmp_path, monkeypat
         (tmp_path / "qvla_compiler" / "config.py").write_text("ROTATE = None\n")
         assert digest() != first
     finally:
-        run_module.compiler_digest.cache_clear()  # later tests digest the real sources again
+        resume.compiler_digest.cache_clear()  # later tests digest the real sources again
 
 
-def test_eval_lanes_balance_denoising_steps(run_module):
-    c = run_module.CONFIGS
-    lanes = run_module.eval_lanes([c["fp32"], c["qv-w4a8"], c["fp32-s16"], c["qv-w4a8-s16"], c["qv-w8a8"]], 2)
-    assert [run_module.eval_cost(c[n]) for n in ("fp32", "qv-w4a8", "fp32-s16", "qv-w4a8-s16")] == [4, 8, 16, 32]
-    loads = [sum(map(run_module.eval_cost, lane)) for lane in lanes]
+def test_compile_key_follows_the_compiler_sub_folders(tmp_path, monkeypatch):
+    """The config and the IR helpers live in qvla_compiler/core and qvla_compiler/ir: they count."""
+    resume = _bench("resume")
+    for sub in ("qvla_compiler/core", "passes", "bench"):
+        (tmp_path / sub).mkdir(parents=True)
+    (tmp_path / "qvla_compiler" / "core" / "config.py").write_text("ROTATE = True\n")
+    (tmp_path / "bench" / "baselines.py").write_text("pass\n")
+    monkeypatch.setattr(resume, "REPO", tmp_path)
+    monkeypatch.setattr(resume, "BENCH", tmp_path / "bench")
+    try:
+        resume.compiler_digest.cache_clear()
+        first = resume.compiler_digest()
+        (tmp_path / "qvla_compiler" / "core" / "config.py").write_text("ROTATE = None\n")
+        resume.compiler_digest.cache_clear()
+        assert resume.compiler_digest() != first
+    finally:
+        resume.compiler_digest.cache_clear()
+
+
+def test_eval_lanes_balance_denoising_steps(eval_stage):
+    c = _bench("configs").CONFIGS
+    lanes = eval_stage.eval_lanes([c["fp32"], c["qv-w4a8"], c["fp32-s16"], c["qv-w4a8-s16"], c["qv-w8a8"]], 2)
+    assert [eval_stage.eval_cost(c[n]) for n in ("fp32", "qv-w4a8", "fp32-s16", "qv-w4a8-s16")] == [4, 8, 16, 32]
+    loads = [sum(map(eval_stage.eval_cost, lane)) for lane in lanes]
     assert sorted(loads) == [32, 36] and sum(map(len, lanes)) == 5
-    assert run_module.eval_lanes([c["fp32"]], 2) == [[c["fp32"]]]
+    assert eval_stage.eval_lanes([c["fp32"]], 2) == [[c["fp32"]]]
 
 
 def test_eval_in_two_processes_writes_the_same_results(run_module, bench_run, tiny_checkpoint, tmp_path):
@@ -281,3 +309,45 @@ def test_eval_in_two_processes_writes_the_same_results(run_module, bench_run, ti
         assert two["per_step_error"]["mean"] == pytest.approx(one["per_step_error"]["mean"], rel=1e-6)
         np.testing.assert_array_equal(np.load(tmp_path / "build2" / "eval" / f"{n}.spatial.npy"),
                                       np.load(tmp_path / "build1" / "eval" / f"{n}.spatial.npy"))
+
+
+def test_committed_results_keep_their_commands_and_keys(run_module, monkeypatch):
+    """For every committed result in bench/results/, the stage code builds the very command it
+    records from README's benchmark command, and the resume key of that command and the recorded
+    input hashes is the recorded key: a resumed run counts it as done when its inputs are the same."""
+    from bench import stage_calib, stage_compile, stage_eval, stage_export, stage_latency
+    from bench.configs import CONFIGS
+    from bench.context import Bench
+    from bench.resume import pool_key, read_json, stage_key
+
+    results = REPO / "bench" / "results"
+    monkeypatch.setattr(Path, "mkdir", lambda *a, **k: None)  # README's --out and --build, not created here
+    args = run_module.parse_args(["--episodes", "100", "--suites", "all", "--checkpoint",
+                                  str(REPO / "models" / "checkpoints" / "vla.pt"), "--resume", "--jobs", "2"])
+    b = Bench(args)
+    for steps in (None, 8, 16):
+        e = read_json(results / f"export.s{steps or 'default'}.json")
+        assert e["command"] == stage_export.export_command(b, steps)
+        assert stage_key(e["command"], {"checkpoint": e["checkpoint_sha256"]}) == e["key"]
+    c = read_json(results / "calib.json")
+    assert c["command"] == stage_calib.calib_command(b)
+    assert stage_key(c["command"], {"model": c["model_sha256"]}) == c["key"]
+    for config in CONFIGS.values():
+        if config.kind != "fp32":
+            comp = read_json(results / "compile" / f"{config.name}.json")
+            assert comp["command"] == stage_compile.compile_command(b, config)
+            assert stage_key(comp["command"], comp["inputs_sha256"]) == comp["key"], config.name
+        parts = {s: read_json(results / "eval" / config.name / f"{s}.json") for s in args.suites}
+        for suite, v in parts.items():
+            assert v["command"] == stage_eval.eval_command(b, config, suite)
+            assert stage_key(v["command"], v["inputs_sha256"]) == v["key"], (config.name, suite)
+        assert pool_key(args.suites, parts) == read_json(results / "eval" / config.name / "pooled.json")["key"]
+    bd = read_json(results / "latency_breakdown.json")
+    assert bd["command"] == stage_latency.breakdown_command(bd["rows"])
+    assert stage_key(bd["command"] + ["breakdown", str(bd["reps"])], bd["inputs_sha256"]) == bd["key"]
+    lat = read_json(results / "latency.json")
+    assert lat["command"] == stage_latency.latency_command(CONFIGS, 40, [1, 2])
+    # The committed latency.json was timed before its session config entered the key (2fba24f), so a
+    # resumed run re-times it; one timed since holds the key with it.
+    assert lat["key"] in (stage_key(lat["command"], lat["inputs_sha256"] | stage_latency.LATENCY_SESSION_CONFIG),
+                          stage_key(lat["command"], lat["inputs_sha256"]))

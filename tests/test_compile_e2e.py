@@ -12,8 +12,7 @@ from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.compiler import analyze, compile_model
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.model_io import load_model
-from qvla_compiler.reparameterize import reparameterize
-from ir_testing import run_ort
+from ir_testing import reparameterize, run_ort
 
 INTEGER_ROLES = {("llm", r) for r in ("q", "k", "v", "o", "mlp")} | {("action", "mlp")}
 
@@ -159,3 +158,43 @@ def test_external_data_in_and_out(gr00t_legacy_onnx, tmp_path, monkeypatch, caps
     y = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
     ref = ort.InferenceSession(str(src), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
     assert _rel(y, ref) < 0.02
+
+
+@pytest.mark.parametrize("bits,block", [("w4a16", 0), ("w4a16", 32), ("w8a16", 32)])
+def test_weight_only_schemes_with_a_buffer_compile_on_integer_kernels(gr00t_dynamo_onnx, bits, block):
+    """Weight-only INT4 or blocked weights reach ORT as QDQ first (the ATM/OHB student runs on it):
+    the model must be at opset 21 by then, for both targets (this failed at opset 18 before)."""
+    buf = _buffer(gr00t_dynamo_onnx)
+    for target in ("ort-cpu", "qdq"):
+        result = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits=bits, weight_block=block, target=target))
+        onnx.checker.check_model(ir.serde.serialize_model(result.model))
+        if target == "ort-cpu":
+            assert result.report["census"]["selected"] == result.report["census"]["on_integer_kernel"] > 0
+        ref = run_ort(load_model(gr00t_dynamo_onnx), buf.arrays)[0]
+        assert _rel(run_ort(result.model, buf.arrays, optimize=True)[0], ref) < 0.15
+
+
+def test_compiled_bytes_do_not_depend_on_the_compiling_cpu(gr00t_dynamo_onnx, tmp_path, monkeypatch):
+    """Two build machines, one with VNNI and one without (the CPU probe mocked): the default W8A8
+    compile gives the same bytes; the deployment CPU is the --cpu option, recorded in the report."""
+    import hashlib
+    import json
+
+    from qvla_compiler import cli
+    from qvla_compiler.core import config as config_module
+
+    buf = tmp_path / "buf.npz"
+    np.savez(buf, **tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=4, seed=1))
+    digests = []
+    for saturates in (True, False):
+        monkeypatch.setattr(config_module, "u8s8_saturates", lambda s=saturates: s)
+        out = tmp_path / f"m{saturates}.onnx"
+        report = tmp_path / f"r{saturates}.json"
+        assert cli.main([str(gr00t_dynamo_onnx), "--calib", str(buf), "--bits", "w8a8", "-o", str(out), "--report", str(report)]) == 0
+        digests.append(hashlib.sha256(out.read_bytes()).hexdigest())
+        r = json.loads(report.read_text())["config"]
+        assert (r["cpu"], r["weight_qmax"]) == ("generic", 63)  # any x86 CPU: the U8S8-safe grid
+    assert digests[0] == digests[1]
+    vnni = tmp_path / "vnni.onnx"
+    assert cli.main([str(gr00t_dynamo_onnx), "--calib", str(buf), "--bits", "w8a8", "--cpu", "vnni", "-o", str(vnni)]) == 0
+    assert hashlib.sha256(vnni.read_bytes()).hexdigest() != digests[0]  # full-range weights for a VNNI target

@@ -1,4 +1,4 @@
-"""qvla-demo's build folder is a cache keyed by the checkpoint's digest (qvla_compiler/demo.py).
+"""qvla-demo's build folder is a cache keyed by the checkpoint's digest (models/demo.py).
 
 The export, calibration, compile and evaluation steps are replaced by recorders: this is about
 which steps run when, not about their results (tests/test_model.py, tests/test_runtime.py and
@@ -8,10 +8,10 @@ import json
 
 import pytest
 
-from qvla_compiler import cli, demo
-from qvla_compiler.models import bundle_calib, export
+from qvla_compiler import cli
+from qvla_compiler.core.hashing import file_sha256
+from qvla_compiler.models import bundle_calib, demo, export
 from qvla_compiler.runtime import calibrate, evaluate
-from qvla_compiler.runtime.policy import file_sha256
 
 
 @pytest.fixture

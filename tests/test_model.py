@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from qvla_compiler.models import CHUNK, EXECUTE, policy_inputs
 from qvla_compiler.models import export as vla_export
-from qvla_compiler.models.tokenizer import PAD_ID, UNK_ID, Tokenizer, default_tokenizer, words
 from qvla_compiler.models.vla import VLA, VLAConfig, load_checkpoint, save_checkpoint
+from qvla_compiler.runtime.contract import CHUNK, EXECUTE, policy_inputs
+from qvla_compiler.runtime.tokenizer import PAD_ID, UNK_ID, Tokenizer, default_tokenizer, words
 
 ort = pytest.importorskip("onnxruntime")
 
@@ -262,7 +262,7 @@ def test_bundled_checkpoint_export_matches_pytorch_and_fits_the_bundled_buffer(t
 
     from qvla_compiler import load_calibration_buffer
     from qvla_compiler.models import bundle_calib
-    from qvla_compiler.runtime.policy import file_sha256
+    from qvla_compiler.core.hashing import file_sha256
 
     model = load_checkpoint(BUNDLED)
     path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=True)

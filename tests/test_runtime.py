@@ -9,9 +9,10 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from qvla_compiler.core.calib_buffer import load_calibration_buffer
+from qvla_compiler.core.hashing import file_sha256
 from qvla_compiler.runtime import calibrate, evaluate
 from qvla_compiler.runtime.envs import STATE_DIM
-from qvla_compiler.runtime.policy import OnnxPolicy, chunk_noise, file_sha256
+from qvla_compiler.runtime.policy import OnnxPolicy, chunk_noise
 from qvla_compiler.runtime.stats import wilson_interval
 
 H = 8

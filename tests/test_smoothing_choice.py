@@ -1,10 +1,11 @@
-"""Held-out choice of a head rotation (qvla_compiler/smoothing_choice.py: choose_rotation)."""
+"""Held-out choice of a head rotation (passes/rotate_head_channels.py: choose_rotation)."""
 
 import numpy as np
 
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.passes.rotate_head_channels import block_diagonal_rotation
-from qvla_compiler.smoothing_choice import ChannelStats, choose_rotation
+from qvla_compiler.core.heldout import ChannelStats
+from qvla_compiler.passes.rotate_head_channels import choose_rotation
 
 W4A8 = QuantConfig(bits="w4a8", reduce_range=False)
 W8A8 = QuantConfig(bits="w8a8", reduce_range=False)  # weight error small enough for the activation range to matter; machine-independent

@@ -18,6 +18,7 @@ import numpy as np
 import onnx_ir as ir
 
 from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.io_contract import check_buffer_fits, check_buffer_parts
 
 
 class CalibrationBuffer:
@@ -50,8 +51,10 @@ def load_calibration_buffer(path: str | os.PathLike, model: ir.Model) -> Calibra
     for f, p in zip(files, parts):
         if set(p) != keys:
             raise QvlaInputError(f"calibration file {f} has keys {sorted(p)}, expected {sorted(keys)}")
+    check_buffer_parts(files, parts)  # before np.concatenate, which fails on 0-d or disagreeing arrays
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in sorted(keys)}
     _validate(arrays, model, path)
+    check_buffer_fits(arrays, model, path)  # shared symbolic dims, Gather index ranges
     fixed = fixed_batch(model)
     samples = next(iter(arrays.values())).shape[0]
     if fixed is not None and samples % fixed:

@@ -19,6 +19,10 @@ LAYOUTS = ("llm+dit-mlp", "llm", "dit-mlp", "all")
 TARGETS = ("ort-cpu", "qdq")
 WEIGHT_BLOCKS = (0, 32, 64, 128)
 ROTATE_BLOCKS = (16, 32, 64, 128)  # Hadamard block sizes (a power of two dividing the head dim)
+# The CPU the compiled model is for. Only x86 CPUs with an int8 dot product (AVX512-VNNI, AVX-VNNI,
+# AMX-INT8) or ARM run ORT's U8S8 GEMM without int16 saturation; "generic" is any x86 CPU.
+CPUS = ("generic", "avx2", "avx512", "vnni", "amx", "arm")
+_SATURATING_CPUS = {"generic", "avx2", "avx512"}
 ATTENTION_ROLES = ("q", "k", "v", "o")
 
 # (region, role) pairs each layout quantizes. Roles "other" (embeddings, input/output projections,
@@ -33,7 +37,8 @@ _LAYOUT_SELECTION["llm+dit-mlp"] = _LAYOUT_SELECTION["llm"] | _LAYOUT_SELECTION[
 
 @functools.cache
 def u8s8_saturates() -> bool:
-    """Whether this CPU is x86 without VNNI/AMX-INT8, where ORT's U8S8 GEMM saturates int16 pairs."""
+    """Whether *this* CPU is x86 without VNNI/AMX-INT8, where ORT's U8S8 GEMM saturates int16 pairs
+    (benchmarks record it; a compile never reads it: its output depends on `cpu`, not on the host)."""
     machine = platform.machine().lower()
     if machine not in ("x86_64", "amd64", "i686", "x86"):
         return False
@@ -44,38 +49,53 @@ def u8s8_saturates() -> bool:
     return not {"avx512_vnni", "avx_vnni", "amx_int8"} & set(flags)
 
 
+def option(default, help: str, **argparse_kwargs):
+    """A QuantConfig field that qvla-compile exposes as --field-name (qvla_compiler.cli builds the
+    option from the field: its type, default, `help` and any `choices` / `metavar`)."""
+    return dataclasses.field(default=default, metadata={"help": help, **argparse_kwargs})
+
+
 @dataclasses.dataclass(frozen=True)
 class QuantConfig:
-    bits: str = "w4a8"
-    layout: str = "llm+dit-mlp"
-    weight_block: int = 0  # 0 = one scale per output channel, else blocks of this many along K
-    target: str = "ort-cpu"
-    act_percentile: float = 99.9  # clip activations at this percentile of |x| on the buffer
-    # Weight scale = maxabs / qmax / d, the d with least MSE wins (the official code's grid).
+    bits: str = option("w4a8", "weight / activation bits; A16 = weight-only", choices=BITS)
+    layout: str = option("llm+dit-mlp", "which linears are quantized, by (region, role)", choices=LAYOUTS)
+    weight_block: int = option(0, "0 = one scale per output channel, else blocks of this many along K",
+                               choices=WEIGHT_BLOCKS)
+    target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
+                         "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
+    act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer")
+    # Weight scale = maxabs / qmax / d, the d with least MSE wins (the official code's grid). Not an option.
     clip_divisors: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
-    per_step_scales: bool = False
-    smooth: float = 0.5  # SmoothQuant migration strength a; 0 = off
+    per_step_scales: bool = option(False, "one static activation scale per denoising step instead of one per layer")
+    smooth: float = option(0.5, "SmoothQuant migration strength (0 = off)", metavar="ALPHA")
     # Choose alpha per layer in {0, a/4, a/2, 3a/4, a} by two-fold held-out error on the buffer
     # (passes/smooth_linear_inputs.py); False = plain SmoothQuant at alpha = a everywhere.
-    smooth_heldout: bool = True
+    smooth_heldout: bool = option(True, "choose each layer's smoothing strength in [0, ALPHA] by a held-out split of "
+                                  "the buffer (--no-smooth-heldout: plain SmoothQuant at ALPHA everywhere)")
     # Block-diagonal rotation of O-projection inputs, folded into V and W_o. None = by weight bits:
     # on for 8-bit weights, off for 4-bit ones, where the rotated weights fit the int4 grid worse
     # (README, reparameterization ablation: higher held-out error on two policies, and on the
     # earlier one a higher closed-loop action error).
-    rotate: bool | None = None
-    rotate_block: int = 64
+    rotate: bool | None = option(None, "rotate O-projection inputs (folded into V and W_o; default: for 8-bit weights only)")
+    rotate_block: int = option(64, "rotation block size (a power of two dividing the head size)", choices=ROTATE_BLOCKS)
     # Keep each head rotation only where it lowers the two-fold held-out layer error (O, plus V where
-    # quantized; qvla_compiler/smoothing_choice.py). Off by default until measured end to end
+    # quantized; passes/rotate_head_channels.py). Off by default until measured end to end
     # (README, reparameterization ablation).
-    rotate_heldout: bool = False
-    rotate_residual: bool = False  # QuaRot rotation of the backbone's residual stream (exact; off: see README)
-    atm: bool = True  # attention temperature matching on the action head's heads
-    ohb: bool = True  # output head balancing on the action head's O projections
-    calib_batch: int = 8
+    rotate_heldout: bool = option(False, "keep each head rotation only where it lowers a held-out split's layer error "
+                                  "(default off: keep every rotation --rotate makes)")
+    rotate_residual: bool = option(False, "QuaRot rotation of the backbone's residual stream (folded into every "
+                                   "linear around it)")
+    atm: bool = option(True, "attention temperature matching on the action head's heads")
+    ohb: bool = option(True, "output head balancing on the action head's O projections")
+    calib_batch: int = option(8, "samples per ORT run during calibration (memory grows with it)")
     # 7-bit int8 weights (|q| <= 63) for ORT's U8S8 integer GEMM: on x86 CPUs without VNNI it sums
     # pairs of u8 x s8 products in int16 with saturation (255 * 127 * 2 > 32767), which distorts
-    # W8A8 outputs; 255 * 63 * 2 fits. None = decide from the compiling CPU (reduce without VNNI).
-    reduce_range: bool | None = None
+    # W8A8 outputs; 255 * 63 * 2 fits. None = decide from `cpu` (reduce unless it has VNNI/AMX or is ARM).
+    reduce_range: bool | None = option(None, "7-bit int8 weights for ORT's U8S8 GEMM (default: from --cpu: on unless "
+                                       "the target CPU has VNNI/AMX-INT8 or is ARM, where full-range weights fit)")
+    # The deployment CPU, never the compiling machine's: the same command gives the same bytes anywhere.
+    cpu: str = option("generic", "the CPU the model will run on (generic = any x86 CPU, the safe default; "
+                      "vnni/amx/arm allow full-range int8 weights)", choices=CPUS)
 
     def __post_init__(self):
         for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS)):
@@ -93,13 +113,15 @@ class QuantConfig:
             raise QvlaInputError(f"smooth must be in [0, 1], got {self.smooth}")
         if self.rotate_block not in ROTATE_BLOCKS:
             raise QvlaInputError(f"rotate_block must be one of {', '.join(map(str, ROTATE_BLOCKS))}, got {self.rotate_block}")
+        if self.cpu not in CPUS:
+            raise QvlaInputError(f"cpu must be one of {', '.join(CPUS)}, got {self.cpu!r}")
         if self.calib_batch < 1:
             raise QvlaInputError("calib_batch must be >= 1")
 
     @property
     def weight_qmax(self) -> int | None:
         """The weight grid's limit when narrower than the bits' own (None: the full range)."""
-        reduce = u8s8_saturates() if self.reduce_range is None else self.reduce_range
+        reduce = self.cpu in _SATURATING_CPUS if self.reduce_range is None else self.reduce_range
         return 63 if reduce and self.weight_bits == 8 and self.target == "ort-cpu" else None
 
     @property

@@ -128,6 +128,13 @@ class _WeightFolder:
                                                   old.shape, name=old.name, doc_string=old.doc_string,
                                                   metadata_props=dict(old.metadata_props))
 
+    def remove(self) -> None:
+        """Delete the folder now, not only at exit (a command stopped by SIGTERM/SIGINT); the next
+        session makes a new one. Tensors still reading from it can no longer be read."""
+        if self._path is not None:
+            _remove(self._path, self._pid)
+        self._path, self._pid, self.files = None, None, weakref.WeakSet()
+
     def file_bytes(self) -> int:
         total = 0
         for file in list(self.files) if self._pid == os.getpid() else ():
@@ -181,6 +188,11 @@ def _remove(path: str, pid: int) -> None:
 
 
 _weights = _WeightFolder()
+
+
+def remove_weight_folder() -> None:
+    """Delete this process's private folder of weight files now (qvla_compiler.core.cli_guard)."""
+    _weights.remove()
 
 
 def weight_file_bytes() -> int:

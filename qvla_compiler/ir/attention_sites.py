@@ -13,14 +13,15 @@ further group axes) of a (B, H, ..., Tq, Tk) logit tensor.
 from __future__ import annotations
 
 import dataclasses
-from collections import defaultdict, deque
+from collections import defaultdict
 
 import numpy as np
 import onnx_ir as ir
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
-from qvla_compiler.ir.linear import LinearLayer, weight_key
 from qvla_compiler.core.probes import run_with_probes
+from qvla_compiler.ir import graph as g
+from qvla_compiler.ir.linear import LinearLayer, weight_key
 
 _MASKED = -1e4
 _MAX_HOPS = 24
@@ -28,18 +29,9 @@ _MAX_HOPS = 24
 
 def softmax_reached_from(value: ir.Value) -> ir.Node | None:
     """The first Softmax downstream of `value` (breadth first, a bounded number of hops)."""
-    seen, queue = set(), deque([(value, 0)])
-    while queue:
-        v, hops = queue.popleft()
-        for use in v.uses():
-            node = use.node
-            if node.op_type == "Softmax":
-                return node
-            if id(node) in seen or hops >= _MAX_HOPS:
-                continue
-            seen.add(id(node))
-            queue.extend((o, hops + 1) for o in node.outputs)
-    return None
+    walk = g.walk_forward([value], through=lambda node: True, stop=lambda node: node.op_type == "Softmax",
+                          max_depth=_MAX_HOPS)
+    return walk.hits[0] if walk.hits else None
 
 
 @dataclasses.dataclass

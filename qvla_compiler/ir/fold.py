@@ -10,8 +10,10 @@ from __future__ import annotations
 import numpy as np
 import onnx_ir as ir
 
+from qvla_compiler.ir import graph as g
 
-def _scaled(value: ir.Value, factor: np.ndarray) -> None:
+
+def scale_constant(value: ir.Value, factor: np.ndarray) -> None:
     arr = value.const_value.numpy()
     value.const_value = ir.tensor((arr * factor).astype(arr.dtype), name=value.name)
 
@@ -22,28 +24,27 @@ def scale_output_channels(node: ir.Node, bias: ir.Value | None, factor: np.ndarr
     value, transposed, dq = _weight_source(node)
     if dq is not None:  # scale the column's dequantize scale(s): the integer weight is untouched
         scale = dq.inputs[1]
-        _scaled(scale, factor if scale.const_value.numpy().ndim == 1 else factor[None, :])
+        scale_constant(scale, factor if scale.const_value.numpy().ndim == 1 else factor[None, :])
     else:
-        _scaled(value, factor[:, None] if transposed else factor[None, :])
+        scale_constant(value, factor[:, None] if transposed else factor[None, :])
     if bias is not None:
-        _scaled(bias, factor)
+        scale_constant(bias, factor)
 
 
 def _weight_source(node: ir.Node) -> tuple[ir.Value, bool, ir.Node | None]:
-    """Walk the weight operand back through Identity / one Transpose: (value, stored (N, K)?, DQ node)."""
-    value = node.inputs[1]
+    """(value, stored (N, K)?, DQ node): the float constant the weight operand traces back to
+    (graph.trace_weight), or, once quantized, the DequantizeLinear behind Identity / Transpose."""
     transposed = bool(node.op_type == "Gemm" and node.attributes.get_int("transB", 0))
-    while value.const_value is None and value.producer() is not None:
-        producer = value.producer()
-        if producer.op_type == "DequantizeLinear":
-            return value, transposed, producer
-        if producer.op_type not in ("Identity", "Transpose"):
-            break
+    src = g.trace_weight(node.inputs[1])
+    if src is not None and src.constant.const_value is not None:
+        return src.constant, transposed ^ (src.transpose is not None), None
+    value = node.inputs[1]
+    while (producer := value.producer()) is not None and producer.op_type in ("Identity", "Transpose"):
         transposed ^= producer.op_type == "Transpose"
         value = producer.inputs[0]
-    if value.const_value is None:
-        raise ValueError(f"the weight of {node.name} is not a constant")
-    return value, transposed, None
+    if producer is not None and producer.op_type == "DequantizeLinear":
+        return value, transposed, producer
+    raise ValueError(f"the weight of {node.name} is not a constant")
 
 
 def _weight_value(node: ir.Node) -> tuple[ir.Value, bool]:
@@ -58,7 +59,7 @@ def scale_input_channels(node: ir.Node, factor: np.ndarray) -> None:
     """Multiply input channel (row) j of the float weight by factor[j]: W' = diag(f) W."""
     value, transposed = _weight_value(node)
     factor = np.asarray(factor, np.float32)
-    _scaled(value, factor[None, :] if transposed else factor[:, None])
+    scale_constant(value, factor[None, :] if transposed else factor[:, None])
 
 
 def _mapped(value: ir.Value, fn) -> None:

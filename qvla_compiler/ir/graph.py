@@ -20,10 +20,8 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import onnx_ir as ir
 
-# Ops whose output carries only the input's shape, never its contents.
-SHAPE_ONLY_OPS = frozenset({"Shape", "Size"})
-# Ops a weight may pass through between its constant and the MatMul/Gemm that reads it.
-WEIGHT_PASS_OPS = frozenset({"Identity", "Cast", "CastLike"})
+from qvla_compiler.ir.ops import SHAPE_ONLY_OPS, WEIGHT_PASS_OPS
+
 
 # Ops whose inputs after the first are shapes, axes, indices or bounds, not data.
 _FIRST_INPUT_DATA_OPS = frozenset({"CastLike", "Reshape", "Expand", "Tile", "Slice", "Split", "Unsqueeze", "Squeeze", "Pad",
@@ -82,6 +80,12 @@ def constant_tensor(value: ir.Value | None) -> ir.TensorProtocol | None:
 
 def is_constant(value: ir.Value | None) -> bool:
     return constant_tensor(value) is not None
+
+
+def is_initializer_constant(value: ir.Value | None) -> bool:
+    """A constant stored as an initializer (not a Constant node's output), so a fold can rewrite
+    its tensor in place."""
+    return is_constant(value) and value.producer() is None
 
 
 def is_scalar_constant(value: ir.Value | None) -> bool:

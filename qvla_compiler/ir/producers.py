@@ -19,9 +19,9 @@ import dataclasses
 
 import onnx_ir as ir
 
+from qvla_compiler.ir import ops
 from qvla_compiler.ir.linear import LinearLayer
 
-_SHAPE_OPS = {"Reshape", "Transpose", "Squeeze", "Unsqueeze", "Identity"}
 
 
 @dataclasses.dataclass
@@ -45,7 +45,7 @@ def _through_shape_ops(value: ir.Value) -> ir.Value | None:
     (a fold upstream would then change that other consumer too, e.g. pi0's prefix V read by the
     action expert)."""
     node = value.producer()
-    while node is not None and node.op_type in _SHAPE_OPS:
+    while node is not None and node.op_type in ops.LAYOUT_OPS:
         value = node.inputs[0]
         if len(data_uses(value)) != 1:
             return None

@@ -1,8 +1,8 @@
 """Word-level tokenizer for task instructions.
 
-The vocabulary (models/vocab.txt, one word per line, line number = id) starts with the two
-special tokens ``<pad>`` (id 0, fills the fixed-length token row) and ``<unk>`` (id 1, any word
-not in the vocabulary). Text is normalised by lower-casing and splitting on every character that
+The vocabulary (runtime/vocab.txt, one word per line, line number = id; part of the policy I/O
+contract, runtime/contract.py) starts with the two special tokens ``<pad>`` (id 0, fills the
+fixed-length token row) and ``<unk>`` (id 1, any word not in the vocabulary). Text is normalised by lower-casing and splitting on every character that
 is not a letter or digit, so "Put the red cube, then stop." -> ["put", "the", "red", "cube", "then", "stop"].
 """
 
@@ -70,7 +70,7 @@ _DEFAULT: Tokenizer | None = None
 
 
 def default_tokenizer() -> Tokenizer:
-    """The tokenizer over the shipped models/vocab.txt (loaded once)."""
+    """The tokenizer over the shipped runtime/vocab.txt (loaded once)."""
     global _DEFAULT
     if _DEFAULT is None:
         _DEFAULT = Tokenizer.load()

@@ -40,8 +40,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from qvla_compiler import cli
     from qvla_compiler.core.atomic import write_text_atomic
+    from qvla_compiler.core.hashing import file_sha256
     from qvla_compiler.models import bundle_calib, export
-    from qvla_compiler.runtime.policy import file_sha256
     from qvla_compiler.runtime import calibrate, evaluate
 
     build = Path(args.build)

@@ -1,0 +1,44 @@
+"""The benchmark's configurations: every row of RESULTS.md, on the same seeds and buffer."""
+
+from __future__ import annotations
+
+import dataclasses
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    name: str
+    label: str
+    kind: str  # "fp32" | "qvla" | "ort-static" | "ort-int4"
+    args: tuple[str, ...] = ()
+    steps: int | None = None  # denoising steps of the export; None = the checkpoint's own
+    weight_bits: int | None = None
+    group: str = ""
+
+
+SQ = ("--bits", "w8a8", "--no-rotate", "--no-atm", "--no-ohb", "--smooth", "0.5", "--no-smooth-heldout")
+CONFIGS = {c.name: c for c in [
+    Config("fp32", "FP32 (teacher)", "fp32", group="reference"),
+    Config("qv-w4a8", "QuantVLA W4A8 llm+dit-mlp (default)", "qvla", (), weight_bits=4, group="quantvla"),
+    Config("ort-static-w8a8", "ORT quantize_static W8A8 (QDQ, per-channel, all MatMuls)", "ort-static",
+           weight_bits=8, group="baseline"),
+    Config("ort-int4", "ORT MatMulNBits int4 weight-only (block 128, acc 4)", "ort-int4", weight_bits=4,
+           group="baseline"),
+    Config("duquant-w4a8-all", "DuQuant-style W4A8 all (DiT attention too)", "qvla",
+           ("--layout", "all", "--no-atm", "--no-ohb"), weight_bits=4, group="baseline"),
+    Config("sq-w8a8-llm", "SmoothQuant W8A8 llm", "qvla", (*SQ, "--layout", "llm"), weight_bits=8, group="baseline"),
+    Config("sq-w8a8", "SmoothQuant W8A8 llm+dit-mlp", "qvla", (*SQ, "--layout", "llm+dit-mlp"), weight_bits=8,
+           group="baseline"),
+    Config("qv-w4a8-llm", "QuantVLA W4A8 llm", "qvla", ("--layout", "llm"), weight_bits=4, group="quantvla"),
+    Config("qv-w4a4", "QuantVLA W4A4 llm+dit-mlp", "qvla", ("--bits", "w4a4"), weight_bits=4, group="quantvla"),
+    Config("qv-w8a8", "QuantVLA W8A8 llm+dit-mlp", "qvla", ("--bits", "w8a8"), weight_bits=8, group="quantvla"),
+    Config("qv-w4a8-no-atm", "default, no ATM", "qvla", ("--no-atm",), weight_bits=4, group="ablation"),
+    Config("qv-w4a8-no-ohb", "default, no OHB", "qvla", ("--no-ohb",), weight_bits=4, group="ablation"),
+    Config("qv-w4a8-rotate", "default + head rotation", "qvla", ("--rotate",), weight_bits=4, group="ablation"),
+    Config("qv-w4a8-per-step", "default, per-step scales", "qvla", ("--per-step-scales",), weight_bits=4,
+           group="ablation"),
+    Config("fp32-s8", "FP32, 8 steps", "fp32", steps=8, group="steps"),
+    Config("qv-w4a8-s8", "QuantVLA W4A8 default, 8 steps", "qvla", (), steps=8, weight_bits=4, group="steps"),
+    Config("fp32-s16", "FP32, 16 steps", "fp32", steps=16, group="steps"),
+    Config("qv-w4a8-s16", "QuantVLA W4A8 default, 16 steps", "qvla", (), steps=16, weight_bits=4, group="steps"),
+]}

@@ -1,0 +1,152 @@
+"""pi0 / pi0.5 (PaliGemma + Gemma expert): LeRobot's model built offline, its denoise step and its
+sampling loop as nn.Modules, and random inputs for each."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bench.real_graphs.common import Scale, patched, randomize_norms
+from bench.real_graphs.offline_stubs import prepare_offline_imports
+from bench.real_graphs.openpi_gemma import install_openpi_gemma
+
+
+def build_pi(kind: str, scale: Scale, seed: int = 0):
+    """LeRobot's PI0Pytorch / PI05Pytorch from config objects, random weights, float32, eval."""
+    import torch
+
+    prepare_offline_imports()
+    install_openpi_gemma()
+    if kind == "pi0":
+        from lerobot.policies.pi0 import modeling_pi0 as mod
+        from lerobot.policies.pi0.configuration_pi0 import PI0Config as Config
+        core = mod.PI0Pytorch
+    else:
+        from lerobot.policies.pi05 import modeling_pi05 as mod
+        from lerobot.policies.pi05.configuration_pi05 import PI05Config as Config
+        core = mod.PI05Pytorch
+    kwargs = {"dtype": "float32", "device": "cpu"}
+    if scale.image_size:
+        kwargs["image_resolution"] = (scale.image_size, scale.image_size)
+    if scale.chunk:
+        kwargs.update(chunk_size=scale.chunk, n_action_steps=scale.chunk)
+    if scale.steps:
+        kwargs["num_inference_steps"] = scale.steps
+    config = Config(**kwargs)
+    real_gemma_config, real_mapping = mod.get_gemma_config, mod.CONFIG_MAPPING
+
+    def gemma_config(variant):
+        c = real_gemma_config(variant)
+        depth = scale.llm_layers if variant == config.paligemma_variant else scale.expert_layers
+        if variant == config.paligemma_variant == config.action_expert_variant:
+            raise ValueError("LLM and expert share a variant: depths cannot be told apart")
+        if depth is not None:
+            c.depth = depth
+        return c
+
+    class Mapping:  # CONFIG_MAPPING with the bench's vocabulary and vision depth
+        def __getitem__(self, key):
+            maker = real_mapping[key]
+
+            def make(*args, **kw):
+                cfg = maker(*args, **kw)
+                text = getattr(cfg, "text_config", cfg)
+                text.qvla_vocab_size = scale.vocab
+                if scale.vision_layers is not None and hasattr(cfg, "vision_config"):
+                    cfg.vision_config.num_hidden_layers = scale.vision_layers
+                return cfg
+            return make
+
+    torch.manual_seed(seed)
+    with patched(mod, "get_gemma_config", gemma_config), patched(mod, "CONFIG_MAPPING", Mapping()):
+        model = core(config)
+    return randomize_norms(model.float().eval(), seed)
+
+
+class PiDenoiseStep:
+    """nn.Module factory: one denoise step of pi0/pi0.5 given the prefix K/V of every layer.
+    Inputs: [state (pi0 only)], x_t, timestep, prefix_pad_mask, past_k_0, past_v_0, ..."""
+
+    @staticmethod
+    def make(model, kind: str):
+        from torch import nn
+
+        class DenoiseStep(nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.model = model
+
+            def forward(self, *args):
+                if kind == "pi0":
+                    state, x_t, timestep, prefix_pad_mask, *kv = args
+                else:
+                    x_t, timestep, prefix_pad_mask, *kv = args
+                cache = [(kv[2 * i], kv[2 * i + 1]) for i in range(len(kv) // 2)]
+                common = dict(prefix_pad_masks=prefix_pad_mask, past_key_values=cache, x_t=x_t, timestep=timestep)
+                if kind == "pi0":
+                    return self.model.denoise_step(state=state, **common)
+                return self.model.denoise_step(**common)
+
+        return DenoiseStep().eval()
+
+
+def pi_denoise_inputs(model, kind: str, scale: Scale, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    cfg = model.config
+    expert = model.paligemma_with_expert.gemma_expert.config
+    image_tokens = (cfg.image_resolution[0] // 14) ** 2
+    prefix = scale.cameras * image_tokens + scale.lang_tokens
+    rng = np.random.default_rng(seed)
+    inputs = {}
+    if kind == "pi0":
+        inputs["state"] = rng.standard_normal((batch, cfg.max_state_dim), dtype=np.float32)
+    inputs["x_t"] = rng.standard_normal((batch, cfg.chunk_size, cfg.max_action_dim), dtype=np.float32)
+    inputs["timestep"] = rng.uniform(0.05, 1.0, batch).astype(np.float32)
+    mask = np.ones((batch, prefix), dtype=bool)
+    mask[:, prefix - max(1, scale.lang_tokens // 4):] = False  # padded language tail
+    inputs["prefix_pad_mask"] = mask
+    for i in range(expert.num_hidden_layers):
+        for name in ("k", "v"):
+            inputs[f"past_{name}_{i}"] = rng.standard_normal(
+                (batch, expert.num_key_value_heads, prefix, expert.head_dim), dtype=np.float32)
+    return inputs
+
+
+class PiSampleLoop:
+    """nn.Module factory: LeRobot's sample_actions (prefix pass, then every Euler step unrolled).
+    Inputs: image_0..image_{C-1}, image_masks (B, C) bool, lang_tokens, lang_masks, [state], noise."""
+
+    @staticmethod
+    def make(model, kind: str, cameras: int):
+        from torch import nn
+
+        class SampleLoop(nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.model = model
+
+            def forward(self, *args):
+                images, (image_masks, lang_tokens, lang_masks, *rest) = list(args[:cameras]), args[cameras:]
+                masks = [image_masks[:, i] for i in range(cameras)]
+                if kind == "pi0":
+                    state, noise = rest
+                    return self.model.sample_actions(images, masks, lang_tokens, lang_masks, state, noise=noise)
+                (noise,) = rest
+                return self.model.sample_actions(images, masks, lang_tokens, lang_masks, noise=noise)
+
+        return SampleLoop().eval()
+
+
+def pi_loop_inputs(model, kind: str, scale: Scale, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
+    cfg = model.config
+    rng = np.random.default_rng(seed)
+    res = cfg.image_resolution[0]
+    inputs = {f"image_{i}": rng.uniform(-1, 1, (batch, 3, res, res)).astype(np.float32) for i in range(scale.cameras)}
+    inputs["image_masks"] = np.ones((batch, scale.cameras), dtype=bool)
+    inputs["lang_tokens"] = rng.integers(0, scale.vocab, (batch, scale.lang_tokens), dtype=np.int64)
+    lang_masks = np.ones((batch, scale.lang_tokens), dtype=bool)
+    lang_masks[:, scale.lang_tokens - max(1, scale.lang_tokens // 4):] = False
+    inputs["lang_masks"] = lang_masks
+    if kind == "pi0":
+        inputs["state"] = rng.standard_normal((batch, cfg.max_state_dim), dtype=np.float32)
+    inputs["noise"] = rng.standard_normal((batch, cfg.chunk_size, cfg.max_action_dim), dtype=np.float32)
+    return inputs
+

@@ -1,0 +1,365 @@
+"""summary.json and RESULTS.md, read back from the (current) stage JSONs under --out.
+
+summarize()  every number the table, the targets and the plots need (summary.json)
+targets()    the issue's performance targets, each with its measured number
+markdown()   RESULTS.md: closed loop, deployment, targets, latency breakdown, scale, commands
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from bench.configs import CONFIGS
+from bench.resume import pool_key, read_json
+
+# ------------------------------------------------------------------------------------------------
+# summary.json
+
+
+def _latency_rows(out: Path) -> tuple[dict, dict | None]:
+    lat = read_json(out / "latency.json")
+    rows = {}
+    for r in (lat or {}).get("rows", []):
+        rows.setdefault(r["config"], {})[str(r["threads"])] = r
+    return rows, lat
+
+
+def current_chain(out: Path) -> tuple[dict, dict]:
+    """sha256 of each config's current model, following export -> calib -> compile; and the exports'.
+
+    A compile result counts only if its inputs are the current export and buffer, so results left
+    over from an earlier checkpoint (a resumed run redoes them one by one) never mix into the table.
+    """
+    exports = {}
+    for path in out.glob("export.s*.json"):
+        e = read_json(path)
+        if e:
+            exports[None if path.stem == "export.sdefault" else int(path.stem.split(".s")[1])] = e["model_sha256"]
+    calib = (read_json(out / "calib.json") or {}).get("buffer_sha256")
+    models = {}
+    for name, c in CONFIGS.items():
+        src = exports.get(c.steps)
+        if c.kind == "fp32":
+            models[name] = src
+            continue
+        comp = read_json(out / "compile" / f"{name}.json")
+        if comp and comp.get("ok") and comp["inputs_sha256"].get("model") == src and \
+                comp["inputs_sha256"].get("calib", calib) == calib:
+            models[name] = comp["output_sha256"]
+    return models, exports
+
+
+def _compile_entry(out: Path, c, models: dict, stale: list) -> dict | None:
+    """A config's build: its compile JSON if current (else listed as stale), its export for FP32."""
+    comp = read_json(out / "compile" / f"{c.name}.json")
+    if c.kind == "fp32":
+        exp = read_json(out / f"export.s{c.steps or 'default'}.json")
+        return None if exp is None else {"ok": True, "command": exp["command"], "seconds": exp["seconds"],
+                                         "bytes": {"model_bytes": exp.get("model_bytes")}}
+    if comp is not None and comp.get("ok") and c.name not in models:
+        stale.append(f"compile/{c.name}.json")
+        return None
+    return comp
+
+
+def _suite_entries(b, c, sha, ref_sha, stale: list) -> dict:
+    """A config's suite results made by its current model against its current reference."""
+    suites = {}
+    for s in b.args.suites:
+        v = read_json(b.out / "eval" / c.name / f"{s}.json")
+        if v is None:
+            continue
+        if sha is None or v["inputs_sha256"].get("model") != sha or v["inputs_sha256"].get("reference") != ref_sha:
+            stale.append(f"eval/{c.name}/{s}.json")
+            continue
+        suites[s] = v
+    return suites
+
+
+def _pooled_entry(b, c, suites: dict) -> dict | None:
+    """The pooled result, if it pools exactly these suite results."""
+    pooled = read_json(b.out / "eval" / c.name / "pooled.json")
+    if pooled and (set(pooled.get("suites", [])) != set(suites) or set(suites) != set(b.args.suites) or
+                   pooled["key"] != pool_key(b.args.suites, suites)):
+        return None
+    return pooled
+
+
+def summarize(b) -> dict:
+    """Everything the table, the targets and the plots need, read back from the (current) stage JSONs."""
+    out = b.out
+    models, exports = current_chain(out)
+    lat_rows, lat = _latency_rows(out)
+    lat_inputs = (lat or {}).get("inputs_sha256", {})
+    configs, stale = [], []
+    for c in CONFIGS.values():
+        comp = _compile_entry(out, c, models, stale)
+        sha = models.get(c.name)
+        ref = b.reference_of(c)
+        ref_sha = None if ref is None else exports.get(None if c.kind == "fp32" else c.steps)
+        suites = _suite_entries(b, c, sha, ref_sha, stale)
+        pooled = _pooled_entry(b, c, suites)
+        latency = lat_rows.get(c.name, {}) if sha is not None and lat_inputs.get(c.name) == sha else {}
+        if comp is None and not suites and not latency:
+            continue
+        configs.append({
+            "name": c.name, "label": c.label, "group": c.group, "kind": c.kind, "steps": c.steps,
+            "weight_bits": c.weight_bits, "compile": comp, "latency": latency,
+            "suites": {s: {k: v[k] for k in ("successes", "episodes", "success_rate", "ci95", "command", "per_step_error")
+                           if k in v} for s, v in suites.items()},
+            "pooled": pooled,
+        })
+    summary = {"suites": b.args.suites, "configs": configs, "calib": read_json(out / "calib.json"),
+               "export": read_json(out / "export.sdefault.json"),
+               "latency_command": lat["command"] if lat else None,
+               "latency_load_average": lat.get("load_average") if lat else None,
+               "scale": read_json(out / "scale.json"), "revision": b.revision, "stale": stale}
+    bd = read_json(out / "latency_breakdown.json")
+    if bd and all(models.get(n) == sha for n, sha in bd["inputs_sha256"].items() if n != "feed"):
+        summary["latency_breakdown"] = bd
+    summary["targets"] = targets(summary)
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------
+# targets
+
+
+def _find(summary: dict, name: str) -> dict | None:
+    return next((c for c in summary["configs"] if c["name"] == name), None)
+
+
+def _lat_ratio(c: dict | None, threads: str) -> float | None:
+    r = (c or {}).get("latency", {}).get(threads)
+    return r["ratio_to_fp32"] if r else None
+
+
+def _avg(c: dict | None) -> float | None:
+    return c["pooled"]["average_success_rate"] if c and c.get("pooled") else None
+
+
+def _err(c: dict | None, key: str = "mean") -> float | None:
+    return c["pooled"].get("per_step_error", {}).get(key) if c and c.get("pooled") else None
+
+
+def targets(summary: dict) -> list[dict]:
+    """The issue's performance targets, each with the measured number (None = not measured yet)."""
+    f = lambda n: _find(summary, n)  # noqa: E731
+    rows = []
+
+    def add(name, measured, limit, ok, detail=""):
+        rows.append({"target": name, "measured": measured, "limit": limit,
+                     "met": None if measured is None or any(m is None for m in np.atleast_1d(measured)) else bool(ok),
+                     "detail": detail})
+
+    breakdown = (summary.get("latency_breakdown") or {}).get("rows", {})
+    for cfg, limit in (("qv-w4a8", 0.5), ("qv-w8a8", 0.35)):
+        r = [_lat_ratio(f(cfg), t) for t in ("1", "2")]
+        floor = breakdown.get(cfg, {}).get("floor_ratio_to_fp32")
+        add(f"{cfg} chunk latency <= {limit}x FP32 (1 thread, 2 threads)", r, limit,
+            None not in r and max(r) <= limit,
+            "" if floor is None else f"profiler: with free integer kernels it would still be {floor:.3f}x FP32")
+    qs, qv = f("ort-static-w8a8"), f("qv-w4a8")
+    speed = []
+    for t in ("1", "2"):
+        a, q = (qs or {}).get("latency", {}).get(t), (qv or {}).get("latency", {}).get(t)
+        speed.append(round(a["median_ms"] / q["median_ms"], 3) if a and q else None)
+    add("qv-w4a8 >= 3x faster than ORT quantize_static's output (1 thread, 2 threads)", speed, 3.0,
+        None not in speed and min(speed) >= 3.0)
+    part = ((qv or {}).get("compile") or {}).get("bytes", {}).get("quantized_parts_vs_fp32")
+    add("W4 quantized parts' weights <= 15% of their FP32 bytes (qv-w4a8)", part, 0.15, part is not None and part <= 0.15)
+    secs = ((qv or {}).get("compile") or {}).get("seconds")
+    add("compile of the bundled model, calibration on the buffer included, <= 60 s (qv-w4a8, wall)", secs, 60.0,
+        secs is not None and secs <= 60.0,
+        "the buffer's recording (qvla-calib rollouts) is separate: " +
+        (f"{summary['calib']['seconds']:.0f} s" if summary.get("calib") else "not run"))
+    fp = _avg(f("fp32"))
+    for cfg, pp in (("qv-w4a8", 1.0), ("qv-w4a4", 3.0)):
+        a = _avg(f(cfg))
+        d = None if a is None or fp is None else round(100 * (a - fp), 2)
+        add(f"{cfg} average success >= FP32 - {pp:g} pp", d, -pp, d is not None and d >= -pp,
+            "measured = difference in percentage points")
+    for bits, ours, others in ((4, "qv-w4a8", ("duquant-w4a8-all", "ort-int4")),
+                               (8, "qv-w8a8", ("sq-w8a8-llm", "sq-w8a8", "ort-static-w8a8"))):
+        mine = _err(f(ours))
+        theirs = {o: _err(f(o)) for o in others}
+        vals = [mine, *theirs.values()]
+        add(f"W{bits}: {ours} per-step action error (mean) below every baseline ({', '.join(others)})",
+            vals, None, None not in vals and all(mine < v for v in theirs.values()),
+            "measured = [ours, " + ", ".join(others) + "]")
+    sc = summary.get("scale")
+    ratio = sc.get("peak_rss_ratio") if sc else None
+    add("scale: compile peak RSS <= 3x the model's bytes", ratio, 3.0, ratio is not None and ratio <= 3.0)
+    return rows
+
+
+# ------------------------------------------------------------------------------------------------
+# RESULTS.md, one function per section
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def _num(x, fmt="{:.3g}") -> str:
+    return "-" if x is None else fmt.format(x)
+
+
+def _cell(s: dict | None) -> str:
+    if not s:
+        return "pending"
+    return f"{s['successes']}/{s['episodes']} ({_pct(s['success_rate'])}) [{_pct(s['ci95'][0])}, {_pct(s['ci95'][1])}]"
+
+
+def _header(summary: dict) -> list[str]:
+    L = ["# qvla benchmark results", "",
+         f"Re-create every file here: `{summary.get('bench_command', 'python bench/run.py --resume')}` "
+         f"(code revision {summary['revision']}). Every number below comes from the command listed for its row "
+         "under *Commands* (success and action error: that row's `qvla-eval` commands; bytes, compile time and "
+         "census: its compile command; latency: the latency command).", ""]
+    if summary.get("export"):
+        e = summary["export"]
+        L += [f"Model: `{e['checkpoint']}` (training step {e.get('checkpoint_step')}, sha256 {e['checkpoint_sha256'][:12]}), "
+              f"exported by `{' '.join(e['command'])}`.", ""]
+    if summary.get("calib"):
+        c = summary["calib"]
+        L += [f"Calibration buffer (shared by every config): `{' '.join(c['command'])}` ({c['seconds']:.0f} s).", ""]
+    return L
+
+
+def _closed_loop(summary: dict) -> list[str]:
+    suites = summary["suites"]
+    L = ["## Closed loop", "",
+         "Success: successes/episodes (%) [95% Wilson interval]; same seeds and noise for every row. "
+         "Per-step action error: |a - a_FP32| of each executed step averaged over the 4 action dims, FP32 run on the "
+         "same feeds (for the 8/16-step FP32 rows: vs the 4-step FP32).", "",
+         "| config | " + " | ".join(suites) + " | avg % | err mean | err p95 |",
+         "|---" * (len(suites) + 4) + "|"]
+    for c in summary["configs"]:
+        p = c.get("pooled") or {}
+        err = p.get("per_step_error", {})
+        L.append(f"| {c['name']} | " + " | ".join(_cell(c["suites"].get(s)) for s in suites) +
+                 f" | {_pct(p.get('average_success_rate'))} | {_num(err.get('mean'))} | {_num(err.get('p95'))} |")
+    return L
+
+
+def _deployment_row(c: dict, fp32_bytes) -> str:
+    comp = c["compile"] or {}
+    by = comp.get("bytes") or {}
+    qp = by.get("quantized_parts_bytes")
+    parts = "-" if not qp else (f"{qp / 1e6:.2f} ({by['quantized_parts_vs_fp32']:.3f}, "
+                                f"{by['quantized_parts_vs_fp16']:.3f})")
+    mb = by.get("model_bytes")
+    model = "-" if mb is None else (f"{mb / 1e6:.2f} ({mb / fp32_bytes:.3f}, {2 * mb / fp32_bytes:.3f})" if fp32_bytes
+                                    else f"{mb / 1e6:.2f}")
+    lats = []
+    for t in ("1", "2"):
+        r = c["latency"].get(t)
+        lats.append("-" if not r else f"{_num(r['ratio_to_fp32'])} ({r['median_ms']:.1f} ms)")
+    if c["kind"] == "qvla" and comp.get("census"):
+        census = f"{comp['census']['on_integer_kernel']}/{comp['census']['selected']}"
+    elif comp.get("ort_census"):
+        oc = comp["ort_census"]
+        census = f"{oc['weights_on_integer_kernel']}/{oc['quantized_weights']} weights"
+    else:
+        census = "-"
+    failed = "" if comp.get("ok", True) else f" (failed, exit {comp.get('rc')})"
+    secs = "-" if c["kind"] == "fp32" else _num(comp.get("seconds"), "{:.1f}")
+    return f"| {c['name']}{failed} | {parts} | {model} | {lats[0]} | {lats[1]} | {secs} | {census} |"
+
+
+def _deployment(summary: dict) -> list[str]:
+    L = ["", "## Deployment (ONNX Runtime CPU)", "",
+         "Quantized parts: the weights of the linears quantized (report-marked for qvla rows; for ORT's baselines the "
+         "MatMuls their tools quantized), FP32 = 4KN (+4N bias), quantized = integer weights (INT4 = 0.5 byte) + scales "
+         "+ zero points (+ float bias). Model = all initializers as stored (x FP16 = against the FP32 model's "
+         "bytes / 2). Latency: median chunk latency over the interleaved calls (ORT thread spinning off: the sessions are timed in turn) as a ratio to FP32 with the same steps (ms in brackets). Census: selected linears on an "
+         "integer kernel / selected (qvla report; per unrolled node), or for ORT baselines quantized weights on an "
+         "integer kernel / quantized weights, from ORT's optimized graph.", "",
+         ]
+    load = summary.get("latency_load_average")
+    if load and load[0] > 0.5 * (os.cpu_count() or 1):
+        L += [f"**Caveat:** the latency stage ran with a 1-minute load average of {load[0]:.2f} on {os.cpu_count()} cores "
+              "(other jobs running); the timings are interleaved so the ratios share the load, but the 2-thread "
+              "numbers compete for cores and are not representative of an idle machine.", ""]
+    L += ["| config | quant. parts MB (x FP32, x FP16) | model MB (x FP32, x FP16) | latency 1T | latency 2T | compile s | census |",
+          "|---|---|---|---|---|---|---|"]
+    fp32_bytes = next(((c["compile"] or {}).get("bytes", {}).get("model_bytes") for c in summary["configs"]
+                       if c["name"] == "fp32"), None)
+    return L + [_deployment_row(c, fp32_bytes) for c in summary["configs"]]
+
+
+def _targets(summary: dict) -> list[str]:
+    L = ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
+    for t in summary["targets"]:
+        m = t["measured"]
+        shown = "-" if m is None else (", ".join(_num(x, "{:.4g}") for x in m) if isinstance(m, list) else _num(m, "{:.4g}"))
+        met = {True: "**met**", False: "**missed**", None: "not measured yet"}[t["met"]]
+        L.append(f"| {t['target']} | {shown}{' (' + t['detail'] + ')' if t['detail'] else ''} | {met} |")
+    return L
+
+
+def _breakdown(summary: dict) -> list[str]:
+    bd = summary.get("latency_breakdown")
+    if not bd:
+        return []
+    L = ["", "## Where a chunk's time goes (ORT profiler, 1 thread)", "",
+         f"Command: `{' '.join(bd['command'])}`; {bd['reps']} calls. Kernel time per call; *floor* = the latency "
+         "ratio if the integer-path ops (" + ", ".join(bd["integer_path_ops"]) + ") took no time.", "",
+         "| config | ms per call | x FP32 | integer-path ms | floor x FP32 | largest ops (ms) |", "|---|---|---|---|---|---|"]
+    for n, r in bd["rows"].items():
+        top = ", ".join(f"{k} {v / 1e3:.2f}" for k, v in list(r["by_op_us"].items())[:5])
+        L.append(f"| {n} | {r['us_per_call'] / 1e3:.2f} | {r['ratio_to_fp32']:.3f} | {r['integer_path_us'] / 1e3:.2f} | "
+                 f"{r['floor_ratio_to_fp32']:.3f} | {top} |")
+    return L
+
+
+def _scale(summary: dict) -> list[str]:
+    sc = summary.get("scale")
+    if not sc:
+        return []
+    L = ["", "## Scale (random weights, no closed loop)", "", f"Command: `{sc['command']}`", "",
+         "| parameters | model MB | compile s | peak RSS MB | RSS / model bytes | output rel. error (mean) | census |",
+         "|---|---|---|---|---|---|---|",
+         f"| {sc['parameters'] / 1e6:.1f}M | {sc['model_bytes'] / 1e6:.0f} | {_num(sc.get('compile_seconds'), '{:.1f}')} | "
+         f"{_num(sc.get('peak_rss_bytes') and sc['peak_rss_bytes'] / 1e6, '{:.0f}')} | {_num(sc.get('peak_rss_ratio'))} | "
+         f"{_num((sc.get('error') or {}).get('mean_rel'))} | "
+         f"{(sc.get('census') or {}).get('on_integer_kernel', '-')}/{(sc.get('census') or {}).get('selected', '-')} |"]
+    if sc.get("peak_rss_ratio_by_phase"):
+        L += ["", "Peak RSS inside each compile phase, x the model's bytes (a second, instrumented compile; "
+                  "bench/scale.py `rss_phases`): " + ", ".join(f"{k} {v}" for k, v in sc["peak_rss_ratio_by_phase"].items())]
+    if sc.get("peak_weight_file_ratio") is not None:
+        L += ["", f"Between ORT sessions the compiler keeps its weights in temporary files (page cache and disk, "
+                  f"not RSS): at most {sc['peak_weight_file_ratio']}x the model's bytes."]
+    if sc.get("error"):
+        e = sc["error"]
+        L += ["", f"Output error vs float on {e['batch']} random inputs: mean |y - y_fp32| / mean |y_fp32| = "
+                  f"{e['mean_rel']:.3g}; relative to what the network adds to the start noise: "
+                  f"{e['mean_rel_to_signal']:.3g}; max |y - y_fp32| = {e['max_abs']:.3g}."]
+    return L
+
+
+def _commands(summary: dict) -> list[str]:
+    L = ["", "## Commands", ""]
+    if summary.get("latency_command"):
+        L += [f"Latency (all rows, one process, round-robin): `{' '.join(summary['latency_command'])}` "
+              f"(load average when it started: {summary.get('latency_load_average')})", ""]
+    for c in summary["configs"]:
+        comp = c["compile"] or {}
+        L.append(f"- **{c['name']}** ({c['label']}): build `{' '.join(comp['command']) if comp.get('command') else '-'}`")
+        for s, v in c["suites"].items():
+            L.append(f"  - {s}: `{' '.join(v['command'])}`")
+    if summary.get("stale"):
+        L += ["", f"Left out as stale (inputs are not the current export/buffer/model; a resumed run redoes them): "
+                  f"{', '.join(summary['stale'])}"]
+    return L + ["", "Plots: success.png, latency.png, atm_ohb.png, logit_std.png (bench/plots.py)."]
+
+
+SECTIONS = (_header, _closed_loop, _deployment, _targets, _breakdown, _scale, _commands)
+
+
+def markdown(summary: dict) -> str:
+    return "\n".join(line for section in SECTIONS for line in section(summary)) + "\n"

@@ -1,0 +1,178 @@
+"""Stage eval: the closed loop per config and suite, qvla-eval's protocol (eval/<config>/<suite>.json).
+
+Per-step action error: for each executed step, |a - a_FP32| averaged over the 4 action dims, with
+a_FP32 from the float model on the very same feeds (qvla-eval --reference); the mean over steps is
+qvla-eval's `action_error.mean_abs` (checked), the 95th percentile is over the same steps.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.configs import Config
+from bench.context import Bench, rel
+from bench.resume import BENCH, REPO, log, run_once, sha256, stage_key
+from bench import stage_report
+from qvla_compiler.core.atomic import atomic_path
+
+
+def _recording_policy_class():
+    from qvla_compiler.runtime.policy import OnnxPolicy
+
+    class RecordingPolicy(OnnxPolicy):
+        """An OnnxPolicy that keeps every action chunk it returns, in call order."""
+
+        def __init__(self, path, threads=None):
+            super().__init__(path, threads=threads)
+            self.chunks: list[np.ndarray] = []
+
+        def run(self, feeds):
+            out = super().run(feeds)
+            self.chunks.append(np.array(out[0], dtype=np.float64))
+            return out
+
+    return RecordingPolicy
+
+
+def per_step_errors(result: dict, chunks: list[np.ndarray], ref_chunks: list[np.ndarray]) -> np.ndarray:
+    """|a - a_ref| averaged over action dims, for every executed step, from the recorded chunks."""
+    execute = result["execute"]
+    counts = [min(execute, ep["steps"] - c * execute) for ep in result["episodes"]
+              for c in range(math.ceil(ep["steps"] / execute))]
+    if len(counts) != len(chunks) or len(counts) != len(ref_chunks):
+        raise RuntimeError(f"recorded {len(chunks)} chunks ({len(ref_chunks)} reference), "
+                           f"the episodes account for {len(counts)}")
+    errors = [np.abs(a - r)[:n].mean(axis=-1) for a, r, n in zip(chunks, ref_chunks, counts)]
+    return np.concatenate(errors) if errors else np.zeros(0)
+
+
+def eval_command(b: Bench, config: Config, suite: str) -> list[str]:
+    a, ref = b.args, b.reference_of(config)
+    command = ["qvla-eval", rel(b.model_path(config)), "--suite", suite, "--episodes", str(a.episodes),
+               "--seed", str(a.seed), "--threads", str(a.threads)]
+    command += ["--reference", rel(ref)] if ref else []
+    return command + (["--max-steps", str(a.max_steps)] if a.max_steps else [])
+
+
+def _evaluate(b: Bench, config: Config, suite: str, payload: dict, errors_path: Path) -> dict:
+    """Run the closed loop; the result and (with a reference) the per-step errors join ``payload``."""
+    import importlib.metadata
+
+    import onnxruntime
+
+    from qvla_compiler.runtime.evaluate import evaluate
+
+    model, ref, a = b.model_path(config), b.reference_of(config), b.args
+    Policy = _recording_policy_class()
+    policy = Policy(model, threads=a.threads)
+    reference = Policy(ref, threads=a.threads) if ref else None
+    start = time.perf_counter()
+    result = evaluate(policy, (suite,), a.episodes, a.seed, reference, a.max_steps, progress=False)
+    payload.update({"seconds": round(time.perf_counter() - start, 1), "revision": b.revision,
+                    "versions": {"onnxruntime": onnxruntime.__version__,
+                                 "mujoco": importlib.metadata.version("mujoco")},
+                    **result["suites"][suite], "latency_ms": result["latency_ms"], "episode_records": result["episodes"]})
+    if ref:
+        err = per_step_errors(result, policy.chunks, reference.chunks)
+        expected = result["action_error"]
+        if err.size != expected["count"] or not np.isclose(err.mean(), expected["mean_abs"], rtol=1e-9, atol=1e-15):
+            raise RuntimeError(f"per-step errors disagree with qvla-eval's: {err.mean()} vs {expected['mean_abs']}")
+        with atomic_path(errors_path, suffix=".npy") as tmp:
+            np.save(tmp, err.astype(np.float32))
+        payload["per_step_error"] = {"mean": float(err.mean()), "p95": float(np.percentile(err, 95)),
+                                     "count": int(err.size), "file": rel(errors_path)}
+    return payload
+
+
+def eval_one(b: Bench, config: Config, suite: str) -> None:
+    model, ref = b.model_path(config), b.reference_of(config)
+    command = eval_command(b, config, suite)
+    inputs = {"model": sha256(model)} | ({"reference": sha256(ref)} if ref else {})
+    key = stage_key(command, inputs)
+    errors_path = b.build / "eval" / f"{config.name}.{suite}.npy"
+
+    def make() -> dict:
+        return _evaluate(b, config, suite, {"stage": "eval", "config": config.name, "suite": suite, "key": key,
+                                            "command": command, "inputs_sha256": inputs}, errors_path)
+
+    s = run_once(b, b.out / "eval" / config.name / f"{suite}.json", key, make,
+                 artifacts=[errors_path] if ref else [], message=" ".join(command))
+    if s is not None:
+        log(f"  {config.name} {suite}: {s['successes']}/{s['episodes']} in {s['seconds']:.0f} s")
+
+
+def _evaluable(b: Bench, config: Config) -> bool:
+    if not b.built(config):
+        log(f"eval: {config.name} has no model (compile failed or not run); skipped")
+        return False
+    ref = b.reference_of(config)
+    if ref is not None and not ref.exists():
+        log(f"eval: reference {ref} of {config.name} is missing; skipped")
+        return False
+    return True
+
+
+def eval_cost(config: Config) -> int:
+    """Relative cost of a config's evaluation: its denoising steps, twice for a quantized config,
+    which also runs its fp32 reference on every chunk."""
+    return (config.steps or 4) * (1 if config.kind == "fp32" else 2)
+
+
+def eval_lanes(configs: list[Config], jobs: int) -> list[list[Config]]:
+    """Configs split over ``jobs`` processes, costliest first onto the least-loaded lane."""
+    lanes: list[list[Config]] = [[] for _ in range(jobs)]
+    load = [0] * jobs
+    for c in sorted(configs, key=lambda c: -eval_cost(c)):
+        i = load.index(min(load))
+        lanes[i].append(c)
+        load[i] += eval_cost(c)
+    return [lane for lane in lanes if lane]
+
+
+def _eval_in_workers(b: Bench, configs: list[Config]) -> None:
+    """--jobs N: N worker processes of bench/run.py (one ORT thread each), each evaluating its lane;
+    the results are the same files a single process writes (same keys, same seeds)."""
+    a = b.args
+    common = ["--checkpoint", str(Path(a.checkpoint).resolve()), "--episodes", str(a.episodes),
+              "--suites", ",".join(a.suites), "--configs", ",".join(c.name for c in b.configs),
+              "--out", str(Path(a.out).resolve()), "--build", str(Path(a.build).resolve()),
+              "--seed", str(a.seed), "--threads", str(a.threads), "--stages", "eval", "--jobs", "1"]
+    common += ["--max-steps", str(a.max_steps)] if a.max_steps else []
+    common += ["--resume"] if a.resume else []
+    procs = [subprocess.Popen([sys.executable, str(BENCH / "run.py"), *common, "--lane", ",".join(c.name for c in lane)],
+                              cwd=REPO) for lane in eval_lanes(configs, a.jobs)]
+    try:
+        codes = [p.wait() for p in procs]
+    finally:
+        for p in procs:  # SIGTERM first: a worker logs it and its files are written atomically
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    failed = next((c for c in codes if c != 0), 0)
+    if failed:
+        log(f"eval: a worker failed (exit {failed}); rerun with --resume to continue")
+        raise SystemExit(1)
+
+
+def run(b: Bench) -> None:
+    lane = set(b.args.lane.split(",")) if b.args.lane else None
+    configs = [c for c in b.configs if (lane is None or c.name in lane) and _evaluable(b, c)]
+    if b.args.jobs > 1:
+        _eval_in_workers(b, configs)
+    for config in configs:
+        if b.args.jobs == 1:
+            for suite in b.args.suites:
+                eval_one(b, config, suite)
+        stage_report.pool_one(b, config)
+        if "report" in b.args.stages and b.args.jobs == 1:  # a readable partial report per config
+            stage_report.run(b)

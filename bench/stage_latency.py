@@ -1,0 +1,161 @@
+"""Stage latency: every model's chunk latency, interleaved in one process (latency.json), and where
+a chunk's time goes by ORT's profiler (latency_breakdown.json)."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.configs import CONFIGS
+from bench.context import Bench
+from bench.resume import run_once, sha256, stage_key
+
+# Round-robin over many sessions: a spinning pool would take the cores from the session timed next
+# (bench/thread_spinning.py).
+LATENCY_SESSION_CONFIG = {"session.intra_op.allow_spinning": "0"}
+
+INTEGER_PATH_OPS = ("MatMulIntegerToFloat", "QuantizeLinear", "MatMulNBits", "QLinearMatMul", "DynamicQuantizeLinear",
+                    "MatMulInteger", "DequantizeLinear", "Clip")
+
+
+def latency_command(models, reps: int, threads) -> list[str]:
+    return ["python", "bench/run.py", "--stages", "latency", "--configs", ",".join(models), "--latency-reps", str(reps),
+            "--latency-threads", *map(str, threads)]
+
+
+def breakdown_command(models) -> list[str]:
+    return ["python", "bench/run.py", "--stages", "latency", "--configs", ",".join(models)]
+
+
+def _feed(b: Bench) -> dict:
+    with np.load(b.calib_path) as data:
+        return {k: data[k][:1] for k in data.files}
+
+
+def _time_round_robin(b: Bench, configs, models: dict, threads: int, reps: int, feed_all: dict) -> list[dict]:
+    """One row per config: median (p10, p90) of ``reps`` calls, the sessions called in turn."""
+    import onnxruntime as ort
+
+    sessions = {}
+    for name, p in models.items():
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+        for entry, value in LATENCY_SESSION_CONFIG.items():
+            opts.add_session_config_entry(entry, value)
+        sessions[name] = ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"])
+    feeds = {n: {i.name: feed_all[i.name] for i in s.get_inputs()} for n, s in sessions.items()}
+    times = {n: [] for n in sessions}
+    for _ in range(3):
+        for n, s in sessions.items():
+            s.run(None, feeds[n])
+    for _ in range(reps):
+        for n, s in sessions.items():
+            start = time.perf_counter()
+            s.run(None, feeds[n])
+            times[n].append(time.perf_counter() - start)
+    med = {n: float(np.median(v)) * 1e3 for n, v in times.items()}
+    rows = []
+    for c in configs:
+        base = CONFIGS["fp32"] if c.steps is None else next((x for x in configs if x.kind == "fp32" and x.steps == c.steps), None)
+        base_ms = med.get(base.name) if base is not None else None
+        rows.append({"config": c.name, "threads": threads, "calls": reps, "median_ms": round(med[c.name], 3),
+                     "p10_ms": round(float(np.percentile(times[c.name], 10)) * 1e3, 3),
+                     "p90_ms": round(float(np.percentile(times[c.name], 90)) * 1e3, 3),
+                     "vs": base.name if base_ms else None,
+                     "ratio_to_fp32": round(med[c.name] / base_ms, 4) if base_ms else None})
+    return rows
+
+
+def latency(b: Bench) -> None:
+    """Median chunk latency of every model, all sessions in this process, timed round-robin."""
+    configs = [c for c in b.configs if b.built(c)]
+    models = {c.name: b.model_path(c) for c in configs}
+    reps, threads = b.args.latency_reps, b.args.latency_threads
+    command = latency_command(models, reps, threads)
+    inputs = {name: sha256(p) for name, p in models.items()} | {"feed": sha256(b.calib_path)}
+    key = stage_key(command, inputs | LATENCY_SESSION_CONFIG)  # a result timed otherwise is not resumed
+
+    def make() -> dict:
+        import onnxruntime
+
+        load_before = list(os.getloadavg())  # before timing: afterwards it counts this stage's own threads
+        feed_all = _feed(b)
+        rows = [row for t in threads for row in _time_round_robin(b, configs, models, t, reps, feed_all)]
+        return {"stage": "latency", "key": key, "command": command, "inputs_sha256": inputs,
+                "onnxruntime": onnxruntime.__version__, "cpu_count": os.cpu_count(),
+                "load_average": load_before, "rows": rows, "revision": b.revision,
+                "note": "ratio_to_fp32 is against the FP32 export with the same denoising steps; "
+                        "feed = sample 0 of the calibration buffer (batch 1); ORT thread spinning off"}
+
+    run_once(b, b.out / "latency.json", key, make,
+             message=f"latency: {len(models)} models x threads {threads}, {reps} interleaved calls each")
+
+
+def profile_ops(path: Path, feed: dict, reps: int) -> dict:
+    """Per-call time by op type of one model in ORT's own profiler (1 thread)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1
+    opts.enable_profiling = True
+    opts.profile_file_prefix = str(path.parent / f".profile-{path.stem}")
+    s = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    feed = {i.name: feed[i.name] for i in s.get_inputs()}
+    for _ in range(3):
+        s.run(None, feed)
+    profile = Path(s.end_profiling())
+    s = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    profile.unlink(missing_ok=True)
+    for _ in range(reps):
+        s.run(None, feed)
+    profile = Path(s.end_profiling())
+    events = json.loads(profile.read_text())
+    profile.unlink(missing_ok=True)
+    by_op: dict[str, float] = {}
+    for e in events:
+        if e.get("cat") == "Node" and e.get("name", "").endswith("_kernel_time"):
+            op = e.get("args", {}).get("op_name", "?")
+            by_op[op] = by_op.get(op, 0.0) + e["dur"] / reps
+    return {"us_per_call": round(sum(by_op.values()), 1),
+            "by_op_us": {k: round(v, 1) for k, v in sorted(by_op.items(), key=lambda kv: -kv[1])}}
+
+
+def breakdown(b: Bench, names=("fp32", "qv-w4a8", "qv-w8a8", "ort-static-w8a8"), reps: int = 20) -> None:
+    """Where a chunk's time goes (ORT profiler, 1 thread): the floor a quantized model cannot go below.
+
+    floor = (time outside the integer-path ops of the quantized model) / FP32 time: the latency
+    ratio it would have if its integer kernels (and their activation quantization) took no time.
+    """
+    configs = [CONFIGS[n] for n in names if n in CONFIGS and CONFIGS[n] in b.configs and b.built(CONFIGS[n])]
+    if not configs or configs[0].name != "fp32":
+        return
+    models = {c.name: b.model_path(c) for c in configs}
+    command = breakdown_command(models)
+    inputs = {n: sha256(p) for n, p in models.items()} | {"feed": sha256(b.calib_path)}
+    key = stage_key(command + ["breakdown", str(reps)], inputs)
+
+    def make() -> dict:
+        feed = _feed(b)
+        rows = {n: profile_ops(p, feed, reps) for n, p in models.items()}
+        fp32_us = rows["fp32"]["us_per_call"]
+        for r in rows.values():
+            integer = sum(v for k, v in r["by_op_us"].items() if k in INTEGER_PATH_OPS)
+            r["integer_path_us"] = round(integer, 1)
+            r["ratio_to_fp32"] = round(r["us_per_call"] / fp32_us, 4)
+            r["floor_ratio_to_fp32"] = round((r["us_per_call"] - integer) / fp32_us, 4)
+        return {"stage": "latency_breakdown", "key": key, "command": command, "inputs_sha256": inputs,
+                "reps": reps, "rows": rows, "integer_path_ops": list(INTEGER_PATH_OPS), "revision": b.revision,
+                "note": "sums of ORT profiler kernel times per call (1 thread); floor = the ratio if the "
+                        "integer-path ops were free"}
+
+    run_once(b, b.out / "latency_breakdown.json", key, make,
+             message=f"latency breakdown (ORT profiler, 1 thread, {reps} calls): {', '.join(models)}")
+
+
+def run(b: Bench) -> None:
+    latency(b)
+    breakdown(b)

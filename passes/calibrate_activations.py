@@ -1,0 +1,56 @@
+"""Static activation scales and the teacher's ATM/OHB statistics, from one ORT pass over the buffer.
+
+Run on the float model as reparameterization left it (smoothed, rotated), before any QDQ:
+
+    s_x = percentile_p(|x|) / qmax      one scale per stored weight (its unrolled steps pooled), or
+                                        per MatMul node with per_step_scales; p = act_percentile
+
+|x| is streamed into one histogram per distinct input tensor (no activation of the whole buffer
+is held). The same pass probes the sites ATM and OHB compare against (qvla_compiler.ir.
+attention_sites: action-head logits per q weight, O outputs per o weight): the teacher.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import onnx_ir as ir
+
+from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_scale
+from qvla_compiler.ir.attention_sites import find_sites, measure
+from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.linear import LinearLayer
+
+
+class CalibrateActivations(ir.passes.InPlacePass):
+    def __init__(self, context: CompileContext):
+        super().__init__()
+        self.context = context
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        ctx, config = self.context, self.context.config
+        ctx.sites = find_sites(ctx.layers if ctx.buffer is not None and (config.atm or config.ohb) else [])
+        if ctx.buffer is None:
+            return ir.passes.PassResult(model, modified=False)
+        selected = ctx.selected
+        hists = {l.input.name: StreamingAbsHistogram() for l in selected} if config.act_bits else {}
+        ctx.teacher = measure(model, ctx.sites, ctx.buffer, config.calib_batch, extra_probes=list(hists),
+                              on_extra=lambda values: [hists[n].update(v) for n, v in values.items() if n in hists])
+        if hists:
+            ctx.act_scales = activation_scales(selected, hists, config)
+        return ir.passes.PassResult(model, modified=False)
+
+
+def activation_scales(selected: list[LinearLayer], hists: dict[str, StreamingAbsHistogram], config) -> dict[str, float]:
+    """Static activation scale per selected MatMul node name (shared by a weight's steps unless per-step)."""
+    groups: dict[str, list[LinearLayer]] = defaultdict(list)
+    for l in selected:
+        groups[l.node.name if config.per_step_scales else l.weight_key].append(l)
+    scales = {}
+    for members in groups.values():
+        merged = StreamingAbsHistogram()
+        for value_name in dict.fromkeys(l.input.name for l in members):
+            merged = merged.merge(hists[value_name])
+        scale = float(activation_scale(merged.percentile(config.act_percentile), config.act_bits))
+        scales.update({l.node.name: scale for l in members})
+    return scales

@@ -1,0 +1,97 @@
+"""Convert the model's default-domain opset up to the version a later pass needs, and prove it.
+
+INT4 tensors and DequantizeLinear's `block_size` exist from opset 21 on. onnxscript's version
+converter adapts models from opset 18 on; an older model (opset 17: ReduceMean/Split/Squeeze-style
+attribute-to-input changes) goes through onnx's C++ version converter, which has adapters for
+every op change (onnxscript's ConvertVersionPass with fallback). Neither is trusted blindly:
+
+    the converted model must load in ONNX Runtime and give the original's outputs
+    (max |y' - y| / max |y| <= 1e-5) on calibration samples (or, without a buffer, on a
+    synthetic feed when the original runs on one)
+
+else the compile stops with one line naming what ORT refused (the op that did not convert) or
+how far the outputs moved.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx_ir as ir
+import onnxruntime as ort
+
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.probes import make_session
+from qvla_compiler.ir.build import opset_version
+from qvla_compiler.ir.context import CompileContext
+
+_CHECK_SAMPLES = 2
+_TOLERANCE = 1e-5
+
+
+class ConvertOpset(ir.passes.InPlacePass):
+    def __init__(self, version: int, context: CompileContext | None = None):
+        super().__init__()
+        self.version, self.context = version, context
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        old = opset_version(model)
+        if old >= self.version:
+            return ir.passes.PassResult(model, modified=False)
+        from onnxscript.version_converter import ConvertVersionPass
+
+        feeds = self._feeds(model)
+        before = _run(model, feeds) if feeds is not None else None
+        try:
+            ConvertVersionPass(self.version, fallback=True)(model)
+        except Exception as exc:
+            raise QvlaInputError(f"could not convert the model from opset {old} to {self.version} (needed for INT4 "
+                                 f"tensors / blocked scales): {_first_line(exc)}") from exc
+        if opset_version(model) != self.version:
+            raise QvlaInputError(f"could not convert the model from opset {old} to {self.version}: the converter "
+                                 "left it unchanged")
+        try:
+            session = make_session(model, threads=1, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC)
+        except Exception as exc:
+            raise QvlaInputError(f"the model converted from opset {old} to {self.version} does not load in ONNX "
+                                 f"Runtime: {_first_line(exc)}") from exc
+        if before is not None:
+            after = session.run(None, feeds)
+            for value, a, b in zip(model.graph.outputs, after, before):
+                err = float(np.abs(a.astype(np.float64) - b).max() / max(float(np.abs(b).max()), 1e-12)) if b.size else 0.0
+                if not err <= _TOLERANCE:
+                    raise QvlaInputError(f"converting the model from opset {old} to {self.version} changed output "
+                                         f"{value.name} by {err:.1e} (relative): not an exact conversion")
+        return ir.passes.PassResult(model, modified=True)
+
+    def _feeds(self, model: ir.Model) -> dict[str, np.ndarray] | None:
+        """A few calibration samples, else a synthetic feed (None when the original cannot run it)."""
+        buffer = self.context.buffer if self.context is not None else None
+        if buffer is not None:
+            return next(buffer.batches(_CHECK_SAMPLES))
+        feeds = {}
+        rng = np.random.default_rng(0)
+        for value in model.graph.inputs:
+            if value.name in model.graph.initializers:
+                continue
+            if value.shape is None or value.dtype is None:
+                return None
+            shape = [d if isinstance(d, int) else 1 for d in value.shape]
+            dtype = value.dtype.numpy()
+            feeds[value.name] = (rng.standard_normal(shape).astype(dtype) if np.issubdtype(dtype, np.floating)
+                                 else np.zeros(shape, dtype))
+        try:
+            _run(model, feeds)
+        except Exception:
+            return None  # a synthetic feed the model does not accept: the load check alone
+        return feeds
+
+
+def _run(model: ir.Model, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+    session = make_session(model, threads=1, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC)
+    return [np.asarray(v, np.float64) if np.issubdtype(np.asarray(v).dtype, np.floating) else np.asarray(v)
+            for v in session.run(None, feeds)]
+
+
+def _first_line(exc: Exception) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__

@@ -1,0 +1,44 @@
+"""The layout's selection: which linears are quantized, by (region, role) as the roles pass found.
+
+    selected = [l for l in layers if config.selects(l.region, l.role)]
+
+METHOD.md's default layout quantizes every backbone linear and the action head's MLPs; the action
+head's q/k/v/o, the vision tower, the io projections and every `other` linear stay float. An
+empty selection is bad input (the layout names nothing this graph has), usually because no input
+was recognised as the noise x_t, so nothing is in the action region: the error says so.
+"""
+
+from __future__ import annotations
+
+import onnx_ir as ir
+
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.linear import LinearLayer
+
+
+class SelectLinears(ir.passes.InPlacePass):
+    """Check the selection and open a `context.transforms` record per selected linear."""
+
+    def __init__(self, context: CompileContext):
+        super().__init__()
+        self.context = context
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        ctx = self.context
+        selected = ctx.selected
+        if not selected:
+            raise QvlaInputError(f"layout {ctx.config.layout!r} selects none of the {len(ctx.layers)} linears found"
+                                 + ("" if ctx.noise_input else no_noise_hint(model, ctx.layers)))
+        if ctx.config.act_bits is not None and ctx.buffer is None:
+            raise QvlaInputError(f"{ctx.config.bits} quantizes activations: a calibration buffer (--calib) is required")
+        ctx.transforms = {l.name: {"smoothed": False, "rotated": False} for l in selected}
+        return ir.passes.PassResult(model, modified=False)
+
+
+def no_noise_hint(model: ir.Model, layers: list[LinearLayer]) -> str:
+    """Why nothing may be in the action region: no input was recognised as the noise x_t."""
+    if any(l.region == "action" for l in layers):
+        return ""
+    names = ", ".join(str(v.name) for v in model.graph.inputs if v.name not in model.graph.initializers)
+    return f"; no linear reads a noise input (none recognised among {names}): name it with --noise-input NAME"

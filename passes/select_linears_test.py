@@ -1,0 +1,32 @@
+import pytest
+
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.passes.select_linears import SelectLinears
+from ir_testing import linear_graph, op_types
+
+
+def test_selection_opens_one_record_per_selected_linear_and_changes_nothing():
+    model, layers = linear_graph(steps=2)  # action-region MLP linears: the default layout quantizes them
+    ctx = CompileContext(QuantConfig(bits="w4a16"), layers=list(layers))
+    assert not SelectLinears(ctx)(model).modified
+    assert ctx.transforms == {"mm0": {"smoothed": False, "rotated": False}, "mm1": {"smoothed": False, "rotated": False}}
+    assert op_types(model) == ["Add", "Add", "MatMul", "MatMul"]
+
+
+def test_empty_selection_is_bad_input_naming_the_layout():
+    model, layers = linear_graph()  # one llm linear
+    ctx = CompileContext(QuantConfig(layout="dit-mlp", bits="w4a16"), layers=list(layers))
+    with pytest.raises(QvlaInputError, match="layout 'dit-mlp' selects none of the 1 linears.*--noise-input"):
+        SelectLinears(ctx)(model)
+
+
+def test_activation_bits_need_a_buffer():
+    model, layers = linear_graph()
+    with pytest.raises(QvlaInputError, match="calibration buffer"):
+        SelectLinears(CompileContext(QuantConfig(bits="w8a8"), layers=list(layers)))(model)
+    import numpy as np
+    buffer = CalibrationBuffer({"x": np.zeros((2, 3, 64), np.float32)})
+    SelectLinears(CompileContext(QuantConfig(bits="w8a8"), buffer, layers=list(layers)))(model)

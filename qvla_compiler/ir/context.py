@@ -1,0 +1,58 @@
+"""What the passes of one compile share: the inputs, the analysis, the statistics, the report.
+
+A pass reads what earlier passes found here and writes its own findings here, instead of handing
+them back through its attributes or editing another pass's objects. In pipeline order:
+
+    config, buffer, overrides, noise_input   the compile's inputs
+    layers, outputs                          FindLayerRoles: every linear; its output tensor name
+                                             (rewrites keep that name) per node name
+    selected, transforms                     SelectLinears: what the layout quantizes; one record
+                                             per selected linear of what reparameterization did
+    smoothing                                SmoothActivations: lambda per smoothed linear's name
+    act_scales, teacher                      CalibrateActivations: static activation scale per
+                                             MatMul node; the float model's ATM/OHB statistics
+    student                                  the QDQ model's statistics after the last fold
+    calibration, not_lowered                 ATM/OHB report entries; linears the lowering skipped
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.ir.attention_sites import ScaleStats, Sites
+from qvla_compiler.ir.linear import LinearLayer
+
+
+@dataclasses.dataclass
+class CompileContext:
+    config: QuantConfig
+    buffer: CalibrationBuffer | None = None
+    overrides: Sequence[tuple[str, str]] = ()
+    noise_input: str | None = None
+    layers: list[LinearLayer] = dataclasses.field(default_factory=list)
+    outputs: dict[str, str] = dataclasses.field(default_factory=dict)
+    transforms: dict[str, dict] = dataclasses.field(default_factory=dict)
+    smoothing: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    act_scales: dict[str, float] = dataclasses.field(default_factory=dict)
+    sites: Sites | None = None
+    teacher: ScaleStats | None = None
+    student: ScaleStats | None = None
+    calibration: dict = dataclasses.field(default_factory=dict)
+    not_lowered: dict[str, str] = dataclasses.field(default_factory=dict)
+
+    @property
+    def selected(self) -> list[LinearLayer]:
+        """The linears the layout quantizes, in graph order."""
+        return [l for l in self.layers if self.config.selects(l.region, l.role)]
+
+    def replace_layer(self, old: LinearLayer, new: LinearLayer) -> None:
+        """A rewrite that rebuilt a linear's nodes (Gemm -> MatMul + Add) records the new ones."""
+        self.layers = [new if l is old else l for l in self.layers]
+        if self.sites is not None:
+            for table in (self.sites.q, self.sites.o):
+                table.update({k: new for k, l in table.items() if l is old})

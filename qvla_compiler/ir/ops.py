@@ -1,0 +1,54 @@
+"""The op-type sets the analyses walk through, in one table (default ONNX domain unless noted).
+
+A set names what the ops have in common for the walk that uses it; a walk that needs a different
+property gets its own set here rather than a private copy beside its code.
+"""
+
+from __future__ import annotations
+
+# Outputs carry only the input's shape, never its contents (data dependence stops here).
+SHAPE_ONLY_OPS = frozenset({"Shape", "Size"})
+# A weight may pass these between its constant and the MatMul/Gemm that reads it.
+WEIGHT_PASS_OPS = frozenset({"Identity", "Cast", "CastLike"})
+# Element moves that keep each channel's values intact: a per-channel fold passes through them.
+LAYOUT_OPS = frozenset({"Reshape", "Transpose", "Squeeze", "Unsqueeze", "Identity"})
+# Reshaping, repeating, concatenating, slicing, casting: head split/merge and GQA repeat paths.
+SHAPING_OPS = frozenset({"Reshape", "Transpose", "Unsqueeze", "Squeeze", "Expand", "Tile", "Flatten", "Identity",
+                         "Cast", "Concat", "Split", "Slice"})
+# Non-linearities that mark an MLP's hidden activation (com.microsoft fused GELUs included).
+ACTIVATION_OPS = frozenset({"Erf", "Tanh", "Sigmoid", "Gelu", "FastGelu", "BiasGelu", "QuickGelu", "Relu",
+                            "LeakyRelu", "Elu", "Selu", "Celu", "Softplus", "Softsign", "HardSigmoid",
+                            "HardSwish", "Mish", "PRelu"})
+# Pointwise functions of linear outputs (an activation, a gate product, a split into gate/up).
+POINTWISE_OPS = ACTIVATION_OPS | {"Mul", "Add", "Sub", "Div", "Pow", "Sqrt", "Neg", "Abs", "Exp", "Log", "Cast",
+                                  "Identity", "Min", "Max", "Clip", "Split", "Slice"}
+# Residual Add fused with the norm that reads the sum (ORT's transformer optimizer, com.microsoft):
+# output 0 = norm(input + skip [+ bias]) * gamma [+ beta], output 3 = input + skip [+ bias].
+SKIP_NORM_OPS = frozenset({"SkipLayerNormalization", "SkipSimplifiedLayerNormalization"})
+# Normalization and its hand-written pieces (QK-norms, RMSNorm as ReduceMean/Pow/Sqrt/Reciprocal).
+NORM_OPS = frozenset({"ReduceMean", "LayerNormalization", "SimplifiedLayerNormalization", "RMSNormalization",
+                      "Reciprocal", "Pow", "Sqrt"}) | SKIP_NORM_OPS
+# Norms whose output 0 is normalize(x) * scale [+ bias] with a constant scale at input `scale` (and
+# bias at input `bias`, None: none): {op type: (scale index, bias index)}.
+AFFINE_NORM_INPUTS = {"LayerNormalization": (1, 2), "RMSNormalization": (1, None),
+                      "SimplifiedLayerNormalization": (1, None), "SkipLayerNormalization": (2, 3),
+                      "SkipSimplifiedLayerNormalization": (2, None)}
+# Attention as one node (qvla_compiler.ir.fused_attention): {(domain, op type)}. The ONNX op is
+# opset 23's; the com.microsoft ones are what ORT's transformer optimizer fuses attention into.
+FUSED_ATTENTION_OPS = frozenset({("", "Attention"), ("com.microsoft", "MultiHeadAttention"),
+                                 ("com.microsoft", "GroupQueryAttention"), ("com.microsoft", "Attention")})
+# Between QK^T and Softmax: scale, mask, soft-capping, casts and reshapes of the scores.
+SCORE_OPS = frozenset({"Mul", "Div", "Add", "Sub", "Where", "Cast", "Identity", "Reshape", "Transpose",
+                       "Unsqueeze", "Squeeze", "Expand", "Tanh", "Clip", "Min", "Max", "Neg"})
+# Between a q/k projection and QK^T: shaping, norms, RoPE arithmetic (also written with ScatterND).
+PROJECTION_OPS = SHAPING_OPS | NORM_OPS | {"Mul", "Div", "Add", "Sub", "Neg", "ScatterND"}
+# Between PV and the O projection: the head merge (no repeat).
+HEAD_MERGE_OPS = SHAPING_OPS - {"Expand", "Tile"}
+# Between an MLP's down projection and its residual Add: bias, gate, cast, reshape.
+RESIDUAL_PATH_OPS = frozenset({"Mul", "Div", "Cast", "Identity", "Reshape", "Transpose", "Add", "Sub"})
+# The pieces of x / rms(x) (hand-written RMS norm), for the residual-stream rotation.
+RMS_OPS = frozenset({"Pow", "Mul", "ReduceMean", "Add", "Sqrt", "Reciprocal", "Div", "Cast", "Identity"})
+# Along a token axis: a residual stream's channels pass through unchanged.
+TOKEN_OPS = frozenset({"Concat", "Slice", "Gather"})
+# Reshapes that keep the channel axis last (checked by the residual-rotation planner).
+CHANNEL_LAST_RESHAPE_OPS = frozenset({"Unsqueeze", "Squeeze", "Reshape", "Expand"})
