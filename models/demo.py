@@ -86,17 +86,39 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = json.loads(out.read_text())
     suites = list(results["float"]["suites"])
     print(f"\n== success per suite ({args.episodes} episodes each, seeds {args.seed}..{args.seed + args.episodes - 1}, 95% Wilson CI)")
-    print(f"{'model':<22}" + "".join(f"{s:>22}" for s in suites) + f"{'average':>10}{'|a - a_float|':>15}{'chunk ms':>10}")
+    # the in-loop chunk time shares the cores with rendering, physics and the float reference: it is
+    # what it is, not the latency (measured apart below)
+    print(f"{'model':<22}" + "".join(f"{s:>22}" for s in suites) + f"{'average':>10}{'|a - a_float|':>15}{'in-loop ms':>11}")
     for name, r in results.items():
         if r is None:
             print(_row(name, None, suites))
             continue
         err = r["action_error"]["mean_abs"] if r.get("action_error") else 0.0
-        print(_row(name, r, suites) + f"{r['average_success_rate']:>10.3f}{err:>15.4f}{r['latency_ms']['mean_chunk']:>10.2f}")
+        print(_row(name, r, suites) + f"{r['average_success_rate']:>10.3f}{err:>15.4f}{r['latency_ms']['mean_chunk']:>11.2f}")
     if compiled:
+        print_latency({"float": float_model, args.bits: quant_model}, buffer)
         census = json.loads(report.read_text())["census"]
         print(f"\n{census['on_integer_kernel']}/{census['selected']} quantized linears on ORT integer kernels; report: {report}")
     return 0 if compiled else 3
+
+
+def print_latency(models: dict, buffer: Path, rounds: int = 50) -> dict:
+    """Latency apart from the closed loop: the models called in turn on one recorded sample."""
+    import numpy as np
+
+    from qvla_compiler.runtime.latency import cpu_int8_features, describe_cpu, interleaved_latency
+
+    with np.load(buffer) as data:
+        feed = {k: data[k][:1] for k in data.files}
+    cpu = cpu_int8_features()
+    print(f"\n== latency per chunk call, apart from the loop ({rounds} interleaved calls on one recorded sample, "
+          f"ORT CPU; {describe_cpu(cpu)})")
+    out = {}
+    for threads in (1, 2):
+        rows = interleaved_latency(models, feed, threads=threads, rounds=rounds)
+        out[threads] = rows
+        print(f"{threads} thread(s): " + ", ".join(f"{n} {r['median_ms']:.2f} ms (x{r['ratio']:.2f})" for n, r in rows.items()))
+    return out
 
 
 if __name__ == "__main__":

@@ -1,0 +1,63 @@
+"""Latency of policies measured apart from the closed loop: interleaved timing on recorded feeds.
+
+In the closed loop a chunk's time includes whatever else shares the cores (rendering, physics, a
+float reference run in turn), so it is not a latency figure. Here every model gets its own
+ONNX Runtime session, they are called in turn on the same feed (round-robin, so a slow phase of
+the machine hits every model alike), ORT's thread spinning off (sessions called in turn would
+otherwise take each other's cores: bench/thread_spinning.py), after warm-up calls; each model's
+median (p10, p90) over `rounds` calls and its ratio to the first model are reported, with the
+CPU's int8 features (VNNI / AMX-INT8 decide how fast ORT's int8 GEMMs are).
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+SESSION_CONFIG = {"session.intra_op.allow_spinning": "0"}
+INT8_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")
+
+
+def cpu_int8_features() -> dict:
+    """Which int8 dot-product instructions this CPU has (x86 flags from /proc/cpuinfo)."""
+    try:
+        flags = set(next((l for l in open("/proc/cpuinfo") if l.startswith("flags")), "").split())
+    except OSError:
+        flags = set()
+    return {"machine": platform.machine(), **{f: f in flags for f in INT8_FLAGS}}
+
+
+def describe_cpu(features: dict) -> str:
+    have = [f for f in INT8_FLAGS if features.get(f)]
+    return f"{features['machine']}, int8 dot product: {', '.join(have) if have else 'none (no VNNI / AMX-INT8)'}"
+
+
+def interleaved_latency(models: dict[str, Path], feed: dict[str, np.ndarray], threads: int = 1, rounds: int = 50,
+                        warmup: int = 3) -> dict[str, dict]:
+    """{name: {median_ms, p10_ms, p90_ms, ratio}}, ratio to the first model's median."""
+    import onnxruntime as ort
+
+    sessions = {}
+    for name, path in models.items():
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+        for entry, value in SESSION_CONFIG.items():
+            opts.add_session_config_entry(entry, value)
+        sessions[name] = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    feeds = {n: {i.name: feed[i.name] for i in s.get_inputs()} for n, s in sessions.items()}
+    times: dict[str, list[float]] = {n: [] for n in sessions}
+    for _ in range(warmup):
+        for n, s in sessions.items():
+            s.run(None, feeds[n])
+    for _ in range(rounds):
+        for n, s in sessions.items():
+            start = time.perf_counter()
+            s.run(None, feeds[n])
+            times[n].append(time.perf_counter() - start)
+    first = float(np.median(times[next(iter(times))]))
+    return {n: {"median_ms": round(float(np.median(t)) * 1e3, 3), "p10_ms": round(float(np.percentile(t, 10)) * 1e3, 3),
+                "p90_ms": round(float(np.percentile(t, 90)) * 1e3, 3), "ratio": round(float(np.median(t)) / first, 3)}
+            for n, t in times.items()}
