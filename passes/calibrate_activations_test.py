@@ -27,3 +27,32 @@ def test_weight_only_needs_no_scales_and_no_buffer_needs_no_run():
     ctx = CompileContext(QuantConfig(bits="w4a16"), None, layers=list(layers))
     CalibrateActivations(ctx)(model)
     assert ctx.act_scales == {} and ctx.teacher is None
+
+
+@pytest.mark.parametrize("dtype", ["float16", "bfloat16"])
+def test_float16_and_bfloat16_models_calibrate_like_float32(dtype):
+    """Probe values come back float32 whatever the model's type (bfloat16: ORT runs a float32
+    copy, feeds given as ml_dtypes.bfloat16 or as np.savez's raw 2-byte records), so histograms
+    see the model's own values; the scales agree with the float32 model's up to input rounding."""
+    import ml_dtypes
+    import onnx_ir as ir
+
+    from qvla_compiler.core.float_types import convert_float_type
+
+    dt = {"float16": (ir.DataType.FLOAT16, np.float16), "bfloat16": (ir.DataType.BFLOAT16, ml_dtypes.bfloat16)}[dtype]
+    x = np.random.default_rng(0).standard_normal((4, 5, 64)).astype(np.float32)
+    config = QuantConfig(bits="w8a8", act_percentile=100.0, atm=False, ohb=False)
+    scales = {}
+    for name, (ir_type, np_type) in {"float32": (None, np.float32), dtype: dt}.items():
+        model, layers = linear_graph(opset=21, steps=2)
+        if ir_type is not None:
+            convert_float_type(model, ir.DataType.FLOAT, ir_type)
+        feed = x.astype(np_type)
+        if dtype == "bfloat16" and name == dtype:
+            feed = feed.view(np.dtype("V2"))  # what np.load returns for a saved bfloat16 array
+        ctx = CompileContext(config, CalibrationBuffer({"x": feed}), layers=list(layers))
+        CalibrateActivations(ctx)(model)
+        scales[name] = ctx.act_scales
+    assert set(scales[dtype]) == {"mm0", "mm1"}
+    for node, scale in scales[dtype].items():
+        assert scale == pytest.approx(scales["float32"][node], rel=1e-2)

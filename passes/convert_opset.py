@@ -3,7 +3,9 @@
 INT4 tensors and DequantizeLinear's `block_size` exist from opset 21 on. onnxscript's version
 converter adapts models from opset 18 on; an older model (opset 17: ReduceMean/Split/Squeeze-style
 attribute-to-input changes) goes through onnx's C++ version converter, which has adapters for
-every op change (onnxscript's ConvertVersionPass with fallback). Neither is trusted blindly:
+every op change (onnxscript's ConvertVersionPass with fallback). The C++ converter refuses ops it
+has no schema for (ORT's SimplifiedLayerNormalization in an optimized export); then onnxscript's
+converter, which carries unknown ops over unchanged, is tried. Neither is trusted blindly:
 
     the converted model must load in ONNX Runtime and give the original's outputs
     (max |y' - y| / max |y| <= 1e-5) on calibration samples (or, without a buffer, on a
@@ -14,6 +16,8 @@ how far the outputs moved.
 """
 
 from __future__ import annotations
+
+import logging
 
 import numpy as np
 import onnx_ir as ir
@@ -37,15 +41,24 @@ class ConvertOpset(ir.passes.InPlacePass):
         old = opset_version(model)
         if old >= self.version:
             return ir.passes.PassResult(model, modified=False)
-        from onnxscript.version_converter import ConvertVersionPass
+        from onnxscript.version_converter import ConvertVersionPass, _version_converter
 
         feeds = self._feeds(model)
         before = _run(model, feeds) if feeds is not None else None
+        # the converters report a refused conversion through logging (with a traceback): the
+        # outcome is checked below instead, and a user sees one line
+        quiet = logging.getLogger("onnxscript")
+        level = quiet.level
+        quiet.setLevel(logging.CRITICAL)
         try:
             ConvertVersionPass(self.version, fallback=True)(model)
+            if opset_version(model) != self.version:  # the C++ converter refused: carry unknown ops over
+                _version_converter.convert_version(model, self.version)
         except Exception as exc:
             raise QvlaInputError(f"could not convert the model from opset {old} to {self.version} (needed for INT4 "
                                  f"tensors / blocked scales): {_first_line(exc)}") from exc
+        finally:
+            quiet.setLevel(level)
         if opset_version(model) != self.version:
             raise QvlaInputError(f"could not convert the model from opset {old} to {self.version}: the converter "
                                  "left it unchanged")

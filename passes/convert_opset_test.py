@@ -75,3 +75,21 @@ def test_a_conversion_that_moves_the_outputs_is_refused(monkeypatch):
     monkeypatch.setattr(convert_opset, "_run", lambda model, feeds: [o * (1 + 1e-3) for o in real(model, feeds)])
     with pytest.raises(QvlaInputError, match=r"changed output y by 1.0e-03"):
         ConvertOpset(21, CompileContext(QuantConfig(), _buffer()))(_rmsnorm_linear(17))
+
+
+def test_an_op_the_cxx_converter_has_no_schema_for_is_carried_over(capfd):
+    """ORT's optimizer writes SimplifiedLayerNormalization in the default domain; onnx's C++
+    converter refuses the model, onnxscript's carries the op over, ORT checks the result; nothing
+    is logged to the user."""
+    w = np.random.default_rng(0).standard_normal((8, 4)).astype(np.float32)
+    nodes = [helper.make_node("SimplifiedLayerNormalization", ["x", "g"], ["n"], axis=-1, epsilon=1e-6),
+             helper.make_node("MatMul", ["n", "W"], ["y"])]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["B", 3, 8])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["B", 3, 4])],
+                              [numpy_helper.from_array(w, "W"), numpy_helper.from_array(np.ones(8, np.float32), "g")])
+    model = ir.from_proto(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8))
+    buf = _buffer()
+    ref = run_ort(model, buf.arrays)[0]
+    assert ConvertOpset(21, CompileContext(QuantConfig(), buf))(model).modified and model.opset_imports[""] == 21
+    assert rel_err(run_ort(model, buf.arrays)[0], ref) < 1e-6
+    assert "Traceback" not in capfd.readouterr().err

@@ -15,6 +15,13 @@ Roles
   none). The MatMul reading the Softmax output has the V side -> `v`; linears reading that
   MatMul's output through the head merge -> `o`. A linear on several sides keeps the first of
   q, k, v, o (so a fused QKV projection is `q`).
+- Fused attention, per node (ONNX Attention, opset 23; com.microsoft MultiHeadAttention,
+  GroupQueryAttention; qvla_compiler.ir.fused_attention): the same walks start at its inputs, Q
+  giving `q`, K (and past_key: a prefix cache the op concatenates) `k`, V (and past_value) `v`,
+  with 3-D inputs and 4-D ones (head split before the op) alike; linears reading its output
+  through the head merge are `o`. Packed QKV (MultiHeadAttention / GroupQueryAttention without
+  a key input) gives one fused projection, `q` as above. com.microsoft Attention projects Q/K/V
+  inside the op (its weights are the op's input): only its `o`.
 - Re-projected K/V: a linear whose output reaches, through the same projection ops, only `k`
   linears (resp. only `v`), each of which reads that linear alone, computes the K (V) that
   reader projects again: it is `k` (`v`) too. SmolVLA's expert reads a VLM layer's K/V cache
@@ -23,6 +30,8 @@ Roles
   (Gelu, Erf, Tanh, Sigmoid, Relu, ...), of linear outputs A only (gate/up/fc1), and B's output
   reaches, through bias/gate/Cast/Reshape ops, an Add whose other operand is a value A's input
   is normalized from (the residual stream). A and B are `mlp`. All other linears are `other`.
+  ORT's fused Skip(Simplified)LayerNormalization is that Add and the next norm in one node: its
+  inputs 0 and 1 are the Add's operands, its output 3 the sum (the residual stream).
 
 Regions, by data dependence (Shape/Size cut it) on the inputs `graph.policy_inputs` classifies:
 - images: float inputs of rank 4/5; tokens: integer inputs feeding a Gather's indices; noise:
@@ -49,6 +58,7 @@ from collections.abc import Sequence
 import onnx_ir as ir
 
 from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.ir import fused_attention
 from qvla_compiler.ir import graph as g
 from qvla_compiler.ir import ops
 from qvla_compiler.ir.context import CompileContext
@@ -64,9 +74,9 @@ class LayerRoleError(QvlaInputError):
 
 @dataclasses.dataclass
 class _Attention:
-    q_side: ir.Value
-    k_side: ir.Value
-    v_side: ir.Value | None
+    q_side: ir.Value | None
+    k_sides: tuple[ir.Value, ...]  # the values the K side is computed from
+    v_sides: tuple[ir.Value, ...]
     members: dict[str, list[ir.Node]]
 
 
@@ -117,7 +127,17 @@ def _find_attentions(graph: ir.Graph, is_linear) -> list[_Attention]:
         if av is not None:
             merge = g.walk_forward(av.outputs, _ops(ops.HEAD_MERGE_OPS), is_linear, max_depth=8)
             members["o"] = [n for n in merge.hits if n.inputs[0] in merge.reached]
-        found.append(_Attention(qk[0].inputs[0], qk[0].inputs[1], v_side, members))
+        found.append(_Attention(qk[0].inputs[0], (qk[0].inputs[1],), (v_side,) if v_side is not None else (), members))
+    for node in graph:
+        fa = fused_attention.describe(node)
+        if fa is None:
+            continue
+        merge = g.walk_forward([fa.output], _ops(ops.HEAD_MERGE_OPS), is_linear, max_depth=8)
+        members = {"q": [] if fa.projections_inside else side(fa.query),
+                   "k": [n for v in (() if fa.packed else fa.k_sides) for n in side(v)],
+                   "v": [n for v in (() if fa.packed else fa.v_sides) for n in side(v)],
+                   "o": [n for n in merge.hits if n.inputs[0] in merge.reached]}
+        found.append(_Attention(fa.query, fa.k_sides, fa.v_sides, members))
     return found
 
 
@@ -140,7 +160,12 @@ def _reprojected_kv(layers: dict[ir.Node, LinearLayer], is_linear) -> dict[ir.No
 
 
 def _is_residual_add(node: ir.Node) -> bool:
-    return node.op_type == "Add" and not any(g.is_constant(v) for v in node.inputs)
+    return (node.op_type == "Add" and not any(g.is_constant(v) for v in node.inputs)) or node.op_type in ops.SKIP_NORM_OPS
+
+
+def _summands(node: ir.Node) -> list[ir.Value | None]:
+    """The operands of a residual Add (a Skip norm's input and skip)."""
+    return list(node.inputs[:2]) if node.op_type in ops.SKIP_NORM_OPS else list(node.inputs)
 
 
 def _find_mlps(layers: dict[ir.Node, LinearLayer], is_linear, taken: set[ir.Node]) -> set[ir.Node]:
@@ -154,11 +179,14 @@ def _find_mlps(layers: dict[ir.Node, LinearLayer], is_linear, taken: set[ir.Node
             continue
         if not any(n.op_type in ops.ACTIVATION_OPS for n in hidden.passed):
             continue
-        stream = g.walk_back([u.inputs[0] for u in ups], _ops(ops.POINTWISE_OPS | ops.NORM_OPS | ops.SHAPING_OPS), lambda n: False,
-                             max_depth=16).reached
+        walk = g.walk_back([u.inputs[0] for u in ups], _ops(ops.POINTWISE_OPS | ops.NORM_OPS | ops.SHAPING_OPS),
+                           lambda n: False, max_depth=16)
+        stream = walk.reached
+        # a Skip norm the walk passed normalizes a sum it also outputs: that sum is the stream too
+        stream |= {n.outputs[3] for n in walk.passed if n.op_type in ops.SKIP_NORM_OPS and len(n.outputs) > 3}
         residual = g.walk_forward([layer.output], lambda n: n.op_type in ops.RESIDUAL_PATH_OPS and not _is_residual_add(n),
                                   _is_residual_add, max_depth=4)
-        if any(v in stream and v not in residual.reached for add in residual.hits for v in add.inputs):
+        if any(v in stream and v not in residual.reached for add in residual.hits for v in _summands(add)):
             found.update([node, *ups])
     return found
 
@@ -170,7 +198,7 @@ def _region_step(layer: LinearLayer, masks, attentions: list[_Attention]) -> tup
     if layer.role in ("k", "v"):
         mine = [a for a in attentions if layer.node in a.members["k"] + a.members["v"]]
         queries = [masks.get(a.q_side, 0) >> _NOISE_SHIFT for a in mine]
-        sides = [a.k_side if layer.node in a.members["k"] else a.v_side for a in mine]
+        sides = [s for a in mine for s in (a.k_sides if layer.node in a.members["k"] else a.v_sides)]
         if mine and all(queries) and not any(masks.get(s, 0) >> _NOISE_SHIFT for s in sides):
             steps = {q.bit_length() - 1 for q in queries}
             return "action", steps.pop() if len(steps) == 1 else None

@@ -248,3 +248,90 @@ def test_noise_of_a_denoise_step_without_context_is_the_input_shaped_like_the_ou
     assert set(_denoise_step(("features", ["B", 5, D]), ("x_t", ["B", 4, D])).values()) == {"action"}
     assert set(_denoise_step(("x_t", ["B", 4, D])).values()) == {"io"}  # one input: a plain block, not a policy
     assert set(_denoise_step(("features", ["B", 4, D]), ("x_t", ["B", 4, D])).values()) == {"io"}  # ambiguous
+
+
+# --- attention as one node: ONNX Attention (opset 23), com.microsoft MHA / GQA / Attention ----------
+
+
+@pytest.mark.parametrize("kwargs", [
+    dict(form="onnx-4d"), dict(form="onnx-4d", kv_heads=1, mask="float", causal=True),
+    dict(form="onnx-3d"), dict(form="onnx-3d", kv_heads=1, scale=0.3, softcap=5.0),
+    dict(form="onnx-4d", mask="bool", past=3), dict(form="onnx-4d", norm="rms"),
+    dict(form="mha", norm="simplified"), dict(form="mha", norm="skip-simplified", causal=True),
+    dict(form="gqa", kv_heads=1, norm="skip"), dict(form="gqa", packed=True, kv_heads=1)],
+    ids=lambda kw: "-".join(f"{k}={v}" for k, v in kw.items()))
+def test_fused_attention_inputs_are_q_k_v_and_its_reader_is_o(kwargs):
+    from fused_attention_testing import fused_attention_graph
+
+    model, _ = fused_attention_graph(**kwargs)
+    expected = {"q_proj": "q", "o_proj": "o"} if kwargs.get("packed") else \
+        {"q_proj": "q", "k_proj": "k", "v_proj": "v", "o_proj": "o"}  # packed QKV: one fused projection, q
+    assert _roles(find_layer_roles(model)) == expected
+
+
+def test_microsoft_attention_projects_qkv_inside_so_only_its_reader_is_o():
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    node = ir.node("Attention", [x, b.const("qkv.weight", np.ones((D, 3 * D))), b.const("qkv.bias", np.zeros(3 * D))],
+                   {"num_heads": 2}, domain="com.microsoft", name="attention")
+    b.graph.append(node)
+    layers = find_layer_roles(b.model(b.op("Add", [x, b.linear(node.outputs[0], "o_proj")])))
+    assert _roles(layers) == {"o_proj": "o"}
+
+
+def _fused_policy(kind: str):
+    """tokens -> Gather -> ctx linears (llm); one Euler step of an action head whose ONNX Attention
+    (4-D) takes q from the noise and K/V by `kind`: "cross" from the token context, "prefix" the
+    context's K/V concatenated in front of its own, "past" the context's K/V as past_key/past_value."""
+    b = _Builder()
+    tokens, x = b.input("tokens", ["B", 3], ir.DataType.INT64), b.input("noise", ["B", 4, D])
+    ctx = b.op("Gather", [b.const("embed", np.ones((16, D))), tokens])
+    heads = lambda v: b.op("Transpose", [b.op("Reshape", [v, b.const("hs", [0, 0, 2, D // 2], np.int64)])],
+                           perm=[0, 2, 1, 3])
+    h = b.linear(x, "in_proj")
+    q = heads(b.linear(h, "q_proj", bias=True))
+    src = ctx if kind == "cross" else h
+    k, v = heads(b.linear(src, "k_proj", bias=True)), heads(b.linear(src, "v_proj", bias=True))
+    inputs = [q, k, v]
+    if kind != "cross":
+        pk, pv = heads(b.linear(ctx, "prefix_k")), heads(b.linear(ctx, "prefix_v"))
+        if kind == "prefix":
+            inputs = [q, b.op("Concat", [pk, k], axis=2), b.op("Concat", [pv, v], axis=2)]
+        else:
+            inputs = [q, k, v, None, pk, pv]
+    node = ir.node("Attention", inputs, {}, num_outputs=3 if kind == "past" else 1, name="attention")
+    b.graph.append(node)
+    merged = b.op("Reshape", [b.op("Transpose", [node.outputs[0]], perm=[0, 2, 1, 3]), b.const("ms", [0, 0, D], np.int64)])
+    velocity = b.linear(b.op("Add", [h, b.linear(merged, "o_proj")]), "out_proj")
+    b.graph.opset_imports[""] = 23
+    return {l.name: (l.role, l.region, l.step) for l in find_layer_roles(b.model(b.op("Add", [x, b.op("Mul", [velocity, b.const("dt", 0.5)])])))}
+
+
+def test_fused_cross_attention_kv_over_the_context_are_action():
+    assert _fused_policy("cross") == {"in_proj": ("other", "action", 0), "q_proj": ("q", "action", 0),
+                                      "k_proj": ("k", "action", 0), "v_proj": ("v", "action", 0),
+                                      "o_proj": ("o", "action", 0), "out_proj": ("other", "action", 0)}
+
+
+@pytest.mark.parametrize("kind", ["prefix", "past"])
+def test_fused_joint_prefix_attention_keeps_the_prefix_kv_llm(kind):
+    roles = _fused_policy(kind)
+    assert roles["prefix_k"] == ("k", "llm", None) and roles["prefix_v"] == ("v", "llm", None)
+    assert {n: roles[n] for n in ("q_proj", "k_proj", "v_proj", "o_proj")} == {
+        "q_proj": ("q", "action", 0), "k_proj": ("k", "action", 0), "v_proj": ("v", "action", 0), "o_proj": ("o", "action", 0)}
+
+
+@pytest.mark.parametrize("op", ["SkipSimplifiedLayerNormalization", "SkipLayerNormalization"])
+def test_mlp_whose_residual_add_is_fused_into_a_skip_norm(op):
+    """ORT's optimizer: norm(x + attn) and the sum in one node (output 0 and 3); the MLP's residual Add
+    is the next Skip norm, reading the sum and the down projection's output."""
+    b = _Builder()
+    x, attn = b.input("x", ["B", 4, D]), b.input("attn", ["B", 4, D])
+    extra = [b.const("beta", np.zeros(D))] if op == "SkipLayerNormalization" else []
+    first = ir.node(op, [x, attn, b.const("gamma", np.ones(D)), *extra], {}, domain="com.microsoft", num_outputs=4, name="n1")
+    b.graph.append(first)
+    hidden = b.op("Gelu", [b.linear(first.outputs[0], "fc1", n=2 * D)])
+    second = ir.node(op, [b.linear(hidden, "fc2", k=2 * D), first.outputs[3], b.const("gamma2", np.ones(D)), *extra], {},
+                     domain="com.microsoft", name="n2")
+    b.graph.append(second)
+    assert _roles(find_layer_roles(b.model(second.outputs[0]))) == {"fc1": "mlp", "fc2": "mlp"}

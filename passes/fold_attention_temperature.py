@@ -10,6 +10,15 @@ with masked logits excluded. Multiplying head h's logits by alpha_h is exactly m
 q projection's output channels of head h (columns h*d .. (h+1)*d - 1 of W_q, and b_q) by alpha_h,
 because L is linear in q. So the fold changes constants only: no node is added or reordered.
 
+Attention written as one node (ONNX Attention, com.microsoft MultiHeadAttention /
+GroupQueryAttention): the logits are measured on an expansion of that node in the probe copy only
+(qvla_compiler.ir.attention_sites) and alpha still folds into W_q (for a packed QKV projection,
+into its Q columns only). The op's `scale` attribute is the other place a temperature could go,
+but it is one scalar for all heads while alpha is per head, a change of it would be a change of
+the op (W_q keeps the node untouched, so the compiled graph's ops and attributes are the float
+model's), and W_q is where the hand-written pattern's fold goes, shared weights of unrolled steps
+included. Forms the expansion does not cover get no ATM; the report's `atm_skipped` says why.
+
 On a compile (MatchAttentionTemperature): the teacher is the float model's statistics
 (context.teacher, from CalibrateActivations), the student the QDQ model measured here; the logit
 std of teacher, student and student after the fold go to the report for every q site, also with
@@ -44,6 +53,7 @@ def attention_temperature(std_teacher: np.ndarray, std_student: np.ndarray, clip
 class HeadScale:
     q: LinearLayer  # one q linear; others sharing its weight are covered by the same fold
     alpha: np.ndarray  # (heads,)
+    q_channels: int | None = None  # leading output channels that are Q (packed QKV); None: all
 
 
 class FoldAttentionTemperaturePass(ir.passes.InPlacePass):
@@ -57,9 +67,12 @@ class FoldAttentionTemperaturePass(ir.passes.InPlacePass):
             if np.all(fold.alpha == 1.0):
                 continue
             heads = fold.alpha.size
-            if fold.q.out_features % heads:
-                raise ValueError(f"{fold.q.name}: {fold.q.out_features} channels do not split into {heads} heads")
-            factor = np.repeat(fold.alpha, fold.q.out_features // heads)  # head-major channel layout
+            channels = fold.q.out_features if fold.q_channels is None else fold.q_channels
+            if channels % heads or channels > fold.q.out_features:
+                raise ValueError(f"{fold.q.name}: {channels} channels do not split into {heads} heads")
+            factor = np.repeat(fold.alpha, channels // heads)  # head-major channel layout
+            if channels < fold.q.out_features:  # packed QKV: K and V columns keep their scale
+                factor = np.concatenate([factor, np.ones(fold.q.out_features - channels, factor.dtype)])
             scale_output_channels(fold.q.node, fold.q.bias, factor)
             modified = True
         return ir.passes.PassResult(model, modified=modified)
@@ -78,13 +91,16 @@ class MatchAttentionTemperature(ir.passes.InPlacePass):
         if ctx.teacher is None or not (ctx.sites.q or ctx.sites.o):
             return ir.passes.PassResult(model, modified=False)
         batch = ctx.config.calib_batch
-        report = ctx.calibration = {"atm": {}, "ohb": {}, "logit_std": {}}
+        report = ctx.calibration  # entries earlier passes wrote stay (QuantizeLinears' "dtype")
+        report.update(atm={}, ohb={}, logit_std={})
+        if ctx.sites.skipped:
+            report["atm_skipped"] = dict(ctx.sites.skipped)
         student = measure(model, ctx.sites, ctx.buffer, batch)
         result = ir.passes.PassResult(model, modified=False)
         after = student
         if ctx.config.atm:
-            folds = [HeadScale(ctx.sites.q[k], attention_temperature(ctx.teacher.logit_std[k], student.logit_std[k]))
-                     for k in ctx.sites.q]
+            folds = [HeadScale(ctx.sites.q[k], attention_temperature(ctx.teacher.logit_std[k], student.logit_std[k]),
+                               ctx.sites.q_channels.get(k)) for k in ctx.sites.q]
             result = FoldAttentionTemperaturePass(folds)(model)
             report["atm"] = {f.q.name: f.alpha.tolist() for f in folds}
             after = measure(model, ctx.sites, ctx.buffer, batch)

@@ -3,7 +3,8 @@
 For a linear y = x @ W (+ b) the pass writes
 
     W_q, s_w     = integer weight and its scale(s)          (computed before the pass)
-    x_dq         = DequantizeLinear(QuantizeLinear(x, s_x, 0), s_x, 0)     int8/int4 symmetric
+    x_dq         = DequantizeLinear(QuantizeLinear(x, s_x, 0), s_x, 0)     A8: int8 zero point 0
+                 = DequantizeLinear(QuantizeLinear(x, s_x, output_dtype=INT4), s_x)   A4 (below)
     y            = MatMul(x_dq, DequantizeLinear(W_q, s_w)) (+ b)
 
 so the float value of every quantized linear is exactly x_dq @ (s_w * W_q). Gemm linears are first
@@ -11,6 +12,21 @@ rewritten as MatMul(+Add) (passes/split_gemm.py), the form every runtime's QDQ f
 MatMuls (one per unrolled denoising step) get one DequantizeLinear; inputs shared by several
 linears with the same activation scale (q/k/v reading one norm output) get one Q/DQ pair.
 Weight-only schemes (activation bits None) skip the activation pair.
+
+Scales are stored in the float type of the tensor they scale, so a float16 or bfloat16 model stays
+in its type (QuantizeLinear / DequantizeLinear take float16 and bfloat16 scales from opset 19;
+a model below 19 is converted to 21 first): the weight scale in the type the MatMul computes in,
+the activation scale in x's. The clip search rounds to the scales as stored
+(core.quant_math.representable_scale).
+
+A4 activations carry no zero-point input: the int4 type comes from `output_dtype` and the zero
+point is the default 0. With an explicit INT4 zero point 0, ONNX Runtime (1.32, CPU provider,
+ORT_ENABLE_EXTENDED and above: the default) computes a different model: its ReluQuantFusion
+removes a Relu feeding a QuantizeLinear whose zero point is the minimum of its type, and it checks
+that only for (u)int8 and (u)int16 zero points, so a Relu before an int4 Q with zero point 0 (not
+the int4 minimum -8) is dropped and negative pre-activations quantize to -1..-8 instead of 0. The
+fusion requires a 3-input QuantizeLinear; the 2-input form is the same ONNX function and every ORT
+level runs it as written (passes/insert_qdq_test.py checks each level against numpy).
 
 On a compile (QuantizeLinears) each stored weight is rounded once, to nearest on the symmetric
 grid with the MSE-searched clip of core.quant_math.quantize_weight, and every step copy reading it
@@ -25,9 +41,11 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.core.quant_math import QuantizedWeight, quantize_weight
-from qvla_compiler.ir.build import add_initializer, remove_dead
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.quant_math import QuantizedWeight, quantize_weight, representable_scale
+from qvla_compiler.ir.build import add_initializer, opset_version, remove_dead
 from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.core.float_types import graph_float_types, linear_float_type, np_dtype, type_name
 from qvla_compiler.ir.linear import LinearLayer
 from qvla_compiler.passes.split_gemm import split_gemm
 
@@ -70,11 +88,18 @@ class InsertQdqPass(ir.passes.InPlacePass):
         return ir.passes.PassResult(model, modified=bool(self.plans))
 
 
+def _scale_initializer(graph: ir.Graph, base: str, scale, dtype: ir.DataType) -> ir.Value:
+    """A scale stored in `dtype`, the float type of the tensor it scales (float32 as before)."""
+    if dtype == ir.DataType.FLOAT:
+        return add_initializer(graph, base, np.asarray(scale, np.float32))
+    return add_initializer(graph, base, representable_scale(scale, np_dtype(dtype)).astype(np_dtype(dtype)))
+
+
 def _dequantized_weight(graph: ir.Graph, node: ir.Node, plan: LinearQuantPlan) -> ir.Value:
     qw = plan.weight
     base = plan.layer.weight.name or node.name
     q = add_initializer(graph, f"{base}_q{qw.bits}", qw.q, _INT_TYPES[qw.bits])
-    scale = add_initializer(graph, f"{base}_scale", qw.scale)
+    scale = _scale_initializer(graph, f"{base}_scale", qw.scale, linear_float_type(node))
     attrs = {"axis": 1} if qw.block == 0 else {"axis": 0, "block_size": qw.block}
     dq = ir.node("DequantizeLinear", [q, scale], attrs, name=f"{base}_dq")
     graph.insert_before(graph.node(0), dq)  # reads constants only: valid anywhere, first is simplest
@@ -83,10 +108,15 @@ def _dequantized_weight(graph: ir.Graph, node: ir.Node, plan: LinearQuantPlan) -
 
 def _fake_quant(graph: ir.Graph, node: ir.Node, x: ir.Value, scale: float, bits: int) -> ir.Value:
     base = x.name or node.name
-    s = add_initializer(graph, f"{base}_act_scale", np.array(scale, np.float32))
-    zp = add_initializer(graph, f"{base}_act_zp", np.array(0, np.int8), _INT_TYPES[bits])
-    q = ir.node("QuantizeLinear", [x, s, zp], name=f"{base}_q")
-    dq = ir.node("DequantizeLinear", [q.outputs[0], s, zp], name=f"{base}_dq")
+    s = _scale_initializer(graph, f"{base}_act_scale", np.array(scale, np.float32), linear_float_type(node))
+    if bits == 4:  # no zero-point input (module docstring: ORT's ReluQuantFusion)
+        q = ir.node("QuantizeLinear", [x, s], {"output_dtype": _INT_TYPES[bits]}, name=f"{base}_q")
+        q.outputs[0].dtype = _INT_TYPES[bits]
+        dq = ir.node("DequantizeLinear", [q.outputs[0], s], name=f"{base}_dq")
+    else:
+        zp = add_initializer(graph, f"{base}_act_zp", np.array(0, np.int8), _INT_TYPES[bits])
+        q = ir.node("QuantizeLinear", [x, s, zp], name=f"{base}_q")
+        dq = ir.node("DequantizeLinear", [q.outputs[0], s, zp], name=f"{base}_dq")
     # Insert right after x's producer so every consumer of x (in any step) sees a defined value.
     anchor = x.producer()
     if anchor is None:
@@ -105,6 +135,8 @@ class QuantizeLinears(ir.passes.InPlacePass):
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         ctx, config = self.context, self.context.config
+        types = {l.node.name: linear_float_type(l.node) for l in ctx.selected}
+        converted = self._opset_for_float_types(model, set(types.values()))
         quantized: dict[str, QuantizedWeight] = {}
         plans = []
         for layer in ctx.selected:
@@ -112,6 +144,38 @@ class QuantizeLinears(ir.passes.InPlacePass):
             if key not in quantized:
                 w = layer.weight.const_value.numpy().astype(np.float32)
                 quantized[key] = quantize_weight(w.T if layer.transposed else w, config.weight_bits,
-                                                 config.weight_block, config.clip_divisors, config.weight_qmax)
+                                                 config.weight_block, config.clip_divisors, config.weight_qmax,
+                                                 scale_dtype=np_dtype(types[layer.node.name]))
             plans.append(LinearQuantPlan(layer, quantized[key], ctx.act_scales.get(layer.node.name), config.act_bits))
+        ctx.calibration["dtype"] = dtype_report(model, types, converted)
         return InsertQdqPass(plans)(model)
+
+    def _opset_for_float_types(self, model: ir.Model, types: set[ir.DataType]) -> int | None:
+        """QuantizeLinear / DequantizeLinear take float16 / bfloat16 from opset 19: a model below
+        it that quantizes such a linear is converted to 21 (the version the INT4 forms need too)
+        here, on the float model. Returns the opset it was converted from, else None."""
+        old = opset_version(model)
+        if old >= 19 or types <= {ir.DataType.FLOAT}:
+            return None
+        from qvla_compiler.passes.convert_opset import ConvertOpset
+
+        ConvertOpset(21, self.context)(model)
+        stale = [l.name for l in self.context.selected if l.node.graph is not model.graph]
+        if stale:
+            raise QvlaInputError(f"converting the {'/'.join(sorted(map(type_name, types)))} model from opset "
+                                 f"{old} to 21 (float16/bfloat16 Q/DQ need 19) rebuilt its linears "
+                                 f"({', '.join(stale[:3])}): export it at opset 19 or later")
+        return old
+
+
+def dtype_report(model: ir.Model, types: dict[str, ir.DataType], converted_from: int | None) -> dict:
+    """The report's `dtype` entry: the float type(s) the quantized linears compute in (`model`),
+    the type their scales are stored in, and (the lowering adds) Casts at kernel boundaries."""
+    names = sorted({type_name(t) for t in types.values()}) or sorted(map(type_name, graph_float_types(model))) or ["float32"]
+    model_type = names[0] if len(names) == 1 else "mixed"
+    entry = {"model": model_type, "scales": model_type if len(names) == 1 else names, "kernel_casts": 0}
+    if len(names) > 1:
+        entry["linears"] = {t: sum(type_name(v) == t for v in types.values()) for t in names}
+    if converted_from is not None:
+        entry["opset_converted_from"] = converted_from
+    return entry

@@ -17,6 +17,24 @@ runs 4-10x slower than fp32). So each QDQ linear becomes one explicit contrib op
 
 Every rule is written as match / check (returns the reason it does not apply) / rewrite; a linear
 no rule applies to stays QDQ and the census reports it as not on an integer kernel.
+
+float16 and bfloat16 models (qvla_compiler.core.float_types). ORT 1.32's CPU kernels:
+MatMulIntegerToFloat is float32 only (a float16 one gets ORT-inserted Casts), MatMulNBits and
+QuantizeLinear run float16 natively (the latter slowly), nothing arithmetic runs bfloat16. So:
+  float16:   x32 = Cast(x, to=FLOAT)                               (one per input, shared)
+             y = Cast(MatMulIntegerToFloat(QuantizeLinear(x32, s_x, 128), W_q, s_x, s_w, 128, -, b),
+                      to=FLOAT16)                 MatMulNBits the same way, between the same Casts
+             with s_x, s_w, b stored as float32 copies (exact: float16 values). Measured
+             (bench/fp16_kernel_casts.py, 1 thread, 4 shapes): W8A8 1.00-1.09x the float32
+             linear's time, where ORT's own float16 QuantizeLinear (or the Casts ORT inserts by
+             itself around a float16 MatMulIntegerToFloat) took 1.17-2.25x; MatMulNBits 1.02-1.09x.
+             MatMulNBits has a float16 kernel (0.96-1.09x), but ORT moves a float16 MatMulNBits
+             with float32 neighbours to float32 itself and renames its output, so the census
+             could not find it; the Cast form costs at most ~0.1 of its float32 time more.
+  bfloat16:  the graph computes in float32 behind a Cast after each bfloat16 graph input and
+             before each output (its interface stays bfloat16); then lowered as float32.
+The report's dtype entry counts those Casts (`kernel_casts`); the census reads the kernel's own
+output (context.outputs is pointed past the boundary Cast).
 """
 
 from __future__ import annotations
@@ -26,8 +44,9 @@ import dataclasses
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.build import add_initializer, remove_dead, trim_optional
+from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.core.float_types import float32_behind_casts, has_float_type, linear_float_type
 
 MS = "com.microsoft"
 _ZP_U8 = 128
@@ -65,8 +84,7 @@ def match_qdq_linear(node: ir.Node) -> QdqLinear | None:
         if q is None or q.op_type != "QuantizeLinear":
             return None
         x, act_scale = q.inputs[0], adq.inputs[1]
-        zp = adq.inputs[2] if len(adq.inputs) > 2 else None
-        act_bits = 4 if zp is not None and zp.dtype == ir.DataType.INT4 else 8
+        act_bits = 4 if _quantized_type(q) == ir.DataType.INT4 else 8
     bias, bias_add = None, None
     users = node.outputs[0].uses()
     if len(users) == 1 and users[0].node.op_type == "Add" and not node.outputs[0].is_graph_output():
@@ -77,16 +95,33 @@ def match_qdq_linear(node: ir.Node) -> QdqLinear | None:
     return QdqLinear(node, x, act_scale, act_bits, wdq.inputs[0], wdq.inputs[1], block, bias, bias_add)
 
 
+def _quantized_type(q: ir.Node) -> ir.DataType:
+    """The integer type a QuantizeLinear produces: its zero point's, else `output_dtype`, else uint8."""
+    zp = q.inputs[2] if len(q.inputs) > 2 else None
+    if zp is not None and zp.dtype is not None:
+        return zp.dtype
+    return ir.DataType(q.attributes.get_int("output_dtype", ir.DataType.UINT8))
+
+
 class LowerToOrtCpuPass(ir.passes.InPlacePass):
     """Rewrite every QDQ linear into MatMulIntegerToFloat or MatMulNBits (see module docstring)."""
 
     def __init__(self, context: CompileContext | None = None):
         super().__init__()
+        self.context = context
         # linear node name -> reason no rule applied (the compile's context.not_lowered, when given)
         self.skipped: dict[str, str] = {} if context is None else context.not_lowered
+        # linear node name -> the tensor its integer kernel writes, where that is not the linear's
+        # output (a float16 MatMulIntegerToFloat behind its boundary Cast)
+        self.kernel_outputs: dict[str, str] = {}
+        self.kernel_casts = 0
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         graph = model.graph
+        bfloat16 = has_float_type(model, ir.DataType.BFLOAT16)
+        renamed: dict[str, str] = {}  # graph outputs now written by a boundary Cast: their float32 value inside
+        if bfloat16:  # no bfloat16 arithmetic on ORT's CPU provider: float32 inside, bfloat16 interface
+            self.kernel_casts += float32_behind_casts(model, ir.DataType.BFLOAT16, renamed)
         matches = [m for m in map(match_qdq_linear, list(graph)) if m is not None]
         shared: dict = {}
         for m in matches:
@@ -95,10 +130,12 @@ class LowerToOrtCpuPass(ir.passes.InPlacePass):
                 self.skipped[m.matmul.name] = reason
                 continue
             name, out_name = m.matmul.name, m.output.name
+            if out_name in renamed.values():  # its graph output is the boundary Cast's: the census reads this one
+                self.kernel_outputs[name] = out_name
             if m.act_bits is not None and m.block == 0:
                 new_out = _rewrite_integer_to_float(graph, m, shared)
             else:
-                new_out = _rewrite_nbits(graph, m)
+                new_out = _rewrite_nbits(graph, m, shared)
             old = m.output
             new_out.type, new_out.shape = old.type, old.shape
             old.replace_all_uses_with(new_out, replace_graph_outputs=True)
@@ -107,12 +144,28 @@ class LowerToOrtCpuPass(ir.passes.InPlacePass):
                 if n is not None:
                     graph.remove(n, safe=True)
             old.name, new_out.name = None, out_name
-            new_out.producer().name = name
+            kernel = new_out.producer()
+            if kernel.op_type == "Cast":  # the float16 boundary: the census reads the kernel's own output
+                self.kernel_casts += 1
+                kernel = kernel.inputs[0].producer()
+                kernel.outputs[0].name = f"{out_name}/float32"
+                self.kernel_outputs[name] = kernel.outputs[0].name
+                kernel.outputs[0].shape = old.shape
+            kernel.name = name
             for v in dead:
                 remove_dead(graph, v)
+        self.kernel_casts += sum(k[0] == "f32 input" for k in shared)
         if any(n.domain == MS for n in graph):
             model.opset_imports.setdefault(MS, 1)
-        return ir.passes.PassResult(model, modified=bool(matches))
+        if self.context is not None:
+            for node_name, tensor in self.kernel_outputs.items():
+                if node_name in self.context.outputs:
+                    self.context.outputs[node_name] = tensor
+            entry = self.context.calibration.setdefault("dtype", {"model": "float32", "scales": "float32"})
+            entry["kernel_casts"] = self.kernel_casts
+            if bfloat16:
+                entry["compute"] = "float32"
+        return ir.passes.PassResult(model, modified=bool(matches) or bfloat16)
 
 
 def check(m: QdqLinear) -> str | None:
@@ -129,15 +182,17 @@ def check(m: QdqLinear) -> str | None:
 def _rewrite_integer_to_float(graph: ir.Graph, m: QdqLinear, shared: dict) -> ir.Value:
     """`shared` caches what several linears can read once: the uint8 zero point, one quantized
     activation per (input, scale) (q/k/v reading one norm output), one int8 widening per INT4
-    weight (steps sharing a weight: one constant-folded copy in ORT, not one per step)."""
+    weight (steps sharing a weight: one constant-folded copy in ORT, not one per step), one
+    float32 Cast per float16 input and one float32 copy per float16 constant."""
     base = m.matmul.name
     nodes = []
     if "zp" not in shared:
         shared["zp"] = add_initializer(graph, "qvla_act_zp_u8", np.array(_ZP_U8, np.uint8))
     zp = shared["zp"]
+    boundary = _Float32Boundary(graph, m, shared, nodes)
     akey = ("x", m.x.name, m.act_scale.name, m.act_bits)
     if akey not in shared:
-        q = ir.node("QuantizeLinear", [m.x, m.act_scale, zp], name=f"{base}_quant")
+        q = ir.node("QuantizeLinear", [boundary.input(), boundary.constant(m.act_scale), zp], name=f"{base}_quant")
         nodes.append(q)
         xq = q.outputs[0]
         if m.act_bits == 4:  # int8 QuantizeLinear saturates at +-127; A4 must saturate at [-8, 7]
@@ -154,12 +209,58 @@ def _rewrite_integer_to_float(graph: ir.Graph, m: QdqLinear, shared: dict) -> ir
             nodes.insert(0, cast)
             shared[wkey] = cast.outputs[0]
         w = shared[wkey]
-    mm = ir.node("MatMulIntegerToFloat", trim_optional([shared[akey], w, m.act_scale, m.weight_scale, zp, None, m.bias]), domain=MS)
-    graph.insert_before(m.matmul, [*nodes, mm])
-    return mm.outputs[0]
+    inputs = [shared[akey], w, boundary.constant(m.act_scale), boundary.constant(m.weight_scale), zp, None,
+              boundary.constant(m.bias)]
+    mm = ir.node("MatMulIntegerToFloat", trim_optional(inputs), domain=MS)
+    nodes.append(mm)
+    out = boundary.output(mm.outputs[0])
+    graph.insert_before(m.matmul, nodes)
+    return out
 
 
-def _rewrite_nbits(graph: ir.Graph, m: QdqLinear) -> ir.Value:
+class _Float32Boundary:
+    """ORT's CPU integer kernels run float32 (MatMulIntegerToFloat only has a float32 kernel, and
+    ORT's float16 QuantizeLinear made the linear 1.17-2.2x slower than a Cast plus the float32 one:
+    bench/fp16_kernel_casts.py). For a linear computing in another float type the kernel reads
+    Cast(x, to=FLOAT) (one per input, shared) and float32 copies of its float constants, and a
+    Cast back to the linear's type follows; for a float32 linear everything is as it was."""
+
+    def __init__(self, graph: ir.Graph, m: QdqLinear, shared: dict, nodes: list):
+        self.graph, self.m, self.shared, self.nodes = graph, m, shared, nodes
+        self.ftype = linear_float_type(m.matmul)
+        self.active = self.ftype != ir.DataType.FLOAT
+
+    def input(self) -> ir.Value:
+        x = self.m.x
+        if not self.active:
+            return x
+        key = ("f32 input", x.name)
+        if key not in self.shared:
+            cast = ir.node("Cast", [x], {"to": ir.DataType.FLOAT}, name=f"{x.name}_to_float32")
+            cast.outputs[0].name, cast.outputs[0].dtype = f"{x.name}/float32", ir.DataType.FLOAT
+            self.nodes.append(cast)
+            self.shared[key] = cast.outputs[0]
+        return self.shared[key]
+
+    def constant(self, value: ir.Value | None) -> ir.Value | None:
+        if not self.active or value is None or value.dtype == ir.DataType.FLOAT:
+            return value
+        key = ("f32", value.name)
+        if key not in self.shared:
+            self.shared[key] = add_initializer(self.graph, f"{value.name}_float32",
+                                               value.const_value.numpy().astype(np.float32))
+        return self.shared[key]
+
+    def output(self, y: ir.Value) -> ir.Value:
+        if not self.active:
+            return y
+        y.dtype = ir.DataType.FLOAT
+        back = ir.node("Cast", [y], {"to": self.ftype}, name=f"{self.m.matmul.name}_to_{self.ftype.name.lower()}")
+        self.nodes.append(back)
+        return back.outputs[0]
+
+
+def _rewrite_nbits(graph: ir.Graph, m: QdqLinear, shared: dict) -> ir.Value:
     q = m.weight_q.const_value.numpy().astype(np.int16)  # (K, N)
     k, n = q.shape
     bits = 4 if m.weight_q.dtype == ir.DataType.INT4 else 8
@@ -175,11 +276,16 @@ def _rewrite_nbits(graph: ir.Graph, m: QdqLinear) -> ir.Value:
         codes = codes[..., 0::2] | (codes[..., 1::2] << 4)
     base = m.matmul.name
     packed = add_initializer(graph, f"{base}_nbits", np.ascontiguousarray(codes))
-    scales = add_initializer(graph, f"{base}_nbits_scale", np.ascontiguousarray(scale.T))
+    scales = add_initializer(graph, f"{base}_nbits_scale", np.ascontiguousarray(scale.T))  # float32 values
     attrs = {"K": k, "N": n, "bits": bits, "block_size": block, "accuracy_level": 4 if m.act_bits else 0}
-    mm = ir.node("MatMulNBits", trim_optional([m.x, packed, scales, None, None, m.bias]), attrs, domain=MS)
-    graph.insert_before(m.matmul, mm)
-    return mm.outputs[0]
+    nodes = []
+    boundary = _Float32Boundary(graph, m, shared, nodes)
+    mm = ir.node("MatMulNBits", trim_optional([boundary.input(), packed, scales, None, None, boundary.constant(m.bias)]),
+                 attrs, domain=MS)
+    nodes.append(mm)
+    out = boundary.output(mm.outputs[0])
+    graph.insert_before(m.matmul, nodes)
+    return out
 
 
 def _nbits_block(k: int) -> int:

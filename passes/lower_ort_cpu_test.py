@@ -74,3 +74,96 @@ def test_k_below_nbits_block_is_reported_not_lowered():
     lowering = LowerToOrtCpuPass()
     lowering(model)
     assert "mm0" in lowering.skipped and "MatMul" in op_types(model)
+
+
+# float16 / bfloat16 models: ORT's integer kernels run float32 behind Casts (module docstring)
+
+import onnx_ir as ir  # noqa: E402
+
+from qvla_compiler.core.config import QuantConfig  # noqa: E402
+from qvla_compiler.ir.context import CompileContext  # noqa: E402
+from qvla_compiler.core.float_types import convert_float_type, np_dtype  # noqa: E402
+
+F16, BF16 = ir.DataType.FLOAT16, ir.DataType.BFLOAT16
+
+
+def _low_precision_qdq_model(dtype, bits, act_bits, block, **kw):
+    model, layers = linear_graph(opset=21, **kw)
+    convert_float_type(model, ir.DataType.FLOAT, dtype)
+    layer = layers[0]
+    w = layer.weight.const_value.numpy().astype(np.float32)
+    qw = quantize_weight(w.T if layer.transposed else w, bits, block, scale_dtype=np_dtype(dtype))
+    InsertQdqPass([LinearQuantPlan(l, qw, 0.05 if act_bits else None, act_bits) for l in layers])(model)
+    return model
+
+
+def _kernel(model):
+    return next(n for n in model.graph if n.domain == "com.microsoft")
+
+
+@pytest.mark.parametrize("bits,act_bits,block", list(CASES))
+def test_float16_linear_runs_its_kernel_in_float32_between_casts(bits, act_bits, block):
+    x = X.astype(np.float16)
+    expected = run_ort(_low_precision_qdq_model(F16, bits, act_bits, block), {"x": x})[0].astype(np.float32)
+    model = _low_precision_qdq_model(F16, bits, act_bits, block)
+    lowering = LowerToOrtCpuPass()
+    assert lowering(model).modified
+    ops, tol = CASES[(bits, act_bits, block)]
+    # x -> Cast(float32) -> [QuantizeLinear] -> kernel -> Cast(float16): one Cast each side
+    assert op_types(model) == sorted(ops + ["Cast", "Cast"])
+    assert lowering.kernel_casts == 2 and not lowering.skipped
+    kernel = _kernel(model)
+    assert kernel.outputs[0].dtype == ir.DataType.FLOAT
+    assert all(v.dtype in (ir.DataType.FLOAT, ir.DataType.UINT8, ir.DataType.INT8, None)
+               for v in kernel.inputs if v is not None and v.const_value is not None)  # float32 copies of scales, bias
+    assert model.graph.inputs[0].dtype == F16 and model.graph.outputs[0].dtype == F16  # the interface is kept
+    check_model(model)
+    y = run_ort(model, {"x": x})[0]
+    assert y.dtype == np.float16
+    assert rel_err(y.astype(np.float32), expected) < max(tol, 2e-3)  # float16 rounding of the QDQ reference
+    # the census reads the kernel's own output, which the lowering names and records
+    assert lowering.kernel_outputs == {"mm0": "y0/float32"}
+    assert kernels_in_ort(model, lowering.kernel_outputs)["mm0"] in INTEGER_KERNELS
+
+
+@pytest.mark.parametrize("bits,act_bits,block", [(8, 8, 0), (4, 4, 0), (4, None, 0), (4, 8, 32)])
+def test_bfloat16_graph_computes_in_float32_behind_its_bfloat16_interface(bits, act_bits, block):
+    import ml_dtypes
+
+    x = X.astype(ml_dtypes.bfloat16)
+    qdq = _low_precision_qdq_model(BF16, bits, act_bits, block)
+    expected = run_ort(qdq, {"x": x})[0]  # ORT runs the session's exact float32 copy of the bfloat16 QDQ model
+    model = _low_precision_qdq_model(BF16, bits, act_bits, block)
+    ctx = CompileContext(QuantConfig(bits="w4a8"))
+    ctx.outputs = {"mm0": "y0"}
+    LowerToOrtCpuPass(ctx)(model)
+    ops, tol = CASES[(bits, act_bits, block)]
+    assert op_types(model) == sorted(ops + ["Cast", "Cast"])  # Cast after the input, before the output
+    assert model.graph.inputs[0].dtype == BF16 and model.graph.outputs[0].dtype == BF16
+    assert model.graph.outputs[0].name == "y0"
+    assert not any(v.const_value.dtype == BF16 for v in model.graph.initializers.values())
+    assert ctx.calibration["dtype"] == {"model": "float32", "scales": "float32", "kernel_casts": 2, "compute": "float32"}
+    check_model(model)
+    assert rel_err(run_ort(model, {"x": x})[0], expected) < tol
+    assert kernels_in_ort(model, ctx.outputs)["mm0"] in INTEGER_KERNELS
+
+
+def test_float16_steps_sharing_weight_and_input_share_the_casts_and_the_quantized_input():
+    model = _low_precision_qdq_model(F16, 4, 8, 0, transposed=True, steps=3)
+    ctx = CompileContext(QuantConfig(bits="w4a8"))
+    ctx.outputs = {f"mm{s}": f"y{s}" for s in range(3)}
+    lowering = LowerToOrtCpuPass(ctx)
+    lowering(model)
+    # one input Cast and one QuantizeLinear for the shared x, one INT4 widening, a Cast back per step
+    assert op_types(model) == sorted(["Cast"] * 5 + ["MatMulIntegerToFloat"] * 3 + ["QuantizeLinear"])
+    assert ctx.calibration["dtype"]["kernel_casts"] == 4
+    assert ctx.outputs == {f"mm{s}": f"y{s}/float32" for s in range(3)}
+    assert set(kernels_in_ort(model, ctx.outputs).values()) == {"MatMulIntegerToFloat"}
+
+
+def test_float32_model_gets_no_casts():
+    model = _qdq_model(8, 8, 0)
+    lowering = LowerToOrtCpuPass()
+    lowering(model)
+    assert lowering.kernel_casts == 0 and lowering.kernel_outputs == {}
+    assert op_types(model) == ["MatMulIntegerToFloat", "QuantizeLinear"]

@@ -11,6 +11,15 @@ R's blocks are normalised Hadamard matrices (power-of-two size) or seeded random
 The block is the configured size's gcd with the head size (read from V split into heads). Unrolled
 steps that share V's and O's weights share one rotation, folded once per weight.
 
+Through a fused attention node (ONNX Attention, com.microsoft MultiHeadAttention /
+GroupQueryAttention; qvla_compiler.ir.producers) the identity is the same: the op computes head h
+of its output from head h of V alone, so R inside each head commutes with it. With 4-D inputs V
+is split into heads before the op, and the head size is its last axis as above; with 3-D inputs
+the op splits V itself, head-major, into kv_num_heads (num_heads) heads, so the head size is V's
+width over that count. A block that shares no factor with the head size (gcd 1) is no rotation:
+such an O projection, and one whose fused attention V cannot absorb R (packed QKV, a past cache,
+the op's own V bias, ...), is left alone with the reason recorded.
+
 Held-out check (`rotate_heldout`, qvla_compiler.core.heldout for the folds): keep R only if it
 lowers the two-fold held-out error on both folds,
 
@@ -131,24 +140,38 @@ class RotateHeads(ir.passes.InPlacePass):
                         ctx.transforms[l.name]["rotate_skipped"] = _NO_ROTATION_AT_W4
             return ir.passes.PassResult(model, modified=False)
         outputs = by_output(ctx.layers)
-        shared: dict[tuple[str, str], list[tuple]] = {}  # (V weight, O weight) -> every step's (o, v, heads)
+        # (V weight, O weight) -> every step's (o, v, heads, head size known from a fused op or None)
+        shared: dict[tuple[str, str], list[tuple]] = {}
+        fused: set[tuple[str, str]] = set()
         for o in (l for l in ctx.selected if l.role == "o"):
             p = find_producer(o.input, o.in_features, outputs)
             if p.through_attention:
-                shared.setdefault((p.linear.weight.name, o.weight.name), []).append((o, p.linear, p.heads_value))
+                key = (p.linear.weight.name, o.weight.name)
+                shared.setdefault(key, []).append((o, p.linear, p.heads_value, p.head_size))
+                if p.fused is not None:
+                    fused.add(key)
+            elif p.fused is not None and not ctx.transforms[o.name]["rotated"]:
+                ctx.transforms[o.name]["rotate_skipped"] = f"no head rotation through {p.fused}: {p.reason}"
         heldout = config.rotate_heldout and ctx.buffer.num_samples > 1
         if config.rotate_heldout and not heldout:
             for copies in shared.values():
-                for o, _, _ in copies:
+                for o, *_ in copies:
                     ctx.transforms[o.name]["rotate_validation"] = _NOT_VALIDATED
         observed = self._measure(model, shared, heldout)
         rotations = []
-        for copies in shared.values():
-            o, v, heads = copies[0]
-            rot = HeadRotation(v, o, math.gcd(config.rotate_block, observed.last_axis[heads.name]))
+        for key, copies in shared.items():
+            o, v, heads, head_size = copies[0]
+            head = head_size if head_size is not None else observed.last_axis[heads.name]
+            block = math.gcd(config.rotate_block, head)
+            if key in fused and block < 2:
+                for o, *_ in copies:
+                    ctx.transforms[o.name]["rotate_skipped"] = (
+                        f"head size {head} shares no factor with the rotation block {config.rotate_block}")
+                continue
+            rot = HeadRotation(v, o, block)
             if not heldout or self._keep(rot, copies, observed.stats):
                 rotations.append(rot)
-                for o, v, _ in copies:
+                for o, v, *_ in copies:
                     ctx.transforms[o.name].update(rotated=True, rotate_block=rot.block, rotate_into=v.name)
         for t in ctx.transforms.values():
             if not t["rotated"]:
@@ -161,12 +184,12 @@ class RotateHeads(ir.passes.InPlacePass):
         ctx = self.context
         pooled = {}
         for key, copies in shared.items() if heldout else ():
-            o, v, _ = copies[0]
+            o, v, *_ = copies[0]
             pooled[f"o:{key}"] = (o.in_features, [c[0].input for c in copies])
             if v.name in ctx.transforms:
                 pooled[f"v:{key}"] = (v.in_features, [c[1].input for c in copies])
         observed = ChannelStatsObserver(pooled, ctx.buffer, ctx.config.calib_batch)
-        probes = [*observed.readers, *(c[2].name for copies in shared.values() for c in copies)]
+        probes = [*observed.readers, *(c[2].name for copies in shared.values() for c in copies if c[3] is None)]
         if probes:
             run_with_probes(model, list(dict.fromkeys(probes)), ctx.buffer, ctx.config.calib_batch, observed)
         return observed
@@ -184,6 +207,6 @@ class RotateHeads(ir.passes.InPlacePass):
             entry["rotate_skipped"] = (
                 "head rotation did not lower the held-out error (O, plus V where quantized) on both folds "
                 f"({choice.heldout_error['none']:.4f} without, {choice.heldout_error['rotated']:.4f} with)")
-        for o, _, _ in copies:
+        for o, *_ in copies:
             self.context.transforms[o.name].update(entry)
         return choice.rotate

@@ -8,8 +8,10 @@ For linears reading one input X (q/k/v after a norm, gate/up after a norm, ...):
 
 moves activation outliers into the weights before both are quantized. diag(lambda) W is folded
 into each weight's rows; X diag(1/lambda) into X's producer (qvla_compiler.ir.producers): a norm's
-weight, a preceding linear's output channels (also `v` for the O projection and `up` through a
-SwiGLU/GeGLU gate). In floating point the rewritten model computes the same function (tested to
+weight (hand-written, or the scale of LayerNormalization, RMSNormalization, ORT's
+Simplified/Skip(Simplified)LayerNormalization), a preceding linear's output channels (also `v` for
+the O projection, through a hand-written attention or an Attention / MultiHeadAttention /
+GroupQueryAttention node, and `up` through a SwiGLU/GeGLU gate). In floating point the rewritten model computes the same function (tested to
 ~1e-5). A channel never active on the buffer (a_j = 0) gets the median lambda: nothing is known
 about it, and the median keeps the rule invariant to a global rescaling of X or W.
 

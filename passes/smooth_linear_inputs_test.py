@@ -217,3 +217,63 @@ def test_weight_shared_with_a_linear_reading_another_input_is_skipped():
     model, layers = _norm_linear_graph(steps=2)
     groups, skipped = input_groups(layers[:1], layers)  # step 1's copy is not selected
     assert groups == [] and "outside this input group" in skipped["mm0"]
+
+
+# --- through norm ops and attention written as one node ------------------------------------------
+
+
+@pytest.mark.parametrize("form,norm,kv_heads", [
+    ("onnx-4d", "rms", None), ("onnx-3d", "rms", None), ("onnx-4d", None, None),
+    ("mha", "simplified", None), ("mha", "skip-simplified", None), ("gqa", "skip", None)])
+def test_fused_norm_and_attention_producers_absorb_smoothing_exactly(form, norm, kv_heads):
+    """RMSNormalization / SimplifiedLayerNormalization / Skip(Simplified)LayerNormalization scales (and
+    SkipLayerNormalization's bias) absorb lambda like a hand-written norm's weight; the O projection's
+    input through the fused attention folds into V's output channels."""
+    from fused_attention_testing import feeds_for, fused_attention_graph
+
+    model, layers = fused_attention_graph(form, norm=norm, kv_heads=kv_heads, causal=form != "onnx-3d")
+    feeds = feeds_for(model)
+    feeds["x"][..., 3] *= 20  # an outlier channel
+    y0 = run_ort(model, feeds)[0]
+    groups, skipped = input_groups(list(layers.values()), list(layers.values()))
+    kinds = sorted(g.producer.kind for g in groups)
+    assert not skipped if norm else set(skipped) == {"q_proj", "k_proj", "v_proj"}  # x itself: a graph input
+    assert kinds == (["linear", "norm"] if norm else ["linear"])
+    o_group = next(g for g in groups if g.producer.kind == "linear")
+    assert o_group.producer.through_attention and o_group.producer.linear is layers["v"]
+    assert o_group.producer.reason.startswith("folded through ")
+    absmax = {g.key: np.random.default_rng(1).uniform(0.5, 30, 16) for g in groups}
+    ops = Counter(n.op_type for n in model.graph)
+    assert SmoothLinearInputsPass(groups, _factors(groups, absmax))(model).modified
+    assert Counter(n.op_type for n in model.graph) == ops
+    assert rel_err(run_ort(model, feeds)[0], y0) < 1e-5
+
+
+@pytest.mark.parametrize("kwargs,why", [
+    (dict(form="onnx-4d", kv_heads=1), "grouped-query attention: V has fewer channels"),
+    (dict(form="onnx-3d", kv_heads=1), "grouped-query attention: V has fewer channels"),
+    (dict(form="onnx-4d", past=2), "appends V to a past_value cache"),
+    (dict(form="gqa", packed=True), "packed QKV"),
+])
+def test_fused_attention_v_that_cannot_absorb_smoothing_says_why(kwargs, why):
+    from fused_attention_testing import fused_attention_graph
+
+    model, layers = fused_attention_graph(norm="rms" if kwargs["form"].startswith("onnx") else None, **kwargs)
+    _, skipped = input_groups([layers["o"]], list(layers.values()))
+    assert why in skipped["o_proj"]
+
+
+def test_compile_smooths_through_rms_normalization_and_attention_exactly():
+    """The compile's smoothing pass (plain SmoothQuant, no held-out choice) on an opset-23 block."""
+    from fused_attention_testing import feeds_for, fused_attention_graph
+
+    model, layers = fused_attention_graph("onnx-4d", norm="rms", region="llm")
+    calib = feeds_for(model, batch=8, seed=3)
+    calib["x"][..., 5] *= 30
+    y0 = run_ort(model, calib)[0]
+    transforms = reparameterize(model, list(layers.values()), list(layers.values()), CalibrationBuffer(calib),
+                                QuantConfig(bits="w4a8", smooth_heldout=False))
+    assert {n: t["smooth_into"] for n, t in transforms.items()} == {
+        "q_proj": "folded into RMSNormalization scale gamma", "k_proj": "folded into RMSNormalization scale gamma",
+        "v_proj": "folded into RMSNormalization scale gamma", "o_proj": "folded through Attention into v_proj"}
+    assert rel_err(run_ort(model, calib)[0], y0) < 1e-5

@@ -7,6 +7,8 @@ chunk j of an episode uses noise from ``default_rng([S+i, suite_index, j])`` (po
 Success rates come with a 95% Wilson interval (stats.wilson_interval). With ``--reference``, the
 reference (float) model is run on the same feeds as the evaluated model (same observations, same
 noise) and the per-step absolute action error |a - a_ref| of the executed actions is reported.
+``--runtime openvino`` runs the policy in OpenVINO's CPU plugin instead of ONNX Runtime (the optional
+extra ``pip install -e .[handoff]``); the reference stays in ONNX Runtime.
 
 Exit status: 0 on success; 2 with one line on stderr for bad input.
 """
@@ -28,7 +30,7 @@ from qvla_compiler.core.hashing import file_sha256
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
 from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
 from qvla_compiler.runtime.contract import EXECUTE
-from qvla_compiler.runtime.policy import EpisodeResult, OnnxPolicy, run_episode
+from qvla_compiler.runtime.policy import OV_PRECISIONS, RUNTIMES, EpisodeResult, OnnxPolicy, run_episode
 from qvla_compiler.runtime.stats import wilson_interval
 
 
@@ -47,7 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="episode i of a suite uses seed SEED+i (default 0)")
     p.add_argument("--reference", help="float ONNX policy to compare actions against on the same feeds")
     p.add_argument("--out", help="write the result JSON here")
-    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (default 2)")
+    p.add_argument("--threads", type=int, default=2, help="intra-op (ONNX Runtime) or inference (OpenVINO) threads (default 2)")
+    p.add_argument("--runtime", choices=RUNTIMES, default="onnxruntime",
+                   help="what runs the policy: ONNX Runtime's CPU provider (default) or OpenVINO's CPU plugin "
+                        "(pip install -e .[handoff]); the --reference always runs in ONNX Runtime")
+    p.add_argument("--ov-precision", choices=OV_PRECISIONS, default="f32",
+                   help="OpenVINO's INFERENCE_PRECISION_HINT (default f32; auto: the plugin's own choice, bf16 on "
+                        "CPUs with AMX or AVX512-BF16)")
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
     p.add_argument("--execute", type=int, default=None, help="actions executed per chunk (default: runtime.contract.EXECUTE)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -170,7 +178,7 @@ def summary_table(result: dict) -> str:
 
 def run(args) -> int:
     _validate(args)
-    policy = OnnxPolicy(args.model, threads=args.threads)
+    policy = OnnxPolicy(args.model, threads=args.threads, runtime=args.runtime, ov_precision=args.ov_precision)
     reference = None
     if args.reference:
         # One thread: a pool of the reference's own would still be spinning when the policy runs next
@@ -194,11 +202,18 @@ def run(args) -> int:
         "episodes_per_suite": args.episodes,
         "max_steps": args.max_steps,
         "threads": args.threads, "reference_threads": 1 if args.reference else None,
+        "runtime": policy.runtime,  # what ran the policy; runtime_info: its version and settings
+        "runtime_info": policy.runtime_info(),  # for OpenVINO incl. the compiled model's INFERENCE_PRECISION_HINT
+        "reference_runtime": "onnxruntime" if args.reference else None,
         "versions": {"onnxruntime": onnxruntime.__version__, "mujoco": importlib.metadata.version("mujoco"),
-                     "numpy": np.__version__, "python": platform.python_version()},
+                     "numpy": np.__version__, "python": platform.python_version(),
+                     **({"openvino": policy.runtime_info()["version"]} if policy.runtime == "openvino" else {})},
         **result,
     }
     print(summary_table(result))
+    info = payload["runtime_info"]
+    print(f"runtime {info['name']} {info['version']}" + (f" (CPU plugin, INFERENCE_PRECISION_HINT {info['inference_precision_hint']})"
+                                                         if info["name"] == "openvino" else ""))
     if args.out:
         write_json_atomic(args.out, payload)
     return 0

@@ -1,4 +1,4 @@
-"""An exported ONNX VLA policy in ONNX Runtime, and the closed loop that runs it in an env.
+"""An exported ONNX VLA policy in ONNX Runtime (or OpenVINO), and the closed loop that runs it in an env.
 
 Loop (one episode): every EXECUTE env steps the policy is called once on the current observation,
 the instruction and a fresh noise tensor, and returns a chunk of H actions; the first EXECUTE
@@ -60,28 +60,136 @@ def check_input_signature(path: str | os.PathLike, inputs: dict) -> None:
                                      f"the runtime feeds {wanted}")
 
 
-class OnnxPolicy:
-    """An ONNX policy with the qvla I/O contract (runtime/contract.py)."""
+RUNTIMES = ("onnxruntime", "openvino")
+HANDOFF_INSTALL = "pip install -e .[handoff]"
+OV_PRECISIONS = ("f32", "bf16", "f16", "auto")  # "auto": the CPU plugin's own default (bf16 on AMX/AVX512-BF16 CPUs)
 
-    def __init__(self, path: str | os.PathLike, threads: int | None = None):
-        path = Path(path)
-        if not path.is_file():
-            raise QvlaInputError(f"model file not found: {path}")
+# OpenVINO element types in ONNX Runtime's spelling (NodeArg.type), so check_input_signature reads both.
+_OV_TO_ORT_TYPE = {"f32": "float", "f64": "double", "f16": "float16", "bf16": "bfloat16", "i64": "int64",
+                   "i32": "int32", "i16": "int16", "i8": "int8", "u64": "uint64", "u32": "uint32", "u16": "uint16",
+                   "u8": "uint8", "boolean": "bool", "string": "string"}
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """A declared model input in ONNX Runtime's spelling: ``type`` "tensor(float)", ``shape`` a list of
+    int (static) or None (dynamic), like ``onnxruntime.NodeArg``."""
+
+    name: str
+    type: str
+    shape: list
+
+
+def import_openvino():
+    """The openvino module, or a one-line input error naming the optional extra that installs it."""
+    try:
+        import openvino
+    except ImportError as exc:
+        raise QvlaInputError(f"--runtime openvino needs the OpenVINO package, which is not installed: "
+                             f"{HANDOFF_INSTALL}") from exc
+    return openvino
+
+
+def _load_error(path: Path, runtime: str, exc: Exception) -> QvlaInputError:
+    text = str(exc).strip()
+    msg = text.splitlines()[0] if text else type(exc).__name__
+    return QvlaInputError(f"{path} could not be loaded by {runtime}: {msg}")
+
+
+class _OrtSession:
+    """ONNX Runtime's CPU provider."""
+
+    name = "onnxruntime"
+
+    def __init__(self, path: Path, threads: int | None):
         options = ort.SessionOptions()
         if threads:
             options.intra_op_num_threads = int(threads)
             options.inter_op_num_threads = 1
+        self.threads = threads
         try:
             self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
         except Exception as exc:  # ORT raises its own exception types for unreadable models
-            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise QvlaInputError(f"{path} could not be loaded by ONNX Runtime: {msg}") from exc
-        self.path = path
+            raise _load_error(path, "ONNX Runtime", exc) from exc
         self.inputs = {i.name: i for i in self.session.get_inputs()}
+        self.outputs = [o.name for o in self.session.get_outputs()]
+
+    def run(self, output: str, feeds: dict[str, np.ndarray]) -> np.ndarray:
+        return self.session.run([output], feeds)[0]
+
+    def info(self) -> dict:
+        return {"name": self.name, "version": ort.__version__, "providers": self.session.get_providers(),
+                "intra_op_num_threads": self.threads}
+
+
+class _OpenVinoSession:
+    """OpenVINO's CPU plugin, compiled for latency: one stream, ``threads`` inference threads, no
+    core pinning (other processes share the cores), INFERENCE_PRECISION_HINT ``precision``."""
+
+    name = "openvino"
+
+    def __init__(self, path: Path, threads: int | None, precision: str = "f32"):
+        ov = import_openvino()
+        if precision not in OV_PRECISIONS:
+            raise QvlaInputError(f"OpenVINO inference precision must be one of {', '.join(OV_PRECISIONS)}, got {precision!r}")
+        self.config = {"PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1, "ENABLE_CPU_PINNING": False}
+        if threads:
+            self.config["INFERENCE_NUM_THREADS"] = int(threads)
+        if precision != "auto":
+            self.config["INFERENCE_PRECISION_HINT"] = precision
+        self.core = ov.Core()
+        try:
+            model = self.core.read_model(str(path))
+            self.session = self.core.compile_model(model, "CPU", self.config)
+        except Exception as exc:  # OpenVINO raises RuntimeError subclasses of its own
+            raise _load_error(path, "OpenVINO", exc) from exc
+        self.version = ov.get_version()
+        self.inputs = {}
+        for port in self.session.inputs:
+            name = port.get_any_name()
+            dims = [d.get_length() if d.is_static else None for d in port.get_partial_shape()]
+            kind = port.get_element_type().get_type_name()
+            self.inputs[name] = InputSpec(name, f"tensor({_OV_TO_ORT_TYPE.get(kind, kind)})", dims)
+        self.outputs = [o.get_any_name() for o in self.session.outputs]
+        self.request = self.session.create_infer_request()
+
+    def run(self, output: str, feeds: dict[str, np.ndarray]) -> np.ndarray:
+        return self.request.infer(feeds, share_outputs=False)[self.session.output(output)]
+
+    def info(self) -> dict:
+        prop = self.session.get_property
+        return {"name": self.name, "version": self.version, "device": "CPU",
+                "device_name": self.core.get_property("CPU", "FULL_DEVICE_NAME"),
+                "inference_precision_hint": str(prop("INFERENCE_PRECISION_HINT").get_type_name()),
+                "execution_mode_hint": str(prop("EXECUTION_MODE_HINT")).split(".")[-1],
+                "performance_hint": str(prop("PERFORMANCE_HINT")).split(".")[-1],
+                "inference_num_threads": int(prop("INFERENCE_NUM_THREADS")),
+                "num_streams": int(prop("NUM_STREAMS")),
+                "requested": {k: str(v) for k, v in self.config.items()}}
+
+
+class OnnxPolicy:
+    """An ONNX policy with the qvla I/O contract (runtime/contract.py), run by ONNX Runtime's CPU
+    provider or (``runtime="openvino"``, the optional extra ``.[handoff]``) OpenVINO's CPU plugin."""
+
+    def __init__(self, path: str | os.PathLike, threads: int | None = None, runtime: str = "onnxruntime",
+                 ov_precision: str = "f32"):
+        path = Path(path)
+        if runtime not in RUNTIMES:
+            raise QvlaInputError(f"unknown runtime {runtime!r} (one of {', '.join(RUNTIMES)})")
+        if runtime == "openvino":
+            import_openvino()  # before the model: a missing install is the error to report
+        if not path.is_file():
+            raise QvlaInputError(f"model file not found: {path}")
+        self.backend = _OrtSession(path, threads) if runtime == "onnxruntime" else _OpenVinoSession(path, threads, ov_precision)
+        self.runtime = runtime
+        self.session = self.backend.session  # ort.InferenceSession or openvino.CompiledModel
+        self.path = path
+        self.inputs = self.backend.inputs
         missing = [n for n in REQUIRED_INPUTS if n not in self.inputs]
         if missing:
             raise QvlaInputError(f"{path} lacks policy input(s) {', '.join(missing)} (has {', '.join(self.inputs)})")
-        outputs = [o.name for o in self.session.get_outputs()]
+        outputs = self.backend.outputs
         if OUTPUT not in outputs:
             raise QvlaInputError(f"{path} has no {OUTPUT!r} output (has {', '.join(outputs)})")
         check_input_signature(path, self.inputs)  # dtypes and shapes too, not only names
@@ -89,6 +197,10 @@ class OnnxPolicy:
         tokens = self.inputs["tokens"].shape[1]
         self.max_tokens = tokens if isinstance(tokens, int) else None
         self.use_wrist = "wrist" in self.inputs
+
+    def runtime_info(self) -> dict:
+        """Which runtime runs the policy and how (for OpenVINO its INFERENCE_PRECISION_HINT)."""
+        return self.backend.info()
 
     def _static_dim(self, name: str, axis: int) -> int:
         dim = self.inputs[name].shape[axis]
@@ -107,7 +219,7 @@ class OnnxPolicy:
 
     def run(self, feeds: dict[str, np.ndarray]) -> np.ndarray:
         """Actions (B, H, 4) for a feed dict (extra keys are ignored)."""
-        return self.session.run([OUTPUT], {k: feeds[k] for k in self.inputs})[0]
+        return self.backend.run(OUTPUT, {k: feeds[k] for k in self.inputs})
 
     def act_chunk(self, obs: dict, instruction: str, noise: np.ndarray) -> np.ndarray:
         """The (H, 4) action chunk for one observation."""

@@ -101,6 +101,9 @@ def _validate(arrays: dict[str, np.ndarray], model: ir.Model, where: Path) -> No
     for value in inputs:
         arr = arrays[value.name]
         expected = value.dtype.numpy() if value.dtype is not None else arr.dtype
+        if arr.dtype == np.dtype("V2") and expected.itemsize == 2 and expected.kind == "V":
+            # np.savez writes a bfloat16 array as 2-byte records: read them back as what they are
+            arr = arrays[value.name] = arr.view(expected)
         if arr.dtype != expected:
             raise QvlaInputError(f"calibration input {value.name!r} has dtype {arr.dtype}, the model expects {expected}")
         if value.shape is not None and arr.ndim != len(value.shape):

@@ -20,7 +20,9 @@ import onnx_ir as ir
 from qvla_compiler.core.atomic import umask
 from qvla_compiler.core.errors import QvlaInputError
 
-SUPPORTED_OPSETS = range(17, 22)  # 17..21; 21 is what --target qdq writes
+# 17..23. Below 21, INT4 needs a conversion to 21 (passes/convert_opset.py); 22 and 23 are kept as
+# they are (23 brings the Attention and RMSNormalization ops, which ONNX Runtime 1.32 runs).
+SUPPORTED_OPSETS = range(17, 24)
 _EXTERNAL_DATA_THRESHOLD = 2**31 - 2**26  # leave protobuf headroom below its 2 GiB limit
 
 

@@ -27,6 +27,13 @@ activations; the IR's weights live in files (page cache) meanwhile. Measured on 
   graph lists constant-only nodes first and gives each consumer its own DQ, so each DQ runs right
   before its MatMul. Values are unchanged; only order and lifetimes are.
 - ORT's CPU memory arena is off: it grows by doubling and keeps its high-water mark.
+
+Float types. Probe values reach the callback as float32 whatever the model's float type (float16
+/ bfloat16 statistics are accumulated in float32). A bfloat16 model's session runs an exact float32
+copy of the graph (ORT's CPU provider has no bfloat16 MatMul/Add/..., and its Python API neither
+feeds nor returns bfloat16 arrays): the session casts bfloat16 feeds (ml_dtypes.bfloat16, or the
+raw 2-byte records np.load gives for a saved one) to float32 and returns float32
+(qvla_compiler.core.float_types). float16 models run as they are; ORT casts where it must.
 """
 
 from __future__ import annotations
@@ -36,17 +43,21 @@ import contextlib
 import dataclasses
 import math
 import os
+import re
 import shutil
 import tempfile
 import uuid
 import weakref
 from collections.abc import Callable, Sequence
 
+import ml_dtypes
 import numpy as np
 import onnx_ir as ir
 import onnxruntime as ort
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.float_types import convert_float_type, has_float_type
 
 _INLINE_LIMIT = 1024  # smaller tensors (shapes, scalars, scales) stay in the proto for ORT's checks
 _ALIGN = 64
@@ -54,10 +65,16 @@ _ALIGN = 64
 
 def make_session(model: ir.Model, threads: int = 0, optimized_path: str | None = None,
                  level: ort.GraphOptimizationLevel = ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
-                 extra_outputs: Sequence[str] = ()) -> ort.InferenceSession:
+                 extra_outputs: Sequence[str] = (),
+                 prepare: Callable[[ir.Graph], None] | None = None) -> ort.InferenceSession:
     """A CPU session on `model`; the model's graph and values are unchanged.
 
     Its weights of 1 KiB or more come back as LazyTensors reading from our files (module docstring).
+    `prepare` may rewrite the session's throwaway clone of the graph before `extra_outputs` are
+    looked up in it: it adds values that exist only in an expanded form of a fused node (the
+    attention logits inside an Attention op, qvla_compiler.ir.fused_attention), never changing
+    the values the graph already computes. A model using an op ONNX Runtime has no CPU kernel for
+    is bad input: one line naming the op (QvlaInputError).
     """
     folder = _weights.path()
     _weights.back_with_files(model)
@@ -72,9 +89,12 @@ def make_session(model: ir.Model, threads: int = 0, optimized_path: str | None =
                                       os.path.basename(optimized_path) + ".data")
     view = model.clone()
     graph = view.graph
+    if prepare is not None:
+        prepare(graph)
     present = {v.name for v in graph.outputs}
     by_name = {v.name: v for n in graph for v in n.outputs}
     graph.outputs.extend(by_name[n] for n in dict.fromkeys(extra_outputs) if n not in present and n in by_name)
+    float32_feeds = _bfloat16_as_float32(view)
     if not optimized_path:  # census sessions never run
         _dequantize_just_in_time(graph)
     stem = os.path.join(folder, f"session-{uuid.uuid4().hex}")
@@ -82,7 +102,11 @@ def make_session(model: ir.Model, threads: int = 0, optimized_path: str | None =
         _externalize(view, stem + ".data")
         with open(stem + ".onnx", "wb") as f:
             f.write(ir.serde.serialize_model(view).SerializeToString())
-        return ort.InferenceSession(stem + ".onnx", opts, providers=["CPUExecutionProvider"])
+        try:
+            session = ort.InferenceSession(stem + ".onnx", opts, providers=["CPUExecutionProvider"])
+            return _Float32Feeds(session, float32_feeds) if float32_feeds is not None else session
+        except _OrtNotImplemented as exc:
+            raise QvlaInputError(_no_kernel_message(exc)) from exc
     finally:
         for suffix in (".onnx", ".data"):
             _remove(stem + suffix, os.getpid())
@@ -189,6 +213,58 @@ def _remove(path: str, pid: int) -> None:
 
 _weights = _WeightFolder()
 
+def _bfloat16_as_float32(view: ir.Model) -> set[str] | None:
+    """A bfloat16 model's session computes in float32 (qvla_compiler.core.float_types: ORT's CPU
+    provider has no bfloat16 MatMul/Add/..., and its Python API neither feeds nor returns bfloat16
+    arrays): the clone is converted, exactly; returns the names of the inputs whose bfloat16
+    feeds are cast to float32 (None: not a bfloat16 model, the session is ORT's own)."""
+    if not has_float_type(view, ir.DataType.BFLOAT16):
+        return None
+    names = {v.name for v in view.graph.inputs if v.dtype == ir.DataType.BFLOAT16}
+    convert_float_type(view, ir.DataType.BFLOAT16, ir.DataType.FLOAT)
+    return names
+
+
+class _Float32Feeds:
+    """An ORT session on a bfloat16 model's float32 copy: `run` casts its bfloat16 feeds
+    (ml_dtypes.bfloat16, or raw 2-byte records) to float32; outputs come back float32."""
+
+    def __init__(self, session: ort.InferenceSession, names: set[str]):
+        self._session, self._names = session, names
+
+    def run(self, output_names, input_feed, run_options=None):
+        feeds = {k: as_float32(v) if k in self._names else v for k, v in input_feed.items()}
+        return self._session.run(output_names, feeds, run_options)
+
+    def __getattr__(self, name):
+        return getattr(self._session, name)
+
+
+def as_float32(array):
+    """float16 / bfloat16 arrays as float32 (exact); anything else unchanged. A 2-byte void array
+    (how np.savez stores ml_dtypes.bfloat16) is read as bfloat16."""
+    array = np.asarray(array)
+    if array.dtype.kind == "V" and array.dtype.itemsize == 2:
+        array = array.view(ml_dtypes.bfloat16)
+    if array.dtype in (np.float16, ml_dtypes.bfloat16):
+        return array.astype(np.float32)
+    return array
+
+
+_OrtNotImplemented = ort.capi.onnxruntime_pybind11_state.NotImplemented
+_NO_KERNEL = re.compile(r"Could not find an implementation for (\S+?)\((\d+)\) node with name '([^']*)'")
+
+
+def _no_kernel_message(exc: Exception) -> str:
+    """One line for ORT's NOT_IMPLEMENTED: the op (and opset version) it has no CPU kernel for."""
+    text = str(exc)
+    match = _NO_KERNEL.search(text)
+    if match is None:
+        return f"ONNX Runtime {ort.__version__} cannot run this model on its CPU provider: {text.strip().splitlines()[0]}"
+    op, version, node = match.groups()
+    return (f"ONNX Runtime {ort.__version__} has no CPU kernel for {op} (opset {version}) as node {node or '<unnamed>'} "
+            "uses it: qvla calibrates and lowers with ONNX Runtime, so it cannot compile this model")
+
 
 def remove_weight_folder() -> None:
     """Delete this process's private folder of weight files now (qvla_compiler.core.cli_guard)."""
@@ -264,15 +340,18 @@ def run_with_probes(
     batch_size: int,
     on_batch: Callable[[dict[str, np.ndarray]], None],
     threads: int = 0,
+    prepare: Callable[[ir.Graph], None] | None = None,
 ) -> None:
-    """Call `on_batch({probe: value, ...})` for each batch of the buffer."""
+    """Call `on_batch({probe: value, ...})` for each batch of the buffer; `prepare` as for make_session."""
     names = list(dict.fromkeys(probes))
     from_feeds = [n for n in names if n in buffer.arrays]  # a probe on a graph input is the feed itself
     computed = [n for n in names if n not in buffer.arrays]
     # Basic level only: fusions must not swallow the probed intermediate values.
-    session = make_session(model, threads, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC, extra_outputs=computed)
+    session = make_session(model, threads, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC, extra_outputs=computed,
+                           prepare=prepare)
     for feeds in buffer.batches(batch_size):
         values = dict(zip(computed, session.run(computed, feeds))) if computed else {}
         values.update({n: feeds[n] for n in from_feeds})
+        values = {n: as_float32(v) for n, v in values.items()}  # float16 / bfloat16 models: statistics in float32
         on_batch(values)
         del values  # the next run must not overlap this batch's outputs

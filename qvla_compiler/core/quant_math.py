@@ -6,7 +6,12 @@ a column. For each group the scale is s = maxabs / qmax / d for the divisor d in
 minimises sum((w - s * clip(round(w / s)))^2), the MSE clip search of the official QuantVLA code.
 
 Activations: one static scale per tensor from the `percentile` of |x| over the calibration buffer,
-s = p / qmax. `StreamingAbsHistogram` computes that percentile in bounded memory: a fixed number of
+s = p / qmax.
+
+Scales are stored in the float type of the tensor they scale (float16 / bfloat16 models keep their
+type, passes/insert_qdq.py): `representable_scale` rounds a scale to that type, never to zero or
+to a float16 subnormal, and the weight's clip search runs on the rounded scales, so the integers
+are the nearest ones for the scale the model really multiplies by. For float32 nothing changes. `StreamingAbsHistogram` computes that percentile in bounded memory: a fixed number of
 bins over [0, range); when a larger value arrives the range doubles and pairs of bins merge, which
 is exact because the range is kept a power of two and bin edges stay aligned.
 """
@@ -36,9 +41,23 @@ class QuantizedWeight:
         return self.q.astype(np.float32) * rows
 
 
+def representable_scale(scale, dtype) -> np.ndarray:
+    """`scale` (float32) rounded to the float type `dtype` it will be stored in (returned as
+    float32 values of that type), at least the type's smallest normal number: a float16 scale
+    must not round to 0 (Q would divide by it) nor lose precision as a subnormal. float32 as is."""
+    scale = np.asarray(scale, np.float32)
+    dtype = np.dtype(dtype)
+    if dtype == np.float32:
+        return scale
+    tiny = np.float32(np.finfo(np.float16).tiny) if dtype == np.float16 else np.finfo(np.float32).tiny
+    return np.maximum(scale, tiny).astype(dtype).astype(np.float32)
+
+
 def quantize_weight(w: np.ndarray, bits: int, block: int = 0, divisors=(0.5, 0.75, 1.0, 1.25, 1.5),
-                    qmax: int | None = None) -> QuantizedWeight:
-    """Symmetric per-channel/per-block weights; `qmax` narrows the grid to [-qmax, qmax]."""
+                    qmax: int | None = None, scale_dtype=np.float32) -> QuantizedWeight:
+    """Symmetric per-channel/per-block weights; `qmax` narrows the grid to [-qmax, qmax].
+    `scale_dtype`: the float type the scales will be stored in (float16, ml_dtypes.bfloat16); the
+    returned scales are float32 holding values of that type."""
     w = np.asarray(w, dtype=np.float32)
     k, n = w.shape
     lo, hi = qrange(bits)
@@ -54,7 +73,7 @@ def quantize_weight(w: np.ndarray, bits: int, block: int = 0, divisors=(0.5, 0.7
     best_err = np.full(maxabs.shape, np.inf, np.float64)
     best_scale = np.zeros(maxabs.shape, np.float32)
     for d in divisors:
-        s = (maxabs / hi / d).astype(np.float32)
+        s = representable_scale(maxabs / hi / d, scale_dtype)
         err = ((g - s[:, None, :] * np.clip(np.round(g / s[:, None, :]), lo, hi)) ** 2).sum(axis=1)
         better = err < best_err
         best_err = np.where(better, err, best_err)

@@ -5,6 +5,15 @@ logits, scale and mask applied); for every action-region o linear, its output. L
 is shared by the unrolled denoising steps pool their statistics over all steps, because one fold
 into the shared weight serves every step.
 
+Attention written as one node (ONNX Attention, com.microsoft MultiHeadAttention /
+GroupQueryAttention) keeps its logits inside the op. A q linear reaching such a node's query
+input (through the projection ops: head split, RoPE) is probed at `<output>/qvla_logits`, a value
+that exists only in the probe session's clone of the graph: there the node is expanded, beside
+itself, into its float-exact MatMul/scale/softcap/mask computation of the softmax input
+(qvla_compiler.ir.fused_attention; GQA's K repeated to the query heads, so heads are axis 1 as
+for the hand-written pattern). The compiled model keeps the node untouched. Forms the expansion
+does not cover are in `Sites.skipped` (q linear name -> why) and get no ATM.
+
 Logit std per head is accumulated as count / sum / sum of squares (float64) over unmasked entries
 (> -1e4: masks are written as -inf or a very negative constant), heads being axis 1 (and any
 further group axes) of a (B, H, ..., Tq, Tk) logit tensor.
@@ -20,7 +29,9 @@ import onnx_ir as ir
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.probes import run_with_probes
+from qvla_compiler.ir import fused_attention
 from qvla_compiler.ir import graph as g
+from qvla_compiler.ir import ops
 from qvla_compiler.ir.linear import LinearLayer, weight_key
 
 _MASKED = -1e4
@@ -34,18 +45,44 @@ def softmax_reached_from(value: ir.Value) -> ir.Node | None:
     return walk.hits[0] if walk.hits else None
 
 
+def fused_attention_reached_from(value: ir.Value) -> fused_attention.FusedAttention | None:
+    """The fused attention node whose query input `value` reaches through the projection ops."""
+    walk = g.walk_forward([value], through=lambda node: node.op_type in ops.PROJECTION_OPS,
+                          stop=fused_attention.is_fused_attention, max_depth=_MAX_HOPS)
+    for node in walk.hits:
+        fa = fused_attention.describe(node)
+        if fa.query is not None and fa.query in walk.reached:
+            return fa
+    return None
+
+
+def logits_name(fa: fused_attention.FusedAttention) -> str:
+    """The probe name of a fused attention's logits (a value of the expanded probe copy only)."""
+    return f"{fa.output.name}/qvla_logits"
+
+
 @dataclasses.dataclass
 class Sites:
-    """What to probe: logits per q weight, outputs per o weight (one value per denoising step)."""
+    """What to probe: logits per q weight, outputs per o weight (one value per denoising step).
+    `fused`: logits probe name -> the fused attention output whose node computes them;
+    `q_channels`: q weight key -> how many leading output channels are Q (a packed QKV
+    projection); `skipped`: q linear name -> why its fused attention gets no logit statistics."""
 
     q: dict[str, LinearLayer]
     logits: dict[str, list[str]]
     o: dict[str, LinearLayer]
     o_outputs: dict[str, list[str]]
+    fused: dict[str, str] = dataclasses.field(default_factory=dict)
+    q_channels: dict[str, int] = dataclasses.field(default_factory=dict)
+    skipped: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def probe_names(self) -> list[str]:
         names = [n for v in self.logits.values() for n in v] + [n for v in self.o_outputs.values() for n in v]
         return list(dict.fromkeys(names))
+
+    def expand_fused(self, graph: ir.Graph) -> None:
+        """The probe session's hook (qvla_compiler.core.probes): expand the probed fused nodes."""
+        fused_attention.expand_for_probes(graph, self.fused)
 
 
 def find_sites(layers: list[LinearLayer]) -> Sites:
@@ -55,6 +92,21 @@ def find_sites(layers: list[LinearLayer]) -> Sites:
             continue
         key = weight_key(layer)
         if layer.role == "q":
+            fa = fused_attention_reached_from(layer.output)
+            if fa is not None:
+                why = fused_attention.why_not_expandable(fa)
+                q_channels = fused_attention.q_channels(fa, layer.out_features)
+                if why is None and fa.packed and (q_channels is None or fa.query is not layer.output):
+                    why = f"{fa.op} reads packed QKV that is not one linear's {layer.out_features} output channels"
+                if why is not None:
+                    sites.skipped[layer.name] = why
+                    continue
+                sites.q.setdefault(key, layer)
+                sites.logits[key].append(logits_name(fa))
+                sites.fused[logits_name(fa)] = fa.output.name
+                if q_channels is not None:
+                    sites.q_channels[key] = q_channels
+                continue
             softmax = softmax_reached_from(layer.output)
             if softmax is not None:
                 sites.q.setdefault(key, layer)
@@ -113,5 +165,5 @@ def measure(model: ir.Model, sites: Sites, buffer: CalibrationBuffer, batch: int
             on_extra(values)
 
     probes = list(dict.fromkeys([*sites.probe_names(), *extra_probes]))
-    run_with_probes(model, probes, buffer, batch, observe)
+    run_with_probes(model, probes, buffer, batch, observe, prepare=sites.expand_fused if sites.fused else None)
     return ScaleStats({k: m.std() for k, m in logit.items()}, {k: m.rms() for k, m in rms.items()})
