@@ -27,7 +27,8 @@ Roles
   reader projects again: it is `k` (`v`) too. SmolVLA's expert reads a VLM layer's K/V cache
   through its own k_proj/v_proj; the VLM's k_proj/v_proj keep the region of their own input.
 - MLP: linear B is a down/fc2 when its input is a pointwise function, containing an activation
-  (Gelu, Erf, Tanh, Sigmoid, Relu, ...), of linear outputs A only (gate/up/fc1), and B's output
+  (Gelu, Erf, Tanh, Sigmoid, Relu, ...), of linear outputs A only (gate/up/fc1; row views such as
+  a Reshape of a flattened 2-D input may sit between them), and B's output
   reaches, through bias/gate/Cast/Reshape ops, an Add whose other operand is a value A's input
   is normalized from (the residual stream). A and B are `mlp`. All other linears are `other`.
   ORT's fused Skip(Simplified)LayerNormalization is that Add and the next norm in one node: its
@@ -173,7 +174,8 @@ def _find_mlps(layers: dict[ir.Node, LinearLayer], is_linear, taken: set[ir.Node
     for node, layer in layers.items():
         if node in taken:
             continue
-        hidden = g.walk_back([node.inputs[0]], _ops(ops.POINTWISE_OPS), is_linear, max_depth=24)
+        # the hidden activation may be reshaped between the linears (linears on flattened 2-D inputs)
+        hidden = g.walk_back([node.inputs[0]], _ops(ops.POINTWISE_OPS | ops.ROW_VIEW_OPS), is_linear, max_depth=24)
         ups = [n for n in hidden.hits if n not in taken]
         if hidden.blocked or not ups or len(ups) != len(hidden.hits):
             continue

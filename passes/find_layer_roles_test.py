@@ -113,6 +113,22 @@ def test_weight_through_one_shared_transpose_and_gemm_transb():
     assert (fc2.in_features, fc2.out_features) == (2 * D, D)
 
 
+def test_mlp_on_a_flattened_input_with_reshapes_between_the_linears():
+    """x (B, T, D) -> Reshape (B*T, D) -> Gemm fc1 -> Reshape -> Gelu -> Reshape -> Gemm fc2 ->
+    Reshape (B, T, D) -> Add(x, .): how a TorchScript export of linears on 2-D inputs looks."""
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    flat = b.const("flat", [-1, D], np.int64)
+    h = b.op("Gemm", [b.op("Reshape", [x, flat]), b.const("fc1.weight", np.ones((2 * D, D))),
+                      b.const("fc1.bias", np.zeros(2 * D))], name="fc1", transB=1)
+    h = b.op("Reshape", [b.op("Gelu", [b.op("Reshape", [h, b.const("s3", [-1, 4, 2 * D], np.int64)])]),
+                         b.const("s2", [-1, 2 * D], np.int64)])
+    y = b.op("Gemm", [h, b.const("fc2.weight", np.ones((D, 2 * D))), b.const("fc2.bias", np.zeros(D))],
+             name="fc2", transB=1)
+    out = b.op("Add", [x, b.op("Reshape", [y, b.const("back", [-1, 4, D], np.int64)])])
+    assert _roles(find_layer_roles(b.model(out))) == {"fc1": "mlp", "fc2": "mlp"}
+
+
 def test_swiglu_gate_up_down_are_mlp():
     b = _Builder()
     x = b.input("x", ["B", 4, D])

@@ -73,8 +73,6 @@ SLICE_CASES = {name: [(BITS[i % len(BITS)], t) for t in TARGETS] for i, name in 
 # the slice fails until the entry goes), not strict in the slow matrix (a class may hold cases
 # that pass).
 KNOWN_DEFECTS = (
-    (lambda v, bits, target: v.axes()["weights"] == "gemm",
-     "roles: MLPs whose linears read a flattened 2-D input are found as `other` (find_layer_roles' MLP walk)"),
     (lambda v, bits, target: v.axes()["dtype"] == "bfloat16",
      "the check cannot run a bfloat16 output in ORT (no bf16 feeds in ORT's Python API, no bf16 DequantizeLinear "
      "CPU kernel): it must check through a float32 copy"),

@@ -12,6 +12,8 @@ SHAPE_ONLY_OPS = frozenset({"Shape", "Size"})
 WEIGHT_PASS_OPS = frozenset({"Identity", "Cast", "CastLike"})
 # Element moves that keep each channel's values intact: a per-channel fold passes through them.
 LAYOUT_OPS = frozenset({"Reshape", "Transpose", "Squeeze", "Unsqueeze", "Identity"})
+# Views that regroup rows, never a channel's values: a linear applied to a flattened 2-D input.
+ROW_VIEW_OPS = frozenset({"Reshape", "Flatten", "Squeeze", "Unsqueeze"})
 # Reshaping, repeating, concatenating, slicing, casting: head split/merge and GQA repeat paths.
 SHAPING_OPS = frozenset({"Reshape", "Transpose", "Unsqueeze", "Squeeze", "Expand", "Tile", "Flatten", "Identity",
                          "Cast", "Concat", "Split", "Slice"})
