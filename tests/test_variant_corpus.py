@@ -73,12 +73,15 @@ SLICE_CASES = {name: [(BITS[i % len(BITS)], t) for t in TARGETS] for i, name in 
 # the slice fails until the entry goes), not strict in the slow matrix (a class may hold cases
 # that pass).
 KNOWN_DEFECTS = (
-    (lambda v, bits, target: v.axes()["dtype"] == "bfloat16",
-     "the check cannot run a bfloat16 output in ORT (no bf16 feeds in ORT's Python API, no bf16 DequantizeLinear "
-     "CPU kernel): it must check through a float32 copy"),
+    # (bfloat16 --target ort-cpu outputs run in ORT through OrtValue bindings, _run_bfloat16)
+    (lambda v, bits, target: v.axes()["dtype"] == "bfloat16" and target == "qdq",
+     "a bfloat16 --target qdq output does not load in ORT (its CPU provider has no bfloat16 DequantizeLinear): "
+     "the check must run it through a float32 copy"),
+    # the whole matrix shows it on every fixed-batch model that compiles at qdq w4a8/w8a8; the rule
+    # stays narrow so that the strict slice marks exactly the failing case
     (lambda v, bits, target: v.axes()["opset"] == 23 and target == "qdq" and bits in ("w8a8", "w4a8"),
-     "ORT 1.32 at its default level (MatMulAddFusion, QDQPropagation, QDQS8ToU8) turns an opset-23 QDQ graph "
-     "into an invalid QuantizeLinear (output_dtype INT8 vs a uint8 zero point)"),
+     "ORT 1.32 at its default level (MatMulAddFusion, QDQPropagation, QDQS8ToU8) turns the QDQ graph of a "
+     "fixed-batch model into an invalid QuantizeLinear (output_dtype INT8 vs a uint8 zero point)"),
 )
 
 
@@ -275,8 +278,36 @@ def _run_model(path: Path, feeds: dict[str, np.ndarray], batch: int | None, leve
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     n = next(iter(feeds.values())).shape[0]
     step = batch or n
-    outs = [sess.run(None, {k: a[s:s + step] for k, a in feeds.items()})[0] for s in range(0, n, step)]
+    run = _run_bfloat16 if any("bfloat16" in i.type for i in sess.get_inputs() + sess.get_outputs()) else \
+        (lambda sess, f: sess.run(None, f)[0])
+    outs = [run(sess, {k: a[s:s + step] for k, a in feeds.items()}) for s in range(0, n, step)]
     return np.concatenate(outs).astype(np.float32)
+
+
+def _run_bfloat16(sess, feeds: dict[str, np.ndarray]) -> np.ndarray:
+    """ORT's Python API neither takes nor returns ml_dtypes.bfloat16 arrays: bind OrtValues over
+    their 2-byte bits, the output into a buffer shaped like the noise (actions are)."""
+    import ml_dtypes
+
+    def value(a):
+        if a.dtype == ml_dtypes.bfloat16:
+            return ort.OrtValue.ortvalue_from_numpy_with_onnx_type(np.ascontiguousarray(a).view(np.uint16),
+                                                                   onnx.TensorProto.BFLOAT16)
+        return ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(a))
+
+    binding = sess.io_binding()
+    for name, a in feeds.items():
+        binding.bind_ortvalue_input(name, value(a))
+    out = sess.get_outputs()[0]
+    shape = feeds["noise"].shape
+    if out.type == "tensor(bfloat16)":
+        buf = np.empty(shape, np.uint16)
+        binding.bind_ortvalue_output(out.name, ort.OrtValue.ortvalue_from_numpy_with_onnx_type(buf, onnx.TensorProto.BFLOAT16))
+        sess.run_with_iobinding(binding)
+        return buf.view(ml_dtypes.bfloat16).astype(np.float32)
+    binding.bind_output(out.name)
+    sess.run_with_iobinding(binding)
+    return binding.copy_outputs_to_cpu()[0]
 
 
 def reference_actions(built: variants.Built) -> tuple[np.ndarray, str]:
@@ -329,8 +360,8 @@ def integer_weights(path: Path) -> dict[tuple, str]:
         elif node.op_type == "MatMulNBits":
             packed = const(node.inputs[1])
             k, n = node.attributes["K"].as_int(), node.attributes["N"].as_int()
-            bits, block = node.attributes["bits"].as_int(), node.attributes["block_size"].as_int()
-            codes = np.asarray(packed).astype(np.uint8).reshape(n, -1)
+            bits = node.attributes["bits"].as_int()
+            codes = np.asarray(packed).astype(np.uint8).reshape(n, -1)  # (N, blocks * block [/ 2]); padding past K
             if bits == 4:
                 codes = np.stack([codes & 0x0F, codes >> 4], axis=-1).reshape(n, -1)
             q = codes[:, :k].astype(np.int16) - 2 ** (bits - 1)
