@@ -31,16 +31,16 @@ import shlex
 import subprocess
 import sys
 import tempfile
-import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
+from qvla_compiler.runtime.latency import INT8_FLAGS
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"
 CALIB = "models/checkpoints/calib.npz"
-INT8_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")
 OTHER_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16")
 RUNTIMES = ("onnxruntime", "openvino")
 LINEAR_LAYERS = ("FullyConnected", "MatMul", "Convolution", "Gemm")
@@ -162,17 +162,9 @@ def openvino_census(compiled) -> dict:
 
 
 def time_interleaved(calls: dict, reps: int, warmup: int = 3) -> dict:
-    for _ in range(warmup):
-        for f in calls.values():
-            f()
-    times = {k: [] for k in calls}
-    for _ in range(reps):
-        for k, f in calls.items():
-            start = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - start)
-    return {k: {"median_ms": round(float(np.median(v)) * 1e3, 3), "p10_ms": round(float(np.percentile(v, 10)) * 1e3, 3),
-                "p90_ms": round(float(np.percentile(v, 90)) * 1e3, 3), "calls": reps} for k, v in times.items()}
+    from qvla_compiler.runtime.latency import summarize, time_in_turn
+
+    return {k: {**summarize(v), "calls": reps} for k, v in time_in_turn(calls, reps, warmup).items()}
 
 
 def rel(a, b) -> float:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ from bench.resume import run_once, sha256, stage_key
 
 # Round-robin over many sessions: a spinning pool would take the cores from the session timed next
 # (bench/thread_spinning.py).
-LATENCY_SESSION_CONFIG = {"session.intra_op.allow_spinning": "0"}
+from qvla_compiler.runtime.latency import SESSION_CONFIG as LATENCY_SESSION_CONFIG  # enters the resume key
 
 INTEGER_PATH_OPS = ("MatMulIntegerToFloat", "QuantizeLinear", "MatMulNBits", "QLinearMatMul", "DynamicQuantizeLinear",
                     "MatMulInteger", "DequantizeLinear", "Clip")
@@ -38,25 +37,14 @@ def _feed(b: Bench) -> dict:
 
 def _time_round_robin(b: Bench, configs, models: dict, threads: int, reps: int, feed_all: dict) -> list[dict]:
     """One row per config: median (p10, p90) of ``reps`` calls, the sessions called in turn."""
-    import onnxruntime as ort
+    from qvla_compiler.runtime.latency import ort_session, time_in_turn
 
-    sessions = {}
+    calls = {}
     for name, p in models.items():
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
-        for entry, value in LATENCY_SESSION_CONFIG.items():
-            opts.add_session_config_entry(entry, value)
-        sessions[name] = ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"])
-    feeds = {n: {i.name: feed_all[i.name] for i in s.get_inputs()} for n, s in sessions.items()}
-    times = {n: [] for n in sessions}
-    for _ in range(3):
-        for n, s in sessions.items():
-            s.run(None, feeds[n])
-    for _ in range(reps):
-        for n, s in sessions.items():
-            start = time.perf_counter()
-            s.run(None, feeds[n])
-            times[n].append(time.perf_counter() - start)
+        session = ort_session(p, threads)
+        inputs = {i.name: feed_all[i.name] for i in session.get_inputs()}
+        calls[name] = lambda s=session, f=inputs: s.run(None, f)
+    times = time_in_turn(calls, reps, warmup=3)
     med = {n: float(np.median(v)) * 1e3 for n, v in times.items()}
     rows = []
     for c in configs:

@@ -35,29 +35,44 @@ def describe_cpu(features: dict) -> str:
     return f"{features['machine']}, int8 dot product: {', '.join(have) if have else 'none (no VNNI / AMX-INT8)'}"
 
 
+def ort_session(path: Path, threads: int):
+    """A CPU session for timing in turn with others (spinning off, one inter-op thread)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+    for entry, value in SESSION_CONFIG.items():
+        opts.add_session_config_entry(entry, value)
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def time_in_turn(calls: dict, rounds: int, warmup: int = 3) -> dict[str, list[float]]:
+    """Seconds per call of each callable, called round-robin after `warmup` rounds."""
+    for _ in range(warmup):
+        for call in calls.values():
+            call()
+    times: dict[str, list[float]] = {n: [] for n in calls}
+    for _ in range(rounds):
+        for n, call in calls.items():
+            start = time.perf_counter()
+            call()
+            times[n].append(time.perf_counter() - start)
+    return times
+
+
+def summarize(times: list[float]) -> dict:
+    return {"median_ms": round(float(np.median(times)) * 1e3, 3), "p10_ms": round(float(np.percentile(times, 10)) * 1e3, 3),
+            "p90_ms": round(float(np.percentile(times, 90)) * 1e3, 3)}
+
+
 def interleaved_latency(models: dict[str, Path], feed: dict[str, np.ndarray], threads: int = 1, rounds: int = 50,
                         warmup: int = 3) -> dict[str, dict]:
     """{name: {median_ms, p10_ms, p90_ms, ratio}}, ratio to the first model's median."""
-    import onnxruntime as ort
-
-    sessions = {}
+    calls = {}
     for name, path in models.items():
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
-        for entry, value in SESSION_CONFIG.items():
-            opts.add_session_config_entry(entry, value)
-        sessions[name] = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    feeds = {n: {i.name: feed[i.name] for i in s.get_inputs()} for n, s in sessions.items()}
-    times: dict[str, list[float]] = {n: [] for n in sessions}
-    for _ in range(warmup):
-        for n, s in sessions.items():
-            s.run(None, feeds[n])
-    for _ in range(rounds):
-        for n, s in sessions.items():
-            start = time.perf_counter()
-            s.run(None, feeds[n])
-            times[n].append(time.perf_counter() - start)
+        session = ort_session(path, threads)
+        inputs = {i.name: feed[i.name] for i in session.get_inputs()}
+        calls[name] = lambda s=session, f=inputs: s.run(None, f)
+    times = time_in_turn(calls, rounds, warmup)
     first = float(np.median(times[next(iter(times))]))
-    return {n: {"median_ms": round(float(np.median(t)) * 1e3, 3), "p10_ms": round(float(np.percentile(t, 10)) * 1e3, 3),
-                "p90_ms": round(float(np.percentile(t, 90)) * 1e3, 3), "ratio": round(float(np.median(t)) / first, 3)}
-            for n, t in times.items()}
+    return {n: {**summarize(t), "ratio": round(float(np.median(t)) / first, 3)} for n, t in times.items()}

@@ -22,6 +22,7 @@ loads in OpenVINO too; the reference evaluator refuses it.
 
 from __future__ import annotations
 
+import importlib
 import json
 import sys
 
@@ -150,27 +151,6 @@ def test_qdq_output_runs_in_openvino(compiled, case, bits):
     assert err < HANDOFF_REL, f"OpenVINO vs ORT {err:.3g} (quantization error vs float {quant_noise:.3g})"
 
 
-def _fit_int16(src, dst) -> int:
-    """Copy of a W8A8 qdq model whose int8 weights are re-quantized to |q| <= 63 (q/2, scale*2):
-    products of pairs then fit int16 (255 * 63 * 2 < 32767). Returns the number of weights changed."""
-    model = onnx.load(str(src))
-    inits = {i.name: i for i in model.graph.initializer}
-    changed = 0
-    for node in model.graph.node:
-        if node.op_type != "DequantizeLinear" or node.input[0] not in inits:
-            continue
-        q = numpy_helper.to_array(inits[node.input[0]])
-        if q.dtype != np.int8:
-            continue
-        scale = numpy_helper.to_array(inits[node.input[1]])
-        inits[node.input[0]].CopyFrom(numpy_helper.from_array(
-            np.clip(np.round(q.astype(np.float32) / 2), -63, 63).astype(np.int8), node.input[0]))
-        inits[node.input[1]].CopyFrom(numpy_helper.from_array((scale * 2).astype(scale.dtype), node.input[1]))
-        changed += 1
-    onnx.save(model, str(dst))
-    return changed
-
-
 @needs_openvino
 @pytest.mark.parametrize("case", CASES)
 def test_openvino_w8a8_matches_when_weights_fit_int16(compiled, case, tmp_path):
@@ -178,7 +158,7 @@ def test_openvino_w8a8_matches_when_weights_fit_int16(compiled, case, tmp_path):
     FullyConnected gives ORT's (and the reference evaluator's) output on any x86 CPU."""
     _, out, feeds = compiled(case, "w8a8")
     reduced = tmp_path / "reduced.onnx"
-    assert _fit_int16(out, reduced) > 0
+    assert importlib.import_module("bench.handoff").fit_int16(out, reduced) > 0
     ort_out = run_ort(reduced, feeds)
     assert rel(run_openvino(reduced, feeds), ort_out) < EXACT_REL
     assert rel(run_ort(reduced, feeds, as_written=False), ort_out) < EXACT_REL  # ORT's own fused kernels, too

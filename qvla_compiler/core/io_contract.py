@@ -32,6 +32,7 @@ import onnx
 import onnx_ir as ir
 
 from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.model_io import proto_tensors
 
 VIRTUAL_FILE_SYSTEMS = ("/proc", "/sys")
 MIN_IR_VERSION = 3  # the first IR version with opset imports
@@ -93,7 +94,7 @@ def model_files(path: str | os.PathLike | None, desc: str = "the input model") -
     except Exception:
         return out
     folder = _resolved(path).parent
-    for tensor in _proto_tensors(proto.graph):
+    for tensor in proto_tensors(proto.graph):
         if tensor.data_location == onnx.TensorProto.EXTERNAL:
             location = next((e.value for e in tensor.external_data if e.key == "location"), "")
             if location:
@@ -102,16 +103,6 @@ def model_files(path: str | os.PathLike | None, desc: str = "the input model") -
     for desc_, file in out:
         unique.setdefault(file, desc_)
     return [(d, f) for f, d in unique.items()]
-
-
-def _proto_tensors(graph: onnx.GraphProto):
-    yield from graph.initializer
-    for node in graph.node:
-        for attr in node.attribute:
-            if attr.type == onnx.AttributeProto.TENSOR:
-                yield attr.t
-            for sub in [attr.g] if attr.type == onnx.AttributeProto.GRAPH else list(attr.graphs):
-                yield from _proto_tensors(sub)
 
 
 def check_output_paths(outputs: Mapping[str, str | os.PathLike | None], inputs: Sequence[tuple[str, Path]], *,

@@ -53,7 +53,7 @@ def load_model(path: str | os.PathLike) -> ir.Model:
 
 def _check_external_data(proto: onnx.ModelProto, folder: Path) -> None:
     root = folder.resolve()
-    for tensor in _all_tensors(proto.graph):
+    for tensor in proto_tensors(proto.graph):
         if tensor.data_location != onnx.TensorProto.EXTERNAL:
             continue
         location = next((e.value for e in tensor.external_data if e.key == "location"), "")
@@ -67,14 +67,14 @@ def _check_external_data(proto: onnx.ModelProto, folder: Path) -> None:
             raise QvlaInputError(f"external data file {location!r} of tensor {tensor.name!r} is missing")
 
 
-def _all_tensors(graph: onnx.GraphProto):
+def proto_tensors(graph: onnx.GraphProto):
     yield from graph.initializer
     for node in graph.node:
         for attr in node.attribute:
             if attr.type == onnx.AttributeProto.TENSOR:
                 yield attr.t
             for sub in [attr.g] if attr.type == onnx.AttributeProto.GRAPH else list(attr.graphs):
-                yield from _all_tensors(sub)
+                yield from proto_tensors(sub)
 
 
 def model_bytes(model: ir.Model) -> int:
