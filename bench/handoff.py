@@ -208,7 +208,7 @@ def fit_int16(src, dst) -> int:
 def small_graphs(ov) -> list[dict]:
     """tests/ir_testing.py's linear and attention blocks (as tests/test_handoff.py builds them), compiled
     with --target qdq: OpenVINO, ORT's default level and the ONNX reference evaluator vs ORT executing the
-    QDQ as written; at W8A8 also with the weights limited to 7 bits. Error: max |a - b| / max |b|."""
+    QDQ as written; W8A8 with the default 7-bit weights and with --cpu vnni's full-range ones. Error: max |a - b| / max |b|."""
     import onnx_ir as ir
     from onnx import version_converter
     import onnx
@@ -244,23 +244,19 @@ def small_graphs(ov) -> list[dict]:
             np.savez(root / "calib.npz", x=np.random.default_rng(0).standard_normal((16, 5, width)).astype(np.float32))
             feeds = {"x": np.random.default_rng(1).standard_normal((2, 5, width)).astype(np.float32)}
             flags = ["--layout", "all", "--noise-input", "x"] + (["--role-override", "*=mlp"] if case == "linear" else [])
-            for bits in ("w8a8", "w4a8"):
-                out = root / f"{case}.{bits}.onnx"
-                if compile_main([str(src), "--calib", str(root / "calib.npz"), "-o", str(out), "--bits", bits,
-                                 "--target", "qdq", *flags]) != 0:
-                    raise RuntimeError(f"qvla-compile {case} {bits} failed")
+            # W8A8 twice: the default (--cpu generic: 7-bit weights, safe on any x86 CPU) and --cpu vnni
+            # (full-range weights, for CPUs whose int8 dot products do not saturate)
+            for bits, cpu_flags in (("w8a8", []), ("w8a8", ["--cpu", "vnni"]), ("w4a8", [])):
+                out = root / f"{case}.{bits}{'.full' if cpu_flags else ''}.onnx"
+                compile_flags = ["--bits", bits, "--target", "qdq", *cpu_flags, *flags]
+                if compile_main([str(src), "--calib", str(root / "calib.npz"), "-o", str(out), *compile_flags]) != 0:
+                    raise RuntimeError(f"qvla-compile {case} {' '.join(compile_flags)} failed")
                 w = ort_run(out, feeds)
-                row = {"graph": case, "bits": bits, "compile_flags": " ".join(["--bits", bits, "--target", "qdq", *flags]),
-                       "as_written_vs_float": rel(w, ort_run(src, feeds)), "reference_vs_as_written": rel(ref_run(out, feeds), w),
-                       "openvino_vs_as_written": rel(ov_run(out, feeds), w),
-                       "onnxruntime_default_vs_as_written": rel(ort_run(out, feeds, False), w)}
-                if bits == "w8a8":
-                    red = root / f"{case}.{bits}.7bit.onnx"
-                    fit_int16(out, red)
-                    w7 = ort_run(red, feeds)
-                    row["7bit_openvino_vs_as_written"] = rel(ov_run(red, feeds), w7)
-                    row["7bit_onnxruntime_default_vs_as_written"] = rel(ort_run(red, feeds, False), w7)
-                rows.append(row)
+                rows.append({"graph": case, "bits": bits, "compile_flags": " ".join(compile_flags),
+                             "as_written_vs_float": rel(w, ort_run(src, feeds)),
+                             "reference_vs_as_written": rel(ref_run(out, feeds), w),
+                             "openvino_vs_as_written": rel(ov_run(out, feeds), w),
+                             "onnxruntime_default_vs_as_written": rel(ort_run(out, feeds, False), w)})
     return rows
 
 
@@ -455,15 +451,13 @@ def render_md(r: dict, cfgs: dict) -> str:
                  f"{cell(e, 'as_written_vs_fp32')} |")
     if r.get("small_graphs"):
         L += ["", "## Small graphs (tests/ir_testing.py's blocks, built as tests/test_handoff.py does; command above)", "",
-              "max |a - b| / max |b| on 2 random feeds, each vs ORT executing the compiled QDQ graph as written; "
-              "'7-bit' = the same W8A8 model with its int8 weights re-quantized to |q| <= 63.", "",
-              "| graph | bits | as written vs float | reference evaluator | OpenVINO | ORT default level | 7-bit: OpenVINO | 7-bit: ORT default level |",
-              "|---|---|---|---|---|---|---|---|"]
+              "max |a - b| / max |b| on 2 random feeds, each vs ORT executing the compiled QDQ graph as written.", "",
+              "| graph | compile flags | as written vs float | reference evaluator | OpenVINO | ORT default level |",
+              "|---|---|---|---|---|---|"]
         for g in r["small_graphs"]:
             f = lambda k: f"{g[k]:.2e}" if k in g else "-"  # noqa: E731
-            L.append(f"| {g['graph']} | {g['bits']} | {g['as_written_vs_float']:.3f} | {f('reference_vs_as_written')} | "
-                     f"{f('openvino_vs_as_written')} | {f('onnxruntime_default_vs_as_written')} | "
-                     f"{f('7bit_openvino_vs_as_written')} | {f('7bit_onnxruntime_default_vs_as_written')} |")
+            L.append(f"| {g['graph']} | `{g['compile_flags']}` | {g['as_written_vs_float']:.3f} | "
+                     f"{f('reference_vs_as_written')} | {f('openvino_vs_as_written')} | {f('onnxruntime_default_vs_as_written')} |")
     if r["closed_loop"]:
         L += ["", "## Closed loop (each row: its own command; same seeds 0..N-1, same noise)", "",
               "| suite | config | runtime | success | 95% Wilson | mean abs action error vs FP32 (ORT, same feeds) | "
@@ -492,9 +486,10 @@ def render_md(r: dict, cfgs: dict) -> str:
           "dequantized weights) and fuses part of the W8A8 ones into MatMulIntegerToFloat."]
     if not cpu["int8_dot_product"]:
         L.append("- This CPU has no VNNI/AMX-INT8: int8 GEMMs sum pairs of u8 x s8 products in int16 with saturation. "
-                 "The qdq form keeps full-range int8 weights (qvla's --reduce-range applies to --target ort-cpu only), "
-                 "so W8A8 in OpenVINO and in ORT's fused kernels departs from the as-written output; with 7-bit "
-                 "weights both match it to 1e-4 (tests/test_handoff.py::test_openvino_w8a8_matches_when_weights_fit_int16).")
+                 "qvla's default --cpu generic therefore gives W8A8 7-bit weights in both forms; compiled with --cpu vnni "
+                 "(full-range weights) W8A8 in OpenVINO and in ORT's fused kernels departs from the as-written output "
+                 "on this CPU, and limiting those weights to 7 bits makes both match it to 1e-4 "
+                 "(tests/test_handoff.py::test_full_range_w8a8_departs_only_by_int16_saturation).")
     return "\n".join(L) + "\n"
 
 

@@ -1,11 +1,15 @@
 """Convert the model's default-domain opset up to the version a later pass needs, and prove it.
 
-INT4 tensors and DequantizeLinear's `block_size` exist from opset 21 on. onnxscript's version
+INT4 tensors and DequantizeLinear's `block_size` exist from opset 21 on, float16/bfloat16 Q/DQ
+scales from 19. onnxscript's version
 converter adapts models from opset 18 on; an older model (opset 17: ReduceMean/Split/Squeeze-style
 attribute-to-input changes) goes through onnx's C++ version converter, which has adapters for
 every op change (onnxscript's ConvertVersionPass with fallback). The C++ converter refuses ops it
-has no schema for (ORT's SimplifiedLayerNormalization in an optimized export); then onnxscript's
-converter, which carries unknown ops over unchanged, is tried. Neither is trusted blindly:
+has no schema for (ORT's SimplifiedLayerNormalization, which ORT's transformer optimizer writes
+into the default domain): such nodes cross the conversion in a private domain and come back
+unchanged (their semantics are ORT's, not the opset's). If the C++ converter refuses anyway,
+onnxscript's converter, which carries unknown ops over unchanged, is tried. Neither is trusted
+blindly:
 
     the converted model must load in ONNX Runtime and give the original's outputs
     (max |y' - y| / max |y| <= 1e-5) on calibration samples (or, without a buffer, on a
@@ -18,11 +22,14 @@ how far the outputs moved.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import numpy as np
+import onnx
 import onnx_ir as ir
 import onnxruntime as ort
 
+from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.probes import make_session
 from qvla_compiler.ir.build import opset_version
@@ -33,13 +40,17 @@ _TOLERANCE = 1e-5
 
 
 class ConvertOpset(ir.passes.InPlacePass):
-    def __init__(self, version: int, context: CompileContext | None = None):
+    """Convert to `version` (when `when(model, context.config)` holds, if given); the opset it
+    came from is recorded as `context.opset_converted_from`."""
+
+    def __init__(self, version: int, context: CompileContext | None = None,
+                 when: Callable[[ir.Model, QuantConfig], bool] | None = None):
         super().__init__()
-        self.version, self.context = version, context
+        self.version, self.context, self.when = version, context, when
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         old = opset_version(model)
-        if old >= self.version:
+        if old >= self.version or (self.when is not None and not self.when(model, self.context.config)):
             return ir.passes.PassResult(model, modified=False)
         from onnxscript.version_converter import ConvertVersionPass, _version_converter
 
@@ -50,6 +61,7 @@ class ConvertOpset(ir.passes.InPlacePass):
         quiet = logging.getLogger("onnxscript")
         level = quiet.level
         quiet.setLevel(logging.CRITICAL)
+        carried = _hide_schemaless_ops(model)
         try:
             ConvertVersionPass(self.version, fallback=True)(model)
             if opset_version(model) != self.version:  # the C++ converter refused: carry unknown ops over
@@ -59,6 +71,7 @@ class ConvertOpset(ir.passes.InPlacePass):
                                  f"tensors / blocked scales): {_first_line(exc)}") from exc
         finally:
             quiet.setLevel(level)
+            _restore_schemaless_ops(model, carried)
         if opset_version(model) != self.version:
             raise QvlaInputError(f"could not convert the model from opset {old} to {self.version}: the converter "
                                  "left it unchanged")
@@ -74,6 +87,8 @@ class ConvertOpset(ir.passes.InPlacePass):
                 if not err <= _TOLERANCE:
                     raise QvlaInputError(f"converting the model from opset {old} to {self.version} changed output "
                                          f"{value.name} by {err:.1e} (relative): not an exact conversion")
+        if self.context is not None:
+            self.context.opset_converted_from = old
         return ir.passes.PassResult(model, modified=True)
 
     def _feeds(self, model: ir.Model) -> dict[str, np.ndarray] | None:
@@ -97,6 +112,30 @@ class ConvertOpset(ir.passes.InPlacePass):
         except Exception:
             return None  # a synthetic feed the model does not accept: the load check alone
         return feeds
+
+
+_CARRIED_DOMAIN = "qvla.carried"
+
+
+def _hide_schemaless_ops(model: ir.Model) -> int:
+    """Move default-domain nodes that have no ONNX schema into a private domain; returns how many."""
+    hidden = 0
+    for node in ir.traversal.RecursiveGraphIterator(model.graph):
+        if node.domain in ("", "ai.onnx") and not onnx.defs.has(node.op_type):
+            node.domain, hidden = _CARRIED_DOMAIN, hidden + 1
+    if hidden:
+        model.opset_imports[_CARRIED_DOMAIN] = 1
+    return hidden
+
+
+def _restore_schemaless_ops(model: ir.Model, hidden: int) -> None:
+    if not hidden:
+        return
+    for node in ir.traversal.RecursiveGraphIterator(model.graph):
+        if node.domain == _CARRIED_DOMAIN:
+            node.domain = ""
+    model.opset_imports.pop(_CARRIED_DOMAIN, None)
+    model.graph.opset_imports.pop(_CARRIED_DOMAIN, None)
 
 
 def _run(model: ir.Model, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:

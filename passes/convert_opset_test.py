@@ -93,3 +93,55 @@ def test_an_op_the_cxx_converter_has_no_schema_for_is_carried_over(capfd):
     assert ConvertOpset(21, CompileContext(QuantConfig(), buf))(model).modified and model.opset_imports[""] == 21
     assert rel_err(run_ort(model, buf.arrays)[0], ref) < 1e-6
     assert "Traceback" not in capfd.readouterr().err
+
+
+def test_a_schemaless_op_beside_an_op_that_changed_converts_both():
+    """Corpus class R5 (issue 18): ORT's optimized export at opset 17 has SimplifiedLayerNormalization
+    (no ONNX schema) and a ReduceMean with an `axes` attribute. The C++ converter must adapt the
+    ReduceMean while the unknown op crosses in a private domain and comes back as it was."""
+    model = _rmsnorm_linear(17)
+    gain = ir.Value(name="g4", shape=ir.Shape([4]), type=ir.TensorType(ir.DataType.FLOAT),
+                    const_value=ir.tensor(np.linspace(0.5, 1.5, 4).astype(np.float32), name="g4"))
+    model.graph.register_initializer(gain)
+    y = model.graph.outputs[0]
+    norm = ir.node("SimplifiedLayerNormalization", [y, gain], {"axis": -1, "epsilon": 1e-6}, name="sln")
+    model.graph.append(norm)
+    norm.outputs[0].name, norm.outputs[0].dtype, norm.outputs[0].shape = "z", ir.DataType.FLOAT, ir.Shape(["B", 3, 4])
+    model.graph.outputs[0] = norm.outputs[0]
+    buf = _buffer()
+    ref = run_ort(model, buf.arrays)[0]
+    assert ConvertOpset(21, CompileContext(QuantConfig(), buf))(model).modified
+    assert model.opset_imports == {"": 21}  # the private domain is gone
+    ops = {n.op_type: n for n in model.graph}
+    assert ops["SimplifiedLayerNormalization"].domain == "" and "axes" not in ops["ReduceMean"].attributes
+    assert rel_err(run_ort(model, buf.arrays)[0], ref) < 1e-6
+
+
+def test_external_data_constant_weights_convert_through_the_compile_order(tmp_path):
+    """Corpus class R6 (issue 18): an opset-17 export whose weights are Constant nodes with their
+    tensors in external data. The C++ converter serializes the graph and lost the folder of the
+    data file ("model.onnx.data" not found); the compile lifts such constants to initializers
+    first, which the conversion keeps by reference."""
+    import onnx
+
+    from qvla_compiler.compiler import analysis_passes
+
+    proto = ir.serde.serialize_model(_rmsnorm_linear(17))
+    w = next(t for t in proto.graph.initializer if t.name == "W")
+    proto.graph.initializer.remove(w)
+    w = numpy_helper.from_array(np.random.default_rng(2).standard_normal((8, 256)).astype(np.float32) @
+                                np.random.default_rng(3).standard_normal((256, 4)).astype(np.float32) / 16, "W")
+    proto.graph.node.insert(0, helper.make_node("Constant", [], ["W"], value=w))
+    path = tmp_path / "model.onnx"
+    onnx.save(proto, str(path), save_as_external_data=True, all_tensors_to_one_file=True, location="model.onnx.data",
+              size_threshold=64, convert_attribute=True)
+    model, buf = ir.load(str(path)), _buffer()
+    assert any(n.op_type == "Constant" for n in model.graph)
+    ref = run_ort(model, buf.arrays)[0]
+    ctx = CompileContext(QuantConfig(bits="w4a8"), buf)
+    for p in analysis_passes(ctx):  # the compile's passes up to the conversion
+        p(model)
+        if isinstance(p, ConvertOpset):
+            break
+    assert ctx.opset_converted_from == 17 and model.opset_imports[""] == 21
+    assert rel_err(run_ort(model, buf.arrays)[0], ref) < 1e-6

@@ -3,7 +3,7 @@
 For a linear y = x @ W (+ b) the pass writes
 
     W_q, s_w     = integer weight and its scale(s)          (computed before the pass)
-    x_dq         = DequantizeLinear(QuantizeLinear(x, s_x, 0), s_x, 0)     A8: int8 zero point 0
+    x_dq         = DequantizeLinear(QuantizeLinear(x, s_x, 128), s_x, 128)  A8: uint8 zero point 128
                  = DequantizeLinear(QuantizeLinear(x, s_x, output_dtype=INT4), s_x)   A4 (below)
     y            = MatMul(x_dq, DequantizeLinear(W_q, s_w)) (+ b)
 
@@ -15,9 +15,17 @@ Weight-only schemes (activation bits None) skip the activation pair.
 
 Scales are stored in the float type of the tensor they scale, so a float16 or bfloat16 model stays
 in its type (QuantizeLinear / DequantizeLinear take float16 and bfloat16 scales from opset 19;
-a model below 19 is converted to 21 first): the weight scale in the type the MatMul computes in,
+a model below 19 is converted to 21 before its roles are found): the weight scale in the type the MatMul computes in,
 the activation scale in x's. The clip search rounds to the scales as stored
 (core.quant_math.representable_scale).
+
+A8 activations are uint8 with zero point 128: the same grid as int8 with zero point 0 (q_u8 =
+q_s8 + 128, both saturate at x/s_x in [-128, 127]), and the type ORT's own CPU kernels and its
+quantize_static use. The int8 form is not safe in ONNX Runtime (1.32, CPU, default level): on a
+model with a fixed batch MatMulAddFusion reshapes a linear's input, QDQPropagation copies the
+QuantizeLinear across that Reshape with `output_dtype` INT8, then QDQS8ToU8 turns its zero point
+into uint8 and leaves the attribute, and session creation fails ("output_dtype INT8 does not match
+y_zero_point type UINT8"). With a uint8 zero point QDQS8ToU8 has nothing to convert.
 
 A4 activations carry no zero-point input: the int4 type comes from `output_dtype` and the zero
 point is the default 0. With an explicit INT4 zero point 0, ONNX Runtime (1.32, CPU provider,
@@ -41,7 +49,6 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.quant_math import QuantizedWeight, quantize_weight, representable_scale
 from qvla_compiler.ir.build import add_initializer, opset_version, remove_dead
 from qvla_compiler.ir.context import CompileContext
@@ -50,6 +57,7 @@ from qvla_compiler.ir.linear import LinearLayer
 from qvla_compiler.passes.split_gemm import split_gemm
 
 _INT_TYPES = {4: ir.DataType.INT4, 8: ir.DataType.INT8}
+_ACT_ZERO_POINT_U8 = 128  # A8 activations: uint8, zero point 128 = int8's grid (module docstring)
 
 
 @dataclasses.dataclass
@@ -114,7 +122,7 @@ def _fake_quant(graph: ir.Graph, node: ir.Node, x: ir.Value, scale: float, bits:
         q.outputs[0].dtype = _INT_TYPES[bits]
         dq = ir.node("DequantizeLinear", [q.outputs[0], s], name=f"{base}_dq")
     else:
-        zp = add_initializer(graph, f"{base}_act_zp", np.array(0, np.int8), _INT_TYPES[bits])
+        zp = add_initializer(graph, f"{base}_act_zp", np.array(_ACT_ZERO_POINT_U8, np.uint8), ir.DataType.UINT8)
         q = ir.node("QuantizeLinear", [x, s, zp], name=f"{base}_q")
         dq = ir.node("DequantizeLinear", [q.outputs[0], s, zp], name=f"{base}_dq")
     # Insert right after x's producer so every consumer of x (in any step) sees a defined value.
@@ -136,7 +144,7 @@ class QuantizeLinears(ir.passes.InPlacePass):
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         ctx, config = self.context, self.context.config
         types = {l.node.name: linear_float_type(l.node) for l in ctx.selected}
-        converted = self._opset_for_float_types(model, set(types.values()))
+        self._check_opset(model, set(types.values()))
         quantized: dict[str, QuantizedWeight] = {}
         plans = []
         for layer in ctx.selected:
@@ -147,25 +155,16 @@ class QuantizeLinears(ir.passes.InPlacePass):
                                                  config.weight_block, config.clip_divisors, config.weight_qmax,
                                                  scale_dtype=np_dtype(types[layer.node.name]))
             plans.append(LinearQuantPlan(layer, quantized[key], ctx.act_scales.get(layer.node.name), config.act_bits))
-        ctx.calibration["dtype"] = dtype_report(model, types, converted)
+        ctx.calibration["dtype"] = dtype_report(model, types, ctx.opset_converted_from)
         return InsertQdqPass(plans)(model)
 
-    def _opset_for_float_types(self, model: ir.Model, types: set[ir.DataType]) -> int | None:
-        """QuantizeLinear / DequantizeLinear take float16 / bfloat16 from opset 19: a model below
-        it that quantizes such a linear is converted to 21 (the version the INT4 forms need too)
-        here, on the float model. Returns the opset it was converted from, else None."""
-        old = opset_version(model)
-        if old >= 19 or types <= {ir.DataType.FLOAT}:
-            return None
-        from qvla_compiler.passes.convert_opset import ConvertOpset
-
-        ConvertOpset(21, self.context)(model)
-        stale = [l.name for l in self.context.selected if l.node.graph is not model.graph]
-        if stale:
-            raise QvlaInputError(f"converting the {'/'.join(sorted(map(type_name, types)))} model from opset "
-                                 f"{old} to 21 (float16/bfloat16 Q/DQ need 19) rebuilt its linears "
-                                 f"({', '.join(stale[:3])}): export it at opset 19 or later")
-        return old
+    @staticmethod
+    def _check_opset(model: ir.Model, types: set[ir.DataType]) -> None:
+        """QuantizeLinear / DequantizeLinear take float16 / bfloat16 from opset 19: the compile
+        converts such a model first (compiler._needs_opset_21), before any pass holds its nodes."""
+        if opset_version(model) < 19 and not types <= {ir.DataType.FLOAT}:
+            raise RuntimeError(f"{'/'.join(sorted(map(type_name, types)))} linears at opset "
+                               f"{opset_version(model)}: ConvertOpset(21) did not run")
 
 
 def dtype_report(model: ir.Model, types: dict[str, ir.DataType], converted_from: int | None) -> dict:

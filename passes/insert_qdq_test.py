@@ -173,3 +173,25 @@ def test_a4_after_relu_computes_the_emulated_result_at_every_ort_level():
         y = make_session(model, threads=1, level=level).run(None, {"x": x})[0]
         # the old form (explicit INT4 zero point 0): max error 1.26 of max |y| at EXTENDED and ALL
         assert np.array_equal(y, ref), (level, rel_err(y, ref))
+
+
+# Issue 18, corpus class F5: with an int8 zero point, ORT 1.32's default level failed to load the
+# QDQ linear of a model with fixed shapes (MatMulAddFusion reshapes the input, QDQPropagation
+# copies the QuantizeLinear across the Reshape with output_dtype INT8, QDQS8ToU8 makes its zero
+# point uint8: "output_dtype INT8 does not match y_zero_point type UINT8"). A8 is uint8 / 128 now.
+@pytest.mark.parametrize("level", ["ORT_DISABLE_ALL", "ORT_ENABLE_BASIC", "ORT_ENABLE_EXTENDED", "ORT_ENABLE_ALL"])
+def test_a8_qdq_on_fixed_shapes_loads_and_is_exact_at_every_ort_level(level):
+    from qvla_compiler.core.probes import make_session
+
+    model, layers = linear_graph(opset=21)
+    model.graph.inputs[0].shape = ir.Shape([1, 5, 64])  # a fixed-batch export
+    plans, qw = _plans(layers, bits=8, act_bits=8)
+    InsertQdqPass(plans)(model)
+    zps = [n.inputs[2].const_value.numpy() for n in model.graph if n.op_type == "QuantizeLinear"]
+    assert [(z.dtype, int(z)) for z in zps] == [(np.uint8, 128)]
+    check_model(model)
+    x = np.random.default_rng(5).standard_normal((1, 5, 64)).astype(np.float32)
+    session = make_session(model, level=getattr(ort.GraphOptimizationLevel, level))
+    ref = _fake_quant(x, 0.05, 8) @ qw.dequantize() + layers[0].bias.const_value.numpy()
+    # the fused kernels (EXTENDED, ALL) add int32 accumulation's rounding only
+    assert rel_err(session.run(None, {"x": x})[0], ref) < 1e-5

@@ -1,8 +1,9 @@
 """The compile pipeline: QuantVLA's method as an ordered list of passes over one ONNX model.
 
     pass                          what it does                                  method
-    ConvertOpset(21)              INT4 tensors / blocked DequantizeLinear need it
     LiftConstants, Deduplicate    one kind of constant; one copy of a shared weight
+    ConvertOpset(21)              INT4 tensors, blocked DequantizeLinear and float16/bfloat16
+                                  Q/DQ scales need it; checked in ORT against the original
     FindLayerRoles                structural roles and regions of every linear  roles from the graph
     SelectLinears                 the layout: (region, role) pairs quantized    LLM + DiT MLP, q/k/v/o float
     RotateResidual                X W = (X Q)(Q^T W) on the backbone stream     QuaRot, verified in ORT
@@ -33,6 +34,8 @@ import onnx_ir.passes.common  # noqa: F401  (registers ir.passes.common)
 from qvla_compiler.census import INTEGER_KERNELS, kernels_in_ort
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.core.float_types import graph_float_types
+from qvla_compiler.ir.build import opset_version
 from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.linear import LinearLayer
 from qvla_compiler.passes.calibrate_activations import CalibrateActivations
@@ -67,12 +70,14 @@ def analyze(model: ir.Model, overrides=(), noise_input: str | None = None) -> li
 def analysis_passes(ctx: CompileContext) -> list[ir.passes.PassBase]:
     """Normalize constants, find roles, select: what every later pass reads."""
     return [
-        *([ConvertOpset(21, ctx)] if _needs_opset_21(ctx.config) else []),
-        # Weights stored as Constant nodes become initializers, so every pass sees one kind of constant.
+        # Weights stored as Constant nodes become initializers, so every pass sees one kind of constant
+        # (and the opset conversion, which serializes the graph, keeps external-data weights by reference).
         ir.passes.common.LiftConstantsToInitializersPass(lift_all_constants=False, size_limit=16),
         # Exporters may fold a shared weight's Transpose once per unrolled step; identical copies are
         # merged so every step's linear sees the same weight (quantized once, one scale group).
         ir.passes.common.DeduplicateHashedInitializersPass(),
+        # Before the roles: a conversion may rebuild the graph, and every later pass holds its nodes.
+        ConvertOpset(21, ctx, when=_needs_opset_21),
         FindLayerRoles(ctx.overrides, ctx.noise_input, context=ctx, annotate=False),
         SelectLinears(ctx),
     ]
@@ -114,10 +119,13 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
     return CompileResult(model, report)
 
 
-def _needs_opset_21(config: QuantConfig) -> bool:
-    """INT4 tensors and blocked DequantizeLinear exist from opset 21 on. Both targets pass through
-    the QDQ form, which ORT runs for the ATM/OHB student statistics before any lowering."""
-    return config.weight_bits == 4 or config.act_bits == 4 or config.weight_block > 0
+def _needs_opset_21(model: ir.Model, config: QuantConfig) -> bool:
+    """INT4 tensors and blocked DequantizeLinear exist from opset 21 on, float16/bfloat16 scales
+    of QuantizeLinear/DequantizeLinear from 19 (21 then: one version for every form). Both targets
+    pass through the QDQ form, which ORT runs for the ATM/OHB student statistics before lowering."""
+    low_precision = bool(graph_float_types(model) - {ir.DataType.FLOAT})
+    return (config.weight_bits == 4 or config.act_bits == 4 or config.weight_block > 0
+            or (low_precision and opset_version(model) < 19))
 
 
 def _report(model: ir.Model, ctx: CompileContext) -> dict:

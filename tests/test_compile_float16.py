@@ -63,8 +63,8 @@ def test_float16_model_compiles_in_its_own_type(gr00t_dynamo_onnx, tmp_path, bit
         assert census["selected"] < dtype["kernel_casts"] < 2 * census["selected"]
     else:
         assert dtype["kernel_casts"] == 0
-    # float16 Q/DQ need opset 19: an 8-bit-only compile converts the opset-18 export (4-bit ones always did)
-    assert dtype.get("opset_converted_from") == (18 if bits == "w8a16" else None)
+    # float16 Q/DQ need opset 19, INT4 21: every one of these compiles converts the opset-18 export
+    assert dtype.get("opset_converted_from") == 18
     onnx.checker.check_model(str(out), full_check=True)
     compiled = ir.load(str(out))
     assert graph_float_types(compiled) <= {ir.DataType.FLOAT16, ir.DataType.FLOAT}

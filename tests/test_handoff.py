@@ -10,13 +10,12 @@ exports) are compiled with `qvla_compiler.cli.main` at W8A8 and W4A8 and run on 
 Tolerance: a runtime's output may differ from ORT's on the same quantized model by at most
 HANDOFF_REL (max |a - b| / max |b|): below the quantization error of these models vs float
 (0.2-4 %), so a runtime that computed something else would fail. Measured on the machine this was
-written on (AVX-512 without VNNI): W4A8 agrees to 1e-7; W8A8 deviates by 0.019 (gr00t) to 0.44
-(the attention block, quantization error vs float 0.017), and so does ORT's own default
-optimization level (0.019-0.47), because OpenVINO's int8 GEMM, like the kernels ORT fuses QDQ
+written on (AVX-512 without VNNI): W4A8 agrees to 1e-7. W8A8 agrees because the default `--cpu
+generic` gives both targets 7-bit weights: OpenVINO's int8 GEMM, like the kernels ORT fuses QDQ
 into, sums pairs of u8 x s8 products in int16 with saturation on x86 CPUs without VNNI/AMX-INT8,
-and the qdq form keeps full-range int8 weights (`--reduce-range` is applied to `--target ort-cpu`
-only). `test_openvino_w8a8_matches_when_weights_fit_int16`
-shows that this is the whole difference. The `ort-cpu` form (com.microsoft MatMulIntegerToFloat)
+and full-range weights (`--cpu vnni`) deviated there by 0.019 (gr00t) to 0.44 (the attention
+block, quantization error vs float 0.017), as ORT's own default level did (0.019-0.47).
+`test_full_range_w8a8_departs_only_by_int16_saturation` shows that this is the whole difference. The `ort-cpu` form (com.microsoft MatMulIntegerToFloat)
 loads in OpenVINO too; the reference evaluator refuses it.
 """
 
@@ -35,7 +34,6 @@ from onnx import TensorProto, helper, numpy_helper
 import tiny_vla
 from ir_testing import attention_graph, linear_graph
 from qvla_compiler.cli import main as compile_main
-from qvla_compiler.core.config import u8s8_saturates
 
 try:
     import openvino as ov
@@ -46,7 +44,6 @@ needs_openvino = pytest.mark.skipif(ov is None, reason="openvino is not installe
 
 HANDOFF_REL = 2e-2  # runtime vs ORT on the same quantized model
 EXACT_REL = 1e-4  # two executions of the same arithmetic (accumulation order only)
-SATURATES = u8s8_saturates()  # x86 without VNNI/AMX-INT8: int8 GEMMs saturate int16 pair sums
 CASES = ("linear", "attention", "gr00t", "pi0")
 
 
@@ -110,14 +107,15 @@ def compiled(tmp_path_factory, tiny_vla_export):
     root = tmp_path_factory.mktemp("handoff")
     cache: dict = {}
 
-    def get(case: str, bits: str, target: str = "qdq"):
-        key = (case, bits, target)
+    def get(case: str, bits: str, target: str = "qdq", cpu: str = "generic"):
+        key = (case, bits, target, cpu)
         if key not in cache:
             src, calib, feeds, flags = _source(case, root, tiny_vla_export)
             buf = root / f"{case}.calib.npz"
             np.savez(buf, **calib)
-            out = root / f"{case}.{bits}.{target}.onnx"
-            rc = compile_main([str(src), "--calib", str(buf), "-o", str(out), "--bits", bits, "--target", target, *flags])
+            out = root / f"{case}.{bits}.{target}.{cpu}.onnx"
+            rc = compile_main([str(src), "--calib", str(buf), "-o", str(out), "--bits", bits, "--target", target,
+                               "--cpu", cpu, *flags])
             assert rc == 0, f"qvla-compile {case} {bits} {target}: exit {rc}"
             cache[key] = (src, out, feeds)
         return cache[key]
@@ -135,12 +133,7 @@ def test_qdq_output_runs_in_the_onnx_reference_evaluator(compiled, case, bits):
 
 
 @needs_openvino
-@pytest.mark.parametrize("bits", [
-    pytest.param("w8a8", marks=pytest.mark.xfail(
-        SATURATES, strict=False,
-        reason="x86 CPU without VNNI/AMX-INT8: OpenVINO's int8 GEMM saturates int16 pair sums of full-range int8 "
-               "weights (the qdq form is not reduce-range); see test_openvino_w8a8_matches_when_weights_fit_int16")),
-    "w4a8"])
+@pytest.mark.parametrize("bits", ["w8a8", "w4a8"])
 @pytest.mark.parametrize("case", CASES)
 def test_qdq_output_runs_in_openvino(compiled, case, bits):
     src, out, feeds = compiled(case, bits)
@@ -153,10 +146,13 @@ def test_qdq_output_runs_in_openvino(compiled, case, bits):
 
 @needs_openvino
 @pytest.mark.parametrize("case", CASES)
-def test_openvino_w8a8_matches_when_weights_fit_int16(compiled, case, tmp_path):
-    """The only W8A8 difference is the int16 saturation: with 7-bit weights OpenVINO's integer
-    FullyConnected gives ORT's (and the reference evaluator's) output on any x86 CPU."""
-    _, out, feeds = compiled(case, "w8a8")
+def test_full_range_w8a8_departs_only_by_int16_saturation(compiled, case, tmp_path):
+    """`--cpu vnni` keeps full-range int8 weights; the only difference they make is the int16
+    saturation: with the weights limited to 7 bits OpenVINO's integer FullyConnected gives ORT's
+    (and the reference evaluator's) output on any x86 CPU."""
+    _, out, feeds = compiled(case, "w8a8", cpu="vnni")
+    assert max(abs(onnx.numpy_helper.to_array(t)).max() for t in onnx.load(str(out)).graph.initializer
+               if t.data_type == TensorProto.INT8 and t.dims) > 63  # really the full-range grid
     reduced = tmp_path / "reduced.onnx"
     assert importlib.import_module("bench.handoff").fit_int16(out, reduced) > 0
     ort_out = run_ort(reduced, feeds)

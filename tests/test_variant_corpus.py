@@ -39,6 +39,8 @@ import onnxruntime as ort
 import pytest
 import variants
 
+from qvla_compiler.core.float_types import has_float_type
+
 BITS = ("w4a8", "w8a8", "w4a4", "w4a16")
 TARGETS = ("ort-cpu", "qdq")
 # Relative error of the action update (see action_error) allowed per bits: generous, these are
@@ -72,17 +74,7 @@ SLICE_CASES = {name: [(BITS[i % len(BITS)], t) for t in TARGETS] for i, name in 
 # case of a class is an expected failure, strict in the default slice (a fix makes it XPASS and
 # the slice fails until the entry goes), not strict in the slow matrix (a class may hold cases
 # that pass).
-KNOWN_DEFECTS = (
-    # (bfloat16 --target ort-cpu outputs run in ORT through OrtValue bindings, _run_bfloat16)
-    (lambda v, bits, target: v.axes()["dtype"] == "bfloat16" and target == "qdq",
-     "a bfloat16 --target qdq output does not load in ORT (its CPU provider has no bfloat16 DequantizeLinear): "
-     "the check must run it through a float32 copy"),
-    # the whole matrix shows it on every fixed-batch model that compiles at qdq w4a8/w8a8; the rule
-    # stays narrow so that the strict slice marks exactly the failing case
-    (lambda v, bits, target: v.axes()["opset"] == 23 and target == "qdq" and bits in ("w8a8", "w4a8"),
-     "ORT 1.32 at its default level (MatMulAddFusion, QDQPropagation, QDQS8ToU8) turns the QDQ graph of a "
-     "fixed-batch model into an invalid QuantizeLinear (output_dtype INT8 vs a uint8 zero point)"),
-)
+KNOWN_DEFECTS: tuple = ()
 
 
 def _cases(slice_only: bool):
@@ -275,7 +267,16 @@ def _run_model(path: Path, feeds: dict[str, np.ndarray], batch: int | None, leve
     so.log_severity_level = 3
     if level is not None:
         so.graph_optimization_level = level
-    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    try:
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    except Exception:  # noqa: BLE001
+        if not has_float_type(ir.load(str(path)), ir.DataType.BFLOAT16):
+            raise
+        # ORT's CPU provider has no bfloat16 DequantizeLinear (nor MatMul/Add): a bfloat16 --target qdq
+        # output runs as its exact float32 copy, the session the compiler's own probes use
+        from qvla_compiler.core.probes import make_session
+
+        sess = make_session(ir.load(str(path)), threads=1, level=level or ort.GraphOptimizationLevel.ORT_ENABLE_ALL)
     n = next(iter(feeds.values())).shape[0]
     step = batch or n
     run = _run_bfloat16 if any("bfloat16" in i.type for i in sess.get_inputs() + sess.get_outputs()) else \

@@ -91,6 +91,8 @@ class QuantConfig:
     # 7-bit int8 weights (|q| <= 63) for ORT's U8S8 integer GEMM: on x86 CPUs without VNNI it sums
     # pairs of u8 x s8 products in int16 with saturation (255 * 127 * 2 > 32767), which distorts
     # W8A8 outputs; 255 * 63 * 2 fits. None = decide from `cpu` (reduce unless it has VNNI/AMX or is ARM).
+    # Both targets: ORT fuses the qdq form into the same U8S8 kernels at its default level, and
+    # OpenVINO's int8 GEMM saturates the same way on such CPUs (tests/test_handoff.py).
     reduce_range: bool | None = option(None, "7-bit int8 weights for ORT's U8S8 GEMM (default: from --cpu: on unless "
                                        "the target CPU has VNNI/AMX-INT8 or is ARM, where full-range weights fit)")
     # The deployment CPU, never the compiling machine's: the same command gives the same bytes anywhere.
@@ -122,7 +124,7 @@ class QuantConfig:
     def weight_qmax(self) -> int | None:
         """The weight grid's limit when narrower than the bits' own (None: the full range)."""
         reduce = self.cpu in _SATURATING_CPUS if self.reduce_range is None else self.reduce_range
-        return 63 if reduce and self.weight_bits == 8 and self.target == "ort-cpu" else None
+        return 63 if reduce and self.weight_bits == 8 else None
 
     @property
     def rotate_heads(self) -> bool:

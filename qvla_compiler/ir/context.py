@@ -44,6 +44,7 @@ class CompileContext:
     student: ScaleStats | None = None
     calibration: dict = dataclasses.field(default_factory=dict)
     not_lowered: dict[str, str] = dataclasses.field(default_factory=dict)
+    opset_converted_from: int | None = None  # ConvertOpset: the export's opset, when converted
 
     @property
     def selected(self) -> list[LinearLayer]:

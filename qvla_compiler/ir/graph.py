@@ -225,7 +225,7 @@ def euler_chain(graph: ir.Graph, noise: ir.Value | None = None) -> list[ir.Value
         chain = [output]
         value = output
         while (node := value.producer()) is not None:
-            if node.op_type in ("Identity", "Cast"):
+            if node.op_type in ("Identity", "Cast", "CastLike"):
                 value = node.inputs[0]
                 continue
             if node.op_type not in ("Add", "Sub"):

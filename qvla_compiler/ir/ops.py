@@ -6,24 +6,27 @@ property gets its own set here rather than a private copy beside its code.
 
 from __future__ import annotations
 
+# Type conversions: every walk that passes a Cast passes the CastLike float16/bfloat16 exports
+# write (torch.onnx's dynamo `type_as`, e.g. an RMSNorm computed in float32 and cast back).
+CAST_OPS = frozenset({"Cast", "CastLike"})
 # Outputs carry only the input's shape, never its contents (data dependence stops here).
 SHAPE_ONLY_OPS = frozenset({"Shape", "Size"})
 # A weight may pass these between its constant and the MatMul/Gemm that reads it.
-WEIGHT_PASS_OPS = frozenset({"Identity", "Cast", "CastLike"})
+WEIGHT_PASS_OPS = CAST_OPS | {"Identity"}
 # Element moves that keep each channel's values intact: a per-channel fold passes through them.
 LAYOUT_OPS = frozenset({"Reshape", "Transpose", "Squeeze", "Unsqueeze", "Identity"})
 # Views that regroup rows, never a channel's values: a linear applied to a flattened 2-D input.
 ROW_VIEW_OPS = frozenset({"Reshape", "Flatten", "Squeeze", "Unsqueeze"})
 # Reshaping, repeating, concatenating, slicing, casting: head split/merge and GQA repeat paths.
 SHAPING_OPS = frozenset({"Reshape", "Transpose", "Unsqueeze", "Squeeze", "Expand", "Tile", "Flatten", "Identity",
-                         "Cast", "Concat", "Split", "Slice"})
+                         "Concat", "Split", "Slice"}) | CAST_OPS
 # Non-linearities that mark an MLP's hidden activation (com.microsoft fused GELUs included).
 ACTIVATION_OPS = frozenset({"Erf", "Tanh", "Sigmoid", "Gelu", "FastGelu", "BiasGelu", "QuickGelu", "Relu",
                             "LeakyRelu", "Elu", "Selu", "Celu", "Softplus", "Softsign", "HardSigmoid",
                             "HardSwish", "Mish", "PRelu"})
 # Pointwise functions of linear outputs (an activation, a gate product, a split into gate/up).
-POINTWISE_OPS = ACTIVATION_OPS | {"Mul", "Add", "Sub", "Div", "Pow", "Sqrt", "Neg", "Abs", "Exp", "Log", "Cast",
-                                  "Identity", "Min", "Max", "Clip", "Split", "Slice"}
+POINTWISE_OPS = ACTIVATION_OPS | CAST_OPS | {"Mul", "Add", "Sub", "Div", "Pow", "Sqrt", "Neg", "Abs", "Exp", "Log",
+                                             "Identity", "Min", "Max", "Clip", "Split", "Slice"}
 # Residual Add fused with the norm that reads the sum (ORT's transformer optimizer, com.microsoft):
 # output 0 = norm(input + skip [+ bias]) * gamma [+ beta], output 3 = input + skip [+ bias].
 SKIP_NORM_OPS = frozenset({"SkipLayerNormalization", "SkipSimplifiedLayerNormalization"})
@@ -40,16 +43,16 @@ AFFINE_NORM_INPUTS = {"LayerNormalization": (1, 2), "RMSNormalization": (1, None
 FUSED_ATTENTION_OPS = frozenset({("", "Attention"), ("com.microsoft", "MultiHeadAttention"),
                                  ("com.microsoft", "GroupQueryAttention"), ("com.microsoft", "Attention")})
 # Between QK^T and Softmax: scale, mask, soft-capping, casts and reshapes of the scores.
-SCORE_OPS = frozenset({"Mul", "Div", "Add", "Sub", "Where", "Cast", "Identity", "Reshape", "Transpose",
-                       "Unsqueeze", "Squeeze", "Expand", "Tanh", "Clip", "Min", "Max", "Neg"})
+SCORE_OPS = frozenset({"Mul", "Div", "Add", "Sub", "Where", "Identity", "Reshape", "Transpose",
+                       "Unsqueeze", "Squeeze", "Expand", "Tanh", "Clip", "Min", "Max", "Neg"}) | CAST_OPS
 # Between a q/k projection and QK^T: shaping, norms, RoPE arithmetic (also written with ScatterND).
 PROJECTION_OPS = SHAPING_OPS | NORM_OPS | {"Mul", "Div", "Add", "Sub", "Neg", "ScatterND"}
 # Between PV and the O projection: the head merge (no repeat).
 HEAD_MERGE_OPS = SHAPING_OPS - {"Expand", "Tile"}
 # Between an MLP's down projection and its residual Add: bias, gate, cast, reshape.
-RESIDUAL_PATH_OPS = frozenset({"Mul", "Div", "Cast", "Identity", "Reshape", "Transpose", "Add", "Sub"})
+RESIDUAL_PATH_OPS = frozenset({"Mul", "Div", "Identity", "Reshape", "Transpose", "Add", "Sub"}) | CAST_OPS
 # The pieces of x / rms(x) (hand-written RMS norm), for the residual-stream rotation.
-RMS_OPS = frozenset({"Pow", "Mul", "ReduceMean", "Add", "Sqrt", "Reciprocal", "Div", "Cast", "Identity"})
+RMS_OPS = frozenset({"Pow", "Mul", "ReduceMean", "Add", "Sqrt", "Reciprocal", "Div", "Identity"}) | CAST_OPS
 # Along a token axis: a residual stream's channels pass through unchanged.
 TOKEN_OPS = frozenset({"Concat", "Slice", "Gather"})
 # Reshapes that keep the channel axis last (checked by the residual-rotation planner).
