@@ -14,6 +14,7 @@ import numpy as np
 
 from bench.configs import CONFIGS
 from bench.resume import pool_key, read_json
+from qvla_compiler.runtime.stats import paired_outcomes
 
 # ------------------------------------------------------------------------------------------------
 # summary.json
@@ -94,7 +95,7 @@ def summarize(b) -> dict:
     models, exports = current_chain(out)
     lat_rows, lat = _latency_rows(out)
     lat_inputs = (lat or {}).get("inputs_sha256", {})
-    configs, stale = [], []
+    configs, stale, outcomes = [], [], {}
     for c in CONFIGS.values():
         comp = _compile_entry(out, c, models, stale)
         sha = models.get(c.name)
@@ -105,6 +106,7 @@ def summarize(b) -> dict:
         latency = lat_rows.get(c.name, {}) if sha is not None and lat_inputs.get(c.name) == sha else {}
         if comp is None and not suites and not latency:
             continue
+        outcomes[c.name] = {(s, r["seed"]): r["success"] for s, v in suites.items() for r in v.get("episode_records", [])}
         configs.append({
             "name": c.name, "label": c.label, "group": c.group, "kind": c.kind, "steps": c.steps,
             "weight_bits": c.weight_bits, "compile": comp, "latency": latency,
@@ -112,6 +114,10 @@ def summarize(b) -> dict:
                            if k in v} for s, v in suites.items()},
             "pooled": pooled,
         })
+    for entry in configs:
+        ref = _paired_reference(entry, outcomes)
+        if ref is not None and outcomes[entry["name"]]:
+            entry["paired"] = {"reference": ref, **paired_outcomes(outcomes[ref], outcomes[entry["name"]])}
     summary = {"suites": b.args.suites, "configs": configs, "calib": read_json(out / "calib.json"),
                "export": read_json(out / "export.sdefault.json"),
                "latency_command": lat["command"] if lat else None,
@@ -122,6 +128,15 @@ def summarize(b) -> dict:
         summary["latency_breakdown"] = bd
     summary["targets"] = targets(summary)
     return summary
+
+
+def _paired_reference(entry: dict, outcomes: dict) -> str | None:
+    """The FP32 row a config's episodes pair with: the FP32 export with the same denoising steps
+    (the same seeds and noise), for an FP32 row with other steps the default FP32."""
+    if entry["kind"] == "fp32":
+        return "fp32" if entry["name"] != "fp32" and "fp32" in outcomes else None
+    same_steps = next((n for n, c in CONFIGS.items() if c.kind == "fp32" and c.steps == entry["steps"]), None)
+    return same_steps if same_steps in outcomes else None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -235,15 +250,24 @@ def _closed_loop(summary: dict) -> list[str]:
     L = ["## Closed loop", "",
          "Success: successes/episodes (%) [95% Wilson interval]; same seeds and noise for every row. "
          "Per-step action error: |a - a_FP32| of each executed step averaged over the 4 action dims, FP32 run on the "
-         "same feeds (for the 8/16-step FP32 rows: vs the 4-step FP32).", "",
-         "| config | " + " | ".join(suites) + " | avg % | err mean | err p95 |",
-         "|---" * (len(suites) + 4) + "|"]
+         "same feeds (for the 8/16-step FP32 rows: vs the 4-step FP32). Paired vs FP32: over the episodes both "
+         "ran (same suite and seed), b = FP32 succeeded and this row failed, c = the reverse, and the exact "
+         "McNemar p-value (runtime/stats.py); p >= 0.05 means the two success rates are not told apart.", "",
+         "| config | " + " | ".join(suites) + " | avg % | err mean | err p95 | paired vs FP32: b / c, p |",
+         "|---" * (len(suites) + 5) + "|"]
     for c in summary["configs"]:
         p = c.get("pooled") or {}
         err = p.get("per_step_error", {})
         L.append(f"| {c['name']} | " + " | ".join(_cell(c["suites"].get(s)) for s in suites) +
-                 f" | {_pct(p.get('average_success_rate'))} | {_num(err.get('mean'))} | {_num(err.get('p95'))} |")
+                 f" | {_pct(p.get('average_success_rate'))} | {_num(err.get('mean'))} | {_num(err.get('p95'))} | "
+                 f"{_paired_cell(c.get('paired'))} |")
     return L
+
+
+def _paired_cell(paired: dict | None) -> str:
+    if not paired:
+        return "-"
+    return f"{paired['reference_only']} / {paired['model_only']}, p = {paired['mcnemar_p']:.3g} ({paired['reference']})"
 
 
 def _deployment_row(c: dict, fp32_bytes) -> str:

@@ -6,7 +6,8 @@ Run on the float model as reparameterization left it (smoothed, rotated), before
                                         per MatMul node with per_step_scales; p = act_percentile
 
 |x| is streamed into one histogram per distinct input tensor (no activation of the whole buffer
-is held). The same pass probes the sites ATM and OHB compare against (qvla_compiler.ir.
+is held). With --weights gptq the same stream accumulates H = X^T X per distinct input tensor of
+the selected linears (core/gptq.py; 8 K^2 bytes each). The same pass probes the sites ATM and OHB compare against (qvla_compiler.ir.
 attention_sites: action-head logits per q weight, O outputs per o weight): the teacher.
 """
 
@@ -16,6 +17,7 @@ from collections import defaultdict
 
 import onnx_ir as ir
 
+from qvla_compiler.core.gptq import HessianAccumulator
 from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_scale
 from qvla_compiler.ir.attention_sites import find_sites, measure
 from qvla_compiler.ir.context import CompileContext
@@ -34,8 +36,18 @@ class CalibrateActivations(ir.passes.InPlacePass):
             return ir.passes.PassResult(model, modified=False)
         selected = ctx.selected
         hists = {l.input.name: StreamingAbsHistogram() for l in selected} if config.act_bits else {}
-        ctx.teacher = measure(model, ctx.sites, ctx.buffer, config.calib_batch, extra_probes=list(hists),
-                              on_extra=lambda values: [hists[n].update(v) for n, v in values.items() if n in hists])
+        if config.weights == "gptq":
+            ctx.hessians = {l.input.name: HessianAccumulator() for l in selected}
+        probes = list(dict.fromkeys([*hists, *ctx.hessians]))
+
+        def observe(values):
+            for name, v in values.items():
+                if name in hists:
+                    hists[name].update(v)
+                if name in ctx.hessians:
+                    ctx.hessians[name].update(v)
+
+        ctx.teacher = measure(model, ctx.sites, ctx.buffer, config.calib_batch, extra_probes=probes, on_extra=observe)
         if hists:
             ctx.act_scales = activation_scales(selected, hists, config)
         return ir.passes.PassResult(model, modified=False)

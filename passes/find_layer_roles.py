@@ -161,7 +161,7 @@ def _reprojected_kv(layers: dict[ir.Node, LinearLayer], is_linear) -> dict[ir.No
 
 
 def _is_residual_add(node: ir.Node) -> bool:
-    return (node.op_type == "Add" and not any(g.is_constant(v) for v in node.inputs)) or node.op_type in ops.SKIP_NORM_OPS
+    return (node.op_type == "Add" and not any(g.is_cast_constant(v) for v in node.inputs)) or node.op_type in ops.SKIP_NORM_OPS
 
 
 def _summands(node: ir.Node) -> list[ir.Value | None]:

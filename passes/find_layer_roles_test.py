@@ -351,3 +351,19 @@ def test_mlp_whose_residual_add_is_fused_into_a_skip_norm(op):
                      domain="com.microsoft", name="n2")
     b.graph.append(second)
     assert _roles(find_layer_roles(b.model(second.outputs[0]))) == {"fc1": "mlp", "fc2": "mlp"}
+
+
+def test_mlp_behind_a_castlike_norm_and_with_a_cast_bias():
+    """Low-precision exports (issue 18's corpus, classes F8b): dynamo writes an RMSNorm computed
+    in float32 and cast back with CastLike(normed, x); TorchScript bfloat16 casts each bias
+    (Add(MatMul, Cast(bias))). Neither the CastLike nor the bias Add hides the residual stream."""
+    b = _Builder()
+    x = b.input("x", ["B", 4, D], ir.DataType.FLOAT16)
+    x32 = b.op("Cast", [x], to=ir.DataType.FLOAT)
+    rms = b.op("Sqrt", [b.op("ReduceMean", [b.op("Mul", [x32, x32]), b.const("axes", [-1], np.int64)], keepdims=1)])
+    normed = b.op("CastLike", [b.op("Div", [x32, rms]), x])
+    h = b.op("Gelu", [b.linear(normed, "fc1", n=2 * D)])
+    y = b.op("MatMul", [h, b.const("fc2.weight", np.ones((2 * D, D)), np.float16)], name="fc2")
+    y = b.op("Add", [y, b.op("Cast", [b.const("fc2.bias", np.zeros(D))], to=ir.DataType.FLOAT16)], name="fc2.add")
+    out = b.op("Add", [x, y])
+    assert _roles(find_layer_roles(b.model(out))) == {"fc1": "mlp", "fc2": "mlp"}

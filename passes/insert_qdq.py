@@ -37,7 +37,8 @@ fusion requires a 3-input QuantizeLinear; the 2-input form is the same ONNX func
 level runs it as written (passes/insert_qdq_test.py checks each level against numpy).
 
 On a compile (QuantizeLinears) each stored weight is rounded once, to nearest on the symmetric
-grid with the MSE-searched clip of core.quant_math.quantize_weight, and every step copy reading it
+grid with the MSE-searched clip of core.quant_math.quantize_weight (--weights gptq: onto the same
+grid with GPTQ's error feedback, core.gptq), and every step copy reading it
 shares that one QuantizedWeight; activation scales come from CalibrateActivations.
 """
 
@@ -49,6 +50,7 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
+from qvla_compiler.core.gptq import gptq_quantize
 from qvla_compiler.core.quant_math import QuantizedWeight, quantize_weight, representable_scale
 from qvla_compiler.ir.build import add_initializer, opset_version, remove_dead
 from qvla_compiler.ir.context import CompileContext
@@ -151,12 +153,24 @@ class QuantizeLinears(ir.passes.InPlacePass):
             key = layer.weight_key
             if key not in quantized:
                 w = layer.weight.const_value.numpy().astype(np.float32)
-                quantized[key] = quantize_weight(w.T if layer.transposed else w, config.weight_bits,
-                                                 config.weight_block, config.clip_divisors, config.weight_qmax,
-                                                 scale_dtype=np_dtype(types[layer.node.name]))
+                w = w.T if layer.transposed else w
+                grid = dict(bits=config.weight_bits, block=config.weight_block, divisors=config.clip_divisors,
+                            qmax=config.weight_qmax, scale_dtype=np_dtype(types[layer.node.name]))
+                if config.weights == "gptq":
+                    quantized[key] = gptq_quantize(w, self._hessian(key), damp=config.gptq_damp,
+                                                   act_order=config.act_order, **grid)
+                else:
+                    quantized[key] = quantize_weight(w, **grid)
             plans.append(LinearQuantPlan(layer, quantized[key], ctx.act_scales.get(layer.node.name), config.act_bits))
         ctx.calibration["dtype"] = dtype_report(model, types, ctx.opset_converted_from)
         return InsertQdqPass(plans)(model)
+
+    def _hessian(self, weight_key: str) -> np.ndarray:
+        """X^T X of every input the weight multiplies: each distinct tensor once (q/k/v may share
+        one), the unrolled steps that share the weight summed."""
+        readers = [l for l in self.context.selected if l.weight_key == weight_key]
+        names = dict.fromkeys(l.input.name for l in readers)
+        return sum(self.context.hessians[n].h for n in names)
 
     @staticmethod
     def _check_opset(model: ir.Model, types: set[ir.DataType]) -> None:

@@ -32,6 +32,9 @@ class SelectLinears(ir.passes.InPlacePass):
                                  + ("" if ctx.noise_input else no_noise_hint(model, ctx.layers)))
         if ctx.config.act_bits is not None and ctx.buffer is None:
             raise QvlaInputError(f"{ctx.config.bits} quantizes activations: a calibration buffer (--calib) is required")
+        if ctx.config.weights == "gptq" and ctx.buffer is None:
+            raise QvlaInputError("--weights gptq rounds by the calibration inputs' Hessian: a calibration buffer (--calib) "
+                                 "is required")
         ctx.transforms = {l.name: {"smoothed": False, "rotated": False} for l in selected}
         return ir.passes.PassResult(model, modified=False)
 

@@ -80,6 +80,20 @@ def test_wilson_interval_values():
         wilson_interval(11, 10)
 
 
+def test_exact_mcnemar_and_paired_outcomes():
+    from qvla_compiler.runtime.stats import mcnemar_exact, paired_outcomes
+
+    # two-sided binomial tails: 2 * P[X <= 2], X ~ Bin(12, 1/2) = 2 * 79 / 4096; 2 * (1/2)^5
+    assert mcnemar_exact(10, 2) == pytest.approx(2 * 79 / 4096) and mcnemar_exact(2, 10) == mcnemar_exact(10, 2)
+    assert mcnemar_exact(5, 0) == pytest.approx(0.0625)
+    assert mcnemar_exact(0, 0) == 1.0 and mcnemar_exact(7, 7) == 1.0
+    with pytest.raises(ValueError):
+        mcnemar_exact(-1, 2)
+    ref = {("spatial", s): s % 2 == 0 for s in range(10)}  # 5 successes
+    model = {("spatial", s): s < 5 for s in range(12)}  # seeds 10, 11 not in the reference
+    assert paired_outcomes(ref, model) == {"pairs": 10, "reference_only": 2, "model_only": 2, "mcnemar_p": 1.0}
+
+
 def test_policy_chunk_shape_and_noise_effect(models):
     from qvla_compiler.runtime.envs import make_env
 

@@ -24,6 +24,7 @@ ROTATE_BLOCKS = (16, 32, 64, 128)  # Hadamard block sizes (a power of two dividi
 CPUS = ("generic", "avx2", "avx512", "vnni", "amx", "arm")
 _SATURATING_CPUS = {"generic", "avx2", "avx512"}
 ATTENTION_ROLES = ("q", "k", "v", "o")
+WEIGHT_METHODS = ("rtn", "gptq")  # how weights are rounded onto the grid (core/quant_math, core/gptq)
 
 # (region, role) pairs each layout quantizes. Roles "other" (embeddings, input/output projections,
 # adaLN modulation, heads) and the vision/io regions always stay float.
@@ -61,6 +62,10 @@ class QuantConfig:
     layout: str = option("llm+dit-mlp", "which linears are quantized, by (region, role)", choices=LAYOUTS)
     weight_block: int = option(0, "0 = one scale per output channel, else blocks of this many along K",
                                choices=WEIGHT_BLOCKS)
+    weights: str = option("rtn", "rtn: round each weight to nearest on the MSE-clipped grid; gptq: the same grid, "
+                          "rounding errors fed back through the calibration inputs' Hessian X^T X", choices=WEIGHT_METHODS)
+    gptq_damp: float = option(0.01, "GPTQ damping: H + DAMP * mean(diag H) * I", metavar="DAMP")
+    act_order: bool = option(False, "GPTQ: round input rows by decreasing diag(H) (largest activations first)")
     target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
                          "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
     act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer")
@@ -100,9 +105,12 @@ class QuantConfig:
                       "vnni/amx/arm allow full-range int8 weights)", choices=CPUS)
 
     def __post_init__(self):
-        for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS)):
+        for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS),
+                              ("weights", WEIGHT_METHODS)):
             if getattr(self, name) not in allowed:
                 raise QvlaInputError(f"{name} must be one of {', '.join(map(str, allowed))}, got {getattr(self, name)!r}")
+        if not 0.0 < self.gptq_damp <= 1.0:
+            raise QvlaInputError(f"gptq_damp must be in (0, 1], got {self.gptq_damp}")
         if not 50.0 < self.act_percentile <= 100.0:
             raise QvlaInputError(f"act_percentile must be in (50, 100], got {self.act_percentile}")
         if not self.clip_divisors or min(self.clip_divisors) <= 0:

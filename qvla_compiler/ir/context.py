@@ -9,8 +9,9 @@ them back through its attributes or editing another pass's objects. In pipeline 
     selected, transforms                     SelectLinears: what the layout quantizes; one record
                                              per selected linear of what reparameterization did
     smoothing                                SmoothActivations: lambda per smoothed linear's name
-    act_scales, teacher                      CalibrateActivations: static activation scale per
-                                             MatMul node; the float model's ATM/OHB statistics
+    act_scales, teacher, hessians            CalibrateActivations: static activation scale per
+                                             MatMul node; the float model's ATM/OHB statistics;
+                                             X^T X per selected input (--weights gptq)
     student                                  the QDQ model's statistics after the last fold
     calibration, not_lowered                 ATM/OHB report entries; linears the lowering skipped
 """
@@ -24,6 +25,7 @@ import numpy as np
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.core.gptq import HessianAccumulator
 from qvla_compiler.ir.attention_sites import ScaleStats, Sites
 from qvla_compiler.ir.linear import LinearLayer
 
@@ -39,6 +41,7 @@ class CompileContext:
     transforms: dict[str, dict] = dataclasses.field(default_factory=dict)
     smoothing: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     act_scales: dict[str, float] = dataclasses.field(default_factory=dict)
+    hessians: dict[str, HessianAccumulator] = dataclasses.field(default_factory=dict)  # input name -> X^T X (gptq)
     sites: Sites | None = None
     teacher: ScaleStats | None = None
     student: ScaleStats | None = None

@@ -82,6 +82,17 @@ def is_constant(value: ir.Value | None) -> bool:
     return constant_tensor(value) is not None
 
 
+def is_cast_constant(value: ir.Value | None) -> bool:
+    """A constant, or one behind Identity/Cast/CastLike (a bias cast to the compute type, as
+    TorchScript's bfloat16/float16 exports write it)."""
+    while value is not None and not is_constant(value):
+        node = value.producer()
+        if node is None or node.op_type not in WEIGHT_PASS_OPS:
+            return False
+        value = node.inputs[0]
+    return value is not None
+
+
 def is_initializer_constant(value: ir.Value | None) -> bool:
     """A constant stored as an initializer (not a Constant node's output), so a fold can rewrite
     its tensor in place."""

@@ -1,0 +1,104 @@
+"""GPTQ weight rounding (qvla_compiler/core/gptq.py and --weights gptq)."""
+
+import numpy as np
+import onnx
+import onnx_ir as ir
+import pytest
+import tiny_vla
+
+from qvla_compiler.compiler import compile_model
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.gptq import HessianAccumulator, gptq_quantize, output_error
+from qvla_compiler.core.model_io import load_model
+from qvla_compiler.core.quant_math import qrange, quantize_weight
+from ir_testing import run_ort
+
+
+def _correlated_inputs(k=64, rows=512, seed=0):
+    """Activations with correlated channels and a few large ones, as a norm's output has."""
+    rng = np.random.default_rng(seed)
+    mix = rng.standard_normal((k, k)) / np.sqrt(k) + np.eye(k)
+    x = rng.standard_normal((rows, k)) @ mix
+    x[:, :4] *= 8.0
+    return x.astype(np.float32)
+
+
+def _hessian(x):
+    acc = HessianAccumulator()
+    for chunk in np.array_split(x, 3):  # streamed in pieces, as calibration batches arrive
+        acc.update(chunk[None])
+    return acc
+
+
+def test_hessian_is_streamed_x_transpose_x():
+    x = _correlated_inputs(k=16, rows=40)
+    acc = _hessian(x)
+    np.testing.assert_allclose(acc.h, x.astype(np.float64).T @ x, rtol=1e-12)
+    assert acc.rows == 40
+
+
+@pytest.mark.parametrize("bits,block,act_order", [(4, 0, False), (4, 32, False), (4, 0, True), (8, 0, False),
+                                                  (4, 16, True)])
+def test_gptq_output_error_is_below_round_to_nearest(bits, block, act_order):
+    x = _correlated_inputs()
+    w = np.random.default_rng(1).standard_normal((64, 24)).astype(np.float32) / 8
+    h = _hessian(x).h
+    rtn = quantize_weight(w, bits, block)
+    gptq = gptq_quantize(w, h, bits, block, act_order=act_order)
+    # the same grid and the same scales: only the integers differ
+    np.testing.assert_array_equal(gptq.scale, rtn.scale)
+    lo, hi = qrange(bits)
+    assert gptq.q.dtype == np.int8 and gptq.q.min() >= lo and gptq.q.max() <= hi
+    e_rtn, e_gptq = output_error(x, w, rtn.dequantize()), output_error(x, w, gptq.dequantize())
+    assert e_gptq < 0.8 * e_rtn, (e_gptq, e_rtn)
+
+
+def test_uncorrelated_inputs_give_round_to_nearest():
+    """With a diagonal Hessian no row's error can be compensated by another: GPTQ is RTN."""
+    w = np.random.default_rng(2).standard_normal((32, 8)).astype(np.float32)
+    h = np.diag(np.random.default_rng(3).uniform(0.5, 2.0, 32))
+    np.testing.assert_array_equal(gptq_quantize(w, h, 4).q, quantize_weight(w, 4).q)
+
+
+def test_inputs_that_are_always_zero_get_zero_weights_and_a_reduced_range():
+    x = _correlated_inputs(k=32)
+    x[:, 5] = 0.0
+    w = np.random.default_rng(4).standard_normal((32, 8)).astype(np.float32)
+    q = gptq_quantize(w, _hessian(x).h, 8, qmax=63)
+    assert not q.q[5].any() and np.abs(q.q).max() <= 63
+    with pytest.raises(ValueError, match="does not fit"):
+        gptq_quantize(w, np.eye(31), 4)
+
+
+def test_gptq_needs_a_buffer_and_a_valid_damping():
+    with pytest.raises(QvlaInputError, match="gptq_damp"):
+        QuantConfig(weights="gptq", gptq_damp=0.0)
+    with pytest.raises(QvlaInputError, match="weights must be one of"):
+        QuantConfig(weights="awq")
+
+
+@pytest.mark.parametrize("bits", ["w4a8", "w4a16"])
+def test_compile_with_gptq_ends_on_integer_kernels_and_lowers_the_error(gr00t_dynamo_onnx, bits):
+    buf = CalibrationBuffer(tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=16, seed=1))
+    held_out = tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=8, seed=5)
+    ref = run_ort(load_model(gr00t_dynamo_onnx), held_out)[0]
+    errors, ints = {}, {}
+    for weights in ("rtn", "gptq"):
+        result = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits=bits, weights=weights))
+        onnx.checker.check_model(ir.serde.serialize_model(result.model))
+        census = result.report["census"]
+        assert census["selected"] == census["on_integer_kernel"] > 0
+        y = run_ort(result.model, held_out, optimize=True)[0]
+        errors[weights] = float(np.abs(y - ref).mean() / np.abs(ref).mean())
+        ints[weights] = {n: v.const_value.numpy().tobytes() for n, v in result.model.graph.initializers.items()
+                         if v.const_value is not None and v.dtype in (ir.DataType.INT4, ir.DataType.INT8, ir.DataType.UINT8)}
+        assert result.report["config"]["weights"] == weights
+    assert ints["rtn"].keys() == ints["gptq"].keys() and ints["rtn"] != ints["gptq"]
+    assert errors["gptq"] < errors["rtn"], errors
+
+
+def test_gptq_without_a_buffer_is_refused(gr00t_dynamo_onnx):
+    with pytest.raises(QvlaInputError, match="--weights gptq.*calibration buffer"):
+        compile_model(load_model(gr00t_dynamo_onnx), None, QuantConfig(bits="w4a16", weights="gptq"))
