@@ -70,6 +70,11 @@ class BufferReader:
     def rewind(self):
         self.index = 0
 
+    def __iter__(self):  # ORT's GPTQ (matmul_nbits_quantizer) iterates the reader instead of calling get_next
+        self.rewind()
+        while (feed := self.get_next()) is not None:
+            yield feed
+
 
 def ort_quantize_static(fp32: str | os.PathLike, buffer: str | os.PathLike, out: str | os.PathLike) -> dict:
     """ORT's static QDQ W8A8 of every MatMul; returns the settings used."""

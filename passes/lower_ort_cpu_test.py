@@ -167,3 +167,27 @@ def test_float32_model_gets_no_casts():
     lowering(model)
     assert lowering.kernel_casts == 0 and lowering.kernel_outputs == {}
     assert op_types(model) == ["MatMulIntegerToFloat", "QuantizeLinear"]
+
+
+def test_census_follows_a_cast_bias_that_ort_folds_into_the_kernel():
+    """TorchScript bfloat16/float16 exports add each bias through a Cast (corpus model v02, issue
+    18). ORT folds Cast(constant), then the bias Add into MatMulNBits: the linear's own output
+    name is gone from its graph and the census reads the Add's output instead."""
+    import onnx_ir as ir
+
+    from qvla_compiler.compiler import _census_names
+
+    model = _qdq_model(4, None, 32, bias=False)
+    y = model.graph.outputs[0]
+    b = ir.Value(name="b64", shape=ir.Shape([32]), type=ir.TensorType(ir.DataType.DOUBLE),
+                 const_value=ir.tensor(np.linspace(-1, 1, 32), name="b64"))
+    model.graph.register_initializer(b)
+    cast = ir.node("Cast", [b], {"to": ir.DataType.FLOAT}, name="bias_cast")
+    add = ir.node("Add", [y, cast.outputs[0]], name="bias_add")
+    model.graph.extend([cast, add])
+    add.outputs[0].name, add.outputs[0].dtype, add.outputs[0].shape = "z", ir.DataType.FLOAT, y.shape
+    model.graph.outputs[0] = add.outputs[0]
+    LowerToOrtCpuPass()(model)
+    assert kernels_in_ort(model, {"mm0": "y0"})["mm0"] == "?"  # fused away
+    names = _census_names(model, {"mm0": "y0"})
+    assert names == {"mm0": ["y0", "z"]} and kernels_in_ort(model, names)["mm0"] == "MatMulNBits"

@@ -2,14 +2,16 @@
 
 ORT rewrites the graph at session creation (fusions, constant folding), so the op a linear ends on
 is only known after that. We ask ORT to dump its optimized model (`optimized_model_filepath`) and
-look up the node that produces each linear's output tensor, a name every fusion keeps.
+look up the node that produces each linear's output tensor, a name every fusion keeps, except
+one: a bias Add ORT folds into the kernel (its bias a Cast of a constant, which ORT folds first)
+leaves only the Add's output, so a linear may name that as a second choice.
 """
 
 from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import onnx
 import onnx_ir as ir
@@ -21,11 +23,15 @@ INTEGER_KERNELS = frozenset(
 )
 
 
-def kernels_in_ort(model: ir.Model, outputs: Mapping[str, str]) -> dict[str, str]:
-    """Map each key of `outputs` (layer -> output tensor name) to the op type producing it in ORT."""
+def kernels_in_ort(model: ir.Model, outputs: Mapping[str, str | Sequence[str]]) -> dict[str, str]:
+    """Map each key of `outputs` (layer -> output tensor name, or names in order of preference)
+    to the op type producing the first of them ORT's optimized graph has ("?": none)."""
     with tempfile.TemporaryDirectory(prefix="qvla-census-") as tmp:
         path = os.path.join(tmp, "optimized.onnx")
         make_session(model, threads=1, optimized_path=path)
         optimized = onnx.load(path, load_external_data=False)
     producer = {out: node.op_type for node in optimized.graph.node for out in node.output}
-    return {layer: producer.get(name, "?") for layer, name in outputs.items()}
+    def kernel(names) -> str:
+        return next((producer[n] for n in ([names] if isinstance(names, str) else names) if n in producer), "?")
+
+    return {layer: kernel(names) for layer, names in outputs.items()}

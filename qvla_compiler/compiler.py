@@ -35,6 +35,7 @@ from qvla_compiler.census import INTEGER_KERNELS, kernels_in_ort
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.float_types import graph_float_types
+from qvla_compiler.ir import graph as g
 from qvla_compiler.ir.build import opset_version
 from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.linear import LinearLayer
@@ -128,10 +129,26 @@ def _needs_opset_21(model: ir.Model, config: QuantConfig) -> bool:
             or (low_precision and opset_version(model) < 19))
 
 
+def _census_names(model: ir.Model, outputs: dict[str, str]) -> dict[str, list[str]]:
+    """Each linear's output name, then the output of the bias Add reading it alone when the bias
+    is a constant behind a Cast (ORT folds the Cast, then the Add into the kernel: qvla_compiler.census)."""
+    produced = {v.name: v for node in model.graph for v in node.outputs}
+    names = {}
+    for layer, name in outputs.items():
+        value, choices = produced.get(name), [name]
+        users = list(value.uses()) if value is not None else []
+        if len(users) == 1 and users[0].node.op_type == "Add":
+            add = users[0].node
+            if g.is_cast_constant(add.inputs[1 - users[0].idx]):
+                choices.append(add.outputs[0].name)
+        names[layer] = choices
+    return names
+
+
 def _report(model: ir.Model, ctx: CompileContext) -> dict:
     config = ctx.config
     chosen = {id(l) for l in ctx.selected}
-    kernels = kernels_in_ort(model, ctx.outputs)
+    kernels = kernels_in_ort(model, _census_names(model, ctx.outputs))
     entries = []
     for l in ctx.layers:
         q = id(l) in chosen
