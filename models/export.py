@@ -88,7 +88,21 @@ def _write_onnx(model: VLA, out: Path, steps: int | None, legacy: bool, opset: i
                 policy, args, dynamo=True, opset_version=opset, input_names=names,
                 output_names=["actions"], dynamic_shapes=dyn, optimize=True,
                 verbose=False)
+            _drop_stack_traces(onnx_program.model)
             onnx_program.save(str(out), external_data=False)
+
+
+# The dynamo exporter records each node's Python stack (file paths and line numbers of the code
+# that traced it): the bytes would change with every edit of the model code and every checkout
+# path while the graph stays the same. The name scopes (module paths), which qvla reads, stay.
+_STACK_TRACE = "pkg.torch.onnx.stack_trace"
+
+
+def _drop_stack_traces(model) -> None:
+    import onnx_ir as ir
+
+    for node in ir.traversal.RecursiveGraphIterator(model.graph):
+        node.metadata_props.pop(_STACK_TRACE, None)
 
 
 def check_onnx(model: VLA, path: str | Path, steps: int | None = None, batch: int = 3,

@@ -50,6 +50,8 @@ class CalibrateActivations(ir.passes.InPlacePass):
         ctx.teacher = measure(model, ctx.sites, ctx.buffer, config.calib_batch, extra_probes=probes, on_extra=observe)
         if hists:
             ctx.act_scales = activation_scales(selected, hists, config)
+        if config.layer_error:  # the reference of passes/measure_layer_error.py
+            ctx.float_model = model.clone()
         return ir.passes.PassResult(model, modified=False)
 
 

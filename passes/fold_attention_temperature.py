@@ -60,6 +60,7 @@ class FoldAttentionTemperaturePass(ir.passes.InPlacePass):
     def __init__(self, folds: Sequence[HeadScale]):
         super().__init__()
         self.folds = folds
+        self.factors: dict[str, np.ndarray] = {}  # weight key -> output-channel factor folded
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         modified = False
@@ -74,6 +75,7 @@ class FoldAttentionTemperaturePass(ir.passes.InPlacePass):
             if channels < fold.q.out_features:  # packed QKV: K and V columns keep their scale
                 factor = np.concatenate([factor, np.ones(fold.q.out_features - channels, factor.dtype)])
             scale_output_channels(fold.q.node, fold.q.bias, factor)
+            self.factors[fold.q.weight_key] = factor
             modified = True
         return ir.passes.PassResult(model, modified=modified)
 
@@ -101,7 +103,9 @@ class MatchAttentionTemperature(ir.passes.InPlacePass):
         if ctx.config.atm:
             folds = [HeadScale(ctx.sites.q[k], attention_temperature(ctx.teacher.logit_std[k], student.logit_std[k]),
                                ctx.sites.q_channels.get(k)) for k in ctx.sites.q]
-            result = FoldAttentionTemperaturePass(folds)(model)
+            fold_pass = FoldAttentionTemperaturePass(folds)
+            result = fold_pass(model)
+            ctx.record_output_gains(fold_pass.factors)
             report["atm"] = {f.q.name: f.alpha.tolist() for f in folds}
             after = measure(model, ctx.sites, ctx.buffer, batch)
         for k, q in ctx.sites.q.items():

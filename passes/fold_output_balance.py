@@ -45,13 +45,16 @@ class FoldOutputBalancePass(ir.passes.InPlacePass):
     def __init__(self, folds: Sequence[LayerGain]):
         super().__init__()
         self.folds = folds
+        self.factors: dict[str, np.ndarray] = {}  # weight key -> output-channel factor folded
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         modified = False
         for fold in self.folds:
             if fold.beta == 1.0:
                 continue
-            scale_output_channels(fold.o.node, fold.o.bias, np.full(fold.o.out_features, fold.beta, np.float32))
+            factor = np.full(fold.o.out_features, fold.beta, np.float32)
+            scale_output_channels(fold.o.node, fold.o.bias, factor)
+            self.factors[fold.o.weight_key] = factor
             modified = True
         return ir.passes.PassResult(model, modified=modified)
 
@@ -71,4 +74,7 @@ class BalanceOutputHeads(ir.passes.InPlacePass):
         gains = [LayerGain(ctx.sites.o[k], output_balance(ctx.teacher.output_rms[k], ctx.student.output_rms[k]))
                  for k in ctx.sites.o]
         ctx.calibration["ohb"] = {g.o.name: g.beta for g in gains}
-        return FoldOutputBalancePass(gains)(model)
+        fold_pass = FoldOutputBalancePass(gains)
+        result = fold_pass(model)
+        ctx.record_output_gains(fold_pass.factors)
+        return result

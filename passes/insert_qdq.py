@@ -154,6 +154,8 @@ class QuantizeLinears(ir.passes.InPlacePass):
             if key not in quantized:
                 w = layer.weight.const_value.numpy().astype(np.float32)
                 w = w.T if layer.transposed else w
+                if config.layer_error:
+                    ctx.float_weights[key] = w
                 grid = dict(bits=config.weight_bits, block=config.weight_block, divisors=config.clip_divisors,
                             qmax=config.weight_qmax, scale_dtype=np_dtype(types[layer.node.name]))
                 if config.weights == "gptq":

@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", help="write the compile report (JSON) here")
     p.add_argument("--plot", metavar="DIR", help="write PNGs of ATM alpha, OHB beta and logit std to DIR")
     p.add_argument("--explain", action="store_true", help="print the layer-role table and exit without writing a model")
+    p.add_argument("--explain-error", action="store_true",
+                   help="measure each quantized linear's error (as --layer-error) and print them worst first")
     return p
 
 
@@ -72,6 +74,21 @@ def _overrides(items: list[str]) -> list[tuple[str, str]]:
 def explain_table(layers) -> str:
     rows = [("name", "role", "region", "step", "K", "N")]
     rows += [(l.name, l.role, l.region, "" if l.step is None else str(l.step), str(l.in_features), str(l.out_features)) for l in layers]
+    return _columns(rows)
+
+
+def error_table(entries: list[dict]) -> str:
+    """Quantized linears, lowest own-rounding SQNR first (passes/measure_layer_error.py)."""
+    measured = [e for e in entries if e["quantized"] and e.get("local_sqnr_db") is not None]
+    measured.sort(key=lambda e: (e["local_sqnr_db"], e["name"]))
+    fmt = lambda x: "-" if x is None else f"{x:.1f}"  # noqa: E731
+    rows = [("name", "role", "region", "step", "own SQNR dB", "SQNR vs float dB")]
+    rows += [(e["name"], e["role"], e["region"], "" if e["step"] is None else str(e["step"]), fmt(e["local_sqnr_db"]),
+              fmt(e["sqnr_db"])) for e in measured]
+    return _columns(rows)
+
+
+def _columns(rows) -> str:
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
 
@@ -81,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
 
     overrides = _overrides(args.role_override)
     config = config_from_args(args)
+    if args.explain_error:
+        config = dataclasses.replace(config, layer_error=True)
     if not args.explain and not args.output:
         raise QvlaInputError("an output path is required (-o OUT.onnx)")
     model = load_model(args.model)
@@ -108,6 +127,8 @@ def run(args: argparse.Namespace) -> int:
         from qvla_compiler.plots import write_plots
 
         write_plots(result.report, args.plot)
+    if args.explain_error:
+        print(error_table(result.report["layers"]))
     print(f"qvla-compile: {census['selected']} of {census['linears']} linears quantized ({config.bits}, {config.layout}); "
           f"{census['on_integer_kernel']} on an ORT integer kernel; {result.report['nodes_before']} -> "
           f"{result.report['nodes_after']} nodes in {result.report['compile_seconds']:.1f} s")

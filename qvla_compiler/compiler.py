@@ -14,6 +14,7 @@
     QuantizeLinears               W_q (MSE-clipped RTN), QDQ inserted           --target qdq ends here
     MatchAttentionTemperature     alpha per head into W_q (teacher vs student) ATM
     BalanceOutputHeads            beta per layer into W_o                       OHB
+    MeasureLayerError             SQNR per quantized linear (--layer-error)
     LowerToOrtCpuPass             QDQ linears -> ORT CPU integer kernels        --target ort-cpu
 
 Every pass shares one CompileContext (qvla_compiler.ir.context): what a pass finds (layers,
@@ -46,6 +47,7 @@ from qvla_compiler.passes.fold_attention_temperature import MatchAttentionTemper
 from qvla_compiler.passes.fold_output_balance import BalanceOutputHeads
 from qvla_compiler.passes.insert_qdq import QuantizeLinears
 from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
+from qvla_compiler.passes.measure_layer_error import MeasureLayerError
 from qvla_compiler.passes.rotate_head_channels import RotateHeads
 from qvla_compiler.passes.rotate_residual_stream import RotateResidual
 from qvla_compiler.passes.select_linears import SelectLinears
@@ -96,6 +98,7 @@ def quantization_passes(ctx: CompileContext) -> list[ir.passes.PassBase]:
         QuantizeLinears(ctx),
         MatchAttentionTemperature(ctx),
         BalanceOutputHeads(ctx),
+        MeasureLayerError(ctx),
         *([LowerToOrtCpuPass(ctx)] if ctx.config.target == "ort-cpu" else []),
         ir.passes.common.RemoveUnusedNodesPass(),
         ir.passes.common.TopologicalSortPass(),
@@ -161,6 +164,7 @@ def _report(model: ir.Model, ctx: CompileContext) -> dict:
             "act_scale": ctx.act_scales.get(l.node.name) if q else None,
             "kernel": kernel, "on_integer_kernel": kernel in INTEGER_KERNELS,
             **({"not_lowered": ctx.not_lowered[l.node.name]} if l.node.name in ctx.not_lowered else {}),
+            **(ctx.layer_error.get(l.node.name, {}) if q else {}),
         })
     sel = [e for e in entries if e["quantized"]]
     roles = defaultdict(int)

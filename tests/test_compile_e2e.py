@@ -198,3 +198,30 @@ def test_compiled_bytes_do_not_depend_on_the_compiling_cpu(gr00t_dynamo_onnx, tm
     vnni = tmp_path / "vnni.onnx"
     assert cli.main([str(gr00t_dynamo_onnx), "--calib", str(buf), "--bits", "w8a8", "--cpu", "vnni", "-o", str(vnni)]) == 0
     assert hashlib.sha256(vnni.read_bytes()).hexdigest() != digests[0]  # full-range weights for a VNNI target
+
+
+def test_layer_error_is_off_by_default_and_upstream_error_only_lowers_the_cumulative_figure(gr00t_dynamo_onnx):
+    buf = _buffer(gr00t_dynamo_onnx, 8)
+    plain = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig())
+    assert not any("sqnr_db" in l for l in plain.report["layers"])
+    result = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(layer_error=True))
+    quantized = [l for l in result.report["layers"] if l["quantized"]]
+    assert quantized and all(l["sqnr_db"] is not None and l["local_sqnr_db"] is not None for l in quantized)
+    # the first quantized linear reads only float values: nothing upstream, the two agree
+    first = quantized[0]
+    assert first["sqnr_db"] == pytest.approx(first["local_sqnr_db"], abs=1e-3)
+    # further down, upstream rounding adds to what reaches a linear's output
+    assert np.mean([l["sqnr_db"] for l in quantized]) < np.mean([l["local_sqnr_db"] for l in quantized])
+
+
+def test_explain_error_prints_the_linears_worst_first(gr00t_dynamo_onnx, tmp_path, capsys):
+    from qvla_compiler import cli
+
+    buf = tmp_path / "buf.npz"
+    np.savez(buf, **tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=8, seed=1))
+    assert cli.main([str(gr00t_dynamo_onnx), "--calib", str(buf), "-o", str(tmp_path / "out.onnx"), "--explain-error"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    header = next(i for i, l in enumerate(lines) if "own SQNR dB" in l)
+    rows = [l.split() for l in lines[header + 1:] if not l.startswith("qvla-compile")]
+    own = [float(r[-2]) for r in rows]
+    assert len(rows) > 4 and own == sorted(own)

@@ -173,6 +173,11 @@ def test_export_matches_pytorch(tmp_path, legacy):
     assert out.shape == (3, model.cfg.horizon, 4)
     assert np.max(np.abs(out - ref)) <= 1e-4 * np.max(np.abs(ref))
     assert np.std(ref) > 1e-3  # a non-trivial output, so the comparison means something
+    if not legacy:  # the bytes depend on the model, not on the exporting code's paths and line numbers
+        import onnx
+
+        props = {p.key for n in onnx.load(str(path)).graph.node for p in n.metadata_props}
+        assert "pkg.torch.onnx.name_scopes" in props and "pkg.torch.onnx.stack_trace" not in props
 
 
 @pytest.mark.parametrize("steps", [8, 16])

@@ -92,6 +92,9 @@ class QuantConfig:
                                    "linear around it)")
     atm: bool = option(True, "attention temperature matching on the action head's heads")
     ohb: bool = option(True, "output head balancing on the action head's O projections")
+    layer_error: bool = option(False, "measure each quantized linear's output error on the buffer: SQNR vs the float "
+                               "model and its own rounding's SQNR (report: layers[].sqnr_db, local_sqnr_db; costs a "
+                               "second copy of the model in memory and one more pass over the buffer)")
     calib_batch: int = option(8, "samples per ORT run during calibration (memory grows with it)")
     # 7-bit int8 weights (|q| <= 63) for ORT's U8S8 integer GEMM: on x86 CPUs without VNNI it sums
     # pairs of u8 x s8 products in int16 with saturation (255 * 127 * 2 > 32767), which distorts

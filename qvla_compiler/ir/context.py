@@ -22,6 +22,7 @@ import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
+import onnx_ir as ir
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
@@ -48,6 +49,17 @@ class CompileContext:
     calibration: dict = dataclasses.field(default_factory=dict)
     not_lowered: dict[str, str] = dataclasses.field(default_factory=dict)
     opset_converted_from: int | None = None  # ConvertOpset: the export's opset, when converted
+    # --layer-error (passes/measure_layer_error.py): the float model as calibrated, the float
+    # (K, N) weights per weight key as quantized, and the measured SQNRs per MatMul node name
+    float_model: ir.Model | None = None
+    float_weights: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    layer_error: dict[str, dict] = dataclasses.field(default_factory=dict)
+    # ATM / OHB: the factor folded into each weight's output channels (weight key -> (N,) factors)
+    output_gains: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+
+    def record_output_gains(self, factors: dict[str, np.ndarray]) -> None:
+        for key, factor in factors.items():
+            self.output_gains[key] = self.output_gains.get(key, 1.0) * np.asarray(factor, np.float64)
 
     @property
     def selected(self) -> list[LinearLayer]:
