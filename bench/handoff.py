@@ -483,7 +483,7 @@ def render_md(r: dict, cfgs: dict) -> str:
           "qdq form does not compute in integers in OpenVINO, while the ort-cpu form (INT4 -> Cast(INT8) -> "
           "com.microsoft MatMulIntegerToFloat, which OpenVINO's ONNX frontend implements) does.",
           "- ORT at its default level fuses no static W4A8 QDQ linear (it runs them in float from the "
-          "dequantized weights) and fuses part of the W8A8 ones into MatMulIntegerToFloat."]
+          "dequantized weights); the W8A8 ones it fuses into MatMulIntegerToFloat are counted in the table above."]
     if not cpu["int8_dot_product"]:
         L.append("- This CPU has no VNNI/AMX-INT8: int8 GEMMs sum pairs of u8 x s8 products in int16 with saturation. "
                  "qvla's default --cpu generic therefore gives W8A8 7-bit weights in both forms; compiled with --cpu vnni "

@@ -177,7 +177,9 @@ def test_census_follows_a_cast_bias_that_ort_folds_into_the_kernel():
 
     from qvla_compiler.compiler import _census_names
 
-    model = _qdq_model(4, None, 32, bias=False)
+    model, layers = linear_graph(opset=21, bias=False)
+    w = layers[0].weight.const_value.numpy()
+    InsertQdqPass([LinearQuantPlan(layers[0], quantize_weight(w, 4, 32), None, None)])(model)
     y = model.graph.outputs[0]
     b = ir.Value(name="b64", shape=ir.Shape([32]), type=ir.TensorType(ir.DataType.DOUBLE),
                  const_value=ir.tensor(np.linspace(-1, 1, 32), name="b64"))
@@ -189,5 +191,18 @@ def test_census_follows_a_cast_bias_that_ort_folds_into_the_kernel():
     model.graph.outputs[0] = add.outputs[0]
     LowerToOrtCpuPass()(model)
     assert kernels_in_ort(model, {"mm0": "y0"})["mm0"] == "?"  # fused away
-    names = _census_names(model, {"mm0": "y0"})
+    names = _census_names(model, layers, {"mm0": "y0"})
     assert names == {"mm0": ["y0", "z"]} and kernels_in_ort(model, names)["mm0"] == "MatMulNBits"
+
+
+def test_census_finds_a_qdq_matmul_that_ort_fuses_without_its_bias():
+    """In the --target qdq form ORT fuses DQ -> MatMul into MatMulIntegerToFloat and keeps the bias
+    Add in float: the linear's output is the Add's, its kernel shows at the MatMul's own output."""
+    from qvla_compiler.compiler import _census_names
+
+    model, layers = linear_graph(k=64, n=32, opset=21)
+    w = layers[0].weight.const_value.numpy()
+    InsertQdqPass([LinearQuantPlan(layers[0], quantize_weight(w, 8, 0, qmax=63), 0.05, 8)])(model)
+    assert kernels_in_ort(model, {"mm0": "y0"})["mm0"] == "Add"
+    names = _census_names(model, layers, {"mm0": "y0"})
+    assert names["mm0"][0] == "y0" and kernels_in_ort(model, names)["mm0"] == "MatMulIntegerToFloat"

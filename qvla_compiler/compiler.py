@@ -35,6 +35,7 @@ import onnx_ir.passes.common  # noqa: F401  (registers ir.passes.common)
 from qvla_compiler.census import INTEGER_KERNELS, kernels_in_ort
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.float_types import graph_float_types
 from qvla_compiler.ir import graph as g
 from qvla_compiler.ir.build import opset_version
@@ -111,7 +112,11 @@ def pipeline(ctx: CompileContext) -> list[ir.passes.PassBase]:
 
 def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: QuantConfig, overrides=(), *,
                   noise_input: str | None = None) -> CompileResult:
-    """`noise_input` names the graph input carrying the noisy action x_t (default: found from the graph)."""
+    """`noise_input` names the graph input carrying the noisy action x_t (default: found from the graph).
+    With `config.keep_float` N > 0 a first compile of a copy measures every linear's error and the
+    N weights with the lowest own-rounding SQNR stay float in the second, the result."""
+    if config.keep_float:
+        return _compile_keeping_float(model, buffer, config, overrides, noise_input)
     start = time.perf_counter()
     nodes_before = model.graph.num_nodes()
     ctx = CompileContext(config, buffer, tuple(overrides), noise_input)
@@ -123,6 +128,28 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
     return CompileResult(model, report)
 
 
+def _compile_keeping_float(model, buffer, config, overrides, noise_input) -> CompileResult:
+    start = time.perf_counter()
+    if buffer is None:
+        raise QvlaInputError("--keep-float ranks the linears by their error on the calibration buffer: --calib is required")
+    probe = compile_model(model.clone(), buffer, dataclasses.replace(config, keep_float=0, layer_error=True),
+                          overrides, noise_input=noise_input)
+    worst: dict[str, dict] = {}
+    for entry in probe.report["layers"]:
+        if entry["quantized"] and entry.get("local_sqnr_db") is not None:
+            mine = worst.setdefault(entry["weight"], {"weight": entry["weight"], "linears": [], "local_sqnr_db": float("inf"),
+                                                      "fp32_bytes": 4 * entry["in_features"] * entry["out_features"]})
+            mine["linears"].append(entry["name"])
+            mine["local_sqnr_db"] = min(mine["local_sqnr_db"], entry["local_sqnr_db"])
+    kept = sorted(worst.values(), key=lambda w: (w["local_sqnr_db"], w["weight"]))[:config.keep_float]
+    final = dataclasses.replace(config, keep_float=0, kept_float=tuple(w["weight"] for w in kept))
+    result = compile_model(model, buffer, final, overrides, noise_input=noise_input)
+    result.report["kept_float"] = kept
+    result.report["config"]["keep_float"] = config.keep_float
+    result.report["compile_seconds"] = round(time.perf_counter() - start, 3)
+    return result
+
+
 def _needs_opset_21(model: ir.Model, config: QuantConfig) -> bool:
     """INT4 tensors and blocked DequantizeLinear exist from opset 21 on, float16/bfloat16 scales
     of QuantizeLinear/DequantizeLinear from 19 (21 then: one version for every form). Both targets
@@ -132,32 +159,37 @@ def _needs_opset_21(model: ir.Model, config: QuantConfig) -> bool:
             or (low_precision and opset_version(model) < 19))
 
 
-def _census_names(model: ir.Model, outputs: dict[str, str]) -> dict[str, list[str]]:
-    """Each linear's output name, then the output of the bias Add reading it alone when the bias
-    is a constant behind a Cast (ORT folds the Cast, then the Add into the kernel: qvla_compiler.census)."""
+def _census_names(model: ir.Model, layers: list[LinearLayer], outputs: dict[str, str]) -> dict[str, list[str]]:
+    """Where each linear's kernel can show in ORT's graph (qvla_compiler.census): its output, the
+    output of a bias Add reading it alone when the bias is a constant behind a Cast, and the
+    MatMul's own output."""
     produced = {v.name: v for node in model.graph for v in node.outputs}
     names = {}
-    for layer, name in outputs.items():
+    for layer in layers:
+        name = outputs[layer.node.name]
         value, choices = produced.get(name), [name]
         users = list(value.uses()) if value is not None else []
         if len(users) == 1 and users[0].node.op_type == "Add":
             add = users[0].node
             if g.is_cast_constant(add.inputs[1 - users[0].idx]):
                 choices.append(add.outputs[0].name)
-        names[layer] = choices
+        own = layer.node.outputs[0].name if layer.node.graph is model.graph else None
+        if own and own not in choices:
+            choices.append(own)
+        names[layer.node.name] = choices
     return names
 
 
 def _report(model: ir.Model, ctx: CompileContext) -> dict:
     config = ctx.config
     chosen = {id(l) for l in ctx.selected}
-    kernels = kernels_in_ort(model, _census_names(model, ctx.outputs))
+    kernels = kernels_in_ort(model, _census_names(model, ctx.layers, ctx.outputs))
     entries = []
     for l in ctx.layers:
         q = id(l) in chosen
         kernel = kernels[l.node.name]
         entries.append({
-            "name": l.name, "node": l.node.name, "role": l.role, "region": l.region, "step": l.step,
+            "name": l.name, "node": l.node.name, "weight": l.weight_key, "role": l.role, "region": l.region, "step": l.step,
             "in_features": l.in_features, "out_features": l.out_features,
             "quantized": q, "bits": config.bits if q else None,
             "weight_block": config.weight_block if q else None,

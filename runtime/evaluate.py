@@ -7,7 +7,9 @@ chunk j of an episode uses noise from ``default_rng([S+i, suite_index, j])`` (po
 Success rates come with a 95% Wilson interval (stats.wilson_interval). With ``--reference``, the
 reference (float) model is run on the same feeds as the evaluated model (same observations, same
 noise) and the per-step absolute action error |a - a_ref| of the executed actions is reported.
-``--runtime openvino`` runs the policy in OpenVINO's CPU plugin instead of ONNX Runtime (the optional
+With ``--paired RESULT.json`` (another run on the same suites and seeds, e.g. the float policy's),
+the result adds the paired comparison: episodes only one of the two solved and the exact McNemar
+p-value (stats.paired_outcomes). ``--runtime openvino`` runs the policy in OpenVINO's CPU plugin instead of ONNX Runtime (the optional
 extra ``pip install -e .[handoff]``); the reference stays in ONNX Runtime.
 
 Exit status: 0 on success; 2 with one line on stderr for bad input.
@@ -31,7 +33,7 @@ from qvla_compiler.core.hashing import file_sha256
 from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
 from qvla_compiler.runtime.contract import EXECUTE
 from qvla_compiler.runtime.policy import OV_PRECISIONS, RUNTIMES, EpisodeResult, OnnxPolicy, run_episode
-from qvla_compiler.runtime.stats import wilson_interval
+from qvla_compiler.runtime.stats import paired_outcomes, wilson_interval
 
 
 from qvla_compiler.core.cli_guard import OneLineParser  # noqa: E402  (moved to core/cli_guard.py; re-exported)
@@ -49,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="episode i of a suite uses seed SEED+i (default 0)")
     p.add_argument("--reference", help="float ONNX policy to compare actions against on the same feeds")
     p.add_argument("--out", help="write the result JSON here")
+    p.add_argument("--paired", metavar="RESULT.json",
+                   help="another qvla-eval result on the same suites and seeds (e.g. the float policy's): add the "
+                        "paired comparison (discordant episodes, exact McNemar p-value) to this result")
     p.add_argument("--threads", type=int, default=2, help="intra-op (ONNX Runtime) or inference (OpenVINO) threads (default 2)")
     p.add_argument("--runtime", choices=RUNTIMES, default="onnxruntime",
                    help="what runs the policy: ONNX Runtime's CPU provider (default) or OpenVINO's CPU plugin "
@@ -76,7 +81,24 @@ def _validate(args) -> None:
     from qvla_compiler.core import io_contract
 
     inputs = io_contract.model_files(args.model) + io_contract.model_files(args.reference, "the reference model")
+    if args.paired:
+        inputs.append(("the --paired result", Path(args.paired).resolve()))
+        args.paired_outcomes = _episode_outcomes(args.paired)
     io_contract.check_output_paths({"--out": args.out}, inputs, create_folders=False)
+
+
+def _episode_outcomes(path: str) -> dict[tuple[str, int], bool]:
+    """Success per (suite, seed) of a qvla-eval result file (bench eval files too)."""
+    import json
+
+    try:
+        with open(path) as f:
+            data = json.load(f)
+        records = data.get("episodes") or data.get("episode_records")
+        return {(r["suite"], int(r["seed"])): bool(r["success"]) for r in records}
+    except (OSError, ValueError, TypeError, KeyError, AttributeError) as exc:
+        raise QvlaInputError(f"--paired {path}: not a qvla-eval result with per-episode records "
+                             f"({type(exc).__name__}: {exc})") from None
 
 
 def _error_summary(errors: list[np.ndarray]) -> dict | None:
@@ -210,7 +232,17 @@ def run(args) -> int:
                      **({"openvino": policy.runtime_info()["version"]} if policy.runtime == "openvino" else {})},
         **result,
     }
+    if args.paired:
+        mine = {(r["suite"], int(r["seed"])): bool(r["success"]) for r in result["episodes"]}
+        paired = paired_outcomes(args.paired_outcomes, mine)
+        if paired["pairs"] == 0:
+            raise QvlaInputError(f"--paired {args.paired}: no episode on the same suite and seed as this run")
+        payload["paired"] = {"against": args.paired, **paired}
     print(summary_table(result))
+    if args.paired:
+        p = payload["paired"]
+        print(f"paired vs {args.paired}: {p['pairs']} episodes on the same seeds; it alone succeeded in "
+              f"{p['reference_only']}, this model alone in {p['model_only']}; exact McNemar p = {p['mcnemar_p']:.3g}")
     info = payload["runtime_info"]
     print(f"runtime {info['name']} {info['version']}" + (f" (CPU plugin, INFERENCE_PRECISION_HINT {info['inference_precision_hint']})"
                                                          if info["name"] == "openvino" else ""))

@@ -48,9 +48,10 @@ def test_cli_defaults_are_the_config_defaults():
     # With no options the CLI compiles what QuantConfig() compiles from Python.
     args = build_parser().parse_args(["model.onnx"])
     assert config_from_args(args) == QuantConfig()
-    # Every field but the weight-clip grid is reachable from the command line.
+    # Every field but the weight-clip grid and the weight keys --keep-float chose (the command line
+    # asks for a count, --keep-float N; Python callers may name weights) is reachable from it.
     fields = {f.name for f in dataclasses.fields(QuantConfig)}
-    assert fields - set(CONFIG_OPTIONS) == {"clip_divisors"}
+    assert fields - set(CONFIG_OPTIONS) == {"clip_divisors", "kept_float"}
 
 
 def test_cli_options_reach_the_config():

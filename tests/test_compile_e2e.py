@@ -225,3 +225,23 @@ def test_explain_error_prints_the_linears_worst_first(gr00t_dynamo_onnx, tmp_pat
     rows = [l.split() for l in lines[header + 1:] if not l.startswith("qvla-compile")]
     own = [float(r[-2]) for r in rows]
     assert len(rows) > 4 and own == sorted(own)
+
+
+def test_keep_float_keeps_the_weights_with_the_worst_own_error(gr00t_dynamo_onnx):
+    buf = _buffer(gr00t_dynamo_onnx, 8)
+    measured = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits="w4a4", layer_error=True))
+    worst = {}
+    for l in measured.report["layers"]:
+        if l["quantized"]:
+            worst[l["weight"]] = min(worst.get(l["weight"], np.inf), l["local_sqnr_db"])
+    expected = sorted(worst, key=lambda w: (worst[w], w))[:2]
+    result = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits="w4a4", keep_float=2))
+    kept = result.report["kept_float"]
+    assert [k["weight"] for k in kept] == expected and list(result.report["config"]["kept_float"]) == expected
+    layers = result.report["layers"]
+    assert all(not l["quantized"] for l in layers if l["weight"] in expected)
+    census = result.report["census"]
+    assert census["selected"] == census["on_integer_kernel"] == measured.report["census"]["selected"] - sum(
+        len(k["linears"]) for k in kept)
+    with pytest.raises(Exception, match="keep_float must be >= 0"):
+        QuantConfig(keep_float=-1)

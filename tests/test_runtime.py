@@ -142,6 +142,22 @@ def test_eval_reference_error_is_positive_and_runs_are_repeatable(tmp_path, mode
     assert again["episodes"] == res["episodes"]  # same seeds + same noise -> same rollouts
 
 
+def test_eval_paired_comparison_against_another_run(tmp_path, capsys, models):
+    other = tmp_path / "float.json"  # another run on the same seeds: it solved seed 0, this one solves none
+    other.write_text(json.dumps({"episodes": [{"suite": "spatial", "seed": 0, "success": True},
+                                              {"suite": "spatial", "seed": 1, "success": False},
+                                              {"suite": "goal", "seed": 0, "success": True}]}))
+    res = _eval(tmp_path, models[0], "--paired", str(other))
+    assert res["paired"] == {"against": str(other), "pairs": 2, "reference_only": 1, "model_only": 0, "mcnemar_p": 1.0}
+    assert "exact McNemar p = 1" in capsys.readouterr().out
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    for argv in (["--paired", str(bad)], ["--paired", str(other), "--out", str(other)]):
+        assert evaluate.main([str(models[0]), "--episodes", "1", "--no-progress", *argv]) == 2
+        assert capsys.readouterr().err.count("\n") == 1
+    assert json.loads(other.read_text())["episodes"][0]["success"] is True  # the input is never overwritten
+
+
 def test_eval_bad_input_is_one_line_exit_2(tmp_path, capsys, models):
     out = tmp_path / "r.json"
     assert evaluate.main([str(tmp_path / "missing.onnx"), "--out", str(out)]) == 2

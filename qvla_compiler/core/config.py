@@ -92,6 +92,10 @@ class QuantConfig:
                                    "linear around it)")
     atm: bool = option(True, "attention temperature matching on the action head's heads")
     ohb: bool = option(True, "output head balancing on the action head's O projections")
+    keep_float: int = option(0, "keep the N weights whose own rounding error is largest float (ranked by a first "
+                             "compile with --layer-error: lowest SQNR over their step copies)", metavar="N")
+    # Weight keys kept float (keep_float's choice, or the caller's); never quantized whatever the layout.
+    kept_float: tuple[str, ...] = ()
     layer_error: bool = option(False, "measure each quantized linear's output error on the buffer: SQNR vs the float "
                                "model and its own rounding's SQNR (report: layers[].sqnr_db, local_sqnr_db; costs a "
                                "second copy of the model in memory and one more pass over the buffer)")
@@ -128,6 +132,8 @@ class QuantConfig:
             raise QvlaInputError(f"rotate_block must be one of {', '.join(map(str, ROTATE_BLOCKS))}, got {self.rotate_block}")
         if self.cpu not in CPUS:
             raise QvlaInputError(f"cpu must be one of {', '.join(CPUS)}, got {self.cpu!r}")
+        if self.keep_float < 0:
+            raise QvlaInputError(f"keep_float must be >= 0, got {self.keep_float}")
         if self.calib_batch < 1:
             raise QvlaInputError("calib_batch must be >= 1")
 

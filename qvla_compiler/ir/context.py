@@ -63,8 +63,9 @@ class CompileContext:
 
     @property
     def selected(self) -> list[LinearLayer]:
-        """The linears the layout quantizes, in graph order."""
-        return [l for l in self.layers if self.config.selects(l.region, l.role)]
+        """The linears the layout quantizes, in graph order (less the weights kept float)."""
+        kept = set(self.config.kept_float)
+        return [l for l in self.layers if self.config.selects(l.region, l.role) and l.weight_key not in kept]
 
     def replace_layer(self, old: LinearLayer, new: LinearLayer) -> None:
         """A rewrite that rebuilt a linear's nodes (Gemm -> MatMul + Add) records the new ones."""

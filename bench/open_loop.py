@@ -1,7 +1,8 @@
-"""Weight rounding on the bundled policy: qvla's RTN vs its GPTQ vs ONNX Runtime's own GPTQ.
+"""Open-loop accuracy rows on the bundled policy: weight rounding (qvla's RTN vs its GPTQ vs ONNX
+Runtime's own GPTQ), mixed precision (--keep-float N), and ATM/OHB where attention drifts.
 
-    python bench/weight_rounding.py [--model build/vla.onnx] [--calib models/checkpoints/calib.npz]
-                                    [--feeds build/heldout_feeds.npz] [--out bench/results/weight_rounding]
+    python bench/open_loop.py [--model build/vla.onnx] [--calib models/checkpoints/calib.npz]
+                              [--feeds build/heldout_feeds.npz] [--out bench/results/open_loop] [--only ROWS]
 
 Every model is run on the same held-out feeds (policy inputs recorded from float rollouts with
 another seed than the calibration buffer: `--feeds`, made by the command printed in the result),
@@ -14,7 +15,11 @@ Rows: qvla at W4A8 / W8A8 / W4A4 (llm+dit-mlp, --target ort-cpu) and weight-only
 32 and 128, each with `--weights rtn` and `--weights gptq`; ORT's MatMulNBits int4 with its RTN
 and its GPTQ (`matmul_nbits_quantizer`, damping 0.01, the same calibration buffer, block 32/128,
 symmetric) on the linears qvla's W4A16 quantizes (`nodes_to_include`, from qvla's report), so
-the weight-only rows compare rounding on the same linears, grid and Hessian data.
+the weight-only rows compare rounding on the same linears, grid and Hessian data. Mixed precision:
+W4A4 and W4A8 with `--keep-float 4` / `8` (the weights with the worst own-rounding SQNR float).
+ATM/OHB: the `all` layout (the DiT's q/k/v/o quantized too) and W4A4, each with and without
+`--no-atm --no-ohb`, where the paper's mechanism should matter.
+With `--only`, the rows run replace the rows of the same name in an existing result file.
 """
 
 from __future__ import annotations
@@ -45,6 +50,11 @@ def qvla_rows() -> list[tuple[str, list[str]]]:
         for weights in ("rtn", "gptq"):
             rows.append((f"qvla w4a16 b{block} {weights}", ["--bits", "w4a16", "--weight-block", str(block),
                                                           "--weights", weights]))
+    for bits, n in (("w4a4", 4), ("w4a4", 8), ("w4a8", 4)):
+        rows.append((f"qvla {bits} keep-float {n}", ["--bits", bits, "--keep-float", str(n)]))
+    for name, flags in (("w4a8 all", ["--layout", "all"]), ("w4a4", ["--bits", "w4a4"])):
+        rows.append((f"qvla {name} atm+ohb", flags))
+        rows.append((f"qvla {name} no-atm-ohb", [*flags, "--no-atm", "--no-ohb"]))
     return rows
 
 
@@ -112,17 +122,17 @@ def main(argv=None) -> int:
     p.add_argument("--model", default="build/vla.onnx")
     p.add_argument("--calib", default="models/checkpoints/calib.npz")
     p.add_argument("--feeds", default="build/heldout_feeds.npz")
-    p.add_argument("--out", default="bench/results/weight_rounding")
+    p.add_argument("--out", default="bench/results/open_loop")
     p.add_argument("--only", default="", help="comma-separated row-name prefixes (default: every row)")
     args = p.parse_args(argv)
-    command = shlex.join(["python", "bench/weight_rounding.py", *(argv if argv is not None else sys.argv[1:])])
+    command = shlex.join(["python", "bench/open_loop.py", *(argv if argv is not None else sys.argv[1:])])
     from qvla_compiler.runtime.latency import cpu_int8_features
 
     with np.load(args.feeds) as data:
         feeds = {k: data[k] for k in data.files}
     ref = actions(args.model, feeds)
     rows, w4a16_nodes = [], None
-    with tempfile.TemporaryDirectory(prefix="bench-rounding-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="bench-open-loop-") as tmp:
         for name, flags in qvla_rows():
             if args.only and not any(name.startswith(s) for s in args.only.split(",")):
                 continue
@@ -132,7 +142,8 @@ def main(argv=None) -> int:
                 w4a16_nodes = [l["node"] for l in report["layers"] if l["quantized"]]
             rows.append({"row": name, "command": shlex.join(cmd[:4] + ["-o", "OUT.onnx"] + flags),
                          "quantized_linears": report["census"]["selected"], "compile_seconds": round(seconds, 1),
-                         **errors(actions(out, feeds), ref)})
+                         **errors(actions(out, feeds), ref),
+                         **({"kept_float": [k["linears"][0] for k in report["kept_float"]]} if "kept_float" in report else {})})
             print(f"{name}: {rows[-1]['per_step_mean']:.4f} ({seconds:.0f} s)", flush=True)
         if w4a16_nodes and (not args.only or "ort" in args.only):
             for block in (32, 128):
@@ -143,9 +154,14 @@ def main(argv=None) -> int:
                                  "quantized_linears": quantized_integers(out), "compile_seconds": round(seconds, 1),
                                  **errors(actions(out, feeds), ref)})
                     print(f"{rows[-1]['row']}: {rows[-1]['per_step_mean']:.4f} ({seconds:.0f} s)", flush=True)
-    result = {"command": command, "cpu": cpu_int8_features(), "feeds": args.feeds, "samples": len(ref),
-              "rows": rows}
     out = Path(args.out)
+    commands = [command]
+    if args.only and out.with_suffix(".json").exists():  # keep the other rows, and the command that made them
+        old = json.loads(out.with_suffix(".json").read_text())
+        mine = {r["row"] for r in rows}
+        rows = [r for r in old["rows"] if r["row"] not in mine] + rows
+        commands = [c for c in old.get("commands", [old.get("command")]) if c] + commands
+    result = {"commands": commands, "cpu": cpu_int8_features(), "feeds": args.feeds, "samples": len(ref), "rows": rows}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
     out.with_suffix(".md").write_text(render_md(result))
@@ -154,8 +170,9 @@ def main(argv=None) -> int:
 
 
 def render_md(r: dict) -> str:
-    lines = ["# Weight rounding: RTN vs GPTQ (bundled policy, per-step action error vs FP32)", "",
-             f"Command: `{r['command']}`; {r['samples']} held-out feeds from `{r['feeds']}`; CPU {r['cpu']}.", "",
+    lines = ["# Open-loop accuracy rows (bundled policy, per-step action error vs FP32 on held-out inputs)", "",
+             "Commands: " + "; then ".join(f"`{c}`" for c in r["commands"]) +
+             f" ({r['samples']} held-out feeds from `{r['feeds']}`; CPU {r['cpu']}).", "",
              "| row | linears | per-step error mean | p95 | relative | compile s | how |", "|---|---|---|---|---|---|---|"]
     for row in r["rows"]:
         lines.append(f"| {row['row']} | {row['quantized_linears']} | {row['per_step_mean']:.4f} | "
