@@ -39,6 +39,8 @@ if not __package__:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 REPO = Path(__file__).resolve().parents[1]
+# How the default --feeds were recorded (float rollouts, a seed range the calibration buffer does not use)
+FEEDS_COMMAND = "qvla-calib build/vla.onnx -o build/heldout_feeds.npz --samples 256 --seed 800000 --threads 1 --no-progress"
 
 
 def qvla_rows() -> list[tuple[str, list[str]]]:
@@ -124,7 +126,12 @@ def main(argv=None) -> int:
     p.add_argument("--feeds", default="build/heldout_feeds.npz")
     p.add_argument("--out", default="bench/results/open_loop")
     p.add_argument("--only", default="", help="comma-separated row-name prefixes (default: every row)")
+    p.add_argument("--render-only", action="store_true", help="rewrite OUT.md from OUT.json, measuring nothing")
     args = p.parse_args(argv)
+    if args.render_only:
+        out = Path(args.out)
+        out.with_suffix(".md").write_text(render_md(json.loads(out.with_suffix(".json").read_text())))
+        return 0
     command = shlex.join(["python", "bench/open_loop.py", *(argv if argv is not None else sys.argv[1:])])
     from qvla_compiler.runtime.latency import cpu_int8_features
 
@@ -172,7 +179,9 @@ def main(argv=None) -> int:
 def render_md(r: dict) -> str:
     lines = ["# Open-loop accuracy rows (bundled policy, per-step action error vs FP32 on held-out inputs)", "",
              "Commands: " + "; then ".join(f"`{c}`" for c in r["commands"]) +
-             f" ({r['samples']} held-out feeds from `{r['feeds']}`; CPU {r['cpu']}).", "",
+             f" ({r['samples']} held-out feeds from `{r['feeds']}`"
+             + (f", recorded by `{FEEDS_COMMAND}`" if r["feeds"] == "build/heldout_feeds.npz" else "")
+             + f"; CPU {r['cpu']}).", "",
              "| row | linears | per-step error mean | p95 | relative | compile s | how |", "|---|---|---|---|---|---|---|"]
     for row in r["rows"]:
         lines.append(f"| {row['row']} | {row['quantized_linears']} | {row['per_step_mean']:.4f} | "
