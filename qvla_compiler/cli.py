@@ -17,6 +17,7 @@ from qvla_compiler.compiler import analyze, compile_model
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.model_io import load_model, save_model
+from qvla_compiler.passes.fix_inputs import FixInputs, buffer_without, check_on_buffer, parse_fixed_inputs
 from qvla_compiler.passes.select_linears import no_noise_hint
 
 
@@ -53,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="force the role of linears whose name matches the fnmatch PATTERN")
     p.add_argument("--noise-input", metavar="NAME",
                    help="the graph input carrying the noisy action x_t (default: found from the graph's structure)")
+    p.add_argument("--fix-input", action="append", default=[], metavar="NAME=VALUE",
+                   help="make a graph input a constant (e.g. an embodiment id; VALUE may be a comma-separated list) "
+                        "and fold what depends on it; the buffer's samples must hold that value")
     p.add_argument("--report", help="write the compile report (JSON) here")
     p.add_argument("--plot", metavar="DIR", help="write PNGs of ATM alpha, OHB beta and logit std to DIR")
     p.add_argument("--explain", action="store_true", help="print the layer-role table and exit without writing a model")
@@ -108,6 +112,18 @@ def run(args: argparse.Namespace) -> int:
             {"-o": args.output, "--report": args.report}, io_contract.protected_inputs(args.model, model, args.calib),
             folders={"--plot": (args.plot, io_contract.PLOT_FILES)}, companions={"-o": [f"{args.output}.data"]})
     io_contract.validate_model(args.model, model)
+    fixed = parse_fixed_inputs(args.fix_input, model) if args.fix_input else {}
+    buffer = load_calibration_buffer(args.calib, model) if args.calib and not args.explain else None
+    if fixed:
+        original = model.clone() if buffer is not None else None
+        folding = FixInputs(fixed)
+        folding(model)
+        if buffer is not None:
+            buffer = buffer_without(buffer, fixed)
+            check_on_buffer(original, model, buffer, fixed)
+            del original
+        print(f"qvla-compile: fixed {', '.join(f'{k}={v.reshape(-1).tolist()}' for k, v in fixed.items())}: "
+              f"{folding.folded_nodes} node(s) folded")
     if args.explain:
         layers = analyze(model, overrides, args.noise_input)
         print(explain_table(layers))
@@ -115,12 +131,14 @@ def run(args: argparse.Namespace) -> int:
         hint = "" if args.noise_input else no_noise_hint(model, layers)
         print(f"\n{len(layers)} linears; layout {config.layout} selects {selected} for {config.bits}{hint}")
         return 0
-    buffer = load_calibration_buffer(args.calib, model) if args.calib else None
     if buffer is not None and buffer.fixed_batch not in (None, config.calib_batch):
         print(f"qvla-compile: the model's batch axis is fixed at {buffer.fixed_batch}: calibrating {buffer.fixed_batch} "
               "sample(s) per run")
     result = compile_model(model, buffer, config, overrides, noise_input=args.noise_input)
     census = result.report["census"]
+    if fixed:
+        result.report["fixed_inputs"] = {"values": {k: v.reshape(-1).tolist() for k, v in fixed.items()},
+                                         "folded_nodes": folding.folded_nodes}
     if args.report:
         _write_json(args.report, result.report)
     if args.plot:

@@ -1,0 +1,147 @@
+"""Specialize what a deployment fixes: graph inputs become constants, and what depends on them folds.
+
+A multi-embodiment policy (GR00T N1.5) reads its per-embodiment weights as Gather(W_all[E, K, N],
+embodiment_id): a linear whose weight is an activation, which no quantizer touches, and E copies of
+it in the file. A robot runs one embodiment. With the input fixed,
+
+    W = Gather(W_all, id)     folds to one constant (K, N): an ordinary linear the layout can quantize,
+
+and W_all, no longer read, leaves the model. Only the nodes downstream of the fixed inputs fold
+(onnxscript's constant folder, without its size limits for those nodes), so the rest of the graph is
+exactly as exported. The folded model must give the original's outputs on feeds whose fixed inputs
+hold the value (checked by the caller on the calibration buffer: `check_on_buffer`).
+
+    qvla-compile model.onnx --fix-input embodiment_id=3 --calib buffer.npz -o out.onnx
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import onnx_ir as ir
+
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.ir import graph as g
+
+_NO_LIMIT = 2**62
+_TOLERANCE = 1e-5
+
+
+def parse_fixed_inputs(items: list[str], model: ir.Model) -> dict[str, np.ndarray]:
+    """NAME=V[,V...] per item -> {name: array in the input's dtype and shape} (symbolic dims -> 1)."""
+    inputs = {v.name: v for v in model.graph.inputs if v.name not in model.graph.initializers}
+    out = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name or not text:
+            raise QvlaInputError(f"--fix-input expects NAME=VALUE[,VALUE...], got {item!r}")
+        if name not in inputs:
+            raise QvlaInputError(f"--fix-input {name}: not an input of the model (inputs: {', '.join(inputs)})")
+        value = inputs[name]
+        dtype = value.dtype.numpy() if value.dtype is not None else np.float32
+        try:
+            flat = np.array([float(t) for t in text.split(",")]).astype(dtype)
+        except ValueError:
+            raise QvlaInputError(f"--fix-input {name}: {text!r} is not a comma-separated list of numbers") from None
+        dims = [] if value.shape is None else [d if isinstance(d, int) else None for d in value.shape]
+        shape = [d if d is not None else 1 for d in dims]
+        if len([d for d in dims if d is None]) == 1 and len(dims) == 1:
+            shape = [flat.size]  # a 1-D input of symbolic length: as many values as given
+        if int(np.prod(shape)) != flat.size:
+            raise QvlaInputError(f"--fix-input {name}: {flat.size} value(s) for an input of shape "
+                                 f"{[d if d is not None else '?' for d in dims]}")
+        out[name] = flat.reshape(shape)
+    return out
+
+
+class FixInputs(ir.passes.InPlacePass):
+    """Replace the named graph inputs by constants and fold the nodes that depend on them."""
+
+    def __init__(self, values: Mapping[str, np.ndarray]):
+        super().__init__()
+        self.values = dict(values)
+        self.folded_nodes = 0
+        self.squeezed = 0
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        if not self.values:
+            return ir.passes.PassResult(model, modified=False)
+        from onnxscript.optimizer import fold_constants
+
+        graph = model.graph
+        fixed = [v for v in graph.inputs if v.name in self.values]
+        for value in fixed:
+            graph.inputs.remove(value)
+            value.const_value = ir.tensor(self.values[value.name], name=value.name)
+            value.shape = ir.Shape(self.values[value.name].shape)
+            graph.register_initializer(value)
+        downstream = set(g.reachability(graph, {v: 1 for v in fixed}))
+        nodes_before = graph.num_nodes()
+        fold_constants(model, input_size_limit=_NO_LIMIT, output_size_limit=_NO_LIMIT,
+                       should_fold=lambda node: any(o in downstream for o in node.outputs))
+        ir.passes.common.RemoveUnusedNodesPass()(model)
+        self.folded_nodes = nodes_before - graph.num_nodes()
+        self.squeezed = _squeeze_gathered_weights(graph)
+        return ir.passes.PassResult(model, modified=True)
+
+
+def _squeeze_gathered_weights(graph: ir.Graph) -> int:
+    """A weight gathered for a batch of one folds to (1, ..., 1, K, N): MatMul broadcasts it, so
+    when the activation has at least its rank the 2-D (K, N) gives the same output and makes the
+    MatMul an ordinary linear. Returns how many weights were reshaped."""
+    count = 0
+    for node in list(graph):
+        if node.op_type != "MatMul" or len(node.inputs) != 2:
+            continue
+        x, w = node.inputs
+        tensor = g.constant_tensor(w)
+        if tensor is None or w.producer() is not None or len(tensor.shape) <= 2:
+            continue
+        dims = list(tensor.shape)
+        if any(d != 1 for d in dims[:-2]) or x is None or x.shape is None or len(x.shape) < len(dims):
+            continue
+        flat = ir.Value(name=f"{w.name}_2d", shape=ir.Shape(dims[-2:]), type=ir.TensorType(tensor.dtype),
+                        const_value=ir.tensor(tensor.numpy().reshape(dims[-2:]), name=f"{w.name}_2d"))
+        graph.register_initializer(flat)
+        node.replace_input_with(1, flat)
+        if not w.uses():
+            graph.initializers.pop(w.name, None)
+        count += 1
+    return count
+
+
+def buffer_without(buffer: CalibrationBuffer, values: Mapping[str, np.ndarray]) -> CalibrationBuffer:
+    """The buffer less the fixed inputs; every sample of theirs must hold the fixed value."""
+    arrays = dict(buffer.arrays)
+    for name, value in values.items():
+        if name not in arrays:
+            continue
+        samples = arrays.pop(name)
+        flat = value.reshape(-1)
+        if samples.reshape(samples.shape[0], -1).shape[1] != flat.size or not np.all(
+                samples.reshape(samples.shape[0], -1) == flat[None, :]):
+            raise QvlaInputError(f"--fix-input {name}: the calibration buffer holds other values of {name} than "
+                                 f"{flat.tolist()}: record it for the fixed value")
+    return CalibrationBuffer(arrays, buffer.fixed_batch)
+
+
+def check_on_buffer(original: ir.Model, fixed: ir.Model, buffer: CalibrationBuffer, values: Mapping[str, np.ndarray],
+                    samples: int = 2) -> None:
+    """The folded model gives the original's outputs on buffer samples (max rel. error 1e-5)."""
+    import onnxruntime as ort
+
+    from qvla_compiler.core.probes import make_session
+
+    feeds = next(buffer.batches(samples))
+    n = next(iter(feeds.values())).shape[0]
+    full = {**feeds, **{k: np.broadcast_to(v, (n, *v.shape[1:])) if v.ndim else v for k, v in values.items()}}
+    level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    want = make_session(original, level=level).run(None, {k: np.ascontiguousarray(v) for k, v in full.items()})
+    got = make_session(fixed, level=level).run(None, feeds)
+    for value, a, b in zip(fixed.graph.outputs, got, want):
+        err = float(np.abs(np.asarray(a, np.float64) - b).max() / max(float(np.abs(b).max()), 1e-12)) if b.size else 0.0
+        if not err <= _TOLERANCE:
+            raise QvlaInputError(f"--fix-input changed output {value.name} by {err:.1e} (relative) on buffer samples: "
+                                 "the folded model is not the original at the fixed value")

@@ -1,0 +1,102 @@
+import numpy as np
+import onnx_ir as ir
+import pytest
+
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.passes.find_layer_roles import find_layer_roles
+from qvla_compiler.passes.fix_inputs import FixInputs, buffer_without, check_on_buffer, parse_fixed_inputs
+from ir_testing import check_model, op_types, rel_err, run_ort
+
+E, K, N = 4, 16, 32
+
+
+def _embodiment_mlp() -> ir.Model:
+    """x (B, T, K) + down(relu(x @ Gather(W_up[E, K, N], embodiment))): the up projection's weight
+    is picked per sample by the embodiment id, as GR00T N1.5's per-embodiment layers are."""
+    rng = np.random.default_rng(0)
+    x = ir.Value(name="x", shape=ir.Shape(["B", 5, K]), type=ir.TensorType(ir.DataType.FLOAT))
+    emb = ir.Value(name="embodiment", shape=ir.Shape(["B"]), type=ir.TensorType(ir.DataType.INT64))
+    graph = ir.Graph([x, emb], [], nodes=[], opset_imports={"": 18}, name="g")
+
+    def const(name, array):
+        v = ir.Value(name=name, shape=ir.Shape(array.shape), type=ir.TensorType(ir.DataType.FLOAT),
+                     const_value=ir.tensor(array.astype(np.float32), name=name))
+        graph.register_initializer(v)
+        return v
+
+    w_all, w_down = const("W_up_all", rng.standard_normal((E, K, N)) / 4), const("W_down", rng.standard_normal((N, K)) / 6)
+    gather = ir.node("Gather", [w_all, emb], {"axis": 0}, name="pick")
+    up = ir.node("MatMul", [x, gather.outputs[0]], name="up")
+    act = ir.node("Relu", [up.outputs[0]], name="act")
+    down = ir.node("MatMul", [act.outputs[0], w_down], name="down")
+    out = ir.node("Add", [x, down.outputs[0]], name="residual")
+    graph.extend([gather, up, act, down, out])
+    out.outputs[0].name, out.outputs[0].dtype, out.outputs[0].shape = "y", ir.DataType.FLOAT, x.shape
+    graph.outputs.append(out.outputs[0])
+    return ir.Model(graph, ir_version=10)
+
+
+def test_a_fixed_embodiment_makes_the_gathered_weight_an_ordinary_linear():
+    model = _embodiment_mlp()
+    x = np.random.default_rng(1).standard_normal((3, 5, K)).astype(np.float32)
+    ref = run_ort(model, {"x": x, "embodiment": np.full(3, 2, np.int64)})[0]
+    assert [l.name for l in find_layer_roles(model, [("*", "mlp")], noise_input="x")] == ["down"]  # up: no weight
+    values = parse_fixed_inputs(["embodiment=2"], model)
+    fold = FixInputs(values)
+    assert fold(model).modified
+    assert [v.name for v in model.graph.inputs] == ["x"] and "W_up_all" not in model.graph.initializers
+    assert op_types(model) == ["Add", "MatMul", "MatMul", "Relu"] and fold.squeezed == 1
+    check_model(model)
+    assert rel_err(run_ort(model, {"x": x})[0], ref) < 1e-6  # exact: the same weights, gathered once
+    roles = {l.name: l.role for l in find_layer_roles(model, noise_input="x")}
+    assert roles == {"up": "mlp", "down": "mlp"}
+
+
+def test_the_buffer_must_hold_the_fixed_value_and_the_fold_is_checked_on_it():
+    model = _embodiment_mlp()
+    x = np.random.default_rng(2).standard_normal((4, 5, K)).astype(np.float32)
+    buf = CalibrationBuffer({"x": x, "embodiment": np.full(4, 1, np.int64)})
+    values = parse_fixed_inputs(["embodiment=1"], model)
+    original = model.clone()
+    FixInputs(values)(model)
+    rest = buffer_without(buf, values)
+    assert set(rest.arrays) == {"x"}
+    check_on_buffer(original, model, rest, values)  # passes: the fold is exact
+    with pytest.raises(QvlaInputError, match="holds other values of embodiment"):
+        buffer_without(CalibrationBuffer({"x": x, "embodiment": np.arange(4)}), values)
+    wrong = parse_fixed_inputs(["embodiment=3"], original)  # a fold for another value than the buffer's
+    with pytest.raises(QvlaInputError, match="changed output y"):
+        check_on_buffer(original, model, rest, wrong)
+
+
+@pytest.mark.parametrize("item,match", [("embodiment", "expects NAME=VALUE"), ("robot=1", "not an input"),
+                                        ("embodiment=a", "not a comma-separated"), ("x=1,2", "value\\(s\\) for an input")])
+def test_bad_fix_input_is_one_line(item, match):
+    with pytest.raises(QvlaInputError, match=match) as err:
+        parse_fixed_inputs([item], _embodiment_mlp())
+    assert "\n" not in str(err.value)
+
+
+def test_qvla_compile_fix_input_quantizes_the_gathered_linear(tmp_path, capsys):
+    import json
+
+    from qvla_compiler.cli import main
+
+    src, buf, out, report = (tmp_path / n for n in ("m.onnx", "b.npz", "o.onnx", "r.json"))
+    ir.save(_embodiment_mlp(), src)
+    x = np.random.default_rng(3).standard_normal((8, 5, K)).astype(np.float32)
+    np.savez(buf, x=x, embodiment=np.full(8, 2, np.int64))
+    argv = [str(src), "--calib", str(buf), "-o", str(out), "--report", str(report), "--layout", "all",
+            "--noise-input", "x", "--bits", "w8a8"]
+    assert main(argv + ["--fix-input", "embodiment=2"]) == 0
+    r = json.loads(report.read_text())
+    assert r["fixed_inputs"]["values"] == {"embodiment": [2]}
+    assert r["census"]["selected"] == r["census"]["on_integer_kernel"] == 2
+    ref = run_ort(ir.load(str(src)), {"x": x, "embodiment": np.full(8, 2, np.int64)})[0]
+    assert rel_err(run_ort(ir.load(str(out)), {"x": x}, optimize=True)[0], ref) < 0.05
+    capsys.readouterr()
+    out.unlink()
+    assert main(argv + ["--fix-input", "embodiment=1"]) == 2  # the buffer was recorded for embodiment 2
+    err = capsys.readouterr().err
+    assert "holds other values of embodiment" in err and err.count("\n") == 1 and not out.exists()
