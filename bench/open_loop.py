@@ -54,6 +54,8 @@ def qvla_rows() -> list[tuple[str, list[str]]]:
                                                           "--weights", weights]))
     for bits, n in (("w4a4", 4), ("w4a4", 8), ("w4a8", 4)):
         rows.append((f"qvla {bits} keep-float {n}", ["--bits", bits, "--keep-float", str(n)]))
+    for bits, n in (("w4a4", 8), ("w4a8", 4)):
+        rows.append((f"qvla {bits} gptq keep-float {n}", ["--bits", bits, "--weights", "gptq", "--keep-float", str(n)]))
     for name, flags in (("w4a8 all", ["--layout", "all"]), ("w4a4", ["--bits", "w4a4"])):
         rows.append((f"qvla {name} atm+ohb", flags))
         rows.append((f"qvla {name} no-atm-ohb", [*flags, "--no-atm", "--no-ohb"]))
