@@ -8,6 +8,10 @@ orthogonal R acting within each head (block diagonal, blocks dividing the head s
 and X W_o = (X R)(R^T W_o) exactly. A rotation spreads an outlier channel over its block, which
 flattens the per-tensor activation range of X before it is quantized (the DuQuant/QuaRot effect).
 R's blocks are normalised Hadamard matrices (power-of-two size) or seeded random orthogonal ones.
+With --rotate-zigzag, R = P B: DuQuant's zigzag permutation P (within each head, by the O input's
+per-channel max|x| on the buffer; qvla_compiler.core.rotation) deals the largest channels evenly
+over the blocks before B rotates within them; P is orthogonal and acts within a head, so R folds the
+same way.
 The block is the configured size's gcd with the head size (read from V split into heads). Unrolled
 steps that share V's and O's weights share one rotation, folded once per weight.
 
@@ -46,7 +50,7 @@ import onnx_ir as ir
 
 from qvla_compiler.core.heldout import FOLDS, ChannelStats, ChannelStatsObserver, check_columns, fold_rows, quantized_error
 from qvla_compiler.core.probes import run_with_probes
-from qvla_compiler.core.rotation import block_diagonal_rotation
+from qvla_compiler.core.rotation import permuted_block_rotation, zigzag_permutation
 from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.fold import rotate_input_channels, rotate_output_channels, weight_matrix
 from qvla_compiler.ir.linear import LinearLayer, by_output
@@ -62,6 +66,10 @@ class HeadRotation:
     v: LinearLayer
     o: LinearLayer
     block: int  # divides the head size
+    perm: np.ndarray | None = None  # zigzag order of the channels within each head (--rotate-zigzag)
+
+    def matrix(self, seed: int = 0) -> np.ndarray:
+        return permuted_block_rotation(self.perm, self.o.in_features, self.block, seed)
 
 
 class RotateHeadChannelsPass(ir.passes.InPlacePass):
@@ -71,7 +79,7 @@ class RotateHeadChannelsPass(ir.passes.InPlacePass):
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         for rot in self.rotations:
-            r = block_diagonal_rotation(rot.o.in_features, rot.block, self.seed)
+            r = rot.matrix(self.seed)
             rotate_output_channels(rot.v.node, rot.v.bias, r)
             rotate_input_channels(rot.o.node, r)
         return ir.passes.PassResult(model, modified=bool(self.rotations))
@@ -157,7 +165,7 @@ class RotateHeads(ir.passes.InPlacePass):
             for copies in shared.values():
                 for o, *_ in copies:
                     ctx.transforms[o.name]["rotate_validation"] = _NOT_VALIDATED
-        observed = self._measure(model, shared, heldout)
+        observed = self._measure(model, shared, heldout or config.rotate_zigzag)
         rotations = []
         for key, copies in shared.items():
             o, v, heads, head_size = copies[0]
@@ -169,18 +177,21 @@ class RotateHeads(ir.passes.InPlacePass):
                         f"head size {head} shares no factor with the rotation block {config.rotate_block}")
                 continue
             rot = HeadRotation(v, o, block)
+            if config.rotate_zigzag and head // block > 1:  # one block per head: nothing to deal out
+                rot.perm = zigzag_permutation(observed.stats[f"o:{key}"].total_absmax, head, block)
             if not heldout or self._keep(rot, copies, observed.stats):
                 rotations.append(rot)
                 for o, v, *_ in copies:
-                    ctx.transforms[o.name].update(rotated=True, rotate_block=rot.block, rotate_into=v.name)
+                    ctx.transforms[o.name].update(rotated=True, rotate_block=rot.block, rotate_into=v.name,
+                                                  **({"rotate_zigzag": True} if rot.perm is not None else {}))
         for t in ctx.transforms.values():
             if not t["rotated"]:
                 t.setdefault("rotate_skipped", _NO_ROTATION)
         return RotateHeadChannelsPass(rotations, self.seed)(model)
 
     def _measure(self, model: ir.Model, shared: dict, heldout: bool) -> ChannelStatsObserver:
-        """One ORT pass: each head value's last axis, and for the held-out check the O input (and
-        V's, where V is quantized) pooled over the step copies sharing the weights."""
+        """One ORT pass: each head value's last axis, and for the held-out check and the zigzag order
+        the O input (and V's, where V is quantized) pooled over the step copies sharing the weights."""
         ctx = self.context
         pooled = {}
         for key, copies in shared.items() if heldout else ():
@@ -198,8 +209,7 @@ class RotateHeads(ir.passes.InPlacePass):
         """The held-out check of one shared rotation, recorded on every step copy's O projection."""
         key = (rot.v.weight.name, rot.o.weight.name)
         v_term = (stats[f"v:{key}"], weight_matrix(rot.v.node), None) if f"v:{key}" in stats else None
-        choice = choose_rotation(stats[f"o:{key}"], weight_matrix(rot.o.node), None,
-                                 block_diagonal_rotation(rot.o.in_features, rot.block, self.seed),
+        choice = choose_rotation(stats[f"o:{key}"], weight_matrix(rot.o.node), None, rot.matrix(self.seed),
                                  self.context.config, v=v_term)
         entry = ({"rotate_heldout_error": {k: round(e, 5) for k, e in choice.heldout_error.items()}}
                  if choice.validated else {"rotate_validation": _NOT_VALIDATED})

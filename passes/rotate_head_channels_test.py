@@ -32,6 +32,33 @@ def test_rotation_through_attention_is_exact_and_adds_no_node(block):
     assert rel_err(run_ort(model, {"x": x})[0], y0) < 1e-5
 
 
+def test_zigzag_deals_each_heads_largest_channels_to_different_blocks():
+    from qvla_compiler.core.rotation import permuted_block_rotation, zigzag_permutation
+
+    absmax = np.random.default_rng(1).permutation(16).astype(float)  # head 8, blocks of 2: 4 blocks a head
+    perm = zigzag_permutation(absmax, head=8, block=2)
+    assert sorted(perm[:8]) == list(range(8)) and sorted(perm[8:]) == list(range(8, 16))  # within each head
+    for h in (0, 8):
+        top4 = set(np.argsort(-absmax[h:h + 8])[:4] + h)
+        blocks = [set(perm[h + b * 2: h + b * 2 + 2]) for b in range(4)]
+        assert all(len(block & top4) == 1 for block in blocks)  # one of the 4 largest per block
+    r = permuted_block_rotation(perm, 16, 2)
+    x = np.random.default_rng(2).standard_normal((3, 16))
+    np.testing.assert_allclose(r @ r.T, np.eye(16), atol=1e-12)
+    np.testing.assert_allclose(x @ r, x[:, perm] @ block_diagonal_rotation(16, 2), atol=1e-12)
+
+
+def test_zigzag_rotation_through_attention_is_exact():
+    from qvla_compiler.core.rotation import zigzag_permutation
+
+    model, layers = attention_graph(heads=2, head_dim=8)
+    x = np.random.default_rng(0).standard_normal((2, 5, 16)).astype(np.float32)
+    y0 = run_ort(model, {"x": x})[0]
+    perm = zigzag_permutation(np.random.default_rng(3).random(16), head=8, block=2)
+    assert RotateHeadChannelsPass([HeadRotation(layers["v"], layers["o"], 2, perm)])(model).modified
+    assert rel_err(run_ort(model, {"x": x})[0], y0) < 1e-5
+
+
 # --- through attention written as one node ----------------------------------------------------------
 
 
@@ -75,3 +102,19 @@ def test_rotation_through_fused_attention_is_exact_and_sized_by_the_head(form, k
 def test_fused_attention_that_cannot_take_a_head_rotation_says_why(form, kwargs, why):
     got, err = _rotate_fused(form, **kwargs)
     assert not got["rotated"] and why in got["rotate_skipped"] and err == 0.0
+
+
+def test_compile_zigzag_order_comes_from_the_buffer_and_stays_exact():
+    from ir_testing import reparameterize
+    from qvla_compiler.core.calib_buffer import CalibrationBuffer
+    from qvla_compiler.core.config import QuantConfig
+
+    model, layers = attention_graph(heads=2, head_dim=32)
+    x = np.random.default_rng(4).standard_normal((8, 5, 64)).astype(np.float32)
+    x[..., 3] *= 20  # an outlier channel in the residual stream
+    y0 = run_ort(model, {"x": x})[0]
+    transforms = reparameterize(model, list(layers.values()), list(layers.values()), CalibrationBuffer({"x": x}),
+                                QuantConfig(bits="w8a8", layout="all", smooth=0, rotate_block=16, rotate_zigzag=True))
+    o = transforms[layers["o"].name]
+    assert o["rotated"] and o["rotate_zigzag"] and o["rotate_block"] == 16
+    assert rel_err(run_ort(model, {"x": x})[0], y0) < 1e-5

@@ -82,6 +82,8 @@ class QuantConfig:
     # (README, reparameterization ablation: higher held-out error on two policies, and on the
     # earlier one a higher closed-loop action error).
     rotate: bool | None = option(None, "rotate O-projection inputs (folded into V and W_o; default: for 8-bit weights only)")
+    rotate_zigzag: bool = option(False, "DuQuant's zigzag permutation of each head's channels (by max|x| on the buffer) "
+                                 "before the block rotation: spreads the largest over the blocks")
     rotate_block: int = option(64, "rotation block size (a power of two dividing the head size)", choices=ROTATE_BLOCKS)
     # Keep each head rotation only where it lowers the two-fold held-out layer error (O, plus V where
     # quantized; passes/rotate_head_channels.py). Off by default until measured end to end
