@@ -1,0 +1,95 @@
+"""Run-time memory of a model in ONNX Runtime: each model in a fresh process, resident set size
+before the session, after creating it and after a call (Linux /proc/self/status VmRSS; the peak is
+VmHWM), with the file's bytes.
+
+    python bench/memory.py MODEL.onnx [MODEL.onnx ...] [--feeds FEEDS.npz] [--threads 1]
+                           [--out bench/results/memory]
+
+Why a fresh process per model: ORT keeps arenas and mapped weights for the life of a process, so
+successive sessions in one process measure each other. `session MB` = RSS after the session is
+created minus before (the weights ORT holds, as it holds them: an INT4 weight behind a Cast to INT8
+is held as INT8, 1 byte a weight; MatMulNBits keeps 4 bits); `call MB` = the growth from one call
+(activations, arena). Records the CPU's int8 features with the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+if not __package__:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _rss_mb(field: str = "VmRSS") -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def measure_here(model: str, feeds: str | None, threads: int) -> dict:
+    """In this process: RSS around session creation and one call."""
+    import numpy as np
+    import onnxruntime as ort
+
+    before = _rss_mb()
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+    session = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+    created = _rss_mb()
+    if feeds:
+        with np.load(feeds) as data:
+            names = {i.name for i in session.get_inputs()}
+            feed = {k: data[k][:1] for k in data.files if k in names}
+        session.run(None, feed)
+    called = _rss_mb()
+    return {"rss_before_mb": round(before, 1), "session_mb": round(created - before, 1),
+            "call_mb": round(called - created, 1), "peak_rss_mb": round(_rss_mb("VmHWM"), 1)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("models", nargs="+")
+    p.add_argument("--feeds", help="an .npz of model inputs (a calibration buffer); the first sample is fed once")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default="bench/results/memory")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:  # one model, this process: print the JSON line
+        print(json.dumps(measure_here(args.models[0], args.feeds, args.threads)))
+        return 0
+    from qvla_compiler.runtime.latency import cpu_int8_features
+
+    command = shlex.join(["python", "bench/memory.py", *(argv if argv is not None else sys.argv[1:])])
+    rows = []
+    for model in args.models:
+        child = [sys.executable, __file__, model, "--child", "--threads", str(args.threads),
+                 *(["--feeds", args.feeds] if args.feeds else [])]
+        done = subprocess.run(child, check=True, capture_output=True, text=True)
+        row = {"model": model, "file_mb": round(os.path.getsize(model) / 2**20, 1),
+               **json.loads(done.stdout.strip().splitlines()[-1])}
+        rows.append(row)
+        print(f"{model}: file {row['file_mb']} MB, session {row['session_mb']} MB, call {row['call_mb']} MB, "
+              f"peak RSS {row['peak_rss_mb']} MB", flush=True)
+    result = {"command": command, "cpu": cpu_int8_features(), "threads": args.threads, "rows": rows}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+    lines = ["# Run-time memory in ONNX Runtime (a fresh process per model)", "",
+             f"Command: `{command}`; CPU {result['cpu']}; {args.threads} thread(s).", "",
+             "| model | file MB | session MB | call MB | peak RSS MB |", "|---|---|---|---|---|"]
+    lines += [f"| `{r['model']}` | {r['file_mb']} | {r['session_mb']} | {r['call_mb']} | {r['peak_rss_mb']} |" for r in rows]
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out.with_suffix('.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
