@@ -5,7 +5,7 @@ import onnx_ir as ir
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from qvla_compiler.passes.rotate_head_channels import block_diagonal_rotation
+from qvla_compiler.core.rotation import block_diagonal_rotation
 from qvla_compiler.passes.rotate_residual_stream import CannotRotate, RotateResidualStreamPass, plan_residual_rotation
 from ir_testing import rel_err, run_ort
 

@@ -3,7 +3,7 @@
 import numpy as np
 
 from qvla_compiler.core.config import QuantConfig
-from qvla_compiler.passes.rotate_head_channels import block_diagonal_rotation
+from qvla_compiler.core.rotation import block_diagonal_rotation
 from qvla_compiler.core.heldout import ChannelStats
 from qvla_compiler.passes.rotate_head_channels import choose_rotation
 
