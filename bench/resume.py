@@ -80,14 +80,18 @@ def write_json(path: Path, payload: dict) -> None:
 
 
 def done(resume: bool, path: Path, key: str, artifacts: Iterable = ()) -> dict | None:
-    """The step's previous result if ``resume`` and it is still valid (same key, artifacts present)."""
+    """The step's previous result if ``resume`` and it is still valid: the same key, and every
+    artifact present; an artifact given as (path, field) must also still be the file the result
+    recorded (its sha256 in ``field``): a key covers a step's inputs, not the code that made its
+    output, so a file left in --build by other code would otherwise pass for this result's."""
     if not resume:
         return None
     prev = read_json(path)
     if prev is None or prev.get("key") != key:
         return None
     for a in artifacts:
-        if not Path(a).exists():
+        file, field = a if isinstance(a, tuple) else (a, None)
+        if not Path(file).exists() or (field is not None and sha256(file) != prev.get(field)):
             return None
     return prev
 

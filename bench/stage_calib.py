@@ -30,4 +30,4 @@ def run(b: Bench) -> None:
                 "buffer": rel(out), "buffer_sha256": sha256(out), "seconds": round(time.perf_counter() - start, 2),
                 "revision": b.revision}
 
-    run_once(b, b.out / "calib.json", key, make, artifacts=[out], message=" ".join(command))
+    run_once(b, b.out / "calib.json", key, make, artifacts=[(out, "buffer_sha256")], message=" ".join(command))

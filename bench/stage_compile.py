@@ -95,7 +95,7 @@ def compile_one(b: Bench, config: Config) -> None:
             "stage": "compile", "config": config.name, "label": config.label, "key": key, "command": command,
             "inputs_sha256": inputs, "revision": b.revision, "load_average": list(os.getloadavg())})
 
-    payload = run_once(b, b.out / "compile" / f"{config.name}.json", key, make, artifacts=[b.model_path(config)],
+    payload = run_once(b, b.out / "compile" / f"{config.name}.json", key, make, artifacts=[(b.model_path(config), "output_sha256")],
                        message=" ".join(command))
     if payload is not None and not payload["ok"]:
         log(f"compile of {config.name} failed (exit {payload['rc']}); its later stages are skipped")

@@ -32,7 +32,7 @@ def export_one(b: Bench, steps: int | None) -> None:
                 "model_bytes": weight_accounting(out)["model_bytes"],
                 "seconds": round(time.perf_counter() - start, 2), "revision": b.revision}
 
-    run_once(b, b.out / f"export.s{steps or 'default'}.json", key, make, artifacts=[out], message=" ".join(command))
+    run_once(b, b.out / f"export.s{steps or 'default'}.json", key, make, artifacts=[(out, "model_sha256")], message=" ".join(command))
 
 
 def run(b: Bench) -> None:

@@ -351,3 +351,19 @@ def test_committed_results_keep_their_commands_and_keys(run_module, monkeypatch)
     # resumed run re-times it; one timed since holds the key with it.
     assert lat["key"] in (stage_key(lat["command"], lat["inputs_sha256"] | stage_latency.LATENCY_SESSION_CONFIG),
                           stage_key(lat["command"], lat["inputs_sha256"]))
+
+
+def test_resume_redoes_a_step_whose_artifact_is_not_the_recorded_file(tmp_path):
+    """A key covers a step's inputs, not the code that made its output: a model left in --build by
+    other code (an older exporter) must not pass for the recorded one."""
+    from bench.resume import done, sha256, stage_key
+
+    model, result = tmp_path / "fp32.onnx", tmp_path / "export.json"
+    model.write_bytes(b"the recorded export")
+    key = stage_key(["qvla-export", "-o", str(model)], {})
+    result.write_text(json.dumps({"key": key, "model_sha256": sha256(model)}))
+    assert done(True, result, key, [(model, "model_sha256")]) is not None
+    assert done(True, result, key, [model]) is not None
+    model.write_bytes(b"another exporter's bytes")
+    assert done(True, result, key, [(model, "model_sha256")]) is None
+    assert done(True, result, key, [model]) is not None  # presence alone cannot tell
