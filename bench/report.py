@@ -14,7 +14,7 @@ import numpy as np
 
 from bench.configs import CONFIGS
 from bench.resume import pool_key, read_json
-from qvla_compiler.runtime.stats import paired_outcomes
+from qvla_compiler.runtime.stats import episode_outcomes, paired_outcomes
 
 # ------------------------------------------------------------------------------------------------
 # summary.json
@@ -106,7 +106,7 @@ def summarize(b) -> dict:
         latency = lat_rows.get(c.name, {}) if sha is not None and lat_inputs.get(c.name) == sha else {}
         if comp is None and not suites and not latency:
             continue
-        outcomes[c.name] = {(s, r["seed"]): r["success"] for s, v in suites.items() for r in v.get("episode_records", [])}
+        outcomes[c.name] = episode_outcomes(r for v in suites.values() for r in v.get("episode_records", []))
         configs.append({
             "name": c.name, "label": c.label, "group": c.group, "kind": c.kind, "steps": c.steps,
             "weight_bits": c.weight_bits, "compile": comp, "latency": latency,

@@ -175,7 +175,7 @@ def test_census_follows_a_cast_bias_that_ort_folds_into_the_kernel():
     name is gone from its graph and the census reads the Add's output instead."""
     import onnx_ir as ir
 
-    from qvla_compiler.compiler import _census_names
+    from qvla_compiler.census import census_names
 
     model, layers = linear_graph(opset=21, bias=False)
     w = layers[0].weight.const_value.numpy()
@@ -191,18 +191,18 @@ def test_census_follows_a_cast_bias_that_ort_folds_into_the_kernel():
     model.graph.outputs[0] = add.outputs[0]
     LowerToOrtCpuPass()(model)
     assert kernels_in_ort(model, {"mm0": "y0"})["mm0"] == "?"  # fused away
-    names = _census_names(model, layers, {"mm0": "y0"})
+    names = census_names(model, layers, {"mm0": "y0"})
     assert names == {"mm0": ["y0", "z"]} and kernels_in_ort(model, names)["mm0"] == "MatMulNBits"
 
 
 def test_census_finds_a_qdq_matmul_that_ort_fuses_without_its_bias():
     """In the --target qdq form ORT fuses DQ -> MatMul into MatMulIntegerToFloat and keeps the bias
     Add in float: the linear's output is the Add's, its kernel shows at the MatMul's own output."""
-    from qvla_compiler.compiler import _census_names
+    from qvla_compiler.census import census_names
 
     model, layers = linear_graph(k=64, n=32, opset=21)
     w = layers[0].weight.const_value.numpy()
     InsertQdqPass([LinearQuantPlan(layers[0], quantize_weight(w, 8, 0, qmax=63), 0.05, 8)])(model)
     assert kernels_in_ort(model, {"mm0": "y0"})["mm0"] == "Add"
-    names = _census_names(model, layers, {"mm0": "y0"})
+    names = census_names(model, layers, {"mm0": "y0"})
     assert names["mm0"][0] == "y0" and kernels_in_ort(model, names)["mm0"] == "MatMulIntegerToFloat"

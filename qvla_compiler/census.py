@@ -20,6 +20,8 @@ import onnx
 import onnx_ir as ir
 
 from qvla_compiler.core.probes import make_session
+from qvla_compiler.ir import graph as g
+from qvla_compiler.ir.linear import LinearLayer
 
 INTEGER_KERNELS = frozenset(
     {"MatMulIntegerToFloat", "QLinearMatMul", "MatMulInteger", "MatMulNBits", "DynamicQuantizeMatMul", "QGemm"}
@@ -39,3 +41,24 @@ def kernels_in_ort(model: ir.Model, outputs: Mapping[str, str | Sequence[str]]) 
         return next((k for k in found if k in INTEGER_KERNELS), found[0] if found else "?")
 
     return {layer: kernel(names) for layer, names in outputs.items()}
+
+
+def census_names(model: ir.Model, layers: Sequence[LinearLayer], outputs: Mapping[str, str]) -> dict[str, list[str]]:
+    """Where each linear's kernel can show in ORT's graph (module docstring): its output, the
+    output of a bias Add reading it alone when the bias is a constant behind a Cast, and the
+    MatMul's own output."""
+    produced = {v.name: v for node in model.graph for v in node.outputs}
+    names = {}
+    for layer in layers:
+        name = outputs[layer.node.name]
+        value, choices = produced.get(name), [name]
+        users = list(value.uses()) if value is not None else []
+        if len(users) == 1 and users[0].node.op_type == "Add":
+            add = users[0].node
+            if g.is_cast_constant(add.inputs[1 - users[0].idx]):
+                choices.append(add.outputs[0].name)
+        own = layer.node.outputs[0].name if layer.node.graph is model.graph else None
+        if own and own not in choices:
+            choices.append(own)
+        names[layer.node.name] = choices
+    return names

@@ -32,12 +32,11 @@ from collections import defaultdict
 import onnx_ir as ir
 import onnx_ir.passes.common  # noqa: F401  (registers ir.passes.common)
 
-from qvla_compiler.census import INTEGER_KERNELS, kernels_in_ort
+from qvla_compiler.census import INTEGER_KERNELS, census_names, kernels_in_ort
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.float_types import graph_float_types
-from qvla_compiler.ir import graph as g
 from qvla_compiler.ir.build import opset_version
 from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.linear import LinearLayer
@@ -159,31 +158,10 @@ def _needs_opset_21(model: ir.Model, config: QuantConfig) -> bool:
             or (low_precision and opset_version(model) < 19))
 
 
-def _census_names(model: ir.Model, layers: list[LinearLayer], outputs: dict[str, str]) -> dict[str, list[str]]:
-    """Where each linear's kernel can show in ORT's graph (qvla_compiler.census): its output, the
-    output of a bias Add reading it alone when the bias is a constant behind a Cast, and the
-    MatMul's own output."""
-    produced = {v.name: v for node in model.graph for v in node.outputs}
-    names = {}
-    for layer in layers:
-        name = outputs[layer.node.name]
-        value, choices = produced.get(name), [name]
-        users = list(value.uses()) if value is not None else []
-        if len(users) == 1 and users[0].node.op_type == "Add":
-            add = users[0].node
-            if g.is_cast_constant(add.inputs[1 - users[0].idx]):
-                choices.append(add.outputs[0].name)
-        own = layer.node.outputs[0].name if layer.node.graph is model.graph else None
-        if own and own not in choices:
-            choices.append(own)
-        names[layer.node.name] = choices
-    return names
-
-
 def _report(model: ir.Model, ctx: CompileContext) -> dict:
     config = ctx.config
     chosen = {id(l) for l in ctx.selected}
-    kernels = kernels_in_ort(model, _census_names(model, ctx.layers, ctx.outputs))
+    kernels = kernels_in_ort(model, census_names(model, ctx.layers, ctx.outputs))
     entries = []
     for l in ctx.layers:
         q = id(l) in chosen

@@ -33,7 +33,7 @@ from qvla_compiler.core.hashing import file_sha256
 from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
 from qvla_compiler.runtime.contract import EXECUTE
 from qvla_compiler.runtime.policy import OV_PRECISIONS, RUNTIMES, EpisodeResult, OnnxPolicy, run_episode
-from qvla_compiler.runtime.stats import paired_outcomes, wilson_interval
+from qvla_compiler.runtime.stats import episode_outcomes, paired_outcomes, wilson_interval
 
 
 from qvla_compiler.core.cli_guard import OneLineParser  # noqa: E402  (moved to core/cli_guard.py; re-exported)
@@ -94,8 +94,7 @@ def _episode_outcomes(path: str) -> dict[tuple[str, int], bool]:
     try:
         with open(path) as f:
             data = json.load(f)
-        records = data.get("episodes") or data.get("episode_records")
-        return {(r["suite"], int(r["seed"])): bool(r["success"]) for r in records}
+        return episode_outcomes(data.get("episodes") or data.get("episode_records"))
     except (OSError, ValueError, TypeError, KeyError, AttributeError) as exc:
         raise QvlaInputError(f"--paired {path}: not a qvla-eval result with per-episode records "
                              f"({type(exc).__name__}: {exc})") from None
@@ -233,8 +232,7 @@ def run(args) -> int:
         **result,
     }
     if args.paired:
-        mine = {(r["suite"], int(r["seed"])): bool(r["success"]) for r in result["episodes"]}
-        paired = paired_outcomes(args.paired_outcomes, mine)
+        paired = paired_outcomes(args.paired_outcomes, episode_outcomes(result["episodes"]))
         if paired["pairs"] == 0:
             raise QvlaInputError(f"--paired {args.paired}: no episode on the same suite and seed as this run")
         payload["paired"] = {"against": args.paired, **paired}

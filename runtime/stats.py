@@ -49,6 +49,11 @@ def mcnemar_exact(b: int, c: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
+def episode_outcomes(records) -> dict[tuple[str, int], bool]:
+    """Success per (suite, seed) of qvla-eval's per-episode records."""
+    return {(r["suite"], int(r["seed"])): bool(r["success"]) for r in records}
+
+
 def paired_outcomes(reference: dict, model: dict) -> dict:
     """Compare success per episode key (e.g. (suite, seed)) on the keys both ran: how many pairs,
     `reference_only` = b, `model_only` = c, the exact McNemar p-value."""
