@@ -147,6 +147,10 @@ def run(args: argparse.Namespace) -> int:
         write_plots(result.report, args.plot)
     if args.explain_error:
         print(error_table(result.report["layers"]))
+    if "error_budget" in result.report:
+        b = result.report["error_budget"]
+        print(f"qvla-compile: error budget {b['budget']:g}: kept {b['kept']} of {b['weights']} weights float, held-out "
+              f"action error {b['heldout_error']:.4f} ({len(b['measured'])} candidates measured)")
     print(f"qvla-compile: {census['selected']} of {census['linears']} linears quantized ({config.bits}, {config.layout}); "
           f"{census['on_integer_kernel']} on an ORT integer kernel; {result.report['nodes_before']} -> "
           f"{result.report['nodes_after']} nodes in {result.report['compile_seconds']:.1f} s")

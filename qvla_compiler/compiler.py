@@ -35,7 +35,6 @@ import onnx_ir.passes.common  # noqa: F401  (registers ir.passes.common)
 from qvla_compiler.census import INTEGER_KERNELS, census_names, kernels_in_ort
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
-from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.float_types import graph_float_types
 from qvla_compiler.ir.build import opset_version
 from qvla_compiler.ir.context import CompileContext
@@ -112,10 +111,12 @@ def pipeline(ctx: CompileContext) -> list[ir.passes.PassBase]:
 def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: QuantConfig, overrides=(), *,
                   noise_input: str | None = None) -> CompileResult:
     """`noise_input` names the graph input carrying the noisy action x_t (default: found from the graph).
-    With `config.keep_float` N > 0 a first compile of a copy measures every linear's error and the
-    N weights with the lowest own-rounding SQNR stay float in the second, the result."""
-    if config.keep_float:
-        return _compile_keeping_float(model, buffer, config, overrides, noise_input)
+    With `config.keep_float` or `config.error_budget` the weights kept float are chosen by measuring
+    compiles of copies first (qvla_compiler.mixed_precision)."""
+    if config.keep_float or config.error_budget:
+        from qvla_compiler.mixed_precision import compile_keeping_float
+
+        return compile_keeping_float(model, buffer, config, overrides, noise_input)
     start = time.perf_counter()
     nodes_before = model.graph.num_nodes()
     ctx = CompileContext(config, buffer, tuple(overrides), noise_input)
@@ -125,28 +126,6 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
     report.update(ctx.calibration, transforms=ctx.transforms)
     report.update(nodes_before=nodes_before, nodes_after=model.graph.num_nodes(), compile_seconds=round(time.perf_counter() - start, 3))
     return CompileResult(model, report)
-
-
-def _compile_keeping_float(model, buffer, config, overrides, noise_input) -> CompileResult:
-    start = time.perf_counter()
-    if buffer is None:
-        raise QvlaInputError("--keep-float ranks the linears by their error on the calibration buffer: --calib is required")
-    probe = compile_model(model.clone(), buffer, dataclasses.replace(config, keep_float=0, layer_error=True),
-                          overrides, noise_input=noise_input)
-    worst: dict[str, dict] = {}
-    for entry in probe.report["layers"]:
-        if entry["quantized"] and entry.get("local_sqnr_db") is not None:
-            mine = worst.setdefault(entry["weight"], {"weight": entry["weight"], "linears": [], "local_sqnr_db": float("inf"),
-                                                      "fp32_bytes": 4 * entry["in_features"] * entry["out_features"]})
-            mine["linears"].append(entry["name"])
-            mine["local_sqnr_db"] = min(mine["local_sqnr_db"], entry["local_sqnr_db"])
-    kept = sorted(worst.values(), key=lambda w: (w["local_sqnr_db"], w["weight"]))[:config.keep_float]
-    final = dataclasses.replace(config, keep_float=0, kept_float=tuple(w["weight"] for w in kept))
-    result = compile_model(model, buffer, final, overrides, noise_input=noise_input)
-    result.report["kept_float"] = kept
-    result.report["config"]["keep_float"] = config.keep_float
-    result.report["compile_seconds"] = round(time.perf_counter() - start, 3)
-    return result
 
 
 def _needs_opset_21(model: ir.Model, config: QuantConfig) -> bool:

@@ -96,6 +96,9 @@ class QuantConfig:
     ohb: bool = option(True, "output head balancing on the action head's O projections")
     keep_float: int = option(0, "keep the N weights whose own rounding error is largest float (ranked by a first "
                              "compile with --layer-error: lowest SQNR over their step copies)", metavar="N")
+    error_budget: float = option(0.0, "keep float the fewest most sensitive weights (ranked as --keep-float) for which "
+                                 "the relative action error on a held-out half of the buffer is at most E "
+                                 "(0 = off; qvla_compiler/mixed_precision.py)", metavar="E")
     # Weight keys kept float (keep_float's choice, or the caller's); never quantized whatever the layout.
     kept_float: tuple[str, ...] = ()
     layer_error: bool = option(False, "measure each quantized linear's output error on the buffer: SQNR vs the float "
@@ -136,6 +139,10 @@ class QuantConfig:
             raise QvlaInputError(f"cpu must be one of {', '.join(CPUS)}, got {self.cpu!r}")
         if self.keep_float < 0:
             raise QvlaInputError(f"keep_float must be >= 0, got {self.keep_float}")
+        if self.error_budget < 0:
+            raise QvlaInputError(f"error_budget must be >= 0, got {self.error_budget}")
+        if self.error_budget and self.keep_float:
+            raise QvlaInputError("keep_float and error_budget both choose the weights kept float: give one")
         if self.calib_batch < 1:
             raise QvlaInputError("calib_batch must be >= 1")
 
