@@ -17,7 +17,8 @@ and its GPTQ (`matmul_nbits_quantizer`, damping 0.01, the same calibration buffe
 symmetric) on the linears qvla's W4A16 quantizes (`nodes_to_include`, from qvla's report), so
 the weight-only rows compare rounding on the same linears, grid and Hessian data. Mixed precision:
 W4A4 and W4A8 with `--keep-float 4` / `8` (the weights with the worst own-rounding SQNR float).
-Zigzag: W8A8 (head rotation on) at rotation blocks 16 and 32, with and without
+Activation clip: each bits with `--act-clip mse` (RTN and GPTQ weights). Error budget: W4A4 with
+`--error-budget 0.08`. Zigzag: W8A8 (head rotation on) at rotation blocks 16 and 32, with and without
 `--rotate-zigzag`. ATM/OHB: the `all` layout (the DiT's q/k/v/o quantized too) and W4A4, each with and without
 `--no-atm --no-ohb`, where the paper's mechanism should matter.
 With `--only`, the rows run replace the rows of the same name in an existing result file.
@@ -61,6 +62,10 @@ def qvla_rows() -> list[tuple[str, list[str]]]:
         flags = ["--bits", "w8a8", "--rotate-block", str(block)]
         rows.append((f"qvla w8a8 rotate-block {block}", flags))
         rows.append((f"qvla w8a8 rotate-block {block} zigzag", [*flags, "--rotate-zigzag"]))
+    for bits in ("w4a8", "w8a8", "w4a4"):
+        rows.append((f"qvla {bits} act-clip mse", ["--bits", bits, "--act-clip", "mse"]))
+        rows.append((f"qvla {bits} gptq act-clip mse", ["--bits", bits, "--weights", "gptq", "--act-clip", "mse"]))
+    rows.append(("qvla w4a4 error-budget 0.08", ["--bits", "w4a4", "--error-budget", "0.08"]))
     for name, flags in (("w4a8 all", ["--layout", "all"]), ("w4a4", ["--bits", "w4a4"])):
         rows.append((f"qvla {name} atm+ohb", flags))
         rows.append((f"qvla {name} no-atm-ohb", [*flags, "--no-atm", "--no-ohb"]))

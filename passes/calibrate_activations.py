@@ -2,8 +2,10 @@
 
 Run on the float model as reparameterization left it (smoothed, rotated), before any QDQ:
 
-    s_x = percentile_p(|x|) / qmax      one scale per stored weight (its unrolled steps pooled), or
-                                        per MatMul node with per_step_scales; p = act_percentile
+    s_x = c(|x|) / qmax                 one scale per stored weight (its unrolled steps pooled), or
+                                        per MatMul node with per_step_scales; c = the act_percentile
+                                        of |x|, or with act_clip mse the clip of least expected
+                                        squared error (core/quant_math.py)
 
 |x| is streamed into one histogram per distinct input tensor (no activation of the whole buffer
 is held). With --weights gptq the same stream accumulates H = X^T X per distinct input tensor of
@@ -18,7 +20,7 @@ from collections import defaultdict
 import onnx_ir as ir
 
 from qvla_compiler.core.gptq import HessianAccumulator
-from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_scale
+from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_clip, activation_scale
 from qvla_compiler.ir.attention_sites import find_sites, measure
 from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.linear import LinearLayer
@@ -65,6 +67,7 @@ def activation_scales(selected: list[LinearLayer], hists: dict[str, StreamingAbs
         merged = StreamingAbsHistogram()
         for value_name in dict.fromkeys(l.input.name for l in members):
             merged = merged.merge(hists[value_name])
-        scale = float(activation_scale(merged.percentile(config.act_percentile), config.act_bits))
+        clip = activation_clip(merged, config.act_clip, config.act_percentile, config.act_bits)
+        scale = float(activation_scale(clip, config.act_bits))
         scales.update({l.node.name: scale for l in members})
     return scales

@@ -56,3 +56,22 @@ def test_float16_and_bfloat16_models_calibrate_like_float32(dtype):
     assert set(scales[dtype]) == {"mm0", "mm1"}
     for node, scale in scales[dtype].items():
         assert scale == pytest.approx(scales["float32"][node], rel=1e-2)
+
+
+def test_mse_clip_scale_is_the_histograms_mse_clip_over_qmax():
+    from qvla_compiler.core.quant_math import StreamingAbsHistogram
+
+    model, layers = linear_graph()
+    rng = np.random.default_rng(3)
+    x = (rng.standard_normal((8, 5, 64)) * rng.standard_normal((8, 5, 64))).astype(np.float32)
+    scales = {}
+    for clip in ("percentile", "mse"):
+        ctx = CompileContext(QuantConfig(bits="w4a4", act_clip=clip, atm=False, ohb=False), CalibrationBuffer({"x": x}),
+                             layers=list(layers))
+        CalibrateActivations(ctx)(model)
+        scales[clip] = ctx.act_scales["mm0"]
+    hist = StreamingAbsHistogram()
+    hist.update(x)
+    assert scales["mse"] == pytest.approx(hist.mse_clip(7) / 7, rel=1e-6)
+    assert scales["percentile"] == pytest.approx(hist.percentile(99.9) / 7, rel=1e-6)
+    assert scales["mse"] < 0.8 * scales["percentile"]  # A4 on a heavy tail: the MSE clip cuts deeper

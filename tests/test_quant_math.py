@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_scale, qrange, quantize_weight
+from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_clip, activation_scale, qrange, quantize_weight
 
 
 @pytest.mark.parametrize("bits,block", [(8, 0), (4, 0), (4, 32), (4, 64), (8, 128)])
@@ -69,3 +69,41 @@ def test_head_rotation_defaults_by_weight_bits():
         [False, False, False, True, True]
     assert QuantConfig(bits="w4a8", rotate=True).rotate_heads
     assert not QuantConfig(bits="w8a8", rotate=False).rotate_heads
+
+
+def _quantization_mse(x: np.ndarray, clip: float, bits: int) -> float:
+    s = clip / qrange(bits)[1]
+    lo, hi = qrange(bits)
+    return float(np.mean((x - s * np.clip(np.round(x / s), lo, hi)) ** 2))
+
+
+@pytest.mark.parametrize("bits", [4, 8])
+@pytest.mark.parametrize("dist", ["laplace", "gaussian product", "uniform"])
+def test_mse_clip_has_the_least_quantization_error_of_the_clips_tried(bits, dist):
+    """On samples of a distribution the MSE clip (from the histogram alone) quantizes x with no
+    more error than the percentile clips or the max, measured exactly on the samples."""
+    rng = np.random.default_rng(1)
+    n = 200_000
+    x = {"laplace": rng.laplace(size=n), "gaussian product": rng.standard_normal(n) * rng.standard_normal(n),
+         "uniform": rng.uniform(-1, 1, n)}[dist].astype(np.float32)
+    hist = StreamingAbsHistogram()
+    hist.update(x)
+    mse = activation_clip(hist, "mse", 99.9, bits)
+    assert mse == activation_clip(np.abs(x), "mse", 99.9, bits)  # from an array: the same histogram
+    ours = _quantization_mse(x, mse, bits)
+    for p in (99.0, 99.9, 99.99, 100.0):
+        assert ours <= 1.01 * _quantization_mse(x, activation_clip(hist, "percentile", p, bits), bits), p
+    if dist == "uniform":
+        if bits == 8:
+            assert mse == pytest.approx(1.0, rel=0.02)  # nothing to clip: the range itself
+    else:
+        assert mse < np.abs(x).max() * (0.5 if bits == 4 else 0.9)  # heavy tails are clipped
+
+
+def test_percentile_clip_is_numpys_percentile_for_arrays():
+    a = np.abs(np.random.default_rng(2).standard_normal(10_000))
+    assert activation_clip(a, "percentile", 99.9, 8) == float(np.percentile(a, 99.9))
+    from qvla_compiler.core.config import QuantConfig
+
+    with pytest.raises(Exception, match="act_clip must be one of"):
+        QuantConfig(act_clip="entropy")

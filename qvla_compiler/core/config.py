@@ -13,6 +13,7 @@ import functools
 import platform
 
 from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.quant_math import ACT_CLIPS
 
 BITS = ("w4a8", "w8a8", "w4a4", "w4a16", "w8a16")
 LAYOUTS = ("llm+dit-mlp", "llm", "dit-mlp", "all")
@@ -69,6 +70,8 @@ class QuantConfig:
     target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
                          "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
     act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer")
+    act_clip: str = option("percentile", "how the static activation clip is chosen: percentile (--act-percentile) or "
+                           "mse (least expected squared rounding + clipping error of x, per tensor)", choices=ACT_CLIPS)
     # Weight scale = maxabs / qmax / d, the d with least MSE wins (the official code's grid). Not an option.
     clip_divisors: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
     per_step_scales: bool = option(False, "one static activation scale per denoising step instead of one per layer")
@@ -118,7 +121,7 @@ class QuantConfig:
 
     def __post_init__(self):
         for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS),
-                              ("weights", WEIGHT_METHODS)):
+                              ("weights", WEIGHT_METHODS), ("act_clip", ACT_CLIPS)):
             if getattr(self, name) not in allowed:
                 raise QvlaInputError(f"{name} must be one of {', '.join(map(str, allowed))}, got {getattr(self, name)!r}")
         if not 0.0 < self.gptq_damp <= 1.0:

@@ -19,7 +19,7 @@ import numpy as np
 import onnx_ir as ir
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
-from qvla_compiler.core.quant_math import activation_scale, qrange, quantize_weight
+from qvla_compiler.core.quant_math import activation_clip, activation_scale, qrange, quantize_weight
 
 FOLDS = 2
 _ROW_VALUES = 2**20  # per statistic: floats of X kept for the held-out check (4 MB)
@@ -112,7 +112,8 @@ def quantized_error(fit: np.ndarray, held: np.ndarray, w: np.ndarray, ref: np.nd
     wq = quantize_weight(w, config.weight_bits, config.weight_block, config.clip_divisors, config.weight_qmax).dequantize()
     if config.act_bits is not None:
         lo, hi = qrange(config.act_bits)
-        s = float(activation_scale(np.percentile(np.abs(fit), config.act_percentile), config.act_bits))
+        s = float(activation_scale(activation_clip(np.abs(fit), config.act_clip, config.act_percentile, config.act_bits),
+                                   config.act_bits))
         x = np.clip(np.round(x / s), lo, hi) * s
     d = (x @ wq - ref).astype(np.float64)
     return float((d * d).sum())

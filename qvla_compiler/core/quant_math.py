@@ -5,8 +5,16 @@ with w ~= s * q. One scale per output channel (column) or per block of `block` r
 a column. For each group the scale is s = maxabs / qmax / d for the divisor d in the grid that
 minimises sum((w - s * clip(round(w / s)))^2), the MSE clip search of the official QuantVLA code.
 
-Activations: one static scale per tensor from the `percentile` of |x| over the calibration buffer,
-s = p / qmax.
+Activations: one static scale per tensor, s = c / qmax, from a clip c of |x| over the calibration
+buffer: its `percentile` (act_clip "percentile"), or (act_clip "mse") the c with the least expected
+squared error of quantizing x, from the histogram of |x| (bin centres m, counts n):
+
+    E(c) = sum_{m > c} n (m - c)^2 + sum_{m <= c} n min(m^2, (c / qmax)^2 / 12)
+
+(clipped values lose m - c; the rest round with the uniform error of a step c / qmax, or to zero
+when below half a step; where a step spans 4 bins or more, the rounding error of the bin centre
+itself). Heavy tails (the product gelu(g) * u before a down projection) make a
+fixed percentile clip too much or too little; the MSE clip follows the distribution.
 
 Scales are stored in the float type of the tensor they scale (float16 / bfloat16 models keep their
 type, passes/insert_qdq.py): `representable_scale` rounds a scale to that type, never to zero or
@@ -83,6 +91,23 @@ def quantize_weight(w: np.ndarray, bits: int, block: int = 0, divisors=(0.5, 0.7
     return QuantizedWeight(q=q, scale=scale.astype(np.float32), bits=bits, block=block)
 
 
+ACT_CLIPS = ("percentile", "mse")
+_MSE_CANDIDATES = 512
+
+
+def activation_clip(abs_values, clip: str, percentile: float, bits: int) -> float:
+    """The clip c of |x| (module docstring): `abs_values` a StreamingAbsHistogram or an array of |x|."""
+    if clip == "percentile":
+        if isinstance(abs_values, StreamingAbsHistogram):
+            return abs_values.percentile(percentile)
+        return float(np.percentile(abs_values, percentile))
+    hist = abs_values
+    if not isinstance(hist, StreamingAbsHistogram):
+        hist = StreamingAbsHistogram()
+        hist.update(abs_values)
+    return hist.mse_clip(qrange(bits)[1])
+
+
 def activation_scale(abs_percentile: float, bits: int) -> np.float32:
     return np.float32(max(float(abs_percentile), 1e-8) / qrange(bits)[1])
 
@@ -126,6 +151,28 @@ class StreamingAbsHistogram:
                 copy._grow_to(out.range)
                 out.counts += copy.counts
         return out
+
+    def mse_clip(self, qmax: int) -> float:
+        """The clip c minimising E(c) (module docstring) over candidates from the median of |x| to its
+        largest bin's upper edge."""
+        total = int(self.counts.sum())
+        if total == 0:
+            return 0.0
+        width = self.range / self.bins
+        centres = (np.arange(self.bins) + 0.5) * width
+        occupied = np.nonzero(self.counts)[0]
+        top = (occupied[-1] + 1) * width
+        low = max(self.percentile(50.0), width)
+        candidates = np.unique(np.append(np.geomspace(low, top, _MSE_CANDIDATES), top)) if top > low else np.array([top])
+        m, n = centres[occupied][None, :], self.counts[occupied][None, :].astype(np.float64)
+        c = candidates[:, None]
+        step = c / qmax
+        err = np.where(m > c, (m - c) ** 2, np.minimum(m * m, step**2 / 12.0))
+        # Where a step spans several bins, the rounding error at the bin centres is exact enough and
+        # better than the uniform model at coarse grids (A4).
+        exact = (m - step * np.clip(np.round(m / step), 0, qmax)) ** 2
+        err = np.where(step >= 4 * width, exact, err)
+        return float(candidates[int(np.argmin((n * err).sum(axis=1)))])
 
     def percentile(self, p: float) -> float:
         total = int(self.counts.sum())
