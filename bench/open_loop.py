@@ -20,7 +20,8 @@ W4A4 and W4A8 with `--keep-float 4` / `8` (the weights with the worst own-roundi
 Activation clip: each bits with `--act-clip mse` (RTN and GPTQ weights). Error budget: W4A4 with
 `--error-budget 0.08`. Zigzag: W8A8 (head rotation on) at rotation blocks 16 and 32, with and without
 `--rotate-zigzag`. ATM/OHB: the `all` layout (the DiT's q/k/v/o quantized too) and W4A4, each with and without
-`--no-atm --no-ohb`, where the paper's mechanism should matter.
+`--no-atm --no-ohb`, where the paper's mechanism should matter, and with narrower neutral bands
+(`--atm-neutral 0.02 --ohb-neutral 0.01`: the official GR00T code's ATM band).
 With `--only`, the rows run replace the rows of the same name in an existing result file.
 """
 
@@ -69,6 +70,7 @@ def qvla_rows() -> list[tuple[str, list[str]]]:
     for name, flags in (("w4a8 all", ["--layout", "all"]), ("w4a4", ["--bits", "w4a4"])):
         rows.append((f"qvla {name} atm+ohb", flags))
         rows.append((f"qvla {name} no-atm-ohb", [*flags, "--no-atm", "--no-ohb"]))
+        rows.append((f"qvla {name} atm+ohb narrow bands", [*flags, "--atm-neutral", "0.02", "--ohb-neutral", "0.01"]))
     return rows
 
 

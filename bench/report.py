@@ -197,6 +197,16 @@ def targets(summary: dict) -> list[dict]:
         d = None if a is None or fp is None else round(100 * (a - fp), 2)
         add(f"{cfg} average success >= FP32 - {pp:g} pp", d, -pp, d is not None and d >= -pp,
             "measured = difference in percentage points")
+    w4a4 = {n: _avg(f(n)) for n in ("qv-w4a4", "qv-w4a4-gptq", "qv-w4a4-kf8", "qv-w4a4-no-atm-ohb")}
+    w4a4 = {n: a for n, a in w4a4.items() if a is not None}
+    best = max(w4a4, key=w4a4.get) if w4a4 else None
+    d = None if best is None or fp is None else round(100 * (w4a4[best] - fp), 2)
+    add("best qvla W4A4 row average success >= FP32 - 3 pp", d, -3.0, d is not None and d >= -3.0,
+        f"measured = difference in percentage points, row {best}" if best else "")
+    a = _avg(f("qv-w4a8-all"))
+    d = None if a is None or fp is None else round(100 * (a - fp), 2)
+    add("qv-w4a8-all (DiT attention quantized, ATM+OHB) average success >= FP32 - 2 pp", d, -2.0,
+        d is not None and d >= -2.0, "measured = difference in percentage points")
     for bits, ours, others in ((4, "qv-w4a8", ("duquant-w4a8-all", "ort-int4")),
                                (8, "qv-w8a8", ("sq-w8a8-llm", "sq-w8a8", "ort-static-w8a8"))):
         mine = _err(f(ours))

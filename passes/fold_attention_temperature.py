@@ -4,7 +4,7 @@ Quantization upstream of a DiT attention changes the spread of its logits L = Q 
 so the softmax temperature. On the calibration buffer, per head h,
 
     alpha_h = Std(L_teacher,h) / (Std(L_student,h) + 1e-6),  clipped to [0.8, 1.25],
-    alpha_h = 1 where |alpha_h - 1| < 0.05 (neutral band: do not chase noise),
+    alpha_h = 1 where |alpha_h - 1| < 0.05 (neutral band, --atm-neutral: do not chase noise),
 
 with masked logits excluded. Multiplying head h's logits by alpha_h is exactly multiplying the
 q projection's output channels of head h (columns h*d .. (h+1)*d - 1 of W_q, and b_q) by alpha_h,
@@ -101,7 +101,8 @@ class MatchAttentionTemperature(ir.passes.InPlacePass):
         result = ir.passes.PassResult(model, modified=False)
         after = student
         if ctx.config.atm:
-            folds = [HeadScale(ctx.sites.q[k], attention_temperature(ctx.teacher.logit_std[k], student.logit_std[k]),
+            folds = [HeadScale(ctx.sites.q[k], attention_temperature(ctx.teacher.logit_std[k], student.logit_std[k],
+                                                                         neutral=ctx.config.atm_neutral),
                                ctx.sites.q_channels.get(k)) for k in ctx.sites.q]
             fold_pass = FoldAttentionTemperaturePass(folds)
             result = fold_pass(model)

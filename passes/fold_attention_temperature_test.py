@@ -122,3 +122,10 @@ def test_fused_forms_without_an_expansion_are_skipped_with_the_reason():
     layer = LinearLayer(node, node.inputs[1], None, False, None, None, "q", "action", None, "q_proj", 16, 16)
     sites = find_sites([layer])
     assert not sites.q and sites.skipped == {"q_proj": "GroupQueryAttention with a KV cache (past_key/past_value) is not expanded"}
+
+
+def test_the_neutral_band_is_the_configured_one():
+    drift = np.array([1.03, 0.97, 1.01])
+    assert attention_temperature(np.ones(3), drift).tolist() == [1.0, 1.0, 1.0]  # METHOD.md's 0.05
+    assert np.allclose(attention_temperature(np.ones(3), drift, neutral=0.02), [1 / 1.03, 1 / 0.97, 1.0])
+

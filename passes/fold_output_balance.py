@@ -71,7 +71,8 @@ class BalanceOutputHeads(ir.passes.InPlacePass):
         ctx = self.context
         if not ctx.config.ohb or ctx.student is None:
             return ir.passes.PassResult(model, modified=False)
-        gains = [LayerGain(ctx.sites.o[k], output_balance(ctx.teacher.output_rms[k], ctx.student.output_rms[k]))
+        gains = [LayerGain(ctx.sites.o[k], output_balance(ctx.teacher.output_rms[k], ctx.student.output_rms[k],
+                                                                neutral=ctx.config.ohb_neutral))
                  for k in ctx.sites.o]
         ctx.calibration["ohb"] = {g.o.name: g.beta for g in gains}
         fold_pass = FoldOutputBalancePass(gains)

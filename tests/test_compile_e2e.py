@@ -245,3 +245,15 @@ def test_keep_float_keeps_the_weights_with_the_worst_own_error(gr00t_dynamo_onnx
         len(k["linears"]) for k in kept)
     with pytest.raises(Exception, match="keep_float must be >= 0"):
         QuantConfig(keep_float=-1)
+
+
+def test_atm_and_ohb_neutral_bands_are_the_configured_ones(gr00t_dynamo_onnx):
+    from qvla_compiler.core.errors import QvlaInputError
+
+    buf = _buffer(gr00t_dynamo_onnx, 8)
+    reports = {band: compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(
+        bits="w4a4", layout="all", target="qdq", atm_neutral=band, ohb_neutral=band)).report for band in (0.0, 0.3)}
+    moved = lambda r: sum(a != 1.0 for v in r["atm"].values() for a in v) + sum(b != 1.0 for b in r["ohb"].values())  # noqa: E731
+    assert moved(reports[0.3]) == 0 < moved(reports[0.0])
+    with pytest.raises(QvlaInputError, match="atm_neutral must be in"):
+        QuantConfig(atm_neutral=0.5)

@@ -97,6 +97,10 @@ class QuantConfig:
                                    "linear around it)")
     atm: bool = option(True, "attention temperature matching on the action head's heads")
     ohb: bool = option(True, "output head balancing on the action head's O projections")
+    # METHOD.md's bands; the official GR00T code used 0.02 for ATM. A drift inside the band is left
+    # alone (not chased as noise); a systematic one smaller than it is then never corrected.
+    atm_neutral: float = option(0.05, "ATM: alphas within this of 1 stay 1 (neutral band)", metavar="BAND")
+    ohb_neutral: float = option(0.03, "OHB: betas with |log beta| below this stay 1 (neutral band)", metavar="BAND")
     keep_float: int = option(0, "keep the N weights whose own rounding error is largest float (ranked by a first "
                              "compile with --layer-error: lowest SQNR over their step copies)", metavar="N")
     error_budget: float = option(0.0, "keep float the fewest most sensitive weights (ranked as --keep-float) for which "
@@ -142,6 +146,9 @@ class QuantConfig:
             raise QvlaInputError(f"cpu must be one of {', '.join(CPUS)}, got {self.cpu!r}")
         if self.keep_float < 0:
             raise QvlaInputError(f"keep_float must be >= 0, got {self.keep_float}")
+        for name in ("atm_neutral", "ohb_neutral"):
+            if not 0.0 <= getattr(self, name) < 0.5:
+                raise QvlaInputError(f"{name} must be in [0, 0.5), got {getattr(self, name)}")
         if self.error_budget < 0:
             raise QvlaInputError(f"error_budget must be >= 0, got {self.error_budget}")
         if self.error_budget and self.keep_float:

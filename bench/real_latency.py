@@ -1,0 +1,254 @@
+"""Latency and memory at real size: LeRobot's full denoise graphs, qvla against ONNX Runtime's tools.
+
+    python bench/real_latency.py [--workdir /tmp/qvla-real-graphs] [--graphs pi05-full-denoise,...]
+                                 [--threads 1 2] [--rounds 20] [--out bench/results/real_latency]
+
+Inputs: the float graphs and 8-sample calibration buffers `python -m bench.real_graphs --full`
+leaves in --workdir (random weights: speed and memory do not depend on them). For each graph:
+- variants, built in WORKDIR/real_latency/: qvla W4A8 / W8A8 / W4A4 (`qvla-compile`, the default
+  layout and target), ORT `quantize_static` W8A8 QDQ (MinMax on the same buffer, per-channel,
+  every MatMul, after `quant_pre_process`) and ORT `MatMulNBitsQuantizer` int4 (symmetric,
+  accuracy level 4, blocks 32 and 128, after `quant_pre_process`, which makes the weights reached
+  through a Transpose constant so the quantizer sees them); past 2 GB the baselines write external
+  data. What each quantized: the weights in the file on an integer kernel in ORT's optimized graph
+  (bench/baselines.py `ort_kernel_census`), of the float graph's linears with a constant weight;
+- latency: every variant's session called in turn on the same calibration sample, ORT's thread
+  spinning off (runtime/latency.py), `--rounds` rounds after warm-up, at each `--threads`; the
+  median's ratio to FP32 from the same run;
+- memory: each variant in a fresh process (bench/memory.py): file bytes, session RSS, one call's growth;
+- where the time goes: ORT's profiler at 1 thread, kernel time per call by category
+  (`CATEGORIES`), for FP32 and qvla W4A8;
+- the CPU's int8 features (VNNI, AMX-INT8), which decide the integer kernels' speed.
+When the variants' files would not fit in memory at once (file bytes x 1.5 above MemAvailable),
+each is timed against FP32 alone and the result says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+if not __package__:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+REPO = Path(__file__).resolve().parents[1]
+GRAPHS = ("pi05-full-denoise", "pi0-full-denoise", "smolvla-full-denoise", "groot-full-denoise")
+QVLA = {"qvla-w4a8": ["--bits", "w4a8"], "qvla-w8a8": ["--bits", "w8a8"], "qvla-w4a4": ["--bits", "w4a4"]}
+CATEGORIES = {
+    "integer linears": {"MatMulIntegerToFloat", "MatMulNBits", "QLinearMatMul", "MatMulInteger", "DynamicQuantizeLinear",
+                        "QuantizeLinear", "DequantizeLinear", "DynamicQuantizeMatMul", "QGemm"},
+    "float linears": {"MatMul", "Gemm"},
+    "attention core": {"FusedMatMul", "Softmax", "Attention", "MultiHeadAttention", "GroupQueryAttention"},
+    "norms": {"LayerNormalization", "SimplifiedLayerNormalization", "SkipSimplifiedLayerNormalization",
+              "SkipLayerNormalization", "RMSNormalization", "ReduceMean", "Pow", "Sqrt", "Reciprocal"},
+    "shaping": {"Transpose", "Reshape", "Expand", "Concat", "Slice", "Gather", "Unsqueeze", "Squeeze", "Split",
+                "Shape", "Tile", "Where", "ScatterND", "GatherND"},
+}
+_BIG = 2**31 - 2**26  # protobuf's 2 GB limit, with room for the graph itself
+
+
+def log(msg: str) -> None:
+    print(f"[real-latency {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def file_bytes(path: Path) -> int:
+    return path.stat().st_size + sum(p.stat().st_size for p in path.parent.glob(path.name + ".data"))
+
+
+def _pre_process(fp32: Path, work: Path) -> Path:
+    from onnxruntime.quantization import quant_pre_process
+
+    pre = work / f"{fp32.stem}.pre.onnx"
+    if not pre.exists():
+        big = file_bytes(fp32) > _BIG
+        quant_pre_process(str(fp32), str(pre), save_as_external_data=big, all_tensors_to_one_file=True,
+                          external_data_location=f"{pre.name}.data" if big else None)
+    return pre
+
+
+def build_variants(fp32: Path, calib: Path, work: Path) -> dict[str, dict]:
+    """{name: {path, command or settings, build_seconds}}; existing files are reused."""
+    import onnx
+
+    from bench.baselines import BufferReader
+
+    work.mkdir(parents=True, exist_ok=True)
+    out: dict[str, dict] = {"fp32": {"path": fp32}}
+    for name, flags in QVLA.items():
+        path = work / f"{fp32.stem}.{name}.onnx"
+        cmd = ["qvla-compile", str(fp32), "--calib", str(calib), "-o", str(path), *flags]
+        start = time.perf_counter()
+        if not path.exists():
+            log(shlex.join(cmd))
+            subprocess.run(cmd, check=True, capture_output=True, text=True)
+        out[name] = {"path": path, "command": shlex.join(cmd), "build_seconds": round(time.perf_counter() - start, 1)}
+    pre = None
+    path = work / f"{fp32.stem}.ort-static-w8a8.onnx"
+    start = time.perf_counter()
+    if not path.exists():
+        from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+        log(f"ORT quantize_static on {fp32.name}")
+        pre = _pre_process(fp32, work)
+        names = [i.name for i in onnx.load(str(pre), load_external_data=False).graph.input]
+        quantize_static(str(pre), str(path), BufferReader(calib, names), quant_format=QuantFormat.QDQ, per_channel=True,
+                        op_types_to_quantize=["MatMul"], activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
+                        calibrate_method=CalibrationMethod.MinMax, use_external_data_format=file_bytes(pre) > _BIG)
+    out["ort-static-w8a8"] = {"path": path, "settings": "quant_pre_process; quantize_static QDQ per-channel QInt8/QInt8 "
+                              "MinMax, MatMul", "build_seconds": round(time.perf_counter() - start, 1)}
+    for block in (32, 128):
+        path = work / f"{fp32.stem}.ort-int4-b{block}.onnx"
+        start = time.perf_counter()
+        if not path.exists():
+            from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
+
+            log(f"ORT MatMulNBits block {block} on {fp32.name}")
+            pre = pre or _pre_process(fp32, work)
+            q = MatMulNBitsQuantizer(onnx.load(str(pre)), bits=4, block_size=block, is_symmetric=True,
+                                     accuracy_level=4, op_types_to_quantize=("MatMul",))
+            q.process()
+            q.model.save_model_to_file(str(path), use_external_data_format=file_bytes(pre) > _BIG)
+        out[f"ort-int4-b{block}"] = {"path": path, "settings": f"quant_pre_process; MatMulNBitsQuantizer int4 symmetric "
+                                     f"block {block} accuracy_level 4", "build_seconds": round(time.perf_counter() - start, 1)}
+    return out
+
+
+def float_linears(path: Path) -> int:
+    """MatMul/Gemm nodes of the float graph whose weight is an initializer (directly or via a Transpose)."""
+    import onnx
+
+    g = onnx.load(str(path), load_external_data=False).graph
+    inits = {i.name for i in g.initializer}
+    transposed = {n.output[0] for n in g.node if n.op_type == "Transpose" and n.input[0] in inits}
+    return sum(1 for n in g.node if n.op_type in ("MatMul", "Gemm") and len(n.input) > 1
+               and (n.input[1] in inits or n.input[1] in transposed))
+
+
+def profile_split(path: Path, feed: dict, reps: int) -> dict:
+    from bench.stage_latency import profile_ops
+
+    prof = profile_ops(path, feed, reps)
+    split = dict.fromkeys([*CATEGORIES, "elementwise and other"], 0.0)
+    for op, us in prof["by_op_us"].items():
+        cat = next((c for c, ops in CATEGORIES.items() if op in ops), "elementwise and other")
+        split[cat] += us / 1e3
+    return {"ms_per_call": round(prof["us_per_call"] / 1e3, 2), "split_ms": {k: round(v, 2) for k, v in split.items()},
+            "top_ops_ms": {k: round(v / 1e3, 2) for k, v in list(prof["by_op_us"].items())[:8]}}
+
+
+def session_memory(path: Path, calib: Path) -> dict:
+    done = subprocess.run([sys.executable, str(REPO / "bench" / "memory.py"), str(path), "--child", "--feeds", str(calib)],
+                          check=True, capture_output=True, text=True)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _mem_available() -> int:
+    for line in open("/proc/meminfo"):
+        if line.startswith("MemAvailable:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], rounds: int) -> dict:
+    from bench.baselines import ort_kernel_census
+    from qvla_compiler.runtime.latency import interleaved_latency
+
+    variants = build_variants(fp32, calib, work)
+    with np.load(calib) as data:
+        feed = {k: data[k][:1] for k in data.files}
+    rows = {}
+    for name, v in variants.items():
+        census = ort_kernel_census(v["path"]) if name != "fp32" else None
+        rows[name] = {k: (str(x) if isinstance(x, Path) else x) for k, x in v.items()}
+        rows[name].update(file_mb=round(file_bytes(v["path"]) / 2**20, 1), census=census)
+        log(f"memory of {name}")
+        rows[name]["memory"] = session_memory(v["path"], calib)
+    together = 1.5 * sum(file_bytes(v["path"]) for v in variants.values()) < _mem_available()
+    timing = {}
+    for t in threads:
+        log(f"timing at {t} thread(s), {'all variants together' if together else 'each against FP32'}")
+        if together:
+            timing[t] = interleaved_latency({n: v["path"] for n, v in variants.items()}, feed, t, rounds)
+        else:
+            timing[t] = {"fp32": None}
+            for name, v in variants.items():
+                if name != "fp32":
+                    pair = interleaved_latency({"fp32": fp32, name: v["path"]}, feed, t, rounds)
+                    timing[t][name], timing[t]["fp32"] = pair[name], pair["fp32"]
+    profiles = {n: profile_split(variants[n]["path"], feed, max(3, rounds // 4)) for n in ("fp32", "qvla-w4a8")}
+    return {"float_linears": float_linears(fp32), "variants": rows, "latency": timing, "timed_together": together,
+            "profile_1t": profiles, "feed": "the first calibration sample"}
+
+
+def render(result: dict) -> str:
+    from qvla_compiler.runtime.latency import describe_cpu
+
+    threads = result["threads"]
+    lines = ["# Latency and memory at real size (ONNX Runtime CPU, random weights)", "",
+             f"Command: `{result['command']}`; CPU {describe_cpu(result['cpu'])}; onnxruntime {result['onnxruntime']}. "
+             "Latency: median of the interleaved calls, ratio to FP32 in the same run (ms in brackets). "
+             "Session MB: resident memory a fresh process gains creating the session. Quantized: weights on an "
+             "integer kernel in ORT's optimized graph / linears of the float graph with a constant weight.", ""]
+    for graph, g in result["graphs"].items():
+        lines += [f"## {graph}", "", "| variant | " + " | ".join(f"latency {t}T" for t in threads)
+                  + " | file MB | session MB | quantized |", "|---" * (len(threads) + 4) + "|"]
+        for name, row in g["variants"].items():
+            lat = []
+            for t in threads:
+                x = g["latency"][str(t)].get(name)
+                lat.append("-" if x is None else f"{x.get('ratio', 1.0):.3g} ({x['median_ms']:.0f} ms)")
+            q = "-" if row["census"] is None else f"{row['census']['weights_on_integer_kernel']}/{g['float_linears']}"
+            lines.append(f"| {name} | " + " | ".join(lat) + f" | {row['file_mb']} | {row['memory']['session_mb']} | {q} |")
+        lines += ["", "Kernel time per call at 1 thread, ms (ORT profiler): "
+                  + "; ".join(f"**{n}** {p['ms_per_call']}: " + ", ".join(f"{k} {v}" for k, v in p["split_ms"].items())
+                              for n, p in g["profile_1t"].items()), ""]
+        if not g["timed_together"]:
+            lines += ["Timed each variant against FP32 alone (all of them would not fit in memory at once).", ""]
+    for graph in result.get("skipped", []):
+        lines += [f"- {graph}: skipped ({result['skipped'][graph]})"]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    import onnxruntime
+
+    from qvla_compiler.runtime.latency import cpu_int8_features
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "qvla-real-graphs")
+    p.add_argument("--graphs", default=",".join(GRAPHS))
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--rounds", type=int, default=20)
+    p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "real_latency")
+    args = p.parse_args(argv)
+    result = {"command": shlex.join(["python", "bench/real_latency.py", *(argv if argv is not None else sys.argv[1:])]),
+              "cpu": cpu_int8_features(), "onnxruntime": onnxruntime.__version__, "threads": args.threads,
+              "rounds": args.rounds, "graphs": {}, "skipped": {}}
+    for graph in args.graphs.split(","):
+        fp32, calib = args.workdir / f"{graph}.onnx", args.workdir / f"{graph}.calib.npz"
+        if not fp32.exists() or not calib.exists():
+            result["skipped"][graph] = f"{fp32} not found: run python -m bench.real_graphs --full first"
+            log(result["skipped"][graph])
+            continue
+        g = measure_graph(fp32, calib, args.workdir / "real_latency", args.threads, args.rounds)
+        result["graphs"][graph] = json.loads(json.dumps(g, default=str))
+        args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")  # after each graph: resumable
+        args.out.with_suffix(".md").write_text(render(result))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+    args.out.with_suffix(".md").write_text(render(result))
+    log(f"wrote {args.out.with_suffix('.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
