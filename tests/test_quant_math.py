@@ -56,6 +56,7 @@ def test_reduced_range_weights_stay_within_7_bits():
     assert QuantConfig(bits="w8a8", reduce_range=True).weight_qmax == 63
     assert QuantConfig(bits="w8a8", reduce_range=False).weight_qmax is None
     assert QuantConfig(bits="w4a8", reduce_range=True).weight_qmax is None  # 7 * 255 * 2 fits int16
+    assert QuantConfig(bits="w8a16").weight_qmax is None  # weight-only computes in float: nothing saturates
     # the qdq form too: ORT's default level and OpenVINO run it on the same saturating U8S8 GEMMs
     assert QuantConfig(bits="w8a8", target="qdq").weight_qmax == 63
     assert QuantConfig(bits="w8a8", target="qdq", cpu="vnni").weight_qmax is None

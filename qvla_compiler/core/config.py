@@ -158,9 +158,12 @@ class QuantConfig:
 
     @property
     def weight_qmax(self) -> int | None:
-        """The weight grid's limit when narrower than the bits' own (None: the full range)."""
+        """The weight grid's limit when narrower than the bits' own (None: the full range). Only
+        W8A8 meets the saturating U8S8 GEMM: weight-only W8A16 computes in float (MatMulNBits at
+        accuracy level 0, or DequantizeLinear + MatMul), so 7 bits would only double its rounding
+        error (LeRobot's pi0 denoise graph: output error 0.033 vs 0.014 on the full grid)."""
         reduce = self.cpu in _SATURATING_CPUS if self.reduce_range is None else self.reduce_range
-        return 63 if reduce and self.weight_bits == 8 else None
+        return 63 if reduce and self.weight_bits == 8 and self.act_bits == 8 else None
 
     @property
     def rotate_heads(self) -> bool:
