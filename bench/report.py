@@ -326,6 +326,33 @@ def _deployment(summary: dict) -> list[str]:
     return L + [_deployment_row(c, fp32_bytes) for c in summary["configs"]]
 
 
+README_TABLE_HEADER = ("| config | spatial | object | goal | long | avg % | action err mean / p95 | quant. weights x FP32 "
+                       "| model x FP32 | latency x FP32 (1T / 2T) | census |")
+
+
+def readme_table(summary: dict) -> list[str]:
+    """README's benchmark table, from summary.json (tests/test_bench.py keeps the README equal to it)."""
+    L = [README_TABLE_HEADER, "|---" * 11 + "|"]
+    fp32_bytes = next(((c["compile"] or {}).get("bytes", {}).get("model_bytes") for c in summary["configs"]
+                       if c["name"] == "fp32"), None)
+    for c in summary["configs"]:
+        suites = [f"{v['successes']}/{v['episodes']}" if v else "-" for v in (c["suites"].get(s) for s in summary["suites"])]
+        p = c.get("pooled") or {}
+        err = p.get("per_step_error") or {}
+        comp = c["compile"] or {}
+        by = comp.get("bytes") or {}
+        parts = "-" if not by.get("quantized_parts_bytes") else f"{by['quantized_parts_vs_fp32']:.3f}"
+        model = "-" if c["kind"] == "fp32" or not by.get("model_bytes") or not fp32_bytes else \
+            f"{by['model_bytes'] / fp32_bytes:.3f}"
+        lat = " / ".join("-" if not c["latency"].get(t) else f"{c['latency'][t]['ratio_to_fp32']:.2f}" for t in ("1", "2"))
+        census = _deployment_row(c, fp32_bytes).rsplit("|", 2)[1].strip()
+        avg = p.get("average_success_rate")
+        L.append(f"| {c['name']} | " + " | ".join(suites) + f" | {'-' if avg is None else f'{100 * avg:.1f}'} | "
+                 + ("-" if err.get("mean") is None else f"{err['mean']:.4f} / {err['p95']:.3f}")
+                 + f" | {parts} | {model} | {lat} | {census} |")
+    return L
+
+
 def _targets(summary: dict) -> list[str]:
     L = ["", "## Targets", "", "| target | measured | met |", "|---|---|---|"]
     for t in summary["targets"]:

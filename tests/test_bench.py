@@ -373,3 +373,10 @@ def test_resume_redoes_a_step_whose_artifact_is_not_the_recorded_file(tmp_path):
     model.write_bytes(b"another exporter's bytes")
     assert done(True, result, key, [(model, "model_sha256")]) is None
     assert done(True, result, key, [model]) is not None  # presence alone cannot tell
+
+
+def test_readme_benchmark_table_is_the_committed_results(report_module):
+    """README's table is `bench/report.py`'s readme_table of the committed summary.json, row for row."""
+    summary = json.loads((REPO / "bench" / "results" / "summary.json").read_text())
+    table = "\n".join(report_module.readme_table(summary))
+    assert table in (REPO / "README.md").read_text()
