@@ -39,7 +39,7 @@ class CalibrateActivations(ir.passes.InPlacePass):
         selected = ctx.selected
         hists = {l.input.name: StreamingAbsHistogram() for l in selected} if config.act_bits else {}
         if config.weights == "gptq":
-            ctx.hessians = {l.input.name: HessianAccumulator() for l in selected}
+            ctx.hessians = {l.input.name: HessianAccumulator() for l in ctx.weight_quantized}
         probes = list(dict.fromkeys([*hists, *ctx.hessians]))
 
         def observe(values):

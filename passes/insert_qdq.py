@@ -145,32 +145,37 @@ class QuantizeLinears(ir.passes.InPlacePass):
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         ctx, config = self.context, self.context.config
-        types = {l.node.name: linear_float_type(l.node) for l in ctx.selected}
+        rest = {id(l) for l in ctx.weight_only}
+        layers = ctx.weight_quantized
+        types = {l.node.name: linear_float_type(l.node) for l in layers}
         self._check_opset(model, set(types.values()))
         quantized: dict[str, QuantizedWeight] = {}
         plans = []
-        for layer in ctx.selected:
-            key = layer.weight_key
+        for layer in layers:
+            key, weight_only = layer.weight_key, id(layer) in rest
             if key not in quantized:
                 w = layer.weight.const_value.numpy().astype(np.float32)
                 w = w.T if layer.transposed else w
                 if config.layer_error:
                     ctx.float_weights[key] = w
-                grid = dict(bits=config.weight_bits, block=config.weight_block, divisors=config.clip_divisors,
-                            qmax=config.weight_qmax, scale_dtype=np_dtype(types[layer.node.name]))
+                # the weight-only rest computes in float: no U8S8 GEMM, so the full grid
+                grid = dict(bits=config.rest_weight_bits if weight_only else config.weight_bits, block=config.weight_block,
+                            divisors=config.clip_divisors, qmax=None if weight_only else config.weight_qmax,
+                            scale_dtype=np_dtype(types[layer.node.name]))
                 if config.weights == "gptq":
                     quantized[key] = gptq_quantize(w, self._hessian(key), damp=config.gptq_damp,
                                                    act_order=config.act_order, **grid)
                 else:
                     quantized[key] = quantize_weight(w, **grid)
-            plans.append(LinearQuantPlan(layer, quantized[key], ctx.act_scales.get(layer.node.name), config.act_bits))
+            plans.append(LinearQuantPlan(layer, quantized[key], None if weight_only else ctx.act_scales.get(layer.node.name),
+                                         None if weight_only else config.act_bits))
         ctx.calibration["dtype"] = dtype_report(model, types, ctx.opset_converted_from)
         return InsertQdqPass(plans)(model)
 
     def _hessian(self, weight_key: str) -> np.ndarray:
         """X^T X of every input the weight multiplies: each distinct tensor once (q/k/v may share
         one), the unrolled steps that share the weight summed."""
-        readers = [l for l in self.context.selected if l.weight_key == weight_key]
+        readers = [l for l in self.context.weight_quantized if l.weight_key == weight_key]
         names = dict.fromkeys(l.input.name for l in readers)
         return sum(self.context.hessians[n].h for n in names)
 

@@ -122,9 +122,15 @@ class LowerToOrtCpuPass(ir.passes.InPlacePass):
         renamed: dict[str, str] = {}  # graph outputs now written by a boundary Cast: their float32 value inside
         if bfloat16:  # no bfloat16 arithmetic on ORT's CPU provider: float32 inside, bfloat16 interface
             self.kernel_casts += float32_behind_casts(model, ir.DataType.BFLOAT16, renamed)
-        matches = [m for m in map(match_qdq_linear, list(graph)) if m is not None]
         shared: dict = {}
-        for m in matches:
+        lowered = 0
+        for node in list(graph):
+            # Matched when reached, not up front: a linear reading an earlier one's output directly
+            # (weight-only, no QuantizeLinear between) must see that output's replacement.
+            m = match_qdq_linear(node) if node.graph is graph else None
+            if m is None:
+                continue
+            lowered += 1
             reason = check(m)
             if reason:
                 self.skipped[m.matmul.name] = reason
@@ -165,7 +171,7 @@ class LowerToOrtCpuPass(ir.passes.InPlacePass):
             entry["kernel_casts"] = self.kernel_casts
             if bfloat16:
                 entry["compute"] = "float32"
-        return ir.passes.PassResult(model, modified=bool(matches) or bfloat16)
+        return ir.passes.PassResult(model, modified=bool(lowered) or bfloat16)
 
 
 def check(m: QdqLinear) -> str | None:

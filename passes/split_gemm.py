@@ -58,7 +58,7 @@ class SplitGemm(ir.passes.InPlacePass):
         self.context = context
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        gemms = [l for l in self.context.selected if l.node.op_type == "Gemm"]
+        gemms = [l for l in self.context.weight_quantized if l.node.op_type == "Gemm"]
         for layer in gemms:
             self.context.replace_layer(layer, split_gemm(model.graph, layer))
         return ir.passes.PassResult(model, modified=bool(gemms))

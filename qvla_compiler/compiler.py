@@ -133,29 +133,30 @@ def _needs_opset_21(model: ir.Model, config: QuantConfig) -> bool:
     of QuantizeLinear/DequantizeLinear from 19 (21 then: one version for every form). Both targets
     pass through the QDQ form, which ORT runs for the ATM/OHB student statistics before lowering."""
     low_precision = bool(graph_float_types(model) - {ir.DataType.FLOAT})
-    return (config.weight_bits == 4 or config.act_bits == 4 or config.weight_block > 0
+    return (config.weight_bits == 4 or config.act_bits == 4 or config.weight_block > 0 or config.rest_weight_bits == 4
             or (low_precision and opset_version(model) < 19))
 
 
 def _report(model: ir.Model, ctx: CompileContext) -> dict:
     config = ctx.config
-    chosen = {id(l) for l in ctx.selected}
+    chosen, rest = {id(l) for l in ctx.selected}, {id(l) for l in ctx.weight_only}
     kernels = kernels_in_ort(model, census_names(model, ctx.layers, ctx.outputs))
     entries = []
     for l in ctx.layers:
-        q = id(l) in chosen
+        q, weight_only = id(l) in chosen, id(l) in rest
         kernel = kernels[l.node.name]
         entries.append({
             "name": l.name, "node": l.node.name, "weight": l.weight_key, "role": l.role, "region": l.region, "step": l.step,
             "in_features": l.in_features, "out_features": l.out_features,
-            "quantized": q, "bits": config.bits if q else None,
-            "weight_block": config.weight_block if q else None,
+            "quantized": q, "bits": config.bits if q else f"w{config.rest_weight_bits}a16" if weight_only else None,
+            "weight_only": weight_only, "weight_block": config.weight_block if q or weight_only else None,
             "act_scale": ctx.act_scales.get(l.node.name) if q else None,
             "kernel": kernel, "on_integer_kernel": kernel in INTEGER_KERNELS,
             **({"not_lowered": ctx.not_lowered[l.node.name]} if l.node.name in ctx.not_lowered else {}),
             **(ctx.layer_error.get(l.node.name, {}) if q else {}),
         })
     sel = [e for e in entries if e["quantized"]]
+    rest_entries = [e for e in entries if e["weight_only"]]
     roles = defaultdict(int)
     for e in entries:
         roles[f"{e['region']}/{e['role']}"] += 1
@@ -168,6 +169,9 @@ def _report(model: ir.Model, ctx: CompileContext) -> dict:
             "linears": len(entries),
             "selected": len(sel),
             "on_integer_kernel": sum(e["on_integer_kernel"] for e in sel),
-            "float_on_integer_kernel": sum(e["on_integer_kernel"] for e in entries if not e["quantized"]),
+            "weight_only": len(rest_entries),
+            "weight_only_on_integer_kernel": sum(e["on_integer_kernel"] for e in rest_entries),
+            "float_on_integer_kernel": sum(e["on_integer_kernel"] for e in entries
+                                           if not e["quantized"] and not e["weight_only"]),
         },
     }

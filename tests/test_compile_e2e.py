@@ -257,3 +257,37 @@ def test_atm_and_ohb_neutral_bands_are_the_configured_ones(gr00t_dynamo_onnx):
     assert moved(reports[0.3]) == 0 < moved(reports[0.0])
     with pytest.raises(QvlaInputError, match="atm_neutral must be in"):
         QuantConfig(atm_neutral=0.5)
+
+
+@pytest.mark.parametrize("rest", ["w8", "w4"])
+def test_rest_weights_quantize_the_float_remainder_weight_only(gr00t_dynamo_onnx, rest):
+    """--rest-weights: every linear the layout leaves float (K >= 16) gets integer weights and
+    keeps float activations: MatMulNBits in ORT's graph, no QuantizeLinear on its input; the
+    layout's linears are as without it, and the output stays near the float model's."""
+    buf = _buffer(gr00t_dynamo_onnx, 8)
+    plain = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig())
+    result = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(rest_weights=rest))
+    onnx.checker.check_model(ir.serde.serialize_model(result.model))
+    layers = result.report["layers"]
+    rest_layers = [l for l in layers if l["weight_only"]]
+    expected = [l for l in plain.report["layers"] if not l["quantized"] and l["in_features"] >= 16]
+    assert [l["name"] for l in rest_layers] == [l["name"] for l in expected] and rest_layers
+    assert {(l["region"], l["role"]) for l in rest_layers} >= {("action", r) for r in "qkvo"}
+    assert all(l["bits"] == f"{rest}a16" and l["kernel"] == "MatMulNBits" for l in rest_layers)
+    census = result.report["census"]
+    assert census["weight_only"] == census["weight_only_on_integer_kernel"] == len(rest_layers)
+    assert census["selected"] == census["on_integer_kernel"] == plain.report["census"]["selected"]
+    nbits = [n for n in result.model.graph if n.op_type == "MatMulNBits"]
+    assert len(nbits) == len(rest_layers)  # the layout's W4A8 linears are MatMulIntegerToFloat
+    assert all(n.attributes["accuracy_level"].as_int() == 0 for n in nbits)  # float activations: computed in float
+    feeds = tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=4, seed=9)
+    ref = run_ort(load_model(gr00t_dynamo_onnx), feeds)[0]
+    err = {name: _rel(run_ort(r.model, feeds)[0], ref) for name, r in (("plain", plain), ("rest", result))}
+    assert err["rest"] < err["plain"] + (0.01 if rest == "w8" else 0.1), err
+
+
+def test_rest_weights_leave_kept_float_weights_float(gr00t_dynamo_onnx):
+    buf = _buffer(gr00t_dynamo_onnx, 8)
+    result = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(rest_weights="w8", keep_float=1))
+    kept = result.report["kept_float"][0]["weight"]
+    assert all(not l["quantized"] and not l["weight_only"] for l in result.report["layers"] if l["weight"] == kept)

@@ -67,6 +67,23 @@ class CompileContext:
         kept = set(self.config.kept_float)
         return [l for l in self.layers if self.config.selects(l.region, l.role) and l.weight_key not in kept]
 
+    @property
+    def weight_only(self) -> list[LinearLayer]:
+        """The linears --rest-weights quantizes weight-only, in graph order: every linear the layout
+        leaves float, less the weights kept float on purpose (--keep-float, --error-budget), those a
+        selected linear shares, and those with K < 16 (below MatMulNBits' smallest block)."""
+        if self.config.rest_weight_bits is None:
+            return []
+        selected = self.selected
+        chosen, shared = {id(l) for l in selected}, {l.weight_key for l in selected}
+        kept = set(self.config.kept_float)
+        return [l for l in self.layers if id(l) not in chosen and l.weight_key not in shared | kept and l.in_features >= 16]
+
+    @property
+    def weight_quantized(self) -> list[LinearLayer]:
+        """Every linear whose weight is quantized: the selection, then the weight-only rest."""
+        return [*self.selected, *self.weight_only]
+
     def replace_layer(self, old: LinearLayer, new: LinearLayer) -> None:
         """A rewrite that rebuilt a linear's nodes (Gemm -> MatMul + Add) records the new ones."""
         self.layers = [new if l is old else l for l in self.layers]
