@@ -419,7 +419,43 @@ def _commands(summary: dict) -> list[str]:
     return L + ["", "Plots: success.png, latency.png, atm_ohb.png, logit_std.png (bench/plots.py)."]
 
 
-SECTIONS = (_header, _closed_loop, _deployment, _targets, _breakdown, _scale, _commands)
+def attention_drift(compile_entry: dict) -> dict | None:
+    """From a compile result's ATM statistics: the student's attention-logit std relative to the
+    teacher's, per head (s/t - 1), before and after ATM, and how many alphas / betas left the
+    neutral band."""
+    ls = (compile_entry or {}).get("logit_std") or {}
+    if not ls:
+        return None
+    t = np.concatenate([v["teacher"] for v in ls.values()])
+    before = np.concatenate([v["student"] for v in ls.values()]) / t - 1
+    after = np.concatenate([v.get("student_atm", v["student"]) for v in ls.values()]) / t - 1
+    alphas = [a for v in (compile_entry.get("atm") or {}).values() for a in v]
+    betas = list((compile_entry.get("ohb") or {}).values())
+    return {"mean_before": float(before.mean()), "abs_before": float(np.abs(before).mean()),
+            "max_before": float(np.abs(before).max()), "mean_after": float(after.mean()),
+            "abs_after": float(np.abs(after).mean()), "alphas_moved": sum(a != 1.0 for a in alphas), "alphas": len(alphas),
+            "betas_moved": sum(b != 1.0 for b in betas), "betas": len(betas)}
+
+
+def _attention(summary: dict) -> list[str]:
+    rows = [(c, attention_drift(c.get("compile"))) for c in summary["configs"] if c["kind"] == "qvla"]
+    rows = [(c, d) for c, d in rows if d is not None]
+    if not rows:
+        return []
+    L = ["", "## ATM/OHB: how far the action head's attention drifts", "",
+         "Per head, the student's attention-logit std over the teacher's, minus 1 (negative: flatter attention), on "
+         "the calibration buffer, before and after ATM folds its alphas (compile report `logit_std`); alphas/betas "
+         "moved = outside the neutral band (`--atm-neutral`, `--ohb-neutral`).", "",
+         "| config | drift mean | mean abs | max abs | after ATM: mean | mean abs | alphas moved | betas moved |",
+         "|---|---|---|---|---|---|---|---|"]
+    for c, d in rows:
+        L.append(f"| {c['name']} | {d['mean_before']:+.3f} | {d['abs_before']:.3f} | {d['max_before']:.3f} | "
+                 f"{d['mean_after']:+.3f} | {d['abs_after']:.3f} | {d['alphas_moved']}/{d['alphas']} | "
+                 f"{d['betas_moved']}/{d['betas']} |")
+    return L
+
+
+SECTIONS = (_header, _closed_loop, _deployment, _targets, _attention, _breakdown, _scale, _commands)
 
 
 def markdown(summary: dict) -> str:

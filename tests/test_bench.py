@@ -380,3 +380,13 @@ def test_readme_benchmark_table_is_the_committed_results(report_module):
     summary = json.loads((REPO / "bench" / "results" / "summary.json").read_text())
     table = "\n".join(report_module.readme_table(summary))
     assert table in (REPO / "README.md").read_text()
+
+
+def test_attention_drift_reads_the_compile_reports_logit_std(report_module):
+    entry = {"logit_std": {"q0": {"teacher": [2.0, 1.0], "student": [1.9, 1.1], "student_atm": [2.0, 1.05]}},
+             "atm": {"q0": [1.0526, 1.0]}, "ohb": {"o0": 1.0, "o1": 0.97}}
+    d = report_module.attention_drift(entry)
+    assert d["mean_before"] == pytest.approx(0.025) and d["abs_before"] == pytest.approx(0.075)
+    assert d["max_before"] == pytest.approx(0.1) and d["abs_after"] == pytest.approx(0.025)
+    assert (d["alphas_moved"], d["alphas"], d["betas_moved"], d["betas"]) == (1, 2, 1, 2)
+    assert report_module.attention_drift({}) is None
