@@ -18,7 +18,8 @@ symmetric) on the linears qvla's W4A16 quantizes (`nodes_to_include`, from qvla'
 the weight-only rows compare rounding on the same linears, grid and Hessian data. Mixed precision:
 W4A4 and W4A8 with `--keep-float 4` / `8` (the weights with the worst own-rounding SQNR float).
 Activation clip: each bits with `--act-clip mse` (RTN and GPTQ weights). Error budget: W4A4 with
-`--error-budget 0.08`. Weight-only rest: W4A8 with `--rest-weights w8` / `w4`. Zigzag: W8A8 (head rotation on) at rotation blocks 16 and 32, with and without
+`--error-budget 0.08`. Weight-only float remainder: W4A8 with `--kept-float-weights int8` / `int4`, and int8 with
+`--attention-weights int8`. Zigzag: W8A8 (head rotation on) at rotation blocks 16 and 32, with and without
 `--rotate-zigzag`. ATM/OHB: the `all` layout (the DiT's q/k/v/o quantized too) and W4A4, each with and without
 `--no-atm --no-ohb`, where the paper's mechanism should matter, and with narrower neutral bands
 (`--atm-neutral 0.02 --ohb-neutral 0.01`: the official GR00T code's ATM band).
@@ -67,8 +68,10 @@ def qvla_rows() -> list[tuple[str, list[str]]]:
         rows.append((f"qvla {bits} act-clip mse", ["--bits", bits, "--act-clip", "mse"]))
         rows.append((f"qvla {bits} gptq act-clip mse", ["--bits", bits, "--weights", "gptq", "--act-clip", "mse"]))
     rows.append(("qvla w4a4 error-budget 0.08", ["--bits", "w4a4", "--error-budget", "0.08"]))
-    for rest in ("w8", "w4"):
-        rows.append((f"qvla w4a8 rest-weights {rest}", ["--rest-weights", rest]))
+    for kept in ("int8", "int4"):
+        rows.append((f"qvla w4a8 kept-float-weights {kept}", ["--kept-float-weights", kept]))
+    rows.append(("qvla w4a8 kept-float-weights int8 attention-weights int8",
+                 ["--kept-float-weights", "int8", "--attention-weights", "int8"]))
     for name, flags in (("w4a8 all", ["--layout", "all"]), ("w4a4", ["--bits", "w4a4"])):
         rows.append((f"qvla {name} atm+ohb", flags))
         rows.append((f"qvla {name} no-atm-ohb", [*flags, "--no-atm", "--no-ohb"]))

@@ -159,7 +159,8 @@ class QuantizeLinears(ir.passes.InPlacePass):
                 if config.layer_error:
                     ctx.float_weights[key] = w
                 # the weight-only rest computes in float: no U8S8 GEMM, so the full grid
-                grid = dict(bits=config.rest_weight_bits if weight_only else config.weight_bits, block=config.weight_block,
+                bits = config.weight_only_bits(layer.region, layer.role) if weight_only else config.weight_bits
+                grid = dict(bits=bits, block=config.weight_block,
                             divisors=config.clip_divisors, qmax=None if weight_only else config.weight_qmax,
                             scale_dtype=np_dtype(types[layer.node.name]))
                 if config.weights == "gptq":

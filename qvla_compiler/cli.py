@@ -151,8 +151,8 @@ def run(args: argparse.Namespace) -> int:
         b = result.report["error_budget"]
         print(f"qvla-compile: error budget {b['budget']:g}: kept {b['kept']} of {b['weights']} weights float, held-out "
               f"action error {b['heldout_error']:.4f} ({len(b['measured'])} candidates measured)")
-    rest = (f"; {census['weight_only']} more weight-only ({config.rest_weights}), {census['weight_only_on_integer_kernel']} "
-            "of them on an integer kernel") if census.get("weight_only") else ""
+    rest = (f"; {census['weight_only']} more weight-only, {census['weight_only_on_integer_kernel']} of them on an "
+            "integer kernel") if census.get("weight_only") else ""
     print(f"qvla-compile: {census['selected']} of {census['linears']} linears quantized ({config.bits}, {config.layout}); "
           f"{census['on_integer_kernel']} on an ORT integer kernel{rest}; {result.report['nodes_before']} -> "
           f"{result.report['nodes_after']} nodes in {result.report['compile_seconds']:.1f} s")

@@ -133,7 +133,7 @@ def _needs_opset_21(model: ir.Model, config: QuantConfig) -> bool:
     of QuantizeLinear/DequantizeLinear from 19 (21 then: one version for every form). Both targets
     pass through the QDQ form, which ORT runs for the ATM/OHB student statistics before lowering."""
     low_precision = bool(graph_float_types(model) - {ir.DataType.FLOAT})
-    return (config.weight_bits == 4 or config.act_bits == 4 or config.weight_block > 0 or config.rest_weight_bits == 4
+    return (config.weight_bits == 4 or config.act_bits == 4 or config.weight_block > 0 or config.kept_float_weights == "int4"
             or (low_precision and opset_version(model) < 19))
 
 
@@ -148,7 +148,8 @@ def _report(model: ir.Model, ctx: CompileContext) -> dict:
         entries.append({
             "name": l.name, "node": l.node.name, "weight": l.weight_key, "role": l.role, "region": l.region, "step": l.step,
             "in_features": l.in_features, "out_features": l.out_features,
-            "quantized": q, "bits": config.bits if q else f"w{config.rest_weight_bits}a16" if weight_only else None,
+            "quantized": q,
+            "bits": config.bits if q else f"w{config.weight_only_bits(l.region, l.role)}a16" if weight_only else None,
             "weight_only": weight_only, "weight_block": config.weight_block if q or weight_only else None,
             "act_scale": ctx.act_scales.get(l.node.name) if q else None,
             "kernel": kernel, "on_integer_kernel": kernel in INTEGER_KERNELS,

@@ -259,21 +259,25 @@ def test_atm_and_ohb_neutral_bands_are_the_configured_ones(gr00t_dynamo_onnx):
         QuantConfig(atm_neutral=0.5)
 
 
-@pytest.mark.parametrize("rest", ["w8", "w4"])
-def test_rest_weights_quantize_the_float_remainder_weight_only(gr00t_dynamo_onnx, rest):
-    """--rest-weights: every linear the layout leaves float (K >= 16) gets integer weights and
-    keeps float activations: MatMulNBits in ORT's graph, no QuantizeLinear on its input; the
-    layout's linears are as without it, and the output stays near the float model's."""
+@pytest.mark.parametrize("kept, attention", [("int8", "int8"), ("int4", "float")])
+def test_float_remainder_weight_only_options(gr00t_dynamo_onnx, kept, attention):
+    """--kept-float-weights / --attention-weights: the linears the layout leaves float (K >= 16)
+    get integer weights and keep float activations (MatMulNBits at accuracy level 0 in ORT's
+    graph); the action head's q/k/v/o only with --attention-weights; the layout's linears are as
+    without them, and the output stays near the float model's."""
     buf = _buffer(gr00t_dynamo_onnx, 8)
     plain = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig())
-    result = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(rest_weights=rest))
+    result = compile_model(load_model(gr00t_dynamo_onnx), buf,
+                           QuantConfig(kept_float_weights=kept, attention_weights=attention))
     onnx.checker.check_model(ir.serde.serialize_model(result.model))
-    layers = result.report["layers"]
-    rest_layers = [l for l in layers if l["weight_only"]]
-    expected = [l for l in plain.report["layers"] if not l["quantized"] and l["in_features"] >= 16]
+    attn = lambda l: l["region"] == "action" and l["role"] in "qkvo"  # noqa: E731
+    rest_layers = [l for l in result.report["layers"] if l["weight_only"]]
+    expected = [l for l in plain.report["layers"] if not l["quantized"] and l["in_features"] >= 16
+                and (attention != "float" or not attn(l))]
     assert [l["name"] for l in rest_layers] == [l["name"] for l in expected] and rest_layers
-    assert {(l["region"], l["role"]) for l in rest_layers} >= {("action", r) for r in "qkvo"}
-    assert all(l["bits"] == f"{rest}a16" and l["kernel"] == "MatMulNBits" for l in rest_layers)
+    assert any(attn(l) for l in rest_layers) == (attention != "float")
+    for l in rest_layers:
+        assert l["bits"] == ("w8a16" if attn(l) or kept == "int8" else "w4a16") and l["kernel"] == "MatMulNBits"
     census = result.report["census"]
     assert census["weight_only"] == census["weight_only_on_integer_kernel"] == len(rest_layers)
     assert census["selected"] == census["on_integer_kernel"] == plain.report["census"]["selected"]
@@ -283,11 +287,12 @@ def test_rest_weights_quantize_the_float_remainder_weight_only(gr00t_dynamo_onnx
     feeds = tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=4, seed=9)
     ref = run_ort(load_model(gr00t_dynamo_onnx), feeds)[0]
     err = {name: _rel(run_ort(r.model, feeds)[0], ref) for name, r in (("plain", plain), ("rest", result))}
-    assert err["rest"] < err["plain"] + (0.01 if rest == "w8" else 0.1), err
+    assert err["rest"] < err["plain"] + (0.01 if kept == "int8" else 0.1), err
 
 
-def test_rest_weights_leave_kept_float_weights_float(gr00t_dynamo_onnx):
+def test_weight_only_options_leave_kept_float_weights_float(gr00t_dynamo_onnx):
     buf = _buffer(gr00t_dynamo_onnx, 8)
-    result = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(rest_weights="w8", keep_float=1))
+    result = compile_model(load_model(gr00t_dynamo_onnx), buf,
+                           QuantConfig(kept_float_weights="int8", attention_weights="int8", keep_float=1))
     kept = result.report["kept_float"][0]["weight"]
     assert all(not l["quantized"] and not l["weight_only"] for l in result.report["layers"] if l["weight"] == kept)

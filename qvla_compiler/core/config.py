@@ -25,7 +25,11 @@ ROTATE_BLOCKS = (16, 32, 64, 128)  # Hadamard block sizes (a power of two dividi
 CPUS = ("generic", "avx2", "avx512", "vnni", "amx", "arm")
 _SATURATING_CPUS = {"generic", "avx2", "avx512"}
 ATTENTION_ROLES = ("q", "k", "v", "o")
-REST_WEIGHTS = ("float", "w8", "w4")  # what --rest-weights does to the linears the layout leaves float
+# Weight-only quantization of what the layout leaves float (activations stay float): the action
+# head's q/k/v/o (--attention-weights, a deviation from the paper's layout) and every other such
+# linear (--kept-float-weights: conditioning, state/action/time projections, the vision tower).
+KEPT_FLOAT_WEIGHTS = ("float", "int8", "int4")
+ATTENTION_WEIGHTS = ("float", "int8")
 WEIGHT_METHODS = ("rtn", "gptq")  # how weights are rounded onto the grid (core/quant_math, core/gptq)
 
 # (region, role) pairs each layout quantizes. Roles "other" (embeddings, input/output projections,
@@ -68,10 +72,13 @@ class QuantConfig:
                           "rounding errors fed back through the calibration inputs' Hessian X^T X", choices=WEIGHT_METHODS)
     gptq_damp: float = option(0.01, "GPTQ damping: H + DAMP * mean(diag H) * I", metavar="DAMP")
     act_order: bool = option(False, "GPTQ: round input rows by decreasing diag(H) (largest activations first)")
-    rest_weights: str = option("float", "the linears the layout leaves float (the action head's q/k/v/o, io and other "
-                               "projections, vision): float, or weight-only w8 / w4 (their activations stay float; "
-                               "ORT: MatMulNBits): memory and bandwidth without touching attention's inputs",
-                               choices=REST_WEIGHTS)
+    kept_float_weights: str = option("float", "the linears the layout leaves float other than the action head's "
+                                     "q/k/v/o (conditioning, state/action/time projections, vision): float, or "
+                                     "weight-only int8 / int4 (activations stay float; ORT: MatMulNBits)",
+                                     choices=KEPT_FLOAT_WEIGHTS)
+    attention_weights: str = option("float", "the action head's q/k/v/o when the layout keeps them float: float (the "
+                                    "paper's layout), or weight-only int8 (activations stay float)",
+                                    choices=ATTENTION_WEIGHTS)
     target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
                          "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
     act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer")
@@ -131,7 +138,7 @@ class QuantConfig:
     def __post_init__(self):
         for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS),
                               ("weights", WEIGHT_METHODS), ("act_clip", ACT_CLIPS),
-                              ("rest_weights", REST_WEIGHTS)):
+                              ("kept_float_weights", KEPT_FLOAT_WEIGHTS), ("attention_weights", ATTENTION_WEIGHTS)):
             if getattr(self, name) not in allowed:
                 raise QvlaInputError(f"{name} must be one of {', '.join(map(str, allowed))}, got {getattr(self, name)!r}")
         if not 0.0 < self.gptq_damp <= 1.0:
@@ -171,10 +178,10 @@ class QuantConfig:
         reduce = self.cpu in _SATURATING_CPUS if self.reduce_range is None else self.reduce_range
         return 63 if reduce and self.weight_bits == 8 and self.act_bits == 8 else None
 
-    @property
-    def rest_weight_bits(self) -> int | None:
-        """Weight bits of the weight-only rest (None: the rest stays float)."""
-        return {"float": None, "w8": 8, "w4": 4}[self.rest_weights]
+    def weight_only_bits(self, region: str, role: str) -> int | None:
+        """Weight bits for a linear the layout leaves float (None: it stays float)."""
+        choice = self.attention_weights if region == "action" and role in ATTENTION_ROLES else self.kept_float_weights
+        return {"float": None, "int8": 8, "int4": 4}[choice]
 
     @property
     def rotate_heads(self) -> bool:

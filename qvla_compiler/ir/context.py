@@ -69,15 +69,17 @@ class CompileContext:
 
     @property
     def weight_only(self) -> list[LinearLayer]:
-        """The linears --rest-weights quantizes weight-only, in graph order: every linear the layout
-        leaves float, less the weights kept float on purpose (--keep-float, --error-budget), those a
-        selected linear shares, and those with K < 16 (below MatMulNBits' smallest block)."""
-        if self.config.rest_weight_bits is None:
+        """The linears quantized weight-only (--kept-float-weights, --attention-weights), in graph
+        order: linears the layout leaves float, less the weights kept float on purpose (--keep-float,
+        --error-budget), those a selected linear shares, and those with K < 16 (below MatMulNBits'
+        smallest block)."""
+        config = self.config
+        if config.kept_float_weights == "float" and config.attention_weights == "float":
             return []
         selected = self.selected
-        chosen, shared = {id(l) for l in selected}, {l.weight_key for l in selected}
-        kept = set(self.config.kept_float)
-        return [l for l in self.layers if id(l) not in chosen and l.weight_key not in shared | kept and l.in_features >= 16]
+        chosen, skip = {id(l) for l in selected}, {l.weight_key for l in selected} | set(config.kept_float)
+        return [l for l in self.layers if id(l) not in chosen and l.weight_key not in skip and l.in_features >= 16
+                and config.weight_only_bits(l.region, l.role) is not None]
 
     @property
     def weight_quantized(self) -> list[LinearLayer]:
