@@ -240,6 +240,8 @@ def ort_kernel_census(path: str | os.PathLike) -> dict:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = 1
         opts.optimized_model_filepath = os.path.join(tmp, "optimized.onnx")
+        # past 2 GB the optimized dump only serializes with its weights outside the proto
+        opts.add_session_config_entry("session.optimized_model_external_initializers_file_name", "optimized.onnx.data")
         ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         optimized = onnx.load(opts.optimized_model_filepath, load_external_data=False)
     constants = _constants(optimized.graph)

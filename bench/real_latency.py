@@ -86,11 +86,15 @@ def build_variants(fp32: Path, calib: Path, work: Path) -> dict[str, dict]:
     for name, flags in QVLA.items():
         path = work / f"{fp32.stem}.{name}.onnx"
         cmd = ["qvla-compile", str(fp32), "--calib", str(calib), "-o", str(path), *flags]
-        start = time.perf_counter()
+        start, seconds = time.perf_counter(), None
         if not path.exists():
             log(shlex.join(cmd))
-            subprocess.run(cmd, check=True, capture_output=True, text=True)
-        out[name] = {"path": path, "command": shlex.join(cmd), "build_seconds": round(time.perf_counter() - start, 1)}
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode != 0:
+                log(f"{name} skipped: qvla-compile exit {done.returncode}: {done.stderr.strip()[-300:]}")
+                continue
+            seconds = round(time.perf_counter() - start, 1)
+        out[name] = {"path": path, "command": shlex.join(cmd), "build_seconds": seconds}
     pre = None
     path = work / f"{fp32.stem}.ort-static-w8a8.onnx"
     start = time.perf_counter()
@@ -103,8 +107,11 @@ def build_variants(fp32: Path, calib: Path, work: Path) -> dict[str, dict]:
         quantize_static(str(pre), str(path), BufferReader(calib, names), quant_format=QuantFormat.QDQ, per_channel=True,
                         op_types_to_quantize=["MatMul"], activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
                         calibrate_method=CalibrationMethod.MinMax, use_external_data_format=file_bytes(pre) > _BIG)
+        built = round(time.perf_counter() - start, 1)
+    else:
+        built = None
     out["ort-static-w8a8"] = {"path": path, "settings": "quant_pre_process; quantize_static QDQ per-channel QInt8/QInt8 "
-                              "MinMax, MatMul", "build_seconds": round(time.perf_counter() - start, 1)}
+                              "MinMax, MatMul", "build_seconds": built}
     for block in (32, 128):
         path = work / f"{fp32.stem}.ort-int4-b{block}.onnx"
         start = time.perf_counter()
@@ -117,20 +124,25 @@ def build_variants(fp32: Path, calib: Path, work: Path) -> dict[str, dict]:
                                      accuracy_level=4, op_types_to_quantize=("MatMul",))
             q.process()
             q.model.save_model_to_file(str(path), use_external_data_format=file_bytes(pre) > _BIG)
+            built = round(time.perf_counter() - start, 1)
+        else:
+            built = None
         out[f"ort-int4-b{block}"] = {"path": path, "settings": f"quant_pre_process; MatMulNBitsQuantizer int4 symmetric "
-                                     f"block {block} accuracy_level 4", "build_seconds": round(time.perf_counter() - start, 1)}
+                                     f"block {block} accuracy_level 4", "build_seconds": built}
     return out
 
 
 def float_linears(path: Path) -> int:
-    """MatMul/Gemm nodes of the float graph whose weight is an initializer (directly or via a Transpose)."""
+    """Distinct weights of the float graph's MatMul/Gemm nodes (an initializer, directly or via a
+    Transpose): unrolled steps sharing a weight count once, as the census counts weights."""
     import onnx
 
     g = onnx.load(str(path), load_external_data=False).graph
     inits = {i.name for i in g.initializer}
     transposed = {n.output[0] for n in g.node if n.op_type == "Transpose" and n.input[0] in inits}
-    return sum(1 for n in g.node if n.op_type in ("MatMul", "Gemm") and len(n.input) > 1
-               and (n.input[1] in inits or n.input[1] in transposed))
+    source = {n.output[0]: n.input[0] for n in g.node if n.op_type == "Transpose" and n.input[0] in inits}
+    return len({source.get(n.input[1], n.input[1]) for n in g.node if n.op_type in ("MatMul", "Gemm")
+                and len(n.input) > 1 and (n.input[1] in inits or n.input[1] in transposed)})
 
 
 def profile_split(path: Path, feed: dict, reps: int) -> dict:
@@ -184,7 +196,8 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
                 if name != "fp32":
                     pair = interleaved_latency({"fp32": fp32, name: v["path"]}, feed, t, rounds)
                     timing[t][name], timing[t]["fp32"] = pair[name], pair["fp32"]
-    profiles = {n: profile_split(variants[n]["path"], feed, max(3, rounds // 4)) for n in ("fp32", "qvla-w4a8")}
+    profiles = {n: profile_split(variants[n]["path"], feed, max(3, rounds // 4)) for n in ("fp32", "qvla-w4a8")
+                if n in variants}
     return {"float_linears": float_linears(fp32), "variants": rows, "latency": timing, "timed_together": together,
             "profile_1t": profiles, "feed": "the first calibration sample"}
 
@@ -230,6 +243,7 @@ def main(argv=None) -> int:
     p.add_argument("--rounds", type=int, default=20)
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "real_latency")
     args = p.parse_args(argv)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {"command": shlex.join(["python", "bench/real_latency.py", *(argv if argv is not None else sys.argv[1:])]),
               "cpu": cpu_int8_features(), "onnxruntime": onnxruntime.__version__, "threads": args.threads,
               "rounds": args.rounds, "graphs": {}, "skipped": {}}
@@ -241,9 +255,8 @@ def main(argv=None) -> int:
             continue
         g = measure_graph(fp32, calib, args.workdir / "real_latency", args.threads, args.rounds)
         result["graphs"][graph] = json.loads(json.dumps(g, default=str))
-        args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")  # after each graph: resumable
+        args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")  # after each graph: partial results kept
         args.out.with_suffix(".md").write_text(render(result))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
     args.out.with_suffix(".md").write_text(render(result))
     log(f"wrote {args.out.with_suffix('.md')}")

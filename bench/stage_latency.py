@@ -96,6 +96,7 @@ def profile_ops(path: Path, feed: dict, reps: int) -> dict:
     for _ in range(3):
         s.run(None, feed)
     profile = Path(s.end_profiling())
+    del s  # one session of the model alive at a time (real-size graphs)
     s = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     profile.unlink(missing_ok=True)
     for _ in range(reps):

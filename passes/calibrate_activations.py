@@ -39,7 +39,9 @@ class CalibrateActivations(ir.passes.InPlacePass):
         selected = ctx.selected
         hists = {l.input.name: StreamingAbsHistogram() for l in selected} if config.act_bits else {}
         if config.weights == "gptq":
-            ctx.hessians = {l.input.name: HessianAccumulator() for l in ctx.weight_quantized}
+            # the layout's linears only: a weight-only float remainder (the vision tower among it)
+            # would add 8 K^2 bytes per input (GB at real size); it is rounded to nearest
+            ctx.hessians = {l.input.name: HessianAccumulator() for l in selected}
         probes = list(dict.fromkeys([*hists, *ctx.hessians]))
 
         def observe(values):

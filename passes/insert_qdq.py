@@ -156,14 +156,14 @@ class QuantizeLinears(ir.passes.InPlacePass):
             if key not in quantized:
                 w = layer.weight.const_value.numpy().astype(np.float32)
                 w = w.T if layer.transposed else w
-                if config.layer_error:
+                if config.layer_error and not weight_only:  # MeasureLayerError reads the layout's linears
                     ctx.float_weights[key] = w
                 # the weight-only rest computes in float: no U8S8 GEMM, so the full grid
                 bits = config.weight_only_bits(layer.region, layer.role) if weight_only else config.weight_bits
-                grid = dict(bits=bits, block=config.weight_block,
+                grid = dict(bits=bits, block=weight_only_block(config, bits) if weight_only else config.weight_block,
                             divisors=config.clip_divisors, qmax=None if weight_only else config.weight_qmax,
                             scale_dtype=np_dtype(types[layer.node.name]))
-                if config.weights == "gptq":
+                if config.weights == "gptq" and not weight_only:
                     quantized[key] = gptq_quantize(w, self._hessian(key), damp=config.gptq_damp,
                                                    act_order=config.act_order, **grid)
                 else:
@@ -176,7 +176,7 @@ class QuantizeLinears(ir.passes.InPlacePass):
     def _hessian(self, weight_key: str) -> np.ndarray:
         """X^T X of every input the weight multiplies: each distinct tensor once (q/k/v may share
         one), the unrolled steps that share the weight summed."""
-        readers = [l for l in self.context.weight_quantized if l.weight_key == weight_key]
+        readers = [l for l in self.context.selected if l.weight_key == weight_key]
         names = dict.fromkeys(l.input.name for l in readers)
         return sum(self.context.hessians[n].h for n in names)
 
@@ -187,6 +187,12 @@ class QuantizeLinears(ir.passes.InPlacePass):
         if opset_version(model) < 19 and not types <= {ir.DataType.FLOAT}:
             raise RuntimeError(f"{'/'.join(sorted(map(type_name, types)))} linears at opset "
                                f"{opset_version(model)}: ConvertOpset(21) did not run")
+
+
+def weight_only_block(config, bits: int) -> int:
+    """Weight-only int4 gets blocks of 32 along K unless --weight-block says otherwise: MatMulNBits
+    runs blocks anyway (a per-channel scale is repeated per block), so they cost no time."""
+    return config.weight_block or (32 if bits == 4 else 0)
 
 
 def dtype_report(model: ir.Model, types: dict[str, ir.DataType], converted_from: int | None) -> dict:

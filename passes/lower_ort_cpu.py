@@ -14,6 +14,10 @@ runs 4-10x slower than fp32). So each QDQ linear becomes one explicit contrib op
                               (activations re-quantized to int8 per block at run time)
   weight-only (A16):          y = MatMulNBits(x, W_packed, s_w, bias=b, accuracy_level=0)
                               a per-channel scale is repeated over K blocks, which is exact.
+  A8/A4, INT4 weight,         y = MatMulNBits(DequantizeLinear(QuantizeLinear(x)), W_packed, s_w,
+  --prefer memory:                            bias=b, accuracy_level=0)
+                              the static activation grid kept as QDQ, the weights 4-bit in memory
+                              (the int8 path holds them as int8: 1 byte a weight), float compute.
 
 Every rule is written as match / check (returns the reason it does not apply) / rewrite; a linear
 no rule applies to stays QDQ and the census reports it as not on an integer kernel.
@@ -106,7 +110,8 @@ def _quantized_type(q: ir.Node) -> ir.DataType:
 class LowerToOrtCpuPass(ir.passes.InPlacePass):
     """Rewrite every QDQ linear into MatMulIntegerToFloat or MatMulNBits (see module docstring)."""
 
-    def __init__(self, context: CompileContext | None = None):
+    def __init__(self, context: CompileContext | None = None, prefer: str | None = None):
+        """`prefer`: "speed" or "memory" (default: the context's config, else speed)."""
         super().__init__()
         self.context = context
         # linear node name -> reason no rule applied (the compile's context.not_lowered, when given)
@@ -115,6 +120,7 @@ class LowerToOrtCpuPass(ir.passes.InPlacePass):
         # output (a float16 MatMulIntegerToFloat behind its boundary Cast)
         self.kernel_outputs: dict[str, str] = {}
         self.kernel_casts = 0
+        self.prefer_memory = (prefer or (context.config.prefer if context is not None else "speed")) == "memory"
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         graph = model.graph
@@ -138,7 +144,10 @@ class LowerToOrtCpuPass(ir.passes.InPlacePass):
             name, out_name = m.matmul.name, m.output.name
             if out_name in renamed.values():  # its graph output is the boundary Cast's: the census reads this one
                 self.kernel_outputs[name] = out_name
-            if m.act_bits is not None and m.block == 0:
+            if m.act_bits is not None and m.block == 0 and self.prefer_memory and m.weight_q.dtype == ir.DataType.INT4:
+                # the activation Q/DQ stays: MatMulNBits reads its dequantized (static-grid) values
+                new_out = _rewrite_nbits(graph, dataclasses.replace(m, x=m.matmul.inputs[0], act_bits=None), shared)
+            elif m.act_bits is not None and m.block == 0:
                 new_out = _rewrite_integer_to_float(graph, m, shared)
             else:
                 new_out = _rewrite_nbits(graph, m, shared)
@@ -267,11 +276,29 @@ class _Float32Boundary:
 
 
 def _rewrite_nbits(graph: ir.Graph, m: QdqLinear, shared: dict) -> ir.Value:
+    k, n = m.weight_q.shape
+    bits = 4 if m.weight_q.dtype == ir.DataType.INT4 else 8
+    block = m.block or _nbits_block(k)
+    wkey = ("nbits", m.weight_q.name, m.weight_scale.name, block)
+    if wkey not in shared:  # unrolled steps sharing a weight share its packed copy
+        shared[wkey] = _pack_nbits(graph, m, bits, block)
+    packed, scales = shared[wkey]
+    attrs = {"K": k, "N": n, "bits": bits, "block_size": block, "accuracy_level": 4 if m.act_bits else 0}
+    nodes = []
+    boundary = _Float32Boundary(graph, m, shared, nodes)
+    mm = ir.node("MatMulNBits", trim_optional([boundary.input(), packed, scales, None, None, boundary.constant(m.bias)]),
+                 attrs, domain=MS)
+    nodes.append(mm)
+    out = boundary.output(mm.outputs[0])
+    graph.insert_before(m.matmul, nodes)
+    return out
+
+
+def _pack_nbits(graph: ir.Graph, m: QdqLinear, bits: int, block: int) -> tuple[ir.Value, ir.Value]:
+    """MatMulNBits' B (N, blocks, block*bits/8 codes, zero point 2^(bits-1)) and scales (N, blocks)."""
     q = m.weight_q.const_value.numpy().astype(np.int16)  # (K, N)
     k, n = q.shape
-    bits = 4 if m.weight_q.dtype == ir.DataType.INT4 else 8
     scale = m.weight_scale.const_value.numpy().astype(np.float32)
-    block = m.block or _nbits_block(k)
     blocks = -(-k // block)
     if m.block == 0:
         scale = np.repeat(scale[None, :], blocks, axis=0)  # per-channel == same scale in every block
@@ -282,16 +309,7 @@ def _rewrite_nbits(graph: ir.Graph, m: QdqLinear, shared: dict) -> ir.Value:
         codes = codes[..., 0::2] | (codes[..., 1::2] << 4)
     base = m.matmul.name
     packed = add_initializer(graph, f"{base}_nbits", np.ascontiguousarray(codes))
-    scales = add_initializer(graph, f"{base}_nbits_scale", np.ascontiguousarray(scale.T))  # float32 values
-    attrs = {"K": k, "N": n, "bits": bits, "block_size": block, "accuracy_level": 4 if m.act_bits else 0}
-    nodes = []
-    boundary = _Float32Boundary(graph, m, shared, nodes)
-    mm = ir.node("MatMulNBits", trim_optional([boundary.input(), packed, scales, None, None, boundary.constant(m.bias)]),
-                 attrs, domain=MS)
-    nodes.append(mm)
-    out = boundary.output(mm.outputs[0])
-    graph.insert_before(m.matmul, nodes)
-    return out
+    return packed, add_initializer(graph, f"{base}_nbits_scale", np.ascontiguousarray(scale.T))  # float32 values
 
 
 def _nbits_block(k: int) -> int:

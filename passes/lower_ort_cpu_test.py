@@ -206,3 +206,33 @@ def test_census_finds_a_qdq_matmul_that_ort_fuses_without_its_bias():
     assert kernels_in_ort(model, {"mm0": "y0"})["mm0"] == "Add"
     names = census_names(model, layers, {"mm0": "y0"})
     assert names["mm0"][0] == "y0" and kernels_in_ort(model, names)["mm0"] == "MatMulIntegerToFloat"
+
+
+@pytest.mark.parametrize("act_bits", [8, 4])
+def test_prefer_memory_keeps_int4_weights_4bit_on_the_static_activation_grid(act_bits):
+    """--prefer memory: MatMulNBits (4-bit weights in memory, float compute) reads the static
+    activation QDQ, so the result is the QDQ model's at ORT's basic and default levels."""
+    expected = run_ort(_qdq_model(4, act_bits, 0), {"x": X})[0]
+    model = _qdq_model(4, act_bits, 0)
+    assert LowerToOrtCpuPass(prefer="memory")(model).modified
+    assert op_types(model) == ["DequantizeLinear", "MatMulNBits", "QuantizeLinear"]
+    check_model(model)
+    for optimize in (False, True):
+        assert rel_err(run_ort(model, {"x": X}, optimize=optimize)[0], expected) < 1e-5
+    assert kernels_in_ort(model, {"y0": "y0"})["y0"] == "MatMulNBits"
+    w8 = _qdq_model(8, 8, 0)  # int8 weights are 1 byte either way: the integer GEMM stays
+    LowerToOrtCpuPass(prefer="memory")(w8)
+    assert op_types(w8) == ["MatMulIntegerToFloat", "QuantizeLinear"]
+
+
+@pytest.mark.parametrize("act_bits,prefer", [(None, "speed"), (8, "memory")])
+def test_nbits_weight_shared_by_steps_is_packed_once(act_bits, prefer):
+    """Unrolled steps sharing a weight read one packed MatMulNBits weight, not one copy per step."""
+    expected = run_ort(_qdq_model(4, act_bits, 0, steps=3), {"x": X})
+    model = _qdq_model(4, act_bits, 0, steps=3)
+    LowerToOrtCpuPass(prefer=prefer)(model)
+    nbits = [n for n in model.graph if n.op_type == "MatMulNBits"]
+    assert len(nbits) == 3 and len({n.inputs[1].name for n in nbits}) == 1 and len({n.inputs[2].name for n in nbits}) == 1
+    assert len([v for v in model.graph.initializers.values() if v.name.endswith("_nbits")]) == 1
+    got = run_ort(model, {"x": X})
+    assert max(rel_err(g, e) for g, e in zip(got, expected)) < 1e-5

@@ -149,8 +149,10 @@ def run(args: argparse.Namespace) -> int:
         print(error_table(result.report["layers"]))
     if "error_budget" in result.report:
         b = result.report["error_budget"]
-        print(f"qvla-compile: error budget {b['budget']:g}: kept {b['kept']} of {b['weights']} weights float, held-out "
-              f"action error {b['heldout_error']:.4f} ({len(b['measured'])} candidates measured)")
+        got = "out of reach" if b["heldout_error"] is None else f"{b['heldout_error']:.4f}"
+        print(f"qvla-compile: error budget {b['budget']:g}{'' if b['met'] else ' NOT met'}: kept {b['kept']} of "
+              f"{b['weights']} weights float; that candidate's held-out action error (calibrated on the other half) "
+              f"{got} ({len(b['measured'])} candidates measured); the output is calibrated on the whole buffer")
     rest = (f"; {census['weight_only']} more weight-only, {census['weight_only_on_integer_kernel']} of them on an "
             "integer kernel") if census.get("weight_only") else ""
     print(f"qvla-compile: {census['selected']} of {census['linears']} linears quantized ({config.bits}, {config.layout}); "

@@ -44,7 +44,7 @@ from qvla_compiler.passes.convert_opset import ConvertOpset
 from qvla_compiler.passes.find_layer_roles import FindLayerRoles, find_layer_roles
 from qvla_compiler.passes.fold_attention_temperature import MatchAttentionTemperature
 from qvla_compiler.passes.fold_output_balance import BalanceOutputHeads
-from qvla_compiler.passes.insert_qdq import QuantizeLinears
+from qvla_compiler.passes.insert_qdq import QuantizeLinears, weight_only_block
 from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
 from qvla_compiler.passes.measure_layer_error import MeasureLayerError
 from qvla_compiler.passes.rotate_head_channels import RotateHeads
@@ -144,13 +144,15 @@ def _report(model: ir.Model, ctx: CompileContext) -> dict:
     entries = []
     for l in ctx.layers:
         q, weight_only = id(l) in chosen, id(l) in rest
+        wo_bits = config.weight_only_bits(l.region, l.role) if weight_only else None
         kernel = kernels[l.node.name]
         entries.append({
             "name": l.name, "node": l.node.name, "weight": l.weight_key, "role": l.role, "region": l.region, "step": l.step,
             "in_features": l.in_features, "out_features": l.out_features,
             "quantized": q,
-            "bits": config.bits if q else f"w{config.weight_only_bits(l.region, l.role)}a16" if weight_only else None,
-            "weight_only": weight_only, "weight_block": config.weight_block if q or weight_only else None,
+            "bits": config.bits if q else f"w{wo_bits}a16" if weight_only else None,
+            "weight_only": weight_only,
+            "weight_block": config.weight_block if q else weight_only_block(config, wo_bits) if weight_only else None,
             "act_scale": ctx.act_scales.get(l.node.name) if q else None,
             "kernel": kernel, "on_integer_kernel": kernel in INTEGER_KERNELS,
             **({"not_lowered": ctx.not_lowered[l.node.name]} if l.node.name in ctx.not_lowered else {}),

@@ -11,8 +11,9 @@ weights are ordered lowest SQNR first.
     e(k) = ||y_k - y|| / ||y - x_0||
 
 of the model compiled with them float is at most E, where y is the float model's output, y_k the
-candidate's, and x_0 the noise input when the output has its shape (what the policy adds to the
-noise; the noise passes the Euler chain exactly and would dilute a plain relative error), else 0.
+candidate's, and x_0 the noise input when an Euler chain carries it to an output of its shape
+(what the policy adds to the noise; the noise passes the chain exactly and would dilute a plain
+relative error), else 0 (a one-step denoise graph's velocity is compared with its own norm).
 e(k) is held out: the ranking and every candidate are calibrated on the buffer's fold 0 (samples
 i even; for a fixed batch axis, batches) and e(k) is measured on fold 1. k is found by doubling,
 then bisection, which assumes e falls as k grows. It does not everywhere (the bundled policy at
@@ -101,40 +102,53 @@ def relative_action_error(got: list[np.ndarray], ref: list[np.ndarray], noise: n
 
 
 def _search_budget(model, fit, heldout, config, ranking, overrides, noise_input) -> dict:
-    """The fewest leading weights of `ranking` kept float for e(k) <= budget (doubling, bisection)."""
+    """The fewest leading weights of `ranking` kept float for e(k) <= budget (doubling, bisection).
+    Keeping all of them gives the float model only when nothing else is quantized (no weight-only
+    options): then e = 0 without a compile; otherwise the budget can be out of reach ("met": false),
+    and the candidate that came closest is the result."""
     from qvla_compiler.compiler import compile_model
     from qvla_compiler.ir.graph import policy_inputs
 
     chain = policy_inputs(model.graph, noise_input).chain
-    noise_name = chain[0].name if chain else None
+    # x_0 only where an Euler chain carries the noise to the output (a one-step denoise graph's
+    # output is a velocity: its own norm is the reference)
+    noise_name = chain[0].name if len(chain) > 1 else None
     feeds = list(heldout.batches(config.calib_batch))
     reference = _outputs(model, feeds)
     noise = np.concatenate([as_float32(f[noise_name]) for f in feeds]) if noise_name in (feeds[0] if feeds else {}) else None
     measured: dict[int, float] = {}
+    n = len(ranking)
+    all_float_is_float = config.kept_float_weights == "float" and config.attention_weights == "float"
 
     def error(k: int) -> float:
         if k not in measured:
-            if k >= len(ranking):
+            if k >= n and all_float_is_float:
                 measured[k] = 0.0  # nothing quantized: the float model itself
+            elif k >= n:
+                measured[k] = float("inf")  # every ranked weight float, the weight-only ones still quantized
             else:
-                cand = compile_model(model.clone(), fit, _plain(config, target="qdq",
+                cand = compile_model(model.clone(), fit, _plain(config, target="qdq", layer_error=False,
                                                                kept_float=tuple(w["weight"] for w in ranking[:k])),
                                      overrides, noise_input=noise_input)
                 measured[k] = relative_action_error(_outputs(cand.model, feeds), reference, noise)
         return measured[k]
 
     lo, hi = -1, 0  # e(lo) > budget (lo = -1: none tried), e(hi) <= budget once found
-    while error(hi) > config.error_budget:
-        lo, hi = hi, min(max(1, 2 * hi), len(ranking))
-    while hi - lo > 1:
+    while error(hi) > config.error_budget and hi < n:
+        lo, hi = hi, min(max(1, 2 * hi), n)
+    met = error(hi) <= config.error_budget
+    if not met:  # out of reach: the measured candidate that came closest
+        hi = min((k for k, e in measured.items() if e != float("inf")), key=lambda k: (measured[k], k))
+    while met and hi - lo > 1:
         mid = (lo + hi) // 2
         if error(mid) <= config.error_budget:
             hi = mid
         else:
             lo = mid
-    return {"budget": config.error_budget, "kept": hi, "weights": len(ranking), "heldout_error": measured[hi],
+    finite = lambda e: None if e == float("inf") else round(e, 6)  # noqa: E731
+    return {"budget": config.error_budget, "met": met, "kept": hi, "weights": n, "heldout_error": finite(measured[hi]),
             "fit_samples": fit.num_samples, "heldout_samples": heldout.num_samples,
-            "measured": [{"kept": k, "heldout_error": round(e, 6)} for k, e in sorted(measured.items())]}
+            "measured": [{"kept": k, "heldout_error": finite(e)} for k, e in sorted(measured.items())]}
 
 
 def _outputs(model: ir.Model, feeds: list[dict]) -> list[np.ndarray]:

@@ -252,11 +252,11 @@ def test_atm_and_ohb_neutral_bands_are_the_configured_ones(gr00t_dynamo_onnx):
 
     buf = _buffer(gr00t_dynamo_onnx, 8)
     reports = {band: compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(
-        bits="w4a4", layout="all", target="qdq", atm_neutral=band, ohb_neutral=band)).report for band in (0.0, 0.3)}
+        bits="w4a4", layout="all", target="qdq", atm_neutral=band, ohb_neutral=band)).report for band in (0.0, 0.2)}
     moved = lambda r: sum(a != 1.0 for v in r["atm"].values() for a in v) + sum(b != 1.0 for b in r["ohb"].values())  # noqa: E731
-    assert moved(reports[0.3]) == 0 < moved(reports[0.0])
+    assert moved(reports[0.2]) == 0 < moved(reports[0.0])
     with pytest.raises(QvlaInputError, match="atm_neutral must be in"):
-        QuantConfig(atm_neutral=0.5)
+        QuantConfig(atm_neutral=0.25)
 
 
 @pytest.mark.parametrize("kept, attention", [("int8", "int8"), ("int4", "float")])

@@ -38,7 +38,7 @@ def test_error_budget_keeps_the_fewest_ranked_weights_that_meet_it(gr00t_dynamo_
     report = result.report["error_budget"]
     measured = {m["kept"]: m["heldout_error"] for m in report["measured"]}
     k = report["kept"]
-    assert 0 < k < report["weights"]
+    assert report["met"] and 0 < k < report["weights"]
     assert measured[k] <= budget < measured[k - 1]  # the fewest: one weight fewer misses the budget
     assert measured[0] == pytest.approx(none_kept, rel=1e-4)
     ranking = [w["weight"] for w in rank_weights(load_model(gr00t_dynamo_onnx), fit, plain, (), None)]
@@ -83,3 +83,16 @@ def test_budget_options_are_validated():
         QuantConfig(error_budget=-0.1)
     with pytest.raises(QvlaInputError, match="give one"):
         QuantConfig(error_budget=0.1, keep_float=2)
+
+
+def test_a_budget_out_of_reach_says_so(gr00t_dynamo_onnx):
+    """With the float remainder weight-only int4, keeping every ranked weight float is not the float
+    model: a budget below what int4 weights alone cost is reported unmet, not as error 0."""
+    buf = CalibrationBuffer(tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=8, seed=2))
+    result = compile_model(load_model(gr00t_dynamo_onnx), buf,
+                           QuantConfig(bits="w8a8", kept_float_weights="int4", error_budget=1e-6))
+    b = result.report["error_budget"]
+    finite = {m["kept"]: m["heldout_error"] for m in b["measured"] if m["heldout_error"] is not None}
+    assert not b["met"] and b["weights"] not in finite and len(finite) == len(b["measured"]) - 1
+    assert b["kept"] == min(finite, key=finite.get) and b["heldout_error"] == finite[b["kept"]] > 1e-6
+    assert result.report["census"]["weight_only"] > 0

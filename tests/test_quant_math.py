@@ -108,3 +108,15 @@ def test_percentile_clip_is_numpys_percentile_for_arrays():
 
     with pytest.raises(Exception, match="act_clip must be one of"):
         QuantConfig(act_clip="entropy")
+
+
+def test_mse_clip_keeps_outliers_that_cost_more_clipped_and_falls_back_when_bins_are_too_coarse():
+    rng = np.random.default_rng(4)
+    x = np.concatenate([rng.standard_normal(100_000), [1e4, -2e4]]).astype(np.float32)
+    hist = StreamingAbsHistogram()
+    hist.update(x)
+    # clipping two values of 1e4 costs more squared error than rounding 1e5 unit values to zero
+    assert activation_clip(hist, "mse", 99.9, 4) > 1e4
+    coarse = StreamingAbsHistogram()
+    coarse.range, coarse.counts[0], coarse.counts[-1] = 4096.0, 10**9, 1  # all but one value in bin 0
+    assert coarse.mse_clip(7) == coarse.percentile(99.99) < 8 * coarse.range / coarse.bins

@@ -77,28 +77,40 @@ def measure_graph(onnx_path: Path, calib_path: Path) -> dict:
     quantized = [l for l in probe.report["layers"] if l["quantized"]]
     sqnr = defaultdict(list)
     for l in quantized:
-        sqnr[_kind(l["name"])].append(l["local_sqnr_db"])
+        if l.get("local_sqnr_db") is not None:
+            sqnr[_kind(l["name"])].append(l["local_sqnr_db"])
     entry["own_sqnr_db_w8a8"] = {k: round(float(np.mean(v)), 1) for k, v in sorted(sqnr.items())}
     downs = tuple(sorted({l["weight"] for l in quantized if _kind(l["name"]) in ("down_proj", "fc2")}))
     kept = compile_model(load_model(onnx_path), buf, QuantConfig(bits="w8a8", target="qdq", kept_float=downs))
     entry["rows"]["w8a8 down float"] = _rel(_session_outputs(kept.model, feeds), ref)
-    entry["weight_noise_1pct"] = _weight_noise_error(onnx_path, {l["weight"] for l in quantized}, feeds, ref)
+    entry["weight_noise_1pct"] = _weight_noise_error(onnx_path, feeds, ref)
     entry["quantized_linears"] = len(quantized)
     return entry
 
 
-def _weight_noise_error(onnx_path: Path, weights: set[str], feeds: dict, ref: np.ndarray) -> float:
+def _weight_noise_error(onnx_path: Path, feeds: dict, ref: np.ndarray) -> float:
+    """The layout's linears found as a compile finds them (constants lifted, shared copies merged),
+    each weight perturbed once by 1% of its output channel's RMS."""
     import onnx_ir as ir
 
+    from qvla_compiler.compiler import analysis_passes
+    from qvla_compiler.core.config import QuantConfig
     from qvla_compiler.core.model_io import load_model
+    from qvla_compiler.ir.context import CompileContext
 
     model = load_model(onnx_path)
+    ctx = CompileContext(QuantConfig(bits="w8a8"), None)
+    for p in analysis_passes(ctx):
+        p(model)
     rng = np.random.default_rng(0)
-    for name, value in model.graph.initializers.items():
-        if name in weights:
-            w = value.const_value.numpy().astype(np.float32)
-            rms = np.sqrt((w * w).mean(axis=0, keepdims=True))
-            value.const_value = ir.tensor((w + 0.01 * rms * rng.standard_normal(w.shape)).astype(np.float32))
+    done = set()
+    for layer in ctx.selected:
+        if layer.weight_key in done:
+            continue
+        done.add(layer.weight_key)
+        w = layer.weight.const_value.numpy().astype(np.float32)
+        rms = np.sqrt((w * w).mean(axis=1 if layer.transposed else 0, keepdims=True))  # per output channel
+        layer.weight.const_value = ir.tensor((w + 0.01 * rms * rng.standard_normal(w.shape)).astype(np.float32))
     return _rel(_session_outputs(model, feeds), ref)
 
 

@@ -30,6 +30,7 @@ ATTENTION_ROLES = ("q", "k", "v", "o")
 # linear (--kept-float-weights: conditioning, state/action/time projections, the vision tower).
 KEPT_FLOAT_WEIGHTS = ("float", "int8", "int4")
 ATTENTION_WEIGHTS = ("float", "int8")
+PREFER = ("speed", "memory")
 WEIGHT_METHODS = ("rtn", "gptq")  # how weights are rounded onto the grid (core/quant_math, core/gptq)
 
 # (region, role) pairs each layout quantizes. Roles "other" (embeddings, input/output projections,
@@ -79,6 +80,10 @@ class QuantConfig:
     attention_weights: str = option("float", "the action head's q/k/v/o when the layout keeps them float: float (the "
                                     "paper's layout), or weight-only int8 (activations stay float)",
                                     choices=ATTENTION_WEIGHTS)
+    prefer: str = option("speed", "ort-cpu lowering of INT4-weight A8/A4 linears: speed = ORT's int8 GEMM "
+                         "(MatMulIntegerToFloat; INT4 weights widened to INT8 at load, 1 byte a weight in memory), "
+                         "memory = MatMulNBits keeping them 4-bit in memory, on the same static activation grid",
+                         choices=PREFER)
     target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
                          "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
     act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer")
@@ -138,7 +143,8 @@ class QuantConfig:
     def __post_init__(self):
         for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS),
                               ("weights", WEIGHT_METHODS), ("act_clip", ACT_CLIPS),
-                              ("kept_float_weights", KEPT_FLOAT_WEIGHTS), ("attention_weights", ATTENTION_WEIGHTS)):
+                              ("kept_float_weights", KEPT_FLOAT_WEIGHTS), ("attention_weights", ATTENTION_WEIGHTS),
+                              ("prefer", PREFER)):
             if getattr(self, name) not in allowed:
                 raise QvlaInputError(f"{name} must be one of {', '.join(map(str, allowed))}, got {getattr(self, name)!r}")
         if not 0.0 < self.gptq_damp <= 1.0:
@@ -159,9 +165,11 @@ class QuantConfig:
             raise QvlaInputError(f"cpu must be one of {', '.join(CPUS)}, got {self.cpu!r}")
         if self.keep_float < 0:
             raise QvlaInputError(f"keep_float must be >= 0, got {self.keep_float}")
-        for name in ("atm_neutral", "ohb_neutral"):
-            if not 0.0 <= getattr(self, name) < 0.5:
-                raise QvlaInputError(f"{name} must be in [0, 0.5), got {getattr(self, name)}")
+        # beyond these the band swallows every alpha the clip [0.8, 1.25] (beta the |log beta| <= 0.3
+        # clamp) allows: the fold would be off without saying so
+        for name, limit in (("atm_neutral", 0.25), ("ohb_neutral", 0.3)):
+            if not 0.0 <= getattr(self, name) < limit:
+                raise QvlaInputError(f"{name} must be in [0, {limit}), got {getattr(self, name)}")
         if self.error_budget < 0:
             raise QvlaInputError(f"error_budget must be >= 0, got {self.error_budget}")
         if self.error_budget and self.keep_float:

@@ -108,6 +108,17 @@ def activation_clip(abs_values, clip: str, percentile: float, bits: int) -> floa
     return hist.mse_clip(qrange(bits)[1])
 
 
+def _clip_errors(candidates: np.ndarray, m: np.ndarray, n: np.ndarray, qmax: int, width: float) -> np.ndarray:
+    """E(c) of StreamingAbsHistogram.mse_clip for each candidate c (bin centres m, counts n)."""
+    c = candidates[:, None]
+    step = c / qmax
+    err = np.where(m > c, (m - c) ** 2, np.minimum(m * m, step**2 / 12.0))
+    # Where a step spans several bins, the rounding error at the bin centres is exact enough and
+    # better than the uniform model at coarse grids (A4).
+    exact = (m - step * np.clip(np.round(m / step), 0, qmax)) ** 2
+    return (n * np.where(step >= 4 * width, exact, err)).sum(axis=1)
+
+
 def activation_scale(abs_percentile: float, bits: int) -> np.float32:
     return np.float32(max(float(abs_percentile), 1e-8) / qrange(bits)[1])
 
@@ -154,25 +165,26 @@ class StreamingAbsHistogram:
 
     def mse_clip(self, qmax: int) -> float:
         """The clip c minimising E(c) (module docstring) over candidates from the median of |x| to its
-        largest bin's upper edge."""
+        largest bin's upper edge. A clip landing within the first 8 bins (too coarse to rank: a
+        few huge outliers set the range) falls back to the 99.99th percentile."""
         total = int(self.counts.sum())
         if total == 0:
             return 0.0
         width = self.range / self.bins
-        centres = (np.arange(self.bins) + 0.5) * width
+        low = max(self.percentile(50.0), width)
         occupied = np.nonzero(self.counts)[0]
         top = (occupied[-1] + 1) * width
-        low = max(self.percentile(50.0), width)
-        candidates = np.unique(np.append(np.geomspace(low, top, _MSE_CANDIDATES), top)) if top > low else np.array([top])
-        m, n = centres[occupied][None, :], self.counts[occupied][None, :].astype(np.float64)
-        c = candidates[:, None]
-        step = c / qmax
-        err = np.where(m > c, (m - c) ** 2, np.minimum(m * m, step**2 / 12.0))
-        # Where a step spans several bins, the rounding error at the bin centres is exact enough and
-        # better than the uniform model at coarse grids (A4).
-        exact = (m - step * np.clip(np.round(m / step), 0, qmax)) ** 2
-        err = np.where(step >= 4 * width, exact, err)
-        return float(candidates[int(np.argmin((n * err).sum(axis=1)))])
+        if top <= low:
+            return float(top)
+        candidates = np.unique(np.append(np.geomspace(low, top, _MSE_CANDIDATES), top))
+        m = (occupied + 0.5) * width
+        n = self.counts[occupied].astype(np.float64)
+        errors = np.concatenate([_clip_errors(candidates[i:i + 64], m, n, qmax, width)
+                                 for i in range(0, len(candidates), 64)])  # 64 candidates at a time: bounded memory
+        best = float(candidates[int(np.argmin(errors))])
+        if best < 8 * width:  # too few bins below the clip to trust the rounding estimate
+            return self.percentile(99.99)
+        return best
 
     def percentile(self, p: float) -> float:
         total = int(self.counts.sum())
