@@ -16,6 +16,7 @@
     BalanceOutputHeads            beta per layer into W_o                       OHB
     MeasureLayerError             SQNR per quantized linear (--layer-error)
     LowerToOrtCpuPass             QDQ linears -> ORT CPU integer kernels        --target ort-cpu
+    FuseOrtKernels                norms, GELU, attention -> ORT contrib kernels --fuse
 
 Every pass shares one CompileContext (qvla_compiler.ir.context): what a pass finds (layers,
 statistics, what each linear got) goes there, and the report is assembled from it. The report's
@@ -44,6 +45,7 @@ from qvla_compiler.passes.convert_opset import ConvertOpset
 from qvla_compiler.passes.find_layer_roles import FindLayerRoles, find_layer_roles
 from qvla_compiler.passes.fold_attention_temperature import MatchAttentionTemperature
 from qvla_compiler.passes.fold_output_balance import BalanceOutputHeads
+from qvla_compiler.passes.fuse_ort_kernels import FuseOrtKernels
 from qvla_compiler.passes.insert_qdq import QuantizeLinears, weight_only_block
 from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
 from qvla_compiler.passes.measure_layer_error import MeasureLayerError
@@ -99,6 +101,7 @@ def quantization_passes(ctx: CompileContext) -> list[ir.passes.PassBase]:
         BalanceOutputHeads(ctx),
         MeasureLayerError(ctx),
         *([LowerToOrtCpuPass(ctx)] if ctx.config.target == "ort-cpu" else []),
+        *([FuseOrtKernels(ctx)] if ctx.config.fuse else []),
         ir.passes.common.RemoveUnusedNodesPass(),
         ir.passes.common.TopologicalSortPass(),
     ]

@@ -296,3 +296,28 @@ def test_weight_only_options_leave_kept_float_weights_float(gr00t_dynamo_onnx):
                            QuantConfig(kept_float_weights="int8", attention_weights="int8", keep_float=1))
     kept = result.report["kept_float"][0]["weight"]
     assert all(not l["quantized"] and not l["weight_only"] for l in result.report["layers"] if l["weight"] == kept)
+
+
+def test_fuse_keeps_every_integer_kernel_and_the_float_numbers(gr00t_dynamo_onnx, tmp_path):
+    """--fuse: the float remainder fused into ORT's contrib kernels; the census and the integer
+    weights are those of the unfused build; weight-only (no activation rounding to flip) agrees
+    to 1e-5, W4A8 to its rounding; the saved file loads in ORT."""
+    from qvla_compiler.core.model_io import save_model
+
+    buf = _buffer(gr00t_dynamo_onnx, 8)
+    feeds = tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=4, seed=9)
+    for bits, tol in (("w4a16", 1e-5), ("w4a8", 2e-2)):
+        plain = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits=bits))
+        fused = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits=bits, fuse=True))
+        assert fused.report["fusions"] and fused.report["census"] == plain.report["census"]
+        assert fused.model.graph.num_nodes() < plain.model.graph.num_nodes()
+        integer = lambda m: sorted(v.const_value.numpy().tobytes() for v in m.graph.initializers.values()  # noqa: E731
+                                   if v.dtype in (ir.DataType.INT8, ir.DataType.INT4, ir.DataType.UINT8) and v.const_value.size > 16)
+        assert integer(fused.model) == integer(plain.model)
+        assert _rel(run_ort(fused.model, feeds, optimize=True)[0], run_ort(plain.model, feeds, optimize=True)[0]) < tol
+    save_model(fused.model, tmp_path / "fused.onnx")
+    import onnxruntime as ort
+
+    ort.InferenceSession(str(tmp_path / "fused.onnx"), providers=["CPUExecutionProvider"]).run(None, feeds)
+    with pytest.raises(Exception, match="needs --target ort-cpu"):
+        QuantConfig(fuse=True, target="qdq")
