@@ -99,7 +99,7 @@ def _weight_noise_error(onnx_path: Path, feeds: dict, ref: np.ndarray) -> float:
     from qvla_compiler.ir.context import CompileContext
 
     model = load_model(onnx_path)
-    ctx = CompileContext(QuantConfig(bits="w8a8"), None)
+    ctx = CompileContext(QuantConfig(bits="w8a16"), None)  # weight-only: the roles need no buffer
     for p in analysis_passes(ctx):
         p(model)
     rng = np.random.default_rng(0)
