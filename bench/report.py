@@ -122,6 +122,7 @@ def summarize(b) -> dict:
                "export": read_json(out / "export.sdefault.json"),
                "latency_command": lat["command"] if lat else None,
                "latency_load_average": lat.get("load_average") if lat else None,
+               "latency_cpu": lat.get("cpu") if lat else None,
                "scale": read_json(out / "scale.json"), "revision": b.revision, "stale": stale}
     bd = read_json(out / "latency_breakdown.json")
     if bd and all(models.get(n) == sha for n, sha in bd["inputs_sha256"].items() if n != "feed"):
@@ -314,6 +315,11 @@ def _deployment(summary: dict) -> list[str]:
          "integer kernel / selected (qvla report; per unrolled node), or for ORT baselines quantized weights on an "
          "integer kernel / quantized weights, from ORT's optimized graph.", "",
          ]
+    if summary.get("latency_cpu"):
+        from qvla_compiler.runtime.latency import describe_cpu
+
+        L += [f"Latency measured on: {describe_cpu(summary['latency_cpu'])} (the int8 dot product decides the "
+              "integer kernels' speed; ratios compare only within this run).", ""]
     load = summary.get("latency_load_average")
     if load and load[0] > 0.5 * (os.cpu_count() or 1):
         L += [f"**Caveat:** the latency stage ran with a 1-minute load average of {load[0]:.2f} on {os.cpu_count()} cores "

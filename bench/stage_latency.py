@@ -73,8 +73,10 @@ def latency(b: Bench) -> None:
         load_before = list(os.getloadavg())  # before timing: afterwards it counts this stage's own threads
         feed_all = _feed(b)
         rows = [row for t in threads for row in _time_round_robin(b, configs, models, t, reps, feed_all)]
+        from qvla_compiler.runtime.latency import cpu_int8_features
+
         return {"stage": "latency", "key": key, "command": command, "inputs_sha256": inputs,
-                "onnxruntime": onnxruntime.__version__, "cpu_count": os.cpu_count(),
+                "onnxruntime": onnxruntime.__version__, "cpu_count": os.cpu_count(), "cpu": cpu_int8_features(),
                 "load_average": load_before, "rows": rows, "revision": b.revision,
                 "note": "ratio_to_fp32 is against the FP32 export with the same denoising steps; "
                         "feed = sample 0 of the calibration buffer (batch 1); ORT thread spinning off"}

@@ -75,6 +75,9 @@ class ConvertOpset(ir.passes.InPlacePass):
         if opset_version(model) != self.version:
             raise QvlaInputError(f"could not convert the model from opset {old} to {self.version}: the converter "
                                  "left it unchanged")
+        # Opset 21 and its INT4 tensors need IR version 10; not every converter release raises it
+        # (onnxscript 0.7.2 leaves a legacy export's IR 8, which onnx.checker then refuses).
+        model.ir_version = max(model.ir_version or 0, _IR_FOR_OPSET.get(self.version, 0))
         try:
             session = make_session(model, threads=1, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC)
         except Exception as exc:
@@ -114,6 +117,7 @@ class ConvertOpset(ir.passes.InPlacePass):
         return feeds
 
 
+_IR_FOR_OPSET = {21: 10, 22: 10, 23: 11}  # onnx.helper.VERSION_TABLE: the IR version each opset came with
 _CARRIED_DOMAIN = "qvla.carried"
 
 

@@ -145,3 +145,13 @@ def test_external_data_constant_weights_convert_through_the_compile_order(tmp_pa
             break
     assert ctx.opset_converted_from == 17 and model.opset_imports[""] == 21
     assert rel_err(run_ort(model, buf.arrays)[0], ref) < 1e-6
+
+
+def test_conversion_to_opset_21_raises_an_older_ir_version_to_10():
+    """INT4 tensors need IR 10: a legacy export at IR 8 must not stay there after the conversion."""
+    from ir_testing import linear_graph
+
+    model, _ = linear_graph(opset=18)
+    model.ir_version = 8
+    assert ConvertOpset(21)(model).modified
+    assert model.ir_version == 10

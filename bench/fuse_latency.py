@@ -1,0 +1,86 @@
+"""What `--fuse` buys on the bundled policy: FP32, FP32 fused, W4A8 / W8A8 with and without --fuse,
+timed interleaved in one process (runtime/latency.py) at 1 and 2 threads.
+
+    python bench/fuse_latency.py [--model build/bench/fp32.onnx] [--calib build/bench/calib.npz]
+                                 [--build build/fuse] [--rounds 60] [--out bench/results/fuse_latency]
+
+`fp32-fused` is the float export through the same fusions (onnxscript's `optimize_for_ort`), so
+the gain from quantization (vs fp32-fused) and the total gain (vs the export) are shown apart.
+Built files are reused when present. Records the CPU's int8 features and the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+if not __package__:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+VARIANTS = {"qvla-w4a8": [], "qvla-w4a8-fused": ["--fuse"], "qvla-w8a8": ["--bits", "w8a8"],
+            "qvla-w8a8-fused": ["--bits", "w8a8", "--fuse"]}
+
+
+def build(model: Path, calib: Path, work: Path) -> dict[str, dict]:
+    import onnx_ir as ir
+    from onnxscript.rewriter.ort_fusions import optimize_for_ort
+
+    work.mkdir(parents=True, exist_ok=True)
+    out = {"fp32": {"path": model}}
+    fused = work / "fp32-fused.onnx"
+    if not fused.exists():
+        m = ir.load(str(model))
+        optimize_for_ort(m)
+        ir.save(m, str(fused))
+    out["fp32-fused"] = {"path": fused, "command": "onnxscript.rewriter.ort_fusions.optimize_for_ort(export)"}
+    for name, flags in VARIANTS.items():
+        path = work / f"{name}.onnx"
+        cmd = ["qvla-compile", str(model), "--calib", str(calib), "-o", str(path), *flags]
+        if not path.exists():
+            subprocess.run(cmd, check=True, capture_output=True, text=True)
+        out[name] = {"path": path, "command": shlex.join(cmd)}
+    return out
+
+
+def main(argv=None) -> int:
+    from qvla_compiler.runtime.latency import cpu_int8_features, describe_cpu, interleaved_latency
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--model", type=Path, default=Path("build/bench/fp32.onnx"))
+    p.add_argument("--calib", type=Path, default=Path("build/bench/calib.npz"))
+    p.add_argument("--build", type=Path, default=Path("build/fuse"))
+    p.add_argument("--rounds", type=int, default=60)
+    p.add_argument("--out", type=Path, default=Path("bench/results/fuse_latency"))
+    args = p.parse_args(argv)
+    variants = build(args.model, args.calib, args.build)
+    with np.load(args.calib) as data:
+        feed = {k: data[k][:1] for k in data.files}
+    load = os.getloadavg()
+    timing = {t: interleaved_latency({n: v["path"] for n, v in variants.items()}, feed, t, args.rounds) for t in (1, 2)}
+    result = {"command": shlex.join(["python", "bench/fuse_latency.py", *(argv if argv is not None else sys.argv[1:])]),
+              "cpu": cpu_int8_features(), "load_average": load, "rounds": args.rounds,
+              "variants": {n: {k: str(v) for k, v in d.items()} for n, d in variants.items()},
+              "latency": {str(t): r for t, r in timing.items()}}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
+    lines = ["# --fuse on the bundled policy (ONNX Runtime CPU, interleaved timing)", "",
+             f"Command: `{result['command']}`; CPU {describe_cpu(result['cpu'])}; load average at start "
+             f"{load[0]:.2f}; {args.rounds} rounds. Median ms (ratio to the FP32 export in the same run).", "",
+             "| model | 1 thread | 2 threads | built by |", "|---|---|---|---|"]
+    for n, v in variants.items():
+        cells = [f"{timing[t][n]['median_ms']:.2f} ({timing[t][n]['ratio']:.3f})" for t in (1, 2)]
+        lines.append(f"| {n} | {cells[0]} | {cells[1]} | `{v.get('command', 'the export')}` |")
+    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
