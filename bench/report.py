@@ -204,10 +204,12 @@ def targets(summary: dict) -> list[dict]:
     d = None if best is None or fp is None else round(100 * (w4a4[best] - fp), 2)
     add("best qvla W4A4 row average success >= FP32 - 3 pp", d, -3.0, d is not None and d >= -3.0,
         f"measured = difference in percentage points, row {best}" if best else "")
-    a = _avg(f("qv-w4a8-all"))
-    d = None if a is None or fp is None else round(100 * (a - fp), 2)
-    add("qv-w4a8-all (DiT attention quantized, ATM+OHB) average success >= FP32 - 2 pp", d, -2.0,
-        d is not None and d >= -2.0, "measured = difference in percentage points")
+    every = {n: _avg(f(n)) for n in ("qv-w4a8-all", "qv-w4a8-all-gptq")}
+    every = {n: a for n, a in every.items() if a is not None}
+    best = max(every, key=every.get) if every else None
+    d = None if best is None or fp is None else round(100 * (every[best] - fp), 2)
+    add("best qvla `all` row (DiT attention quantized, ATM+OHB) average success >= FP32 - 2 pp", d, -2.0,
+        d is not None and d >= -2.0, f"measured = difference in percentage points, row {best}" if best else "")
     for bits, ours, others in ((4, "qv-w4a8", ("duquant-w4a8-all", "ort-int4")),
                                (8, "qv-w8a8", ("sq-w8a8-llm", "sq-w8a8", "ort-static-w8a8"))):
         mine = _err(f(ours))

@@ -212,12 +212,15 @@ def test_targets_report_met_missed_and_pending(report_module):
     assert by_start("qv-w4a8 average success")["measured"] == pytest.approx(-0.5) and by_start("qv-w4a8 average")["met"]
     assert by_start("W4: qv-w4a8 per-step")["met"] is False  # ort-int4's 0.009 < 0.01
     assert math.isclose(by_start("W4: qv-w4a8 per-step")["measured"][0], 0.01)
-    assert by_start("best qvla W4A4")["met"] is None and by_start("qv-w4a8-all")["met"] is None  # not run
+    assert by_start("best qvla W4A4")["met"] is None and by_start("best qvla `all`")["met"] is None  # not run
     summary["configs"] += [cfg("qv-w4a4", avg=0.70), cfg("qv-w4a4-kf8", avg=0.78), cfg("qv-w4a8-all", avg=0.77)]
     t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
     best = by_start("best qvla W4A4")
     assert best["met"] is True and best["measured"] == pytest.approx(-2.0) and "qv-w4a4-kf8" in best["detail"]
-    assert by_start("qv-w4a8-all")["met"] is False and by_start("qv-w4a8-all")["measured"] == pytest.approx(-3.0)
+    assert by_start("best qvla `all`")["met"] is False and by_start("best qvla `all`")["measured"] == pytest.approx(-3.0)
+    summary["configs"] += [cfg("qv-w4a8-all-gptq", avg=0.79)]
+    t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
+    assert by_start("best qvla `all`")["met"] is True and "qv-w4a8-all-gptq" in by_start("best qvla `all`")["detail"]
 
 
 def test_results_of_an_older_model_are_left_out_as_stale(run_module, report_module, bench_run, tiny_checkpoint,
