@@ -6,7 +6,8 @@
 Inputs: the float graphs and 8-sample calibration buffers `python -m bench.real_graphs --full`
 leaves in --workdir (random weights: speed and memory do not depend on them). For each graph:
 - variants, built in WORKDIR/real_latency/: qvla W4A8 / W8A8 / W4A4 (`qvla-compile`, the default
-  layout and target), ORT `quantize_static` W8A8 QDQ (MinMax on the same buffer, per-channel,
+  layout and target) and W4A8 with the float remainder weight-only (`--kept-float-weights int4
+  --attention-weights int8 --prefer memory`), ORT `quantize_static` W8A8 QDQ (MinMax on the same buffer, per-channel,
   every MatMul, after `quant_pre_process`) and ORT `MatMulNBitsQuantizer` int4 (symmetric,
   accuracy level 4, blocks 32 and 128, after `quant_pre_process`, which makes the weights reached
   through a Transpose constant so the quantizer sees them); past 2 GB the baselines write external
@@ -42,7 +43,10 @@ if not __package__:
 
 REPO = Path(__file__).resolve().parents[1]
 GRAPHS = ("pi05-full-denoise", "pi0-full-denoise", "smolvla-full-denoise", "groot-full-denoise")
-QVLA = {"qvla-w4a8": ["--bits", "w4a8"], "qvla-w8a8": ["--bits", "w8a8"], "qvla-w4a4": ["--bits", "w4a4"]}
+QVLA = {"qvla-w4a8": ["--bits", "w4a8"], "qvla-w8a8": ["--bits", "w8a8"], "qvla-w4a4": ["--bits", "w4a4"],
+        # the float remainder weight-only too, INT4 kept 4-bit in memory: qvla's memory-first build
+        "qvla-w4a8-memory": ["--bits", "w4a8", "--kept-float-weights", "int4", "--attention-weights", "int8",
+                             "--prefer", "memory"]}
 CATEGORIES = {
     "integer linears": {"MatMulIntegerToFloat", "MatMulNBits", "QLinearMatMul", "MatMulInteger", "DynamicQuantizeLinear",
                         "QuantizeLinear", "DequantizeLinear", "DynamicQuantizeMatMul", "QGemm"},
@@ -116,7 +120,11 @@ def build_variants(fp32: Path, calib: Path, work: Path) -> dict[str, dict]:
         path = work / f"{fp32.stem}.ort-int4-b{block}.onnx"
         start = time.perf_counter()
         if not path.exists():
+            import logging
+
             from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
+
+            logging.getLogger("onnxruntime.quantization.matmul_nbits_quantizer").setLevel(logging.WARNING)
 
             log(f"ORT MatMulNBits block {block} on {fp32.name}")
             pre = pre or _pre_process(fp32, work)
