@@ -322,8 +322,11 @@ def reference_actions(built: variants.Built) -> tuple[np.ndarray, str]:
 
 def action_error(got: np.ndarray, ref: np.ndarray, noise: np.ndarray) -> float:
     """||got - ref|| / ||ref - noise||: relative to the update the policy adds to the noise (the
-    noise itself passes through the Euler chain exactly and would dilute a plain relative error)."""
-    return float(np.linalg.norm(got - ref) / max(np.linalg.norm(ref - noise.astype(np.float32)), 1e-12))
+    noise itself passes through the Euler chain exactly and would dilute a plain relative error);
+    the compiler's own measure (--error-budget)."""
+    from qvla_compiler.mixed_precision import relative_action_error
+
+    return relative_action_error([got], [ref], noise.astype(np.float32))
 
 
 def integer_weights(path: Path) -> dict[tuple, str]:

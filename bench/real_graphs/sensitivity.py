@@ -42,11 +42,9 @@ ROWS = {  # label -> QuantConfig fields (target qdq)
 
 
 def _session_outputs(model, feeds: dict) -> np.ndarray:
-    import onnx_ir as ir
-    import onnxruntime as ort
+    from qvla_compiler.core.probes import make_session
 
-    proto = ir.serde.serialize_model(model).SerializeToString()
-    return ort.InferenceSession(proto, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    return make_session(model).run(None, feeds)[0]
 
 
 def _rel(y: np.ndarray, ref: np.ndarray) -> float:

@@ -186,7 +186,8 @@ class QuantConfig:
         """The weight grid's limit when narrower than the bits' own (None: the full range). Only
         W8A8 meets the saturating U8S8 GEMM: weight-only W8A16 computes in float (MatMulNBits at
         accuracy level 0, or DequantizeLinear + MatMul), so 7 bits would only double its rounding
-        error (LeRobot's pi0 denoise graph: output error 0.033 vs 0.014 on the full grid)."""
+        error (LeRobot's pi0 reduced denoise graph: W8A16 output error 0.033 on ±63 in an ad-hoc run
+        before this change, 0.018 on the full grid: bench/results/real_graphs_sensitivity.md)."""
         reduce = self.cpu in _SATURATING_CPUS if self.reduce_range is None else self.reduce_range
         return 63 if reduce and self.weight_bits == 8 and self.act_bits == 8 else None
 
