@@ -236,3 +236,36 @@ def test_nbits_weight_shared_by_steps_is_packed_once(act_bits, prefer):
     assert len([v for v in model.graph.initializers.values() if v.name.endswith("_nbits")]) == 1
     got = run_ort(model, {"x": X})
     assert max(rel_err(g, e) for g, e in zip(got, expected)) < 1e-5
+
+
+@pytest.mark.parametrize("bits", [8, 4])
+def test_weight_only_linears_chained_directly_both_lower(bits):
+    """A weight-only linear reading another's output directly (no QuantizeLinear between): each
+    is matched when the lowering reaches it, so the second reads the first's replacement."""
+    import onnx
+    import onnx_ir as ir
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(3)
+    dtype = TensorProto.INT4 if bits == 4 else TensorProto.INT8
+    nodes, inits = [], []
+    src = "x"
+    for i, (k, n) in enumerate([(64, 48), (48, 32)]):
+        q = rng.integers(-(2 ** (bits - 1)), 2 ** (bits - 1), (k, n)).astype(np.int8)
+        w = helper.make_tensor(f"w{i}", dtype, (k, n), q.flatten().tolist())
+        inits += [w, numpy_helper.from_array(np.full(n, 0.01, np.float32), f"s{i}")]
+        nodes += [helper.make_node("DequantizeLinear", [f"w{i}", f"s{i}"], [f"wd{i}"], axis=1),
+                  helper.make_node("MatMul", [src, f"wd{i}"], [f"y{i}"], name=f"mm{i}")]
+        src = f"y{i}"
+    graph = helper.make_graph(nodes, "chain", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [2, 64])],
+                              [helper.make_tensor_value_info("y1", TensorProto.FLOAT, [2, 32])], inits)
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 21)], ir_version=10)
+    x = rng.standard_normal((2, 64)).astype(np.float32)
+    expected = run_ort(ir.serde.deserialize_model(proto), {"x": x})[0]
+    model = ir.serde.deserialize_model(proto)
+    LowerToOrtCpuPass()(model)
+    assert op_types(model) == ["MatMulNBits", "MatMulNBits"]
+    nbits = [n for n in model.graph if n.op_type == "MatMulNBits"]
+    assert nbits[1].inputs[0] is nbits[0].outputs[0]
+    onnx.checker.check_model(ir.serde.serialize_model(model))
+    assert rel_err(run_ort(model, {"x": x})[0], expected) < 1e-5
