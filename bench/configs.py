@@ -16,16 +16,20 @@ class Config:
     group: str = ""
 
 
-SQ = ("--bits", "w8a8", "--no-rotate", "--no-atm", "--no-ohb", "--smooth", "0.5", "--no-smooth-heldout")
+# The recipe the defaults replaced (round to nearest, 99.9th-percentile activation clip): the
+# published baselines use it, and the `-rtn` rows measure what GPTQ and the mse clip are worth.
+RTN = ("--weights", "rtn", "--act-clip", "percentile")
+SQ = ("--bits", "w8a8", "--no-rotate", "--no-atm", "--no-ohb", "--smooth", "0.5", "--no-smooth-heldout", *RTN)
 CONFIGS = {c.name: c for c in [
     Config("fp32", "FP32 (teacher)", "fp32", group="reference"),
-    Config("qv-w4a8", "QuantVLA W4A8 llm+dit-mlp (default)", "qvla", (), weight_bits=4, group="quantvla"),
+    Config("qv-w4a8", "QuantVLA W4A8 llm+dit-mlp (default: GPTQ weights, mse clip)", "qvla", (), weight_bits=4,
+           group="quantvla"),
     Config("ort-static-w8a8", "ORT quantize_static W8A8 (QDQ, per-channel, all MatMuls)", "ort-static",
            weight_bits=8, group="baseline"),
     Config("ort-int4", "ORT MatMulNBits int4 weight-only (block 128, acc 4)", "ort-int4", weight_bits=4,
            group="baseline"),
     Config("duquant-w4a8-all", "DuQuant-style W4A8 all (DiT attention too)", "qvla",
-           ("--layout", "all", "--no-atm", "--no-ohb"), weight_bits=4, group="baseline"),
+           ("--layout", "all", "--no-atm", "--no-ohb", *RTN), weight_bits=4, group="baseline"),
     Config("sq-w8a8-llm", "SmoothQuant W8A8 llm", "qvla", (*SQ, "--layout", "llm"), weight_bits=8, group="baseline"),
     Config("sq-w8a8", "SmoothQuant W8A8 llm+dit-mlp", "qvla", (*SQ, "--layout", "llm+dit-mlp"), weight_bits=8,
            group="baseline"),
@@ -37,19 +41,22 @@ CONFIGS = {c.name: c for c in [
     Config("qv-w4a8-rotate", "default + head rotation", "qvla", ("--rotate",), weight_bits=4, group="ablation"),
     Config("qv-w4a8-per-step", "default, per-step scales", "qvla", ("--per-step-scales",), weight_bits=4,
            group="ablation"),
-    Config("qv-w4a8-gptq", "default, GPTQ weights", "qvla", ("--weights", "gptq"), weight_bits=4, group="weights"),
-    Config("qv-w8a8-gptq", "W8A8, GPTQ weights", "qvla", ("--bits", "w8a8", "--weights", "gptq"), weight_bits=8,
+    Config("qv-w4a8-rtn", "W4A8, RTN weights, percentile clip (the defaults before)", "qvla", RTN, weight_bits=4,
            group="weights"),
-    Config("qv-w4a4-gptq", "W4A4, GPTQ weights", "qvla", ("--bits", "w4a4", "--weights", "gptq"), weight_bits=4,
+    Config("qv-w4a8-pctl", "W4A8, GPTQ weights, percentile clip", "qvla", ("--act-clip", "percentile"), weight_bits=4,
            group="weights"),
-    Config("qv-w4a8-gptq-kf4", "default, GPTQ weights, 4 most sensitive weights float", "qvla",
-           ("--weights", "gptq", "--keep-float", "4"), weight_bits=4, group="mixed"),
+    Config("qv-w8a8-rtn", "W8A8, RTN weights, percentile clip", "qvla", ("--bits", "w8a8", *RTN), weight_bits=8,
+           group="weights"),
+    Config("qv-w4a4-rtn", "W4A4, RTN weights, percentile clip", "qvla", ("--bits", "w4a4", *RTN), weight_bits=4,
+           group="weights"),
+    Config("qv-w4a8-kf4", "default, 4 most sensitive weights float", "qvla", ("--keep-float", "4"), weight_bits=4,
+           group="mixed"),
     Config("qv-w4a4-kf8", "W4A4, 8 most sensitive weights float", "qvla", ("--bits", "w4a4", "--keep-float", "8"),
            weight_bits=4, group="mixed"),
     Config("qv-w4a8-all", "QuantVLA W4A8 all (DiT attention too), ATM+OHB", "qvla", ("--layout", "all"),
            weight_bits=4, group="atm-ohb"),
-    Config("qv-w4a8-all-gptq", "QuantVLA W4A8 all, ATM+OHB, GPTQ weights", "qvla",
-           ("--layout", "all", "--weights", "gptq"), weight_bits=4, group="atm-ohb"),
+    Config("qv-w4a8-all-rtn", "QuantVLA W4A8 all, ATM+OHB, RTN weights, percentile clip", "qvla",
+           ("--layout", "all", *RTN), weight_bits=4, group="atm-ohb"),
     Config("qv-w4a4-no-atm-ohb", "W4A4, no ATM, no OHB", "qvla", ("--bits", "w4a4", "--no-atm", "--no-ohb"),
            weight_bits=4, group="atm-ohb"),
     Config("fp32-s8", "FP32, 8 steps", "fp32", steps=8, group="steps"),

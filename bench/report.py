@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.configs import CONFIGS
+from bench.configs import CONFIGS, Config
 from bench.resume import pool_key, read_json
 from qvla_compiler.runtime.stats import episode_outcomes, paired_outcomes
 
@@ -161,6 +161,18 @@ def _err(c: dict | None, key: str = "mean") -> float | None:
     return c["pooled"].get("per_step_error", {}).get(key) if c and c.get("pooled") else None
 
 
+def _arg(config: Config, flag: str) -> str | None:
+    """The value a benchmark config gives `flag` (None: the compiler's default)."""
+    args = list(config.args)
+    return args[args.index(flag) + 1] if flag in args else None
+
+
+def _success_of(summary: dict, chosen) -> dict[str, float]:
+    """Average success of the measured rows whose Config satisfies `chosen`."""
+    rows = {n: _avg(_find(summary, n)) for n, c in CONFIGS.items() if chosen(c)}
+    return {n: a for n, a in rows.items() if a is not None}
+
+
 def targets(summary: dict) -> list[dict]:
     """The issue's performance targets, each with the measured number (None = not measured yet)."""
     f = lambda n: _find(summary, n)  # noqa: E731
@@ -198,14 +210,13 @@ def targets(summary: dict) -> list[dict]:
         d = None if a is None or fp is None else round(100 * (a - fp), 2)
         add(f"{cfg} average success >= FP32 - {pp:g} pp", d, -pp, d is not None and d >= -pp,
             "measured = difference in percentage points")
-    w4a4 = {n: _avg(f(n)) for n in ("qv-w4a4", "qv-w4a4-gptq", "qv-w4a4-kf8", "qv-w4a4-no-atm-ohb")}
-    w4a4 = {n: a for n, a in w4a4.items() if a is not None}
+    w4a4 = _success_of(summary, lambda c: c.kind == "qvla" and _arg(c, "--bits") == "w4a4")
     best = max(w4a4, key=w4a4.get) if w4a4 else None
     d = None if best is None or fp is None else round(100 * (w4a4[best] - fp), 2)
     add("best qvla W4A4 row average success >= FP32 - 3 pp", d, -3.0, d is not None and d >= -3.0,
         f"measured = difference in percentage points, row {best}" if best else "")
-    every = {n: _avg(f(n)) for n in ("qv-w4a8-all", "qv-w4a8-all-gptq")}
-    every = {n: a for n, a in every.items() if a is not None}
+    every = _success_of(summary, lambda c: c.kind == "qvla" and _arg(c, "--layout") == "all"
+                        and "--no-atm" not in c.args and "--no-ohb" not in c.args)
     best = max(every, key=every.get) if every else None
     d = None if best is None or fp is None else round(100 * (every[best] - fp), 2)
     add("best qvla `all` row (DiT attention quantized, ATM+OHB) average success >= FP32 - 2 pp", d, -2.0,

@@ -116,6 +116,7 @@ def compile_model(model: ir.Model, buffer: CalibrationBuffer | None, config: Qua
     """`noise_input` names the graph input carrying the noisy action x_t (default: found from the graph).
     With `config.keep_float` or `config.error_budget` the weights kept float are chosen by measuring
     compiles of copies first (qvla_compiler.mixed_precision)."""
+    config = config.resolved_for(buffer is not None)
     if config.keep_float or config.error_budget:
         from qvla_compiler.mixed_precision import compile_keeping_float
 

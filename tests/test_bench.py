@@ -218,9 +218,9 @@ def test_targets_report_met_missed_and_pending(report_module):
     best = by_start("best qvla W4A4")
     assert best["met"] is True and best["measured"] == pytest.approx(-2.0) and "qv-w4a4-kf8" in best["detail"]
     assert by_start("best qvla `all`")["met"] is False and by_start("best qvla `all`")["measured"] == pytest.approx(-3.0)
-    summary["configs"] += [cfg("qv-w4a8-all-gptq", avg=0.79)]
+    summary["configs"] += [cfg("qv-w4a8-all-rtn", avg=0.79), cfg("duquant-w4a8-all", avg=0.80)]  # no ATM: not a candidate
     t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
-    assert by_start("best qvla `all`")["met"] is True and "qv-w4a8-all-gptq" in by_start("best qvla `all`")["detail"]
+    assert by_start("best qvla `all`")["met"] is True and "qv-w4a8-all-rtn" in by_start("best qvla `all`")["detail"]
 
 
 def test_results_of_an_older_model_are_left_out_as_stale(run_module, report_module, bench_run, tiny_checkpoint,

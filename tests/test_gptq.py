@@ -102,3 +102,17 @@ def test_compile_with_gptq_ends_on_integer_kernels_and_lowers_the_error(gr00t_dy
 def test_gptq_without_a_buffer_is_refused(gr00t_dynamo_onnx):
     with pytest.raises(QvlaInputError, match="--weights gptq.*calibration buffer"):
         compile_model(load_model(gr00t_dynamo_onnx), None, QuantConfig(bits="w4a16", weights="gptq"))
+
+
+def test_the_default_rounds_by_gptq_with_a_buffer_and_to_nearest_without(gr00t_dynamo_onnx):
+    assert QuantConfig().weights is None
+    assert QuantConfig().resolved_for(True).weights == "gptq" and QuantConfig().resolved_for(False).weights == "rtn"
+    assert QuantConfig(weights="rtn").resolved_for(True).weights == "rtn"
+    buf = CalibrationBuffer(tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=16, seed=1))
+    with_buffer = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits="w4a16"))
+    without = compile_model(load_model(gr00t_dynamo_onnx), None, QuantConfig(bits="w4a16"))
+    assert with_buffer.report["config"]["weights"] == "gptq" and without.report["config"]["weights"] == "rtn"
+    explicit = compile_model(load_model(gr00t_dynamo_onnx), None, QuantConfig(bits="w4a16", weights="rtn"))
+    int_bytes = lambda m: {n: v.const_value.numpy().tobytes() for n, v in m.graph.initializers.items()  # noqa: E731
+                           if v.dtype in (ir.DataType.INT4, ir.DataType.UINT8)}
+    assert int_bytes(without.model) == int_bytes(explicit.model) != int_bytes(with_buffer.model) != {}

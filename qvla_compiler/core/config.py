@@ -69,8 +69,11 @@ class QuantConfig:
     layout: str = option("llm+dit-mlp", "which linears are quantized, by (region, role)", choices=LAYOUTS)
     weight_block: int = option(0, "0 = one scale per output channel, else blocks of this many along K",
                                choices=WEIGHT_BLOCKS)
-    weights: str = option("rtn", "rtn: round each weight to nearest on the MSE-clipped grid; gptq: the same grid, "
-                          "rounding errors fed back through the calibration inputs' Hessian X^T X", choices=WEIGHT_METHODS)
+    # None = gptq when a calibration buffer is given, else rtn (resolved_for): GPTQ lowered the
+    # per-step action error and raised success at every 4-bit setting measured (README, Accuracy).
+    weights: str | None = option(None, "rtn: round each weight to nearest on the MSE-clipped grid; gptq: the same "
+                                 "grid, rounding errors fed back through the calibration inputs' Hessian X^T X "
+                                 "(default: gptq with --calib, else rtn)", choices=WEIGHT_METHODS)
     gptq_damp: float = option(0.01, "GPTQ damping: H + DAMP * mean(diag H) * I", metavar="DAMP")
     act_order: bool = option(False, "GPTQ: round input rows by decreasing diag(H) (largest activations first)")
     kept_float_weights: str = option("float", "the linears the layout leaves float other than the action head's "
@@ -89,8 +92,10 @@ class QuantConfig:
     target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
                          "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
     act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer")
-    act_clip: str = option("percentile", "how the static activation clip is chosen: percentile (--act-percentile) or "
-                           "mse (least expected squared rounding + clipping error of x, per tensor)", choices=ACT_CLIPS)
+    # mse by measurement: lower per-step action error than the 99.9th percentile at W8A8, W4A8 and
+    # W4A4 (README, Accuracy); the percentile stays the choice that needs no histogram search.
+    act_clip: str = option("mse", "how the static activation clip is chosen: mse (least expected squared rounding + "
+                           "clipping error of x, per tensor) or percentile (--act-percentile)", choices=ACT_CLIPS)
     # Weight scale = maxabs / qmax / d, the d with least MSE wins (the official code's grid). Not an option.
     clip_divisors: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
     per_step_scales: bool = option(False, "one static activation scale per denoising step instead of one per layer")
@@ -144,11 +149,12 @@ class QuantConfig:
 
     def __post_init__(self):
         for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS),
-                              ("weights", WEIGHT_METHODS), ("act_clip", ACT_CLIPS),
+                              ("weights", (None, *WEIGHT_METHODS)), ("act_clip", ACT_CLIPS),
                               ("kept_float_weights", KEPT_FLOAT_WEIGHTS), ("attention_weights", ATTENTION_WEIGHTS),
                               ("prefer", PREFER)):
             if getattr(self, name) not in allowed:
-                raise QvlaInputError(f"{name} must be one of {', '.join(map(str, allowed))}, got {getattr(self, name)!r}")
+                raise QvlaInputError(f"{name} must be one of {', '.join(str(a) for a in allowed if a is not None)}, "
+                                     f"got {getattr(self, name)!r}")
         if not 0.0 < self.gptq_damp <= 1.0:
             raise QvlaInputError(f"gptq_damp must be in (0, 1], got {self.gptq_damp}")
         if not 50.0 < self.act_percentile <= 100.0:
@@ -180,6 +186,12 @@ class QuantConfig:
             raise QvlaInputError("keep_float and error_budget both choose the weights kept float: give one")
         if self.calib_batch < 1:
             raise QvlaInputError("calib_batch must be >= 1")
+
+    def resolved_for(self, has_buffer: bool) -> QuantConfig:
+        """This config with the choices that depend on a calibration buffer made (weights)."""
+        if self.weights is not None:
+            return self
+        return dataclasses.replace(self, weights="gptq" if has_buffer else "rtn")
 
     @property
     def weight_qmax(self) -> int | None:

@@ -8,7 +8,7 @@ diagonal 1/lambda, a rotation R) is scored on fold f by
 
     E_f(T) = || Q_x(X'_f T) Q_w(T^-1 W) - X'_f W ||^2,
 
-Q_x's static scale fitted on fold f (the act percentile of |X_f T|), Q_w the compile's weight
+Q_x's static scale fitted on fold f (the compile's activation clip of |X_f T|), Q_w its weight
 quantizer, X'_f the other fold's rows; a fixed subset of W's output columns stands for W (the
 weight quantizer acts per column, so the error is a sum over columns).
 """
