@@ -51,14 +51,15 @@ def rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a.astype(np.float64) - b).max() / max(float(np.abs(b).max()), 1e-12))
 
 
-def run_ort(path, feeds, as_written: bool = True) -> np.ndarray:
+def run_ort(path, feeds, as_written: bool = True, all_outputs: bool = False):
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1
     if as_written:  # no QDQ fusion: the graph's own float arithmetic
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    outputs = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"]).run(None, feeds)
+    return outputs if all_outputs else outputs[0]
 
 
 def run_openvino(path, feeds) -> np.ndarray:
@@ -69,7 +70,7 @@ def run_openvino(path, feeds) -> np.ndarray:
     return compiled.create_infer_request().infer(feeds, share_outputs=False)[compiled.output(0)]
 
 
-def run_reference(path, feeds) -> np.ndarray:
+def run_reference(path, feeds, all_outputs: bool = False):
     """onnx.reference.ReferenceEvaluator. It implements QuantizeLinear/DequantizeLinear from opset 19
     only (onnx 1.23: 'No implementation for DequantizeLinear version 18'), so an opset-18 model (W8A8
     keeps the export's opset; INT4 needs 21) is converted up first; the ops' int8 semantics did not
@@ -81,7 +82,8 @@ def run_reference(path, feeds) -> np.ndarray:
     opset = next(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
     if opset < 19:
         model = version_converter.convert_version(model, 19)
-    return ReferenceEvaluator(model).run(None, feeds)[0]
+    outputs = ReferenceEvaluator(model).run(None, feeds)
+    return outputs if all_outputs else outputs[0]
 
 
 def _source(case: str, root, tiny_vla_export):
@@ -126,10 +128,35 @@ def compiled(tmp_path_factory, tiny_vla_export):
 @pytest.mark.parametrize("bits", ["w8a8", "w4a8"])
 @pytest.mark.parametrize("case", CASES)
 def test_qdq_output_runs_in_the_onnx_reference_evaluator(compiled, case, bits):
+    """ORT as written == the ONNX semantics. The two differ in float accumulation order only, which
+    can move a value across a rounding boundary of a later QuantizeLinear: a one-step flip, which
+    a denoising chain carries to its output (pi0 W4A8: 1.4e-3). So every quantized activation is
+    compared: where the two first part, they differ by one step in a few values only."""
     src, out, feeds = compiled(case, bits)
-    ref, ort_out = run_reference(out, feeds), run_ort(out, feeds)
-    assert rel(ref, ort_out) < EXACT_REL  # ORT as written == the ONNX semantics
-    assert 0 < rel(ort_out, run_ort(src, feeds)) < 0.5  # a quantized model (W4 attention: 0.17), not the float one
+    with_q = out.with_name(out.stem + ".q.onnx")
+    names = _expose_quantized_activations(out, with_q)
+    ref = dict(zip(["y", *names], run_reference(with_q, feeds, all_outputs=True)))
+    ort_out = dict(zip(["y", *names], run_ort(with_q, feeds, all_outputs=True)))
+    steps = {n: np.abs(ref[n].astype(np.int32) - ort_out[n].astype(np.int32)) for n in names}  # graph order
+    first = next((d for d in steps.values() if d.any()), None)  # where the two first part: a few one-step flips
+    assert first is None or (first.max() == 1 and first.mean() < 1e-2), (int(first.max()), float(first.mean()))
+    if all(np.array_equal(ref[n], ort_out[n]) for n in names):
+        assert rel(ref["y"], ort_out["y"]) < EXACT_REL
+    assert 0 < rel(ort_out["y"], run_ort(src, feeds)) < 0.5  # a quantized model (W4 attention: 0.17), not the float one
+
+
+def _expose_quantized_activations(path, dest) -> list[str]:
+    """A copy of the model whose graph outputs also hold every QuantizeLinear's output."""
+    model = onnx.load(str(path))
+    names = [n.output[0] for n in model.graph.node if n.op_type == "QuantizeLinear"]
+    assert names, "no QuantizeLinear in a quantized model"
+    zero_point_type = {i.name: i.data_type for i in model.graph.initializer}
+    for node in model.graph.node:
+        if node.op_type == "QuantizeLinear":
+            dtype = zero_point_type.get(node.input[2], TensorProto.UINT8) if len(node.input) > 2 else TensorProto.UINT8
+            model.graph.output.append(onnx.helper.make_tensor_value_info(node.output[0], dtype, None))
+    onnx.save(model, str(dest))
+    return names
 
 
 @needs_openvino

@@ -1,5 +1,7 @@
 """Held-out choice of a head rotation (passes/rotate_head_channels.py: choose_rotation)."""
 
+import dataclasses
+
 import numpy as np
 
 from qvla_compiler.core.config import QuantConfig
@@ -54,9 +56,11 @@ def test_smoothing_factors_enter_the_check():
     x[..., 5] *= 50.0
     w = rng.standard_normal((64, 16)).astype(np.float32)
     r = block_diagonal_rotation(64, 64)
-    plain = choose_rotation(_stats(x), w, None, r, W8A8).heldout_error
+    # the premise: a percentile clip keeps the outlier inside the activation grid (an mse clip cuts it)
+    config = dataclasses.replace(W8A8, act_clip="percentile")
+    plain = choose_rotation(_stats(x), w, None, r, config).heldout_error
     lam = np.where(np.arange(64) == 5, 50.0, 1.0).astype(np.float32)  # smoothing removes the outlier
-    smoothed = choose_rotation(_stats(x), w, lam, r, W8A8).heldout_error
+    smoothed = choose_rotation(_stats(x), w, lam, r, config).heldout_error
     assert smoothed["none"] < 0.5 * plain["none"]
     # what is left for the rotation to gain is much less once smoothing took the outlier
     assert smoothed["none"] / smoothed["rotated"] < 0.8 * plain["none"] / plain["rotated"]
