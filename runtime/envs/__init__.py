@@ -11,6 +11,10 @@ only loaded when an env is made):
 | long | qvla/TabletopLong-v0 | two placements in sequence | 220 |
 
 See tabletop.py for the shared scene, the action/observation spaces and the success predicate.
+
+Meta-World's MT10 benchmark, ``qvla/MetaWorldMT10-v0`` (metaworld_mt10.py: ten tasks, 500 steps),
+is registered too, by a string entry point: metaworld (the optional ``metaworld`` extra) is only
+imported when that env is made. It is not in ``SUITES``, the suites every command loops over.
 """
 
 from __future__ import annotations
@@ -39,6 +43,12 @@ for _suite, _id in ENV_IDS.items():
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=_ENTRY[_suite], max_episode_steps=MAX_EPISODE_STEPS[_suite])
 
+MT10_ENV_ID = "qvla/MetaWorldMT10-v0"
+MT10_MAX_EPISODE_STEPS = 500  # Meta-World's max_path_length
+if MT10_ENV_ID not in gym.registry:
+    gym.register(id=MT10_ENV_ID, entry_point="qvla_compiler.runtime.envs.metaworld_mt10:MetaWorldMT10Env",
+                 max_episode_steps=MT10_MAX_EPISODE_STEPS)
+
 
 def _check_suite(suite: str) -> None:
     if suite not in SUITES:
@@ -62,5 +72,6 @@ def suite_instructions(suite: str) -> list[str]:
     return [t.instruction for t in suite_env_class(suite).tasks]
 
 
-__all__ = ["SUITES", "ENV_IDS", "MAX_EPISODE_STEPS", "STATE_DIM", "ACTION_DIM", "IMAGE_SIZE",
+__all__ = ["SUITES", "ENV_IDS", "MAX_EPISODE_STEPS", "MT10_ENV_ID", "MT10_MAX_EPISODE_STEPS",
+           "STATE_DIM", "ACTION_DIM", "IMAGE_SIZE",
            "make_env", "suite_instructions", "suite_env_class"]

@@ -110,6 +110,17 @@ def sample_layout(rng: np.random.Generator, objects: dict[str, str], constraint=
     raise RuntimeError("could not sample a collision-free layout")
 
 
+def contract_spaces() -> tuple[spaces.Box, spaces.Dict]:
+    """(action space, observation space) of the policy contract, shared by every qvla suite."""
+    image = spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+    observation = spaces.Dict({
+        "image": image,
+        "wrist": image,
+        "state": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
+    })
+    return spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32), observation
+
+
 class TabletopEnv(gym.Env):
     """Base class of the tabletop suites; subclasses set the class attributes below."""
 
@@ -145,13 +156,7 @@ class TabletopEnv(gym.Env):
             m.geom_rgba[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)] = COLOURS[colour]
         self.active_cubes = tuple(self.cube_colours)
 
-        self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
-        image = spaces.Box(0, 255, (IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
-        self.observation_space = spaces.Dict({
-            "image": image,
-            "wrist": image,
-            "state": spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32),
-        })
+        self.action_space, self.observation_space = contract_spaces()
         self.task_id = 0
         self.instruction = ""
         self.subgoals: tuple[Subgoal, ...] = ()
