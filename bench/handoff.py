@@ -96,12 +96,18 @@ def sha256(path) -> str:
 def prepare(cfgs: dict, build: str, feeds: str, samples: int, run_missing: bool) -> list[dict]:
     steps = [(cfgs["fp32"]["path"], cfgs["fp32"]["command"]), (feeds, feeds_command(build, feeds, samples))]
     steps += [(c["path"], c["command"]) for n, c in cfgs.items() if n != "fp32"]
+    return make_missing(steps, run_missing, "bench/handoff.py")
+
+
+def make_missing(steps: list[tuple[str, list[str]]], run_missing: bool, script: str) -> list[dict]:
+    """Each (path, command) in turn: a missing file is made by its command (run from the repo root)
+    with `run_missing`, else `script` exits naming the command; returns path, command and sha256 of each."""
     done = []
     for path, cmd in steps:
         if not (REPO / path).exists():
             if not run_missing:
-                sys.exit(f"bench/handoff.py: {path} is missing; make it with `{sh(cmd)}` or pass --prepare")
-            print(f"[handoff] {sh(cmd)}", flush=True)
+                sys.exit(f"{script}: {path} is missing; make it with `{sh(cmd)}` or pass --prepare")
+            print(f"[{Path(script).stem}] {sh(cmd)}", flush=True)
             subprocess.run(cmd, cwd=REPO, check=True, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
         done.append({"path": path, "command": sh(cmd), "sha256": sha256(REPO / path)})
     return done

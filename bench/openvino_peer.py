@@ -1,0 +1,243 @@
+"""OpenVINO as a deployment target and a peer (issue 16 item 4): the bundled policy's FP32 export,
+NNCF's int8 PTQ of it and qvla's outputs, each in ONNX Runtime and in OpenVINO's CPU plugin.
+
+    python bench/openvino_peer.py [--prepare] [--build build] [--feeds build/heldout_feeds.npz]
+                                  [--threads 1 2] [--rounds 60] [--samples N] [--out bench/results/openvino_peer]
+
+Why: a user on an Intel CPU may pick OpenVINO instead of ORT, and OpenVINO's own quantizer (NNCF)
+instead of qvla; qvla's outputs should be the fastest thing there at no worse action error.
+
+Models (bench/handoff.py's files and commands; `--prepare` runs the missing ones, from the repo root):
+- fp32: `qvla-export -o build/vla.onnx`;
+- nncf-int8: `python bench/baselines.py nncf build/vla.onnx --calib models/checkpoints/calib.npz -o ...`
+  (quant_pre_process, then nncf.quantize with model_type TRANSFORMER on every sample of the buffer
+  qvla calibrates on: each sample i is the feed {input: array[i:i+1]}, bench/baselines.py BufferReader);
+- nncf-int8-io-float: the same with `--io-float` (NNCF's ignored_scope = the linears of role
+  `other`, which qvla's layout keeps float);
+- qvla-w4a8 (`--target ort-cpu`, the default), qvla-w4a8-qdq and qvla-w8a8-qdq (`--target qdq`).
+Runtimes: ORT's CPU provider (spinning off: runtime/latency.py ort_session); OpenVINO's CPU plugin
+(runtime/policy.py: LATENCY hint, 1 stream, no pinning) at its default INFERENCE_PRECISION_HINT (the
+hint it picked is recorded: bf16 where the CPU has bf16 instructions, e.g. AMX, else f32) and with f32.
+Latency: at each --threads, every (model, runtime) session called in turn on the first held-out feed
+(runtime/latency.py time_in_turn, 3 warm-up rounds), median ms and its ratio to ORT FP32 of the same
+run; the fastest runtime/precision per model. Error: each session at the first thread count on all
+held-out feeds vs ORT FP32 (bench/open_loop.py `errors`: per-step |a - a_FP32| mean and p95, relative).
+Also file bytes, quantized weights (bench/baselines.py), the weights ORT runs on an integer kernel,
+what OpenVINO's compiled graph runs for its linears (bench/handoff.py), the CPU's int8 features.
+Writes OUT.json and OUT.md, every number beside the command that made it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+if not __package__:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.handoff import CALIB, REPO, configs, make_missing, openvino_census, sh  # noqa: E402
+from bench.open_loop import FEEDS_COMMAND, errors  # noqa: E402
+
+RUNTIMES = {"ort": "ONNX Runtime", "ov": "OpenVINO, default precision", "ov-f32": "OpenVINO, f32"}
+QVLA = {"qvla-w4a8": "w4a8-ort-cpu", "qvla-w4a8-qdq": "w4a8", "qvla-w8a8-qdq": "w8a8"}  # name -> handoff config
+PEERS = ("fp32", "nncf-int8", "nncf-int8-io-float")
+DEFAULT_FEEDS = "build/heldout_feeds.npz"  # made by open_loop.FEEDS_COMMAND
+
+
+def models(build: str) -> dict[str, dict]:
+    """name -> {path, command}, the commands run from the repo root."""
+    cfgs = configs(build)
+    out = {"fp32": cfgs["fp32"]}
+    for name, flags in (("nncf-int8", []), ("nncf-int8-io-float", ["--io-float"])):
+        path = f"{build}/vla.{name}.onnx"
+        out[name] = {"path": path, "command": ["python", "bench/baselines.py", "nncf", cfgs["fp32"]["path"], "--calib",
+                                               CALIB, "-o", path, *flags]}
+    return {**out, **{name: cfgs[c] for name, c in QVLA.items()}}
+
+
+def prepare(cfgs: dict, feeds: str, run_missing: bool) -> list[dict]:
+    if feeds != DEFAULT_FEEDS and not Path(feeds).exists():
+        sys.exit(f"bench/openvino_peer.py: {feeds} is missing")
+    steps = [(c["path"], c["command"]) for c in cfgs.values()]
+    steps.insert(1, (feeds, shlex.split(FEEDS_COMMAND)))  # after the export it records from
+    # the commands' `python`, `qvla-compile`, `qvla-calib`: this interpreter's (its venv has nncf)
+    os.environ["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
+    return make_missing(steps, run_missing, "bench/openvino_peer.py")
+
+
+def session(path: str, runtime: str, threads: int):
+    """(call(feed) -> actions, runtime info) for one model in one runtime."""
+    if runtime == "ort":
+        import onnxruntime
+
+        from qvla_compiler.runtime.latency import ort_session
+
+        s = ort_session(Path(path), threads)
+        names = [i.name for i in s.get_inputs()]
+        return (lambda feed: s.run(["actions"], {k: feed[k] for k in names})[0]), \
+            {"name": "onnxruntime", "version": onnxruntime.__version__}
+    from qvla_compiler.runtime.policy import OnnxPolicy
+
+    policy = OnnxPolicy(path, threads=threads, runtime="openvino", ov_precision="auto" if runtime == "ov" else "f32")
+    info = policy.runtime_info()
+    info["linear_nodes"] = openvino_census(policy.session)["linear_nodes_by_kind"]
+    return policy.run, info
+
+
+def measure(cfgs: dict, feeds: dict, threads: list[int], rounds: int) -> tuple[dict, dict, dict]:
+    """latency[threads][model/runtime], error[model/runtime], info[model/runtime] (sessions that fail to load: info error)."""
+    from qvla_compiler.runtime.latency import summarize, time_in_turn
+
+    n = len(feeds["noise"])
+    samples = [{k: v[i:i + 1] for k, v in feeds.items()} for i in range(n)]
+    latency, error, info = {}, {}, {}
+    for t in threads:
+        calls = {}
+        for name, c in cfgs.items():
+            for rt in RUNTIMES:
+                key = f"{name}/{rt}"
+                try:
+                    calls[key], info[key] = session(c["path"], rt, t)
+                except Exception as exc:  # a runtime that cannot load a form is a result, not a crash
+                    info[key] = {"error": f"{type(exc).__name__}: {str(exc).strip().splitlines()[0][:300]}"}
+        print(f"[openvino_peer] {t} thread(s): {len(calls)} sessions x {rounds} interleaved rounds", flush=True)
+        times = time_in_turn({k: (lambda c=c: c(samples[0])) for k, c in calls.items()}, rounds)
+        base = float(np.median(times["fp32/ort"]))
+        latency[t] = {k: {**summarize(v), "x_ort_fp32": round(float(np.median(v)) / base, 3)} for k, v in times.items()}
+        if t == threads[0]:
+            print(f"[openvino_peer] action error on {n} held-out feeds", flush=True)
+            out = {k: np.concatenate([c(s) for s in samples]) for k, c in calls.items()}
+            error = {k: errors(a, out["fp32/ort"]) for k, a in out.items()}
+        del calls
+    return latency, error, info
+
+
+def fastest(latency: dict, names) -> dict:
+    """Per thread count and model: the runtime whose median is lowest, with its ms and ratio."""
+    out = {}
+    for t, rows in latency.items():
+        out[t] = {}
+        for name in names:
+            mine = {k.split("/")[1]: v for k, v in rows.items() if k.split("/")[0] == name}
+            if mine:
+                rt = min(mine, key=lambda r: mine[r]["median_ms"])
+                out[t][name] = {"runtime": rt, "median_ms": mine[rt]["median_ms"], "x_ort_fp32": mine[rt]["x_ort_fp32"]}
+    return out
+
+
+def main(argv=None) -> int:
+    from bench.baselines import ort_kernel_census, weight_accounting
+    from bench.real_latency import file_bytes
+    from qvla_compiler.runtime.latency import cpu_int8_features
+    from qvla_compiler.runtime.policy import import_openvino
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--build", default="build")
+    p.add_argument("--feeds", default=DEFAULT_FEEDS, help=f"held-out feeds (the default made by `{FEEDS_COMMAND}`)")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--rounds", type=int, default=60, help="interleaved timed rounds per thread count (default 60)")
+    p.add_argument("--samples", type=int, default=None, help="only the first N held-out feeds (default: all)")
+    p.add_argument("--prepare", action="store_true", help="make the missing models and feeds first")
+    p.add_argument("--out", default="bench/results/openvino_peer")
+    p.add_argument("--render-only", action="store_true", help="rewrite OUT.md from OUT.json, measuring nothing")
+    args = p.parse_args(argv)
+    os.chdir(REPO)
+    out = Path(args.out)
+    if args.render_only:
+        out.with_suffix(".md").write_text(render(json.loads(out.with_suffix(".json").read_text())))
+        return 0
+    ov = import_openvino()
+    import nncf
+    import onnxruntime
+
+    command = sh(["python", "bench/openvino_peer.py", *(argv if argv is not None else sys.argv[1:])])
+    cfgs = models(args.build)
+    load_before = os.getloadavg()
+    artifacts = prepare(cfgs, args.feeds, args.prepare)
+    with np.load(args.feeds) as data:
+        feeds = {k: data[k][:args.samples] for k in data.files}
+    latency, error, info = measure(cfgs, feeds, args.threads, args.rounds)
+    rows = {}
+    for name, c in cfgs.items():
+        census = ort_kernel_census(c["path"]) if name != "fp32" else None
+        rows[name] = {"path": c["path"], "command": sh(c["command"]), "file_bytes": file_bytes(Path(c["path"])),
+                      "quantized_weights": weight_accounting(c["path"])["quantized_weights"],
+                      "ort_weights_on_integer_kernel": census and census["weights_on_integer_kernel"]}
+    result = {"command": command, "cpu": cpu_int8_features(),
+              "openvino_device": {"name": ov.Core().get_property("CPU", "FULL_DEVICE_NAME"),
+                                  "default_inference_precision_hint":
+                                      str(ov.Core().get_property("CPU", "INFERENCE_PRECISION_HINT").get_type_name())},
+              "versions": {"onnxruntime": onnxruntime.__version__, "openvino": ov.get_version(), "nncf": nncf.__version__},
+              "load_average_before": load_before, "load_average_after": os.getloadavg(), "rounds": args.rounds,
+              "threads": args.threads, "feeds": {"path": args.feeds, "samples": len(feeds["noise"]),
+                                                 "command": FEEDS_COMMAND},
+              "artifacts": artifacts, "models": rows, "runtimes": RUNTIMES, "session_info": info,
+              "latency": {str(t): v for t, v in latency.items()}, "error_vs_ort_fp32": error,
+              "fastest": {str(t): v for t, v in fastest(latency, cfgs).items()}}
+    from qvla_compiler.core.atomic import write_json_atomic
+
+    write_json_atomic(out.with_suffix(".json"), result)
+    out.with_suffix(".md").write_text(render(result))
+    print(f"[openvino_peer] wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
+    return 0
+
+
+def render(r: dict) -> str:
+    from qvla_compiler.runtime.latency import describe_cpu
+
+    threads, lat, err = [str(t) for t in r["threads"]], r["latency"], r["error_vs_ort_fp32"]
+    dev = r["openvino_device"]
+    lines = ["# OpenVINO as a target and a peer: the bundled policy in ONNX Runtime and OpenVINO", "",
+             f"Command: `{r['command']}` (onnxruntime {r['versions']['onnxruntime']}, openvino {r['versions']['openvino']}, "
+             f"nncf {r['versions']['nncf']}; CPU {describe_cpu(r['cpu'])}, {dev['name']}; OpenVINO's default "
+             f"INFERENCE_PRECISION_HINT here: {dev['default_inference_precision_hint']}; load average "
+             f"{r['load_average_before'][0]:.2f} before, {r['load_average_after'][0]:.2f} after). Latency: median of "
+             f"{r['rounds']} interleaved rounds in one process on the first held-out feed, x = ratio to ORT FP32 in "
+             f"the same run. Error: per-step |a - a_FP32| (mean / p95) and relative sum|a - a_FP32| / sum|a_FP32| vs "
+             f"ORT FP32 on {r['feeds']['samples']} held-out feeds (`{r['feeds']['path']}`, made by "
+             f"`{r['feeds']['command']}`), at {threads[0]} thread(s).", "",
+             "| model | runtime | precision run | " + " | ".join(f"{t}T ms (x)" for t in threads)
+             + " | error mean / p95 | relative | what OpenVINO runs for the linears |",
+             "|---" * (len(threads) + 6) + "|"]
+    for key, info in r["session_info"].items():
+        name, rt = key.split("/")
+        if "error" in info:
+            lines.append(f"| {name} | {RUNTIMES[rt]} | did not load: {info['error']} |" + " |" * (len(threads) + 3))
+            continue
+        cells = [f"{lat[t][key]['median_ms']:.2f} ({lat[t][key]['x_ort_fp32']:.3f})" if key in lat[t] else "-"
+                 for t in threads]
+        e = err.get(key, {"per_step_mean": float("nan"), "per_step_p95": float("nan"), "relative": float("nan")})
+        kinds = "; ".join(f"{k} x{v}" for k, v in info.get("linear_nodes", {}).items()) or "-"
+        lines.append(f"| {name} | {RUNTIMES[rt]} | {info.get('inference_precision_hint', 'f32')} | " + " | ".join(cells)
+                     + f" | {e['per_step_mean']:.4f} / {e['per_step_p95']:.4f} | {e['relative']:.4f} | {kinds} |")
+    lines += ["", "Fastest runtime / precision per model (ms, x ORT FP32), file and weights; each model made by its command:",
+              "", "| model | " + " | ".join(f"fastest at {t}T" for t in threads)
+              + " | file MB | quantized weights | on an ORT integer kernel | made by |", "|---" * (len(threads) + 5) + "|"]
+    for name, m in r["models"].items():
+        cells = [f"{RUNTIMES[f['runtime']]} {f['median_ms']:.2f} ({f['x_ort_fp32']:.3f})" if (f := r["fastest"][t].get(name))
+                 else "-" for t in threads]
+        on_int = "-" if m["ort_weights_on_integer_kernel"] is None else m["ort_weights_on_integer_kernel"]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {m['file_bytes'] / 2**20:.1f} | {m['quantized_weights']} | "
+                     f"{on_int} | `{m['command']}` |")
+    lines += ["", "Target (issue 16): qvla's fastest output faster than every peer (FP32 in ORT or OpenVINO, NNCF int8) "
+              "at equal or better action error than NNCF int8 (its best runtime's error):"]
+    nncf_error = min((e["per_step_mean"] for k, e in err.items() if k.startswith("nncf")), default=float("nan"))
+    for t in threads:
+        best = r["fastest"][t]
+        q = min((n for n in best if n.startswith("qvla")), key=lambda n: best[n]["median_ms"])
+        peer = min((n for n in best if n in PEERS), key=lambda n: best[n]["median_ms"])
+        q_key, peer_key = f"{q}/{best[q]['runtime']}", f"{peer}/{best[peer]['runtime']}"
+        lines.append(f"- {t} thread(s): {q_key} {best[q]['median_ms']:.2f} ms vs {peer_key} {best[peer]['median_ms']:.2f} ms "
+                     f"({'faster' if best[q]['median_ms'] < best[peer]['median_ms'] else 'not faster'}); error "
+                     f"{err[q_key]['per_step_mean']:.4f} vs NNCF's {nncf_error:.4f}.")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
