@@ -5,13 +5,9 @@ Baselines (ONNX Runtime's own tools, with the settings its documentation shows):
   int8 weights, int8 activations (MinMax calibration on the same buffer qvla uses), every MatMul.
 - `ort_int4_weight_only`: `MatMulNBitsQuantizer` (int4, symmetric, block 128, accuracy_level 4,
   every MatMul with a constant weight) -> com.microsoft MatMulNBits.
-- `nncf_int8` (OpenVINO's tool; the optional extra `.[openvino]`): `quant_pre_process`, then
-  `nncf.quantize` (model_type TRANSFORMER, every sample of the same buffer) -> QDQ int8 weights and
-  activations; `--io-float` ignores the linears qvla's roles call `other`, which its layout keeps float.
 
     python bench/baselines.py static FP32.onnx --calib BUFFER.npz -o OUT.onnx
     python bench/baselines.py int4 FP32.onnx -o OUT.onnx
-    python bench/baselines.py nncf FP32.onnx --calib BUFFER.npz -o OUT.onnx [--io-float]
 
 Accounting (`weight_accounting`), read from the ONNX file only (dims and types, never the data):
 a *quantized weight* is an integer initializer that is the weight of an integer linear kernel
@@ -110,35 +106,6 @@ def ort_int4_weight_only(fp32: str | os.PathLike, out: str | os.PathLike) -> dic
     with atomic_path(out) as tmp:
         quantizer.model.save_model_to_file(str(tmp), use_external_data_format=False)
     return {k: list(v) if isinstance(v, tuple) else v for k, v in ORT_INT4_SETTINGS.items()}
-
-
-def nncf_int8(fp32: str | os.PathLike, buffer: str | os.PathLike, out: str | os.PathLike, io_float: bool = False) -> dict:
-    """NNCF's int8 PTQ of the export; returns the settings used. ORT's `quant_pre_process` first: its
-    constant folding removes the Gemms that read only constants (the unrolled steps' time embeddings),
-    on which NNCF's bias correction fails (an assertion in its ONNX backend). `io_float`: the linears
-    `qvla_compiler.analyze` gives role `other` (state / action / time projections, adaLN conditioning,
-    the vision projection) go into NNCF's ignored_scope, as qvla's layout keeps them float."""
-    import logging
-
-    import nncf
-    from onnxruntime.quantization import quant_pre_process
-
-    from qvla_compiler import analyze, load_model
-
-    nncf.set_log_level(logging.WARNING)
-    ignored = sorted(l.node.name for l in analyze(load_model(fp32)) if l.role == "other") if io_float else []
-    with tempfile.TemporaryDirectory(prefix="bench-nncf-") as work, atomic_path(out) as tmp:
-        pre = Path(work) / "preprocessed.onnx"
-        quant_pre_process(str(fp32), str(pre))
-        model = onnx.load(str(pre))
-        reader = BufferReader(buffer, [i.name for i in model.graph.input])
-        quantized = nncf.quantize(model, nncf.Dataset(reader), subset_size=reader.count,
-                                  model_type=nncf.ModelType.TRANSFORMER,
-                                  ignored_scope=nncf.IgnoredScope(names=ignored, validate=False))
-        onnx.save(quantized, str(tmp))
-    return {"nncf": nncf.__version__, "preprocess": "onnxruntime.quantization.quant_pre_process",
-            "model_type": "TRANSFORMER", "subset_size": reader.count, "ignored_scope": ignored,
-            "other": "nncf.quantize defaults (preset MIXED for transformers, fast bias correction)"}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -291,17 +258,14 @@ def ort_kernel_census(path: str | os.PathLike) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description="ONNX Runtime's own quantizers on a float ONNX policy.")
-    p.add_argument("method", choices=("static", "int4", "nncf"),
-                   help="static: quantize_static W8A8 QDQ; int4: MatMulNBits; nncf: NNCF int8 PTQ")
+    p.add_argument("method", choices=("static", "int4"), help="static: quantize_static W8A8 QDQ; int4: MatMulNBits")
     p.add_argument("model", help="float ONNX model")
-    p.add_argument("--calib", help="calibration buffer (.npz keyed by input name); required for static and nncf")
+    p.add_argument("--calib", help="calibration buffer (.npz keyed by input name); required for static")
     p.add_argument("-o", "--output", required=True)
-    p.add_argument("--io-float", action="store_true", help="nncf: keep the linears of role `other` float")
     args = p.parse_args(argv)
-    if args.method in ("static", "nncf") and not args.calib:
-        p.error(f"{args.method} needs --calib")
+    if args.method == "static" and not args.calib:
+        p.error("static needs --calib")
     settings = (ort_quantize_static(args.model, args.calib, args.output) if args.method == "static"
-                else nncf_int8(args.model, args.calib, args.output, args.io_float) if args.method == "nncf"
                 else ort_int4_weight_only(args.model, args.output))
     print(json.dumps({"settings": settings, **weight_accounting(args.output)}, indent=1))
     return 0

@@ -9,7 +9,7 @@ instead of qvla; qvla's outputs should be the fastest thing there at no worse ac
 
 Models (bench/handoff.py's files and commands; `--prepare` runs the missing ones, from the repo root):
 - fp32: `qvla-export -o build/vla.onnx`;
-- nncf-int8: `python bench/baselines.py nncf build/vla.onnx --calib models/checkpoints/calib.npz -o ...`
+- nncf-int8: `python bench/nncf_baseline.py build/vla.onnx --calib models/checkpoints/calib.npz -o ...`
   (quant_pre_process, then nncf.quantize with model_type TRANSFORMER on every sample of the buffer
   qvla calibrates on: each sample i is the feed {input: array[i:i+1]}, bench/baselines.py BufferReader);
 - nncf-int8-io-float: the same with `--io-float` (NNCF's ignored_scope = the linears of role
@@ -56,7 +56,7 @@ def models(build: str) -> dict[str, dict]:
     out = {"fp32": cfgs["fp32"]}
     for name, flags in (("nncf-int8", []), ("nncf-int8-io-float", ["--io-float"])):
         path = f"{build}/vla.{name}.onnx"
-        out[name] = {"path": path, "command": ["python", "bench/baselines.py", "nncf", cfgs["fp32"]["path"], "--calib",
+        out[name] = {"path": path, "command": ["python", "bench/nncf_baseline.py", cfgs["fp32"]["path"], "--calib",
                                                CALIB, "-o", path, *flags]}
     return {**out, **{name: cfgs[c] for name, c in QVLA.items()}}
 

@@ -1,4 +1,4 @@
-"""bench/openvino_peer.py on a tiny policy-shaped graph: bench/baselines.py's NNCF recipe quantizes it,
+"""bench/openvino_peer.py on a tiny policy-shaped graph: bench/nncf_baseline.py's NNCF recipe quantizes it,
 and the interleaved timing / held-out error loop runs every model in ORT and OpenVINO (default and f32)."""
 
 from __future__ import annotations
@@ -10,7 +10,8 @@ from onnx import TensorProto, helper, numpy_helper, save
 pytest.importorskip("openvino")
 pytest.importorskip("nncf")
 
-from bench.baselines import nncf_int8, weight_accounting  # noqa: E402
+from bench.baselines import weight_accounting  # noqa: E402
+from bench.nncf_baseline import nncf_int8  # noqa: E402
 from bench.openvino_peer import RUNTIMES, fastest, measure  # noqa: E402
 
 
