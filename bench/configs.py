@@ -49,6 +49,8 @@ CONFIGS = {c.name: c for c in [
            group="weights"),
     Config("qv-w4a4-rtn", "W4A4, RTN weights, percentile clip", "qvla", ("--bits", "w4a4", *RTN), weight_bits=4,
            group="weights"),
+    Config("qv-w4a4-pctl", "W4A4, GPTQ weights, percentile clip", "qvla", ("--bits", "w4a4", "--act-clip", "percentile"),
+           weight_bits=4, group="weights"),
     Config("qv-w4a8-kf4", "default, 4 most sensitive weights float", "qvla", ("--keep-float", "4"), weight_bits=4,
            group="mixed"),
     Config("qv-w4a4-kf8", "W4A4, 8 most sensitive weights float", "qvla", ("--bits", "w4a4", "--keep-float", "8"),
