@@ -332,7 +332,10 @@ def test_signals_clean_up_and_print_one_line(model, buf, tmp_path, sig, code, wo
     out, report = tmp_path / "o.onnx", tmp_path / "r.json"
     proc = subprocess.Popen([sys.executable, "-c", _SLOW_COMPILE, str(model), "--calib", str(buf), "-o", str(out),
                              "--report", str(report)],
-                            env={**os.environ, "TMPDIR": str(tmp)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            env={**os.environ, "TMPDIR": str(tmp)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            # a run started in the background (`cmd &`, nohup) inherits SIGINT ignored, and
+                            # Python then never raises KeyboardInterrupt: give the child the default, as a terminal does
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
         assert [p.name for p in tmp.iterdir() if p.name.startswith("qvla-weights-")]
