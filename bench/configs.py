@@ -17,7 +17,7 @@ class Config:
 
 
 # The recipe the defaults replaced (round to nearest, 99.9th-percentile activation clip): the
-# published baselines use it, and the `-rtn` rows measure what GPTQ and the mse clip are worth.
+# published baselines use it, and the `-rtn` rows measure what GPTQ and the default clips are worth.
 RTN = ("--weights", "rtn", "--act-clip", "percentile")
 SQ = ("--bits", "w8a8", "--no-rotate", "--no-atm", "--no-ohb", "--smooth", "0.5", "--no-smooth-heldout", *RTN)
 CONFIGS = {c.name: c for c in [
@@ -34,7 +34,8 @@ CONFIGS = {c.name: c for c in [
     Config("sq-w8a8", "SmoothQuant W8A8 llm+dit-mlp", "qvla", (*SQ, "--layout", "llm+dit-mlp"), weight_bits=8,
            group="baseline"),
     Config("qv-w4a8-llm", "QuantVLA W4A8 llm", "qvla", ("--layout", "llm"), weight_bits=4, group="quantvla"),
-    Config("qv-w4a4", "QuantVLA W4A4 llm+dit-mlp", "qvla", ("--bits", "w4a4"), weight_bits=4, group="quantvla"),
+    Config("qv-w4a4", "QuantVLA W4A4 llm+dit-mlp (default: GPTQ weights, percentile clip)", "qvla", ("--bits", "w4a4"),
+           weight_bits=4, group="quantvla"),
     Config("qv-w8a8", "QuantVLA W8A8 llm+dit-mlp", "qvla", ("--bits", "w8a8"), weight_bits=8, group="quantvla"),
     Config("qv-w4a8-no-atm", "default, no ATM", "qvla", ("--no-atm",), weight_bits=4, group="ablation"),
     Config("qv-w4a8-no-ohb", "default, no OHB", "qvla", ("--no-ohb",), weight_bits=4, group="ablation"),
@@ -49,7 +50,7 @@ CONFIGS = {c.name: c for c in [
            group="weights"),
     Config("qv-w4a4-rtn", "W4A4, RTN weights, percentile clip", "qvla", ("--bits", "w4a4", *RTN), weight_bits=4,
            group="weights"),
-    Config("qv-w4a4-pctl", "W4A4, GPTQ weights, percentile clip", "qvla", ("--bits", "w4a4", "--act-clip", "percentile"),
+    Config("qv-w4a4-mse", "W4A4, GPTQ weights, mse clip", "qvla", ("--bits", "w4a4", "--act-clip", "mse"),
            weight_bits=4, group="weights"),
     Config("qv-w4a8-kf4", "default, 4 most sensitive weights float", "qvla", ("--keep-float", "4"), weight_bits=4,
            group="mixed"),

@@ -116,3 +116,20 @@ def test_the_default_rounds_by_gptq_with_a_buffer_and_to_nearest_without(gr00t_d
     int_bytes = lambda m: {n: v.const_value.numpy().tobytes() for n, v in m.graph.initializers.items()  # noqa: E731
                            if v.dtype in (ir.DataType.INT4, ir.DataType.UINT8)}
     assert int_bytes(without.model) == int_bytes(explicit.model) != int_bytes(with_buffer.model) != {}
+
+
+def test_the_default_activation_clip_is_the_percentile_at_a4_and_mse_otherwise(gr00t_dynamo_onnx):
+    assert QuantConfig().act_clip is None
+    assert {b: QuantConfig(bits=b).resolved_for(True).act_clip for b in ("w4a4", "w4a8", "w8a8", "w4a16")} == {
+        "w4a4": "percentile", "w4a8": "mse", "w8a8": "mse", "w4a16": "mse"}
+    assert QuantConfig(bits="w4a4", act_clip="mse").resolved_for(True).act_clip == "mse"
+    buf = CalibrationBuffer(tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=16, seed=1))
+
+    def scales(**kw):
+        result = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(weights="rtn", atm=False, ohb=False, **kw))
+        return result.report["config"]["act_clip"], [l["act_scale"] for l in result.report["layers"]]
+
+    for bits, implied, other in (("w4a4", "percentile", "mse"), ("w4a8", "mse", "percentile")):
+        clip, default = scales(bits=bits)
+        assert clip == implied and default == scales(bits=bits, act_clip=implied)[1]
+        assert default != scales(bits=bits, act_clip=other)[1]  # the choice is not a no-op on this buffer

@@ -70,7 +70,8 @@ class QuantConfig:
     weight_block: int = option(0, "0 = one scale per output channel, else blocks of this many along K",
                                choices=WEIGHT_BLOCKS)
     # None = gptq when a calibration buffer is given, else rtn (resolved_for): GPTQ lowered the
-    # per-step action error and raised success at every 4-bit setting measured (README, Accuracy).
+    # per-step action error and raised success at every 4-bit setting measured (README, Defaults by
+    # measurement).
     weights: str | None = option(None, "rtn: round each weight to nearest on the MSE-clipped grid; gptq: the same "
                                  "grid, rounding errors fed back through the calibration inputs' Hessian X^T X "
                                  "(default: gptq with --calib, else rtn)", choices=WEIGHT_METHODS)
@@ -92,10 +93,12 @@ class QuantConfig:
     target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
                          "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
     act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer")
-    # mse by measurement: lower per-step action error than the 99.9th percentile at W8A8, W4A8 and
-    # W4A4 (README, Accuracy); the percentile stays the choice that needs no histogram search.
-    act_clip: str = option("mse", "how the static activation clip is chosen: mse (least expected squared rounding + "
-                           "clipping error of x, per tensor) or percentile (--act-percentile)", choices=ACT_CLIPS)
+    # None = by activation bits (resolved_for): mse at A8 and A16, where it lowered the per-step action
+    # error and raised closed-loop success over the 99.9th percentile; percentile at A4, where mse
+    # lowered the mean per-step error but succeeded 6 pp less often (README, Defaults by measurement).
+    act_clip: str | None = option(None, "how the static activation clip is chosen: mse (least expected squared "
+                                  "rounding + clipping error of x, per tensor) or percentile (--act-percentile); "
+                                  "default: percentile with 4-bit activations, else mse", choices=ACT_CLIPS)
     # Weight scale = maxabs / qmax / d, the d with least MSE wins (the official code's grid). Not an option.
     clip_divisors: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
     per_step_scales: bool = option(False, "one static activation scale per denoising step instead of one per layer")
@@ -149,7 +152,7 @@ class QuantConfig:
 
     def __post_init__(self):
         for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS),
-                              ("weights", (None, *WEIGHT_METHODS)), ("act_clip", ACT_CLIPS),
+                              ("weights", (None, *WEIGHT_METHODS)), ("act_clip", (None, *ACT_CLIPS)),
                               ("kept_float_weights", KEPT_FLOAT_WEIGHTS), ("attention_weights", ATTENTION_WEIGHTS),
                               ("prefer", PREFER)):
             if getattr(self, name) not in allowed:
@@ -188,10 +191,11 @@ class QuantConfig:
             raise QvlaInputError("calib_batch must be >= 1")
 
     def resolved_for(self, has_buffer: bool) -> QuantConfig:
-        """This config with the choices that depend on a calibration buffer made (weights)."""
-        if self.weights is not None:
-            return self
-        return dataclasses.replace(self, weights="gptq" if has_buffer else "rtn")
+        """This config with its automatic choices made: the weight rounding (by whether a calibration
+        buffer is given) and the activation clip (by the activation bits)."""
+        weights = self.weights or ("gptq" if has_buffer else "rtn")
+        act_clip = self.act_clip or ("percentile" if self.act_bits == 4 else "mse")
+        return dataclasses.replace(self, weights=weights, act_clip=act_clip)
 
     @property
     def weight_qmax(self) -> int | None:

@@ -57,6 +57,10 @@ class CompileContext:
     # ATM / OHB: the factor folded into each weight's output channels (weight key -> (N,) factors)
     output_gains: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
+    def __post_init__(self):
+        # the passes read one concrete choice (weight rounding, activation clip), never "auto"
+        self.config = self.config.resolved_for(self.buffer is not None)
+
     def record_output_gains(self, factors: dict[str, np.ndarray]) -> None:
         for key, factor in factors.items():
             self.output_gains[key] = self.output_gains.get(key, 1.0) * np.asarray(factor, np.float64)
