@@ -1,4 +1,5 @@
-"""Demonstrations for the bundled policy: scripted-expert rollouts over all four suites.
+"""Demonstrations for the bundled policy: scripted-expert rollouts over all four suites (and,
+with ``--suites mt10``, over Meta-World's MT10 with its own experts, metaworld_expert.py).
 
 Every step records the observation (front + wrist image uint8, state), the instruction and the
 expert's clean action for that state. Episodes use training seeds (>= 1_000_000, never used for
@@ -10,10 +11,13 @@ evaluation) and one of three execution modes, so the dataset also covers recover
   untrainable; the expert's recovery afterwards is the interesting part.
 Only successful episodes are kept. The label for step i is always the clean expert action, and
 the training chunk for step i is labels[i : i + H] (padded at the episode end, see train.py).
+MT10 episodes draw their object and goal positions from each task's random reset space
+(``variations="sampled"``), never one of the benchmark's 50 evaluated variations.
 
     python -m qvla_compiler.models.demos -o data/demos --episodes-per-task 150
     python -m qvla_compiler.models.demos -o data/demos --episodes-per-task 30 \
         --policy runs/vla/policy.pt --seed-offset 5000 --tag _dagger1
+    python -m qvla_compiler.models.demos -o data/mt10 --suites mt10 --episodes-per-task 100
 """
 
 from __future__ import annotations
@@ -48,12 +52,14 @@ def _burst_schedule(rng: np.random.Generator, horizon: int) -> dict[int, np.ndar
 
 
 def rollout(env, expert_action, seed: int, mode: str, perturber=None,
-            burst_window: int = 40) -> dict | None:
+            burst_window: int = 40, goal_positions=None) -> dict | None:
     """One episode; returns per-step arrays, or None if the task was not solved.
 
     ``perturber(obs, instruction) -> action`` optionally replaces the random bursts by another
     controller (e.g. a policy for DAgger-style takeover): it drives until a random switch step.
+    ``goal_positions(env)``: the auxiliary target recorded per step (default: the tabletop's).
     """
+    goal_positions = goal_positions or tabletop_goal_positions
     rng = np.random.default_rng(seed + 7)
     obs, info = env.reset(seed=seed)
     if hasattr(perturber, "reset"):
@@ -97,7 +103,7 @@ def rollout(env, expert_action, seed: int, mode: str, perturber=None,
     return out
 
 
-def goal_positions(env) -> np.ndarray:
+def tabletop_goal_positions(env) -> np.ndarray:
     """(6,) float32: the current sub-goal's cube centre and its destination (plate, bin or cube).
 
     Privileged information (not in the observation), recorded only as an auxiliary training target.
@@ -106,15 +112,29 @@ def goal_positions(env) -> np.ndarray:
     return np.concatenate([env.object_pos(goal.obj), env.object_pos(goal.target)]).astype(np.float32)
 
 
+def suite_expert(suite: str):
+    """(expert_action(env), goal_positions(env), env kwargs) of a suite's scripted expert."""
+    if suite == "mt10":
+        from qvla_compiler.runtime.envs.metaworld_expert import expert_action, goal_positions
+
+        return expert_action, goal_positions, {"variations": "sampled"}
+    from qvla_compiler.runtime.envs.expert import expert_action
+
+    return expert_action, tabletop_goal_positions, {}
+
+
 def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0,
-                  policy_checkpoint: str | None = None) -> dict[str, np.ndarray]:
-    """Roll out the expert over every task of ``suite``; returns concatenated step arrays.
+                  policy_checkpoint: str | None = None, tasks=None) -> dict[str, np.ndarray]:
+    """Roll out the expert over every task of ``suite`` (or those in ``tasks``); returns
+    concatenated step arrays. Without a policy an episode depends only on (suite, task, attempt),
+    so collecting the tasks apart and merging them (``merge``) gives the same data.
 
     With ``policy_checkpoint`` every episode starts under that policy and the expert takes over
     at a random step (DAgger-lite: the expert's recovery from the policy's own states).
     """
-    from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
-    from qvla_compiler.runtime.envs.expert import expert_action
+    from qvla_compiler.runtime.envs import STREAMS, make_env, suite_instructions
+
+    expert_action, goal_positions, env_kwargs = suite_expert(suite)
 
     perturber = None
     if policy_checkpoint:
@@ -125,15 +145,15 @@ def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0,
         torch.set_num_threads(1)
         perturber = TorchPolicy(load_checkpoint(policy_checkpoint), seed=seed_offset)
 
-    suite_idx = SUITES.index(suite)
+    suite_idx = STREAMS.index(suite)
     n_tasks = len(suite_instructions(suite))
     steps: dict[str, list] = {k: [] for k in ("image", "wrist", "state", "action", "trainable",
                                               "goal_pos", "episode", "step", "task", "suite")}
     instructions: list[str] = []
     failed = 0
     episode = 0
-    for task in range(n_tasks):
-        env = make_env(suite, task=task)
+    for task in range(n_tasks) if tasks is None else tasks:
+        env = make_env(suite, task=task, **env_kwargs)
         i = 0
         attempts = 0
         while i < episodes_per_task and attempts < 3 * episodes_per_task:
@@ -142,7 +162,7 @@ def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0,
             mode = MODES[int(mode_rng.choice(len(MODES), p=MODE_PROBS))] if perturber is None else "clean"
             attempts += 1
             ep = rollout(env, expert_action, seed, mode, perturber=perturber,
-                         burst_window=70 if suite == "long" else 35)
+                         burst_window={"long": 70, "mt10": 100}.get(suite, 35), goal_positions=goal_positions)
             if ep is None:
                 failed += 1
                 continue
@@ -163,22 +183,37 @@ def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0,
     return out
 
 
+def merge(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """One suite's data from parts collected apart (in task order), episodes renumbered."""
+    out, offset = {}, 0
+    episodes = []
+    for part in parts:
+        episodes.append(part["episode"] + offset)
+        offset += len(part["instructions"])
+    for k in parts[0]:
+        if k == "episode":
+            out[k] = np.concatenate(episodes)
+        elif k == "failed":
+            out[k] = np.asarray(sum(int(p[k]) for p in parts))
+        else:
+            out[k] = np.concatenate([p[k] for p in parts])
+    return out
+
+
 def _job(args):
-    suite, n, offset, out_dir, policy, tag = args
+    suite, task, n, offset, policy = args
     t0 = time.time()
-    data = collect_suite(suite, n, offset, policy)
-    path = Path(out_dir) / f"{suite}{tag}.npz"
-    save_npz_atomic(path, data)
-    return suite, len(data["action"]), int(data["episode"].max()) + 1, int(data["failed"]), time.time() - t0
+    return suite, task, collect_suite(suite, n, offset, policy, tasks=[task]), time.time() - t0
 
 
 def main(argv=None) -> int:
-    from qvla_compiler.runtime.envs import SUITES
+    from qvla_compiler.runtime.envs import STREAMS, SUITES
 
     p = argparse.ArgumentParser(description="Collect scripted-expert demonstrations (one npz per suite).")
     p.add_argument("-o", "--out", default="data/demos")
     p.add_argument("--episodes-per-task", type=int, default=150)
-    p.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(SUITES))
+    p.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(STREAMS),
+                   help="default: the four tabletop suites; mt10 = Meta-World's MT10 (the metaworld extra)")
     p.add_argument("--seed-offset", type=int, default=0, help="added to the training seeds (>= 0)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--policy", default=None,
@@ -188,10 +223,23 @@ def main(argv=None) -> int:
     if args.seed_offset < 0:
         p.error("--seed-offset must be >= 0 (training seeds start at 1_000_000)")
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    jobs = [(s, args.episodes_per_task, args.seed_offset, args.out, args.policy, args.tag) for s in args.suites]
+    from qvla_compiler.runtime.envs import suite_instructions
+
+    # one job per (suite, task): MT10's ten tasks spread over the workers too
+    n_tasks = {s: len(suite_instructions(s)) for s in args.suites}
+    jobs = [(s, t, args.episodes_per_task, args.seed_offset, args.policy) for s in args.suites for t in range(n_tasks[s])]
+    parts: dict[str, dict[int, dict]] = {s: {} for s in args.suites}
     with Pool(min(args.workers, len(jobs))) as pool:
-        for suite, n, eps, failed, dt in pool.imap_unordered(_job, jobs):
-            print(f"{suite}: {eps} episodes, {n} steps, {failed} failed, {dt:.0f} s", flush=True)
+        for suite, task, data, dt in pool.imap_unordered(_job, jobs):
+            parts[suite][task] = data
+            print(f"{suite} task {task}: {len(data['instructions'])} episodes, {len(data['action'])} steps, "
+                  f"{int(data['failed'])} failed, {dt:.0f} s", flush=True)
+            if len(parts[suite]) == n_tasks[suite]:
+                merged = merge([parts[suite][t] for t in range(n_tasks[suite])])
+                save_npz_atomic(Path(args.out) / f"{suite}{args.tag}.npz", merged)
+                print(f"{suite}: {len(merged['instructions'])} episodes, {len(merged['action'])} steps, "
+                      f"{int(merged['failed'])} failed", flush=True)
+                del parts[suite]
     return 0
 
 

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from qvla_compiler.core.atomic import atomic_path
+from qvla_compiler.runtime.tokenizer import VOCAB_METADATA_KEY
 
 from .vla import VLA, ExportPolicy, load_checkpoint
 
@@ -90,6 +91,20 @@ def _write_onnx(model: VLA, out: Path, steps: int | None, legacy: bool, opset: i
                 verbose=False)
             _drop_stack_traces(onnx_program.model)
             onnx_program.save(str(out), external_data=False)
+    if model.cfg.vocab:  # a vocabulary of its own travels with the policy (runtime/tokenizer.py)
+        _set_metadata(out, {VOCAB_METADATA_KEY: "\n".join(model.cfg.vocab)})
+
+
+def _set_metadata(path: Path, entries: dict[str, str]) -> None:
+    import onnx
+
+    proto = onnx.load(str(path))
+    kept = [p for p in proto.metadata_props if p.key not in entries]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(kept)
+    for key, value in entries.items():
+        proto.metadata_props.add(key=key, value=value)
+    onnx.save(proto, str(path))
 
 
 # The dynamo exporter records each node's Python stack (file paths and line numbers of the code

@@ -39,7 +39,7 @@ class TorchPolicy:
     def chunk(self, obs: dict, instruction: str) -> np.ndarray:
         cfg = self.model.cfg
         x = {k: torch.from_numpy(v) for k, v in
-             policy_inputs(obs, instruction, cfg.max_tokens, cfg.use_wrist).items()}
+             policy_inputs(obs, instruction, cfg.max_tokens, cfg.use_wrist, cfg.tokenizer).items()}
         noise = torch.from_numpy(self.rng.standard_normal((1, cfg.horizon, cfg.action_dim)).astype(np.float32))
         return self.model.sample(x["image"], x["tokens"], x["state"], noise, steps=self.steps,
                                  wrist=x.get("wrist"))[0].numpy()

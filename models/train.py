@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from qvla_compiler.core.atomic import atomic_path
-from qvla_compiler.runtime.tokenizer import default_tokenizer
+from qvla_compiler.runtime.tokenizer import Tokenizer, default_tokenizer, knows_all_words
 
 from .vla import VLA, VLAConfig, save_checkpoint
 
@@ -38,10 +38,11 @@ from .vla import VLA, VLAConfig, save_checkpoint
 class DemoDataset:
     """All demonstration steps in memory, with chunk labels built on the fly."""
 
-    def __init__(self, files: list[str], horizon: int, max_tokens: int, use_wrist: bool = False):
+    def __init__(self, files: list[str], horizon: int, max_tokens: int, use_wrist: bool = False,
+                 tokenizer: Tokenizer | None = None):
         if not files:
             raise ValueError("no demonstration files found")
-        tok = default_tokenizer()
+        tok = tokenizer or default_tokenizer()
         parts = {k: [] for k in ("image", "wrist", "state", "action", "trainable", "episode", "step", "goal_pos")}
         tokens_per_ep: list[np.ndarray] = []
         ep_offset = 0
@@ -167,9 +168,26 @@ def _param_groups(model: torch.nn.Module, weight_decay: float):
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
-def build_config(args, vocab_size: int) -> VLAConfig:
+def demo_instructions(files: list[str]) -> list[str]:
+    out: list[str] = []
+    for f in files:
+        with np.load(f) as d:
+            out += [str(s) for s in d["instructions"]]
+    return out
+
+
+def vocabulary_for(instructions: list[str]) -> tuple[str, ...]:
+    """() when runtime/vocab.txt knows every word of the demonstrations (the bundled policy's
+    tabletop instructions), else a vocabulary of their own words (e.g. Meta-World's MT10)."""
+    if knows_all_words(default_tokenizer(), instructions):
+        return ()
+    return tuple(Tokenizer.build(instructions).vocab)
+
+
+def build_config(args, vocab: tuple[str, ...] = ()) -> VLAConfig:
     overrides = json.loads(args.config) if args.config else {}
-    return VLAConfig(vocab_size=vocab_size, use_wrist=args.wrist, **overrides)
+    size = len(vocab) if vocab else len(default_tokenizer())
+    return VLAConfig(vocab_size=size, vocab=vocab, use_wrist=args.wrist, **overrides)
 
 
 def native_bf16() -> bool:
@@ -194,9 +212,12 @@ def train(args) -> Path:
     files = sorted(f for folder in args.data for f in glob.glob(os.path.join(folder, "*.npz")))
     last_path = run / "last.pt"
     resume = torch.load(last_path, weights_only=False) if last_path.exists() else None
-    cfg = VLAConfig.from_dict(resume["config"]) if resume else build_config(args, len(default_tokenizer()))
+    if resume:
+        cfg = VLAConfig.from_dict(resume["config"])
+    else:
+        cfg = build_config(args, vocabulary_for(demo_instructions(files)) if files else ())
     t0 = time.time()
-    data = DemoDataset(files, cfg.horizon, cfg.max_tokens, cfg.use_wrist)
+    data = DemoDataset(files, cfg.horizon, cfg.max_tokens, cfg.use_wrist, cfg.tokenizer)
     say(f"data: {len(files)} files, {data.num_episodes} episodes, {len(data.action)} steps, "
         f"{len(data)} trainable ({time.time() - t0:.0f} s to load)")
 

@@ -37,6 +37,9 @@ class VLAConfig:
     """Sizes of the policy. Defaults are the bundled model's."""
 
     vocab_size: int = 64
+    # The policy's own words (runtime/tokenizer.py), for instructions beyond runtime/vocab.txt's;
+    # () = vocab.txt (the bundled policy). Exported into the ONNX model's metadata.
+    vocab: tuple[str, ...] = ()
     max_tokens: int = MAX_TOKENS  # the I/O contract's defaults (runtime/contract.py)
     state_dim: int = 8
     action_dim: int = 4
@@ -69,6 +72,9 @@ class VLAConfig:
 
     def __post_init__(self):
         self.drop_state_dims = tuple(int(i) for i in self.drop_state_dims)
+        self.vocab = tuple(str(w) for w in self.vocab)
+        if self.vocab and len(self.vocab) != self.vocab_size:
+            raise ValueError(f"vocab has {len(self.vocab)} words but vocab_size is {self.vocab_size}")
         if any(not 0 <= i < self.state_dim for i in self.drop_state_dims):
             raise ValueError(f"drop_state_dims {self.drop_state_dims} out of range for state_dim {self.state_dim}")
         if self.vision_stem and self.patch_size % 2:
@@ -82,6 +88,12 @@ class VLAConfig:
                 raise ValueError(f"{name} width {dim} is not divisible by its {heads} heads")
         if self.num_steps < 1 or self.horizon < 1:
             raise ValueError("num_steps and horizon must be >= 1")
+
+    @property
+    def tokenizer(self):
+        from qvla_compiler.runtime.tokenizer import Tokenizer, default_tokenizer
+
+        return Tokenizer(list(self.vocab)) if self.vocab else default_tokenizer()
 
     @property
     def num_patches(self) -> int:

@@ -22,9 +22,9 @@ import numpy as np
 from qvla_compiler.core.atomic import save_npz_atomic
 from qvla_compiler.core.errors import QvlaInputError
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
-from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
+from qvla_compiler.runtime.envs import STREAMS, SUITE_CHOICES, make_env, suite_instructions, suites_named
 from qvla_compiler.runtime.contract import EXECUTE
-from qvla_compiler.runtime.evaluate import OneLineParser, suites_arg
+from qvla_compiler.runtime.evaluate import OneLineParser
 from qvla_compiler.runtime.policy import OnnxPolicy, run_episode
 
 DEFAULT_SEED = 500_000
@@ -37,7 +37,8 @@ def build_parser():
     p.add_argument("--samples", type=int, default=128, help="number of samples (default 128)")
     p.add_argument("--per-task", type=int, default=5, help="at most this many episodes per task (default 5)")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"first episode seed (default {DEFAULT_SEED})")
-    p.add_argument("--suite", choices=("spatial", "object", "goal", "long", "all"), default="all")
+    p.add_argument("--suite", choices=SUITE_CHOICES, default="all",
+                   help="all = the four tabletop suites (default); mt10 = Meta-World's MT10 (the metaworld extra)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
     p.add_argument("--no-progress", action="store_true")
@@ -58,7 +59,7 @@ def record_feeds(policy: OnnxPolicy, suites, per_task: int, seed: int, max_steps
             for task in range(len(suite_instructions(suite))):
                 for k in range(per_task):
                     run_episode(env, seed + k, policy, EXECUTE, record=feeds.append,
-                                stream=SUITES.index(suite), task=task)
+                                stream=STREAMS.index(suite), task=task)
                     bar.update(1)
             env.close()
     return feeds
@@ -89,7 +90,7 @@ def run(args) -> int:
     out = Path(args.output)
     io_contract.check_output_paths({"-o": out}, io_contract.model_files(args.model), create_folders=False)
     policy = OnnxPolicy(args.model, threads=args.threads)
-    feeds = record_feeds(policy, suites_arg(args.suite), args.per_task, args.seed, args.max_steps,
+    feeds = record_feeds(policy, suites_named(args.suite), args.per_task, args.seed, args.max_steps,
                          progress=not args.no_progress)
     arrays = select_samples(feeds, args.samples, args.seed)
     save_npz_atomic(out, arrays, compressed=True)  # rendered frames deflate ~40x: a buffer to keep or ship

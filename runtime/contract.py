@@ -1,7 +1,7 @@
 """The ONNX policy I/O contract every qvla policy follows (the runtime runs it, models/ exports it).
 
 Inputs (batch axis 0 dynamic): ``image`` float32 (B,3,64,64) in [0,1], ``tokens`` int64 (B,T)
-word ids of the tokenizer over runtime/vocab.txt (pad 0), ``state`` float32 (B,STATE_DIM),
+word ids of the policy's tokenizer (runtime/vocab.txt unless the model carries its own, pad 0), ``state`` float32 (B,STATE_DIM),
 ``noise`` float32 (B,H,4) (and ``wrist`` float32 (B,3,64,64) if the model uses the wrist view);
 output ``actions`` float32 (B,H,4) in env units. ``policy_inputs`` builds everything except
 ``noise``. The bundled model (models/vla.py) takes its defaults for H, T and the wrist view from
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .tokenizer import default_tokenizer
+from .tokenizer import Tokenizer, default_tokenizer
 
 CHUNK = 8  # H: actions predicted per call
 EXECUTE = 4  # actions of each chunk executed before re-planning
@@ -33,14 +33,15 @@ def image_to_input(image: np.ndarray) -> np.ndarray:
 
 
 def policy_inputs(obs: dict, instruction: str, max_tokens: int = MAX_TOKENS,
-                  use_wrist: bool = USE_WRIST) -> dict[str, np.ndarray]:
-    """Every ONNX input except ``noise``, batch 1, from an env observation and its instruction."""
+                  use_wrist: bool = USE_WRIST, tokenizer: Tokenizer | None = None) -> dict[str, np.ndarray]:
+    """Every ONNX input except ``noise``, batch 1, from an env observation and its instruction
+    (``tokenizer``: the policy's own vocabulary, default runtime/vocab.txt)."""
     for key in ("image", "state") + (("wrist",) if use_wrist else ()):
         if key not in obs:
             raise ValueError(f"observation has no {key!r} entry (keys: {sorted(obs)})")
     inputs = {
         "image": image_to_input(obs["image"]),
-        "tokens": default_tokenizer().encode(instruction, max_tokens)[None],
+        "tokens": (tokenizer or default_tokenizer()).encode(instruction, max_tokens)[None],
         "state": np.asarray(obs["state"], dtype=np.float32).reshape(1, -1),
     }
     if use_wrist:

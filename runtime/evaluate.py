@@ -30,7 +30,7 @@ from qvla_compiler.core.atomic import write_json_atomic
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.hashing import file_sha256
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
-from qvla_compiler.runtime.envs import SUITES, make_env, suite_instructions
+from qvla_compiler.runtime.envs import STREAMS, SUITE_CHOICES, make_env, suite_instructions, suites_named
 from qvla_compiler.runtime.contract import EXECUTE
 from qvla_compiler.runtime.policy import OV_PRECISIONS, RUNTIMES, EpisodeResult, OnnxPolicy, run_episode
 from qvla_compiler.runtime.stats import episode_outcomes, paired_outcomes, wilson_interval
@@ -39,14 +39,12 @@ from qvla_compiler.runtime.stats import episode_outcomes, paired_outcomes, wilso
 from qvla_compiler.core.cli_guard import OneLineParser  # noqa: E402  (moved to core/cli_guard.py; re-exported)
 
 
-def suites_arg(value: str) -> tuple[str, ...]:
-    return SUITES if value == "all" else (value,)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(prog="qvla-eval", description="Closed-loop success of an ONNX VLA policy on the qvla tabletop suites.")
+    p = OneLineParser(prog="qvla-eval", description="Closed-loop success of an ONNX VLA policy on the qvla tabletop "
+                      "suites or Meta-World's MT10.")
     p.add_argument("model", help="ONNX policy to evaluate")
-    p.add_argument("--suite", choices=("spatial", "object", "goal", "long", "all"), default="all")
+    p.add_argument("--suite", choices=SUITE_CHOICES, default="all",
+                   help="all = the four tabletop suites (default); mt10 = Meta-World's MT10 (the metaworld extra)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per suite (tasks cycled; default 20)")
     p.add_argument("--seed", type=int, default=0, help="episode i of a suite uses seed SEED+i (default 0)")
     p.add_argument("--reference", help="float ONNX policy to compare actions against on the same feeds")
@@ -142,7 +140,7 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
         results: list[EpisodeResult] = []
         for i in range(episodes):
             task = i % n_tasks
-            r = run_episode(env, seed + i, policy, execute, reference, stream=SUITES.index(suite), task=task)
+            r = run_episode(env, seed + i, policy, execute, reference, stream=STREAMS.index(suite), task=task)
             results.append(r)
             records.append({"suite": suite, "episode": i, "seed": seed + i, "task": task,
                             "success": r.success, "steps": r.steps})
@@ -211,7 +209,7 @@ def run(args) -> int:
             raise QvlaInputError(f"reference horizon {reference.horizon} differs from the model's {policy.horizon}")
     import onnxruntime
 
-    result = evaluate(policy, suites_arg(args.suite), args.episodes, args.seed, reference,
+    result = evaluate(policy, suites_named(args.suite), args.episodes, args.seed, reference,
                       args.max_steps, args.execute, progress=not args.no_progress)
     payload = {
         "command": ["qvla-eval", *args.argv],

@@ -20,6 +20,7 @@ import onnxruntime as ort
 
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.runtime.contract import ACTION_DIM, CHUNK, OUTPUT, REQUIRED_INPUTS, policy_inputs
+from qvla_compiler.runtime.tokenizer import from_metadata
 
 
 def chunk_noise(episode_seed: int, chunk: int, horizon: int, stream: int = 0) -> np.ndarray:
@@ -96,6 +97,14 @@ def _load_error(path: Path, runtime: str, exc: Exception) -> QvlaInputError:
     return QvlaInputError(f"{path} could not be loaded by {runtime}: {msg}")
 
 
+def onnx_metadata(path: Path) -> dict[str, str]:
+    """The model's metadata_props (what ONNX Runtime's custom_metadata_map holds), read without
+    its external data."""
+    import onnx
+
+    return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+
+
 class _OrtSession:
     """ONNX Runtime's CPU provider."""
 
@@ -113,6 +122,7 @@ class _OrtSession:
             raise _load_error(path, "ONNX Runtime", exc) from exc
         self.inputs = {i.name: i for i in self.session.get_inputs()}
         self.outputs = [o.name for o in self.session.get_outputs()]
+        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
 
     def run(self, output: str, feeds: dict[str, np.ndarray]) -> np.ndarray:
         return self.session.run([output], feeds)[0]
@@ -152,6 +162,7 @@ class _OpenVinoSession:
             self.inputs[name] = InputSpec(name, f"tensor({_OV_TO_ORT_TYPE.get(kind, kind)})", dims)
         self.outputs = [o.get_any_name() for o in self.session.outputs]
         self.request = self.session.create_infer_request()
+        self.metadata = onnx_metadata(path)
 
     def run(self, output: str, feeds: dict[str, np.ndarray]) -> np.ndarray:
         return self.request.infer(feeds, share_outputs=False)[self.session.output(output)]
@@ -197,6 +208,7 @@ class OnnxPolicy:
         tokens = self.inputs["tokens"].shape[1]
         self.max_tokens = tokens if isinstance(tokens, int) else None
         self.use_wrist = "wrist" in self.inputs
+        self.tokenizer = from_metadata(self.backend.metadata)  # the model's own vocabulary, if it has one
 
     def runtime_info(self) -> dict:
         """Which runtime runs the policy and how (for OpenVINO its INFERENCE_PRECISION_HINT)."""
@@ -210,7 +222,7 @@ class OnnxPolicy:
 
     def feeds(self, obs: dict, instruction: str, noise: np.ndarray) -> dict[str, np.ndarray]:
         """Every model input (batch 1) for one observation, its instruction and the chunk's noise."""
-        kwargs = {"use_wrist": self.use_wrist}
+        kwargs = {"use_wrist": self.use_wrist, "tokenizer": self.tokenizer}
         if self.max_tokens is not None:
             kwargs["max_tokens"] = self.max_tokens
         feeds = policy_inputs(obs, instruction, **kwargs)

@@ -4,6 +4,11 @@ The vocabulary (runtime/vocab.txt, one word per line, line number = id; part of 
 contract, runtime/contract.py) starts with the two special tokens ``<pad>`` (id 0, fills the
 fixed-length token row) and ``<unk>`` (id 1, any word not in the vocabulary). Text is normalised by lower-casing and splitting on every character that
 is not a letter or digit, so "Put the red cube, then stop." -> ["put", "the", "red", "cube", "then", "stop"].
+
+A policy trained on other instructions (Meta-World's MT10) has a vocabulary of its own: it travels
+with the policy, in its checkpoint's config and, on export, in the ONNX model's metadata under
+``VOCAB_METADATA_KEY`` (one word per line, as in vocab.txt), which the runtime reads back
+(``from_metadata``). A model without that entry uses vocab.txt.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ PAD_ID = 0
 UNK_ID = 1
 SPECIAL_TOKENS = ("<pad>", "<unk>")
 VOCAB_PATH = Path(__file__).with_name("vocab.txt")
+VOCAB_METADATA_KEY = "qvla.vocab"  # ONNX model metadata_props key of a policy's own vocabulary
 
 _WORD = re.compile(r"[a-z0-9]+")
 
@@ -64,6 +70,19 @@ class Tokenizer:
     def decode(self, ids) -> str:
         """Words of the non-pad ids joined by spaces (unknown words come back as ``<unk>``)."""
         return " ".join(self.vocab[int(i)] for i in ids if int(i) != PAD_ID)
+
+
+def knows_all_words(tokenizer: Tokenizer, texts) -> bool:
+    """Whether every word of ``texts`` has its own id (none would become ``<unk>``)."""
+    return all(w in tokenizer.index for t in texts for w in words(t))
+
+
+def from_metadata(metadata: dict[str, str]) -> Tokenizer:
+    """The tokenizer a model's metadata names (``VOCAB_METADATA_KEY``), else the shipped one."""
+    text = metadata.get(VOCAB_METADATA_KEY)
+    if text is None:
+        return default_tokenizer()
+    return Tokenizer([w for w in text.splitlines() if w])
 
 
 _DEFAULT: Tokenizer | None = None

@@ -138,3 +138,46 @@ def test_success_is_metaworlds_own(env, mt10):
     bare_flags = [bool(bare.step(a)[4]["success"]) for a in actions]
     bare.close()
     assert bare_flags == flags
+
+
+def test_without_metaworld_the_mt10_suite_is_one_line_naming_the_install(monkeypatch):
+    from qvla_compiler.core.errors import QvlaInputError
+
+    monkeypatch.setitem(sys.modules, "metaworld", None)  # import metaworld -> ImportError
+    monkeypatch.delitem(sys.modules, "qvla_compiler.runtime.envs.metaworld_mt10", raising=False)
+    with pytest.raises(QvlaInputError, match=r"suite 'mt10'.*pip install"):
+        envs.suite_instructions("mt10")
+    assert envs.suites_named("all") == envs.SUITES and envs.suites_named("mt10") == ("mt10",)
+
+
+def test_mt10_demonstrations_record_the_expert_and_metaworld_goals(mt10):
+    from qvla_compiler.models.demos import collect_suite
+
+    data = collect_suite("mt10", 1, tasks=[0, 5])
+    assert list(data["instructions"]) == ["reach the goal", "close the drawer"]
+    assert set(data["suite"]) == {envs.STREAMS.index("mt10")} and set(data["task"]) == {0, 5}
+    assert data["image"].shape[1:] == (64, 64, 3) and data["state"].shape[1] == 8 and data["goal_pos"].shape[1] == 6
+    first = data["episode"] == 0  # reach: the goal (goal_pos[3:]) stays put over the episode
+    assert np.ptp(data["goal_pos"][first, 3:], axis=0).max() < 1e-6 and np.isfinite(data["goal_pos"]).all()
+
+
+def test_qvla_eval_and_calib_run_the_mt10_suite(mt10, tmp_path):
+    from qvla_compiler.models import export as vla_export
+    from qvla_compiler.models.train import vocabulary_for
+    from qvla_compiler.runtime import calibrate, evaluate
+    from test_model import random_model, tiny_config
+
+    vocab = vocabulary_for([t.instruction for t in mt10.TASKS])
+    vla_export.export_onnx(random_model(tiny_config(vocab_size=len(vocab), vocab=vocab)), tmp_path / "p.onnx")
+    out = tmp_path / "eval.json"
+    assert evaluate.main([str(tmp_path / "p.onnx"), "--suite", "mt10", "--episodes", "10", "--max-steps", "8",
+                          "--threads", "1", "--no-progress", "--out", str(out)]) == 0
+    import json
+
+    result = json.loads(out.read_text())
+    assert set(result["suites"]) == {"mt10"} and len(result["suites"]["mt10"]["tasks"]) == 10
+    assert [r["task"] for r in result["episodes"]] == list(range(10))
+    assert calibrate.main([str(tmp_path / "p.onnx"), "-o", str(tmp_path / "buf.npz"), "--suite", "mt10",
+                           "--per-task", "1", "--samples", "12", "--max-steps", "8", "--no-progress"]) == 0
+    with np.load(tmp_path / "buf.npz") as buf:
+        assert buf["tokens"].shape[0] == 12 and 1 not in buf["tokens"]  # the policy's own words, no <unk>

@@ -16,7 +16,8 @@ TINY = json.dumps(dict(vision_dim=32, vision_layers=1, vision_heads=2, vision_ml
                        dit_heads=2, dit_mlp=64))
 
 
-def write_demos(folder, name: str, episodes: int = 3, steps: int = 12, seed: int = 0) -> None:
+def write_demos(folder, name: str, episodes: int = 3, steps: int = 12, seed: int = 0,
+                instruction: str = "pick the left cube and put it on the plate") -> None:
     """A demonstration file in models/demos.py's format, with random content."""
     rng = np.random.default_rng(seed)
     n = episodes * steps
@@ -30,7 +31,7 @@ def write_demos(folder, name: str, episodes: int = 3, steps: int = 12, seed: int
              goal_pos=rng.normal(size=(n, 6)).astype(np.float32),
              episode=np.repeat(np.arange(episodes), steps).astype(np.int32),
              step=np.tile(np.arange(steps), episodes).astype(np.int32),
-             instructions=np.asarray(["pick up the red cube and place it on the plate"] * episodes))
+             instructions=np.asarray([instruction] * episodes))
 
 
 def run_train(data, run, steps: int) -> int:
@@ -96,3 +97,25 @@ def test_training_lowers_the_flow_matching_loss(tmp_path):
     losses = [float(line.split(" loss ")[1].split()[0])
               for line in (tmp_path / "run" / "train.log").read_text().splitlines() if " loss " in line]
     assert len(losses) == 3 and losses[-1] < 0.7 * losses[0], losses
+
+
+def test_demonstrations_with_words_beyond_the_shipped_vocabulary_train_a_policy_with_its_own(tmp_path):
+    write_demos(tmp_path / "mt10", "mt10", instruction="insert the peg into the hole from the side")
+    assert run_train([tmp_path / "mt10"], tmp_path / "run", 2) == 0
+    cfg = load_checkpoint(tmp_path / "run" / "policy.pt").cfg
+    assert {"peg", "hole", "side"} <= set(cfg.vocab) and cfg.vocab_size == len(cfg.vocab)
+    assert 1 not in cfg.tokenizer.encode("insert the peg into the hole from the side", cfg.max_tokens)  # no <unk>
+    write_demos(tmp_path / "tabletop", "spatial")
+    assert run_train([tmp_path / "tabletop"], tmp_path / "run2", 2) == 0
+    assert load_checkpoint(tmp_path / "run2" / "policy.pt").cfg.vocab == ()  # runtime/vocab.txt
+
+
+def test_demonstrations_collected_task_by_task_merge_to_the_suite_collected_at_once():
+    from qvla_compiler.models.demos import collect_suite, merge
+
+    whole = collect_suite("goal", 1, tasks=[0, 1])
+    apart = merge([collect_suite("goal", 1, tasks=[t]) for t in (0, 1)])
+    assert whole.keys() == apart.keys()
+    for k in whole:
+        np.testing.assert_array_equal(whole[k], apart[k], err_msg=k)
+    assert whole["episode"].max() == 1 and set(whole["task"]) == {0, 1}

@@ -102,6 +102,19 @@ def expert_action(env, rng: np.random.Generator | None = None, noise: float = 0.
     return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
+def run_expert(env, action_of, seed: int, task: int, rng: np.random.Generator | None = None, noise: float = 0.0,
+               max_steps: int | None = None) -> tuple[bool, int]:
+    """One episode of ``task`` from ``seed`` driven by ``action_of(env, rng, noise)`` (this module's
+    ``expert_action`` or Meta-World's, metaworld_expert.py): (success, steps)."""
+    env.reset(seed=seed, options={"task": task})  # reset renders the first frame
+    steps, done, info = 0, False, {}
+    while not done and (max_steps is None or steps < max_steps):
+        _, _, terminated, truncated, info = env.step(action_of(env, rng, noise))
+        steps += 1
+        done = terminated or truncated
+    return bool(info.get("is_success", False)), steps
+
+
 def main(argv=None) -> int:
     """`python -m qvla_compiler.runtime.envs.expert`: expert success, episode length and timing."""
     import argparse
@@ -123,13 +136,8 @@ def main(argv=None) -> int:
         wins, lengths, start = 0, [], time.perf_counter()
         for i in range(args.episodes):
             rng = np.random.default_rng(args.seed + i) if args.noise > 0 else None
-            env.reset(seed=args.seed + i, options={"task": i % n_tasks})  # reset renders the first frame
-            steps, done, info = 0, False, {}
-            while not done:
-                _, _, terminated, truncated, info = env.step(expert_action(env, rng, args.noise))
-                steps += 1
-                done = terminated or truncated
-            wins += info["is_success"]
+            ok, steps = run_expert(env, expert_action, args.seed + i, i % n_tasks, rng, args.noise)
+            wins += ok
             lengths.append(steps)
         elapsed = time.perf_counter() - start
         print(f"{suite:<8} {wins:>4}/{args.episodes:<3} {np.mean(lengths):>8.1f}/{max(lengths):<6} "

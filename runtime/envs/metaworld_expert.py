@@ -21,6 +21,7 @@ import warnings
 import numpy as np
 from metaworld.policies import ENV_POLICY_MAP
 
+from .expert import run_expert as _run_expert
 from .metaworld_mt10 import TASKS
 
 
@@ -49,13 +50,15 @@ def expert_action(env, rng: np.random.Generator | None = None, noise: float = 0.
 
 def run_expert(env, seed: int, task: int, max_steps: int | None = None) -> tuple[bool, int]:
     """One expert episode of ``task`` from ``seed``: (success, steps)."""
-    env.reset(seed=seed, options={"task": task})
-    steps, done, info = 0, False, {}
-    while not done and (max_steps is None or steps < max_steps):
-        _, _, terminated, truncated, info = env.step(expert_action(env))
-        steps += 1
-        done = terminated or truncated
-    return bool(info.get("is_success", False)), steps
+    return _run_expert(env, expert_action, seed, task, max_steps=max_steps)
+
+
+def goal_positions(env) -> np.ndarray:
+    """(6,) float32: the task's object position and its goal, from Meta-World's privileged
+    39-d observation (hand 0:3, gripper 3, object 4:7, ..., goal 36:39); an auxiliary training
+    target only (models/demos.py), never observed by the policy."""
+    obs = env.unwrapped.metaworld_obs
+    return np.concatenate([obs[4:7], obs[36:39]]).astype(np.float32)
 
 
 def render_fps(env_name: str = "pick-place-v3", frames: int = 200, speedups: bool = True) -> float:
