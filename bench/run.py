@@ -1,7 +1,8 @@
 """The qvla benchmark: every configuration on the same seeds and the same calibration buffer.
 
     python bench/run.py [--episodes 100] [--suites all] [--configs a,b,...] [--checkpoint PATH]
-                        [--out bench/results] [--build build/bench] [--resume] [--stages ...] [--jobs 2]
+                        [--out bench/results] [--build build/bench] [--resume] [--stages ...]
+                        [--jobs 2 | --ray [ADDRESS]]
 
 (or `python -m bench.run ...` from the repo root). Stages, each writing its own small JSON under
 --out (models and buffers go to --build), one module each (bench/stage_<name>.py, its `run(b)`):
@@ -57,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1, help="ORT threads for calibration rollouts and evaluation")
     p.add_argument("--jobs", type=int, default=1, help="eval stage: configs split over this many processes "
                                                        "(2 on a 2-core machine with --threads 1)")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="eval stage: every (config, suite) evaluation a Ray task of one core, on the cluster at "
+                        "ADDRESS (its nodes must see this repo, --out and --build at the same paths) or on a local "
+                        "instance with a worker per core (pip install -e .[ray]); --jobs is the fallback without Ray")
     p.add_argument("--lane", default="", help=argparse.SUPPRESS)  # a --jobs worker's configs
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: each suite's)")
     p.add_argument("--calib-samples", type=int, default=128)
@@ -84,6 +89,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error(f"unknown {what}(s) {', '.join(bad)}; choose from {', '.join(allowed)}")
     if args.episodes < 1 or args.latency_reps < 1 or args.jobs < 1:
         p.error("--episodes, --latency-reps and --jobs must be >= 1")
+    if args.ray and args.jobs > 1:
+        p.error("--ray and --jobs both spread the evaluations: give one")
     if "fp32" not in args.configs:  # every ratio and every reference needs the teacher
         args.configs.insert(0, "fp32")
     if "export" in args.stages and not Path(args.checkpoint).is_file():

@@ -164,15 +164,32 @@ def _eval_in_workers(b: Bench, configs: list[Config]) -> None:
         raise SystemExit(1)
 
 
+def _eval_on_ray(b: Bench, configs: list[Config]) -> None:
+    """--ray: every (config, suite) evaluation a Ray task of one core, costliest first; each task
+    writes its result files as eval_one does in this process (same keys, same seeds)."""
+    from qvla_compiler.runtime import fanout
+
+    ray = fanout.start(b.args.ray, {"PYTHONPATH": str(REPO)})  # workers import bench/ from this checkout
+    task = ray.remote(num_cpus=1)(eval_one)
+    refs = [task.remote(b, c, s) for c in sorted(configs, key=lambda c: -eval_cost(c)) for s in b.args.suites]
+    try:
+        ray.get(refs)
+    except ray.exceptions.RayTaskError as exc:
+        log(f"eval: a Ray task failed ({str(exc).splitlines()[0]}); rerun with --resume to continue")
+        raise SystemExit(1) from None
+
+
 def run(b: Bench) -> None:
     lane = set(b.args.lane.split(",")) if b.args.lane else None
     configs = [c for c in b.configs if (lane is None or c.name in lane) and _evaluable(b, c)]
-    if b.args.jobs > 1:
+    if b.args.ray:
+        _eval_on_ray(b, configs)
+    elif b.args.jobs > 1:
         _eval_in_workers(b, configs)
     for config in configs:
-        if b.args.jobs == 1:
+        if b.args.jobs == 1 and not b.args.ray:
             for suite in b.args.suites:
                 eval_one(b, config, suite)
         stage_report.pool_one(b, config)
-        if "report" in b.args.stages and b.args.jobs == 1:  # a readable partial report per config
+        if "report" in b.args.stages and b.args.jobs == 1 and not b.args.ray:  # a readable partial report per config
             stage_report.run(b)

@@ -1,4 +1,4 @@
-"""qvla-eval: closed-loop success of an ONNX policy on the tabletop suites.
+"""qvla-eval: closed-loop success of an ONNX policy on the tabletop suites (or Meta-World's MT10).
 
 Protocol (identical for every model, so results are comparable episode by episode): in each
 suite, episode i resets the env with seed S+i and runs task i mod n_tasks, so with N a multiple
@@ -10,7 +10,9 @@ noise) and the per-step absolute action error |a - a_ref| of the executed action
 With ``--paired RESULT.json`` (another run on the same suites and seeds, e.g. the float policy's),
 the result adds the paired comparison: episodes only one of the two solved and the exact McNemar
 p-value (stats.paired_outcomes). ``--runtime openvino`` runs the policy in OpenVINO's CPU plugin instead of ONNX Runtime (the optional
-extra ``pip install -e .[handoff]``); the reference stays in ONNX Runtime.
+extra ``pip install -e .[handoff]``); the reference stays in ONNX Runtime. ``--ray [ADDRESS]`` runs
+the episodes as Ray tasks, in shards of ``--ray-shard`` (runtime/fanout.py): the same result up to
+the wall-clock fields, each suite's ``seconds`` then summing its shards' times.
 
 Exit status: 0 on success; 2 with one line on stderr for bad input.
 """
@@ -62,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
     p.add_argument("--execute", type=int, default=None, help="actions executed per chunk (default: runtime.contract.EXECUTE)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the episodes as Ray tasks (one ORT thread each) on the cluster at ADDRESS, or on a local "
+                        "instance with a worker per core (pip install -e .[ray])")
+    p.add_argument("--ray-shard", type=int, default=10, help="episodes per Ray task (default 10)")
     return p
 
 
@@ -76,6 +82,12 @@ def _validate(args) -> None:
         raise QvlaInputError(f"--max-steps must be >= 1, got {args.max_steps}")
     if args.execute is not None and args.execute < 1:
         raise QvlaInputError(f"--execute must be >= 1, got {args.execute}")
+    if args.ray_shard < 1:
+        raise QvlaInputError(f"--ray-shard must be >= 1, got {args.ray_shard}")
+    if args.ray:
+        from qvla_compiler.runtime.fanout import import_ray
+
+        import_ray()  # a missing install is the error to report, before any model is loaded
     from qvla_compiler.core import io_contract
 
     inputs = io_contract.model_files(args.model) + io_contract.model_files(args.reference, "the reference model")
@@ -119,9 +131,58 @@ def _rate(successes: int, episodes: int) -> dict:
 
 
 
+def run_shard(policy: OnnxPolicy, reference: OnnxPolicy | None, suite: str, indices, seed: int, execute: int,
+              max_steps: int | None = None, on_episode=None) -> list[EpisodeResult]:
+    """Episodes ``indices`` of ``suite`` (episode i: seed S+i, task i mod n_tasks) in one env."""
+    n_tasks = len(suite_instructions(suite))
+    env = make_env(suite, **({} if max_steps is None else {"max_episode_steps": max_steps}))
+    results = []
+    try:
+        for i in indices:
+            results.append(run_episode(env, seed + i, policy, execute, reference, stream=STREAMS.index(suite),
+                                       task=i % n_tasks))
+            if on_episode is not None:
+                on_episode(suite, results[-1])
+    finally:
+        env.close()
+    return results
+
+
+def _run_everywhere(policy, reference, suites, episodes, seed, execute, max_steps, bar, ray, ray_shard):
+    """{suite: (its EpisodeResults in episode order, seconds)}: in this process, or as Ray tasks."""
+    wins: dict[str, list[int]] = {s: [0, 0] for s in suites}
+
+    def tick(suite, results):
+        for r in results:
+            wins[suite][0] += r.success
+            wins[suite][1] += 1
+            bar.update(1)
+        bar.set_postfix_str(f"{suite} {wins[suite][0]}/{wins[suite][1]}")
+
+    if ray is None:
+        out = {}
+        for suite in suites:
+            start = time.perf_counter()
+            results = run_shard(policy, reference, suite, range(episodes), seed, execute, max_steps,
+                                on_episode=lambda s, r: tick(s, [r]))
+            out[suite] = (results, time.perf_counter() - start)  # rendering, physics, policy, reference
+        return out
+    from qvla_compiler.runtime import fanout
+
+    shards = fanout.shards_of(suites, episodes, ray_shard)
+    spec = fanout.PolicySpec(str(policy.path), policy.runtime, getattr(policy.backend, "precision", "f32"))
+    parts = fanout.run_on_ray(ray, spec, str(reference.path) if reference else None, shards, seed, execute,
+                              max_steps, on_shard=lambda shard, results: tick(shard.suite, results))
+    return {suite: ([r for shard, rs in zip(shards, parts) if shard.suite == suite for r in rs],
+                    sum(r.seconds for shard, rs in zip(shards, parts) if shard.suite == suite for r in rs))
+            for suite in suites}
+
+
 def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: OnnxPolicy | None = None,
-             max_steps: int | None = None, execute: int | None = None, progress: bool = True) -> dict:
-    """Run the protocol; returns the result dict (without the command-line fields)."""
+             max_steps: int | None = None, execute: int | None = None, progress: bool = True,
+             ray: str | None = None, ray_shard: int = 10) -> dict:
+    """Run the protocol; returns the result dict (without the command-line fields). ``ray``: run
+    the episodes as Ray tasks on that cluster address ("local": a local instance)."""
     from tqdm import tqdm
 
     execute = EXECUTE if execute is None else execute
@@ -131,23 +192,13 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
               f"{', '.join(uneven)}; tasks get unequal episode counts", file=sys.stderr)
     bar = tqdm(total=len(suites) * episodes, desc="qvla-eval", unit="ep", disable=not progress, file=sys.stderr)
     per_suite, records, all_results = {}, [], []
+    ran = _run_everywhere(policy, reference, suites, episodes, seed, execute, max_steps, bar, ray, ray_shard)
     for suite in suites:
         instructions = suite_instructions(suite)
         n_tasks = len(instructions)
-        env_kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
-        env = make_env(suite, **env_kwargs)
-        start = time.perf_counter()
-        results: list[EpisodeResult] = []
-        for i in range(episodes):
-            task = i % n_tasks
-            r = run_episode(env, seed + i, policy, execute, reference, stream=STREAMS.index(suite), task=task)
-            results.append(r)
-            records.append({"suite": suite, "episode": i, "seed": seed + i, "task": task,
-                            "success": r.success, "steps": r.steps})
-            bar.update(1)
-            bar.set_postfix_str(f"{suite} {sum(x.success for x in results)}/{len(results)}")
-        env.close()
-        seconds = time.perf_counter() - start  # rendering, physics, the policy and the reference
+        results, seconds = ran[suite]
+        records += [{"suite": suite, "episode": i, "seed": seed + i, "task": i % n_tasks,
+                     "success": r.success, "steps": r.steps} for i, r in enumerate(results)]
         tasks = {}
         for t, text in enumerate(instructions):
             rs = [r for j, r in enumerate(results) if j % n_tasks == t]
@@ -210,7 +261,8 @@ def run(args) -> int:
     import onnxruntime
 
     result = evaluate(policy, suites_named(args.suite), args.episodes, args.seed, reference,
-                      args.max_steps, args.execute, progress=not args.no_progress)
+                      args.max_steps, args.execute, progress=not args.no_progress, ray=args.ray,
+                      ray_shard=args.ray_shard)
     payload = {
         "command": ["qvla-eval", *args.argv],
         "model": str(args.model),
@@ -220,7 +272,8 @@ def run(args) -> int:
         "seed": args.seed,
         "episodes_per_suite": args.episodes,
         "max_steps": args.max_steps,
-        "threads": args.threads, "reference_threads": 1 if args.reference else None,
+        "threads": 1 if args.ray else args.threads, "reference_threads": 1 if args.reference else None,
+        "ray": {"address": args.ray, "shard": args.ray_shard} if args.ray else None,
         "runtime": policy.runtime,  # what ran the policy; runtime_info: its version and settings
         "runtime_info": policy.runtime_info(),  # for OpenVINO incl. the compiled model's INFERENCE_PRECISION_HINT
         "reference_runtime": "onnxruntime" if args.reference else None,

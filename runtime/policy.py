@@ -147,6 +147,7 @@ class _OpenVinoSession:
             self.config["INFERENCE_NUM_THREADS"] = int(threads)
         if precision != "auto":
             self.config["INFERENCE_PRECISION_HINT"] = precision
+        self.precision = precision
         self.core = ov.Core()
         try:
             model = self.core.read_model(str(path))
@@ -247,6 +248,7 @@ class EpisodeResult:
     reference_latencies: list[float] = field(default_factory=list)
     abs_errors: list[np.ndarray] = field(default_factory=list)  # |a - a_ref| of executed actions
     chunk_abs_errors: list[np.ndarray] = field(default_factory=list)  # over the whole chunk
+    seconds: float = 0.0  # the episode's wall time: reset, rendering, physics, policy and reference
 
 
 def run_episode(env, seed: int, policy: OnnxPolicy, execute: int, reference: OnnxPolicy | None = None,
@@ -257,6 +259,7 @@ def run_episode(env, seed: int, policy: OnnxPolicy, execute: int, reference: Onn
     actions are only compared, never executed. ``record(feeds)`` is called for every chunk.
     ``task`` selects the env's task for this episode (reset option), else the env's own choice.
     """
+    began = time.perf_counter()
     obs, info = env.reset(seed=int(seed), options=None if task is None else {"task": int(task)})
     instruction = info["instruction"]
     execute = max(1, min(int(execute), policy.horizon))
@@ -286,4 +289,5 @@ def run_episode(env, seed: int, policy: OnnxPolicy, execute: int, reference: Onn
                 done = True
                 break
     result.success = bool(info["is_success"])
+    result.seconds = time.perf_counter() - began
     return result

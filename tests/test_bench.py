@@ -294,30 +294,40 @@ def test_eval_lanes_balance_denoising_steps(eval_stage):
     assert eval_stage.eval_lanes([c["fp32"]], 2) == [[c["fp32"]]]
 
 
-def test_eval_in_two_processes_writes_the_same_results(run_module, bench_run, tiny_checkpoint, tmp_path):
-    """--jobs 2 re-creates deleted results exactly as one process does (same seeds, same keys)."""
+@pytest.mark.parametrize("spread", [("--jobs", "2"), ("--ray",)], ids=["jobs", "ray"])
+def test_eval_spread_over_workers_writes_the_same_results(run_module, bench_run, tiny_checkpoint, tmp_path, spread):
+    """--jobs 2 (two processes) and --ray (a local Ray instance, a worker per core) re-create deleted
+    results exactly as one process does (same seeds, same keys)."""
     import shutil
 
+    if spread[0] == "--ray":
+        pytest.importorskip("ray")
     out, shared_build = bench_run
     results = {}
-    for jobs in (1, 2):
-        copy, build = tmp_path / f"results{jobs}", tmp_path / f"build{jobs}"  # own models and error files
+    for name, extra in (("one", ["--jobs", "1"]), ("spread", list(spread))):
+        copy, build = tmp_path / f"results-{name}", tmp_path / f"build-{name}"  # own models and error files
         shutil.copytree(out, copy)
         shutil.copytree(shared_build, build)
         for n in ("qv-w4a8", "ort-int4"):
             (copy / "eval" / n / "spatial.json").unlink()
             (copy / "eval" / n / "pooled.json").unlink()
-        argv = _argv(tiny_checkpoint, copy, build) + ["--stages", "eval", "--resume", "--jobs", str(jobs)]
-        assert run_module.main(argv) == 0
-        results[jobs] = {n: _json(copy / "eval" / n / "spatial.json") for n in ("qv-w4a8", "ort-int4")}
-        assert all((copy / "eval" / n / "pooled.json").exists() for n in results[jobs])
-    for n, one in results[1].items():
-        two = results[2][n]
+        argv = _argv(tiny_checkpoint, copy, build) + ["--stages", "eval", "--resume", *extra]
+        try:
+            assert run_module.main(argv) == 0
+        finally:
+            if spread[0] == "--ray":
+                import ray
+
+                ray.shutdown()
+        results[name] = {n: _json(copy / "eval" / n / "spatial.json") for n in ("qv-w4a8", "ort-int4")}
+        assert all((copy / "eval" / n / "pooled.json").exists() for n in results[name])
+    for n, one in results["one"].items():
+        two = results["spread"][n]
         # keys differ only through the two build folders' paths; the episodes must not
         assert two["successes"] == one["successes"] and two["episode_records"] == one["episode_records"]
         assert two["per_step_error"]["mean"] == pytest.approx(one["per_step_error"]["mean"], rel=1e-6)
-        np.testing.assert_array_equal(np.load(tmp_path / "build2" / "eval" / f"{n}.spatial.npy"),
-                                      np.load(tmp_path / "build1" / "eval" / f"{n}.spatial.npy"))
+        np.testing.assert_array_equal(np.load(tmp_path / "build-spread" / "eval" / f"{n}.spatial.npy"),
+                                      np.load(tmp_path / "build-one" / "eval" / f"{n}.spatial.npy"))
 
 
 def test_committed_results_keep_their_commands_and_keys(run_module, monkeypatch):

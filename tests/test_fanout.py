@@ -1,0 +1,52 @@
+"""qvla-eval --ray: episodes as Ray tasks give the single-process result (up to wall-clock fields)."""
+
+import json
+
+import pytest
+
+from qvla_compiler.runtime import evaluate, fanout
+from test_runtime import stand_in_policy
+
+WALL_CLOCK = ("command", "latency_ms", "reference_latency_ms", "ray")
+
+
+def test_shards_cover_every_episode_once_in_order():
+    shards = fanout.shards_of(("spatial", "goal"), 7, 3)
+    assert [(s.suite, s.indices) for s in shards] == [("spatial", (0, 1, 2)), ("spatial", (3, 4, 5)), ("spatial", (6,)),
+                                                     ("goal", (0, 1, 2)), ("goal", (3, 4, 5)), ("goal", (6,))]
+
+
+def test_without_ray_the_option_is_one_line_exit_2(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)
+    model = stand_in_policy(tmp_path / "a.onnx")
+    assert evaluate.main([str(model), "--episodes", "1", "--ray", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pip install" in err
+
+
+def _without_wall_clock(result: dict) -> dict:
+    out = {k: v for k, v in result.items() if k not in WALL_CLOCK}
+    out["suites"] = {s: {k: v for k, v in r.items() if k not in ("seconds", "seconds_per_episode")}
+                     for s, r in result["suites"].items()}
+    return out
+
+
+def test_a_local_ray_instance_with_two_workers_gives_the_single_process_json(tmp_path):
+    ray = pytest.importorskip("ray")
+    model, reference = stand_in_policy(tmp_path / "a.onnx", seed=0), stand_in_policy(tmp_path / "b.onnx", seed=1)
+    common = [str(model), "--reference", str(reference), "--suite", "all", "--episodes", "6", "--max-steps", "12",
+              "--threads", "1", "--no-progress"]
+    assert evaluate.main([*common, "--out", str(tmp_path / "one.json")]) == 0
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+        assert evaluate.main([*common, "--ray", "--ray-shard", "4", "--out", str(tmp_path / "ray.json")]) == 0
+        assert ray.cluster_resources()["CPU"] == 2
+    finally:
+        ray.shutdown()
+    one, fanned = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("one", "ray"))
+    assert fanned["ray"] == {"address": "local", "shard": 4} and one["ray"] is None
+    assert one["action_error"]["mean_abs"] > 0 and len(one["episodes"]) == 24
+    assert _without_wall_clock(fanned) == _without_wall_clock(one)
+    assert fanned["suites"]["goal"]["seconds"] > 0
