@@ -17,12 +17,17 @@ also come from the scripted expert:
 7. ``eval``:     its ONNX export, 100 episodes per suite on seeds 0-99 (training uses >= 1e6),
                  two suites at a time on the two cores; the table goes to ``RUN/REPRODUCE.md``.
 
+``--suite mt10`` runs the same recipe on Meta-World's MT10 (the metaworld extra): demonstrations
+from Meta-World's experts on sampled variations, a policy with its own vocabulary, and the
+evaluation on the benchmark's 500 (task, variation) pairs, 50 per task (``--ray``: as Ray tasks).
+
 Every stage is skipped when its outputs are current and the training stages resume from their
 ``last.pt``, so after an interruption the same command carries on. A finished training stage is
 not redone because an earlier stage changed (it cannot resume into new data): delete its folder. Each stage's command is
 printed before it runs (``--plan`` prints them all and runs nothing).
 
     nohup qvla-reproduce > runs/repro.out 2>&1 &
+    nohup qvla-reproduce --suite mt10 > runs/repro-mt10.out 2>&1 &    # data/mt10, runs/repro-mt10
 """
 
 from __future__ import annotations
@@ -42,6 +47,21 @@ from qvla_compiler.runtime.envs import SUITES
 # eval runs two processes on one core each, process k taking EVAL_ORDER[k::2]: (long, goal) and
 # (spatial, object), which balances them (long's episodes are the slowest)
 EVAL_ORDER = ("long", "spatial", "goal", "object")
+# --suite: the benchmark a run reproduces, with its suites (in evaluation order) and defaults
+BENCHMARKS = {
+    "tabletop": {"suites": EVAL_ORDER, "data": "data", "run": "runs/repro", "episodes": 100, "per_task": 150},
+    # 50 episodes per task = the 500 (task, variation) pairs; 100 demonstrations per task (~4 GB in memory)
+    "mt10": {"suites": ("mt10",), "data": "data/mt10", "run": "runs/repro-mt10", "episodes": 500, "per_task": 100},
+}
+
+
+def suites_of(args) -> tuple[str, ...]:
+    """The run's suites in the order their data is listed (SUITES' order for the tabletop)."""
+    return SUITES if getattr(args, "suite", "tabletop") == "tabletop" else BENCHMARKS[args.suite]["suites"]
+
+
+def eval_order(args) -> tuple[str, ...]:
+    return BENCHMARKS[getattr(args, "suite", "tabletop")]["suites"]
 PY = [sys.executable, "-m"]
 # each training stage: its run folder under RUN and the argument holding its step budget
 TRAINING = {"train": ("stage1", "steps1"), "restart": ("stage1b", "steps1b"), "finetune": ("stage2", "steps2")}
@@ -83,11 +103,11 @@ def suites_to_do(name: str, args) -> list[str]:
     """The suites a per-suite stage still has to (re)make; [] when it is done."""
     lay = Layout(args)
     if name == "demos":
-        return [s for s in SUITES if not lay.demos(s).exists()]
+        return [s for s in suites_of(args) if not lay.demos(s).exists()]
     if name == "dagger":  # DAgger data belongs to the policy that drove it
-        return [s for s in SUITES if not _newer(lay.dagger(s), lay.stage1b / "policy.pt")]
+        return [s for s in suites_of(args) if not _newer(lay.dagger(s), lay.stage1b / "policy.pt")]
     if name == "eval":
-        return [s for s in EVAL_ORDER if not _eval_current(lay, s, args.episodes)]
+        return [s for s in eval_order(args) if not _eval_current(lay, s, args.episodes)]
     raise ValueError(name)
 
 
@@ -96,14 +116,19 @@ def stage_commands(args) -> dict[str, list[list[str]]]:
     lay = Layout(args)
     demos, dagger = str(lay.demos_dir), str(lay.dagger_dir)
 
-    def suites(name: str, order=SUITES) -> list[str]:
-        return suites_to_do(name, args) or list(order)
+    def suites(name: str, order=None) -> list[str]:
+        return suites_to_do(name, args) or list(order or suites_of(args))
 
+    # one suite (MT10) takes both cores itself: two ORT threads, or a Ray task per shard
+    spread = (["--ray", args.ray] if getattr(args, "ray", None) else ["--threads", "2"]) if len(eval_order(args)) == 1 \
+        else ["--threads", "1"]
     evals = [PY + ["qvla_compiler.runtime.evaluate", str(lay.onnx), "--suite", s, "--episodes", str(args.episodes),
-                   "--seed", "0", "--threads", "1", "--no-progress", "--out", str(lay.eval(s))]
-             for s in suites("eval", EVAL_ORDER)]
+                   "--seed", "0", *spread, "--no-progress", "--out", str(lay.eval(s))]
+             for s in suites("eval", eval_order(args))]
+    per_task = getattr(args, "episodes_per_task", None) or 150
     return {
-        "demos": [PY + ["qvla_compiler.models.demos", "-o", demos, "--suites", *suites("demos")]],
+        "demos": [PY + ["qvla_compiler.models.demos", "-o", demos, "--episodes-per-task", str(per_task),
+                        "--suites", *suites("demos")]],
         "train": [PY + ["qvla_compiler.models.train", "--data", demos, "--run", str(lay.stage1),
                         "--steps", str(args.steps1)]],
         "restart": [PY + ["qvla_compiler.models.train", "--data", demos, "--run", str(lay.stage1b),
@@ -201,7 +226,7 @@ def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, fl
 
     run = Path(args.run)
     rows, total = [], 0.0
-    for s in SUITES:
+    for s in suites_of(args):
         r = json.loads((run / "eval" / f"{s}.json").read_text())["suites"][s]
         lo, hi = wilson_interval(r["successes"], r["episodes"])
         rate = 100.0 * r["successes"] / r["episodes"]
@@ -210,7 +235,7 @@ def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, fl
         rows.append(f"| {s} | {r['successes']}/{r['episodes']} | [{100 * lo:.1f}, {100 * hi:.1f}] | {per_episode} |")
     hours = {k: _last_checkpoint_field(run / k, "elapsed", 0.0) / 3600 for k, _ in TRAINING.values()}
     lines = ["# qvla-reproduce", "", "| suite | success | 95% Wilson interval | wall time per episode |", "|---|---|---|---|",
-             *rows, f"| average | {total / len(SUITES):.1f}% | | |", "",
+             *rows, f"| average | {total / len(suites_of(args)):.1f}% | | |", "",
              f"Training wall time over all resumes: stage 1 {hours['stage1']:.2f} h, restart {hours['stage1b']:.2f} h, "
              f"fine-tune {hours['stage2']:.2f} h.",
              "", "| stage | wall time logged by the driver | command |", "|---|---|---|"]
@@ -225,16 +250,28 @@ def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, fl
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="qvla-reproduce", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", default="data", help="demonstrations go to DATA/demos and DATA/dagger1")
-    p.add_argument("--run", default="runs/repro", help="training runs, the bundled weights, the evaluation")
+    p.add_argument("--suite", choices=tuple(BENCHMARKS), default="tabletop",
+                   help="the benchmark: the four tabletop suites (the bundled policy) or Meta-World's MT10")
+    p.add_argument("--data", default=None, help="demonstrations go to DATA/demos and DATA/dagger1 "
+                                                "(default data, or data/mt10 with --suite mt10)")
+    p.add_argument("--run", default=None, help="training runs, the bundled weights, the evaluation "
+                                               "(default runs/repro, or runs/repro-mt10)")
+    p.add_argument("--episodes-per-task", type=int, default=None,
+                   help="expert demonstrations per task (default 150, MT10 100)")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="MT10's evaluation as Ray tasks (qvla-eval --ray; default: one process on two threads)")
     p.add_argument("--steps1", type=int, default=5000, help="from-scratch training steps")
     p.add_argument("--steps1b", type=int, default=4500, help="steps of the second cosine cycle (warm restart)")
     p.add_argument("--steps2", type=int, default=1200, help="fine-tuning steps after the DAgger round")
-    p.add_argument("--episodes", type=int, default=100, help="evaluation episodes per suite")
+    p.add_argument("--episodes", type=int, default=None, help="evaluation episodes per suite (default 100, MT10 500)")
     p.add_argument("--plan", action="store_true", help="print every stage's command and whether it is done")
     args = p.parse_args(argv)
-    if min(args.steps1, args.steps1b, args.steps2, args.episodes) < 1:
-        p.error("--steps1, --steps1b, --steps2 and --episodes must be >= 1")
+    defaults = BENCHMARKS[args.suite]
+    args.data, args.run = args.data or defaults["data"], args.run or defaults["run"]
+    args.episodes = args.episodes if args.episodes is not None else defaults["episodes"]
+    args.episodes_per_task = args.episodes_per_task or defaults["per_task"]
+    if min(args.steps1, args.steps1b, args.steps2, args.episodes, args.episodes_per_task) < 1:
+        p.error("--steps1, --steps1b, --steps2, --episodes and --episodes-per-task must be >= 1")
     commands = stage_commands(args)
     run = Path(args.run)
     if args.plan:

@@ -209,3 +209,18 @@ def test_suites_left_are_decided_when_the_stage_starts(tmp_path, monkeypatch):
     monkeypatch.setattr(reproduce, "run_stage", fake_stage)
     assert reproduce.main(args) == 0
     assert list(ran) == ["restart", "dagger", "eval"]
+
+
+def test_the_mt10_plan_runs_the_same_recipe_on_metaworld(tmp_path, capsys):
+    args = ["--suite", "mt10", "--data", str(tmp_path / "data"), "--run", str(tmp_path / "run")]
+    assert reproduce.main(args + ["--plan"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert list(dict.fromkeys(line.split(":")[0].lstrip("[") for line in lines)) == [
+        "demos", "train", "restart", "dagger", "finetune", "bundle", "eval"]
+    text = "\n".join(lines)
+    assert f"models.demos -o {tmp_path}/data/demos --episodes-per-task 100 --suites mt10" in text
+    assert "--tag _dagger1 --suites mt10" in text
+    evals = [line for line in lines if line.startswith("[eval")]
+    assert len(evals) == 1 and "--suite mt10 --episodes 500 --seed 0 --threads 2" in evals[0]
+    assert reproduce.main(args + ["--plan", "--ray"]) == 0
+    assert "--suite mt10 --episodes 500 --seed 0 --ray local" in capsys.readouterr().out
