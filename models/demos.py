@@ -200,10 +200,18 @@ def merge(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return out
 
 
+def _part_path(out_dir, suite: str, tag: str, task: int) -> Path:
+    """Where one (suite, task) job keeps its data until the suite's file is written: a run killed
+    part-way keeps the tasks it finished, and the same command collects only the others."""
+    return Path(out_dir) / "parts" / f"{suite}{tag}.task{task}.npz"
+
+
 def _job(args):
-    suite, task, n, offset, policy = args
+    suite, task, n, offset, policy, part = args
     t0 = time.time()
-    return suite, task, collect_suite(suite, n, offset, policy, tasks=[task]), time.time() - t0
+    data = collect_suite(suite, n, offset, policy, tasks=[task])
+    save_npz_atomic(part, data)
+    return suite, task, time.time() - t0
 
 
 def main(argv=None) -> int:
@@ -227,19 +235,25 @@ def main(argv=None) -> int:
 
     # one job per (suite, task): MT10's ten tasks spread over the workers too
     n_tasks = {s: len(suite_instructions(s)) for s in args.suites}
-    jobs = [(s, t, args.episodes_per_task, args.seed_offset, args.policy) for s in args.suites for t in range(n_tasks[s])]
-    parts: dict[str, dict[int, dict]] = {s: {} for s in args.suites}
-    with Pool(min(args.workers, len(jobs))) as pool:
-        for suite, task, data, dt in pool.imap_unordered(_job, jobs):
-            parts[suite][task] = data
-            print(f"{suite} task {task}: {len(data['instructions'])} episodes, {len(data['action'])} steps, "
-                  f"{int(data['failed'])} failed, {dt:.0f} s", flush=True)
-            if len(parts[suite]) == n_tasks[suite]:
-                merged = merge([parts[suite][t] for t in range(n_tasks[suite])])
-                save_npz_atomic(Path(args.out) / f"{suite}{args.tag}.npz", merged)
-                print(f"{suite}: {len(merged['instructions'])} episodes, {len(merged['action'])} steps, "
-                      f"{int(merged['failed'])} failed", flush=True)
-                del parts[suite]
+    part = {(s, t): _part_path(args.out, s, args.tag, t) for s in args.suites for t in range(n_tasks[s])}
+    jobs = [(s, t, args.episodes_per_task, args.seed_offset, args.policy, part[s, t]) for (s, t) in part
+            if not part[s, t].exists()]
+    if len(jobs) < len(part):
+        print(f"{len(part) - len(jobs)} of {len(part)} (suite, task) parts already collected; "
+              f"delete {Path(args.out) / 'parts'} to redo them", flush=True)
+    with Pool(max(1, min(args.workers, len(jobs)))) as pool:
+        for suite, task, dt in pool.imap_unordered(_job, jobs):
+            print(f"{suite} task {task}: {dt:.0f} s", flush=True)
+    for s in args.suites:
+        files = [part[s, t] for t in range(n_tasks[s])]
+        merged = merge([dict(np.load(f)) for f in files])
+        save_npz_atomic(Path(args.out) / f"{s}{args.tag}.npz", merged)
+        for f in files:
+            f.unlink()
+        if not any(files[0].parent.iterdir()):
+            files[0].parent.rmdir()
+        print(f"{s}: {len(merged['instructions'])} episodes, {len(merged['action'])} steps, "
+              f"{int(merged['failed'])} failed", flush=True)
     return 0
 
 
