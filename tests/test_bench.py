@@ -403,3 +403,16 @@ def test_attention_drift_reads_the_compile_reports_logit_std(report_module):
     assert d["max_before"] == pytest.approx(0.1) and d["abs_after"] == pytest.approx(0.025)
     assert (d["alphas_moved"], d["alphas"], d["betas_moved"], d["betas"]) == (1, 2, 1, 2)
     assert report_module.attention_drift({}) is None
+
+
+def test_mujoco_version_comparison_tables_each_version_and_says_whether_episodes_match():
+    from bench.mujoco_versions import markdown
+
+    def run(version, steps):
+        return {"mujoco": version, "tasks": [{"task": "reach-v3", "successes": 2, "episodes": 2, "steps": steps},
+                                             {"task": "push-v3", "successes": 1, "episodes": 2, "steps": [90, 500]}]}
+
+    same = markdown([run("4.2.0", [40, 50]), run("3.3.0", [40, 50])], "python bench/mujoco_versions.py ...")
+    assert "| reach-v3 | 2/2, 45.0 | 2/2, 45.0 |" in same and "| all | 3/4 | 3/4 |" in same
+    assert same.rstrip().endswith("yes.")
+    assert markdown([run("4.2.0", [40, 50]), run("3.3.0", [41, 50])], "cmd").rstrip().endswith("no.")

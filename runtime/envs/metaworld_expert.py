@@ -104,6 +104,7 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=5, help="per task: seeds 10*v + task, v = 0..N-1 (variation v)")
     p.add_argument("--max-steps", type=int, default=None, help="step cap per episode (default: the env's 500)")
     p.add_argument("--render-fps", action="store_true", help="only measure 64x64 render fps with/without speedups")
+    p.add_argument("--out", default=None, help="also write the per-task results (and the mujoco version) as JSON")
     args = p.parse_args(argv)
     if args.render_fps:
         for speedups in (False, True):
@@ -113,6 +114,7 @@ def main(argv=None) -> int:
     benchmark_variations()  # Meta-World's task list, built once (~10 s), outside the timing
     env = gym.make(MT10_ENV_ID)
     print(f"{'task':<24} {'success':>8} {'steps mean/max':>15} {'steps/s':>8}  (steps/s: resets included)")
+    rows = []
     for task_id, task in enumerate(TASKS):
         wins, lengths, start = 0, [], time.perf_counter()
         for v in range(args.episodes):
@@ -122,7 +124,19 @@ def main(argv=None) -> int:
         rate = sum(lengths) / (time.perf_counter() - start)  # resets included
         print(f"{task.env_name:<24} {wins:>4}/{args.episodes:<3} {np.mean(lengths):>8.1f}/{max(lengths):<6} "
               f"{rate:>8.0f}")
+        rows.append({"task": task.env_name, "successes": wins, "episodes": args.episodes, "steps": lengths})
     env.close()
+    if args.out:
+        import json
+        import sys
+
+        import mujoco
+
+        from qvla_compiler.core.atomic import write_json_atomic
+
+        write_json_atomic(args.out, {"command": ["python", "-m", "qvla_compiler.runtime.envs.metaworld_expert",
+                                                 *(sys.argv[1:] if argv is None else argv)],
+                                     "mujoco": mujoco.__version__, "tasks": rows})
     return 0
 
 
