@@ -129,8 +129,6 @@ def _rate(successes: int, episodes: int) -> dict:
             "success_rate": successes / episodes if episodes else 0.0, "ci95": [low, high]}
 
 
-
-
 def run_shard(policy: OnnxPolicy, reference: OnnxPolicy | None, suite: str, indices, seed: int, execute: int,
               max_steps: int | None = None, on_episode=None) -> list[EpisodeResult]:
     """Episodes ``indices`` of ``suite`` (episode i: seed S+i, task i mod n_tasks) in one env."""
