@@ -34,6 +34,9 @@ import sys
 import time
 from pathlib import Path
 
+if not __package__:  # run as a file: bench.resume imports as `python -m bench.scale` does from the repo root
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 import numpy as np
 
 from qvla_compiler.core.atomic import write_json_atomic
@@ -230,7 +233,12 @@ def main(argv=None) -> int:
                    *args.compile_args.split()]
     key = _key({"large": LARGE, "seed": SEED, "samples": CALIB_SAMPLES, "action_std": ACTION_STD,
                 "compile_args": args.compile_args, "measurements": ["rss_by_phase"]})
-    if args.resume and out.exists() and json.loads(out.read_text()).get("key") == key:
+    # the result is the compiler's too: a change to its code or defaults redoes the compile (the
+    # random model, keyed without it, is kept)
+    from bench.resume import compiler_digest
+
+    result_key = _key({"model": key, "compiler": compiler_digest()})
+    if args.resume and out.exists() and json.loads(out.read_text()).get("key") == result_key:
         print(f"scale: {out} is up to date")
         return 0
     meta = build / "model.json"
@@ -249,7 +257,7 @@ def main(argv=None) -> int:
     print("scale: " + " ".join(compile_cmd), flush=True)
     compiled.unlink(missing_ok=True)
     run = compile_subprocess(compile_cmd)
-    payload = {"stage": "scale", "key": key, "command": "python bench/scale.py" + (" " + " ".join(argv) if argv else ""),
+    payload = {"stage": "scale", "key": result_key, "command": "python bench/scale.py" + (" " + " ".join(argv) if argv else ""),
                "compile_command": ["qvla-compile", *compile_cmd[len(base):]],
                "config": exported["config"], "parameters": exported["parameters"],
                "model_bytes": model_bytes, "export_seconds": exported["export_seconds"],
