@@ -22,6 +22,8 @@ buffers of the module, so ``sample`` takes raw observations and returns env-unit
 
 from __future__ import annotations
 
+import functools
+
 import math
 from dataclasses import asdict, dataclass, fields
 
@@ -89,8 +91,9 @@ class VLAConfig:
         if self.num_steps < 1 or self.horizon < 1:
             raise ValueError("num_steps and horizon must be >= 1")
 
-    @property
+    @functools.cached_property
     def tokenizer(self):
+        """Built once per config: TorchPolicy asks for it on every chunk."""
         from qvla_compiler.runtime.tokenizer import Tokenizer, default_tokenizer
 
         return Tokenizer(list(self.vocab)) if self.vocab else default_tokenizer()
