@@ -125,7 +125,7 @@ def stage_commands(args) -> dict[str, list[list[str]]]:
     evals = [PY + ["qvla_compiler.runtime.evaluate", str(lay.onnx), "--suite", s, "--episodes", str(args.episodes),
                    "--seed", "0", *spread, "--no-progress", "--out", str(lay.eval(s))]
              for s in suites("eval", eval_order(args))]
-    per_task = getattr(args, "episodes_per_task", None) or 150
+    per_task = getattr(args, "episodes_per_task", None) or BENCHMARKS[getattr(args, "suite", "tabletop")]["per_task"]
     return {
         "demos": [PY + ["qvla_compiler.models.demos", "-o", demos, "--episodes-per-task", str(per_task),
                         "--suites", *suites("demos")]],

@@ -9,7 +9,8 @@ Run on the float model as reparameterization left it (smoothed, rotated), before
 
 |x| is streamed into one histogram per distinct input tensor (no activation of the whole buffer
 is held). With --weights gptq the same stream accumulates H = X^T X per distinct input tensor of
-the selected linears (core/gptq.py; 8 K^2 bytes each). The same pass probes the sites ATM and OHB compare against (qvla_compiler.ir.
+the selected linears (core/gptq.py; 8 K^2 bytes each), for the first group of weights that fits
+--gptq-memory (QuantizeLinears collects the others, a group at a time). The same pass probes the sites ATM and OHB compare against (qvla_compiler.ir.
 attention_sites: action-head logits per q weight, O outputs per o weight): the teacher.
 """
 
@@ -19,7 +20,8 @@ from collections import defaultdict
 
 import onnx_ir as ir
 
-from qvla_compiler.core.gptq import HessianAccumulator
+from qvla_compiler.core.gptq import HessianAccumulator, hessian_groups
+from qvla_compiler.core.probes import run_with_probes
 from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_clip, activation_scale
 from qvla_compiler.ir.attention_sites import find_sites, measure
 from qvla_compiler.ir.context import CompileContext
@@ -41,7 +43,11 @@ class CalibrateActivations(ir.passes.InPlacePass):
         if config.weights == "gptq":
             # the layout's linears only: a weight-only float remainder (the vision tower among it)
             # would add 8 K^2 bytes per input (GB at real size); it is rounded to nearest
-            ctx.hessians = {l.input.name: HessianAccumulator() for l in selected}
+            readers = [(l.weight_key, l.input.name, l.in_features) for l in selected]
+            ctx.hessian_groups = hessian_groups(readers, int(config.gptq_memory * 2**20))
+            ctx.calibration["gptq"] = {"hessian_groups": len(ctx.hessian_groups),
+                                       "largest_group_mb": round(max((g.bytes for g in ctx.hessian_groups), default=0) / 2**20, 1)}
+            ctx.hessians = {n: HessianAccumulator() for n in ctx.hessian_groups[0].inputs} if readers else {}
         probes = list(dict.fromkeys([*hists, *ctx.hessians]))
 
         def observe(values):
@@ -57,6 +63,19 @@ class CalibrateActivations(ir.passes.InPlacePass):
         if config.layer_error:  # the reference of passes/measure_layer_error.py
             ctx.float_model = model.clone()
         return ir.passes.PassResult(model, modified=False)
+
+
+def accumulate_hessians(model: ir.Model, names, ctx: CompileContext) -> None:
+    """X^T X of the tensors `names` into ctx.hessians: one ORT pass over the buffer (the model is
+    still float: QuantizeLinears collects a group before it inserts any QDQ)."""
+    fresh = {n: HessianAccumulator() for n in names}
+
+    def observe(values):
+        for name, v in values.items():
+            fresh[name].update(v)
+
+    run_with_probes(model, list(fresh), ctx.buffer, ctx.config.calib_batch, observe)
+    ctx.hessians.update(fresh)
 
 
 def activation_scales(selected: list[LinearLayer], hists: dict[str, StreamingAbsHistogram], config) -> dict[str, float]:

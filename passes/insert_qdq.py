@@ -56,6 +56,7 @@ from qvla_compiler.ir.build import add_initializer, opset_version, remove_dead
 from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.core.float_types import graph_float_types, linear_float_type, np_dtype, type_name
 from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.passes.calibrate_activations import accumulate_hessians
 from qvla_compiler.passes.split_gemm import split_gemm
 
 _INT_TYPES = {4: ir.DataType.INT4, 8: ir.DataType.INT8}
@@ -164,8 +165,9 @@ class QuantizeLinears(ir.passes.InPlacePass):
                             divisors=config.clip_divisors, qmax=None if weight_only else config.weight_qmax,
                             scale_dtype=np_dtype(types[layer.node.name]))
                 if config.weights == "gptq" and not weight_only:
-                    quantized[key] = gptq_quantize(w, self._hessian(key), damp=config.gptq_damp,
+                    quantized[key] = gptq_quantize(w, self._hessian(model, key), damp=config.gptq_damp,
                                                    act_order=config.act_order, **grid)
+                    self._release(key, quantized)
                 else:
                     quantized[key] = quantize_weight(w, **grid)
             plans.append(LinearQuantPlan(layer, quantized[key], None if weight_only else ctx.act_scales.get(layer.node.name),
@@ -173,12 +175,26 @@ class QuantizeLinears(ir.passes.InPlacePass):
         ctx.calibration["dtype"] = dtype_report(model, types, ctx.opset_converted_from)
         return InsertQdqPass(plans)(model)
 
-    def _hessian(self, weight_key: str) -> np.ndarray:
+    def _hessian(self, model: ir.Model, weight_key: str) -> np.ndarray:
         """X^T X of every input the weight multiplies: each distinct tensor once (q/k/v may share
-        one), the unrolled steps that share the weight summed."""
-        readers = [l for l in self.context.selected if l.weight_key == weight_key]
+        one), the unrolled steps that share the weight summed. A group not collected yet is
+        collected now, in one pass over the buffer (the model has no QDQ before InsertQdqPass)."""
+        ctx = self.context
+        readers = [l for l in ctx.selected if l.weight_key == weight_key]
         names = dict.fromkeys(l.input.name for l in readers)
-        return sum(self.context.hessians[n].h for n in names)
+        missing = [n for n in names if n not in ctx.hessians]
+        if missing:
+            group = next(g for g in ctx.hessian_groups if weight_key in g.weights)
+            accumulate_hessians(model, [n for n in group.inputs if n not in ctx.hessians], ctx)
+        return sum(ctx.hessians[n].h for n in names)
+
+    def _release(self, weight_key: str, quantized: dict) -> None:
+        """Free a group's Hessians once all of its weights are rounded (the budget holds one group)."""
+        ctx = self.context
+        group = next(g for g in ctx.hessian_groups if weight_key in g.weights)
+        if all(k in quantized for k in group.weights):
+            for name in group.inputs:
+                ctx.hessians.pop(name, None)
 
     @staticmethod
     def _check_opset(model: ir.Model, types: set[ir.DataType]) -> None:

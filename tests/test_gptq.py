@@ -10,7 +10,7 @@ from qvla_compiler.compiler import compile_model
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
-from qvla_compiler.core.gptq import HessianAccumulator, gptq_quantize, output_error
+from qvla_compiler.core.gptq import HessianAccumulator, HessianGroup, gptq_quantize, hessian_groups, output_error
 from qvla_compiler.core.model_io import load_model
 from qvla_compiler.core.quant_math import qrange, quantize_weight
 from ir_testing import run_ort
@@ -72,9 +72,42 @@ def test_inputs_that_are_always_zero_get_zero_weights_and_a_reduced_range():
         gptq_quantize(w, np.eye(31), 4)
 
 
+def test_hessian_groups_keep_a_shared_input_in_one_group_and_fit_the_budget():
+    mb = 2**20
+    # q/k/v read one input (K = 256: 0.5 MB), o its own, two steps of one MLP weight read two inputs
+    readers = [("q", "x", 256), ("k", "x", 256), ("v", "x", 256), ("o", "attn", 256),
+               ("up", "h0", 512), ("up", "h1", 512), ("down", "m", 1024)]
+    assert hessian_groups(readers, 64 * mb) == [HessianGroup(("q", "k", "v", "o", "up", "down"),
+                                                             ("x", "attn", "h0", "h1", "m"), 8 * (2 * 256**2 + 2 * 512**2 + 1024**2))]
+    groups = hessian_groups(readers, 1 * mb)
+    assert [g.weights for g in groups] == [("q", "k", "v", "o"), ("up",), ("down",)]
+    assert [g.inputs for g in groups] == [("x", "attn"), ("h0", "h1"), ("m",)]
+    assert groups[-1].bytes == 8 * mb > 1 * mb  # a unit over the budget is a group of its own
+    # a weight reading an input another weight reads joins that weight's unit wherever it comes
+    assert [g.weights for g in hessian_groups([("a", "x", 64), ("b", "y", 64), ("c", "x", 64)], 1)] == [("a", "c"), ("b",)]
+    assert hessian_groups([], mb) == []
+
+
+def test_rounding_in_groups_gives_the_integer_weights_of_one_group(gr00t_dynamo_onnx):
+    """A budget too small for any two Hessians makes every unit its own group, collected in its own
+    pass over the buffer: the same integer weights as one group collected with the calibration."""
+    buf = CalibrationBuffer(tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=16, seed=1))
+    ints, groups = {}, {}
+    for budget in (256.0, 1e-6):
+        result = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits="w4a8", gptq_memory=budget))
+        assert result.report["census"]["selected"] == result.report["census"]["on_integer_kernel"] > 0
+        groups[budget] = result.report["gptq"]["hessian_groups"]
+        ints[budget] = {n: v.const_value.numpy().tobytes() for n, v in result.model.graph.initializers.items()
+                        if v.const_value is not None and v.dtype in (ir.DataType.INT4, ir.DataType.INT8)}
+    assert groups[256.0] == 1 < groups[1e-6]
+    assert ints[256.0] == ints[1e-6] != {}
+
+
 def test_gptq_needs_a_buffer_and_a_valid_damping():
     with pytest.raises(QvlaInputError, match="gptq_damp"):
         QuantConfig(weights="gptq", gptq_damp=0.0)
+    with pytest.raises(QvlaInputError, match="gptq_memory"):
+        QuantConfig(gptq_memory=0)
     with pytest.raises(QvlaInputError, match="weights must be one of"):
         QuantConfig(weights="awq")
 

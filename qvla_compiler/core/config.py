@@ -76,6 +76,9 @@ class QuantConfig:
                                  "grid, rounding errors fed back through the calibration inputs' Hessian X^T X "
                                  "(default: gptq with --calib, else rtn)", choices=WEIGHT_METHODS)
     gptq_damp: float = option(0.01, "GPTQ damping: H + DAMP * mean(diag H) * I", metavar="DAMP")
+    gptq_memory: float = option(256.0, "GPTQ: at most this many MB of Hessians (8 K^2 bytes per distinct input) "
+                              "held at once; weights beyond it are rounded in further groups, one more pass "
+                              "over the buffer each", metavar="MB")
     act_order: bool = option(False, "GPTQ: round input rows by decreasing diag(H) (largest activations first)")
     kept_float_weights: str = option("float", "the linears the layout leaves float other than the action head's "
                                      "q/k/v/o (conditioning, state/action/time projections, vision): float, or "
@@ -160,6 +163,8 @@ class QuantConfig:
                                      f"got {getattr(self, name)!r}")
         if not 0.0 < self.gptq_damp <= 1.0:
             raise QvlaInputError(f"gptq_damp must be in (0, 1], got {self.gptq_damp}")
+        if not self.gptq_memory > 0:
+            raise QvlaInputError(f"gptq_memory must be > 0 MB, got {self.gptq_memory}")
         if not 50.0 < self.act_percentile <= 100.0:
             raise QvlaInputError(f"act_percentile must be in (50, 100], got {self.act_percentile}")
         if not self.clip_divisors or min(self.clip_divisors) <= 0:

@@ -19,9 +19,20 @@ Cholesky defined; inputs that are always zero (diag H = 0) get diag 1 and weight
 The integer grid and the scales are the RTN ones of `quant_math.quantize_weight` (the MSE-searched
 clip per channel or per block, computed from the float weight), so the stored format, the kernels
 and every later pass are unchanged: only which integer each weight rounds to differs.
+
+Memory: H is float64 K x K per distinct input tensor (8 K^2 bytes: 32 MB at K = 2048, 2 GB at a
+real-size MLP's K = 16384), one per unrolled step of a shared weight. Holding every H of a model at
+once is what made a compile's peak memory grow with depth, so the weights are rounded in groups
+(`hessian_groups`) whose Hessians fit a budget: each group's inputs are accumulated in one pass
+over the calibration buffer (the first group's during the activation calibration pass itself), its
+weights rounded, its Hessians freed. Weights that share an input (q/k/v after one norm) stay in one
+group, so no input is accumulated twice. Every H is the same sum whatever the grouping.
 """
 
 from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -44,6 +55,45 @@ class HessianAccumulator:
             self.h = np.zeros((x.shape[1], x.shape[1]), np.float64)
         self.h += x.T @ x
         self.rows += x.shape[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class HessianGroup:
+    """Weights rounded together, and the distinct inputs whose X^T X they need."""
+
+    weights: tuple[str, ...]
+    inputs: tuple[str, ...]
+    bytes: int  # the inputs' float64 Hessians together
+
+
+def hessian_groups(readers: Sequence[tuple[str, str, int]], budget_bytes: int) -> list[HessianGroup]:
+    """`readers` = (weight key, input name, K) per linear, in the order their weights are rounded:
+    the weights in that order, packed greedily into groups whose Hessians (8 K^2 bytes per distinct
+    input) fit `budget_bytes`. Weights linked through a shared input form one unit (never split); a
+    unit larger than the budget is a group of its own."""
+    parent: dict[str, str] = {}
+
+    def root(node: str) -> str:
+        while parent.setdefault(node, node) != node:
+            node = parent[node]
+        return node
+
+    width = {name: k for _, name, k in readers}
+    for key, name, _ in readers:  # union-find over weights and the inputs they read
+        parent[root(f"w:{key}")] = root(f"x:{name}")
+    units: dict[str, tuple[dict, dict]] = {}  # root -> (weight keys, input names), first-seen order
+    for key, name, _ in readers:
+        keys, names = units.setdefault(root(f"w:{key}"), ({}, {}))
+        keys[key] = names[name] = None
+    groups: list[HessianGroup] = []
+    for keys, names in units.values():
+        size = sum(8 * width[n] ** 2 for n in names)
+        if groups and groups[-1].bytes + size <= budget_bytes:
+            last = groups.pop()
+            groups.append(HessianGroup((*last.weights, *keys), (*last.inputs, *names), last.bytes + size))
+        else:
+            groups.append(HessianGroup(tuple(keys), tuple(names), size))
+    return groups
 
 
 def gptq_quantize(w: np.ndarray, h: np.ndarray, bits: int, block: int = 0, divisors=(0.5, 0.75, 1.0, 1.25, 1.5),

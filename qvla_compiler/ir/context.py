@@ -11,7 +11,9 @@ them back through its attributes or editing another pass's objects. In pipeline 
     smoothing                                SmoothActivations: lambda per smoothed linear's name
     act_scales, teacher, hessians            CalibrateActivations: static activation scale per
                                              MatMul node; the float model's ATM/OHB statistics;
-                                             X^T X per selected input (--weights gptq)
+                                             X^T X per selected input of the first
+                                             group (--weights gptq; QuantizeLinears
+                                             collects the other groups and frees each)
     student                                  the QDQ model's statistics after the last fold
     calibration, not_lowered                 ATM/OHB report entries; linears the lowering skipped
 """
@@ -26,7 +28,7 @@ import onnx_ir as ir
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
-from qvla_compiler.core.gptq import HessianAccumulator
+from qvla_compiler.core.gptq import HessianAccumulator, HessianGroup
 from qvla_compiler.ir.attention_sites import ScaleStats, Sites
 from qvla_compiler.ir.linear import LinearLayer
 
@@ -43,6 +45,8 @@ class CompileContext:
     smoothing: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     act_scales: dict[str, float] = dataclasses.field(default_factory=dict)
     hessians: dict[str, HessianAccumulator] = dataclasses.field(default_factory=dict)  # input name -> X^T X (gptq)
+    # gptq: the weights rounded together and the inputs their Hessians need, within --gptq-memory
+    hessian_groups: list[HessianGroup] = dataclasses.field(default_factory=list)
     sites: Sites | None = None
     teacher: ScaleStats | None = None
     student: ScaleStats | None = None
