@@ -19,9 +19,15 @@ leaves in --workdir (random weights: speed and memory do not depend on them). Fo
 - memory: each variant in a fresh process (bench/memory.py): file bytes, session RSS, one call's growth;
 - where the time goes: ORT's profiler at 1 thread, kernel time per call by category
   (`CATEGORIES`), for FP32 and qvla W4A8;
-- the CPU's int8 features (VNNI, AMX-INT8), which decide the integer kernels' speed.
+- the CPU's int8 features (VNNI, AMX-INT8), which decide the integer kernels' speed, recorded per
+  graph with the command that measured it: results merge into --out graph by graph, so graphs
+  measured in different runs (machines) each keep theirs, and ratios are only ever within a graph.
+Where a deployment fixes an input (GR00T's embodiment id, `FIXED_INPUTS`), a `qvla-w4a8-fixed`
+variant compiles with `--fix-input NAME=VALUE` at the first calibration sample's value (a copy of the
+buffer holding that value in every sample): the per-embodiment weights fold into ordinary linears.
 When the variants' files would not fit in memory at once (file bytes x 1.5 above MemAvailable),
-each is timed against FP32 alone and the result says so.
+each is timed against FP32 alone and the result says so. `--build-only` builds the variants and
+measures nothing (so the timing can run later on an otherwise idle machine).
 """
 
 from __future__ import annotations
@@ -57,6 +63,8 @@ CATEGORIES = {
     "shaping": {"Transpose", "Reshape", "Expand", "Concat", "Slice", "Gather", "Unsqueeze", "Squeeze", "Split",
                 "Shape", "Tile", "Where", "ScatterND", "GatherND"},
 }
+# inputs a deployment fixes, per graph: folded by `--fix-input` in the qvla-w4a8-fixed variant
+FIXED_INPUTS = {"groot-full-denoise": ("embodiment_id",)}
 _BIG = 2**31 - 2**26  # protobuf's 2 GB limit, with room for the graph itself
 
 
@@ -79,7 +87,31 @@ def _pre_process(fp32: Path, work: Path) -> Path:
     return pre
 
 
-def build_variants(fp32: Path, calib: Path, work: Path) -> dict[str, dict]:
+def fixed_buffer(calib: Path, names: tuple[str, ...], work: Path) -> tuple[Path, list[str]]:
+    """A copy of the buffer whose `names` hold their first sample's value in every sample, and the
+    matching --fix-input arguments."""
+    with np.load(calib) as data:
+        arrays = {k: data[k] for k in data.files}
+    flags = []
+    for name in names:
+        first = arrays[name][:1]
+        arrays[name] = np.broadcast_to(first, arrays[name].shape).copy()
+        flags += ["--fix-input", f"{name}={','.join(str(v) for v in first.reshape(-1).tolist())}"]
+    path = work / f"{calib.stem}.fixed.npz"
+    np.savez(path, **arrays)
+    return path, flags
+
+
+def qvla_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...]) -> dict[str, list[str]]:
+    """{name: qvla-compile arguments after the model}."""
+    out = {name: ["--calib", str(calib), *flags] for name, flags in QVLA.items()}
+    if fixed:
+        buffer, flags = fixed_buffer(calib, fixed, work)
+        out["qvla-w4a8-fixed"] = ["--calib", str(buffer), "--bits", "w4a8", *flags]
+    return out
+
+
+def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] = ()) -> dict[str, dict]:
     """{name: {path, command or settings, build_seconds}}; existing files are reused."""
     import onnx
 
@@ -87,9 +119,9 @@ def build_variants(fp32: Path, calib: Path, work: Path) -> dict[str, dict]:
 
     work.mkdir(parents=True, exist_ok=True)
     out: dict[str, dict] = {"fp32": {"path": fp32}}
-    for name, flags in QVLA.items():
+    for name, args in qvla_variants(fp32, calib, work, fixed).items():
         path = work / f"{fp32.stem}.{name}.onnx"
-        cmd = ["qvla-compile", str(fp32), "--calib", str(calib), "-o", str(path), *flags]
+        cmd = ["qvla-compile", str(fp32), *args, "-o", str(path)]
         start, seconds = time.perf_counter(), None
         if not path.exists():
             log(shlex.join(cmd))
@@ -178,11 +210,12 @@ def _mem_available() -> int:
     return 0
 
 
-def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], rounds: int) -> dict:
+def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], rounds: int,
+                  fixed: tuple[str, ...] = ()) -> dict:
     from bench.baselines import ort_kernel_census
     from qvla_compiler.runtime.latency import interleaved_latency
 
-    variants = build_variants(fp32, calib, work)
+    variants = build_variants(fp32, calib, work, fixed)
     with np.load(calib) as data:
         feed = {k: data[k][:1] for k in data.files}
     rows = {}
@@ -213,14 +246,16 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
 def render(result: dict) -> str:
     from qvla_compiler.runtime.latency import describe_cpu
 
-    threads = result["threads"]
     lines = ["# Latency and memory at real size (ONNX Runtime CPU, random weights)", "",
-             f"Command: `{result['command']}`; CPU {describe_cpu(result['cpu'])}; onnxruntime {result['onnxruntime']}. "
-             "Latency: median of the interleaved calls, ratio to FP32 in the same run (ms in brackets). "
+             "Latency: median of the interleaved calls, ratio to FP32 in the same run (ms in brackets); each "
+             "graph states the run and CPU that measured it, and ratios compare only within a graph. "
              "Session MB: resident memory a fresh process gains creating the session. Quantized: weights on an "
              "integer kernel in ORT's optimized graph / linears of the float graph with a constant weight.", ""]
     for graph, g in result["graphs"].items():
-        lines += [f"## {graph}", "", "| variant | " + " | ".join(f"latency {t}T" for t in threads)
+        run, threads = g["run"], [int(t) for t in g["latency"]]
+        lines += [f"## {graph}", "", f"Command: `{run['command']}`; CPU {describe_cpu(run['cpu'])}; onnxruntime "
+                  f"{run['onnxruntime']}; {run.get('rounds', result.get('rounds'))} rounds"
+                  + (f"; {run['date']}" if run.get("date") else "") + ".", "", "| variant | " + " | ".join(f"latency {t}T" for t in threads)
                   + " | file MB | session MB | quantized |", "|---" * (len(threads) + 4) + "|"]
         for name, row in g["variants"].items():
             lat = []
@@ -250,21 +285,33 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--rounds", type=int, default=20)
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "real_latency")
+    p.add_argument("--build-only", action="store_true", help="build the variants, measure nothing")
     args = p.parse_args(argv)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    result = {"command": shlex.join(["python", "bench/real_latency.py", *(argv if argv is not None else sys.argv[1:])]),
-              "cpu": cpu_int8_features(), "onnxruntime": onnxruntime.__version__, "threads": args.threads,
-              "rounds": args.rounds, "graphs": {}, "skipped": {}}
+    run = {"command": shlex.join(["python", "bench/real_latency.py", *(argv if argv is not None else sys.argv[1:])]),
+           "cpu": cpu_int8_features(), "onnxruntime": onnxruntime.__version__, "rounds": args.rounds,
+           "date": time.strftime("%Y-%m-%d")}
+    previous = args.out.with_suffix(".json")
+    result = json.loads(previous.read_text()) if previous.exists() and not args.build_only else {"graphs": {}}
+    for g in result["graphs"].values():  # a file from before the per-graph record: its run was the file's
+        g.setdefault("run", {k: result.get(k) for k in ("command", "cpu", "onnxruntime", "rounds")})
+    result = {"graphs": result["graphs"], "skipped": {}}
     for graph in args.graphs.split(","):
         fp32, calib = args.workdir / f"{graph}.onnx", args.workdir / f"{graph}.calib.npz"
+        fixed = FIXED_INPUTS.get(graph, ())
         if not fp32.exists() or not calib.exists():
             result["skipped"][graph] = f"{fp32} not found: run python -m bench.real_graphs --full first"
             log(result["skipped"][graph])
             continue
-        g = measure_graph(fp32, calib, args.workdir / "real_latency", args.threads, args.rounds)
-        result["graphs"][graph] = json.loads(json.dumps(g, default=str))
+        if args.build_only:
+            build_variants(fp32, calib, args.workdir / "real_latency", fixed)
+            continue
+        g = measure_graph(fp32, calib, args.workdir / "real_latency", args.threads, args.rounds, fixed)
+        result["graphs"][graph] = {**json.loads(json.dumps(g, default=str)), "run": run}
         args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")  # after each graph: partial results kept
         args.out.with_suffix(".md").write_text(render(result))
+    if args.build_only:
+        return 0
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
     args.out.with_suffix(".md").write_text(render(result))
     log(f"wrote {args.out.with_suffix('.md')}")

@@ -90,8 +90,10 @@ def _write_onnx(model: VLA, out: Path, steps: int | None, legacy: bool, opset: i
                 output_names=["actions"], dynamic_shapes=dyn, optimize=True,
                 verbose=False)
             _drop_stack_traces(onnx_program.model)
+            if model.cfg.vocab:  # a vocabulary of its own travels with the policy (runtime/tokenizer.py)
+                onnx_program.model.metadata_props[VOCAB_METADATA_KEY] = "\n".join(model.cfg.vocab)
             onnx_program.save(str(out), external_data=False)
-    if model.cfg.vocab:  # a vocabulary of its own travels with the policy (runtime/tokenizer.py)
+    if legacy and model.cfg.vocab:  # the TorchScript exporter writes the file itself: set it afterwards
         _set_metadata(out, {VOCAB_METADATA_KEY: "\n".join(model.cfg.vocab)})
 
 

@@ -416,3 +416,27 @@ def test_mujoco_version_comparison_tables_each_version_and_says_whether_episodes
     assert "| reach-v3 | 2/2, 45.0 | 2/2, 45.0 |" in same and "| all | 3/4 | 3/4 |" in same
     assert same.rstrip().endswith("yes.")
     assert markdown([run("4.2.0", [40, 50]), run("3.3.0", [41, 50])], "cmd").rstrip().endswith("no.")
+
+
+def test_real_latency_fixes_an_input_at_the_first_samples_value_and_keeps_each_graphs_run(tmp_path):
+    from bench.real_latency import qvla_variants, render
+
+    calib = tmp_path / "g.calib.npz"
+    np.savez(calib, x=np.ones((3, 4), np.float32), embodiment_id=np.array([7, 2, 5], np.int64))
+    variants = qvla_variants(tmp_path / "g.onnx", calib, tmp_path, fixed=("embodiment_id",))
+    args = variants["qvla-w4a8-fixed"]
+    assert args[args.index("--fix-input") + 1] == "embodiment_id=7"
+    with np.load(args[args.index("--calib") + 1]) as data:  # every sample holds the fixed value
+        assert data["embodiment_id"].tolist() == [7, 7, 7] and data["x"].shape == (3, 4)
+    assert "qvla-w4a8-fixed" not in qvla_variants(tmp_path / "g.onnx", calib, tmp_path, fixed=())
+
+    def graph(isa, ms):
+        row = {"census": None, "file_mb": 1.0, "memory": {"session_mb": 2.0}}
+        return {"variants": {"fp32": row}, "latency": {"1": {"fp32": {"median_ms": ms, "ratio": 1.0}}},
+                "float_linears": 3, "timed_together": True, "profile_1t": {},
+                "run": {"command": f"run on {isa}", "cpu": {"machine": "x86_64", isa: True},
+                        "onnxruntime": "1.32.0", "rounds": 5}}
+
+    text = render({"graphs": {"a": graph("avx512_vnni", 10.0), "b": graph("avx2", 20.0)}, "skipped": {}})
+    a, b = text.split("## a")[1].split("## b")
+    assert "run on avx512_vnni" in a and "run on avx2" in b and "| fp32 | 1 (20 ms)" in b
