@@ -26,7 +26,7 @@ from qvla_compiler.passes.select_linears import no_noise_hint
 # same model when nothing is given and cannot drift apart.
 _FIELDS = [f for f in dataclasses.fields(QuantConfig) if "help" in f.metadata]
 CONFIG_OPTIONS = tuple(f.name for f in _FIELDS)
-_TYPES = {"str": str, "str | None": str, "int": int, "float": float}
+_TYPES = {"str": str, "str | None": str, "int": int, "float": float, "float | None": float}
 
 
 def config_from_args(args: argparse.Namespace) -> QuantConfig:

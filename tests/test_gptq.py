@@ -10,7 +10,8 @@ from qvla_compiler.compiler import compile_model
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
-from qvla_compiler.core.gptq import HessianAccumulator, HessianGroup, gptq_quantize, hessian_groups, output_error
+from qvla_compiler.core.gptq import (HessianAccumulator, HessianGroup, _upper_cholesky_of_inverse, gptq_quantize,
+                                    hessian_budget, hessian_groups, output_error)
 from qvla_compiler.core.model_io import load_model
 from qvla_compiler.core.quant_math import qrange, quantize_weight
 from ir_testing import run_ort
@@ -101,6 +102,22 @@ def test_rounding_in_groups_gives_the_integer_weights_of_one_group(gr00t_dynamo_
                         if v.const_value is not None and v.dtype in (ir.DataType.INT4, ir.DataType.INT8)}
     assert groups[256.0] == 1 < groups[1e-6]
     assert ints[256.0] == ints[1e-6] != {}
+
+
+@pytest.mark.parametrize("k", [7, 128, 300])  # below, at and above the recursion's leaf size
+def test_the_upper_cholesky_factor_of_the_inverse_hessian(k):
+    x = _correlated_inputs(k=k, rows=4 * k).astype(np.float64)
+    h = x.T @ x + 1e-3 * np.eye(k)
+    u = _upper_cholesky_of_inverse(h)
+    assert np.array_equal(u, np.triu(u)) and np.all(np.diag(u) > 0)
+    np.testing.assert_allclose(u.T @ u @ h, np.eye(k), atol=1e-8)
+
+
+def test_the_default_hessian_budget_is_half_the_weights_and_at_least_256_mb():
+    mb = 2**20
+    assert hessian_budget(1024 * mb, None) == 512 * mb
+    assert hessian_budget(4 * mb, None) == 256 * mb
+    assert hessian_budget(4 * mb, 1.5) == int(1.5 * mb)
 
 
 def test_gptq_needs_a_buffer_and_a_valid_damping():

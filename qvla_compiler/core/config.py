@@ -76,9 +76,13 @@ class QuantConfig:
                                  "grid, rounding errors fed back through the calibration inputs' Hessian X^T X "
                                  "(default: gptq with --calib, else rtn)", choices=WEIGHT_METHODS)
     gptq_damp: float = option(0.01, "GPTQ damping: H + DAMP * mean(diag H) * I", metavar="DAMP")
-    gptq_memory: float = option(256.0, "GPTQ: at most this many MB of Hessians (8 K^2 bytes per distinct input) "
-                              "held at once; weights beyond it are rounded in further groups, one more pass "
-                              "over the buffer each", metavar="MB")
+    # None = half the float model's weight bytes, at least 256 MB: the compile already holds the
+    # model about twice (the IR and an ORT session), so its peak stays within a small multiple of
+    # the model's size, and a real-size model is not cut into a pass over the buffer per layer
+    gptq_memory: float | None = option(None, "GPTQ: at most this many MB of Hessians (8 K^2 bytes per distinct "
+                                       "input) held at once; weights beyond it are rounded in further groups, one "
+                                       "more pass over the buffer each (default: half the model's weight bytes, "
+                                       "at least 256)", metavar="MB")
     act_order: bool = option(False, "GPTQ: round input rows by decreasing diag(H) (largest activations first)")
     kept_float_weights: str = option("float", "the linears the layout leaves float other than the action head's "
                                      "q/k/v/o (conditioning, state/action/time projections, vision): float, or "
@@ -163,7 +167,7 @@ class QuantConfig:
                                      f"got {getattr(self, name)!r}")
         if not 0.0 < self.gptq_damp <= 1.0:
             raise QvlaInputError(f"gptq_damp must be in (0, 1], got {self.gptq_damp}")
-        if not self.gptq_memory > 0:
+        if self.gptq_memory is not None and not self.gptq_memory > 0:
             raise QvlaInputError(f"gptq_memory must be > 0 MB, got {self.gptq_memory}")
         if not 50.0 < self.act_percentile <= 100.0:
             raise QvlaInputError(f"act_percentile must be in (50, 100], got {self.act_percentile}")

@@ -26,7 +26,10 @@ once is what made a compile's peak memory grow with depth, so the weights are ro
 (`hessian_groups`) whose Hessians fit a budget: each group's inputs are accumulated in one pass
 over the calibration buffer (the first group's during the activation calibration pass itself), its
 weights rounded, its Hessians freed. Weights that share an input (q/k/v after one norm) stay in one
-group, so no input is accumulated twice. Every H is the same sum whatever the grouping.
+group, so no input is accumulated twice. Every H is the same sum whatever the grouping. The default
+budget is half the float model's weight bytes (at least 256 MB): the compile holds the model about
+twice anyway, and a real-size model is not cut into a pass over the buffer per layer (pi0.5's full
+action expert, 18 groups at 256 MB: 541 s; each pass builds an ORT session of the 1.7 GB graph).
 """
 
 from __future__ import annotations
@@ -64,6 +67,14 @@ class HessianGroup:
     weights: tuple[str, ...]
     inputs: tuple[str, ...]
     bytes: int  # the inputs' float64 Hessians together
+
+
+def hessian_budget(weight_bytes: int, megabytes: float | None) -> int:
+    """Bytes of Hessians held at once: `megabytes`, or by default half the float model's weight
+    bytes, at least 256 MB."""
+    if megabytes is not None:
+        return int(megabytes * 2**20)
+    return max(256 * 2**20, weight_bytes // 2)
 
 
 def hessian_groups(readers: Sequence[tuple[str, str, int]], budget_bytes: int) -> list[HessianGroup]:
@@ -138,10 +149,26 @@ def gptq_quantize(w: np.ndarray, h: np.ndarray, bits: int, block: int = 0, divis
 
 
 def _upper_cholesky_of_inverse(h: np.ndarray) -> np.ndarray:
-    """U upper triangular with U^T U = H^-1 (H symmetric positive definite after damping)."""
-    lower = np.linalg.cholesky(h)
-    inv = np.linalg.inv(lower)  # H^-1 = inv^T inv
-    return np.linalg.cholesky(inv.T @ inv).T
+    """U upper triangular with U^T U = H^-1 (H symmetric positive definite after damping).
+
+    H = V V^T with V upper triangular (the Cholesky factor of H with rows and columns reversed), so
+    U = V^-1: one Cholesky and one triangular inverse (~K^3 / 3 flops each), not an inverse of H and
+    a second Cholesky."""
+    v = np.ascontiguousarray(np.linalg.cholesky(h[::-1, ::-1])[::-1, ::-1])
+    return _upper_triangular_inverse(v)
+
+
+def _upper_triangular_inverse(v: np.ndarray) -> np.ndarray:
+    """inv([[A, B], [0, C]]) = [[A^-1, -A^-1 B C^-1], [0, C^-1]], recursively: the work is in GEMMs."""
+    k = v.shape[0]
+    if k <= 128:
+        return np.triu(np.linalg.inv(v))
+    m = k // 2
+    a, c = _upper_triangular_inverse(v[:m, :m]), _upper_triangular_inverse(v[m:, m:])
+    out = np.zeros_like(v)
+    out[:m, :m], out[m:, m:] = a, c
+    out[:m, m:] = -(a @ v[:m, m:]) @ c
+    return out
 
 
 def output_error(x: np.ndarray, w: np.ndarray, wq: np.ndarray) -> float:
