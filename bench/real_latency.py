@@ -77,14 +77,30 @@ def file_bytes(path: Path) -> int:
 
 
 def _pre_process(fp32: Path, work: Path) -> Path:
+    """ORT's quant_pre_process, as its docs ask before quantizing. Where its symbolic shape inference
+    fails on the graph, the same with `skip_symbolic_shape=True` (ONNX shape inference and ORT's
+    optimizer only); the note beside the file says which ran."""
     from onnxruntime.quantization import quant_pre_process
 
     pre = work / f"{fp32.stem}.pre.onnx"
     if not pre.exists():
         big = file_bytes(fp32) > _BIG
-        quant_pre_process(str(fp32), str(pre), save_as_external_data=big, all_tensors_to_one_file=True,
-                          external_data_location=f"{pre.name}.data" if big else None)
+        kwargs = dict(save_as_external_data=big, all_tensors_to_one_file=True,
+                      external_data_location=f"{pre.name}.data" if big else None)
+        try:
+            quant_pre_process(str(fp32), str(pre), **kwargs)
+            note = "quant_pre_process"
+        except Exception as exc:  # symbolic_shape_infer raises plain TypeErrors on some exports
+            log(f"quant_pre_process failed ({type(exc).__name__}: {exc}); again with skip_symbolic_shape=True")
+            quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True, **kwargs)
+            note = f"quant_pre_process(skip_symbolic_shape=True): symbolic shape inference failed ({type(exc).__name__})"
+        pre.with_suffix(".txt").write_text(note + "\n")
     return pre
+
+
+def _pre_note(work: Path, fp32: Path) -> str:
+    note = work / f"{fp32.stem}.pre.txt"
+    return note.read_text().strip() if note.exists() else "quant_pre_process"
 
 
 def fixed_buffer(calib: Path, names: tuple[str, ...], work: Path) -> tuple[Path, list[str]]:
@@ -146,8 +162,8 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
         built = round(time.perf_counter() - start, 1)
     else:
         built = None
-    out["ort-static-w8a8"] = {"path": path, "settings": "quant_pre_process; quantize_static QDQ per-channel QInt8/QInt8 "
-                              "MinMax, MatMul", "build_seconds": built}
+    out["ort-static-w8a8"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; quantize_static QDQ per-channel "
+                              "QInt8/QInt8 MinMax, MatMul", "build_seconds": built}
     for block in (32, 128):
         path = work / f"{fp32.stem}.ort-int4-b{block}.onnx"
         start = time.perf_counter()
@@ -167,7 +183,7 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
             built = round(time.perf_counter() - start, 1)
         else:
             built = None
-        out[f"ort-int4-b{block}"] = {"path": path, "settings": f"quant_pre_process; MatMulNBitsQuantizer int4 symmetric "
+        out[f"ort-int4-b{block}"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; MatMulNBitsQuantizer int4 symmetric "
                                      f"block {block} accuracy_level 4", "build_seconds": built}
     return out
 
