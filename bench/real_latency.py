@@ -280,6 +280,8 @@ def render(result: dict) -> str:
                 lat.append("-" if x is None else f"{x.get('ratio', 1.0):.3g} ({x['median_ms']:.0f} ms)")
             q = "-" if row["census"] is None else f"{row['census']['weights_on_integer_kernel']}/{g['float_linears']}"
             lines.append(f"| {name} | " + " | ".join(lat) + f" | {row['file_mb']} | {row['memory']['session_mb']} | {q} |")
+        built = sorted({row["settings"] for row in g["variants"].values() if row.get("settings")})
+        lines += ["", "ORT baselines built with: " + "; ".join(f"`{b}`" for b in built) + "." if built else ""]
         lines += ["", "Kernel time per call at 1 thread, ms (ORT profiler): "
                   + "; ".join(f"**{n}** {p['ms_per_call']}: " + ", ".join(f"{k} {v}" for k, v in p["split_ms"].items())
                               for n, p in g["profile_1t"].items()), ""]
