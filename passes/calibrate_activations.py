@@ -21,6 +21,7 @@ from collections import defaultdict
 import onnx_ir as ir
 
 from qvla_compiler.core.gptq import HessianAccumulator, hessian_budget, hessian_groups
+from qvla_compiler.core.model_io import model_bytes
 from qvla_compiler.core.probes import run_with_probes
 from qvla_compiler.core.quant_math import StreamingAbsHistogram, activation_clip, activation_scale
 from qvla_compiler.ir.attention_sites import find_sites, measure
@@ -44,8 +45,7 @@ class CalibrateActivations(ir.passes.InPlacePass):
             # the layout's linears only: a weight-only float remainder (the vision tower among it)
             # would add 8 K^2 bytes per input (GB at real size); it is rounded to nearest
             readers = [(l.weight_key, l.input.name, l.in_features) for l in selected]
-            weight_bytes = sum(v.const_value.nbytes for v in model.graph.initializers.values() if v.const_value is not None)
-            ctx.hessian_groups = hessian_groups(readers, hessian_budget(weight_bytes, config.gptq_memory))
+            ctx.hessian_groups = hessian_groups(readers, hessian_budget(model_bytes(model), config.gptq_memory))
             ctx.calibration["gptq"] = {"hessian_groups": len(ctx.hessian_groups),
                                        "largest_group_mb": round(max((g.bytes for g in ctx.hessian_groups), default=0) / 2**20, 1)}
             ctx.hessians = {n: HessianAccumulator() for n in ctx.hessian_groups[0].inputs} if readers else {}

@@ -6,7 +6,11 @@ it in the file. A robot runs one embodiment. With the input fixed,
 
     W = Gather(W_all, id)     folds to one constant (K, N): an ordinary linear the layout can quantize,
 
-and W_all, no longer read, leaves the model. Only the nodes downstream of the fixed inputs fold
+and W_all, no longer read, leaves the model. The constant holds one sample (a batch of 1: the same
+value for every sample), so where the graph read the batch size off the fixed input (the exporter
+takes a symbolic dim from any input that carries it: GR00T expands its future tokens to
+Shape(embodiment_id)), the Shape reads it off another input with the same symbolic dim instead,
+and the model keeps running at any batch. Only the nodes downstream of the fixed inputs fold
 (onnxscript's constant folder, without its size limits for those nodes), so the rest of the graph is
 exactly as exported. The folded model must give the original's outputs on feeds whose fixed inputs
 hold the value (checked by the caller on the calibration buffer: `check_on_buffer`).
@@ -64,6 +68,7 @@ class FixInputs(ir.passes.InPlacePass):
         self.values = dict(values)
         self.folded_nodes = 0
         self.squeezed = 0
+        self.shapes_redirected = 0
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         if not self.values:
@@ -72,6 +77,7 @@ class FixInputs(ir.passes.InPlacePass):
 
         graph = model.graph
         fixed = [v for v in graph.inputs if v.name in self.values]
+        self.shapes_redirected = sum(_redirect_shapes(graph, v) for v in fixed)
         for value in fixed:
             graph.inputs.remove(value)
             value.const_value = ir.tensor(self.values[value.name], name=value.name)
@@ -85,6 +91,46 @@ class FixInputs(ir.passes.InPlacePass):
         self.folded_nodes = nodes_before - graph.num_nodes()
         self.squeezed = _squeeze_gathered_weights(graph)
         return ir.passes.PassResult(model, modified=True)
+
+
+def _redirect_shapes(graph: ir.Graph, value: ir.Value) -> int:
+    """Shape(value) -> the same dims read off the other graph inputs that carry them (symbolic dims
+    by name; static dims as constants). A Shape whose symbolic dims no other input carries is left:
+    the constant's dims are then the only ones. Returns how many Shape nodes were redirected."""
+    dims = list(value.shape) if value.shape is not None else None
+    readers = [n for n in list(value.uses()) if n.node.op_type == "Shape"]
+    if dims is None or not readers:
+        return 0
+    carriers = {}
+    for other in graph.inputs:
+        for axis, dim in enumerate(other.shape or ()):
+            if other is not value and isinstance(dim, ir.SymbolicDim) and dim.value is not None:
+                carriers.setdefault(dim.value, (other, axis))
+    pieces = []  # one (node producing a 1-element INT64 tensor) per axis
+    for axis, dim in enumerate(dims):
+        if isinstance(dim, int):
+            pieces.append(ir.node("Constant", [], {"value": ir.tensor(np.array([dim], np.int64))}))
+        elif isinstance(dim, ir.SymbolicDim) and dim.value in carriers:
+            other, j = carriers[dim.value]
+            pieces.append(ir.node("Shape", [other], {"start": j, "end": j + 1}))
+        else:
+            return 0
+    count = 0
+    for use in readers:
+        node = use.node
+        start = node.attributes.get_int("start", 0)
+        end = node.attributes.get_int("end", len(dims))
+        chosen = pieces[slice(start, end)]
+        if not chosen:
+            continue
+        new = [ir.node(p.op_type, list(p.inputs), {a.name: a.value for a in p.attributes.values()}) for p in chosen]
+        concat = ir.node("Concat", [p.outputs[0] for p in new], {"axis": 0})
+        concat.outputs[0].dtype, concat.outputs[0].shape = ir.DataType.INT64, ir.Shape([len(new)])
+        graph.insert_before(node, [*new, concat])
+        node.outputs[0].replace_all_uses_with(concat.outputs[0])
+        graph.remove(node, safe=True)
+        count += 1
+    return count
 
 
 def _squeeze_gathered_weights(graph: ir.Graph) -> int:

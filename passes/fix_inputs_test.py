@@ -70,6 +70,43 @@ def test_the_buffer_must_hold_the_fixed_value_and_the_fold_is_checked_on_it():
         check_on_buffer(original, model, rest, wrong)
 
 
+def _tokens_expanded_to_the_embodiments_batch() -> ir.Model:
+    """y = Concat(x @ Gather(W_all, embodiment), Expand(T, [Shape(embodiment), 2, N]), axis=1): the
+    batch of the expanded tokens is read off the embodiment input, as GR00T's export does."""
+    rng = np.random.default_rng(3)
+    x = ir.Value(name="x", shape=ir.Shape(["B", 1, K]), type=ir.TensorType(ir.DataType.FLOAT))
+    emb = ir.Value(name="embodiment", shape=ir.Shape(["B"]), type=ir.TensorType(ir.DataType.INT64))
+    graph = ir.Graph([x, emb], [], nodes=[], opset_imports={"": 18}, name="g")
+    for name, array in (("W_all", rng.standard_normal((E, K, N))), ("T", rng.standard_normal((1, 2, N)))):
+        graph.register_initializer(ir.Value(name=name, shape=ir.Shape(array.shape), type=ir.TensorType(ir.DataType.FLOAT),
+                                            const_value=ir.tensor(array.astype(np.float32), name=name)))
+    w = ir.node("Gather", [graph.initializers["W_all"], emb], {"axis": 0}, name="pick")
+    mm = ir.node("MatMul", [x, w.outputs[0]], name="proj")
+    batch = ir.node("Shape", [emb], name="batch")
+    rest = ir.node("Constant", [], {"value": ir.tensor(np.array([2, N], np.int64))}, name="rest")
+    shape = ir.node("Concat", [batch.outputs[0], rest.outputs[0]], {"axis": 0}, name="shape")
+    tokens = ir.node("Expand", [graph.initializers["T"], shape.outputs[0]], name="tokens")
+    out = ir.node("Concat", [mm.outputs[0], tokens.outputs[0]], {"axis": 1}, name="cat")
+    graph.extend([w, mm, batch, rest, shape, tokens, out])
+    out.outputs[0].name, out.outputs[0].dtype, out.outputs[0].shape = "y", ir.DataType.FLOAT, ir.Shape(["B", 3, N])
+    graph.outputs.append(out.outputs[0])
+    return ir.Model(graph, ir_version=10)
+
+
+def test_a_batch_read_off_the_fixed_input_is_read_off_another_input_of_that_batch():
+    model = _tokens_expanded_to_the_embodiments_batch()
+    x = np.random.default_rng(4).standard_normal((3, 1, K)).astype(np.float32)
+    ref = run_ort(model, {"x": x, "embodiment": np.full(3, 2, np.int64)})[0]
+    fold = FixInputs(parse_fixed_inputs(["embodiment=2"], model))
+    fold(model)
+    assert fold.shapes_redirected == 1 and fold.squeezed == 1 and "W_all" not in model.graph.initializers
+    shapes = [n for n in model.graph if n.op_type == "Shape"]
+    assert [n.inputs[0].name for n in shapes] == ["x"] and shapes[0].attributes.get_int("end") == 1
+    check_model(model)
+    for batch in (1, 3):  # the folded model runs at any batch, with the original's outputs
+        assert rel_err(run_ort(model, {"x": x[:batch]})[0], ref[:batch]) < 1e-6
+
+
 @pytest.mark.parametrize("item,match", [("embodiment", "expects NAME=VALUE"), ("robot=1", "not an input"),
                                         ("embodiment=a", "not a comma-separated"), ("x=1,2", "value\\(s\\) for an input")])
 def test_bad_fix_input_is_one_line(item, match):

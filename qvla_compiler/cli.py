@@ -123,7 +123,8 @@ def run(args: argparse.Namespace) -> int:
             check_on_buffer(original, model, buffer, fixed)
             del original
         print(f"qvla-compile: fixed {', '.join(f'{k}={v.reshape(-1).tolist()}' for k, v in fixed.items())}: "
-              f"{folding.folded_nodes} node(s) folded")
+              f"{folding.folded_nodes} node(s) folded"
+              + (f", {folding.shapes_redirected} batch size(s) read off another input" if folding.shapes_redirected else ""))
     if args.explain:
         layers = analyze(model, overrides, args.noise_input)
         print(explain_table(layers))
@@ -138,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
     census = result.report["census"]
     if fixed:
         result.report["fixed_inputs"] = {"values": {k: v.reshape(-1).tolist() for k, v in fixed.items()},
-                                         "folded_nodes": folding.folded_nodes}
+                                         "folded_nodes": folding.folded_nodes,
+                                         "shapes_redirected": folding.shapes_redirected}
     if args.report:
         _write_json(args.report, result.report)
     if args.plot:
