@@ -4,8 +4,11 @@
     this checkpoint; recorded afresh for any other)  ->  qvla-compile (default W4A8, llm+dit-mlp)
     ->  qvla-eval float and compiled on the same seeds  ->  one side-by-side table.
 
-Artifacts go to --build (default build/), reused when present. If the compile fails the float
-model is still evaluated and the table says why the compiled column is missing.
+Artifacts go to --build (default build/, build/mt10 with --suite mt10), reused when present. If the
+compile fails the float model is still evaluated and the table says why the compiled column is
+missing. `--suite mt10` runs the same job on Meta-World's MT10 (the metaworld extra) with the MT10
+checkpoint (`models/checkpoints/vla-mt10.pt`, or `--checkpoint` a policy trained by
+`qvla-reproduce --suite mt10`); `--checkpoint` runs it on any policy checkpoint.
 """
 
 from __future__ import annotations
@@ -14,6 +17,9 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+
+MT10_CHECKPOINT = Path(__file__).with_name("checkpoints") / "vla-mt10.pt"
 
 
 def _step(title: str) -> None:
@@ -34,8 +40,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="qvla-demo", description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=20, help="episodes per suite (default 20)")
     p.add_argument("--bits", default="w4a8")
-    p.add_argument("--build", default="build")
+    p.add_argument("--build", default=None, help="artifact folder (default build/, or build/mt10 with --suite mt10)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--suite", choices=("tabletop", "mt10"), default="tabletop",
+                   help="tabletop: the four bundled suites (default); mt10: Meta-World's MT10 (the metaworld extra)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="policy checkpoint (default: the bundled one of the suite)")
     args = p.parse_args(argv)
 
     from qvla_compiler import cli
@@ -44,27 +54,34 @@ def main(argv: list[str] | None = None) -> int:
     from qvla_compiler.models import bundle_calib, export
     from qvla_compiler.runtime import calibrate, evaluate
 
-    build = Path(args.build)
+    mt10 = args.suite == "mt10"
+    checkpoint = args.checkpoint or (MT10_CHECKPOINT if mt10 else export.DEFAULT_CHECKPOINT)
+    if not checkpoint.is_file():
+        hint = " (train one: qvla-reproduce --suite mt10, then --checkpoint RUN/vla.pt)" if mt10 else ""
+        print(f"qvla-demo: no checkpoint at {checkpoint}{hint}", file=sys.stderr)
+        return 2
+    suite_args = ["--suite", "mt10"] if mt10 else []
+    build = Path(args.build or ("build/mt10" if mt10 else "build"))
     build.mkdir(parents=True, exist_ok=True)
     float_model, buffer = build / "vla.onnx", build / "calib.npz"
     quant_model, report = build / f"vla.{args.bits}.onnx", build / f"vla.{args.bits}.report.json"
     # The build folder is a cache keyed by the checkpoint's digest: a changed checkpoint (a new
     # bundled policy after `git pull`) must not be evaluated through a stale export and buffer.
     source = build / "vla.onnx.source"
-    digest = file_sha256(export.DEFAULT_CHECKPOINT)
+    digest = file_sha256(checkpoint)
     if not float_model.exists() or not source.exists() or source.read_text().strip() != digest:
-        _step("export the bundled checkpoint")
-        if export.main(["-o", str(float_model)]) != 0:
+        _step(f"export {checkpoint}")
+        if export.main(["--checkpoint", str(checkpoint), "-o", str(float_model)]) != 0:
             return 1
         buffer.unlink(missing_ok=True)
         write_text_atomic(source, digest + "\n")
-    bundled = bundle_calib.bundled_buffer_for(digest)
+    bundled = bundle_calib.bundled_buffer_for(digest, checkpoint.with_name("calib-mt10.npz") if mt10 else None)
     if bundled is not None:
         _step(f"calibration buffer: the bundled {bundled}, recorded from this checkpoint")
         buffer = bundled
     elif not buffer.exists():
         _step("record the calibration buffer (float rollouts; none is bundled for this checkpoint)")
-        if calibrate.main([str(float_model), "-o", str(buffer), "--no-progress"]) != 0:
+        if calibrate.main([str(float_model), "-o", str(buffer), "--no-progress", *suite_args]) != 0:
             return 1
     _step(f"qvla-compile {args.bits}")
     compile_cmd = [str(float_model), "--calib", str(buffer), "-o", str(quant_model), "--bits", args.bits, "--report", str(report)]
@@ -78,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         _step(f"qvla-eval {name}")
         out = build / f"eval.{name}.json"
-        cmd = [str(model), "--episodes", str(args.episodes), "--seed", str(args.seed), "--out", str(out)]
+        cmd = [str(model), "--episodes", str(args.episodes), "--seed", str(args.seed), "--out", str(out), *suite_args]
         cmd += ["--reference", str(ref)] if ref else []
         print("qvla-eval " + " ".join(cmd))
         if evaluate.main(cmd) != 0:

@@ -99,3 +99,22 @@ def test_a_bundled_buffer_of_another_checkpoint_is_not_used(steps, tmp_path):
     build = tmp_path / "build"
     demo.main(["--build", str(build), "--episodes", "2"])
     assert ran == ["export", "calib", ("compile", str(build / "calib.npz")), "eval"]
+
+
+def test_mt10_runs_the_same_job_on_its_checkpoint_and_suite(steps, tmp_path, monkeypatch, capsys):
+    _, ran = steps
+    monkeypatch.setattr(demo, "MT10_CHECKPOINT", tmp_path / "vla-mt10.pt")
+    assert demo.main(["--suite", "mt10", "--build", str(tmp_path / "b")]) == 2  # none bundled: one line
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("qvla-demo: no checkpoint at") and "qvla-reproduce --suite mt10" in err and "\n" not in err
+    assert ran == []
+    policy = tmp_path / "run" / "vla.pt"
+    policy.parent.mkdir()
+    policy.write_bytes(b"an MT10 policy")
+    argvs = {}
+    for module, name in ((export, "export"), (calibrate, "calib"), (evaluate, "eval")):
+        monkeypatch.setattr(module, "main", lambda argv, f=module.main, n=name: argvs.setdefault(n, argv) and f(argv))
+    demo.main(["--suite", "mt10", "--checkpoint", str(policy), "--build", str(tmp_path / "b"), "--episodes", "2"])
+    assert _names(ran) == ["export", "calib", "compile", "eval"]
+    assert argvs["export"][argvs["export"].index("--checkpoint") + 1] == str(policy)
+    assert argvs["calib"][-2:] == argvs["eval"][-2:] == ["--suite", "mt10"]
