@@ -6,7 +6,8 @@
 Inputs: the float graphs and 8-sample calibration buffers `python -m bench.real_graphs --full`
 leaves in --workdir (random weights: speed and memory do not depend on them). For each graph:
 - variants, built in WORKDIR/real_latency/: qvla W4A8 / W8A8 / W4A4 (`qvla-compile`, the default
-  layout and target) and W4A8 with the float remainder weight-only (`--kept-float-weights int4
+  layout and target), W4A8 with the other kept-float linears INT8 weight-only (`--kept-float-weights
+  int8`: conditioning, state/action/time projections) and W4A8 with the float remainder weight-only (`--kept-float-weights int4
   --attention-weights int8 --prefer memory`), ORT `quantize_static` W8A8 QDQ (MinMax on the same buffer, per-channel,
   every MatMul, after `quant_pre_process`) and ORT `MatMulNBitsQuantizer` int4 (symmetric,
   accuracy level 4, blocks 32 and 128, after `quant_pre_process`, which makes the weights reached
@@ -50,6 +51,8 @@ if not __package__:
 REPO = Path(__file__).resolve().parents[1]
 GRAPHS = ("pi05-full-denoise", "pi0-full-denoise", "smolvla-full-denoise", "groot-full-denoise")
 QVLA = {"qvla-w4a8": ["--bits", "w4a8"], "qvla-w8a8": ["--bits", "w8a8"], "qvla-w4a4": ["--bits", "w4a4"],
+        # the conditioning / projection linears the layout leaves float, INT8 weight-only (MatMulNBits)
+        "qvla-w4a8-kf8": ["--bits", "w4a8", "--kept-float-weights", "int8"],
         # the float remainder weight-only too, INT4 kept 4-bit in memory: qvla's memory-first build
         "qvla-w4a8-memory": ["--bits", "w4a8", "--kept-float-weights", "int4", "--attention-weights", "int8",
                              "--prefer", "memory"]}
