@@ -29,7 +29,8 @@ weights rounded, its Hessians freed. Weights that share an input (q/k/v after on
 group, so no input is accumulated twice. Every H is the same sum whatever the grouping. The default
 budget is half the float model's weight bytes (at least 256 MB): the compile holds the model about
 twice anyway, and a real-size model is not cut into a pass over the buffer per layer (pi0.5's full
-action expert, 18 groups at 256 MB: 541 s; each pass builds an ORT session of the 1.7 GB graph).
+action expert: 18 groups at 256 MB, 541 s under load, each pass building an ORT session of the
+1.7 GB graph; 3 groups by default, 126 s idle, the same integer weights).
 """
 
 from __future__ import annotations
