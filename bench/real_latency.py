@@ -273,7 +273,7 @@ def render(result: dict) -> str:
     for graph, g in result["graphs"].items():
         run, threads = g["run"], [int(t) for t in g["latency"]]
         lines += [f"## {graph}", "", f"Command: `{run['command']}`; CPU {describe_cpu(run['cpu'])}; onnxruntime "
-                  f"{run['onnxruntime']}; {run.get('rounds', result.get('rounds'))} rounds"
+                  f"{run['onnxruntime']}; {run['rounds']} rounds"
                   + (f"; {run['date']}" if run.get("date") else "") + ".", "", "| variant | " + " | ".join(f"latency {t}T" for t in threads)
                   + " | file MB | session MB | quantized |", "|---" * (len(threads) + 4) + "|"]
         for name, row in g["variants"].items():
@@ -314,8 +314,6 @@ def main(argv=None) -> int:
            "date": time.strftime("%Y-%m-%d")}
     previous = args.out.with_suffix(".json")
     result = json.loads(previous.read_text()) if previous.exists() and not args.build_only else {"graphs": {}}
-    for g in result["graphs"].values():  # a file from before the per-graph record: its run was the file's
-        g.setdefault("run", {k: result.get(k) for k in ("command", "cpu", "onnxruntime", "rounds")})
     result = {"graphs": result["graphs"], "skipped": {}}
     for graph in args.graphs.split(","):
         fp32, calib = args.workdir / f"{graph}.onnx", args.workdir / f"{graph}.calib.npz"

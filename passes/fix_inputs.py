@@ -28,6 +28,7 @@ import onnx_ir as ir
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.ir import graph as g
+from qvla_compiler.ir.build import opset_version
 
 _NO_LIMIT = 2**62
 _TOLERANCE = 1e-5
@@ -77,7 +78,8 @@ class FixInputs(ir.passes.InPlacePass):
 
         graph = model.graph
         fixed = [v for v in graph.inputs if v.name in self.values]
-        self.shapes_redirected = sum(_redirect_shapes(graph, v) for v in fixed)
+        opset = opset_version(model)
+        self.shapes_redirected = sum(_redirect_shapes(graph, v, opset) for v in fixed)
         for value in fixed:
             graph.inputs.remove(value)
             value.const_value = ir.tensor(self.values[value.name], name=value.name)
@@ -93,7 +95,7 @@ class FixInputs(ir.passes.InPlacePass):
         return ir.passes.PassResult(model, modified=True)
 
 
-def _redirect_shapes(graph: ir.Graph, value: ir.Value) -> int:
+def _redirect_shapes(graph: ir.Graph, value: ir.Value, opset: int) -> int:
     """Shape(value) -> the same dims read off the other graph inputs that carry them (symbolic dims
     by name; static dims as constants). A Shape whose symbolic dims no other input carries is left:
     the constant's dims are then the only ones. Returns how many Shape nodes were redirected."""
@@ -106,13 +108,13 @@ def _redirect_shapes(graph: ir.Graph, value: ir.Value) -> int:
         for axis, dim in enumerate(other.shape or ()):
             if other is not value and isinstance(dim, ir.SymbolicDim) and dim.value is not None:
                 carriers.setdefault(dim.value, (other, axis))
-    pieces = []  # one (node producing a 1-element INT64 tensor) per axis
+    pieces = []  # per axis: a factory of the nodes whose last gives that dim as a 1-element INT64
     for axis, dim in enumerate(dims):
         if isinstance(dim, int):
-            pieces.append(ir.node("Constant", [], {"value": ir.tensor(np.array([dim], np.int64))}))
+            pieces.append(lambda d=dim: [ir.node("Constant", [], {"value": ir.tensor(np.array([d], np.int64))})])
         elif isinstance(dim, ir.SymbolicDim) and dim.value in carriers:
             other, j = carriers[dim.value]
-            pieces.append(ir.node("Shape", [other], {"start": j, "end": j + 1}))
+            pieces.append(_dim_of(other, j, opset))
         else:
             return 0
     count = 0
@@ -123,14 +125,27 @@ def _redirect_shapes(graph: ir.Graph, value: ir.Value) -> int:
         chosen = pieces[slice(start, end)]
         if not chosen:
             continue
-        new = [ir.node(p.op_type, list(p.inputs), {a.name: a.value for a in p.attributes.values()}) for p in chosen]
-        concat = ir.node("Concat", [p.outputs[0] for p in new], {"axis": 0})
-        concat.outputs[0].dtype, concat.outputs[0].shape = ir.DataType.INT64, ir.Shape([len(new)])
-        graph.insert_before(node, [*new, concat])
+        built = [piece() for piece in chosen]  # fresh nodes per reader
+        concat = ir.node("Concat", [nodes[-1].outputs[0] for nodes in built], {"axis": 0})
+        concat.outputs[0].dtype, concat.outputs[0].shape = ir.DataType.INT64, ir.Shape([len(built)])
+        graph.insert_before(node, [*(n for nodes in built for n in nodes), concat])
         node.outputs[0].replace_all_uses_with(concat.outputs[0])
         graph.remove(node, safe=True)
         count += 1
     return count
+
+
+def _dim_of(value: ir.Value, axis: int, opset: int):
+    """A factory of the nodes reading dim `axis` of `value` as a 1-element INT64 tensor: Shape's
+    start/end from opset 15, Shape then Gather before."""
+    if opset >= 15:
+        return lambda: [ir.node("Shape", [value], {"start": axis, "end": axis + 1})]
+
+    def nodes():
+        shape = ir.node("Shape", [value])
+        index = ir.node("Constant", [], {"value": ir.tensor(np.array([axis], np.int64))})
+        return [shape, index, ir.node("Gather", [shape.outputs[0], index.outputs[0]], {"axis": 0})]
+    return nodes
 
 
 def _squeeze_gathered_weights(graph: ir.Graph) -> int:

@@ -1,3 +1,5 @@
+import functools
+
 import numpy as np
 import onnx_ir as ir
 import pytest
@@ -11,30 +13,41 @@ from ir_testing import check_model, op_types, rel_err, run_ort
 E, K, N = 4, 16, 32
 
 
+def _graph_with_embodiment(x_shape, opset: int = 18, emb_dim="B"):
+    x = ir.Value(name="x", shape=ir.Shape(x_shape), type=ir.TensorType(ir.DataType.FLOAT))
+    emb = ir.Value(name="embodiment", shape=ir.Shape([emb_dim]), type=ir.TensorType(ir.DataType.INT64))
+    return ir.Graph([x, emb], [], nodes=[], opset_imports={"": opset}, name="g"), x, emb
+
+
+def _initializer(graph: ir.Graph, name: str, array: np.ndarray) -> ir.Value:
+    v = ir.Value(name=name, shape=ir.Shape(array.shape), type=ir.TensorType(ir.DataType.FLOAT),
+                 const_value=ir.tensor(array.astype(np.float32), name=name))
+    graph.register_initializer(v)
+    return v
+
+
+def _model(graph: ir.Graph, nodes, y_shape) -> ir.Model:
+    """The graph with `nodes`, the last one's output as y."""
+    graph.extend(nodes)
+    y = nodes[-1].outputs[0]
+    y.name, y.dtype, y.shape = "y", ir.DataType.FLOAT, ir.Shape(y_shape)
+    graph.outputs.append(y)
+    return ir.Model(graph, ir_version=10)
+
+
 def _embodiment_mlp() -> ir.Model:
     """x (B, T, K) + down(relu(x @ Gather(W_up[E, K, N], embodiment))): the up projection's weight
     is picked per sample by the embodiment id, as GR00T N1.5's per-embodiment layers are."""
     rng = np.random.default_rng(0)
-    x = ir.Value(name="x", shape=ir.Shape(["B", 5, K]), type=ir.TensorType(ir.DataType.FLOAT))
-    emb = ir.Value(name="embodiment", shape=ir.Shape(["B"]), type=ir.TensorType(ir.DataType.INT64))
-    graph = ir.Graph([x, emb], [], nodes=[], opset_imports={"": 18}, name="g")
-
-    def const(name, array):
-        v = ir.Value(name=name, shape=ir.Shape(array.shape), type=ir.TensorType(ir.DataType.FLOAT),
-                     const_value=ir.tensor(array.astype(np.float32), name=name))
-        graph.register_initializer(v)
-        return v
-
+    graph, x, emb = _graph_with_embodiment(["B", 5, K])
+    const = functools.partial(_initializer, graph)
     w_all, w_down = const("W_up_all", rng.standard_normal((E, K, N)) / 4), const("W_down", rng.standard_normal((N, K)) / 6)
     gather = ir.node("Gather", [w_all, emb], {"axis": 0}, name="pick")
     up = ir.node("MatMul", [x, gather.outputs[0]], name="up")
     act = ir.node("Relu", [up.outputs[0]], name="act")
     down = ir.node("MatMul", [act.outputs[0], w_down], name="down")
     out = ir.node("Add", [x, down.outputs[0]], name="residual")
-    graph.extend([gather, up, act, down, out])
-    out.outputs[0].name, out.outputs[0].dtype, out.outputs[0].shape = "y", ir.DataType.FLOAT, x.shape
-    graph.outputs.append(out.outputs[0])
-    return ir.Model(graph, ir_version=10)
+    return _model(graph, [gather, up, act, down, out], x.shape)
 
 
 def test_a_fixed_embodiment_makes_the_gathered_weight_an_ordinary_linear():
@@ -70,41 +83,41 @@ def test_the_buffer_must_hold_the_fixed_value_and_the_fold_is_checked_on_it():
         check_on_buffer(original, model, rest, wrong)
 
 
-def _tokens_expanded_to_the_embodiments_batch() -> ir.Model:
+def _tokens_expanded_to_the_embodiments_batch(opset: int, emb_dim="B") -> ir.Model:
     """y = Concat(x @ Gather(W_all, embodiment), Expand(T, [Shape(embodiment), 2, N]), axis=1): the
     batch of the expanded tokens is read off the embodiment input, as GR00T's export does."""
     rng = np.random.default_rng(3)
-    x = ir.Value(name="x", shape=ir.Shape(["B", 1, K]), type=ir.TensorType(ir.DataType.FLOAT))
-    emb = ir.Value(name="embodiment", shape=ir.Shape(["B"]), type=ir.TensorType(ir.DataType.INT64))
-    graph = ir.Graph([x, emb], [], nodes=[], opset_imports={"": 18}, name="g")
-    for name, array in (("W_all", rng.standard_normal((E, K, N))), ("T", rng.standard_normal((1, 2, N)))):
-        graph.register_initializer(ir.Value(name=name, shape=ir.Shape(array.shape), type=ir.TensorType(ir.DataType.FLOAT),
-                                            const_value=ir.tensor(array.astype(np.float32), name=name)))
-    w = ir.node("Gather", [graph.initializers["W_all"], emb], {"axis": 0}, name="pick")
+    graph, x, emb = _graph_with_embodiment(["B", 1, K], opset, emb_dim)
+    w_all, t = _initializer(graph, "W_all", rng.standard_normal((E, K, N))), _initializer(graph, "T", rng.standard_normal((1, 2, N)))
+    w = ir.node("Gather", [w_all, emb], {"axis": 0}, name="pick")
     mm = ir.node("MatMul", [x, w.outputs[0]], name="proj")
     batch = ir.node("Shape", [emb], name="batch")
     rest = ir.node("Constant", [], {"value": ir.tensor(np.array([2, N], np.int64))}, name="rest")
     shape = ir.node("Concat", [batch.outputs[0], rest.outputs[0]], {"axis": 0}, name="shape")
-    tokens = ir.node("Expand", [graph.initializers["T"], shape.outputs[0]], name="tokens")
+    tokens = ir.node("Expand", [t, shape.outputs[0]], name="tokens")
     out = ir.node("Concat", [mm.outputs[0], tokens.outputs[0]], {"axis": 1}, name="cat")
-    graph.extend([w, mm, batch, rest, shape, tokens, out])
-    out.outputs[0].name, out.outputs[0].dtype, out.outputs[0].shape = "y", ir.DataType.FLOAT, ir.Shape(["B", 3, N])
-    graph.outputs.append(out.outputs[0])
-    return ir.Model(graph, ir_version=10)
+    return _model(graph, [w, mm, batch, rest, shape, tokens, out], ["B", 3, N])
 
 
-def test_a_batch_read_off_the_fixed_input_is_read_off_another_input_of_that_batch():
-    model = _tokens_expanded_to_the_embodiments_batch()
+@pytest.mark.parametrize("opset", [13, 18, 21])  # Shape's start/end exist from opset 15
+def test_a_batch_read_off_the_fixed_input_is_read_off_another_input_of_that_batch(opset):
+    model = _tokens_expanded_to_the_embodiments_batch(opset)
     x = np.random.default_rng(4).standard_normal((3, 1, K)).astype(np.float32)
     ref = run_ort(model, {"x": x, "embodiment": np.full(3, 2, np.int64)})[0]
     fold = FixInputs(parse_fixed_inputs(["embodiment=2"], model))
     fold(model)
     assert fold.shapes_redirected == 1 and fold.squeezed == 1 and "W_all" not in model.graph.initializers
-    shapes = [n for n in model.graph if n.op_type == "Shape"]
-    assert [n.inputs[0].name for n in shapes] == ["x"] and shapes[0].attributes.get_int("end") == 1
+    assert [n.inputs[0].name for n in model.graph if n.op_type == "Shape"] == ["x"]
     check_model(model)
     for batch in (1, 3):  # the folded model runs at any batch, with the original's outputs
         assert rel_err(run_ort(model, {"x": x[:batch]})[0], ref[:batch]) < 1e-6
+
+
+def test_a_batch_no_other_input_carries_is_left_to_the_constant():
+    model = _tokens_expanded_to_the_embodiments_batch(18, emb_dim="E")  # x's batch is another dim
+    fold = FixInputs(parse_fixed_inputs(["embodiment=2"], model))
+    fold(model)
+    assert fold.shapes_redirected == 0 and not any(n.op_type == "Shape" for n in model.graph)
 
 
 @pytest.mark.parametrize("item,match", [("embodiment", "expects NAME=VALUE"), ("robot=1", "not an input"),

@@ -143,6 +143,7 @@ class QuantizeLinears(ir.passes.InPlacePass):
     def __init__(self, context: CompileContext):
         super().__init__()
         self.context = context
+        self._groups = None  # weight key -> its HessianGroup, built on first use
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         ctx, config = self.context, self.context.config
@@ -182,19 +183,22 @@ class QuantizeLinears(ir.passes.InPlacePass):
         ctx = self.context
         readers = [l for l in ctx.selected if l.weight_key == weight_key]
         names = dict.fromkeys(l.input.name for l in readers)
-        missing = [n for n in names if n not in ctx.hessians]
-        if missing:
-            group = next(g for g in ctx.hessian_groups if weight_key in g.weights)
+        if any(n not in ctx.hessians for n in names):
+            group = self._group_of(weight_key)
             accumulate_hessians(model, [n for n in group.inputs if n not in ctx.hessians], ctx)
         return sum(ctx.hessians[n].h for n in names)
 
     def _release(self, weight_key: str, quantized: dict) -> None:
         """Free a group's Hessians once all of its weights are rounded (the budget holds one group)."""
-        ctx = self.context
-        group = next(g for g in ctx.hessian_groups if weight_key in g.weights)
+        group = self._group_of(weight_key)
         if all(k in quantized for k in group.weights):
             for name in group.inputs:
-                ctx.hessians.pop(name, None)
+                self.context.hessians.pop(name, None)
+
+    def _group_of(self, weight_key: str):
+        if self._groups is None:
+            self._groups = {k: g for g in self.context.hessian_groups for k in g.weights}
+        return self._groups[weight_key]
 
     @staticmethod
     def _check_opset(model: ir.Model, types: set[ir.DataType]) -> None:
