@@ -37,7 +37,12 @@ def rel(path) -> str:
     return str(p.relative_to(REPO)) if p.is_relative_to(REPO) else str(p)
 
 
-def default_checkpoint() -> str:
+def default_checkpoint(benchmark: str = "tabletop") -> str:
+    """The bundled policy of a benchmark (tabletop: else a local training run's)."""
+    if benchmark == "mt10":
+        from qvla_compiler.models.demo import MT10_CHECKPOINT
+
+        return str(MT10_CHECKPOINT)
     bundled = REPO / "models" / "checkpoints" / "vla.pt"
     return str(bundled if bundled.exists() else REPO / "runs" / "vla" / "policy.pt")
 

@@ -110,15 +110,15 @@ def summarize(b) -> dict:
         configs.append({
             "name": c.name, "label": c.label, "group": c.group, "kind": c.kind, "steps": c.steps,
             "weight_bits": c.weight_bits, "compile": comp, "latency": latency,
-            "suites": {s: {k: v[k] for k in ("successes", "episodes", "success_rate", "ci95", "command", "per_step_error")
-                           if k in v} for s, v in suites.items()},
+            "suites": {s: {k: v[k] for k in ("successes", "episodes", "success_rate", "ci95", "command", "per_step_error",
+                                             "tasks") if k in v} for s, v in suites.items()},
             "pooled": pooled,
         })
     for entry in configs:
         ref = _paired_reference(entry, outcomes)
         if ref is not None and outcomes[entry["name"]]:
             entry["paired"] = {"reference": ref, **paired_outcomes(outcomes[ref], outcomes[entry["name"]])}
-    summary = {"suites": b.args.suites, "configs": configs, "calib": read_json(out / "calib.json"),
+    summary = {"benchmark": getattr(b.args, "benchmark", "tabletop"), "suites": b.args.suites, "configs": configs, "calib": read_json(out / "calib.json"),
                "export": read_json(out / "export.sdefault.json"),
                "latency_command": lat["command"] if lat else None,
                "latency_load_average": lat.get("load_average") if lat else None,
@@ -127,7 +127,7 @@ def summarize(b) -> dict:
     bd = read_json(out / "latency_breakdown.json")
     if bd and all(models.get(n) == sha for n, sha in bd["inputs_sha256"].items() if n != "feed"):
         summary["latency_breakdown"] = bd
-    summary["targets"] = targets(summary)
+    summary["targets"] = mt10_targets(summary) if summary["benchmark"] == "mt10" else targets(summary)
     return summary
 
 
@@ -235,6 +235,34 @@ def targets(summary: dict) -> list[dict]:
     return rows
 
 
+def _paired_p(c: dict | None) -> float | None:
+    return (c or {}).get("paired", {}).get("mcnemar_p")
+
+
+def mt10_targets(summary: dict) -> list[dict]:
+    """Issue 19's targets on MT10: the float policy's level, and W4A8 / W8A8 against it."""
+    f = lambda n: _find(summary, n)  # noqa: E731
+    rows = []
+
+    def add(name, measured, limit, ok, detail=""):
+        rows.append({"target": name, "measured": measured, "limit": limit,
+                     "met": None if measured is None else bool(ok), "detail": detail})
+
+    fp = _avg(f("fp32"))
+    add("FP32 average success over the MT10 tasks >= 80%", fp, 0.8, fp is not None and fp >= 0.8)
+    tasks = [t["success_rate"] for v in ((f("fp32") or {}).get("suites") or {}).values()
+             for t in (v.get("tasks") or {}).values()]
+    worst = min(tasks) if tasks else None
+    add("FP32: no MT10 task below 40%", worst, 0.4, worst is not None and worst >= 0.4, "measured = the worst task")
+    for cfg, pp in (("qv-w4a8", 1.0), ("qv-w8a8", 0.5)):
+        a = _avg(f(cfg))
+        d = None if a is None or fp is None else round(100 * (a - fp), 2)
+        p = _paired_p(f(cfg))
+        add(f"{cfg} average success >= FP32 - {pp:g} pp", d, -pp, d is not None and d >= -pp,
+            "measured = difference in percentage points" + ("" if p is None else f"; paired McNemar p = {p:.3g}"))
+    return rows
+
+
 # ------------------------------------------------------------------------------------------------
 # RESULTS.md, one function per section
 
@@ -254,7 +282,8 @@ def _cell(s: dict | None) -> str:
 
 
 def _header(summary: dict) -> list[str]:
-    L = ["# qvla benchmark results", "",
+    title = {"mt10": "# qvla benchmark results: Meta-World MT10"}.get(summary.get("benchmark"), "# qvla benchmark results")
+    L = [title, "",
          f"Re-create every file here: `{summary.get('bench_command', 'python bench/run.py --resume')}` "
          f"(code revision {summary['revision']}). Every number below comes from the command listed for its row "
          "under *Commands* (success and action error: that row's `qvla-eval` commands; bytes, compile time and "
@@ -285,6 +314,26 @@ def _closed_loop(summary: dict) -> list[str]:
         L.append(f"| {c['name']} | " + " | ".join(_cell(c["suites"].get(s)) for s in suites) +
                  f" | {_pct(p.get('average_success_rate'))} | {_num(err.get('mean'))} | {_num(err.get('p95'))} | "
                  f"{_paired_cell(c.get('paired'))} |")
+    return L
+
+
+def _per_task(summary: dict) -> list[str]:
+    """Success per task for the suites whose results carry their tasks (MT10's ten)."""
+    L = []
+    for s in summary["suites"]:
+        names = next((v["tasks"] for c in summary["configs"] if (v := c["suites"].get(s)) and v.get("tasks")), None)
+        if not names or len(names) < 2:
+            continue
+        ids = sorted(names, key=int)
+        L += ["", f"### {s}: success per task", "",
+              "Tasks: " + "; ".join(f"{t} = {names[t]['instruction']}" for t in ids) + ".", "",
+              "| config | " + " | ".join(ids) + " | worst |", "|---" * (len(ids) + 2) + "|"]
+        for c in summary["configs"]:
+            tasks = (c["suites"].get(s) or {}).get("tasks")
+            if not tasks:
+                continue
+            cells = [f"{tasks[t]['successes']}/{tasks[t]['episodes']}" for t in ids]
+            L.append(f"| {c['name']} | " + " | ".join(cells) + f" | {_pct(min(tasks[t]['success_rate'] for t in ids))} |")
     return L
 
 
@@ -474,7 +523,7 @@ def _attention(summary: dict) -> list[str]:
     return L
 
 
-SECTIONS = (_header, _closed_loop, _deployment, _targets, _attention, _breakdown, _scale, _commands)
+SECTIONS = (_header, _closed_loop, _per_task, _deployment, _targets, _attention, _breakdown, _scale, _commands)
 
 
 def markdown(summary: dict) -> str:

@@ -2,7 +2,11 @@
 
     python bench/run.py [--episodes 100] [--suites all] [--configs a,b,...] [--checkpoint PATH]
                         [--out bench/results] [--build build/bench] [--resume] [--stages ...]
-                        [--jobs 2 | --ray [ADDRESS]]
+                        [--jobs 2 | --ray [ADDRESS]] [--benchmark {tabletop,mt10}]
+
+`--benchmark mt10` runs the same stages on Meta-World's MT10 (the metaworld extra): the MT10 policy
+(models/checkpoints/vla-mt10.pt), a buffer from MT10 rollouts, 500 episodes = the benchmark's 50
+seeded variations of each of its 10 tasks, results under bench/results/mt10 (per task as well).
 
 (or `python -m bench.run ...` from the repo root). Stages, each writing its own small JSON under
 --out (models and buffers go to --build), one module each (bench/stage_<name>.py, its `run(b)`):
@@ -39,21 +43,32 @@ from bench.resume import BENCH, REPO, log  # noqa: E402
 from bench import (stage_calib, stage_compile, stage_eval, stage_export, stage_latency,  # noqa: E402
                    stage_report, stage_scale)
 
+# --benchmark: the policy, suites, episode count and folders a run defaults to
+BENCHMARKS = {
+    "tabletop": {"suites": None, "episodes": 100, "out": BENCH / "results", "build": REPO / "build" / "bench",
+                 "stages": None},
+    "mt10": {"suites": ("mt10",), "episodes": 500, "out": BENCH / "results" / "mt10",
+             "build": REPO / "build" / "bench-mt10", "stages": ("export", "calib", "compile", "latency", "eval", "report")},
+}
+
 STAGES = {"export": stage_export.run, "calib": stage_calib.run, "compile": stage_compile.run,
           "latency": stage_latency.run, "scale": stage_scale.run, "eval": stage_eval.run, "report": stage_report.run}
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=100, help="episodes per suite (default 100)")
-    p.add_argument("--suites", default="all", help="all, or a comma list of spatial,object,goal,long")
+    p.add_argument("--benchmark", choices=tuple(BENCHMARKS), default="tabletop",
+                   help="tabletop: the four bundled suites (default); mt10: Meta-World's MT10 (the metaworld extra)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="episodes per suite (default 100; 500 for mt10, 50 per task)")
+    p.add_argument("--suites", default="all", help="all, or a comma list of spatial,object,goal,long (mt10: mt10)")
     p.add_argument("--configs", default="all", help="all, or a comma list of: " + ",".join(CONFIGS))
     p.add_argument("--checkpoint", default=None, help="VLA checkpoint (default models/checkpoints/vla.pt, "
-                                                       "else runs/vla/policy.pt)")
-    p.add_argument("--out", default=str(BENCH / "results"))
-    p.add_argument("--build", default=str(REPO / "build" / "bench"))
+                                                       "else runs/vla/policy.pt; mt10: models/checkpoints/vla-mt10.pt)")
+    p.add_argument("--out", default=None, help="results folder (default bench/results, mt10: bench/results/mt10)")
+    p.add_argument("--build", default=None, help="models and buffers (default build/bench, mt10: build/bench-mt10)")
     p.add_argument("--resume", action="store_true", help="skip stages whose result is present and still valid")
-    p.add_argument("--stages", default=",".join(STAGES), help="comma list of " + ",".join(STAGES))
+    p.add_argument("--stages", default=None, help="comma list of " + ",".join(STAGES) + " (default all; mt10: all but scale)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="ORT threads for calibration rollouts and evaluation")
     p.add_argument("--jobs", type=int, default=1, help="eval stage: configs split over this many processes "
@@ -78,11 +93,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = build_parser()
     args = p.parse_args(argv)
     args.command = " ".join(["python", "bench/run.py", *argv])
-    args.checkpoint = args.checkpoint or default_checkpoint()
-    args.suites = list(SUITES) if args.suites == "all" else args.suites.split(",")
+    bench = BENCHMARKS[args.benchmark]
+    suites = bench["suites"] or SUITES
+    args.checkpoint = args.checkpoint or default_checkpoint(args.benchmark)
+    args.episodes = args.episodes or bench["episodes"]
+    args.out, args.build = args.out or str(bench["out"]), args.build or str(bench["build"])
+    args.suites = list(suites) if args.suites == "all" else args.suites.split(",")
     args.configs = list(CONFIGS) if args.configs == "all" else args.configs.split(",")
-    args.stages = args.stages.split(",")
-    for values, allowed, what in ((args.suites, SUITES, "suite"), (args.configs, CONFIGS, "config"),
+    args.stages = args.stages.split(",") if args.stages else list(bench["stages"] or STAGES)
+    for values, allowed, what in ((args.suites, suites, "suite"), (args.configs, CONFIGS, "config"),
                                   (args.stages, STAGES, "stage")):
         bad = [v for v in values if v not in allowed]
         if bad:

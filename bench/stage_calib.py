@@ -12,6 +12,7 @@ def calib_command(b: Bench) -> list[str]:
     a = b.args
     command = ["qvla-calib", rel(b.fp32_path(None)), "-o", rel(b.calib_path), "--samples", str(a.calib_samples),
                "--per-task", str(a.calib_per_task), "--threads", str(a.threads), "--no-progress"]
+    command += ["--suite", "mt10"] if a.benchmark == "mt10" else []  # the buffer comes from the benchmark's own rollouts
     return command + (["--max-steps", str(a.max_steps)] if a.max_steps else [])
 
 

@@ -139,7 +139,7 @@ def _eval_in_workers(b: Bench, configs: list[Config]) -> None:
     """--jobs N: N worker processes of bench/run.py (one ORT thread each), each evaluating its lane;
     the results are the same files a single process writes (same keys, same seeds)."""
     a = b.args
-    common = ["--checkpoint", str(Path(a.checkpoint).resolve()), "--episodes", str(a.episodes),
+    common = ["--benchmark", a.benchmark, "--checkpoint", str(Path(a.checkpoint).resolve()), "--episodes", str(a.episodes),
               "--suites", ",".join(a.suites), "--configs", ",".join(c.name for c in b.configs),
               "--out", str(Path(a.out).resolve()), "--build", str(Path(a.build).resolve()),
               "--seed", str(a.seed), "--threads", str(a.threads), "--stages", "eval", "--jobs", "1"]

@@ -18,8 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-
-MT10_CHECKPOINT = Path(__file__).with_name("checkpoints") / "vla-mt10.pt"
+from .export import MT10_CHECKPOINT
 
 
 def _step(title: str) -> None:

@@ -25,6 +25,7 @@ from qvla_compiler.runtime.tokenizer import VOCAB_METADATA_KEY
 from .vla import VLA, ExportPolicy, load_checkpoint
 
 DEFAULT_CHECKPOINT = Path(__file__).with_name("checkpoints") / "vla.pt"
+MT10_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vla-mt10.pt")  # the Meta-World MT10 policy (qvla-reproduce --suite mt10)
 
 
 def input_names(model: VLA) -> list[str]:

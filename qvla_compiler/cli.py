@@ -16,7 +16,7 @@ from qvla_compiler.core.calib_buffer import load_calibration_buffer
 from qvla_compiler.compiler import analyze, compile_model
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
-from qvla_compiler.core.model_io import load_model, save_model
+from qvla_compiler.core.model_io import has_external_data, load_model, save_model
 from qvla_compiler.passes.fix_inputs import FixInputs, buffer_without, check_on_buffer, parse_fixed_inputs
 from qvla_compiler.passes.select_linears import no_noise_hint
 
@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model", help="input ONNX model (never modified)")
     p.add_argument("--calib", help="calibration buffer: .npz keyed by input name, or a folder of them")
     p.add_argument("-o", "--output", help="output ONNX model")
+    p.add_argument("--external-data", action=argparse.BooleanOptionalAction, default=None,
+                   help="weights in OUT.data beside the output (default: when the input keeps its weights in "
+                        "external data; always past 2 GB); a big model's ORT session is smaller with it")
     add_config_options(p)
     p.add_argument("--role-override", action="append", default=[], metavar="PATTERN=ROLE",
                    help="force the role of linears whose name matches the fnmatch PATTERN")
@@ -107,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.explain and not args.output:
         raise QvlaInputError("an output path is required (-o OUT.onnx)")
     model = load_model(args.model)
+    external_data = has_external_data(model) if args.external_data is None else args.external_data
     if not args.explain:  # every output checked before any work: never an input, another output, or unwritable
         io_contract.check_output_paths(
             {"-o": args.output, "--report": args.report}, io_contract.protected_inputs(args.model, model, args.calib),
@@ -164,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"qvla-compile: error: {len(result.left_float)} selected linear(s) did not land on an integer kernel: "
               f"{', '.join(result.left_float[:5])}", file=sys.stderr)
         return 3
-    save_model(result.model, args.output)
+    save_model(result.model, args.output, external_data=external_data)
     return 0
 
 

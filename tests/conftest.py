@@ -9,10 +9,14 @@ fixtures/ on sys.path) for make_inputs, true_role_region, module_path_of and liv
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 import pytest
+
+# headless rendering whichever test imports mujoco first (the envs set it too, but only if they come first)
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 sys.path.insert(0, str(Path(__file__).parent / "fixtures"))
 

@@ -440,3 +440,36 @@ def test_real_latency_fixes_an_input_at_the_first_samples_value_and_keeps_each_g
     text = render({"graphs": {"a": graph("avx512_vnni", 10.0), "b": graph("avx2", 20.0)}, "skipped": {}})
     a, b = text.split("## a")[1].split("## b")
     assert "run on avx512_vnni" in a and "run on avx2" in b and "| fp32 | 1 (20 ms)" in b
+
+
+def test_mt10_benchmark_runs_the_stages_on_mt10_and_reports_each_task(run_module, tmp_path):
+    """--benchmark mt10: the buffer from MT10 rollouts, the one mt10 suite (episode i: task i mod 10),
+    a per-task table and MT10's targets; its defaults keep it out of the tabletop results."""
+    pytest.importorskip("metaworld")
+    from qvla_compiler.models.train import vocabulary_for
+    from qvla_compiler.models.vla import save_checkpoint
+    from qvla_compiler.runtime.envs import suite_instructions
+    from test_model import random_model, tiny_config
+
+    vocab = vocabulary_for(suite_instructions("mt10"))
+    ckpt = tmp_path / "vla-mt10.pt"
+    save_checkpoint(ckpt, random_model(tiny_config(vocab_size=len(vocab), vocab=vocab)))
+    defaults = run_module.parse_args(["--benchmark", "mt10", "--checkpoint", str(ckpt)])
+    assert (defaults.suites, defaults.episodes) == (["mt10"], 500) and "scale" not in defaults.stages
+    assert Path(defaults.out) == REPO / "bench" / "results" / "mt10"
+    out, build = tmp_path / "results", tmp_path / "build"
+    assert run_module.main(["--benchmark", "mt10", "--checkpoint", str(ckpt), "--configs", "fp32,qv-w4a8",
+                            "--episodes", "10", "--max-steps", "6", "--calib-samples", "8", "--calib-per-task", "1",
+                            "--latency-reps", "2", "--latency-threads", "1", "--out", str(out), "--build", str(build),
+                            "--stages", "export,calib,compile,eval,report"]) == 0
+    calib = _json(out / "calib.json")["command"]
+    assert calib[calib.index("--suite") + 1] == "mt10"
+    result = _json(out / "eval" / "qv-w4a8" / "mt10.json")
+    assert len(result["tasks"]) == 10 and [r["task"] for r in result["episode_records"]] == list(range(10))
+    summary = _json(out / "summary.json")
+    assert summary["benchmark"] == "mt10" and summary["suites"] == ["mt10"]
+    assert [t["target"].split()[0] for t in summary["targets"]] == ["FP32", "FP32:", "qv-w4a8", "qv-w8a8"]
+    results = (out / "RESULTS.md").read_text()
+    assert "### mt10: success per task" in results and "7 = insert the peg into the hole from the side" in results
+    rows = [line for line in results.splitlines() if line.startswith("| qv-w4a8 | ") and line.count("/") >= 10]
+    assert rows, results

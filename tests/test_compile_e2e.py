@@ -138,20 +138,25 @@ def test_per_step_scales_give_each_step_its_own_activation_scale(gr00t_dynamo_on
     assert per_step.report["census"]["selected"] == per_step.report["census"]["on_integer_kernel"]
 
 
-def test_external_data_in_and_out(gr00t_legacy_onnx, tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("external_in,flags,external_out", [
+    (True, [], True), (True, ["--no-external-data"], False), (False, [], False), (False, ["--external-data"], True)])
+def test_external_data_in_and_out(gr00t_legacy_onnx, tmp_path, external_in, flags, external_out):
+    """The output keeps its weights as the input did unless told otherwise, and never refers to the
+    input's data file."""
     from qvla_compiler import cli
-    from qvla_compiler.core import model_io
 
     src = tmp_path / "in" / "model.onnx"
     src.parent.mkdir()
-    onnx.save_model(onnx.load(gr00t_legacy_onnx), src, save_as_external_data=True, location="model.onnx.data",
+    onnx.save_model(onnx.load(gr00t_legacy_onnx), src, save_as_external_data=external_in, location="model.onnx.data",
                     size_threshold=0)
     buf = tmp_path / "buf.npz"
     np.savez(buf, **tiny_vla.make_inputs(src, batch=4, seed=1))
-    monkeypatch.setattr(model_io, "_EXTERNAL_DATA_THRESHOLD", 0)  # what a > 2 GB model takes
     out = tmp_path / "out" / "model.w8a8.onnx"
-    assert cli.main([str(src), "--calib", str(buf), "-o", str(out), "--bits", "w8a8"]) == 0
-    assert sorted(p.name for p in out.parent.iterdir()) == ["model.w8a8.onnx", "model.w8a8.onnx.data"]
+    assert cli.main([str(src), "--calib", str(buf), "-o", str(out), "--bits", "w8a8", *flags]) == 0
+    assert sorted(p.name for p in out.parent.iterdir()) == ["model.w8a8.onnx"] + ["model.w8a8.onnx.data"] * external_out
+    locations = {e.value for t in onnx.load(str(out), load_external_data=False).graph.initializer
+                 for e in t.external_data if e.key == "location"}
+    assert locations == ({"model.w8a8.onnx.data"} if external_out else set())
     feeds = tiny_vla.make_inputs(src, batch=2, seed=3)
     import onnxruntime as ort
 

@@ -82,13 +82,22 @@ def model_bytes(model: ir.Model) -> int:
     return sum(v.const_value.nbytes for v in model.graph.initializers.values() if v.const_value is not None)
 
 
-def save_model(model: ir.Model, path: str | os.PathLike) -> None:
-    """Atomically write `model` to `path`, self-contained; weights go to `<name>.data` beside it when
-    > ~2 GB. Tensors still read from the input's external data are loaded into `model` first."""
+def has_external_data(model: ir.Model) -> bool:
+    """Some initializer of `model` is still read from an external data file (as loaded)."""
+    return any(isinstance(v.const_value, ir.ExternalTensor) for v in model.graph.initializers.values())
+
+
+def save_model(model: ir.Model, path: str | os.PathLike, external_data: bool | None = None) -> None:
+    """Atomically write `model` to `path`: self-contained, or with its weights in `<name>.data` beside
+    it when `external_data` is True or the weights exceed ~2 GB (protobuf's limit). Tensors still
+    read from the input's external data are copied, never referred to.
+
+    External data is also what keeps a big model's session small: ONNX Runtime parses an inline
+    model's whole protobuf into memory before it builds its own copy of the weights."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    external = model_bytes(model) >= _EXTERNAL_DATA_THRESHOLD
-    if not external:  # else a tensor still read from the input's data file is saved as a reference to it
+    external = bool(external_data) or model_bytes(model) >= _EXTERNAL_DATA_THRESHOLD
+    if not external:  # an external save copies each tensor's bytes into the new data file itself
         ir.external_data.load_to_model(model)
     data_name = path.name + ".data"
     staging = Path(tempfile.mkdtemp(prefix=".qvla-", dir=path.parent))
