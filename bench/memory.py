@@ -5,6 +5,8 @@ VmHWM), with the file's bytes.
     python bench/memory.py MODEL.onnx [MODEL.onnx ...] [--feeds FEEDS.npz] [--threads 1]
                            [--out bench/results/memory]
 
+Without --out the table is only printed (an ad-hoc run never overwrites a committed result).
+
 Why a fresh process per model: ORT keeps arenas and mapped weights for the life of a process, so
 successive sessions in one process measure each other. `session MB` = RSS after the session is
 created minus before (the weights ORT holds, as it holds them: an INT4 weight behind a Cast to INT8
@@ -34,6 +36,12 @@ def _rss_mb(field: str = "VmRSS") -> float:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
+def file_bytes(path) -> int:
+    """A model's bytes on disk: the .onnx and its external data file, if any."""
+    path = Path(path)
+    return path.stat().st_size + sum(p.stat().st_size for p in path.parent.glob(path.name + ".data"))
+
+
 def measure_here(model: str, feeds: str | None, threads: int) -> dict:
     """In this process: RSS around session creation and one call."""
     import numpy as np
@@ -59,7 +67,7 @@ def main(argv=None) -> int:
     p.add_argument("models", nargs="+")
     p.add_argument("--feeds", help="an .npz of model inputs (a calibration buffer); the first sample is fed once")
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--out", default="bench/results/memory")
+    p.add_argument("--out", default=None, help="write OUT.json and OUT.md (default: print only)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:  # one model, this process: print the JSON line
@@ -73,12 +81,14 @@ def main(argv=None) -> int:
         child = [sys.executable, __file__, model, "--child", "--threads", str(args.threads),
                  *(["--feeds", args.feeds] if args.feeds else [])]
         done = subprocess.run(child, check=True, capture_output=True, text=True)
-        row = {"model": model, "file_mb": round(os.path.getsize(model) / 2**20, 1),
+        row = {"model": model, "file_mb": round(file_bytes(model) / 2**20, 1),
                **json.loads(done.stdout.strip().splitlines()[-1])}
         rows.append(row)
         print(f"{model}: file {row['file_mb']} MB, session {row['session_mb']} MB, call {row['call_mb']} MB, "
               f"peak RSS {row['peak_rss_mb']} MB", flush=True)
     result = {"command": command, "cpu": cpu_int8_features(), "threads": args.threads, "rows": rows}
+    if args.out is None:
+        return 0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")

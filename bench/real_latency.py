@@ -48,6 +48,8 @@ import numpy as np
 if not __package__:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.memory import file_bytes  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 GRAPHS = ("pi05-full-denoise", "pi0-full-denoise", "smolvla-full-denoise", "groot-full-denoise")
 QVLA = {"qvla-w4a8": ["--bits", "w4a8"], "qvla-w8a8": ["--bits", "w8a8"], "qvla-w4a4": ["--bits", "w4a4"],
@@ -73,10 +75,6 @@ _BIG = 2**31 - 2**26  # protobuf's 2 GB limit, with room for the graph itself
 
 def log(msg: str) -> None:
     print(f"[real-latency {time.strftime('%H:%M:%S')}] {msg}", flush=True)
-
-
-def file_bytes(path: Path) -> int:
-    return path.stat().st_size + sum(p.stat().st_size for p in path.parent.glob(path.name + ".data"))
 
 
 def _pre_process(fp32: Path, work: Path) -> Path:
@@ -117,8 +115,26 @@ def fixed_buffer(calib: Path, names: tuple[str, ...], work: Path) -> tuple[Path,
         arrays[name] = np.broadcast_to(first, arrays[name].shape).copy()
         flags += ["--fix-input", f"{name}={','.join(str(v) for v in first.reshape(-1).tolist())}"]
     path = work / f"{calib.stem}.fixed.npz"
-    np.savez(path, **arrays)
+    if not (path.exists() and path.stat().st_mtime >= calib.stat().st_mtime):  # a rewrite would rebuild the variant
+        from qvla_compiler.core.atomic import atomic_path
+
+        with atomic_path(path, suffix=".npz") as tmp:
+            np.savez(tmp, **arrays)
     return path, flags
+
+
+def _timed_build(path: Path, build, what: str) -> float | None:
+    """Run ``build()`` unless ``path`` exists; the seconds it took, kept beside the file
+    (PATH.build.json) so a later run that reuses the file still reports them."""
+    record = path.with_name(path.name + ".build.json")
+    if path.exists():
+        return json.loads(record.read_text())["seconds"] if record.exists() else None
+    start = time.perf_counter()
+    if build() is False:
+        return None
+    seconds = round(time.perf_counter() - start, 1)
+    record.write_text(json.dumps({"what": what, "seconds": seconds, "date": time.strftime("%Y-%m-%d")}) + "\n")
+    return seconds
 
 
 def qvla_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...]) -> dict[str, list[str]]:
@@ -131,7 +147,8 @@ def qvla_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...]) -
 
 
 def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] = ()) -> dict[str, dict]:
-    """{name: {path, command or settings, build_seconds}}; existing files are reused."""
+    """{name: {path, command or settings, build_seconds}}; existing files are reused (with the
+    seconds their build took, from PATH.build.json)."""
     import onnx
 
     from bench.baselines import BufferReader
@@ -141,53 +158,56 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
     for name, args in qvla_variants(fp32, calib, work, fixed).items():
         path = work / f"{fp32.stem}.{name}.onnx"
         cmd = ["qvla-compile", str(fp32), *args, "-o", str(path)]
-        start, seconds = time.perf_counter(), None
-        if not path.exists():
+
+        def compile_variant(cmd=cmd, name=name):
             log(shlex.join(cmd))
             done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode != 0:
                 log(f"{name} skipped: qvla-compile exit {done.returncode}: {done.stderr.strip()[-300:]}")
-                continue
-            seconds = round(time.perf_counter() - start, 1)
-        out[name] = {"path": path, "command": shlex.join(cmd), "build_seconds": seconds}
-    pre = None
-    path = work / f"{fp32.stem}.ort-static-w8a8.onnx"
-    start = time.perf_counter()
-    if not path.exists():
+                return False
+
+        seconds = _timed_build(path, compile_variant, shlex.join(cmd))
+        if path.exists():
+            out[name] = {"path": path, "command": shlex.join(cmd), "build_seconds": seconds}
+    pre: list[Path] = []  # quant_pre_process once for every ORT baseline (its time goes to the first)
+
+    def pre_processed() -> Path:
+        pre[:] = pre or [_pre_process(fp32, work)]
+        return pre[0]
+
+    def static(path=work / f"{fp32.stem}.ort-static-w8a8.onnx"):
         from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
         log(f"ORT quantize_static on {fp32.name}")
-        pre = _pre_process(fp32, work)
-        names = [i.name for i in onnx.load(str(pre), load_external_data=False).graph.input]
-        quantize_static(str(pre), str(path), BufferReader(calib, names), quant_format=QuantFormat.QDQ, per_channel=True,
+        src = pre_processed()
+        names = [i.name for i in onnx.load(str(src), load_external_data=False).graph.input]
+        quantize_static(str(src), str(path), BufferReader(calib, names), quant_format=QuantFormat.QDQ, per_channel=True,
                         op_types_to_quantize=["MatMul"], activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=CalibrationMethod.MinMax, use_external_data_format=file_bytes(pre) > _BIG)
-        built = round(time.perf_counter() - start, 1)
-    else:
-        built = None
+                        calibrate_method=CalibrationMethod.MinMax, use_external_data_format=file_bytes(src) > _BIG)
+
+    path = work / f"{fp32.stem}.ort-static-w8a8.onnx"
+    built = _timed_build(path, static, "ort quantize_static")
     out["ort-static-w8a8"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; quantize_static QDQ per-channel "
                               "QInt8/QInt8 MinMax, MatMul", "build_seconds": built}
     for block in (32, 128):
         path = work / f"{fp32.stem}.ort-int4-b{block}.onnx"
-        start = time.perf_counter()
-        if not path.exists():
+
+        def int4(path=path, block=block):
             import logging
 
             from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
 
             logging.getLogger("onnxruntime.quantization.matmul_nbits_quantizer").setLevel(logging.WARNING)
-
             log(f"ORT MatMulNBits block {block} on {fp32.name}")
-            pre = pre or _pre_process(fp32, work)
-            q = MatMulNBitsQuantizer(onnx.load(str(pre)), bits=4, block_size=block, is_symmetric=True,
+            src = pre_processed()
+            q = MatMulNBitsQuantizer(onnx.load(str(src)), bits=4, block_size=block, is_symmetric=True,
                                      accuracy_level=4, op_types_to_quantize=("MatMul",))
             q.process()
-            q.model.save_model_to_file(str(path), use_external_data_format=file_bytes(pre) > _BIG)
-            built = round(time.perf_counter() - start, 1)
-        else:
-            built = None
-        out[f"ort-int4-b{block}"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; MatMulNBitsQuantizer int4 symmetric "
-                                     f"block {block} accuracy_level 4", "build_seconds": built}
+            q.model.save_model_to_file(str(path), use_external_data_format=file_bytes(src) > _BIG)
+
+        built = _timed_build(path, int4, f"ort MatMulNBits block {block}")
+        out[f"ort-int4-b{block}"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; MatMulNBitsQuantizer int4 "
+                                     f"symmetric block {block} accuracy_level 4", "build_seconds": built}
     return out
 
 
@@ -275,14 +295,15 @@ def render(result: dict) -> str:
         lines += [f"## {graph}", "", f"Command: `{run['command']}`; CPU {describe_cpu(run['cpu'])}; onnxruntime "
                   f"{run['onnxruntime']}; {run['rounds']} rounds"
                   + (f"; {run['date']}" if run.get("date") else "") + ".", "", "| variant | " + " | ".join(f"latency {t}T" for t in threads)
-                  + " | file MB | session MB | quantized |", "|---" * (len(threads) + 4) + "|"]
+                  + " | file MB | session MB | quantized | build s |", "|---" * (len(threads) + 5) + "|"]
         for name, row in g["variants"].items():
             lat = []
             for t in threads:
                 x = g["latency"][str(t)].get(name)
                 lat.append("-" if x is None else f"{x.get('ratio', 1.0):.3g} ({x['median_ms']:.0f} ms)")
             q = "-" if row["census"] is None else f"{row['census']['weights_on_integer_kernel']}/{g['float_linears']}"
-            lines.append(f"| {name} | " + " | ".join(lat) + f" | {row['file_mb']} | {row['memory']['session_mb']} | {q} |")
+            built = "-" if row.get("build_seconds") is None else f"{row['build_seconds']:.0f}"
+            lines.append(f"| {name} | " + " | ".join(lat) + f" | {row['file_mb']} | {row['memory']['session_mb']} | {q} | {built} |")
         built = sorted({row["settings"] for row in g["variants"].values() if row.get("settings")})
         lines += ["", "ORT baselines built with: " + "; ".join(f"`{b}`" for b in built) + "." if built else ""]
         lines += ["", "Kernel time per call at 1 thread, ms (ORT profiler): "

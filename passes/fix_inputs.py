@@ -97,10 +97,11 @@ class FixInputs(ir.passes.InPlacePass):
 
 def _redirect_shapes(graph: ir.Graph, value: ir.Value, opset: int) -> int:
     """Shape(value) -> the same dims read off the other graph inputs that carry them (symbolic dims
-    by name; static dims as constants). A Shape whose symbolic dims no other input carries is left:
-    the constant's dims are then the only ones. Returns how many Shape nodes were redirected."""
+    by name; static dims as constants); Size(value) -> their product. A read whose symbolic dims no
+    other input carries is left: the constant's dims are then the only ones. Returns how many
+    Shape/Size nodes were redirected."""
     dims = list(value.shape) if value.shape is not None else None
-    readers = [n for n in list(value.uses()) if n.node.op_type == "Shape"]
+    readers = [n for n in list(value.uses()) if n.node.op_type in ("Shape", "Size")]
     if dims is None or not readers:
         return 0
     carriers = {}
@@ -120,16 +121,21 @@ def _redirect_shapes(graph: ir.Graph, value: ir.Value, opset: int) -> int:
     count = 0
     for use in readers:
         node = use.node
-        start = node.attributes.get_int("start", 0)
-        end = node.attributes.get_int("end", len(dims))
-        chosen = pieces[slice(start, end)]
+        size = node.op_type == "Size"  # Size(v) = the product of Shape(v)
+        start = 0 if size else node.attributes.get_int("start", 0)
+        end = len(dims) if size else node.attributes.get_int("end", len(dims))
+        chosen = pieces[slice(start, end)]  # Python's slice clamps and counts negatives from the back, as Shape does
         if not chosen:
             continue
         built = [piece() for piece in chosen]  # fresh nodes per reader
         concat = ir.node("Concat", [nodes[-1].outputs[0] for nodes in built], {"axis": 0})
         concat.outputs[0].dtype, concat.outputs[0].shape = ir.DataType.INT64, ir.Shape([len(built)])
-        graph.insert_before(node, [*(n for nodes in built for n in nodes), concat])
-        node.outputs[0].replace_all_uses_with(concat.outputs[0])
+        new = [*(n for nodes in built for n in nodes), concat]
+        if size:
+            new.append(ir.node("ReduceProd", [concat.outputs[0]], {"keepdims": 0}))
+            new[-1].outputs[0].dtype, new[-1].outputs[0].shape = ir.DataType.INT64, ir.Shape([])
+        graph.insert_before(node, new)
+        node.outputs[0].replace_all_uses_with(new[-1].outputs[0])
         graph.remove(node, safe=True)
         count += 1
     return count
@@ -197,10 +203,19 @@ def check_on_buffer(original: ir.Model, fixed: ir.Model, buffer: CalibrationBuff
 
     feeds = next(buffer.batches(samples))
     n = next(iter(feeds.values())).shape[0]
+    if n < samples and buffer.fixed_batch is None:  # a batch of one cannot show a batch size frozen by the fold
+        feeds = {k: np.concatenate([v] * samples)[:samples] for k, v in feeds.items()}
+        n = samples
     full = {**feeds, **{k: np.broadcast_to(v, (n, *v.shape[1:])) if v.ndim else v for k, v in values.items()}}
     level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
     want = make_session(original, level=level).run(None, {k: np.ascontiguousarray(v) for k, v in full.items()})
-    got = make_session(fixed, level=level).run(None, feeds)
+    try:
+        got = make_session(fixed, level=level).run(None, feeds)
+    except Exception as exc:  # e.g. the constant's batch of one concatenated with a batch of n
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise QvlaInputError(f"--fix-input: the folded model does not run at a batch of {n} ({first[:200]}): the "
+                             "graph combines the fixed input with the batch in a way a constant cannot stand for; "
+                             "export the model at batch 1 or without that input") from None
     for value, a, b in zip(fixed.graph.outputs, got, want):
         err = float(np.abs(np.asarray(a, np.float64) - b).max() / max(float(np.abs(b).max()), 1e-12)) if b.size else 0.0
         if not err <= _TOLERANCE:

@@ -150,3 +150,56 @@ def test_qvla_compile_fix_input_quantizes_the_gathered_linear(tmp_path, capsys):
     assert main(argv + ["--fix-input", "embodiment=1"]) == 2  # the buffer was recorded for embodiment 2
     err = capsys.readouterr().err
     assert "holds other values of embodiment" in err and err.count("\n") == 1 and not out.exists()
+
+
+def _reshaped_by_a_rank2_fixed_input(read: str) -> ir.Model:
+    """y = Reshape(x, [n, -1]) with n read off a fixed input of shape (B, 2): Shape(mask)[0:1], or
+    Size(mask) / 2, as exporters write `mask.shape[0]` and `mask.numel() // 2`."""
+    graph = ir.Graph([], [], nodes=[], opset_imports={"": 18}, name="g")
+    x = ir.Value(name="x", shape=ir.Shape(["B", K]), type=ir.TensorType(ir.DataType.FLOAT))
+    mask = ir.Value(name="mask", shape=ir.Shape(["B", 2]), type=ir.TensorType(ir.DataType.INT64))
+    graph.inputs.extend([x, mask])
+    minus_one = ir.node("Constant", [], {"value": ir.tensor(np.array([-1], np.int64))}, name="minus_one")
+    if read == "Shape":
+        nodes = [ir.node("Shape", [mask], {"start": 0, "end": -1}, name="batch")]
+    else:
+        two = ir.node("Constant", [], {"value": ir.tensor(np.array(2, np.int64))}, name="two")
+        size = ir.node("Size", [mask], name="size")
+        div = ir.node("Div", [size.outputs[0], two.outputs[0]], name="div")
+        axes = ir.node("Constant", [], {"value": ir.tensor(np.array([0], np.int64))}, name="axes")
+        nodes = [two, size, div, axes, ir.node("Unsqueeze", [div.outputs[0], axes.outputs[0]], name="batch")]
+    shape = ir.node("Concat", [nodes[-1].outputs[0], minus_one.outputs[0]], {"axis": 0}, name="shape")
+    out = ir.node("Reshape", [x, shape.outputs[0]], name="reshape")
+    return _model(graph, [minus_one, *nodes, shape, out], ["B", K])
+
+
+@pytest.mark.parametrize("read", ["Shape", "Size"])
+def test_a_rank2_fixed_input_read_by_shape_or_size_keeps_the_batch(read):
+    model = _reshaped_by_a_rank2_fixed_input(read)
+    values = parse_fixed_inputs(["mask=1,0"], model)
+    assert values["mask"].shape == (1, 2)
+    fold = FixInputs(values)
+    fold(model)
+    assert fold.shapes_redirected == 1 and [v.name for v in model.graph.inputs] == ["x"]
+    check_model(model)
+    x = np.random.default_rng(5).standard_normal((3, K)).astype(np.float32)
+    for batch in (1, 3):
+        assert run_ort(model, {"x": x[:batch]})[0].shape == (batch, K)
+
+
+def test_a_fold_that_freezes_the_batch_is_one_line_not_a_runtime_error():
+    """Concat(x, mask) on the feature axis: the fixed mask is a batch of one, which no read of the
+    batch size can repair; the check on the buffer (at two samples, even from a one-sample buffer)
+    says so in one line."""
+    graph = ir.Graph([], [], nodes=[], opset_imports={"": 18}, name="g")
+    x = ir.Value(name="x", shape=ir.Shape(["B", K]), type=ir.TensorType(ir.DataType.FLOAT))
+    mask = ir.Value(name="mask", shape=ir.Shape(["B", 2]), type=ir.TensorType(ir.DataType.FLOAT))
+    graph.inputs.extend([x, mask])
+    model = _model(graph, [ir.node("Concat", [x, mask], {"axis": 1}, name="cat")], ["B", K + 2])
+    values = parse_fixed_inputs(["mask=1,0"], model)
+    original = model.clone()
+    FixInputs(values)(model)
+    buf = CalibrationBuffer({"x": np.ones((1, K), np.float32), "mask": np.array([[1, 0]], np.float32)})
+    with pytest.raises(QvlaInputError, match="does not run at a batch of 2") as err:
+        check_on_buffer(original, model, buffer_without(buf, values), values)
+    assert "\n" not in str(err.value)

@@ -429,6 +429,10 @@ def test_real_latency_fixes_an_input_at_the_first_samples_value_and_keeps_each_g
     with np.load(args[args.index("--calib") + 1]) as data:  # every sample holds the fixed value
         assert data["embodiment_id"].tolist() == [7, 7, 7] and data["x"].shape == (3, 4)
     assert "qvla-w4a8-fixed" not in qvla_variants(tmp_path / "g.onnx", calib, tmp_path, fixed=())
+    fixed = Path(args[args.index("--calib") + 1])
+    written = fixed.stat().st_mtime_ns
+    qvla_variants(tmp_path / "g.onnx", calib, tmp_path, fixed=("embodiment_id",))
+    assert fixed.stat().st_mtime_ns == written  # current: not rewritten (nor its variant rebuilt)
 
     def graph(isa, ms):
         row = {"census": None, "file_mb": 1.0, "memory": {"session_mb": 2.0}}
@@ -440,6 +444,18 @@ def test_real_latency_fixes_an_input_at_the_first_samples_value_and_keeps_each_g
     text = render({"graphs": {"a": graph("avx512_vnni", 10.0), "b": graph("avx2", 20.0)}, "skipped": {}})
     a, b = text.split("## a")[1].split("## b")
     assert "run on avx512_vnni" in a and "run on avx2" in b and "| fp32 | 1 (20 ms)" in b
+
+
+def test_real_latency_keeps_each_builds_seconds_beside_its_file(tmp_path):
+    from bench.real_latency import _timed_build
+
+    model = tmp_path / "m.onnx"
+    assert _timed_build(model, lambda: False, "fails") is None and not list(tmp_path.iterdir())
+    seconds = _timed_build(model, lambda: model.write_bytes(b"built"), "builds")
+    assert seconds is not None and seconds >= 0
+    assert _timed_build(model, lambda: pytest.fail("rebuilt"), "builds") == seconds  # reused with its seconds
+    (tmp_path / "m.onnx.build.json").unlink()
+    assert _timed_build(model, lambda: pytest.fail("rebuilt"), "builds") is None  # built before records existed
 
 
 def test_mt10_benchmark_runs_the_stages_on_mt10_and_reports_each_task(run_module, tmp_path):
