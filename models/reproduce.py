@@ -18,8 +18,10 @@ also come from the scripted expert:
                  two suites at a time on the two cores; the table goes to ``RUN/REPRODUCE.md``.
 
 ``--suite mt10`` runs the same recipe on Meta-World's MT10 (the metaworld extra): demonstrations
-from Meta-World's experts on sampled variations, a policy with its own vocabulary, and the
-evaluation on the benchmark's 500 (task, variation) pairs, 50 per task (``--ray``: as Ray tasks).
+from Meta-World's experts on sampled variations, a policy with its own vocabulary, the gripper
+camera added from the restart on (``--wrist``; its warm start copies the front view's position
+embedding for the new view, models/train.py ``with_added_view``), and the evaluation on the
+benchmark's 500 (task, variation) pairs, 50 per task (``--ray``: as Ray tasks).
 
 Every stage is skipped when its outputs are current and the training stages resume from their
 ``last.pt``, so after an interruption the same command carries on. A finished training stage is
@@ -49,9 +51,15 @@ from qvla_compiler.runtime.envs import SUITES
 EVAL_ORDER = ("long", "spatial", "goal", "object")
 # --suite: the benchmark a run reproduces, with its suites (in evaluation order) and defaults
 BENCHMARKS = {
-    "tabletop": {"suites": EVAL_ORDER, "data": "data", "run": "runs/repro", "episodes": 100, "per_task": 150},
-    # 50 episodes per task = the 500 (task, variation) pairs; 100 demonstrations per task (~4 GB in memory)
-    "mt10": {"suites": ("mt10",), "data": "data/mt10", "run": "runs/repro-mt10", "episodes": 500, "per_task": 100},
+    "tabletop": {"suites": EVAL_ORDER, "data": "data", "run": "runs/repro", "episodes": 100, "per_task": 150,
+                 "later_args": ()},
+    # 50 episodes per task = the 500 (task, variation) pairs; 100 demonstrations per task (~4 GB in memory).
+    # From the restart on the policy also sees the gripper camera: the corner camera shows a reach or
+    # pick-place goal as one pixel, with its depth unresolved, while the gripper view shows it large
+    # as the hand closes in (stage 1 at 2000 steps: reach, push, pick-place 0/3 each, the other
+    # seven tasks 19/21)
+    "mt10": {"suites": ("mt10",), "data": "data/mt10", "run": "runs/repro-mt10", "episodes": 500, "per_task": 100,
+             "later_args": ("--wrist",)},
 }
 
 
@@ -126,19 +134,20 @@ def stage_commands(args) -> dict[str, list[list[str]]]:
                    "--seed", "0", *spread, "--no-progress", "--out", str(lay.eval(s))]
              for s in suites("eval", eval_order(args))]
     per_task = getattr(args, "episodes_per_task", None) or BENCHMARKS[getattr(args, "suite", "tabletop")]["per_task"]
+    later = list(BENCHMARKS[getattr(args, "suite", "tabletop")]["later_args"])  # the restart's and fine-tune's own
     return {
         "demos": [PY + ["qvla_compiler.models.demos", "-o", demos, "--episodes-per-task", str(per_task),
                         "--suites", *suites("demos")]],
         "train": [PY + ["qvla_compiler.models.train", "--data", demos, "--run", str(lay.stage1),
                         "--steps", str(args.steps1)]],
         "restart": [PY + ["qvla_compiler.models.train", "--data", demos, "--run", str(lay.stage1b),
-                          "--init", str(lay.stage1 / "policy.pt"), "--steps", str(args.steps1b)]],
+                          "--init", str(lay.stage1 / "policy.pt"), "--steps", str(args.steps1b), *later]],
         "dagger": [PY + ["qvla_compiler.models.demos", "-o", dagger, "--episodes-per-task", "30",
                          "--policy", str(lay.stage1b / "policy.pt"), "--seed-offset", "5000", "--tag", "_dagger1",
                          "--suites", *suites("dagger")]],
         "finetune": [PY + ["qvla_compiler.models.train", "--data", demos, dagger, "--run", str(lay.stage2),
                            "--init", str(lay.stage1b / "policy.pt"), "--lr", "1.5e-4", "--warmup", "100",
-                           "--steps", str(args.steps2)]],
+                           "--steps", str(args.steps2), *later]],
         "bundle": [PY + ["qvla_compiler.models.bundle", str(lay.stage2 / "policy.pt"), str(lay.bundle)],
                    PY + ["qvla_compiler.models.export", "--checkpoint", str(lay.bundle), "-o", str(lay.onnx)]],
         "eval": evals,

@@ -168,6 +168,20 @@ def _param_groups(model: torch.nn.Module, weight_decay: float):
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
+def with_added_view(weights: dict, src: VLAConfig, dst: VLAConfig) -> dict:
+    """Warm start across an added camera: a policy trained on the front view alone, continued with
+    the wrist view too, gets the backbone's position embedding of the longer prefix
+    [front patches, wrist patches, words, state] with the wrist rows copied from the front ones
+    (the same patch grid; a little noise, the embedding's init scale, tells the views apart).
+    Everything else is the same shape in both and loads as it is."""
+    key = "llm.pos_embed"
+    if src.use_wrist or not dst.use_wrist or key not in weights or src.num_patches != dst.num_patches:
+        return weights
+    old, n = weights[key], src.num_patches
+    wrist = old[:, :n] + torch.randn_like(old[:, :n]) * 0.02
+    return {**weights, key: torch.cat([old[:, :n], wrist, old[:, n:]], dim=1)}
+
+
 def demo_instructions(files: list[str]) -> list[str]:
     out: list[str] = []
     for f in files:
@@ -254,6 +268,8 @@ def train(args) -> Path:
             # Warm start: weights (the EMA if present) of another run; buffers stay this run's.
             src = torch.load(args.init, weights_only=False)
             weights = src.get("ema") or src.get("state_dict") or src["model"]
+            if "config" in src:
+                weights = with_added_view(weights, VLAConfig.from_dict(src["config"]), cfg)
             own = model.state_dict()
             weights = {k: v for k, v in weights.items() if k in own and own[k].shape == v.shape
                        and not k.startswith(("state_", "action_"))}

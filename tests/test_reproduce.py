@@ -220,6 +220,8 @@ def test_the_mt10_plan_runs_the_same_recipe_on_metaworld(tmp_path, capsys):
     text = "\n".join(lines)
     assert f"models.demos -o {tmp_path}/data/demos --episodes-per-task 100 --suites mt10" in text
     assert "--tag _dagger1 --suites mt10" in text
+    wrist = {line.split(":")[0].lstrip("[") for line in lines if line.endswith(" --wrist")}
+    assert wrist == {"restart", "finetune"}  # the gripper camera joins from the restart on
     evals = [line for line in lines if line.startswith("[eval")]
     assert len(evals) == 1 and "--suite mt10 --episodes 500 --seed 0 --threads 2" in evals[0]
     assert reproduce.main(args + ["--plan", "--ray"]) == 0

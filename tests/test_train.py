@@ -119,3 +119,24 @@ def test_demonstrations_collected_task_by_task_merge_to_the_suite_collected_at_o
     for k in whole:
         np.testing.assert_array_equal(whole[k], apart[k], err_msg=k)
     assert whole["episode"].max() == 1 and set(whole["task"]) == {0, 1}
+
+
+def test_a_warm_start_adding_the_wrist_view_keeps_every_weight_and_grows_the_prefix(tmp_path):
+    """--init from a front-view policy into a two-view run: every tensor loads, and the backbone's
+    position embedding gains the wrist rows, copied from the front rows (plus init-scale noise)."""
+    data = tmp_path / "demos"
+    write_demos(data, "spatial")
+    assert run_train([data], tmp_path / "front", 2) == 0
+    assert vla_train.main(["--data", str(data), "--run", str(tmp_path / "both"), "--steps", "1", "--lr", "0", "--batch", "4",
+                           "--threads", "1", "--keep-every", "0", "--config", TINY, "--wrist",
+                           "--init", str(tmp_path / "front" / "policy.pt")]) == 0
+    log = (tmp_path / "both" / "train.log").read_text()
+    front, both = load_checkpoint(tmp_path / "front" / "policy.pt"), load_checkpoint(tmp_path / "both" / "policy.pt")
+    own = both.state_dict()
+    assert f"initialised {len([k for k in own if not k.startswith(('state_', 'action_'))])}/{len(own)} tensors" in log
+    n = front.cfg.num_patches
+    old, new = front.llm.pos_embed.detach(), both.llm.pos_embed.detach()
+    assert new.shape[1] == old.shape[1] + n and both.cfg.use_wrist and not front.cfg.use_wrist
+    torch.testing.assert_close(new[:, :n], old[:, :n], rtol=0, atol=0)
+    torch.testing.assert_close(new[:, 2 * n:], old[:, n:], rtol=0, atol=0)
+    assert 0 < (new[:, n:2 * n] - old[:, :n]).std() < 0.05
