@@ -221,6 +221,10 @@ def test_targets_report_met_missed_and_pending(report_module):
     summary["configs"] += [cfg("qv-w4a8-all-rtn", avg=0.79), cfg("duquant-w4a8-all", avg=0.80)]  # no ATM: not a candidate
     t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
     assert by_start("best qvla `all`")["met"] is True and "qv-w4a8-all-rtn" in by_start("best qvla `all`")["detail"]
+    assert by_start("--fuse leaves")["met"] is None  # no fused row yet
+    summary["configs"] += [cfg("qv-w4a8-fused", avg=0.795, err=0.01004)]
+    t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
+    assert by_start("--fuse leaves")["met"] is True and by_start("--fuse leaves")["measured"] == pytest.approx(4e-5)
 
 
 def test_results_of_an_older_model_are_left_out_as_stale(run_module, report_module, bench_run, tiny_checkpoint,
@@ -352,6 +356,8 @@ def test_committed_results_keep_their_commands_and_keys(run_module, monkeypatch)
     assert c["command"] == stage_calib.calib_command(b)
     assert stage_key(c["command"], {"model": c["model_sha256"]}) == c["key"]
     for config in CONFIGS.values():
+        if not (results / "eval" / config.name).is_dir():  # a config added since the committed run
+            continue
         if config.kind != "fp32":
             comp = read_json(results / "compile" / f"{config.name}.json")
             assert comp["command"] == stage_compile.compile_command(b, config)
@@ -365,7 +371,8 @@ def test_committed_results_keep_their_commands_and_keys(run_module, monkeypatch)
     assert bd["command"] == stage_latency.breakdown_command(bd["rows"])
     assert stage_key(bd["command"] + ["breakdown", str(bd["reps"])], bd["inputs_sha256"]) == bd["key"]
     lat = read_json(results / "latency.json")
-    assert lat["command"] == stage_latency.latency_command(CONFIGS, 40, [1, 2])
+    timed = [n for n in CONFIGS if any(r["config"] == n for r in lat["rows"])]  # configs added since are not in it
+    assert lat["command"] == stage_latency.latency_command(timed, 40, [1, 2])
     # The committed latency.json was timed before its session config entered the key (2fba24f), so a
     # resumed run re-times it; one timed since holds the key with it.
     assert lat["key"] in (stage_key(lat["command"], lat["inputs_sha256"] | stage_latency.LATENCY_SESSION_CONFIG),

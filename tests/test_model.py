@@ -16,6 +16,9 @@ from qvla_compiler.runtime.tokenizer import PAD_ID, UNK_ID, Tokenizer, default_t
 ort = pytest.importorskip("onnxruntime")
 
 BUNDLED = Path(vla_export.DEFAULT_CHECKPOINT)
+# every bundled policy (the tabletop one; MT10's once trained) with its file budget and its buffer
+BUNDLES = [pytest.param(Path(vla_export.DEFAULT_CHECKPOINT), 35 * 2**20, "calib.npz", id="tabletop"),
+           pytest.param(Path(vla_export.MT10_CHECKPOINT), 15 * 2**20, "calib-mt10.npz", id="mt10")]
 MAX_PARAMS = 8_000_000
 
 
@@ -51,10 +54,12 @@ def test_default_config_within_parameter_budget():
     assert min(cfg.vision_dim, cfg.llm_dim, cfg.dit_dim) >= 128
 
 
-@pytest.mark.skipif(not BUNDLED.exists(), reason="no bundled checkpoint")
-def test_bundled_checkpoint_budget():
-    assert BUNDLED.stat().st_size <= 35 * 2**20
-    model = load_checkpoint(BUNDLED)
+@pytest.mark.parametrize("checkpoint,budget,buffer", BUNDLES)
+def test_bundled_checkpoint_budget(checkpoint, budget, buffer):
+    if not checkpoint.exists():
+        pytest.skip(f"no bundled checkpoint {checkpoint.name}")
+    assert checkpoint.stat().st_size <= budget
+    model = load_checkpoint(checkpoint)
     assert model.num_parameters() <= MAX_PARAMS
     assert model.cfg.horizon == CHUNK and 1 <= EXECUTE <= CHUNK
     assert all(p.dtype == torch.float32 for p in model.state_dict().values() if p.is_floating_point())
@@ -261,21 +266,25 @@ def test_export_failing_its_check_leaves_the_previous_file(tmp_path):
     run_onnx(out, vla_export.example_inputs(model))  # the checked export replaced it
 
 
-@pytest.mark.skipif(not BUNDLED.exists(), reason="no bundled checkpoint")
-def test_bundled_checkpoint_export_matches_pytorch_and_fits_the_bundled_buffer(tmp_path):
+@pytest.mark.parametrize("checkpoint,budget,buffer", BUNDLES)
+def test_bundled_checkpoint_export_matches_pytorch_and_fits_the_bundled_buffer(tmp_path, checkpoint, budget, buffer):
     import onnx_ir as ir
 
     from qvla_compiler import load_calibration_buffer
     from qvla_compiler.models import bundle_calib
     from qvla_compiler.core.hashing import file_sha256
 
-    model = load_checkpoint(BUNDLED)
+    if not checkpoint.exists():
+        pytest.skip(f"no bundled checkpoint {checkpoint.name}")
+    model = load_checkpoint(checkpoint)
     path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=True)
     assert vla_export.check_onnx(model, path) <= 1e-4
     # qvla-demo compiles with the bundled buffer only if it was recorded from this checkpoint
-    assert bundle_calib.bundled_buffer_for(file_sha256(BUNDLED)) == bundle_calib.DEFAULT_CALIBRATION, \
-        "the bundled buffer is not from this checkpoint: python -m qvla_compiler.models.bundle_calib"
-    buffer = load_calibration_buffer(bundle_calib.DEFAULT_CALIBRATION, ir.load(str(path)))
+    bundled = checkpoint.with_name(buffer)
+    assert bundle_calib.bundled_buffer_for(file_sha256(checkpoint), bundled) == bundled, \
+        f"{buffer} is not from {checkpoint.name}: python -m qvla_compiler.models.bundle_calib" + \
+        (" --suite mt10" if "mt10" in buffer else "")
+    buffer = load_calibration_buffer(bundled, ir.load(str(path)))
     assert buffer.num_samples == 128
 
 
