@@ -264,6 +264,7 @@ def run_episode(env, seed: int, policy: OnnxPolicy, execute: int, reference: Onn
     instruction = info["instruction"]
     execute = max(1, min(int(execute), policy.horizon))
     result = EpisodeResult(success=False, steps=0, chunks=0)
+    frames = hasattr(env.unwrapped, "render_images")
     done = False
     while not done:
         feeds = policy.feeds(obs, instruction, chunk_noise(seed, result.chunks, policy.horizon, stream))
@@ -281,6 +282,8 @@ def run_episode(env, seed: int, policy: OnnxPolicy, execute: int, reference: Onn
             result.chunk_abs_errors.append(diff)
         result.chunks += 1
         for k in range(execute):
+            if frames:  # only the chunk's last step is observed (the next chunk's feeds): skip the others' renders
+                env.unwrapped.render_images = k == execute - 1
             obs, _, terminated, truncated, info = env.step(actions[k])
             result.steps += 1
             if reference is not None:
@@ -288,6 +291,8 @@ def run_episode(env, seed: int, policy: OnnxPolicy, execute: int, reference: Onn
             if terminated or truncated:
                 done = True
                 break
+    if frames:
+        env.unwrapped.render_images = True
     result.success = bool(info["is_success"])
     result.seconds = time.perf_counter() - began
     return result

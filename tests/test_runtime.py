@@ -220,3 +220,34 @@ def test_eval_command_line_renders_headless_without_mujoco_gl(tmp_path, models):
                           env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "goal" in proc.stdout and json.loads(out.read_text())["suites"]["goal"]["episodes"] == 1
+
+
+@pytest.mark.parametrize("suite", ["spatial", "mt10"])
+def test_episodes_skip_the_renders_no_policy_reads_and_stay_the_same(models, suite, monkeypatch):
+    """Only a chunk's last step is observed: the other steps' frames are not rendered, and the
+    episode (every feed, action, step and the outcome) is the one rendering every step gives."""
+    from qvla_compiler.runtime.envs import make_env
+    from qvla_compiler.runtime.policy import run_episode
+
+    if suite == "mt10":
+        pytest.importorskip("metaworld")
+    policy = OnnxPolicy(models[0], threads=1)
+
+    def episode(skip: bool):
+        env = make_env(suite, task=0, max_episode_steps=14)
+        base = type(env.unwrapped)
+        renders = []
+        real = base._render
+        monkeypatch.setattr(base, "_render", lambda self, *a: renders.append(a) or real(self, *a))
+        if not skip:
+            monkeypatch.setattr(base, "render_images", property(lambda self: True, lambda self, v: None), raising=False)
+        feeds = []
+        result = run_episode(env, 3, policy, 4, record=feeds.append)
+        monkeypatch.undo()
+        env.close()
+        return result, feeds, len(renders)
+
+    (a, feeds_a, renders_a), (b, feeds_b, renders_b) = episode(True), episode(False)
+    assert (a.success, a.steps, a.chunks) == (b.success, b.steps, b.chunks) and a.steps == 14
+    assert all(np.array_equal(x[k], y[k]) for x, y in zip(feeds_a, feeds_b, strict=True) for k in x)
+    assert renders_b == 2 * (1 + a.steps) and renders_a == 2 * (1 + a.steps // 4)  # reset + each full chunk's last step

@@ -73,6 +73,9 @@ names: corner, corner2, corner3, corner4, topview, behindGripper, gripperPOV), `
 (0), `variations` ("benchmark" or "sampled").
 
 ## Rendering
+With `render_images = False` a step skips both renders and returns the previous frames (the
+evaluation loop sets it for the steps whose observation no policy reads; rendering never touches
+the physics).
 Each task's model is rendered with `vis.quality.shadowsize = 0`, `vis.quality.offsamples = 0`
 and `mat_reflectance[:] = 0`: shadows, multisampling and reflections carry nothing a 64x64 policy
 needs, and on software EGL (Mesa llvmpipe, 2 cores) they are most of a frame's cost: pick-place's
@@ -208,6 +211,7 @@ class MetaWorldMT10Env(gym.Env):
         self._grip_closed = False
         self._last_hand = np.zeros(3)
         self._last_obs = None
+        self.render_images = True  # False: steps return the previous frames (## Rendering)
 
     # ----- gymnasium API -----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -221,6 +225,7 @@ class MetaWorldMT10Env(gym.Env):
         raw, _ = self._env.reset()
         self._grip_closed = False
         self._last_hand = raw[:3].copy()
+        self.render_images = True  # an episode starts from frames of its own scene
         return self._observe(raw), self._info(False, 0.0)
 
     def step(self, action):
@@ -306,7 +311,10 @@ class MetaWorldMT10Env(gym.Env):
         velocity = (hand - self._last_hand) / self._env.dt
         self._last_hand = hand.copy()
         state = np.concatenate([hand, velocity, [float(self._grip_closed), raw[GRIPPER_OPENING]]])
-        image, wrist = (self._render(c) for c in self.cameras)
+        if self.render_images or self._last_obs is None:
+            image, wrist = (self._render(c) for c in self.cameras)
+        else:
+            image, wrist = self._last_obs["image"], self._last_obs["wrist"]
         self._last_obs = {"image": image, "wrist": wrist, "state": state.astype(np.float32)}
         return self._last_obs
 

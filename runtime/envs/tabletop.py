@@ -17,7 +17,9 @@ holds at the same time (see ``subgoal_holds``).
 
 Observation = front image, wrist image (64x64 RGB uint8) and proprioception
 ``state = [gripper xyz (3), gripper velocity (3), grip closed (1), holding (1)]`` (STATE_DIM = 8).
-Object positions are not observed.
+Object positions are not observed. With ``render_images = False`` a step skips the two renders
+and returns the previous frames (the evaluation loop sets it for the steps whose observation no
+policy reads: rendering is most of a step's cost and never touches the physics).
 """
 
 from __future__ import annotations
@@ -165,6 +167,7 @@ class TabletopEnv(gym.Env):
         self.grip_closed = False
         self._velocity = np.zeros(3)
         self._last_obs = None
+        self.render_images = True  # False: steps return the previous frames (module docstring)
 
     # ----- suite hooks -------------------------------------------------------------------------
     def sample_scene(self, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -212,6 +215,7 @@ class TabletopEnv(gym.Env):
         self._velocity[:] = 0.0
         self._set_fingers()
         mujoco.mj_forward(m, d)
+        self.render_images = True  # an episode starts from frames of its own scene
         obs = self._observe()
         return obs, self._info()
 
@@ -323,7 +327,11 @@ class TabletopEnv(gym.Env):
             self.gripper_pos(), self._velocity,
             [float(self.grip_closed), float(self.holding is not None)],
         ]).astype(np.float32)
-        self._last_obs = {"image": self._render("front"), "wrist": self._render("wrist"), "state": state}
+        if self.render_images or self._last_obs is None:
+            images = {"image": self._render("front"), "wrist": self._render("wrist")}
+        else:
+            images = {k: self._last_obs[k] for k in ("image", "wrist")}
+        self._last_obs = {**images, "state": state}
         return self._last_obs
 
     def _info(self) -> dict:
