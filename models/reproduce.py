@@ -57,7 +57,7 @@ BENCHMARKS = {
     # From the restart on the policy also sees the gripper camera: the corner camera shows a reach or
     # pick-place goal as one pixel, with its depth unresolved, while the gripper view shows it large
     # as the hand closes in (stage 1 at 2000 steps: reach, push, pick-place 0/3 each, the other
-    # seven tasks 19/21)
+    # seven tasks 19/21; at 5000 steps 22/30, push and pick-place still 0/3)
     "mt10": {"suites": ("mt10",), "data": "data/mt10", "run": "runs/repro-mt10", "episodes": 500, "per_task": 100,
              "later_args": ("--wrist",)},
 }
