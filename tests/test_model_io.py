@@ -31,3 +31,25 @@ def test_inline_output_of_an_external_data_input_does_not_refer_to_the_input(tmp
     y = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
     ref = ort.InferenceSession(str(src), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
     assert np.array_equal(y, ref)
+
+
+def test_external_data_is_seen_in_initializers_and_constant_nodes(tmp_path):
+    """qvla-compile's default (--external-data as the input) reads this: weights in Constant nodes
+    count too, as an opset-17 exporter writes them."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    from qvla_compiler.core.model_io import has_external_data
+
+    const = helper.make_node("Constant", [], ["W"], value=numpy_helper.from_array(np.ones((64, 64), np.float32), "W"))
+    mm = helper.make_node("MatMul", ["x", "W"], ["y"])
+    graph = helper.make_graph([const, mm], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 64])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 64])])
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    onnx.save_model(proto, str(tmp_path / "inline.onnx"))
+    onnx.save_model(proto, str(tmp_path / "const.onnx"), save_as_external_data=True, size_threshold=0,
+                    location="const.onnx.data", convert_attribute=True)
+    (tmp_path / "init").mkdir()
+    ir.save(_linear(), tmp_path / "init" / "m.onnx", external_data="m.onnx.data", size_threshold_bytes=0)
+    assert not has_external_data(load_model(tmp_path / "inline.onnx"))
+    assert has_external_data(load_model(tmp_path / "const.onnx"))
+    assert has_external_data(load_model(tmp_path / "init" / "m.onnx"))

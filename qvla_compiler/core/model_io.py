@@ -83,8 +83,12 @@ def model_bytes(model: ir.Model) -> int:
 
 
 def has_external_data(model: ir.Model) -> bool:
-    """Some initializer of `model` is still read from an external data file (as loaded)."""
-    return any(isinstance(v.const_value, ir.ExternalTensor) for v in model.graph.initializers.values())
+    """Some weight of `model` (an initializer or a Constant node's value) is still read from an
+    external data file (as loaded)."""
+    if any(isinstance(v.const_value, ir.ExternalTensor) for v in model.graph.initializers.values()):
+        return True
+    return any(isinstance(a.value, ir.ExternalTensor) for node in ir.traversal.RecursiveGraphIterator(model.graph)
+               if node.op_type == "Constant" for a in node.attributes.values() if a.type == ir.AttributeType.TENSOR)
 
 
 def save_model(model: ir.Model, path: str | os.PathLike, external_data: bool | None = None) -> None:
