@@ -39,12 +39,11 @@ def rel(path) -> str:
 
 def default_checkpoint(benchmark: str = "tabletop") -> str:
     """The bundled policy of a benchmark (tabletop: else a local training run's)."""
-    if benchmark == "mt10":
-        from qvla_compiler.models.demo import MT10_CHECKPOINT
+    from qvla_compiler.models.export import DEFAULT_CHECKPOINT, MT10_CHECKPOINT
 
+    if benchmark == "mt10":
         return str(MT10_CHECKPOINT)
-    bundled = REPO / "models" / "checkpoints" / "vla.pt"
-    return str(bundled if bundled.exists() else REPO / "runs" / "vla" / "policy.pt")
+    return str(DEFAULT_CHECKPOINT if DEFAULT_CHECKPOINT.exists() else REPO / "runs" / "vla" / "policy.pt")
 
 
 class Bench:

@@ -4,7 +4,7 @@ For each shape (rows M, K, N) one linear y = x @ W + b is built in every candida
 interleaved in one process (round-robin, so machine load hits every variant alike); the median of
 `--reps` calls is reported as a ratio to fp32, with the max relative error vs the fp32 output.
 
-    python bench/kernels.py [--threads 1 2] [--reps 50] [--out bench/results/kernels.json]
+    python bench/kernels.py [--threads 1 2] [--reps 50] [--shapes M,K,N ...] [--out bench/results/kernels.json]
 """
 
 from __future__ import annotations
@@ -119,10 +119,13 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--reps", type=int, default=50)
+    p.add_argument("--shapes", nargs="+", default=None, metavar="M,K,N",
+                   help="linears to time (K a multiple of 32); default " + " ".join(",".join(map(str, s)) for s in SHAPES))
     p.add_argument("--out", default="bench/results/kernels.json")
     args = p.parse_args(argv)
     command = "python " + " ".join([sys.argv[0], *(argv if argv is not None else sys.argv[1:])])
-    rows = [r for t in args.threads for shape in SHAPES for r in measure(shape, t, args.reps)]
+    shapes = [tuple(int(v) for v in x.split(",")) for x in args.shapes] if args.shapes else SHAPES
+    rows = [r for t in args.threads for shape in shapes for r in measure(shape, t, args.reps)]
     # the U8S8 timings depend on whether the CPU has an int8 dot product (VNNI / AMX-INT8)
     cpu = "x86 without VNNI/AMX-INT8" if u8s8_saturates() else "VNNI, AMX-INT8 or not x86"
     result = {"command": command, "onnxruntime": ort.__version__, "machine": platform.processor() or platform.machine(),

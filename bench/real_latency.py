@@ -34,6 +34,7 @@ measures nothing (so the timing can run later on an otherwise idle machine).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import shlex
@@ -169,13 +170,11 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
         seconds = _timed_build(path, compile_variant, shlex.join(cmd))
         if path.exists():
             out[name] = {"path": path, "command": shlex.join(cmd), "build_seconds": seconds}
-    pre: list[Path] = []  # quant_pre_process once for every ORT baseline (its time goes to the first)
+    # quant_pre_process once for every ORT baseline (its time goes to the first one built)
+    pre_processed = functools.cache(lambda: _pre_process(fp32, work))
+    path = work / f"{fp32.stem}.ort-static-w8a8.onnx"
 
-    def pre_processed() -> Path:
-        pre[:] = pre or [_pre_process(fp32, work)]
-        return pre[0]
-
-    def static(path=work / f"{fp32.stem}.ort-static-w8a8.onnx"):
+    def static(path=path):
         from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
         log(f"ORT quantize_static on {fp32.name}")
@@ -185,7 +184,6 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
                         op_types_to_quantize=["MatMul"], activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
                         calibrate_method=CalibrationMethod.MinMax, use_external_data_format=file_bytes(src) > _BIG)
 
-    path = work / f"{fp32.stem}.ort-static-w8a8.onnx"
     built = _timed_build(path, static, "ort quantize_static")
     out["ort-static-w8a8"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; quantize_static QDQ per-channel "
                               "QInt8/QInt8 MinMax, MatMul", "build_seconds": built}

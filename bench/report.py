@@ -173,15 +173,30 @@ def _success_of(summary: dict, chosen) -> dict[str, float]:
     return {n: a for n, a in rows.items() if a is not None}
 
 
+def _target(name: str, measured, limit, ok, detail: str = "") -> dict:
+    """One target row; `met` is None while anything it measures is missing."""
+    return {"target": name, "measured": measured, "limit": limit,
+            "met": None if measured is None or any(m is None for m in np.atleast_1d(measured)) else bool(ok),
+            "detail": detail}
+
+
+def _success_drop(summary: dict, cfg: str, pp: float) -> dict:
+    """Target: `cfg`'s average success at most `pp` percentage points below FP32's (with the paired
+    McNemar p of its episodes against FP32's, when paired)."""
+    a, fp = _avg(_find(summary, cfg)), _avg(_find(summary, "fp32"))
+    d = None if a is None or fp is None else round(100 * (a - fp), 2)
+    p = ((_find(summary, cfg) or {}).get("paired") or {}).get("mcnemar_p")
+    return _target(f"{cfg} average success >= FP32 - {pp:g} pp", d, -pp, d is not None and d >= -pp,
+                   "measured = difference in percentage points" + ("" if p is None else f"; paired McNemar p = {p:.3g}"))
+
+
 def targets(summary: dict) -> list[dict]:
     """The issue's performance targets, each with the measured number (None = not measured yet)."""
     f = lambda n: _find(summary, n)  # noqa: E731
     rows = []
 
-    def add(name, measured, limit, ok, detail=""):
-        rows.append({"target": name, "measured": measured, "limit": limit,
-                     "met": None if measured is None or any(m is None for m in np.atleast_1d(measured)) else bool(ok),
-                     "detail": detail})
+    def add(*row, **kw):
+        rows.append(_target(*row, **kw))
 
     breakdown = (summary.get("latency_breakdown") or {}).get("rows", {})
     for cfg, limit in (("qv-w4a8", 0.5), ("qv-w8a8", 0.35)):
@@ -205,11 +220,7 @@ def targets(summary: dict) -> list[dict]:
         "the buffer's recording (qvla-calib rollouts) is separate: " +
         (f"{summary['calib']['seconds']:.0f} s" if summary.get("calib") else "not run"))
     fp = _avg(f("fp32"))
-    for cfg, pp in (("qv-w4a8", 1.0), ("qv-w4a4", 3.0)):
-        a = _avg(f(cfg))
-        d = None if a is None or fp is None else round(100 * (a - fp), 2)
-        add(f"{cfg} average success >= FP32 - {pp:g} pp", d, -pp, d is not None and d >= -pp,
-            "measured = difference in percentage points")
+    rows += [_success_drop(summary, "qv-w4a8", 1.0), _success_drop(summary, "qv-w4a4", 3.0)]
     w4a4 = _success_of(summary, lambda c: c.kind == "qvla" and _arg(c, "--bits") == "w4a4")
     best = max(w4a4, key=w4a4.get) if w4a4 else None
     d = None if best is None or fp is None else round(100 * (w4a4[best] - fp), 2)
@@ -239,32 +250,16 @@ def targets(summary: dict) -> list[dict]:
     return rows
 
 
-def _paired_p(c: dict | None) -> float | None:
-    return (c or {}).get("paired", {}).get("mcnemar_p")
-
-
 def mt10_targets(summary: dict) -> list[dict]:
     """Issue 19's targets on MT10: the float policy's level, and W4A8 / W8A8 against it."""
-    f = lambda n: _find(summary, n)  # noqa: E731
-    rows = []
-
-    def add(name, measured, limit, ok, detail=""):
-        rows.append({"target": name, "measured": measured, "limit": limit,
-                     "met": None if measured is None else bool(ok), "detail": detail})
-
-    fp = _avg(f("fp32"))
-    add("FP32 average success over the MT10 tasks >= 80%", fp, 0.8, fp is not None and fp >= 0.8)
-    tasks = [t["success_rate"] for v in ((f("fp32") or {}).get("suites") or {}).values()
+    fp = _avg(_find(summary, "fp32"))
+    tasks = [t["success_rate"] for v in ((_find(summary, "fp32") or {}).get("suites") or {}).values()
              for t in (v.get("tasks") or {}).values()]
     worst = min(tasks) if tasks else None
-    add("FP32: no MT10 task below 40%", worst, 0.4, worst is not None and worst >= 0.4, "measured = the worst task")
-    for cfg, pp in (("qv-w4a8", 1.0), ("qv-w8a8", 0.5)):
-        a = _avg(f(cfg))
-        d = None if a is None or fp is None else round(100 * (a - fp), 2)
-        p = _paired_p(f(cfg))
-        add(f"{cfg} average success >= FP32 - {pp:g} pp", d, -pp, d is not None and d >= -pp,
-            "measured = difference in percentage points" + ("" if p is None else f"; paired McNemar p = {p:.3g}"))
-    return rows
+    return [_target("FP32 average success over the MT10 tasks >= 80%", fp, 0.8, fp is not None and fp >= 0.8),
+            _target("FP32: no MT10 task below 40%", worst, 0.4, worst is not None and worst >= 0.4,
+                    "measured = the worst task"),
+            _success_drop(summary, "qv-w4a8", 1.0), _success_drop(summary, "qv-w8a8", 0.5)]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -43,12 +43,11 @@ from bench.resume import BENCH, REPO, log  # noqa: E402
 from bench import (stage_calib, stage_compile, stage_eval, stage_export, stage_latency,  # noqa: E402
                    stage_report, stage_scale)
 
-# --benchmark: the policy, suites, episode count and folders a run defaults to
+# --benchmark: the folders a run defaults to and the stages it leaves out (its suites and episode
+# count are qvla-reproduce's, models/reproduce.py BENCHMARKS); scale is the compiler's, not a benchmark's
 BENCHMARKS = {
-    "tabletop": {"suites": None, "episodes": 100, "out": BENCH / "results", "build": REPO / "build" / "bench",
-                 "stages": None},
-    "mt10": {"suites": ("mt10",), "episodes": 500, "out": BENCH / "results" / "mt10",
-             "build": REPO / "build" / "bench-mt10", "stages": ("export", "calib", "compile", "latency", "eval", "report")},
+    "tabletop": {"out": BENCH / "results", "build": REPO / "build" / "bench", "skip": ()},
+    "mt10": {"out": BENCH / "results" / "mt10", "build": REPO / "build" / "bench-mt10", "skip": ("scale",)},
 }
 
 STAGES = {"export": stage_export.run, "calib": stage_calib.run, "compile": stage_compile.run,
@@ -93,14 +92,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = build_parser()
     args = p.parse_args(argv)
     args.command = " ".join(["python", "bench/run.py", *argv])
-    bench = BENCHMARKS[args.benchmark]
-    suites = bench["suites"] or SUITES
+    from qvla_compiler.models.reproduce import BENCHMARKS as RECIPES
+
+    bench, recipe = BENCHMARKS[args.benchmark], RECIPES[args.benchmark]
+    suites = SUITES if args.benchmark == "tabletop" else recipe["suites"]  # the tabletop's in SUITES' order
     args.checkpoint = args.checkpoint or default_checkpoint(args.benchmark)
-    args.episodes = args.episodes or bench["episodes"]
+    args.episodes = args.episodes or recipe["episodes"]
     args.out, args.build = args.out or str(bench["out"]), args.build or str(bench["build"])
     args.suites = list(suites) if args.suites == "all" else args.suites.split(",")
     args.configs = list(CONFIGS) if args.configs == "all" else args.configs.split(",")
-    args.stages = args.stages.split(",") if args.stages else list(bench["stages"] or STAGES)
+    args.stages = args.stages.split(",") if args.stages else [n for n in STAGES if n not in bench["skip"]]
     for values, allowed, what in ((args.suites, suites, "suite"), (args.configs, CONFIGS, "config"),
                                   (args.stages, STAGES, "stage")):
         bad = [v for v in values if v not in allowed]

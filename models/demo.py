@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         hint = " (train one: qvla-reproduce --suite mt10, then --checkpoint RUN/vla.pt)" if mt10 else ""
         print(f"qvla-demo: no checkpoint at {checkpoint}{hint}", file=sys.stderr)
         return 2
-    suite_args = ["--suite", "mt10"] if mt10 else []
+    suite_args = bundle_calib.BUNDLED[args.suite][2]  # qvla-calib's and qvla-eval's suite arguments
     build = Path(args.build or ("build/mt10" if mt10 else "build"))
     build.mkdir(parents=True, exist_ok=True)
     float_model, buffer = build / "vla.onnx", build / "calib.npz"
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         buffer.unlink(missing_ok=True)
         write_text_atomic(source, digest + "\n")
-    bundled = bundle_calib.bundled_buffer_for(digest, checkpoint.with_name("calib-mt10.npz") if mt10 else None)
+    bundled = bundle_calib.bundled_buffer_for(digest, checkpoint.with_name(bundle_calib.MT10_CALIBRATION.name) if mt10 else None)
     if bundled is not None:
         _step(f"calibration buffer: the bundled {bundled}, recorded from this checkpoint")
         buffer = bundled

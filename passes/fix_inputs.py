@@ -209,9 +209,13 @@ def check_on_buffer(original: ir.Model, fixed: ir.Model, buffer: CalibrationBuff
     full = {**feeds, **{k: np.broadcast_to(v, (n, *v.shape[1:])) if v.ndim else v for k, v in values.items()}}
     level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
     want = make_session(original, level=level).run(None, {k: np.ascontiguousarray(v) for k, v in full.items()})
+    from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
+
+    session = make_session(fixed, level=level)
     try:
-        got = make_session(fixed, level=level).run(None, feeds)
-    except Exception as exc:  # e.g. the constant's batch of one concatenated with a batch of n
+        got = session.run(None, feeds)
+    except (ort_errors.Fail, ort_errors.InvalidArgument, ort_errors.RuntimeException) as exc:
+        # e.g. the constant's batch of one concatenated with a batch of n
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise QvlaInputError(f"--fix-input: the folded model does not run at a batch of {n} ({first[:200]}): the "
                              "graph combines the fixed input with the batch in a way a constant cannot stand for; "

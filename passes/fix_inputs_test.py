@@ -152,16 +152,21 @@ def test_qvla_compile_fix_input_quantizes_the_gathered_linear(tmp_path, capsys):
     assert "holds other values of embodiment" in err and err.count("\n") == 1 and not out.exists()
 
 
-def _reshaped_by_a_rank2_fixed_input(read: str) -> ir.Model:
-    """y = Reshape(x, [n, -1]) with n read off a fixed input of shape (B, 2): Shape(mask)[0:1], or
-    Size(mask) / 2, as exporters write `mask.shape[0]` and `mask.numel() // 2`."""
-    graph = ir.Graph([], [], nodes=[], opset_imports={"": 18}, name="g")
+def _reshaped_by_a_rank2_fixed_input(read: str, opset: int) -> ir.Model:
+    """y = Reshape(x, [n, -1]) with n read off a fixed input of shape (B, 2): Shape(mask)[0:1]
+    (Shape's start/end from opset 15, Shape + Gather before), or Size(mask) / 2, as exporters write
+    `mask.shape[0]` and `mask.numel() // 2`."""
+    graph = ir.Graph([], [], nodes=[], opset_imports={"": opset}, name="g")
     x = ir.Value(name="x", shape=ir.Shape(["B", K]), type=ir.TensorType(ir.DataType.FLOAT))
     mask = ir.Value(name="mask", shape=ir.Shape(["B", 2]), type=ir.TensorType(ir.DataType.INT64))
     graph.inputs.extend([x, mask])
     minus_one = ir.node("Constant", [], {"value": ir.tensor(np.array([-1], np.int64))}, name="minus_one")
-    if read == "Shape":
+    if read == "Shape" and opset >= 15:
         nodes = [ir.node("Shape", [mask], {"start": 0, "end": -1}, name="batch")]
+    elif read == "Shape":
+        shape = ir.node("Shape", [mask], name="shape_of")
+        first = ir.node("Constant", [], {"value": ir.tensor(np.array([0], np.int64))}, name="first")
+        nodes = [shape, first, ir.node("Gather", [shape.outputs[0], first.outputs[0]], {"axis": 0}, name="batch")]
     else:
         two = ir.node("Constant", [], {"value": ir.tensor(np.array(2, np.int64))}, name="two")
         size = ir.node("Size", [mask], name="size")
@@ -173,9 +178,10 @@ def _reshaped_by_a_rank2_fixed_input(read: str) -> ir.Model:
     return _model(graph, [minus_one, *nodes, shape, out], ["B", K])
 
 
+@pytest.mark.parametrize("opset", [13, 18, 21])
 @pytest.mark.parametrize("read", ["Shape", "Size"])
-def test_a_rank2_fixed_input_read_by_shape_or_size_keeps_the_batch(read):
-    model = _reshaped_by_a_rank2_fixed_input(read)
+def test_a_rank2_fixed_input_read_by_shape_or_size_keeps_the_batch(read, opset):
+    model = _reshaped_by_a_rank2_fixed_input(read, opset)
     values = parse_fixed_inputs(["mask=1,0"], model)
     assert values["mask"].shape == (1, 2)
     fold = FixInputs(values)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from qvla_compiler.models import bundle_calib
 from qvla_compiler.models import export as vla_export
 from qvla_compiler.models.vla import VLA, VLAConfig, load_checkpoint, save_checkpoint
 from qvla_compiler.runtime.contract import CHUNK, EXECUTE, policy_inputs
@@ -17,8 +18,9 @@ ort = pytest.importorskip("onnxruntime")
 
 BUNDLED = Path(vla_export.DEFAULT_CHECKPOINT)
 # every bundled policy (the tabletop one; MT10's once trained) with its file budget and its buffer
-BUNDLES = [pytest.param(Path(vla_export.DEFAULT_CHECKPOINT), 35 * 2**20, "calib.npz", id="tabletop"),
-           pytest.param(Path(vla_export.MT10_CHECKPOINT), 15 * 2**20, "calib-mt10.npz", id="mt10")]
+BUDGETS = {"tabletop": 35 * 2**20, "mt10": 15 * 2**20}
+BUNDLES = [pytest.param(checkpoint, BUDGETS[suite], buffer.name, id=suite)
+           for suite, (checkpoint, buffer, _) in bundle_calib.BUNDLED.items()]
 MAX_PARAMS = 8_000_000
 
 
@@ -271,7 +273,6 @@ def test_bundled_checkpoint_export_matches_pytorch_and_fits_the_bundled_buffer(t
     import onnx_ir as ir
 
     from qvla_compiler import load_calibration_buffer
-    from qvla_compiler.models import bundle_calib
     from qvla_compiler.core.hashing import file_sha256
 
     if not checkpoint.exists():
@@ -283,7 +284,7 @@ def test_bundled_checkpoint_export_matches_pytorch_and_fits_the_bundled_buffer(t
     bundled = checkpoint.with_name(buffer)
     assert bundle_calib.bundled_buffer_for(file_sha256(checkpoint), bundled) == bundled, \
         f"{buffer} is not from {checkpoint.name}: python -m qvla_compiler.models.bundle_calib" + \
-        (" --suite mt10" if "mt10" in buffer else "")
+        (" --suite mt10" if checkpoint == vla_export.MT10_CHECKPOINT else "")
     buffer = load_calibration_buffer(bundled, ir.load(str(path)))
     assert buffer.num_samples == 128
 
