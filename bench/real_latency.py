@@ -3,10 +3,13 @@
     python bench/real_latency.py [--workdir /tmp/qvla-real-graphs] [--graphs pi05-full-denoise,...]
                                  [--threads 1 2] [--rounds 20] [--out bench/results/real_latency]
 
-Inputs: the float graphs and 8-sample calibration buffers `python -m bench.real_graphs --full`
-leaves in --workdir (random weights: speed and memory do not depend on them). For each graph:
+Inputs: the float graphs and 8-sample calibration buffers `python -m bench.real_graphs` leaves in
+--workdir (random weights: speed and memory do not depend on them): the full-size denoise steps
+(`--full`) and the whole sampling loops (`--graph loop`: backbone and every Euler step, at full width
+and reduced depth, `bench/real_graphs/common.py::REDUCED`), where the LLM's linears run too. For
+each graph:
 - variants, built in WORKDIR/real_latency/: qvla W4A8 / W8A8 / W4A4 (`qvla-compile`, the default
-  layout and target), W4A8 with the other kept-float linears INT8 weight-only (`--kept-float-weights
+  layout and target), W4A8 with the float remainder fused into ORT's kernels (`--fuse`), W4A8 with the other kept-float linears INT8 weight-only (`--kept-float-weights
   int8`: conditioning, state/action/time projections) and W4A8 with the float remainder weight-only (`--kept-float-weights int4
   --attention-weights int8 --prefer memory`), ORT `quantize_static` W8A8 QDQ (MinMax on the same buffer, per-channel,
   every MatMul, after `quant_pre_process`) and ORT `MatMulNBitsQuantizer` int4 (symmetric,
@@ -52,10 +55,13 @@ if not __package__:
 from bench.memory import file_bytes  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-GRAPHS = ("pi05-full-denoise", "pi0-full-denoise", "smolvla-full-denoise", "groot-full-denoise")
+POLICIES = ("pi05", "pi0", "smolvla", "groot")
+GRAPHS = (*(f"{p}-full-denoise" for p in POLICIES), *(f"{p}-reduced-loop" for p in POLICIES))
 QVLA = {"qvla-w4a8": ["--bits", "w4a8"], "qvla-w8a8": ["--bits", "w8a8"], "qvla-w4a4": ["--bits", "w4a4"],
         # the conditioning / projection linears the layout leaves float, INT8 weight-only (MatMulNBits)
         "qvla-w4a8-kf8": ["--bits", "w4a8", "--kept-float-weights", "int8"],
+        # the float remainder fused into ORT's contrib kernels (norms, GELU, attention core)
+        "qvla-w4a8-fused": ["--bits", "w4a8", "--fuse"],
         # the float remainder weight-only too, INT4 kept 4-bit in memory: qvla's memory-first build
         "qvla-w4a8-memory": ["--bits", "w4a8", "--kept-float-weights", "int4", "--attention-weights", "int8",
                              "--prefer", "memory"]}
@@ -70,12 +76,18 @@ CATEGORIES = {
                 "Shape", "Tile", "Where", "ScatterND", "GatherND"},
 }
 # inputs a deployment fixes, per graph: folded by `--fix-input` in the qvla-w4a8-fixed variant
-FIXED_INPUTS = {"groot-full-denoise": ("embodiment_id",)}
+FIXED_INPUTS = {"groot-full-denoise": ("embodiment_id",), "groot-reduced-loop": ("embodiment_id",)}
 _BIG = 2**31 - 2**26  # protobuf's 2 GB limit, with room for the graph itself
 
 
 def log(msg: str) -> None:
     print(f"[real-latency {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def export_command(graph: str) -> str:
+    """The bench.real_graphs command that leaves ``graph`` (POLICY-SCALE-KIND) in the workdir."""
+    policy, scale, kind = graph.rsplit("-", 2)
+    return f"python -m bench.real_graphs --policy {policy} " + ("--full" if scale == "full" else f"--graph {kind}")
 
 
 def _pre_process(fp32: Path, work: Path) -> Path:
@@ -108,19 +120,18 @@ def _pre_note(work: Path, fp32: Path) -> str:
 def fixed_buffer(calib: Path, names: tuple[str, ...], work: Path) -> tuple[Path, list[str]]:
     """A copy of the buffer whose `names` hold their first sample's value in every sample, and the
     matching --fix-input arguments."""
-    with np.load(calib) as data:
-        arrays = {k: data[k] for k in data.files}
-    flags = []
-    for name in names:
-        first = arrays[name][:1]
-        arrays[name] = np.broadcast_to(first, arrays[name].shape).copy()
-        flags += ["--fix-input", f"{name}={','.join(str(v) for v in first.reshape(-1).tolist())}"]
     path = work / f"{calib.stem}.fixed.npz"
-    if not (path.exists() and path.stat().st_mtime >= calib.stat().st_mtime):  # a rewrite would rebuild the variant
-        from qvla_compiler.core.atomic import atomic_path
+    current = path.exists() and path.stat().st_mtime >= calib.stat().st_mtime  # a rewrite would rebuild the variant
+    with np.load(calib) as data:  # an npz reads an array only when asked for it
+        firsts = {name: data[name][:1] for name in names}
+        if not current:
+            from qvla_compiler.core.atomic import atomic_path
 
-        with atomic_path(path, suffix=".npz") as tmp:
-            np.savez(tmp, **arrays)
+            arrays = {k: np.broadcast_to(firsts[k], data[k].shape).copy() if k in firsts else data[k] for k in data.files}
+            with atomic_path(path, suffix=".npz") as tmp:
+                np.savez(tmp, **arrays)
+    flags = [f for name, first in firsts.items()
+             for f in ("--fix-input", f"{name}={','.join(str(v) for v in first.reshape(-1).tolist())}")]
     return path, flags
 
 
@@ -338,7 +349,7 @@ def main(argv=None) -> int:
         fp32, calib = args.workdir / f"{graph}.onnx", args.workdir / f"{graph}.calib.npz"
         fixed = FIXED_INPUTS.get(graph, ())
         if not fp32.exists() or not calib.exists():
-            result["skipped"][graph] = f"{fp32} not found: run python -m bench.real_graphs --full first"
+            result["skipped"][graph] = f"{fp32} not found: run {export_command(graph)} --workdir {args.workdir} first"
             log(result["skipped"][graph])
             continue
         if args.build_only:

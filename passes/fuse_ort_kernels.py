@@ -15,16 +15,60 @@ The integer kernels (MatMulIntegerToFloat, MatMulNBits, QuantizeLinear) are no p
 rules, so none is undone: the compile's census, read from ORT's optimized graph afterwards, says
 so for every linear. A quantized activation may still round differently where a fused kernel's
 float result differs in the last bits (the fused and unfused graphs agree to ~1e-6 in float).
-The output is for ONNX Runtime only: SimplifiedLayerNormalization and SkipSimplifiedLayer-
-Normalization sit in the default domain without an ONNX schema (as ORT's own transformer
-optimizer writes them), so `onnx.checker` rejects the file; ORT loads and runs it.
+The output is for ONNX Runtime (its contrib ops live in com.microsoft) and passes `onnx.checker`:
+the fusions write a lone RMSNorm as SimplifiedLayerNormalization in the *default* domain (where ORT
+registers it, with no ONNX schema), which the checker rejects. Each of those is rewritten back into
+standard ONNX (`StandardRmsNorm`): RMSNormalization from opset 23 on (the same contract: x: T,
+scale: V, y: V, normalized over the last axis in stash_type), below it the primitive form,
+
+    y = Cast(x_s * Reciprocal(Sqrt(ReduceMean(x_s * x_s, [-1]) + eps)), V) * scale,  x_s = Cast(x, stash)
+
+An RMSNorm after a residual Add stays fused (com.microsoft.SkipSimplifiedLayerNormalization).
 """
 
 from __future__ import annotations
 
 from collections import Counter
 
+import numpy as np
 import onnx_ir as ir
+from onnxscript.rewriter import pattern
+
+
+class StandardRmsNorm(pattern.RewriteRuleClassBase):
+    """Default-domain SimplifiedLayerNormalization (ORT's schema-less op) -> standard ONNX."""
+
+    def __init__(self, opset: int):
+        super().__init__(f"StandardRmsNorm{opset}")
+        self.opset = opset
+
+    def pattern(self, op, x, scale):
+        return op.SimplifiedLayerNormalization(x, scale, _allow_other_attributes=True, _outputs=["y"])
+
+    def check(self, context, x, scale, y, **_) -> pattern.MatchResult:
+        result = pattern.MatchResult()
+        node = y.producer()
+        if node.attributes.get_int("axis", -1) != -1:
+            return result.fail("normalizes over more than the last axis (the fusions write axis=-1 only)")
+        if len(node.outputs) > 1 and any(v.uses() for v in node.outputs[1:]):
+            return result.fail("its inverse-RMS output is used")
+        if x.dtype is None or scale.dtype is None:
+            return result.fail("input or scale has no known dtype")
+        return result
+
+    def rewrite(self, op, x, scale, y, **_):
+        node = y.producer()
+        eps = node.attributes.get_float("epsilon", 1e-5)
+        stash = node.attributes.get_int("stash_type", 1)
+        if self.opset >= 23:
+            return op.RMSNormalization(x, scale, axis=-1, epsilon=eps, stash_type=stash)
+        xs = x if x.dtype == stash else op.Cast(x, to=stash)
+        mean_square = op.ReduceMean(op.Mul(xs, xs), op.Constant(value_ints=[-1]), keepdims=1)
+        eps_value = op.Constant(value=ir.tensor(np.array(eps, dtype=ir.DataType(stash).numpy())))
+        normalized = op.Mul(xs, op.Reciprocal(op.Sqrt(op.Add(mean_square, eps_value))))
+        if scale.dtype != stash:
+            normalized = op.Cast(normalized, to=scale.dtype)
+        return op.Mul(normalized, scale)
 
 
 class FuseOrtKernels(ir.passes.InPlacePass):
@@ -42,6 +86,10 @@ class FuseOrtKernels(ir.passes.InPlacePass):
         if fused is not model:  # the pass is in place: keep the caller's model object
             raise RuntimeError("optimize_for_ort returned a new model")
         self.fusions = {k: v for k, v in counts.items() if v}
+        opset = model.opset_imports.get("", 1)
+        standardized = pattern.RewriteRuleSet([StandardRmsNorm.rule(opset)]).apply_to_model(model)
+        if standardized:
+            self.fusions["rms_normalization_standard"] = standardized
         if self.context is not None:
             self.context.calibration["fusions"] = self.fusions
         return ir.passes.PassResult(model, modified=Counter(n.op_type for n in model.graph) != before)

@@ -453,6 +453,23 @@ def test_real_latency_fixes_an_input_at_the_first_samples_value_and_keeps_each_g
     assert "run on avx512_vnni" in a and "run on avx2" in b and "| fp32 | 1 (20 ms)" in b
 
 
+def test_real_latency_covers_the_full_denoise_steps_and_the_loops_and_names_each_export(tmp_path, capsys):
+    """Each default graph is a file bench.real_graphs writes (POLICY-SCALE-KIND); a missing one is
+    skipped with the command that exports it."""
+    from bench.real_graphs.policies import POLICIES
+    from bench.real_latency import FIXED_INPUTS, GRAPHS, export_command, main
+
+    assert {g.rsplit("-", 2)[0] for g in GRAPHS} == set(POLICIES)
+    assert {g.split("-", 1)[1] for g in GRAPHS} == {"full-denoise", "reduced-loop"}
+    assert export_command("pi05-full-denoise") == "python -m bench.real_graphs --policy pi05 --full"
+    assert export_command("groot-reduced-loop") == "python -m bench.real_graphs --policy groot --graph loop"
+    assert set(FIXED_INPUTS) == {"groot-full-denoise", "groot-reduced-loop"}
+    out = tmp_path / "res" / "real_latency"
+    assert main(["--workdir", str(tmp_path), "--graphs", "smolvla-reduced-loop", "--out", str(out)]) == 0
+    assert (f"run python -m bench.real_graphs --policy smolvla --graph loop --workdir {tmp_path} first"
+            in out.with_suffix(".md").read_text())
+
+
 def test_real_latency_keeps_each_builds_seconds_beside_its_file(tmp_path):
     from bench.real_latency import _timed_build
 

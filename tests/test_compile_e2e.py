@@ -306,7 +306,7 @@ def test_weight_only_options_leave_kept_float_weights_float(gr00t_dynamo_onnx):
 def test_fuse_keeps_every_integer_kernel_and_the_float_numbers(gr00t_dynamo_onnx, tmp_path):
     """--fuse: the float remainder fused into ORT's contrib kernels; the census and the integer
     weights are those of the unfused build; weight-only (no activation rounding to flip) agrees
-    to 1e-5, W4A8 to its rounding; the saved file loads in ORT."""
+    to 1e-5, W4A8 to its rounding; the saved file passes onnx.checker and loads in ORT."""
     from qvla_compiler.core.model_io import save_model
 
     buf = _buffer(gr00t_dynamo_onnx, 8)
@@ -321,7 +321,10 @@ def test_fuse_keeps_every_integer_kernel_and_the_float_numbers(gr00t_dynamo_onnx
         assert integer(fused.model) == integer(plain.model)
         assert _rel(run_ort(fused.model, feeds, optimize=True)[0], run_ort(plain.model, feeds, optimize=True)[0]) < tol
     save_model(fused.model, tmp_path / "fused.onnx")
+    import onnx
     import onnxruntime as ort
+
+    onnx.checker.check_model(str(tmp_path / "fused.onnx"))  # no schema-less op left (passes/fuse_ort_kernels.py)
 
     ort.InferenceSession(str(tmp_path / "fused.onnx"), providers=["CPUExecutionProvider"]).run(None, feeds)
     with pytest.raises(Exception, match="needs --target ort-cpu"):

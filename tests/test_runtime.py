@@ -223,6 +223,31 @@ def test_eval_command_line_renders_headless_without_mujoco_gl(tmp_path, models):
 
 
 @pytest.mark.parametrize("suite", ["spatial", "mt10"])
+def test_a_reused_frame_is_a_copy_no_later_observation_shares(suite):
+    """With renders skipped a step returns the previous frames, as new arrays: writing into one
+    observation changes no other (and gymnasium's checker, on in gym.make, stays quiet)."""
+    import warnings
+
+    from qvla_compiler.runtime.envs import make_env
+
+    if suite == "mt10":
+        pytest.importorskip("metaworld")
+    env = make_env(suite, task=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the passive checker warns on observations sharing an object
+        first, _ = env.reset(seed=0)
+        env.unwrapped.render_images = False
+        second = env.step(np.zeros(4, np.float32))[0]
+        third = env.step(np.zeros(4, np.float32))[0]
+    assert np.array_equal(first["image"], second["image"]) and np.array_equal(second["wrist"], third["wrist"])
+    kept = third["image"].copy()
+    second["image"][:] = 0
+    first["wrist"][:] = 0
+    assert np.array_equal(third["image"], kept) and third["wrist"].any()
+    env.close()
+
+
+@pytest.mark.parametrize("suite", ["spatial", "mt10"])
 def test_episodes_skip_the_renders_no_policy_reads_and_stay_the_same(models, suite, monkeypatch):
     """Only a chunk's last step is observed: the other steps' frames are not rendered, and the
     episode (every feed, action, step and the outcome) is the one rendering every step gives."""

@@ -115,6 +115,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the opti
         "pip install --no-deps metaworld==3.1.1 (see pyproject.toml)"
     ) from exc
 
+from .frames import ReusableFrames
 from .tabletop import ACTION_DIM, IMAGE_SIZE, contract_spaces
 
 
@@ -179,7 +180,7 @@ def apply_render_speedups(model: mujoco.MjModel) -> None:
     model.mat_reflectance[:] = 0.0
 
 
-class MetaWorldMT10Env(gym.Env):
+class MetaWorldMT10Env(ReusableFrames, gym.Env):
     """The ten MT10 tasks behind the tabletop suites' observation contract (module docstring)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 80}
@@ -210,8 +211,7 @@ class MetaWorldMT10Env(gym.Env):
         self.metaworld_obs = None  # Meta-World's 39-d observation (object/goal poses): expert only
         self._grip_closed = False
         self._last_hand = np.zeros(3)
-        self._last_obs = None
-        self.render_images = True  # False: steps return the previous frames (## Rendering)
+        self._forget_frames()  # render_images off: steps return the previous frames (## Rendering)
 
     # ----- gymnasium API -----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -225,7 +225,7 @@ class MetaWorldMT10Env(gym.Env):
         raw, _ = self._env.reset()
         self._grip_closed = False
         self._last_hand = raw[:3].copy()
-        self.render_images = True  # an episode starts from frames of its own scene
+        self._forget_frames()  # an episode starts from frames of its own scene
         return self._observe(raw), self._info(False, 0.0)
 
     def step(self, action):
@@ -239,9 +239,7 @@ class MetaWorldMT10Env(gym.Env):
         return obs, float(reward), success, bool(truncated), self._info(success, mw_info["success"])
 
     def render(self):
-        if self.render_mode == "rgb_array" and self._last_obs is not None:
-            return self._last_obs["image"].copy()
-        return None
+        return self._last_image() if self.render_mode == "rgb_array" else None
 
     def close(self):
         for renderer in self._renderers.values():
@@ -311,12 +309,8 @@ class MetaWorldMT10Env(gym.Env):
         velocity = (hand - self._last_hand) / self._env.dt
         self._last_hand = hand.copy()
         state = np.concatenate([hand, velocity, [float(self._grip_closed), raw[GRIPPER_OPENING]]])
-        if self.render_images or self._last_obs is None:
-            image, wrist = (self._render(c) for c in self.cameras)
-        else:
-            image, wrist = self._last_obs["image"], self._last_obs["wrist"]
-        self._last_obs = {"image": image, "wrist": wrist, "state": state.astype(np.float32)}
-        return self._last_obs
+        frames = self._frames(lambda: dict(zip(("image", "wrist"), (self._render(c) for c in self.cameras))))
+        return {**frames, "state": state.astype(np.float32)}
 
     def _info(self, success: bool, metaworld_success) -> dict:
         return {"instruction": self.instruction, "task_id": self.task_id,

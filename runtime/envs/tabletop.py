@@ -38,6 +38,8 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from .frames import ReusableFrames
+
 ASSET = Path(__file__).parent / "assets" / "tabletop.xml"
 
 IMAGE_SIZE = 64
@@ -123,7 +125,7 @@ def contract_spaces() -> tuple[spaces.Box, spaces.Dict]:
     return spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32), observation
 
 
-class TabletopEnv(gym.Env):
+class TabletopEnv(ReusableFrames, gym.Env):
     """Base class of the tabletop suites; subclasses set the class attributes below."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -166,8 +168,7 @@ class TabletopEnv(gym.Env):
         self.holding: str | None = None
         self.grip_closed = False
         self._velocity = np.zeros(3)
-        self._last_obs = None
-        self.render_images = True  # False: steps return the previous frames (module docstring)
+        self._forget_frames()  # render_images off: steps return the previous frames (module docstring)
 
     # ----- suite hooks -------------------------------------------------------------------------
     def sample_scene(self, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -215,7 +216,7 @@ class TabletopEnv(gym.Env):
         self._velocity[:] = 0.0
         self._set_fingers()
         mujoco.mj_forward(m, d)
-        self.render_images = True  # an episode starts from frames of its own scene
+        self._forget_frames()  # an episode starts from frames of its own scene
         obs = self._observe()
         return obs, self._info()
 
@@ -247,7 +248,8 @@ class TabletopEnv(gym.Env):
 
     def render(self):
         if self.render_mode == "rgb_array":
-            return self._last_obs["image"].copy() if self._last_obs is not None else self._render("front")
+            image = self._last_image()
+            return image if image is not None else self._render("front")
         return None
 
     def close(self):
@@ -327,12 +329,7 @@ class TabletopEnv(gym.Env):
             self.gripper_pos(), self._velocity,
             [float(self.grip_closed), float(self.holding is not None)],
         ]).astype(np.float32)
-        if self.render_images or self._last_obs is None:
-            images = {"image": self._render("front"), "wrist": self._render("wrist")}
-        else:
-            images = {k: self._last_obs[k] for k in ("image", "wrist")}
-        self._last_obs = {**images, "state": state}
-        return self._last_obs
+        return {**self._frames(lambda: {"image": self._render("front"), "wrist": self._render("wrist")}), "state": state}
 
     def _info(self) -> dict:
         return {"instruction": self.instruction, "task_id": self.task_id, "is_success": bool(self.is_success())}
