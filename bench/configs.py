@@ -62,10 +62,9 @@ CONFIGS = {c.name: c for c in [
            ("--layout", "all", *RTN), weight_bits=4, group="atm-ohb"),
     Config("qv-w4a4-no-atm-ohb", "W4A4, no ATM, no OHB", "qvla", ("--bits", "w4a4", "--no-atm", "--no-ohb"),
            weight_bits=4, group="atm-ohb"),
-    # --fuse's closed loop: the default W4A8 with the float remainder on ORT's fused kernels (issue 16
-    # item 2; off by default until this row has run)
-    Config("qv-w4a8-fused", "QuantVLA W4A8 default + --fuse (the float remainder on ORT's fused kernels)", "qvla",
-           ("--fuse",), weight_bits=4, group="fusion"),
+    # the default W4A8 without --fuse (the float remainder as exported): what the fusions change
+    Config("qv-w4a8-no-fuse", "QuantVLA W4A8 default with --no-fuse (the float remainder as exported)", "qvla",
+           ("--no-fuse",), weight_bits=4, group="fusion"),
     Config("fp32-s8", "FP32, 8 steps", "fp32", steps=8, group="steps"),
     Config("qv-w4a8-s8", "QuantVLA W4A8 default, 8 steps", "qvla", (), steps=8, weight_bits=4, group="steps"),
     Config("fp32-s16", "FP32, 16 steps", "fp32", steps=16, group="steps"),

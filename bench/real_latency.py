@@ -9,7 +9,7 @@ Inputs: the float graphs and 8-sample calibration buffers `python -m bench.real_
 and reduced depth, `bench/real_graphs/common.py::REDUCED`), where the LLM's linears run too. For
 each graph:
 - variants, built in WORKDIR/real_latency/: qvla W4A8 / W8A8 / W4A4 (`qvla-compile`, the default
-  layout and target), W4A8 with the float remainder fused into ORT's kernels (`--fuse`), W4A8 with the other kept-float linears INT8 weight-only (`--kept-float-weights
+  layout and target, the float remainder fused into ORT's kernels), W4A8 without that (`--no-fuse`), W4A8 with the other kept-float linears INT8 weight-only (`--kept-float-weights
   int8`: conditioning, state/action/time projections) and W4A8 with the float remainder weight-only (`--kept-float-weights int4
   --attention-weights int8 --prefer memory`), ORT `quantize_static` W8A8 QDQ (MinMax on the same buffer, per-channel,
   every MatMul, after `quant_pre_process`) and ORT `MatMulNBitsQuantizer` int4 (symmetric,
@@ -60,8 +60,8 @@ GRAPHS = (*(f"{p}-full-denoise" for p in POLICIES), *(f"{p}-reduced-loop" for p 
 QVLA = {"qvla-w4a8": ["--bits", "w4a8"], "qvla-w8a8": ["--bits", "w8a8"], "qvla-w4a4": ["--bits", "w4a4"],
         # the conditioning / projection linears the layout leaves float, INT8 weight-only (MatMulNBits)
         "qvla-w4a8-kf8": ["--bits", "w4a8", "--kept-float-weights", "int8"],
-        # the float remainder fused into ORT's contrib kernels (norms, GELU, attention core)
-        "qvla-w4a8-fused": ["--bits", "w4a8", "--fuse"],
+        # without the fusions of the float remainder into ORT's contrib kernels (the default fuses)
+        "qvla-w4a8-no-fuse": ["--bits", "w4a8", "--no-fuse"],
         # the float remainder weight-only too, INT4 kept 4-bit in memory: qvla's memory-first build
         "qvla-w4a8-memory": ["--bits", "w4a8", "--kept-float-weights", "int4", "--attention-weights", "int8",
                              "--prefer", "memory"]}
@@ -158,9 +158,11 @@ def qvla_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...]) -
     return out
 
 
-def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] = ()) -> dict[str, dict]:
-    """{name: {path, command or settings, build_seconds}}; existing files are reused (with the
-    seconds their build took, from PATH.build.json)."""
+def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] = (),
+                   only: set[str] | None = None) -> dict[str, dict]:
+    """{name: {path, command or settings, build_seconds}} for every variant (those in `only`, if
+    given); existing files are reused (with the seconds their build took, from PATH.build.json)."""
+    wanted = lambda name: only is None or name in only  # noqa: E731
     import onnx
 
     from bench.baselines import BufferReader
@@ -168,6 +170,8 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
     work.mkdir(parents=True, exist_ok=True)
     out: dict[str, dict] = {"fp32": {"path": fp32}}
     for name, args in qvla_variants(fp32, calib, work, fixed).items():
+        if not wanted(name):
+            continue
         path = work / f"{fp32.stem}.{name}.onnx"
         cmd = ["qvla-compile", str(fp32), *args, "-o", str(path)]
 
@@ -195,10 +199,13 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
                         op_types_to_quantize=["MatMul"], activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
                         calibrate_method=CalibrationMethod.MinMax, use_external_data_format=file_bytes(src) > _BIG)
 
-    built = _timed_build(path, static, "ort quantize_static")
-    out["ort-static-w8a8"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; quantize_static QDQ per-channel "
-                              "QInt8/QInt8 MinMax, MatMul", "build_seconds": built}
+    if wanted("ort-static-w8a8"):
+        built = _timed_build(path, static, "ort quantize_static")
+        out["ort-static-w8a8"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; quantize_static QDQ "
+                                  "per-channel QInt8/QInt8 MinMax, MatMul", "build_seconds": built}
     for block in (32, 128):
+        if not wanted(f"ort-int4-b{block}"):
+            continue
         path = work / f"{fp32.stem}.ort-int4-b{block}.onnx"
 
         def int4(path=path, block=block):
@@ -259,11 +266,11 @@ def _mem_available() -> int:
 
 
 def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], rounds: int,
-                  fixed: tuple[str, ...] = ()) -> dict:
+                  fixed: tuple[str, ...] = (), only: set[str] | None = None) -> dict:
     from bench.baselines import ort_kernel_census
     from qvla_compiler.runtime.latency import interleaved_latency
 
-    variants = build_variants(fp32, calib, work, fixed)
+    variants = build_variants(fp32, calib, work, fixed, only)
     with np.load(calib) as data:
         feed = {k: data[k][:1] for k in data.files}
     rows = {}
@@ -287,8 +294,10 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
                     timing[t][name], timing[t]["fp32"] = pair[name], pair["fp32"]
     profiles = {n: profile_split(variants[n]["path"], feed, max(3, rounds // 4)) for n in ("fp32", "qvla-w4a8")
                 if n in variants}
+    every = [*QVLA, *(["qvla-w4a8-fixed"] if fixed else []), "ort-static-w8a8", "ort-int4-b32", "ort-int4-b128"]
     return {"float_linears": float_linears(fp32), "variants": rows, "latency": timing, "timed_together": together,
-            "profile_1t": profiles, "feed": "the first calibration sample"}
+            "profile_1t": profiles, "feed": "the first calibration sample",
+            "not_run": [n for n in every if n not in variants]}
 
 
 def render(result: dict) -> str:
@@ -318,6 +327,8 @@ def render(result: dict) -> str:
         lines += ["", "Kernel time per call at 1 thread, ms (ORT profiler): "
                   + "; ".join(f"**{n}** {p['ms_per_call']}: " + ", ".join(f"{k} {v}" for k, v in p["split_ms"].items())
                               for n, p in g["profile_1t"].items()), ""]
+        if g.get("not_run"):
+            lines += ["Not built in this run (`--variants`): " + ", ".join(g["not_run"]) + ".", ""]
         if not g["timed_together"]:
             lines += ["Timed each variant against FP32 alone (all of them would not fit in memory at once).", ""]
     for graph in result.get("skipped", []):
@@ -337,7 +348,9 @@ def main(argv=None) -> int:
     p.add_argument("--rounds", type=int, default=20)
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "real_latency")
     p.add_argument("--build-only", action="store_true", help="build the variants, measure nothing")
+    p.add_argument("--variants", help="comma-separated variants to build and time (default: all; FP32 always)")
     args = p.parse_args(argv)
+    only = set(args.variants.split(",")) if args.variants else None
     args.out.parent.mkdir(parents=True, exist_ok=True)
     run = {"command": shlex.join(["python", "bench/real_latency.py", *(argv if argv is not None else sys.argv[1:])]),
            "cpu": cpu_int8_features(), "onnxruntime": onnxruntime.__version__, "rounds": args.rounds,
@@ -353,9 +366,9 @@ def main(argv=None) -> int:
             log(result["skipped"][graph])
             continue
         if args.build_only:
-            build_variants(fp32, calib, args.workdir / "real_latency", fixed)
+            build_variants(fp32, calib, args.workdir / "real_latency", fixed, only)
             continue
-        g = measure_graph(fp32, calib, args.workdir / "real_latency", args.threads, args.rounds, fixed)
+        g = measure_graph(fp32, calib, args.workdir / "real_latency", args.threads, args.rounds, fixed, only)
         result["graphs"][graph] = {**json.loads(json.dumps(g, default=str)), "run": run}
         args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")  # after each graph: partial results kept
         args.out.with_suffix(".md").write_text(render(result))

@@ -240,10 +240,10 @@ def targets(summary: dict) -> list[dict]:
         add(f"W{bits}: {ours} per-step action error (mean) below every baseline ({', '.join(others)})",
             vals, None, None not in vals and all(mine < v for v in theirs.values()),
             "measured = [ours, " + ", ".join(others) + "]")
-    fused, plain = _err(f("qv-w4a8-fused")), _err(f("qv-w4a8"))
+    fused, plain = _err(f("qv-w4a8")), _err(f("qv-w4a8-no-fuse"))
     d = None if fused is None or plain is None else round(abs(fused - plain), 6)
-    add("--fuse leaves W4A8's per-step action error within 1e-4 of the unfused build (mean)", d, 1e-4,
-        d is not None and d <= 1e-4, "measured = |error(qv-w4a8-fused) - error(qv-w4a8)|")
+    add("the fusions leave W4A8's per-step action error within 1e-4 of the unfused build (mean)", d, 1e-4,
+        d is not None and d <= 1e-4, "measured = |error(qv-w4a8) - error(qv-w4a8-no-fuse)|")
     sc = summary.get("scale")
     ratio = sc.get("peak_rss_ratio") if sc else None
     add("scale: compile peak RSS <= 3x the model's bytes", ratio, 3.0, ratio is not None and ratio <= 3.0)

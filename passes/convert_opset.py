@@ -21,7 +21,6 @@ how far the outputs moved.
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable
 
 import numpy as np
@@ -32,6 +31,7 @@ import onnxruntime as ort
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.probes import make_session
+from qvla_compiler.core.quiet import quiet_logger
 from qvla_compiler.ir.build import opset_version
 from qvla_compiler.ir.context import CompileContext
 
@@ -58,19 +58,16 @@ class ConvertOpset(ir.passes.InPlacePass):
         before = _run(model, feeds) if feeds is not None else None
         # the converters report a refused conversion through logging (with a traceback): the
         # outcome is checked below instead, and a user sees one line
-        quiet = logging.getLogger("onnxscript")
-        level = quiet.level
-        quiet.setLevel(logging.CRITICAL)
         carried = _hide_schemaless_ops(model)
         try:
-            ConvertVersionPass(self.version, fallback=True)(model)
-            if opset_version(model) != self.version:  # the C++ converter refused: carry unknown ops over
-                _version_converter.convert_version(model, self.version)
+            with quiet_logger("onnxscript"):
+                ConvertVersionPass(self.version, fallback=True)(model)
+                if opset_version(model) != self.version:  # the C++ converter refused: carry unknown ops over
+                    _version_converter.convert_version(model, self.version)
         except Exception as exc:
             raise QvlaInputError(f"could not convert the model from opset {old} to {self.version} (needed for INT4 "
                                  f"tensors / blocked scales): {_first_line(exc)}") from exc
         finally:
-            quiet.setLevel(level)
             _restore_schemaless_ops(model, carried)
         if opset_version(model) != self.version:
             raise QvlaInputError(f"could not convert the model from opset {old} to {self.version}: the converter "

@@ -59,7 +59,10 @@ def test_a_lone_rms_norm_is_fused_then_written_as_standard_onnx_exactly(tmp_path
 
 @pytest.mark.parametrize("opset, ops", [(23, ["RMSNormalization"]),
                                         (18, sorted(["Mul", "Constant", "ReduceMean", "Constant", "Add", "Sqrt",
-                                                     "Reciprocal", "Mul", "Mul"]))])
+                                                     "Reciprocal", "Mul", "Mul"])),
+                                        # ReduceMean's axes an attribute, not an input
+                                        (17, sorted(["Mul", "ReduceMean", "Constant", "Add", "Sqrt", "Reciprocal",
+                                                     "Mul", "Mul"]))])
 def test_the_schema_less_norm_becomes_rms_normalization_from_opset_23_else_primitives(opset, ops):
     model = _lone_simplified_norm(opset)
     x = np.random.default_rng(2).standard_normal((2, 3, 16)).astype(np.float32)
@@ -91,3 +94,72 @@ def test_a_graph_without_patterns_is_not_modified():
     model, _ = linear_graph()
     before = op_types(model)
     assert not FuseOrtKernels()(model).modified and op_types(model) == before
+
+
+def _reshaped_gemm(trans_b: int = 1) -> ir.Model:
+    """x (2, 3, 8) -> Reshape (6, 8) -> Gemm(W, b, transB) -> Reshape (2, 3, 8): a torchscript linear."""
+    rng = np.random.default_rng(4)
+    w = rng.standard_normal((8, 8)).astype(np.float32)
+    inits = [onnx.numpy_helper.from_array(w, "w"), onnx.numpy_helper.from_array(rng.standard_normal(8).astype(np.float32), "b"),
+             onnx.numpy_helper.from_array(np.array([6, 8], np.int64), "flat"),
+             onnx.numpy_helper.from_array(np.array([2, 3, 8], np.int64), "back")]
+    nodes = [helper.make_node("Reshape", ["x", "flat"], ["x2"]),
+             helper.make_node("Gemm", ["x2", "w", "b"], ["y2"], alpha=1.0, beta=1.0, transB=trans_b),
+             helper.make_node("Reshape", ["y2", "back"], ["y"])]
+    graph = helper.make_graph(nodes, "gemm", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [2, 3, 8])],
+                              [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [2, 3, 8])], inits)
+    return ir.from_proto(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]))
+
+
+@pytest.mark.parametrize("trans_b", [1, 0])
+def test_a_reshaped_gemm_with_a_transposed_weight_stays_exact(trans_b, monkeypatch):
+    """optimize_for_ort turns Reshape-Gemm-Reshape into MatMul + Add without reading transB; the
+    pass transposes the weight first. Without that the square W would silently be used untransposed."""
+    import qvla_compiler.passes.fuse_ort_kernels as fuse
+
+    x = np.random.default_rng(5).standard_normal((2, 3, 8)).astype(np.float32)
+    expected = run_ort(_reshaped_gemm(trans_b), {"x": x})[0]
+    model = _reshaped_gemm(trans_b)
+    FuseOrtKernels()(model)
+    assert "Gemm" not in op_types(model) and "MatMul" in op_types(model)
+    assert rel_err(run_ort(model, {"x": x})[0], expected) < 1e-5
+    if trans_b:  # the guard is what keeps it exact
+        monkeypatch.setattr(fuse, "untranspose_reshaped_gemms", lambda graph: 0)
+        unguarded = _reshaped_gemm(trans_b)
+        FuseOrtKernels()(unguarded)
+        assert rel_err(run_ort(unguarded, {"x": x})[0], expected) > 0.1
+
+
+def test_a_small_int4_weight_stays_4bit_behind_its_cast(monkeypatch):
+    """The optimizer inside optimize_for_ort folds Cast(INT4 initializer) into an INT8 initializer,
+    doubling the weight's bytes in the file; the pass puts the 4-bit storage and its Cast back."""
+    import qvla_compiler.passes.fuse_ort_kernels as fuse
+
+    w = np.random.default_rng(6).integers(-8, 8, (16, 8)).astype(np.int8)
+    x = np.random.default_rng(7).integers(0, 255, (3, 16)).astype(np.uint8)
+
+    def model() -> ir.Model:
+        graph = ir.Graph([], [], nodes=[], opset_imports={"": 21}, name="int4")
+        xv = ir.Value(name="x", shape=ir.Shape([3, 16]), type=ir.TensorType(ir.DataType.UINT8))
+        wv = ir.Value(name="w_q4", shape=ir.Shape([16, 8]), type=ir.TensorType(ir.DataType.INT4),
+                      const_value=ir.Tensor(w, dtype=ir.DataType.INT4, name="w_q4"))
+        graph.inputs.append(xv)
+        graph.register_initializer(wv)
+        cast = ir.node("Cast", [wv], attributes={"to": ir.DataType.INT8})
+        cast.outputs[0].name = "w"
+        matmul = ir.node("MatMulInteger", [xv, cast.outputs[0]])
+        matmul.outputs[0].name, matmul.outputs[0].dtype = "y", ir.DataType.INT32
+        graph.extend([cast, matmul])
+        graph.outputs.append(matmul.outputs[0])
+        return ir.Model(graph, ir_version=10)
+
+    expected = x.astype(np.int32) @ w.astype(np.int32)
+    fused = model()
+    FuseOrtKernels()(fused)
+    assert op_types(fused) == ["Cast", "MatMulInteger"]
+    assert [v.dtype for v in fused.graph.initializers.values()] == [ir.DataType.INT4]
+    assert np.array_equal(run_ort(fused, {"x": x})[0], expected)
+    monkeypatch.setattr(fuse, "restore_narrow_weights", lambda graph, casts: 0)
+    folded = model()
+    FuseOrtKernels()(folded)
+    assert [v.dtype for v in folded.graph.initializers.values()] == [ir.DataType.INT8]  # what the restore undoes

@@ -16,7 +16,7 @@
     BalanceOutputHeads            beta per layer into W_o                       OHB
     MeasureLayerError             SQNR per quantized linear (--layer-error)
     LowerToOrtCpuPass             QDQ linears -> ORT CPU integer kernels        --target ort-cpu
-    FuseOrtKernels                norms, GELU, attention -> ORT contrib kernels --fuse
+    FuseOrtKernels                norms, GELU, attention -> ORT contrib kernels ort-cpu (--no-fuse: off)
 
 Every pass shares one CompileContext (qvla_compiler.ir.context): what a pass finds (layers,
 statistics, what each linear got) goes there, and the report is assembled from it. The report's
@@ -101,7 +101,7 @@ def quantization_passes(ctx: CompileContext) -> list[ir.passes.PassBase]:
         BalanceOutputHeads(ctx),
         MeasureLayerError(ctx),
         *([LowerToOrtCpuPass(ctx)] if ctx.config.target == "ort-cpu" else []),
-        *([FuseOrtKernels(ctx)] if ctx.config.fuse else []),
+        *([FuseOrtKernels(ctx)] if ctx.config.fuses else []),
         ir.passes.common.RemoveUnusedNodesPass(),
         ir.passes.common.TopologicalSortPass(),
     ]

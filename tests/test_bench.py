@@ -221,10 +221,13 @@ def test_targets_report_met_missed_and_pending(report_module):
     summary["configs"] += [cfg("qv-w4a8-all-rtn", avg=0.79), cfg("duquant-w4a8-all", avg=0.80)]  # no ATM: not a candidate
     t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
     assert by_start("best qvla `all`")["met"] is True and "qv-w4a8-all-rtn" in by_start("best qvla `all`")["detail"]
-    assert by_start("--fuse leaves")["met"] is None  # no fused row yet
-    summary["configs"] += [cfg("qv-w4a8-fused", avg=0.795, err=0.01004)]
+    assert by_start("the fusions leave")["met"] is None  # no unfused row yet
+    summary["configs"] += [cfg("qv-w4a8-no-fuse", avg=0.795, err=0.01004)]
     t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
-    assert by_start("--fuse leaves")["met"] is True and by_start("--fuse leaves")["measured"] == pytest.approx(4e-5)
+    assert by_start("the fusions leave")["met"] is True and by_start("the fusions leave")["measured"] == pytest.approx(4e-5)
+    summary["configs"][-1] = cfg("qv-w4a8-no-fuse", avg=0.795, err=0.0102)
+    t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
+    assert by_start("the fusions leave")["met"] is False
 
 
 def test_results_of_an_older_model_are_left_out_as_stale(run_module, report_module, bench_run, tiny_checkpoint,

@@ -312,7 +312,7 @@ def test_fuse_keeps_every_integer_kernel_and_the_float_numbers(gr00t_dynamo_onnx
     buf = _buffer(gr00t_dynamo_onnx, 8)
     feeds = tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=4, seed=9)
     for bits, tol in (("w4a16", 1e-5), ("w4a8", 2e-2)):
-        plain = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits=bits))
+        plain = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits=bits, fuse=False))
         fused = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits=bits, fuse=True))
         assert fused.report["fusions"] and fused.report["census"] == plain.report["census"]
         assert fused.model.graph.num_nodes() < plain.model.graph.num_nodes()

@@ -95,8 +95,9 @@ class QuantConfig:
                          "(MatMulIntegerToFloat; INT4 weights widened to INT8 at load, 1 byte a weight in memory), "
                          "memory = MatMulNBits keeping them 4-bit in memory, on the same static activation grid",
                          choices=PREFER)
-    fuse: bool = option(False, "fuse the float remainder into ONNX Runtime's CPU contrib kernels after lowering "
-                        "(norms, GELU, attention core; onnxscript's ORT fusions; --target ort-cpu only)")
+    fuse: bool | None = option(None, "fuse the float remainder into ONNX Runtime's CPU contrib kernels after "
+                               "lowering (norms, GELU, attention core; onnxscript's ORT fusions; default: on for "
+                               "--target ort-cpu, which it needs)")
     target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
                          "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
     act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer")
@@ -190,7 +191,7 @@ class QuantConfig:
         for name, limit in (("atm_neutral", 0.25), ("ohb_neutral", 0.3)):
             if not 0.0 <= getattr(self, name) < limit:
                 raise QvlaInputError(f"{name} must be in [0, {limit}), got {getattr(self, name)}")
-        if self.fuse and self.target != "ort-cpu":
+        if self.fuse is True and self.target != "ort-cpu":
             raise QvlaInputError("--fuse emits ONNX Runtime contrib ops: it needs --target ort-cpu")
         if self.error_budget < 0:
             raise QvlaInputError(f"error_budget must be >= 0, got {self.error_budget}")
@@ -220,6 +221,12 @@ class QuantConfig:
         """Weight bits for a linear the layout leaves float (None: it stays float)."""
         choice = self.attention_weights if region == "action" and role in ATTENTION_ROLES else self.kept_float_weights
         return {"float": None, "int8": 8, "int4": 4}[choice]
+
+    @property
+    def fuses(self) -> bool:
+        """Whether FuseOrtKernels runs (``fuse`` resolved by the target: ORT's contrib kernels are
+        for ort-cpu only)."""
+        return self.target == "ort-cpu" if self.fuse is None else self.fuse
 
     @property
     def rotate_heads(self) -> bool:
