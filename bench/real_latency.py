@@ -75,6 +75,8 @@ CATEGORIES = {
     "shaping": {"Transpose", "Reshape", "Expand", "Concat", "Slice", "Gather", "Unsqueeze", "Squeeze", "Split",
                 "Shape", "Tile", "Where", "ScatterND", "GatherND"},
 }
+INT4_BLOCKS = (32, 128)  # ORT MatMulNBits baselines
+ORT_VARIANTS = ("ort-static-w8a8", *(f"ort-int4-b{b}" for b in INT4_BLOCKS))
 # inputs a deployment fixes, per graph: folded by `--fix-input` in the qvla-w4a8-fixed variant
 FIXED_INPUTS = {"groot-full-denoise": ("embodiment_id",), "groot-reduced-loop": ("embodiment_id",)}
 _BIG = 2**31 - 2**26  # protobuf's 2 GB limit, with room for the graph itself
@@ -203,7 +205,7 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
         built = _timed_build(path, static, "ort quantize_static")
         out["ort-static-w8a8"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; quantize_static QDQ "
                                   "per-channel QInt8/QInt8 MinMax, MatMul", "build_seconds": built}
-    for block in (32, 128):
+    for block in INT4_BLOCKS:
         if not wanted(f"ort-int4-b{block}"):
             continue
         path = work / f"{fp32.stem}.ort-int4-b{block}.onnx"
@@ -294,7 +296,7 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
                     timing[t][name], timing[t]["fp32"] = pair[name], pair["fp32"]
     profiles = {n: profile_split(variants[n]["path"], feed, max(3, rounds // 4)) for n in ("fp32", "qvla-w4a8")
                 if n in variants}
-    every = [*QVLA, *(["qvla-w4a8-fixed"] if fixed else []), "ort-static-w8a8", "ort-int4-b32", "ort-int4-b128"]
+    every = [*QVLA, *(["qvla-w4a8-fixed"] if fixed else []), *ORT_VARIANTS]
     return {"float_linears": float_linears(fp32), "variants": rows, "latency": timing, "timed_together": together,
             "profile_1t": profiles, "feed": "the first calibration sample",
             "not_run": [n for n in every if n not in variants]}

@@ -89,9 +89,10 @@ def untranspose_reshaped_gemms(graph: ir.Graph) -> int:
         if node.op_type != "Gemm" or node.domain not in ("", "ai.onnx") or len(node.inputs) < 2:
             continue
         fed = node.inputs[0].producer() is not None and node.inputs[0].producer().op_type == "Reshape"
-        feeds = any(use.node.op_type == "Reshape" for use in node.outputs[0].uses())
+        if not (fed and any(use.node.op_type == "Reshape" for use in node.outputs[0].uses())):
+            continue  # not the rule's pattern: left as it is
         for index, name in ((0, "transA"), (1, "transB")):
-            if not (fed and feeds) or node.attributes.get_int(name, 0) == 0:
+            if node.attributes.get_int(name, 0) == 0:
                 continue
             value = node.inputs[index]
             if value.const_value is not None and value.is_initializer() and len(value.uses()) == 1:

@@ -96,17 +96,24 @@ def test_a_graph_without_patterns_is_not_modified():
     assert not FuseOrtKernels()(model).modified and op_types(model) == before
 
 
-def _reshaped_gemm(trans_b: int = 1) -> ir.Model:
-    """x (2, 3, 8) -> Reshape (6, 8) -> Gemm(W, b, transB) -> Reshape (2, 3, 8): a torchscript linear."""
+W_FED = np.random.default_rng(8).standard_normal((8, 8)).astype(np.float32)
+
+
+def _reshaped_gemm(trans_b: int = 1, weight_fed: bool = False) -> ir.Model:
+    """x (2, 3, 8) -> Reshape (6, 8) -> Gemm(W, b, transB) -> Reshape (2, 3, 8): a torchscript linear
+    (`weight_fed`: W a graph input, so no constant to transpose in place)."""
     rng = np.random.default_rng(4)
     w = rng.standard_normal((8, 8)).astype(np.float32)
-    inits = [onnx.numpy_helper.from_array(w, "w"), onnx.numpy_helper.from_array(rng.standard_normal(8).astype(np.float32), "b"),
+    inits = [*([] if weight_fed else [onnx.numpy_helper.from_array(w, "w")]),
+             onnx.numpy_helper.from_array(rng.standard_normal(8).astype(np.float32), "b"),
              onnx.numpy_helper.from_array(np.array([6, 8], np.int64), "flat"),
              onnx.numpy_helper.from_array(np.array([2, 3, 8], np.int64), "back")]
     nodes = [helper.make_node("Reshape", ["x", "flat"], ["x2"]),
              helper.make_node("Gemm", ["x2", "w", "b"], ["y2"], alpha=1.0, beta=1.0, transB=trans_b),
              helper.make_node("Reshape", ["y2", "back"], ["y"])]
-    graph = helper.make_graph(nodes, "gemm", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [2, 3, 8])],
+    inputs = [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [2, 3, 8])]
+    inputs += [helper.make_tensor_value_info("w", onnx.TensorProto.FLOAT, [8, 8])] if weight_fed else []
+    graph = helper.make_graph(nodes, "gemm", inputs,
                               [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [2, 3, 8])], inits)
     return ir.from_proto(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]))
 
@@ -163,3 +170,13 @@ def test_a_small_int4_weight_stays_4bit_behind_its_cast(monkeypatch):
     folded = model()
     FuseOrtKernels()(folded)
     assert [v.dtype for v in folded.graph.initializers.values()] == [ir.DataType.INT8]  # what the restore undoes
+
+
+def test_a_reshaped_gemm_whose_weight_is_no_constant_gets_a_transpose_node():
+    x = np.random.default_rng(9).standard_normal((2, 3, 8)).astype(np.float32)
+    feeds = {"x": x, "w": W_FED}
+    expected = run_ort(_reshaped_gemm(1, weight_fed=True), feeds)[0]
+    model = _reshaped_gemm(1, weight_fed=True)
+    FuseOrtKernels()(model)
+    assert "Transpose" in op_types(model)  # transB taken out through a node, whatever the rule then does
+    assert rel_err(run_ort(model, feeds)[0], expected) < 1e-5
