@@ -50,7 +50,7 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.core.gptq import gptq_quantize
+from qvla_compiler.core.gptq import HessianFactor, factor_hessian, gptq_quantize
 from qvla_compiler.core.quant_math import QuantizedWeight, quantize_weight, representable_scale
 from qvla_compiler.ir.build import add_initializer, opset_version, remove_dead
 from qvla_compiler.ir.context import CompileContext
@@ -144,6 +144,7 @@ class QuantizeLinears(ir.passes.InPlacePass):
         super().__init__()
         self.context = context
         self._groups = None  # weight key -> its HessianGroup, built on first use
+        self._factors: dict[tuple[str, ...], HessianFactor] = {}  # a weight's input names -> their factored H
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         ctx, config = self.context, self.context.config
@@ -166,8 +167,7 @@ class QuantizeLinears(ir.passes.InPlacePass):
                             divisors=config.clip_divisors, qmax=None if weight_only else config.weight_qmax,
                             scale_dtype=np_dtype(types[layer.node.name]))
                 if config.weights == "gptq" and not weight_only:
-                    quantized[key] = gptq_quantize(w, self._hessian(model, key), damp=config.gptq_damp,
-                                                   act_order=config.act_order, **grid)
+                    quantized[key] = gptq_quantize(w, self._hessian(model, key), **grid)
                     self._release(key, quantized)
                 else:
                     quantized[key] = quantize_weight(w, **grid)
@@ -176,24 +176,41 @@ class QuantizeLinears(ir.passes.InPlacePass):
         ctx.calibration["dtype"] = dtype_report(model, types, ctx.opset_converted_from)
         return InsertQdqPass(plans)(model)
 
-    def _hessian(self, model: ir.Model, weight_key: str) -> np.ndarray:
-        """X^T X of every input the weight multiplies: each distinct tensor once (q/k/v may share
-        one), the unrolled steps that share the weight summed. A group not collected yet is
-        collected now, in one pass over the buffer (the model has no QDQ before InsertQdqPass)."""
-        ctx = self.context
-        readers = [l for l in ctx.selected if l.weight_key == weight_key]
-        names = dict.fromkeys(l.input.name for l in readers)
-        if any(n not in ctx.hessians for n in names):
-            group = self._group_of(weight_key)
-            accumulate_hessians(model, [n for n in group.inputs if n not in ctx.hessians], ctx)
-        return sum(ctx.hessians[n].h for n in names)
+    def _hessian(self, model: ir.Model, weight_key: str) -> HessianFactor:
+        """X^T X of every input the weight multiplies, factored: each distinct tensor once (q/k/v may
+        share one), the unrolled steps that share the weight summed. A group not collected yet is
+        collected now, in one pass over the buffer (the model has no QDQ before InsertQdqPass).
+        Weights reading the same inputs share one factorisation; where no weight reads those inputs
+        in another combination, the sum and the factorisation reuse the accumulators' memory (at
+        K = 16384 each H is 2 GB)."""
+        ctx, config = self.context, self.context.config
+        names = self._inputs_of(weight_key)
+        if names not in self._factors:
+            if any(n not in ctx.hessians for n in names):
+                group = self._group_of(weight_key)
+                accumulate_hessians(model, [n for n in group.inputs if n not in ctx.hessians], ctx)
+            sole = all(self._inputs_of(l.weight_key) == names for l in ctx.selected if l.input.name in names)
+            h = ctx.hessians[names[0]].h if sole else ctx.hessians[names[0]].h.copy()
+            for name in names[1:]:
+                h += ctx.hessians[name].h
+            if sole:
+                for name in names:
+                    ctx.hessians[name].h = None
+            self._factors[names] = factor_hessian(h, config.gptq_damp, config.act_order, overwrite=True)
+        return self._factors[names]
+
+    def _inputs_of(self, weight_key: str) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(l.input.name for l in self.context.selected if l.weight_key == weight_key))
 
     def _release(self, weight_key: str, quantized: dict) -> None:
-        """Free a group's Hessians once all of its weights are rounded (the budget holds one group)."""
+        """Free a group's Hessians and factors once all of its weights are rounded (the budget holds
+        one group)."""
         group = self._group_of(weight_key)
         if all(k in quantized for k in group.weights):
             for name in group.inputs:
                 self.context.hessians.pop(name, None)
+            for names in [n for n in self._factors if set(n) <= set(group.inputs)]:
+                del self._factors[names]
 
     def _group_of(self, weight_key: str):
         if self._groups is None:

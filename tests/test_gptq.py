@@ -1,5 +1,7 @@
 """GPTQ weight rounding (qvla_compiler/core/gptq.py and --weights gptq)."""
 
+import tracemalloc
+
 import numpy as np
 import onnx
 import onnx_ir as ir
@@ -10,8 +12,8 @@ from qvla_compiler.compiler import compile_model
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
-from qvla_compiler.core.gptq import (HessianAccumulator, HessianGroup, _upper_cholesky_of_inverse, gptq_quantize,
-                                    hessian_budget, hessian_groups, output_error)
+from qvla_compiler.core.gptq import (HessianAccumulator, HessianGroup, _upper_cholesky_of_inverse, factor_hessian,
+                                    gptq_quantize, hessian_budget, hessian_groups, output_error)
 from qvla_compiler.core.model_io import load_model
 from qvla_compiler.core.quant_math import qrange, quantize_weight
 from ir_testing import run_ort
@@ -71,6 +73,36 @@ def test_inputs_that_are_always_zero_get_zero_weights_and_a_reduced_range():
     assert not q.q[5].any() and np.abs(q.q).max() <= 63
     with pytest.raises(ValueError, match="does not fit"):
         gptq_quantize(w, np.eye(31), 4)
+
+
+@pytest.mark.parametrize("act_order", [False, True])
+def test_one_factor_serves_every_weight_of_an_input_with_the_integers_of_its_hessian(act_order):
+    """q/k/v read one input: its H factored once (in H's own memory) rounds each of them to exactly
+    the integers gptq_quantize finds from H itself."""
+    x = _correlated_inputs(k=200)
+    x[:, 9] = 0.0
+    h = _hessian(x).h
+    factor = factor_hessian(h.copy(), act_order=act_order, overwrite=True)
+    for seed in range(3):
+        w = np.random.default_rng(seed).standard_normal((200, 16)).astype(np.float32)
+        np.testing.assert_array_equal(gptq_quantize(w, factor, 4, 32).q, gptq_quantize(w, h, 4, 32, act_order=act_order).q)
+    with pytest.raises(ValueError, match="does not fit"):
+        gptq_quantize(np.zeros((199, 4), np.float32), factor, 4)
+
+
+def test_factoring_in_place_holds_at_most_two_more_matrices_of_the_hessians_size():
+    """At K = 16384 one H is 2 GB: copies for the damping, the reorder, the flip and the inverse
+    are what ran a real-size compile out of memory. numpy's own arrays (traced; LAPACK's work copy
+    is not) peak at the factor and the inverse's half-size temporaries."""
+    k = 512
+    h = _hessian(_correlated_inputs(k=k, rows=2 * k)).h
+    tracemalloc.start()
+    try:
+        factor_hessian(h, overwrite=True)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2 * 8 * k * k, peak / (8 * k * k)
 
 
 def test_hessian_groups_keep_a_shared_input_in_one_group_and_fit_the_budget():

@@ -30,7 +30,9 @@ group, so no input is accumulated twice. Every H is the same sum whatever the gr
 budget is half the float model's weight bytes (at least 256 MB): the compile holds the model about
 twice anyway, and a real-size model is not cut into a pass over the buffer per layer (pi0.5's full
 action expert: 18 groups at 256 MB, 541 s under load, each pass building an ORT session of the
-1.7 GB graph; 3 groups by default, 126 s idle, the same integer weights).
+1.7 GB graph; 3 groups by default, 126 s idle, the same integer weights). Each H is factored once
+(`factor_hessian`) for all the weights that read it, in its own memory: pi0's reduced loop (K = 16384)
+compiles with GPTQ at a 7.5 GB peak RSS where copies of H ran it out of memory at 13.9 GB.
 """
 
 from __future__ import annotations
@@ -108,29 +110,56 @@ def hessian_groups(readers: Sequence[tuple[str, str, int]], budget_bytes: int) -
     return groups
 
 
-def gptq_quantize(w: np.ndarray, h: np.ndarray, bits: int, block: int = 0, divisors=(0.5, 0.75, 1.0, 1.25, 1.5),
-                  qmax: int | None = None, scale_dtype=np.float32, damp: float = 0.01,
-                  act_order: bool = False) -> QuantizedWeight:
-    """`w` (K, N) rounded by GPTQ with Hessian `h` (K, K) onto the RTN grid and scales."""
+@dataclasses.dataclass(frozen=True)
+class HessianFactor:
+    """What GPTQ needs of one H: U = chol(H_damped^-1) upper in the rows' visiting order, that
+    order (None: 0..K-1), and the inputs that are always zero. It depends on H alone, so the weights
+    that multiply the same inputs (q/k/v after one norm, gate/up) share one factorisation."""
+
+    u: np.ndarray
+    order: np.ndarray | None
+    dead: np.ndarray
+
+
+def factor_hessian(h: np.ndarray, damp: float = 0.01, act_order: bool = False,
+                   overwrite: bool = False) -> HessianFactor:
+    """Damp, order and factor H (K, K). With `overwrite` H's memory is used as scratch (the caller
+    drops it): at K = 16384 H is 2 GB, and the peak is H, LAPACK's copy and the factor (3 x 8 K^2
+    bytes) rather than the half dozen copies a reorder, a flip and a separate inverse would make."""
+    h = np.asarray(h, np.float64) if overwrite else np.array(h, np.float64)
+    k = h.shape[0]
+    dead = np.diag(h) <= 0
+    h[dead, dead] = 1.0
+    order = None
+    if act_order:
+        order = np.argsort(-np.diag(h), kind="stable")
+        h = h[np.ix_(order, order)]
+    h[np.diag_indices(k)] += damp * float(np.mean(np.diag(h)))
+    return HessianFactor(_upper_cholesky_of_inverse(h), order, dead)
+
+
+def gptq_quantize(w: np.ndarray, h: np.ndarray | HessianFactor, bits: int, block: int = 0,
+                  divisors=(0.5, 0.75, 1.0, 1.25, 1.5), qmax: int | None = None, scale_dtype=np.float32,
+                  damp: float = 0.01, act_order: bool = False) -> QuantizedWeight:
+    """`w` (K, N) rounded by GPTQ with Hessian `h` (K, K), or its `factor_hessian` (then `damp` and
+    `act_order` are the factor's), onto the RTN grid and scales."""
     w = np.asarray(w, np.float64)
     k, n = w.shape
-    if h.shape != (k, k):
-        raise ValueError(f"Hessian {h.shape} does not fit a weight with K = {k}")
+    factor = h if isinstance(h, HessianFactor) else None
+    if (factor.u.shape if factor else h.shape) != (k, k):
+        raise ValueError(f"Hessian {(factor.u if factor else h).shape} does not fit a weight with K = {k}")
+    factor = factor or factor_hessian(h, damp, act_order)
     grid = quantize_weight(w.astype(np.float32), bits, block, divisors, qmax, scale_dtype)
     lo, hi = qrange(bits) if qmax is None else (-qmax, qmax)
     # the scale of each weight element, as (K, N)
     scales = (np.broadcast_to(grid.scale[None, :], (k, n)) if block == 0
               else np.repeat(grid.scale, block, axis=0)[:k]).astype(np.float64)
 
-    h = np.array(h, np.float64)
-    dead = np.diag(h) <= 0
-    h[dead, dead] = 1.0
     w = w.copy()
-    w[dead] = 0.0
-    order = np.argsort(-np.diag(h), kind="stable") if act_order else np.arange(k)
-    w, h, scales = w[order], h[order][:, order], scales[order]
-    h[np.diag_indices(k)] += damp * float(np.mean(np.diag(h)))
-    u = _upper_cholesky_of_inverse(h)
+    w[factor.dead] = 0.0
+    if factor.order is not None:
+        w, scales = w[factor.order], scales[factor.order]
+    u = factor.u
 
     q = np.zeros((k, n), np.int64)
     for start in range(0, k, _BLOCK_ROWS):
@@ -144,9 +173,11 @@ def gptq_quantize(w: np.ndarray, h: np.ndarray, bits: int, block: int = 0, divis
             wb[i + 1:] -= np.outer(ub[i, i + 1:], err)
             errs[i] = err
         w[stop:] -= u[start:stop, stop:].T @ errs
-    restored = np.empty_like(q)
-    restored[order] = q
-    return QuantizedWeight(q=restored.astype(np.int8), scale=grid.scale, bits=bits, block=block)
+    if factor.order is not None:
+        restored = np.empty_like(q)
+        restored[factor.order] = q
+        q = restored
+    return QuantizedWeight(q=q.astype(np.int8), scale=grid.scale, bits=bits, block=block)
 
 
 def _upper_cholesky_of_inverse(h: np.ndarray) -> np.ndarray:
@@ -154,22 +185,34 @@ def _upper_cholesky_of_inverse(h: np.ndarray) -> np.ndarray:
 
     H = V V^T with V upper triangular (the Cholesky factor of H with rows and columns reversed), so
     U = V^-1: one Cholesky and one triangular inverse (~K^3 / 3 flops each), not an inverse of H and
-    a second Cholesky."""
-    v = np.ascontiguousarray(np.linalg.cholesky(h[::-1, ::-1])[::-1, ::-1])
-    return _upper_triangular_inverse(v)
+    a second Cholesky. Both after the Cholesky work in its output's memory."""
+    lower = np.linalg.cholesky(h[::-1, ::-1])
+    _reverse_in_place(lower.reshape(-1))  # lower[::-1, ::-1], contiguous: V
+    return _invert_upper_in_place(lower)
 
 
-def _upper_triangular_inverse(v: np.ndarray) -> np.ndarray:
-    """inv([[A, B], [0, C]]) = [[A^-1, -A^-1 B C^-1], [0, C^-1]], recursively: the work is in GEMMs."""
+def _reverse_in_place(flat: np.ndarray, chunk: int = 1 << 20) -> None:
+    """flat[::-1] into flat's own memory, a chunk at a time (a plain flat[:] = flat[::-1] buffers a
+    full copy)."""
+    n = flat.size
+    for i in range(0, n // 2, chunk):
+        j = min(i + chunk, n // 2)
+        head = flat[i:j].copy()
+        flat[i:j] = flat[n - j:n - i][::-1]
+        flat[n - j:n - i] = head[::-1]
+
+
+def _invert_upper_in_place(v: np.ndarray) -> np.ndarray:
+    """inv([[A, B], [0, C]]) = [[A^-1, -A^-1 B C^-1], [0, C^-1]], recursively, into v (the blocks
+    A, C are inverted in place first; B is read once): the work is in GEMMs."""
     k = v.shape[0]
     if k <= 128:
-        return np.triu(np.linalg.inv(v))
+        v[...] = np.triu(np.linalg.inv(v))
+        return v
     m = k // 2
-    a, c = _upper_triangular_inverse(v[:m, :m]), _upper_triangular_inverse(v[m:, m:])
-    out = np.zeros_like(v)
-    out[:m, :m], out[m:, m:] = a, c
-    out[:m, m:] = -(a @ v[:m, m:]) @ c
-    return out
+    a, c = _invert_upper_in_place(v[:m, :m]), _invert_upper_in_place(v[m:, m:])
+    v[:m, m:] = -(a @ v[:m, m:]) @ c
+    return v
 
 
 def output_error(x: np.ndarray, w: np.ndarray, wq: np.ndarray) -> float:
