@@ -1,9 +1,9 @@
-"""Run-time memory of a model in ONNX Runtime: each model in a fresh process, resident set size
+"""Run-time memory of a model in ONNX Runtime (or OpenVINO's CPU plugin): each model in a fresh process, resident set size
 before the session, after creating it and after a call (Linux /proc/self/status VmRSS; the peak is
 VmHWM), with the file's bytes.
 
     python bench/memory.py MODEL.onnx [MODEL.onnx ...] [--feeds FEEDS.npz] [--threads 1]
-                           [--out bench/results/memory]
+                           [--runtime onnxruntime|openvino] [--out bench/results/memory]
 
 Without --out the table is only printed (an ad-hoc run never overwrites a committed result).
 
@@ -42,21 +42,33 @@ def file_bytes(path) -> int:
     return path.stat().st_size + sum(p.stat().st_size for p in path.parent.glob(path.name + ".data"))
 
 
-def measure_here(model: str, feeds: str | None, threads: int) -> dict:
-    """In this process: RSS around session creation and one call."""
+def measure_here(model: str, feeds: str | None, threads: int, runtime: str = "onnxruntime") -> dict:
+    """In this process: RSS around session creation (an ORT session, or OpenVINO's compiled model)
+    and one call."""
     import numpy as np
-    import onnxruntime as ort
 
+    if runtime == "openvino":  # the library, its ONNX reader and CPU plugin loaded first: not the model's
+        from qvla_compiler.runtime.policy import OpenVinoSession, import_openvino
+
+        import_openvino().Core().get_property("CPU", "FULL_DEVICE_NAME")
+        from openvino.frontend import FrontEndManager
+
+        FrontEndManager().load_by_framework("onnx")
+    else:
+        import onnxruntime as ort
     before = _rss_mb()
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
-    session = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+    if runtime == "openvino":
+        compiled = OpenVinoSession(Path(model), threads, precision="auto")
+        names, call = set(compiled.inputs), compiled.request.infer
+    else:
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+        session = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+        names, call = {i.name for i in session.get_inputs()}, lambda feed: session.run(None, feed)
     created = _rss_mb()
     if feeds:
         with np.load(feeds) as data:
-            names = {i.name for i in session.get_inputs()}
-            feed = {k: data[k][:1] for k in data.files if k in names}
-        session.run(None, feed)
+            call({k: data[k][:1] for k in data.files if k in names})
     called = _rss_mb()
     return {"rss_before_mb": round(before, 1), "session_mb": round(created - before, 1),
             "call_mb": round(called - created, 1), "peak_rss_mb": round(_rss_mb("VmHWM"), 1)}
@@ -68,17 +80,18 @@ def main(argv=None) -> int:
     p.add_argument("--feeds", help="an .npz of model inputs (a calibration buffer); the first sample is fed once")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="write OUT.json and OUT.md (default: print only)")
+    p.add_argument("--runtime", choices=("onnxruntime", "openvino"), default="onnxruntime")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:  # one model, this process: print the JSON line
-        print(json.dumps(measure_here(args.models[0], args.feeds, args.threads)))
+        print(json.dumps(measure_here(args.models[0], args.feeds, args.threads, args.runtime)))
         return 0
     from qvla_compiler.runtime.latency import cpu_int8_features
 
     command = shlex.join(["python", "bench/memory.py", *(argv if argv is not None else sys.argv[1:])])
     rows = []
     for model in args.models:
-        child = [sys.executable, __file__, model, "--child", "--threads", str(args.threads),
+        child = [sys.executable, __file__, model, "--child", "--threads", str(args.threads), "--runtime", args.runtime,
                  *(["--feeds", args.feeds] if args.feeds else [])]
         done = subprocess.run(child, check=True, capture_output=True, text=True)
         row = {"model": model, "file_mb": round(file_bytes(model) / 2**20, 1),
@@ -86,13 +99,14 @@ def main(argv=None) -> int:
         rows.append(row)
         print(f"{model}: file {row['file_mb']} MB, session {row['session_mb']} MB, call {row['call_mb']} MB, "
               f"peak RSS {row['peak_rss_mb']} MB", flush=True)
-    result = {"command": command, "cpu": cpu_int8_features(), "threads": args.threads, "rows": rows}
+    result = {"command": command, "cpu": cpu_int8_features(), "threads": args.threads, "runtime": args.runtime,
+              "rows": rows}
     if args.out is None:
         return 0
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
-    lines = ["# Run-time memory in ONNX Runtime (a fresh process per model)", "",
+    lines = [f"# Run-time memory in {'OpenVINO' if args.runtime == 'openvino' else 'ONNX Runtime'} (a fresh process per model)", "",
              f"Command: `{command}`; CPU {result['cpu']}; {args.threads} thread(s).", "",
              "| model | file MB | session MB | call MB | peak RSS MB |", "|---|---|---|---|---|"]
     lines += [f"| `{r['model']}` | {r['file_mb']} | {r['session_mb']} | {r['call_mb']} | {r['peak_rss_mb']} |" for r in rows]

@@ -31,9 +31,14 @@ if not __package__:  # run as a script: make `bench` importable
 from bench.baselines import BufferReader, weight_accounting  # noqa: E402
 from qvla_compiler.core.atomic import atomic_path  # noqa: E402
 
+_BIG = 2**31 - 2**26  # protobuf's 2 GB limit, with room for the graph itself
 
-def nncf_int8(fp32: str | os.PathLike, buffer: str | os.PathLike, out: str | os.PathLike, io_float: bool = False) -> dict:
-    """Writes NNCF's int8 model of `fp32` to `out`; returns the settings used (module docstring)."""
+
+def nncf_int8(fp32: str | os.PathLike, buffer: str | os.PathLike, out: str | os.PathLike, io_float: bool = False,
+              pre_processed: str | os.PathLike | None = None) -> dict:
+    """Writes NNCF's int8 model of `fp32` to `out`; returns the settings used (module docstring).
+    `pre_processed`: quant_pre_process's output of `fp32`, made already (bench/real_latency.py
+    shares one between its baselines); a model past protobuf's 2 GB is written with external data."""
     import nncf
     from onnxruntime.quantization import quant_pre_process
 
@@ -42,14 +47,17 @@ def nncf_int8(fp32: str | os.PathLike, buffer: str | os.PathLike, out: str | os.
     nncf.set_log_level(logging.WARNING)
     ignored = sorted(l.node.name for l in analyze(load_model(fp32)) if l.role == "other") if io_float else []
     with tempfile.TemporaryDirectory(prefix="bench-nncf-") as work, atomic_path(out) as tmp:
-        pre = Path(work) / "preprocessed.onnx"
-        quant_pre_process(str(fp32), str(pre))
+        pre = Path(pre_processed) if pre_processed else Path(work) / "preprocessed.onnx"
+        if not pre_processed:
+            quant_pre_process(str(fp32), str(pre))
         model = onnx.load(str(pre))
         reader = BufferReader(buffer, [i.name for i in model.graph.input])
         quantized = nncf.quantize(model, nncf.Dataset(reader), subset_size=reader.count,
                                   model_type=nncf.ModelType.TRANSFORMER,
                                   ignored_scope=nncf.IgnoredScope(names=ignored, validate=False))
-        onnx.save(quantized, str(tmp))
+        big = sum(len(t.raw_data) for t in quantized.graph.initializer) > _BIG
+        onnx.save(quantized, str(tmp), save_as_external_data=big, all_tensors_to_one_file=True,
+                  location=f"{Path(out).name}.data" if big else None)
     return {"nncf": nncf.__version__, "preprocess": "onnxruntime.quantization.quant_pre_process",
             "model_type": "TRANSFORMER", "subset_size": reader.count, "ignored_scope": ignored,
             "other": "nncf.quantize defaults (preset MIXED for transformers, fast bias correction)"}

@@ -14,7 +14,8 @@ Models (bench/handoff.py's files and commands; `--prepare` runs the missing ones
   qvla calibrates on: each sample i is the feed {input: array[i:i+1]}, bench/baselines.py BufferReader);
 - nncf-int8-io-float: the same with `--io-float` (NNCF's ignored_scope = the linears of role
   `other`, which qvla's layout keeps float);
-- qvla-w4a8 (`--target ort-cpu`, the default), qvla-w4a8-qdq and qvla-w8a8-qdq (`--target qdq`).
+- qvla-w4a8 and qvla-w8a8 (`--target ort-cpu`, the default: its fusions on), qvla-w4a8-qdq and
+  qvla-w8a8-qdq (`--target qdq`).
 Runtimes: ORT's CPU provider (spinning off: runtime/latency.py ort_session); OpenVINO's CPU plugin
 (runtime/policy.py: LATENCY hint, 1 stream, no pinning) at its default INFERENCE_PRECISION_HINT (the
 hint it picked is recorded: bf16 where the CPU has bf16 instructions, e.g. AMX, else f32) and with f32.
@@ -45,7 +46,7 @@ from bench.handoff import CALIB, REPO, configs, make_missing, openvino_census, s
 from bench.open_loop import FEEDS_COMMAND, errors  # noqa: E402
 
 RUNTIMES = {"ort": "ONNX Runtime", "ov": "OpenVINO, default precision", "ov-f32": "OpenVINO, f32"}
-QVLA = {"qvla-w4a8": "w4a8-ort-cpu", "qvla-w4a8-qdq": "w4a8", "qvla-w8a8-qdq": "w8a8"}  # name -> handoff config
+QVLA = {"qvla-w4a8": "w4a8-ort-cpu", "qvla-w8a8": "w8a8-ort-cpu", "qvla-w4a8-qdq": "w4a8", "qvla-w8a8-qdq": "w8a8"}  # name -> handoff config
 PEERS = ("fp32", "nncf-int8", "nncf-int8-io-float")
 DEFAULT_FEEDS = "build/heldout_feeds.npz"  # made by open_loop.FEEDS_COMMAND
 

@@ -17,10 +17,17 @@ each graph:
   through a Transpose constant so the quantizer sees them); past 2 GB the baselines write external
   data. What each quantized: the weights in the file on an integer kernel in ORT's optimized graph
   (bench/baselines.py `ort_kernel_census`), of the float graph's linears with a constant weight;
+- the peer runtime (with the optional extra `.[openvino]`): OpenVINO's CPU plugin at its default
+  precision running the FP32 graph (`ov-fp32`), qvla's W4A8 (`ov-qvla-w4a8`) and NNCF's int8 PTQ
+  of the export (`nncf-int8`, bench/nncf_baseline.py on the same buffer and pre-processed graph;
+  timed in ORT and, as `ov-nncf-int8`, in OpenVINO);
 - latency: every variant's session called in turn on the same calibration sample, ORT's thread
   spinning off (runtime/latency.py), `--rounds` rounds after warm-up, at each `--threads`; the
   median's ratio to FP32 from the same run;
 - memory: each variant in a fresh process (bench/memory.py): file bytes, session RSS, one call's growth;
+- action error: each variant's output on the first `ERROR_SAMPLES` calibration samples against
+  FP32 in ORT (relative sum |a - a_FP32| / sum |a_FP32|; calibration samples, random weights: a
+  comparison between variants, not an accuracy figure);
 - where the time goes: ORT's profiler at 1 thread, kernel time per call by category
   (`CATEGORIES`), for FP32 and qvla W4A8;
 - the CPU's int8 features (VNNI, AMX-INT8), which decide the integer kernels' speed, recorded per
@@ -76,6 +83,9 @@ CATEGORIES = {
                 "Shape", "Tile", "Where", "ScatterND", "GatherND"},
 }
 INT4_BLOCKS = (32, 128)  # ORT MatMulNBits baselines
+# OpenVINO rows: name -> the variant whose file OpenVINO's CPU plugin runs
+OPENVINO_VARIANTS = {"ov-fp32": "fp32", "ov-qvla-w4a8": "qvla-w4a8", "ov-nncf-int8": "nncf-int8"}
+ERROR_SAMPLES = 4
 ORT_VARIANTS = ("ort-static-w8a8", *(f"ort-int4-b{b}" for b in INT4_BLOCKS))
 # inputs a deployment fixes, per graph: folded by `--fix-input` in the qvla-w4a8-fixed variant
 FIXED_INPUTS = {"groot-full-denoise": ("embodiment_id",), "groot-reduced-loop": ("embodiment_id",)}
@@ -226,7 +236,28 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
         built = _timed_build(path, int4, f"ort MatMulNBits block {block}")
         out[f"ort-int4-b{block}"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; MatMulNBitsQuantizer int4 "
                                      f"symmetric block {block} accuracy_level 4", "build_seconds": built}
+    if _has_openvino() and (wanted("nncf-int8") or wanted("ov-nncf-int8")):
+        path = work / f"{fp32.stem}.nncf-int8.onnx"
+
+        def nncf(path=path):
+            from bench.nncf_baseline import nncf_int8
+
+            log(f"NNCF int8 PTQ of {fp32.name}")
+            nncf_int8(fp32, calib, path, pre_processed=pre_processed())
+
+        built = _timed_build(path, nncf, "nncf.quantize")
+        out["nncf-int8"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; nncf.quantize int8 TRANSFORMER, "
+                            "the whole buffer", "build_seconds": built}
+    if _has_openvino():
+        out.update({name: {"path": out[base]["path"], "runtime": "openvino"} for name, base in OPENVINO_VARIANTS.items()
+                    if base in out and wanted(name)})
     return out
+
+
+def _has_openvino() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("openvino", "nncf"))
 
 
 def float_linears(path: Path) -> int:
@@ -254,8 +285,9 @@ def profile_split(path: Path, feed: dict, reps: int) -> dict:
             "top_ops_ms": {k: round(v / 1e3, 2) for k, v in list(prof["by_op_us"].items())[:8]}}
 
 
-def session_memory(path: Path, calib: Path) -> dict:
-    done = subprocess.run([sys.executable, str(REPO / "bench" / "memory.py"), str(path), "--child", "--feeds", str(calib)],
+def session_memory(path: Path, calib: Path, runtime: str = "onnxruntime") -> dict:
+    done = subprocess.run([sys.executable, str(REPO / "bench" / "memory.py"), str(path), "--child", "--feeds", str(calib),
+                           "--runtime", runtime],
                           check=True, capture_output=True, text=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
@@ -274,32 +306,47 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
 
     variants = build_variants(fp32, calib, work, fixed, only)
     with np.load(calib) as data:
-        feed = {k: data[k][:1] for k in data.files}
+        samples = [{k: data[k][i:i + 1] for k in data.files} for i in range(min(ERROR_SAMPLES, len(data[data.files[0]])))]
+    feed = samples[0]
+    models = {n: (v["path"], v.get("runtime", "onnxruntime")) for n, v in variants.items()}
     rows = {}
     for name, v in variants.items():
-        census = ort_kernel_census(v["path"]) if name != "fp32" else None
+        census = ort_kernel_census(v["path"]) if name != "fp32" and "runtime" not in v else None
         rows[name] = {k: (str(x) if isinstance(x, Path) else x) for k, x in v.items()}
         rows[name].update(file_mb=round(file_bytes(v["path"]) / 2**20, 1), census=census)
         log(f"memory of {name}")
-        rows[name]["memory"] = session_memory(v["path"], calib)
-    together = 1.5 * sum(file_bytes(v["path"]) for v in variants.values()) < _mem_available()
+        rows[name]["memory"] = session_memory(v["path"], calib, models[name][1])
+    together = 1.5 * sum(file_bytes(path) for path, _ in models.values()) < _mem_available()
+    log(f"action error on {len(samples)} calibration samples")
+    reference = model_outputs(models["fp32"], samples)
+    for name in variants:
+        got = model_outputs(models[name], samples)
+        rows[name]["error_relative"] = round(float(np.abs(got - reference).sum() / np.abs(reference).sum()), 5)
     timing = {}
     for t in threads:
         log(f"timing at {t} thread(s), {'all variants together' if together else 'each against FP32'}")
         if together:
-            timing[t] = interleaved_latency({n: v["path"] for n, v in variants.items()}, feed, t, rounds)
+            timing[t] = interleaved_latency(models, feed, t, rounds)
         else:
             timing[t] = {"fp32": None}
-            for name, v in variants.items():
+            for name in variants:
                 if name != "fp32":
-                    pair = interleaved_latency({"fp32": fp32, name: v["path"]}, feed, t, rounds)
+                    pair = interleaved_latency({"fp32": models["fp32"], name: models[name]}, feed, t, rounds)
                     timing[t][name], timing[t]["fp32"] = pair[name], pair["fp32"]
     profiles = {n: profile_split(variants[n]["path"], feed, max(3, rounds // 4)) for n in ("fp32", "qvla-w4a8")
                 if n in variants}
-    every = [*QVLA, *(["qvla-w4a8-fixed"] if fixed else []), *ORT_VARIANTS]
+    every = [*QVLA, *(["qvla-w4a8-fixed"] if fixed else []), *ORT_VARIANTS, "nncf-int8", *OPENVINO_VARIANTS]
     return {"float_linears": float_linears(fp32), "variants": rows, "latency": timing, "timed_together": together,
             "profile_1t": profiles, "feed": "the first calibration sample",
             "not_run": [n for n in every if n not in variants]}
+
+
+def model_outputs(model: tuple[Path, str], samples: list[dict]) -> np.ndarray:
+    """The first output of `model` (path, runtime) on each sample, concatenated (one session, 1 thread)."""
+    from qvla_compiler.runtime.latency import model_runner
+
+    run = model_runner(model[0], 1, model[1])
+    return np.concatenate([np.asarray(run(sample)) for sample in samples])
 
 
 def render(result: dict) -> str:
@@ -309,13 +356,15 @@ def render(result: dict) -> str:
              "Latency: median of the interleaved calls, ratio to FP32 in the same run (ms in brackets); each "
              "graph states the run and CPU that measured it, and ratios compare only within a graph. "
              "Session MB: resident memory a fresh process gains creating the session. Quantized: weights on an "
-             "integer kernel in ORT's optimized graph / linears of the float graph with a constant weight.", ""]
+             "integer kernel in ORT's optimized graph / linears of the float graph with a constant weight. "
+             "`ov-*` rows run in OpenVINO's CPU plugin (default precision), the rest in ORT. Error: relative "
+             f"sum |a - a_FP32| / sum |a_FP32| on the first {ERROR_SAMPLES} calibration samples.", ""]
     for graph, g in result["graphs"].items():
         run, threads = g["run"], [int(t) for t in g["latency"]]
         lines += [f"## {graph}", "", f"Command: `{run['command']}`; CPU {describe_cpu(run['cpu'])}; onnxruntime "
                   f"{run['onnxruntime']}; {run['rounds']} rounds"
                   + (f"; {run['date']}" if run.get("date") else "") + ".", "", "| variant | " + " | ".join(f"latency {t}T" for t in threads)
-                  + " | file MB | session MB | quantized | build s |", "|---" * (len(threads) + 5) + "|"]
+                  + " | file MB | session MB | quantized | error | build s |", "|---" * (len(threads) + 6) + "|"]
         for name, row in g["variants"].items():
             lat = []
             for t in threads:
@@ -323,7 +372,9 @@ def render(result: dict) -> str:
                 lat.append("-" if x is None else f"{x.get('ratio', 1.0):.3g} ({x['median_ms']:.0f} ms)")
             q = "-" if row["census"] is None else f"{row['census']['weights_on_integer_kernel']}/{g['float_linears']}"
             built = "-" if row.get("build_seconds") is None else f"{row['build_seconds']:.0f}"
-            lines.append(f"| {name} | " + " | ".join(lat) + f" | {row['file_mb']} | {row['memory']['session_mb']} | {q} | {built} |")
+            error = "-" if row.get("error_relative") is None else f"{row['error_relative']:.4f}"
+            lines.append(f"| {name} | " + " | ".join(lat) + f" | {row['file_mb']} | {row['memory']['session_mb']} | {q} "
+                         f"| {error} | {built} |")
         built = sorted({row["settings"] for row in g["variants"].values() if row.get("settings")})
         lines += ["", "ORT baselines built with: " + "; ".join(f"`{b}`" for b in built) + "." if built else ""]
         lines += ["", "Kernel time per call at 1 thread, ms (ORT profiler): "

@@ -11,6 +11,7 @@ CPU's int8 features (VNNI / AMX-INT8 decide how fast ORT's int8 GEMMs are).
 
 from __future__ import annotations
 
+import functools
 import platform
 import time
 from pathlib import Path
@@ -65,14 +66,32 @@ def summarize(times: list[float]) -> dict:
             "p90_ms": round(float(np.percentile(times, 90)) * 1e3, 3)}
 
 
-def interleaved_latency(models: dict[str, Path], feed: dict[str, np.ndarray], threads: int = 1, rounds: int = 50,
-                        warmup: int = 3) -> dict[str, dict]:
-    """{name: {median_ms, p10_ms, p90_ms, ratio}}, ratio to the first model's median."""
-    calls = {}
-    for name, path in models.items():
+def model_runner(path: Path, threads: int, runtime: str = "onnxruntime"):
+    """feed -> the model's first output, for `path` in an ORT session as `ort_session` makes it or
+    (`runtime` "openvino", the optional extra) OpenVINO's CPU plugin at its default inference
+    precision (runtime/policy.py OpenVinoSession: latency hint, one stream); each call takes the
+    model's own inputs of the feed."""
+    if runtime == "onnxruntime":
         session = ort_session(path, threads)
-        inputs = {i.name: feed[i.name] for i in session.get_inputs()}
-        calls[name] = lambda s=session, f=inputs: s.run(None, f)
+        names = [i.name for i in session.get_inputs()]
+        return lambda feed: session.run(None, {n: feed[n] for n in names})[0]
+    if runtime != "openvino":
+        raise ValueError(f"runtime must be onnxruntime or openvino, got {runtime!r}")
+    from qvla_compiler.runtime.policy import OpenVinoSession
+
+    compiled = OpenVinoSession(Path(path), threads, precision="auto")
+    first = compiled.session.output(0)
+    return lambda feed: compiled.request.infer({n: feed[n] for n in compiled.inputs})[first]
+
+
+def interleaved_latency(models: dict[str, Path | tuple[Path, str]], feed: dict[str, np.ndarray], threads: int = 1,
+                        rounds: int = 50, warmup: int = 3) -> dict[str, dict]:
+    """{name: {median_ms, p10_ms, p90_ms, ratio}}, ratio to the first model's median. A model is a
+    path (ONNX Runtime) or (path, runtime) as `model_runner` takes it."""
+    calls = {}
+    for name, model in models.items():
+        path, runtime = (model, "onnxruntime") if isinstance(model, (str, Path)) else model
+        calls[name] = functools.partial(model_runner(path, threads, runtime), feed)
     times = time_in_turn(calls, rounds, warmup)
     first = float(np.median(times[next(iter(times))]))
     return {n: {**summarize(t), "ratio": round(float(np.median(t)) / first, 3)} for n, t in times.items()}

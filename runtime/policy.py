@@ -132,7 +132,7 @@ class _OrtSession:
                 "intra_op_num_threads": self.threads}
 
 
-class _OpenVinoSession:
+class OpenVinoSession:
     """OpenVINO's CPU plugin, compiled for latency: one stream, ``threads`` inference threads, no
     core pinning (other processes share the cores), INFERENCE_PRECISION_HINT ``precision``."""
 
@@ -193,7 +193,7 @@ class OnnxPolicy:
             import_openvino()  # before the model: a missing install is the error to report
         if not path.is_file():
             raise QvlaInputError(f"model file not found: {path}")
-        self.backend = _OrtSession(path, threads) if runtime == "onnxruntime" else _OpenVinoSession(path, threads, ov_precision)
+        self.backend = _OrtSession(path, threads) if runtime == "onnxruntime" else OpenVinoSession(path, threads, ov_precision)
         self.runtime = runtime
         self.session = self.backend.session  # ort.InferenceSession or openvino.CompiledModel
         self.path = path

@@ -473,6 +473,34 @@ def test_real_latency_covers_the_full_denoise_steps_and_the_loops_and_names_each
             in out.with_suffix(".md").read_text())
 
 
+def test_real_latency_measures_qvla_beside_nncf_and_openvino_on_one_graph(gr00t_dynamo_onnx, tmp_path):
+    """One small graph through the whole measurement: the qvla build and NNCF's in ORT, and OpenVINO
+    running FP32, qvla's and NNCF's files; every row has a latency, a session size and an error
+    against FP32 (FP32's own 0), and only ORT rows have an ORT census."""
+    pytest.importorskip("openvino")
+    pytest.importorskip("nncf")
+    import tiny_vla
+
+    from bench.real_latency import OPENVINO_VARIANTS, measure_graph, render
+
+    calib = tmp_path / "g.calib.npz"
+    np.savez(calib, **tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=4, seed=1))
+    only = {"qvla-w8a8", "nncf-int8", "ov-fp32", "ov-nncf-int8", "ov-qvla-w4a8"}  # qvla-w4a8 not built: no OV row
+    g = measure_graph(Path(gr00t_dynamo_onnx), calib, tmp_path / "work", [1], 3, only=only)
+    rows = g["variants"]
+    assert set(rows) == {"fp32", "qvla-w8a8", "nncf-int8", "ov-fp32", "ov-nncf-int8"}
+    assert rows["ov-fp32"]["runtime"] == "openvino" and rows["ov-nncf-int8"]["path"] == rows["nncf-int8"]["path"]
+    assert rows["fp32"]["error_relative"] == 0 and 0 < rows["qvla-w8a8"]["error_relative"] < 0.2
+    assert rows["ov-fp32"]["error_relative"] < 1e-3 < rows["nncf-int8"]["error_relative"]
+    assert all(rows[n]["census"] is None for n in ("fp32", "ov-fp32", "ov-nncf-int8"))
+    assert rows["qvla-w8a8"]["census"]["weights_on_integer_kernel"] > 0
+    assert set(g["latency"][1]) == set(rows) and "ov-qvla-w4a8" in g["not_run"] and set(OPENVINO_VARIANTS) - set(rows) == {"ov-qvla-w4a8"}
+    text = render({"graphs": {"g": {**json.loads(json.dumps(g, default=str)),
+                                    "run": {"command": "cmd", "cpu": {"machine": "x86_64"}, "onnxruntime": "x", "rounds": 3}}},
+                   "skipped": {}})
+    assert "| ov-fp32 | " in text and "| fp32 | 1 (" in text
+
+
 def test_real_latency_keeps_each_builds_seconds_beside_its_file(tmp_path):
     from bench.real_latency import _timed_build
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import onnx_ir as ir
+import pytest
 
 from qvla_compiler.models.demo import print_latency
 from qvla_compiler.runtime.latency import INT8_FLAGS, cpu_int8_features, interleaved_latency
@@ -22,6 +23,17 @@ def test_interleaved_latency_reports_every_model_against_the_first(tmp_path):
     assert list(rows) == ["small", "large"] and rows["small"]["ratio"] == 1.0
     for r in rows.values():
         assert 0 < r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
+
+
+def test_one_model_times_in_onnx_runtime_and_in_openvino(tmp_path):
+    """The peer runtime in the same interleaved run: (path, "openvino") beside plain paths."""
+    pytest.importorskip("openvino")
+    paths = _models(tmp_path)
+    rows = interleaved_latency({"ort": paths["large"], "ov": (paths["large"], "openvino")},
+                               {"x": np.ones((4, 8, 256), np.float32)}, rounds=3)
+    assert list(rows) == ["ort", "ov"] and all(r["median_ms"] > 0 for r in rows.values())
+    with pytest.raises(ValueError, match="runtime must be"):
+        interleaved_latency({"x": (paths["large"], "tvm")}, {"x": np.ones((4, 8, 256), np.float32)})
 
 
 def test_cpu_features_name_every_int8_flag():
