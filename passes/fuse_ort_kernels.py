@@ -24,6 +24,10 @@ scale: V, y: V, normalized over the last axis in stash_type), below it the primi
     y = Cast(x_s * Reciprocal(Sqrt(ReduceMean(x_s * x_s, [-1]) + eps)), V) * scale,  x_s = Cast(x, stash)
 
 An RMSNorm after a residual Add stays fused (com.microsoft.SkipSimplifiedLayerNormalization).
+
+Where onnxscript 0.7's rules go wrong (a transposed Gemm weight dropped, small INT4 weights widened,
+one RoPE cache sized for the first of several sites) `qvla_compiler.ir.ort_fusion_repairs` puts
+them right around `optimize_for_ort`.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ import onnx_ir as ir
 from onnxscript.rewriter import pattern
 
 from qvla_compiler.core.quiet import quiet_logger
+from qvla_compiler.ir.ort_fusion_repairs import (cos_sin_cache_per_site, narrow_weight_casts, restore_narrow_weights,
+                                                 untranspose_reshaped_gemms)
 
 
 class StandardRmsNorm(pattern.RewriteRuleClassBase):
@@ -75,83 +81,29 @@ class StandardRmsNorm(pattern.RewriteRuleClassBase):
         return op.Mul(normalized, scale)
 
 
-def untranspose_reshaped_gemms(graph: ir.Graph) -> int:
-    """Reshape -> Gemm(transA/transB) -> Reshape: the Gemm on transposed inputs instead.
-
-    optimize_for_ort first rewrites Reshape(Gemm(Reshape(a), b, c)) into MatMul(a, b) + c without
-    reading the Gemm's transA/transB (onnxscript 0.7's gemm_to_matmul_add rule), so a torchscript
-    linear, Gemm(transB=1), came out multiplying by W instead of W^T: silently wrong wherever W is
-    square (the variant corpus caught it). Here such a Gemm gets B^T (a constant used nowhere else
-    is transposed in place, anything else through a Transpose node) and transB=0 (likewise A):
-    exact, and the rule's rewrite is then right."""
-    changed = 0
-    for node in list(graph):
-        if node.op_type != "Gemm" or node.domain not in ("", "ai.onnx") or len(node.inputs) < 2:
-            continue
-        fed = node.inputs[0].producer() is not None and node.inputs[0].producer().op_type == "Reshape"
-        if not (fed and any(use.node.op_type == "Reshape" for use in node.outputs[0].uses())):
-            continue  # not the rule's pattern: left as it is
-        for index, name in ((0, "transA"), (1, "transB")):
-            if node.attributes.get_int(name, 0) == 0:
-                continue
-            value = node.inputs[index]
-            if value.const_value is not None and value.is_initializer() and len(value.uses()) == 1:
-                array = np.ascontiguousarray(value.const_value.numpy().T)
-                value.const_value, value.shape = ir.tensor(array, name=value.name), ir.Shape(array.shape)
-            else:
-                transpose = ir.node("Transpose", [value], attributes={"perm": [1, 0]})
-                graph.insert_before(node, transpose)
-                node.replace_input_with(index, transpose.outputs[0])
-            node.attributes[name] = ir.AttrInt64(name, 0)
-            changed += 1
-    return changed
-
-
-_NARROW = (ir.DataType.INT4, ir.DataType.UINT4)
-
-
-def narrow_weight_casts(graph: ir.Graph) -> dict[str, ir.Value]:
-    """{Cast output name: its INT4/UINT4 initializer}: the weights stored 4-bit and widened for ORT's
-    int8 kernel at load (passes/lower_ort_cpu.py)."""
-    return {n.outputs[0].name: n.inputs[0] for n in graph
-            if n.op_type == "Cast" and n.inputs[0] is not None and n.inputs[0].is_initializer()
-            and n.inputs[0].dtype in _NARROW}
-
-
-def restore_narrow_weights(graph: ir.Graph, casts: dict[str, ir.Value]) -> int:
-    """optimize_for_ort's constant folding turns a small Cast(INT4 initializer) into an INT8
-    initializer (twice the bytes in the file); each such one is put back as the 4-bit initializer
-    and its Cast, under the same name. Values are identical."""
-    restored = 0
-    for name, narrow in casts.items():
-        wide = graph.initializers.get(name)
-        if wide is None or wide.const_value is None or wide.dtype in _NARROW:
-            continue
-        if narrow.name not in graph.initializers:
-            graph.register_initializer(narrow)
-        cast = ir.node("Cast", [narrow], attributes={"to": wide.dtype})
-        graph.insert_before(next(iter(graph)), cast)
-        ir.convenience.replace_all_uses_with(wide, cast.outputs[0])
-        graph.initializers.pop(name)
-        cast.outputs[0].name, cast.outputs[0].shape, cast.outputs[0].type = name, wide.shape, wide.type
-        restored += 1
-    return restored
-
-
 class FuseOrtKernels(ir.passes.InPlacePass):
+    """The fusions, then a check on one calibration sample that ORT runs the fused graph to the
+    unfused one's outputs (`fused_disagreement`); where it does not, the unfused graph is kept and
+    the report says why (`fusions: {"dropped": reason}`): a fault of the rewriter costs speed, never
+    a wrong or unloadable output."""
+
     def __init__(self, context=None):
-        """`context` (a CompileContext): the fusion counts go to its report (`calibration["fusions"]`)."""
+        """`context` (a CompileContext): the fusion counts go to its report (`calibration["fusions"]`);
+        its calibration buffer's first sample is the check's feed (no buffer: no check)."""
         super().__init__()
         self.context = context
-        self.fusions: dict[str, int] = {}
+        self.fusions: dict[str, int | str] = {}
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         from onnxscript.rewriter.ort_fusions import optimize_for_ort
 
         before = Counter(n.op_type for n in model.graph)
+        buffer = getattr(self.context, "buffer", None)
+        sample = next(buffer.batches(1)) if buffer is not None else None
+        unfused = model.clone() if sample is not None else None  # shares the tensors
         untranspose_reshaped_gemms(model.graph)
         narrow = narrow_weight_casts(model.graph)
-        with quiet_logger("onnxscript"):  # the optimizer logs every node it does not fold
+        with quiet_logger("onnxscript"), cos_sin_cache_per_site():  # the optimizer logs every node it does not fold
             fused, counts = optimize_for_ort(model)
         if fused is not model:  # the pass is in place: keep the caller's model object
             raise RuntimeError("optimize_for_ort returned a new model")
@@ -161,6 +113,34 @@ class FuseOrtKernels(ir.passes.InPlacePass):
         standardized = pattern.RewriteRuleSet([StandardRmsNorm.rule(opset)]).apply_to_model(model)
         if standardized:
             self.fusions["rms_normalization_standard"] = standardized
+        problem = fused_disagreement(unfused, model, sample) if sample is not None else None
+        if problem:
+            model.graph = unfused.graph
+            self.fusions = {"dropped": problem}
         if self.context is not None:
             self.context.calibration["fusions"] = self.fusions
         return ir.passes.PassResult(model, modified=Counter(n.op_type for n in model.graph) != before)
+
+
+FUSED_TOLERANCE = 2e-2  # relative: a W4A8 activation next to a rounding boundary may flip one step
+
+
+def fused_disagreement(unfused: ir.Model, fused: ir.Model, feed: dict[str, np.ndarray]) -> str | None:
+    """Why the fused graph is not the unfused one in ORT on `feed` (it fails to load or run, or an
+    output's sum |fused - unfused| / sum |unfused| exceeds FUSED_TOLERANCE), else None."""
+    from qvla_compiler.core.probes import make_session
+
+    want = make_session(unfused).run(None, feed)
+    try:
+        got = make_session(fused).run(None, feed)
+    except Exception as exc:  # ORT raises its own exception types
+        return f"ONNX Runtime cannot run the fused graph ({str(exc).strip().splitlines()[0][:200]})"
+    for value, a, b in zip(fused.graph.outputs, got, want):
+        a, b = np.asarray(a), np.asarray(b)
+        if not np.issubdtype(b.dtype, np.floating):
+            continue
+        a, b = a.astype(np.float64), b.astype(np.float64)
+        rel = float(np.abs(a - b).sum() / max(np.abs(b).sum(), 1e-30)) if np.isfinite(a).all() else float("inf")
+        if rel > FUSED_TOLERANCE:
+            return f"output {value.name} differs from the unfused graph's by {rel:.3g} (relative)"
+    return None

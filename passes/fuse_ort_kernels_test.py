@@ -180,3 +180,91 @@ def test_a_reshaped_gemm_whose_weight_is_no_constant_gets_a_transpose_node():
     FuseOrtKernels()(model)
     assert "Transpose" in op_types(model)  # transB taken out through a node, whatever the rule then does
     assert rel_err(run_ort(model, feeds)[0], expected) < 1e-5
+
+
+def _exported_shared_rope(tmp_path) -> Path:
+    """Two RoPE sites reading one inv_freq, as a VLA's prefix and action suffix do: positions are
+    inputs, the suffix's start where the prefix's end (HF's rotary: cos/sin of positions x inv_freq)."""
+    import torch
+
+    class SharedRope(torch.nn.Module):
+        def __init__(self, d: int = 16):
+            super().__init__()
+            self.register_buffer("inv_freq", 1.0 / (10000 ** (torch.arange(0, d, 2).float() / d)), persistent=False)
+            self.q = torch.nn.Linear(32, 32)
+
+        def rope(self, x, positions):
+            inv = self.inv_freq[None, :, None].float().expand(positions.shape[0], -1, 1)
+            freqs = (inv @ positions[:, None, :].float()).transpose(1, 2)
+            emb = torch.cat((freqs, freqs), dim=-1)
+            cos, sin = emb.cos().unsqueeze(1), emb.sin().unsqueeze(1)
+            b, t, _ = x.shape
+            x = x.view(b, t, 2, 16).transpose(1, 2)
+            rotated = torch.cat((-x[..., 8:], x[..., :8]), dim=-1)
+            return (x * cos + rotated * sin).transpose(1, 2).reshape(b, t, 32)
+
+        def forward(self, prefix, suffix, prefix_pos, suffix_pos):
+            return self.rope(self.q(prefix), prefix_pos), self.rope(self.q(suffix), suffix_pos)
+
+    path = tmp_path / "rope.onnx"
+    args = (torch.randn(1, 6, 32), torch.randn(1, 4, 32), torch.arange(6)[None], torch.arange(6, 10)[None])
+    torch.onnx.export(SharedRope().eval(), args, str(path), dynamo=True, opset_version=21, external_data=False)
+    return path
+
+
+def test_rope_sites_sharing_inv_freq_each_get_a_cache_of_their_own_positions(tmp_path):
+    """onnxscript's cos/sin cache fusion sized one shared cache by the prefix's positions, so the
+    suffix's RotaryEmbedding failed in ORT ("position_ids value 6 ... out of range [0, 6)")."""
+    path = _exported_shared_rope(tmp_path)
+    rng = np.random.default_rng(0)
+    feed = {"prefix": rng.standard_normal((1, 6, 32), np.float32), "suffix": rng.standard_normal((1, 4, 32), np.float32),
+            "prefix_pos": np.arange(6)[None], "suffix_pos": np.arange(6, 10)[None]}
+    ref = run_ort(ir.load(path), feed)
+    model = ir.load(path)
+    fuse = FuseOrtKernels()
+    fuse(model)
+    assert fuse.fusions.get("cos_sin_cache") == 2 and op_types(model).count("RotaryEmbedding") == 2
+    for want, got in zip(ref, run_ort(model, feed)):
+        assert rel_err(got, want) < 1e-5
+
+
+def _context(feed: dict, fixed_batch: int | None = None):
+    """What FuseOrtKernels reads of a compile's context: the buffer (its first sample) and the report."""
+    import types
+
+    from qvla_compiler.core.calib_buffer import CalibrationBuffer
+
+    return types.SimpleNamespace(buffer=CalibrationBuffer(feed, fixed_batch), calibration={})
+
+
+def test_fusions_that_change_the_outputs_are_dropped_with_the_reason(monkeypatch):
+    """In a compile the fused graph is checked in ORT on a calibration sample against the unfused
+    one: a rewriter fault (here the transB repair taken away) leaves the unfused graph, and why."""
+    import qvla_compiler.passes.fuse_ort_kernels as fuse
+
+    x = np.random.default_rng(5).standard_normal((2, 3, 8)).astype(np.float32)
+    expected = run_ort(_reshaped_gemm(1), {"x": x})[0]
+    monkeypatch.setattr(fuse, "untranspose_reshaped_gemms", lambda graph: 0)
+    model, context = _reshaped_gemm(1), _context({"x": x}, fixed_batch=2)
+    before = op_types(model)
+    assert not FuseOrtKernels(context)(model).modified and op_types(model) == before
+    assert "differs from the unfused graph's" in context.calibration["fusions"]["dropped"]
+    assert rel_err(run_ort(model, {"x": x})[0], expected) < 1e-6
+    check_model(model)
+
+
+def test_a_fused_graph_ort_cannot_run_is_dropped(tmp_path, monkeypatch):
+    import contextlib
+
+    import qvla_compiler.passes.fuse_ort_kernels as fuse
+
+    path = _exported_shared_rope(tmp_path)
+    feed = {"prefix": np.ones((1, 6, 32), np.float32), "suffix": np.ones((1, 4, 32), np.float32),
+            "prefix_pos": np.arange(6)[None], "suffix_pos": np.arange(6, 10)[None]}
+    monkeypatch.setattr(fuse, "cos_sin_cache_per_site", contextlib.nullcontext)  # the RoPE repair taken away
+    model, context = ir.load(path), _context(feed)
+    FuseOrtKernels(context)(model)
+    assert context.calibration["fusions"]["dropped"].startswith("ONNX Runtime cannot run the fused graph")
+    assert "RotaryEmbedding" not in op_types(model)
+    for want, got in zip(run_ort(ir.load(path), feed), run_ort(model, feed)):
+        assert rel_err(got, want) < 1e-6

@@ -164,6 +164,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"qvla-compile: {census['selected']} of {census['linears']} linears quantized ({config.bits}, {config.layout}); "
           f"{census['on_integer_kernel']} on an ORT integer kernel{rest}; {result.report['nodes_before']} -> "
           f"{result.report['nodes_after']} nodes in {result.report['compile_seconds']:.1f} s")
+    dropped = result.report.get("fusions", {}).get("dropped")
+    if dropped:
+        print(f"qvla-compile: note: the ORT kernel fusions were not applied: {dropped}", file=sys.stderr)
     if config.target == "ort-cpu" and result.left_float:
         print(f"qvla-compile: error: {len(result.left_float)} selected linear(s) did not land on an integer kernel: "
               f"{', '.join(result.left_float[:5])}", file=sys.stderr)
