@@ -69,8 +69,9 @@ def main(argv=None) -> int:
     p.add_argument("--calib", required=True, help="calibration buffer (.npz keyed by input name)")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--io-float", action="store_true", help="keep the linears of role `other` float")
+    p.add_argument("--pre-processed", help="quant_pre_process's output of MODEL, made already")
     args = p.parse_args(argv)
-    settings = nncf_int8(args.model, args.calib, args.output, args.io_float)
+    settings = nncf_int8(args.model, args.calib, args.output, args.io_float, args.pre_processed)
     print(json.dumps({"settings": settings, **weight_accounting(args.output)}, indent=1))
     return 0
 

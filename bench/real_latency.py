@@ -171,9 +171,11 @@ def qvla_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...]) -
 
 
 def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] = (),
-                   only: set[str] | None = None) -> dict[str, dict]:
+                   only: set[str] | None = None, failures: dict[str, str] | None = None) -> dict[str, dict]:
     """{name: {path, command or settings, build_seconds}} for every variant (those in `only`, if
-    given); existing files are reused (with the seconds their build took, from PATH.build.json)."""
+    given); existing files are reused (with the seconds their build took, from PATH.build.json).
+    A build that fails (a tool's error, out of memory) is left out, its reason in `failures`."""
+    failures = {} if failures is None else failures
     wanted = lambda name: only is None or name in only  # noqa: E731
     import onnx
 
@@ -191,7 +193,8 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
             log(shlex.join(cmd))
             done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode != 0:
-                log(f"{name} skipped: qvla-compile exit {done.returncode}: {done.stderr.strip()[-300:]}")
+                failures[name] = f"qvla-compile exit {done.returncode}: {done.stderr.strip()[-300:]}"
+                log(f"{name} skipped: {failures[name]}")
                 return False
 
         seconds = _timed_build(path, compile_variant, shlex.join(cmd))
@@ -239,15 +242,21 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
     if _has_openvino() and (wanted("nncf-int8") or wanted("ov-nncf-int8")):
         path = work / f"{fp32.stem}.nncf-int8.onnx"
 
-        def nncf(path=path):
-            from bench.nncf_baseline import nncf_int8
+        cmd = [sys.executable, str(REPO / "bench" / "nncf_baseline.py"), str(fp32), "--calib", str(calib), "-o", str(path)]
 
+        def nncf(path=path, cmd=cmd):  # its own process: where it runs out of memory, only this variant is lost
             log(f"NNCF int8 PTQ of {fp32.name}")
-            nncf_int8(fp32, calib, path, pre_processed=pre_processed())
+            done = subprocess.run([*cmd, "--pre-processed", str(pre_processed())], capture_output=True, text=True)
+            if done.returncode != 0:
+                why = "killed (out of memory?)" if done.returncode < 0 else done.stderr.strip()[-300:]
+                failures["nncf-int8"] = f"bench/nncf_baseline.py exit {done.returncode}: {why}"
+                log(f"nncf-int8 skipped: {failures['nncf-int8']}")
+                return False
 
         built = _timed_build(path, nncf, "nncf.quantize")
-        out["nncf-int8"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; nncf.quantize int8 TRANSFORMER, "
-                            "the whole buffer", "build_seconds": built}
+        if path.exists():
+            out["nncf-int8"] = {"path": path, "settings": f"{_pre_note(work, fp32)}; nncf.quantize int8 TRANSFORMER, "
+                                "the whole buffer", "build_seconds": built}
     if _has_openvino():
         out.update({name: {"path": out[base]["path"], "runtime": "openvino"} for name, base in OPENVINO_VARIANTS.items()
                     if base in out and wanted(name)})
@@ -304,7 +313,8 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
     from bench.baselines import ort_kernel_census
     from qvla_compiler.runtime.latency import interleaved_latency
 
-    variants = build_variants(fp32, calib, work, fixed, only)
+    failures: dict[str, str] = {}
+    variants = build_variants(fp32, calib, work, fixed, only, failures)
     with np.load(calib) as data:
         samples = [{k: data[k][i:i + 1] for k in data.files} for i in range(min(ERROR_SAMPLES, len(data[data.files[0]])))]
     feed = samples[0]
@@ -338,7 +348,7 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
     every = [*QVLA, *(["qvla-w4a8-fixed"] if fixed else []), *ORT_VARIANTS, "nncf-int8", *OPENVINO_VARIANTS]
     return {"float_linears": float_linears(fp32), "variants": rows, "latency": timing, "timed_together": together,
             "profile_1t": profiles, "feed": "the first calibration sample",
-            "not_run": [n for n in every if n not in variants]}
+            "not_run": [n for n in every if n not in variants and n not in failures], "build_failures": failures}
 
 
 def model_outputs(model: tuple[Path, str], samples: list[dict]) -> np.ndarray:
@@ -380,6 +390,8 @@ def render(result: dict) -> str:
         lines += ["", "Kernel time per call at 1 thread, ms (ORT profiler): "
                   + "; ".join(f"**{n}** {p['ms_per_call']}: " + ", ".join(f"{k} {v}" for k, v in p["split_ms"].items())
                               for n, p in g["profile_1t"].items()), ""]
+        for name, why in g.get("build_failures", {}).items():
+            lines += [f"Not built: {name} ({why}).", ""]
         if g.get("not_run"):
             lines += ["Not built in this run (`--variants`): " + ", ".join(g["not_run"]) + ".", ""]
         if not g["timed_together"]:
