@@ -18,7 +18,8 @@ each graph:
   data. What each quantized: the weights in the file on an integer kernel in ORT's optimized graph
   (bench/baselines.py `ort_kernel_census`), of the float graph's linears with a constant weight;
 - the peer runtime (with the optional extra `.[openvino]`): OpenVINO's CPU plugin at its default
-  precision running the FP32 graph (`ov-fp32`), qvla's W4A8 (`ov-qvla-w4a8`) and NNCF's int8 PTQ
+  precision running the FP32 graph (`ov-fp32`), qvla's W4A8 built `--no-fuse` (`ov-qvla-w4a8-no-fuse`:
+  ORT's contrib fusions are nothing to OpenVINO, which fuses for itself) and NNCF's int8 PTQ
   of the export (`nncf-int8`, bench/nncf_baseline.py on the same buffer and pre-processed graph;
   timed in ORT and, as `ov-nncf-int8`, in OpenVINO);
 - latency: every variant's session called in turn on the same calibration sample, ORT's thread
@@ -84,7 +85,9 @@ CATEGORIES = {
 }
 INT4_BLOCKS = (32, 128)  # ORT MatMulNBits baselines
 # OpenVINO rows: name -> the variant whose file OpenVINO's CPU plugin runs
-OPENVINO_VARIANTS = {"ov-fp32": "fp32", "ov-qvla-w4a8": "qvla-w4a8", "ov-nncf-int8": "nncf-int8"}
+# (qvla's `--no-fuse` build: the fused one holds ORT contrib ops OpenVINO's ONNX reader may not convert,
+# com.microsoft.RotaryEmbedding on pi0.5)
+OPENVINO_VARIANTS = {"ov-fp32": "fp32", "ov-qvla-w4a8-no-fuse": "qvla-w4a8-no-fuse", "ov-nncf-int8": "nncf-int8"}
 ERROR_SAMPLES = 4
 ORT_VARIANTS = ("ort-static-w8a8", *(f"ort-int4-b{b}" for b in INT4_BLOCKS))
 # inputs a deployment fixes, per graph: folded by `--fix-input` in the qvla-w4a8-fixed variant
@@ -325,7 +328,13 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
         rows[name] = {k: (str(x) if isinstance(x, Path) else x) for k, x in v.items()}
         rows[name].update(file_mb=round(file_bytes(v["path"]) / 2**20, 1), census=census)
         log(f"memory of {name}")
-        rows[name]["memory"] = session_memory(v["path"], calib, models[name][1])
+        try:
+            rows[name]["memory"] = session_memory(v["path"], calib, models[name][1])
+        except subprocess.CalledProcessError as exc:  # the runtime cannot load it: a result, not a crash
+            failures[name] = f"{models[name][1]} cannot load it: {exc.stderr.strip().splitlines()[-1][-300:]}"
+            log(f"{name} dropped: {failures[name]}")
+            del rows[name], models[name]
+    variants = {n: v for n, v in variants.items() if n in rows}
     together = 1.5 * sum(file_bytes(path) for path, _ in models.values()) < _mem_available()
     log(f"action error on {len(samples)} calibration samples")
     reference = model_outputs(models["fp32"], samples)

@@ -485,7 +485,7 @@ def test_real_latency_measures_qvla_beside_nncf_and_openvino_on_one_graph(gr00t_
 
     calib = tmp_path / "g.calib.npz"
     np.savez(calib, **tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=4, seed=1))
-    only = {"qvla-w8a8", "nncf-int8", "ov-fp32", "ov-nncf-int8", "ov-qvla-w4a8"}  # qvla-w4a8 not built: no OV row
+    only = {"qvla-w8a8", "nncf-int8", "ov-fp32", "ov-nncf-int8", "ov-qvla-w4a8-no-fuse"}  # its base not built: no OV row
     g = measure_graph(Path(gr00t_dynamo_onnx), calib, tmp_path / "work", [1], 3, only=only)
     rows = g["variants"]
     assert set(rows) == {"fp32", "qvla-w8a8", "nncf-int8", "ov-fp32", "ov-nncf-int8"}
@@ -494,7 +494,7 @@ def test_real_latency_measures_qvla_beside_nncf_and_openvino_on_one_graph(gr00t_
     assert rows["ov-fp32"]["error_relative"] < 1e-3 < rows["nncf-int8"]["error_relative"]
     assert all(rows[n]["census"] is None for n in ("fp32", "ov-fp32", "ov-nncf-int8"))
     assert rows["qvla-w8a8"]["census"]["weights_on_integer_kernel"] > 0
-    assert set(g["latency"][1]) == set(rows) and "ov-qvla-w4a8" in g["not_run"] and set(OPENVINO_VARIANTS) - set(rows) == {"ov-qvla-w4a8"}
+    assert set(g["latency"][1]) == set(rows) and "ov-qvla-w4a8-no-fuse" in g["not_run"] and set(OPENVINO_VARIANTS) - set(rows) == {"ov-qvla-w4a8-no-fuse"}
     text = render({"graphs": {"g": {**json.loads(json.dumps(g, default=str)),
                                     "run": {"command": "cmd", "cpu": {"machine": "x86_64"}, "onnxruntime": "x", "rounds": 3}}},
                    "skipped": {}})
