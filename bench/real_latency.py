@@ -400,7 +400,7 @@ def render(result: dict) -> str:
                   + "; ".join(f"**{n}** {p['ms_per_call']}: " + ", ".join(f"{k} {v}" for k, v in p["split_ms"].items())
                               for n, p in g["profile_1t"].items()), ""]
         for name, why in g.get("build_failures", {}).items():
-            lines += [f"Not built: {name} ({why}).", ""]
+            lines += [f"Left out: {name} ({why}).", ""]
         if g.get("not_run"):
             lines += ["Not built in this run (`--variants`): " + ", ".join(g["not_run"]) + ".", ""]
         if not g["timed_together"]:
