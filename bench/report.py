@@ -243,7 +243,8 @@ def targets(summary: dict) -> list[dict]:
     fused, plain = _err(f("qv-w4a8")), _err(f("qv-w4a8-no-fuse"))
     d = None if fused is None or plain is None else round(abs(fused - plain), 6)
     add("the fusions leave W4A8's per-step action error within 1e-4 of the unfused build (mean)", d, 1e-4,
-        d is not None and d <= 1e-4, "measured = |error(qv-w4a8) - error(qv-w4a8-no-fuse)|")
+        d is not None and d <= 1e-4, "measured = |error(qv-w4a8) - error(qv-w4a8-no-fuse)|, closed loop: "
+        "each build's own trajectories (on identical feeds: bench/fuse_latency.py --feeds)")
     sc = summary.get("scale")
     ratio = sc.get("peak_rss_ratio") if sc else None
     add("scale: compile peak RSS <= 3x the model's bytes", ratio, 3.0, ratio is not None and ratio <= 3.0)
@@ -283,8 +284,9 @@ def _cell(s: dict | None) -> str:
 def _header(summary: dict) -> list[str]:
     title = {"mt10": "# qvla benchmark results: Meta-World MT10"}.get(summary.get("benchmark"), "# qvla benchmark results")
     L = [title, "",
-         f"Re-create every file here: `{summary.get('bench_command', 'python bench/run.py --resume')}` "
-         f"(code revision {summary['revision']}). Every number below comes from the command listed for its row "
+         f"Re-create every file here: `python bench/run.py --resume` (a row whose inputs changed is redone). Last "
+         f"written by `{summary.get('bench_command', 'python bench/run.py --resume')}` (code revision "
+         f"{summary['revision']}), which may have redone only some rows. Every number below comes from the command listed for its row "
          "under *Commands* (success and action error: that row's `qvla-eval` commands; bytes, compile time and "
          "census: its compile command; latency: the latency command).", ""]
     if summary.get("export"):
