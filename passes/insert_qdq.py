@@ -145,6 +145,7 @@ class QuantizeLinears(ir.passes.InPlacePass):
         self.context = context
         self._groups = None  # weight key -> its HessianGroup, built on first use
         self._factors: dict[tuple[str, ...], HessianFactor] = {}  # a weight's input names -> their factored H
+        self._inputs: dict[str, tuple[str, ...]] | None = None
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         ctx, config = self.context, self.context.config
@@ -200,7 +201,12 @@ class QuantizeLinears(ir.passes.InPlacePass):
         return self._factors[names]
 
     def _inputs_of(self, weight_key: str) -> tuple[str, ...]:
-        return tuple(dict.fromkeys(l.input.name for l in self.context.selected if l.weight_key == weight_key))
+        if self._inputs is None:  # weight key -> the distinct inputs it multiplies, built once
+            inputs: dict[str, dict] = {}
+            for l in self.context.selected:
+                inputs.setdefault(l.weight_key, {})[l.input.name] = None
+            self._inputs = {k: tuple(v) for k, v in inputs.items()}
+        return self._inputs[weight_key]
 
     def _release(self, weight_key: str, quantized: dict) -> None:
         """Free a group's Hessians and factors once all of its weights are rounded (the budget holds
