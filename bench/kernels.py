@@ -25,7 +25,9 @@ from onnx import numpy_helper as nh
 
 from qvla_compiler.core.config import u8s8_saturates
 
-SHAPES = [(32, 256, 256), (160, 256, 1024), (160, 1024, 256), (32, 2048, 2048)]
+# the last two are pi0.5's action expert at real size: an adaRMS conditioning GEMV (one row per step)
+# and a q projection over the 50-step chunk
+SHAPES = [(32, 256, 256), (160, 256, 1024), (160, 1024, 256), (32, 2048, 2048), (1, 1024, 3072), (50, 1024, 2048)]
 
 
 def _model(nodes, inits, k, n, opset=17):
@@ -72,6 +74,24 @@ def variants(w: np.ndarray, b: np.ndarray, sx: float) -> dict[str, onnx.ModelPro
             node = h.make_node("MatMulNBits", ["x", "B", "S", "", "", "b"], ["y"], domain="com.microsoft",
                                K=k, N=n, bits=4, block_size=bs, accuracy_level=acc)
             out[f"W4 MatMulNBits block {bs} accuracy_level {acc}"] = _model([node], [_c("B", packed), _c("S", s), _c("b", b)], k, n)
+    # weight-only INT8 (--kept-float-weights int8): MatMulNBits' 8-bit kernel, or a DequantizeLinear
+    # feeding the float MatMul (ORT keeps the DQ: it re-dequantizes the weight every call)
+    for bs in (32, 128):
+        if k % bs:
+            continue
+        wb = w.T.reshape(n, k // bs, bs)
+        s = (np.abs(wb).max(-1) / 127).astype(np.float32)
+        q = (np.clip(np.round(wb / s[..., None]), -128, 127).astype(np.int16) + 128).astype(np.uint8)
+        for acc in (0, 4):
+            node = h.make_node("MatMulNBits", ["x", "B", "S", "", "", "b"], ["y"], domain="com.microsoft",
+                               K=k, N=n, bits=8, block_size=bs, accuracy_level=acc)
+            out[f"W8 MatMulNBits bits 8 block {bs} accuracy_level {acc}"] = _model(
+                [node], [_c("B", q), _c("S", s), _c("b", b)], k, n)
+    nodes = [h.make_node("DequantizeLinear", ["Wq", "sw"], ["Wd"], axis=1), h.make_node("MatMul", ["x", "Wd"], ["t"]),
+             h.make_node("Add", ["t", "b"], ["y"])]
+    out["W8 weight-only DequantizeLinear->MatMul+Add"] = _model(nodes, [_c("Wq", w8), _c("sw", sw8), _c("b", b)], k, n)
+    out["W4 weight-only INT4 DequantizeLinear->MatMul+Add"] = _model(
+        nodes, [h.make_tensor("Wq", T.INT4, [k, n], w4.flatten().tolist()), _c("sw", sw4), _c("b", b)], k, n, 21)
     # the canonical static W4A8 QDQ that ORT does not fuse
     s = (np.abs(w.reshape(k // 32, 32, n)).max(1) / 7).astype(np.float32)
     q = np.clip(np.round(w / np.repeat(s, 32, 0)), -8, 7).astype(np.int8)

@@ -9,8 +9,8 @@ Inputs: the float graphs and 8-sample calibration buffers `python -m bench.real_
 and reduced depth, `bench/real_graphs/common.py::REDUCED`), where the LLM's linears run too. For
 each graph:
 - variants, built in WORKDIR/real_latency/: qvla W4A8 / W8A8 / W4A4 (`qvla-compile`, the default
-  layout and target, the float remainder fused into ORT's kernels), W4A8 without that (`--no-fuse`), W4A8 with the other kept-float linears INT8 weight-only (`--kept-float-weights
-  int8`: conditioning, state/action/time projections) and W4A8 with the float remainder weight-only (`--kept-float-weights int4
+  layout and target, the float remainder fused into ORT's kernels), W4A8 without that (`--no-fuse`), W4A8 with the other kept-float linears INT8 or INT4 weight-only (`--kept-float-weights
+  int8` / `int4`: conditioning, state/action/time projections) and W4A8 with the float remainder weight-only (`--kept-float-weights int4
   --attention-weights int8 --prefer memory`), ORT `quantize_static` W8A8 QDQ (MinMax on the same buffer, per-channel,
   every MatMul, after `quant_pre_process`) and ORT `MatMulNBitsQuantizer` int4 (symmetric,
   accuracy level 4, blocks 32 and 128, after `quant_pre_process`, which makes the weights reached
@@ -66,8 +66,9 @@ REPO = Path(__file__).resolve().parents[1]
 POLICIES = ("pi05", "pi0", "smolvla", "groot")
 GRAPHS = (*(f"{p}-full-denoise" for p in POLICIES), *(f"{p}-reduced-loop" for p in POLICIES))
 QVLA = {"qvla-w4a8": ["--bits", "w4a8"], "qvla-w8a8": ["--bits", "w8a8"], "qvla-w4a4": ["--bits", "w4a4"],
-        # the conditioning / projection linears the layout leaves float, INT8 weight-only (MatMulNBits)
+        # the conditioning / projection linears the layout leaves float, INT8 / INT4 weight-only (MatMulNBits)
         "qvla-w4a8-kf8": ["--bits", "w4a8", "--kept-float-weights", "int8"],
+        "qvla-w4a8-kf4": ["--bits", "w4a8", "--kept-float-weights", "int4"],
         # without the fusions of the float remainder into ORT's contrib kernels (the default fuses)
         "qvla-w4a8-no-fuse": ["--bits", "w4a8", "--no-fuse"],
         # the float remainder weight-only too, INT4 kept 4-bit in memory: qvla's memory-first build

@@ -12,12 +12,19 @@ runs 4-10x slower than fp32). So each QDQ linear becomes one explicit contrib op
                               constant-folds at load: 4-bit on disk, int8 kernel at run time.
   A8, blocked weight:         y = MatMulNBits(x, W_packed, s_w, bias=b, accuracy_level=4)
                               (activations re-quantized to int8 per block at run time)
-  weight-only (A16):          y = MatMulNBits(x, W_packed, s_w, bias=b, accuracy_level=0)
+  weight-only (A16):          y = MatMulNBits(x, W_packed, s_w, bias=b, accuracy_level=4)
                               a per-channel scale is repeated over K blocks, which is exact.
   A8/A4, INT4 weight,         y = MatMulNBits(DequantizeLinear(QuantizeLinear(x)), W_packed, s_w,
-  --prefer memory:                            bias=b, accuracy_level=0)
+  --prefer memory:                            bias=b, accuracy_level=4)
                               the static activation grid kept as QDQ, the weights 4-bit in memory
-                              (the int8 path holds them as int8: 1 byte a weight), float compute.
+                              (the int8 path holds them as int8: 1 byte a weight).
+
+MatMulNBits always runs at accuracy level 4 (int8 compute, its input re-quantized per K block at
+run time), which is what ORT itself makes of a weight-only DequantizeLinear -> MatMul (its
+`session.qdq_matmulnbits_accuracy_level` defaults to 4): the `qdq` form's numbers in ORT. Level 0
+(float compute) ran 8-bit weights 2.3-15x *slower* than the float32 linear and 4-bit ones 0.85-1.1x,
+level 4 0.45 / 1.2x (8-bit) and 0.21 / 0.80x (4-bit) for pi0.5's conditioning GEMV (1x1024x3072)
+and a q projection over its chunk (50x1024x2048), 1 thread, AVX2 (bench/kernels.py).
 
 Every rule is written as match / check (returns the reason it does not apply) / rewrite; a linear
 no rule applies to stays QDQ and the census reports it as not on an integer kernel.
@@ -283,7 +290,7 @@ def _rewrite_nbits(graph: ir.Graph, m: QdqLinear, shared: dict) -> ir.Value:
     if wkey not in shared:  # unrolled steps sharing a weight share its packed copy
         shared[wkey] = _pack_nbits(graph, m, bits, block)
     packed, scales = shared[wkey]
-    attrs = {"K": k, "N": n, "bits": bits, "block_size": block, "accuracy_level": 4 if m.act_bits else 0}
+    attrs = {"K": k, "N": n, "bits": bits, "block_size": block, "accuracy_level": 4}  # see the module docstring
     nodes = []
     boundary = _Float32Boundary(graph, m, shared, nodes)
     mm = ir.node("MatMulNBits", trim_optional([boundary.input(), packed, scales, None, None, boundary.constant(m.bias)]),

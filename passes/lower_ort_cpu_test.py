@@ -18,16 +18,18 @@ def _qdq_model(bits, act_bits, block, opset=21, **kw):
 
 
 X = np.random.default_rng(7).standard_normal((2, 5, 64)).astype(np.float32)
+# MatMulNBits runs at accuracy level 4: it re-quantizes its input to int8 per K block at run time,
+# as ORT's own lowering of the weight-only QDQ form does (with blocks of its choosing)
+NBITS_TOL = 2e-2
 
 CASES = {
     # (weight bits, act bits, block): (ops after lowering, max rel. error vs the QDQ model)
     (8, 8, 0): (["MatMulIntegerToFloat", "QuantizeLinear"], 1e-5),
     (4, 8, 0): (["Cast", "MatMulIntegerToFloat", "QuantizeLinear"], 1e-5),
     (4, 4, 0): (["Clip", "Cast", "MatMulIntegerToFloat", "QuantizeLinear"], 1e-5),
-    (4, None, 0): (["MatMulNBits"], 1e-5),
-    (8, None, 0): (["MatMulNBits"], 1e-5),
-    (4, None, 32): (["MatMulNBits"], 1e-5),
-    # blocked A8: MatMulNBits re-quantizes activations per block at run time (not the static scale)
+    (4, None, 0): (["MatMulNBits"], NBITS_TOL),
+    (8, None, 0): (["MatMulNBits"], NBITS_TOL),
+    (4, None, 32): (["MatMulNBits"], NBITS_TOL),
     (4, 8, 32): (["MatMulNBits"], 5e-2),
 }
 
@@ -210,15 +212,16 @@ def test_census_finds_a_qdq_matmul_that_ort_fuses_without_its_bias():
 
 @pytest.mark.parametrize("act_bits", [8, 4])
 def test_prefer_memory_keeps_int4_weights_4bit_on_the_static_activation_grid(act_bits):
-    """--prefer memory: MatMulNBits (4-bit weights in memory, float compute) reads the static
-    activation QDQ, so the result is the QDQ model's at ORT's basic and default levels."""
+    """--prefer memory: MatMulNBits (4-bit weights in memory) reads the static activation QDQ, so
+    the result is the QDQ model's, at ORT's basic and default levels, up to accuracy level 4's
+    per-block re-quantization of that input (NBITS_TOL)."""
     expected = run_ort(_qdq_model(4, act_bits, 0), {"x": X})[0]
     model = _qdq_model(4, act_bits, 0)
     assert LowerToOrtCpuPass(prefer="memory")(model).modified
     assert op_types(model) == ["DequantizeLinear", "MatMulNBits", "QuantizeLinear"]
     check_model(model)
     for optimize in (False, True):
-        assert rel_err(run_ort(model, {"x": X}, optimize=optimize)[0], expected) < 1e-5
+        assert rel_err(run_ort(model, {"x": X}, optimize=optimize)[0], expected) < NBITS_TOL
     assert kernels_in_ort(model, {"y0": "y0"})["y0"] == "MatMulNBits"
     w8 = _qdq_model(8, 8, 0)  # int8 weights are 1 byte either way: the integer GEMM stays
     LowerToOrtCpuPass(prefer="memory")(w8)
@@ -235,7 +238,7 @@ def test_nbits_weight_shared_by_steps_is_packed_once(act_bits, prefer):
     assert len(nbits) == 3 and len({n.inputs[1].name for n in nbits}) == 1 and len({n.inputs[2].name for n in nbits}) == 1
     assert len([v for v in model.graph.initializers.values() if v.name.endswith("_nbits")]) == 1
     got = run_ort(model, {"x": X})
-    assert max(rel_err(g, e) for g, e in zip(got, expected)) < 1e-5
+    assert max(rel_err(g, e) for g, e in zip(got, expected)) < NBITS_TOL
 
 
 @pytest.mark.parametrize("bits", [8, 4])
@@ -268,4 +271,4 @@ def test_weight_only_linears_chained_directly_both_lower(bits):
     nbits = [n for n in model.graph if n.op_type == "MatMulNBits"]
     assert nbits[1].inputs[0] is nbits[0].outputs[0]
     onnx.checker.check_model(ir.serde.serialize_model(model))
-    assert rel_err(run_ort(model, {"x": x})[0], expected) < 1e-5
+    assert rel_err(run_ort(model, {"x": x})[0], expected) < NBITS_TOL

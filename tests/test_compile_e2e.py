@@ -267,8 +267,8 @@ def test_atm_and_ohb_neutral_bands_are_the_configured_ones(gr00t_dynamo_onnx):
 @pytest.mark.parametrize("kept, attention", [("int8", "int8"), ("int4", "float")])
 def test_float_remainder_weight_only_options(gr00t_dynamo_onnx, kept, attention):
     """--kept-float-weights / --attention-weights: the linears the layout leaves float (K >= 16)
-    get integer weights and keep float activations (MatMulNBits at accuracy level 0 in ORT's
-    graph); the action head's q/k/v/o only with --attention-weights; the layout's linears are as
+    get integer weights and keep float activations in the graph (MatMulNBits in ORT's, at accuracy
+    level 4 as ORT lowers that QDQ form itself: int8 compute per K block); the action head's q/k/v/o only with --attention-weights; the layout's linears are as
     without them, and the output stays near the float model's."""
     buf = _buffer(gr00t_dynamo_onnx, 8)
     plain = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig())
@@ -288,7 +288,7 @@ def test_float_remainder_weight_only_options(gr00t_dynamo_onnx, kept, attention)
     assert census["selected"] == census["on_integer_kernel"] == plain.report["census"]["selected"]
     nbits = [n for n in result.model.graph if n.op_type == "MatMulNBits"]
     assert len(nbits) == len(rest_layers)  # the layout's W4A8 linears are MatMulIntegerToFloat
-    assert all(n.attributes["accuracy_level"].as_int() == 0 for n in nbits)  # float activations: computed in float
+    assert all(n.attributes["accuracy_level"].as_int() == 4 for n in nbits)
     feeds = tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=4, seed=9)
     ref = run_ort(load_model(gr00t_dynamo_onnx), feeds)[0]
     err = {name: _rel(run_ort(r.model, feeds)[0], ref) for name, r in (("plain", plain), ("rest", result))}
