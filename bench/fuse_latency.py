@@ -1,5 +1,7 @@
-"""What `--fuse` buys on the bundled policy: FP32, FP32 fused, W4A8 / W8A8 with and without --fuse,
-timed interleaved in one process (runtime/latency.py) at 1 and 2 threads.
+"""What `--fuse` and the weight-only options buy on the bundled policy: FP32, FP32 fused, W4A8 / W8A8
+with and without --fuse, and fused W4A8 with the linears the layout leaves float weight-only
+(`--kept-float-weights int8|int4`, `--attention-weights int8`, the memory-first build), timed
+interleaved in one process (runtime/latency.py) at 1 and 2 threads.
 
     python bench/fuse_latency.py [--model build/bench/fp32.onnx] [--calib build/bench/calib.npz]
                                  [--build build/fuse] [--rounds 60] [--feeds build/heldout_feeds.npz]
@@ -31,7 +33,12 @@ if not __package__:
 from bench.open_loop import FEEDS_COMMAND  # noqa: E402
 
 VARIANTS = {"qvla-w4a8": ["--no-fuse"], "qvla-w4a8-fused": ["--fuse"], "qvla-w8a8": ["--bits", "w8a8", "--no-fuse"],
-            "qvla-w8a8-fused": ["--bits", "w8a8", "--fuse"]}
+            "qvla-w8a8-fused": ["--bits", "w8a8", "--fuse"],
+            # the linears the layout leaves float, weight-only (MatMulNBits, accuracy level 4), fused
+            "qvla-w4a8-kf8-fused": ["--kept-float-weights", "int8"],
+            "qvla-w4a8-kf4-fused": ["--kept-float-weights", "int4"],
+            "qvla-w4a8-kf8-attn8-fused": ["--kept-float-weights", "int8", "--attention-weights", "int8"],
+            "qvla-w4a8-memory-fused": ["--kept-float-weights", "int4", "--attention-weights", "int8", "--prefer", "memory"]}
 
 
 def build(model: Path, calib: Path, work: Path) -> dict[str, dict]:
@@ -91,7 +98,7 @@ def main(argv=None) -> int:
               "latency": {str(t): r for t, r in timing.items()}, "feeds": str(args.feeds), "action_error": accuracy}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
-    lines = ["# --fuse on the bundled policy (ONNX Runtime CPU, interleaved timing)", "",
+    lines = ["# --fuse and the weight-only options on the bundled policy (ONNX Runtime CPU, interleaved timing)", "",
              f"Command: `{result['command']}`; CPU {describe_cpu(result['cpu'])}; load average at start "
              f"{load[0]:.2f}; {args.rounds} rounds. Median ms (ratio to the FP32 export in the same run). "
              + (f"Action error: per-step |a - a_FP32| on the {accuracy['feeds']} held-out feeds of `{args.feeds}` "

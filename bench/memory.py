@@ -48,27 +48,22 @@ def measure_here(model: str, feeds: str | None, threads: int, runtime: str = "on
     import numpy as np
 
     if runtime == "openvino":  # the library, its ONNX reader and CPU plugin loaded first: not the model's
-        from qvla_compiler.runtime.policy import OpenVinoSession, import_openvino
+        from qvla_compiler.runtime.policy import import_openvino
 
         import_openvino().Core().get_property("CPU", "FULL_DEVICE_NAME")
         from openvino.frontend import FrontEndManager
 
         FrontEndManager().load_by_framework("onnx")
     else:
-        import onnxruntime as ort
+        import onnxruntime  # noqa: F401  (the library's own pages before the first RSS reading)
+    from qvla_compiler.runtime.latency import model_runner
+
     before = _rss_mb()
-    if runtime == "openvino":
-        compiled = OpenVinoSession(Path(model), threads, precision="auto")
-        names, call = set(compiled.inputs), compiled.request.infer
-    else:
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
-        session = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
-        names, call = {i.name for i in session.get_inputs()}, lambda feed: session.run(None, feed)
+    call = model_runner(Path(model), threads, runtime)  # feed -> first output (the model's own inputs)
     created = _rss_mb()
     if feeds:
         with np.load(feeds) as data:
-            call({k: data[k][:1] for k in data.files if k in names})
+            call({k: data[k][:1] for k in data.files})
     called = _rss_mb()
     return {"rss_before_mb": round(before, 1), "session_mb": round(created - before, 1),
             "call_mb": round(called - created, 1), "peak_rss_mb": round(_rss_mb("VmHWM"), 1)}
