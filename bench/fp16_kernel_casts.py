@@ -4,7 +4,7 @@ One linear y = x @ W + b (x: M x K) is built in float32 and in float16 and compi
 compiler's own passes (InsertQdqPass, LowerToOrtCpuPass), so each form is what qvla emits:
 
     W8A8     QuantizeLinear + MatMulIntegerToFloat (float32-only kernel)
-    W4A16    MatMulNBits, accuracy_level 0
+    W4A16    MatMulNBits, accuracy_level 4 (level 0 before ff10998: its results were measured so)
     W4A8/32  MatMulNBits, blocks of 32, accuracy_level 4
 
 For float16, "qvla" is what the lowering emits: Cast(x, float32), the float32 kernel (float32
