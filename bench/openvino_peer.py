@@ -77,12 +77,10 @@ def session(path: str, runtime: str, threads: int):
     if runtime == "ort":
         import onnxruntime
 
-        from qvla_compiler.runtime.latency import ort_session
+        from qvla_compiler.runtime.latency import model_runner
 
-        s = ort_session(Path(path), threads)
-        names = [i.name for i in s.get_inputs()]
-        return (lambda feed: s.run(["actions"], {k: feed[k] for k in names})[0]), \
-            {"name": "onnxruntime", "version": onnxruntime.__version__}
+        # the bundled policy's first output is its actions
+        return model_runner(Path(path), threads), {"name": "onnxruntime", "version": onnxruntime.__version__}
     from qvla_compiler.runtime.policy import OnnxPolicy
 
     policy = OnnxPolicy(path, threads=threads, runtime="openvino", ov_precision="auto" if runtime == "ov" else "f32")
