@@ -64,29 +64,24 @@ def variants(w: np.ndarray, b: np.ndarray, sx: float) -> dict[str, onnx.ModelPro
     mmitf("W8A8 MatMulIntegerToFloat S8S8", w8, sw8, 0)
     mmitf("W8A8 MatMulIntegerToFloat U8S8", w8, sw8, 128)
     mmitf("W4A8 INT4->Cast->MatMulIntegerToFloat U8S8", w4, sw4, 128, opset=21, cast=True)
-    for bs in (32, 128):
-        nb = -(-k // bs)
-        wb = w.T.reshape(n, nb, bs)
-        s = (np.abs(wb).max(-1) / 7).astype(np.float32)
-        q = np.clip(np.round(wb / s[..., None]), -8, 7).astype(np.int16) + 8
-        packed = (q[..., 0::2] | (q[..., 1::2] << 4)).astype(np.uint8)
-        for acc in (0, 4):
-            node = h.make_node("MatMulNBits", ["x", "B", "S", "", "", "b"], ["y"], domain="com.microsoft",
-                               K=k, N=n, bits=4, block_size=bs, accuracy_level=acc)
-            out[f"W4 MatMulNBits block {bs} accuracy_level {acc}"] = _model([node], [_c("B", packed), _c("S", s), _c("b", b)], k, n)
-    # weight-only INT8 (--kept-float-weights int8): MatMulNBits' 8-bit kernel, or a DequantizeLinear
-    # feeding the float MatMul (ORT keeps the DQ: it re-dequantizes the weight every call)
-    for bs in (32, 128):
-        if k % bs:
-            continue
-        wb = w.T.reshape(n, k // bs, bs)
-        s = (np.abs(wb).max(-1) / 127).astype(np.float32)
-        q = (np.clip(np.round(wb / s[..., None]), -128, 127).astype(np.int16) + 128).astype(np.uint8)
-        for acc in (0, 4):
-            node = h.make_node("MatMulNBits", ["x", "B", "S", "", "", "b"], ["y"], domain="com.microsoft",
-                               K=k, N=n, bits=8, block_size=bs, accuracy_level=acc)
-            out[f"W8 MatMulNBits bits 8 block {bs} accuracy_level {acc}"] = _model(
-                [node], [_c("B", q), _c("S", s), _c("b", b)], k, n)
+    # MatMulNBits, symmetric blocks: 4-bit (the blocked / weight-only W4 paths) and 8-bit
+    # (--kept-float-weights int8), at accuracy level 0 (float compute) and 4 (int8 compute)
+    for bits in (4, 8):
+        qmax, zp = 2 ** (bits - 1) - 1, 2 ** (bits - 1)
+        for bs in (32, 128):
+            if k % bs:
+                continue
+            wb = w.T.reshape(n, k // bs, bs)
+            s = (np.abs(wb).max(-1) / qmax).astype(np.float32)
+            q = np.clip(np.round(wb / s[..., None]), -zp, qmax).astype(np.int16) + zp
+            packed = (q[..., 0::2] | (q[..., 1::2] << 4)) if bits == 4 else q
+            for acc in (0, 4):
+                node = h.make_node("MatMulNBits", ["x", "B", "S", "", "", "b"], ["y"], domain="com.microsoft",
+                                   K=k, N=n, bits=bits, block_size=bs, accuracy_level=acc)
+                out[f"W{bits} MatMulNBits block {bs} accuracy_level {acc}"] = _model(
+                    [node], [_c("B", packed.astype(np.uint8)), _c("S", s), _c("b", b)], k, n)
+    # the weight-only QDQ form (what `--target qdq` emits): ORT turns it into MatMulNBits at accuracy
+    # level 4 itself (its session.qdq_matmulnbits_accuracy_level), so these rows time that kernel
     nodes = [h.make_node("DequantizeLinear", ["Wq", "sw"], ["Wd"], axis=1), h.make_node("MatMul", ["x", "Wd"], ["t"]),
              h.make_node("Add", ["t", "b"], ["y"])]
     out["W8 weight-only DequantizeLinear->MatMul+Add"] = _model(nodes, [_c("Wq", w8), _c("sw", sw8), _c("b", b)], k, n)

@@ -163,7 +163,7 @@ class QuantizeLinears(ir.passes.InPlacePass):
                 if config.layer_error and not weight_only:  # MeasureLayerError reads the layout's linears
                     ctx.float_weights[key] = w
                 # the weight-only rest meets no U8S8 GEMM (float in `qdq`, MatMulNBits in ORT, which
-                # does not saturate on full-range int8 codes), so the full grid
+                # does not saturate on full-range int8 codes: tested), so the full grid
                 bits = config.weight_only_bits(layer.region, layer.role) if weight_only else config.weight_bits
                 grid = dict(bits=bits, block=weight_only_block(config, bits) if weight_only else config.weight_block,
                             divisors=config.clip_divisors, qmax=None if weight_only else config.weight_qmax,

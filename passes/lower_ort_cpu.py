@@ -21,10 +21,11 @@ runs 4-10x slower than fp32). So each QDQ linear becomes one explicit contrib op
 
 MatMulNBits always runs at accuracy level 4 (int8 compute, its input re-quantized per K block at
 run time), which is what ORT itself makes of a weight-only DequantizeLinear -> MatMul (its
-`session.qdq_matmulnbits_accuracy_level` defaults to 4): the `qdq` form's numbers in ORT. Level 0
-(float compute) ran 8-bit weights 2.3-15x *slower* than the float32 linear and 4-bit ones 0.85-1.1x,
-level 4 0.45 / 1.2x (8-bit) and 0.21 / 0.80x (4-bit) for pi0.5's conditioning GEMV (1x1024x3072)
-and a q projection over its chunk (50x1024x2048), 1 thread, AVX2 (bench/kernels.py).
+`session.qdq_matmulnbits_accuracy_level` defaults to 4; tested): the `qdq` form's numbers in ORT.
+At blocks of 128, level 0 (float compute) ran 8-bit weights 7.2x / 2.5x the float32 linear's time
+and 4-bit 0.95x / 1.13x, level 4 0.44x / 1.50x (8-bit) and 0.25x / 1.03x (4-bit), for pi0.5's
+conditioning GEMV (1x1024x3072) / a q projection over its chunk (50x1024x2048), 1 thread, x86
+without VNNI/AMX-INT8 (bench/results/kernels_pi05_shapes.md).
 
 Every rule is written as match / check (returns the reason it does not apply) / rewrite; a linear
 no rule applies to stays QDQ and the census reports it as not on an integer kernel.

@@ -272,3 +272,37 @@ def test_weight_only_linears_chained_directly_both_lower(bits):
     assert nbits[1].inputs[0] is nbits[0].outputs[0]
     onnx.checker.check_model(ir.serde.serialize_model(model))
     assert rel_err(run_ort(model, {"x": x})[0], expected) < NBITS_TOL
+
+
+@pytest.mark.parametrize("bits", [8, 4])
+def test_ort_lowers_the_weight_only_qdq_form_to_the_kernel_we_emit(bits, tmp_path):
+    """The premise of always emitting accuracy level 4: ORT itself turns the portable weight-only
+    DequantizeLinear -> MatMul into MatMulNBits at level 4 (so `qdq` and `ort-cpu` run alike)."""
+    import onnx
+    from qvla_compiler.core.probes import make_session
+
+    path = str(tmp_path / "optimized.onnx")
+    make_session(_qdq_model(bits, None, 0), threads=1, optimized_path=path)
+    nodes = onnx.load(path).graph.node
+    assert [n.op_type for n in nodes] == ["MatMulNBits"]
+    assert {a.name: a.i for a in nodes[0].attribute}["accuracy_level"] == 4
+
+
+def test_weight_only_int8_full_range_codes_do_not_saturate():
+    """Weight-only W8 keeps the full int8 grid (no ±63 as for the U8S8 GEMM): MatMulNBits' int8
+    path must not saturate on all-+127 codes times a constant input over K = 1024."""
+    import onnx_ir as ir
+    from onnx import TensorProto, helper, numpy_helper
+
+    k, n = 1024, 16
+    graph = helper.make_graph(
+        [helper.make_node("DequantizeLinear", ["w", "s"], ["wd"], axis=1),
+         helper.make_node("MatMul", ["x", "wd"], ["y"], name="mm")], "full_range",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, k])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, n])],
+        [numpy_helper.from_array(np.full((k, n), 127, np.int8), "w"), numpy_helper.from_array(np.full(n, 0.01, np.float32), "s")])
+    model = ir.serde.deserialize_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 21)], ir_version=10))
+    LowerToOrtCpuPass()(model)
+    assert op_types(model) == ["MatMulNBits"]
+    y = run_ort(model, {"x": np.ones((1, k), np.float32)})[0]
+    assert rel_err(y, np.full((1, n), k * 1.27, np.float32)) < 1e-5

@@ -212,7 +212,7 @@ class QuantConfig:
         """The weight grid's limit when narrower than the bits' own (None: the full range). Only
         W8A8 meets the saturating U8S8 GEMM: weight-only W8A16 runs DequantizeLinear + MatMul in
         the `qdq` form and MatMulNBits in ORT (accuracy level 4: its int8 products do not saturate
-        on all-+127 codes, checked by hand at K=1024), so 7 bits would only double its rounding
+        on all-+127 codes at K=1024, passes/lower_ort_cpu_test.py), so 7 bits would only double its rounding
         error (LeRobot's pi0 reduced denoise graph: W8A16 output error 0.033 on ±63 in an ad-hoc run
         before this change, 0.018 on the full grid: bench/results/real_graphs_sensitivity.md)."""
         reduce = self.cpu in _SATURATING_CPUS if self.reduce_range is None else self.reduce_range
