@@ -65,8 +65,19 @@ CONFIGS = {c.name: c for c in [
     # the default W4A8 without --fuse (the float remainder as exported): what the fusions change
     Config("qv-w4a8-no-fuse", "QuantVLA W4A8 default with --no-fuse (the float remainder as exported)", "qvla",
            ("--no-fuse",), weight_bits=4, group="fusion"),
+    # issue 16's weight-only rows: the linears the layout keeps float get INT8 weights (MatMulNBits),
+    # and the memory-first lowering of the INT4 linears
+    Config("qv-w4a8-wo8", "QuantVLA W4A8 default, --kept-float-weights int8", "qvla",
+           ("--kept-float-weights", "int8"), weight_bits=4, group="weight-only"),
+    Config("qv-w4a8-memory", "QuantVLA W4A8 default, --kept-float-weights int8 --prefer memory", "qvla",
+           ("--kept-float-weights", "int8", "--prefer", "memory"), weight_bits=4, group="weight-only"),
     Config("fp32-s8", "FP32, 8 steps", "fp32", steps=8, group="steps"),
     Config("qv-w4a8-s8", "QuantVLA W4A8 default, 8 steps", "qvla", (), steps=8, weight_bits=4, group="steps"),
     Config("fp32-s16", "FP32, 16 steps", "fp32", steps=16, group="steps"),
     Config("qv-w4a8-s16", "QuantVLA W4A8 default, 16 steps", "qvla", (), steps=16, weight_bits=4, group="steps"),
 ]}
+
+# A public benchmark's rows (bench/run.py --benchmark mt10): 500 episodes per config, so the
+# comparison the benchmark is for (issue 19) rather than every ablation of the tabletop's table.
+MT10_CONFIGS = ("fp32", "qv-w4a8", "qv-w8a8", "qv-w4a4", "ort-static-w8a8", "ort-int4", "duquant-w4a8-all",
+                "qv-w4a8-wo8", "qv-w4a8-memory")

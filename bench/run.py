@@ -37,7 +37,7 @@ from pathlib import Path
 if not __package__:  # run as a file (README's form): import as `python -m bench.run` does from the repo root
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.configs import CONFIGS  # noqa: E402
+from bench.configs import CONFIGS, MT10_CONFIGS  # noqa: E402
 from bench.context import Bench, default_checkpoint  # noqa: E402
 from bench.resume import BENCH, REPO, log  # noqa: E402
 from bench import (stage_calib, stage_compile, stage_eval, stage_export, stage_latency,  # noqa: E402
@@ -47,7 +47,8 @@ from bench import (stage_calib, stage_compile, stage_eval, stage_export, stage_l
 # count are qvla-reproduce's, models/reproduce.py BENCHMARKS); scale is the compiler's, not a benchmark's
 BENCHMARKS = {
     "tabletop": {"out": BENCH / "results", "build": REPO / "build" / "bench", "skip": ()},
-    "mt10": {"out": BENCH / "results" / "mt10", "build": REPO / "build" / "bench-mt10", "skip": ("scale",)},
+    "mt10": {"out": BENCH / "results" / "mt10", "build": REPO / "build" / "bench-mt10", "skip": ("scale",),
+             "configs": MT10_CONFIGS},
 }
 
 STAGES = {"export": stage_export.run, "calib": stage_calib.run, "compile": stage_compile.run,
@@ -61,7 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=None,
                    help="episodes per suite (default 100; 500 for mt10, 50 per task)")
     p.add_argument("--suites", default="all", help="all, or a comma list of spatial,object,goal,long (mt10: mt10)")
-    p.add_argument("--configs", default="all", help="all, or a comma list of: " + ",".join(CONFIGS))
+    p.add_argument("--configs", default="all", help="all (mt10: " + ",".join(MT10_CONFIGS) + "), or a comma list "
+                                                    "of: " + ",".join(CONFIGS))
     p.add_argument("--checkpoint", default=None, help="VLA checkpoint (default models/checkpoints/vla.pt, "
                                                        "else runs/vla/policy.pt; mt10: models/checkpoints/vla-mt10.pt)")
     p.add_argument("--out", default=None, help="results folder (default bench/results, mt10: bench/results/mt10)")
@@ -100,7 +102,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     args.episodes = args.episodes or recipe["episodes"]
     args.out, args.build = args.out or str(bench["out"]), args.build or str(bench["build"])
     args.suites = list(suites) if args.suites == "all" else args.suites.split(",")
-    args.configs = list(CONFIGS) if args.configs == "all" else args.configs.split(",")
+    args.configs = list(bench.get("configs", CONFIGS)) if args.configs == "all" else args.configs.split(",")
     args.stages = args.stages.split(",") if args.stages else [n for n in STAGES if n not in bench["skip"]]
     for values, allowed, what in ((args.suites, suites, "suite"), (args.configs, CONFIGS, "config"),
                                   (args.stages, STAGES, "stage")):

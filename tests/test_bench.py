@@ -528,6 +528,10 @@ def test_mt10_benchmark_runs_the_stages_on_mt10_and_reports_each_task(run_module
     defaults = run_module.parse_args(["--benchmark", "mt10", "--checkpoint", str(ckpt)])
     assert (defaults.suites, defaults.episodes) == (["mt10"], 500) and "scale" not in defaults.stages
     assert Path(defaults.out) == REPO / "bench" / "results" / "mt10"
+    from bench.configs import MT10_CONFIGS  # the rows, not every tabletop ablation
+
+    assert defaults.configs == list(MT10_CONFIGS) and defaults.configs[0] == "fp32"
+    assert run_module.parse_args(["--benchmark", "tabletop"]).configs == list(_bench("configs").CONFIGS)
     out, build = tmp_path / "results", tmp_path / "build"
     assert run_module.main(["--benchmark", "mt10", "--checkpoint", str(ckpt), "--configs", "fp32,qv-w4a8",
                             "--episodes", "10", "--max-steps", "6", "--calib-samples", "8", "--calib-per-task", "1",
