@@ -259,8 +259,9 @@ def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, fl
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="qvla-reproduce", description=__doc__.split("\n\n")[0])
-    p.add_argument("--suite", choices=tuple(BENCHMARKS), default="tabletop",
-                   help="the benchmark: the four tabletop suites (the bundled policy) or Meta-World's MT10")
+    p.add_argument("--suite", choices=(*BENCHMARKS, "metaworld"), default="tabletop",
+                   help="the benchmark: the four tabletop suites (the bundled policy) or Meta-World's MT10 "
+                        "(mt10, or its alias metaworld)")
     p.add_argument("--data", default=None, help="demonstrations go to DATA/demos and DATA/dagger1 "
                                                 "(default data, or data/mt10 with --suite mt10)")
     p.add_argument("--run", default=None, help="training runs, the bundled weights, the evaluation "
@@ -275,6 +276,7 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=None, help="evaluation episodes per suite (default 100, MT10 500)")
     p.add_argument("--plan", action="store_true", help="print every stage's command and whether it is done")
     args = p.parse_args(argv)
+    args.suite = "mt10" if args.suite == "metaworld" else args.suite
     defaults = BENCHMARKS[args.suite]
     args.data, args.run = args.data or defaults["data"], args.run or defaults["run"]
     args.episodes = args.episodes if args.episodes is not None else defaults["episodes"]
