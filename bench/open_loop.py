@@ -180,6 +180,9 @@ def main(argv=None) -> int:
                                  "quantized_linears": quantized_integers(out), "compile_seconds": round(seconds, 1),
                                  **errors(actions(out, feeds), ref)})
                     print(f"{rows[-1]['row']}: {rows[-1]['per_step_mean']:.4f} ({seconds:.0f} s)", flush=True)
+    cpu = cpu_int8_features()
+    for r in rows:  # a merged file holds runs of other machines: each row keeps the CPU it ran on
+        r["cpu"] = cpu
     out = Path(args.out)
     commands = [command]
     if args.only and out.with_suffix(".json").exists():  # keep the other rows, and the command that made them
@@ -187,7 +190,7 @@ def main(argv=None) -> int:
         mine = {r["row"] for r in rows}
         rows = [r for r in old["rows"] if r["row"] not in mine] + rows
         commands = [c for c in old.get("commands", [old.get("command")]) if c] + commands
-    result = {"commands": commands, "cpu": cpu_int8_features(), "feeds": args.feeds, "samples": len(ref), "rows": rows}
+    result = {"commands": commands, "cpu": cpu, "feeds": args.feeds, "samples": len(ref), "rows": rows}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")
     out.with_suffix(".md").write_text(render_md(result))
@@ -195,12 +198,22 @@ def main(argv=None) -> int:
     return 0
 
 
+def _cpus(r: dict) -> str:
+    """Which CPU made which rows: the errors hardly depend on it, the compile seconds do."""
+    seen = {}
+    for row in r["rows"]:
+        seen.setdefault(str(row.get("cpu", "not recorded (rows from before the CPU was kept per row)")), []).append(row["row"])
+    if len(seen) == 1:
+        return f"CPU {next(iter(seen))}"
+    return "CPUs: " + "; ".join(f"{c} for {len(rows)} rows ({rows[0]} ...)" for c, rows in seen.items())
+
+
 def render_md(r: dict) -> str:
     lines = ["# Open-loop accuracy rows (bundled policy, per-step action error vs FP32 on held-out inputs)", "",
              "Commands: " + "; then ".join(f"`{c}`" for c in r["commands"]) +
              f" ({r['samples']} held-out feeds from `{r['feeds']}`"
              + (f", recorded by `{FEEDS_COMMAND}`" if r["feeds"] == "build/heldout_feeds.npz" else "")
-             + f"; CPU {r['cpu']}).", "",
+             + f"; {_cpus(r)}).", "",
              "| row | linears | per-step error mean | p95 | relative | compile s | how |", "|---|---|---|---|---|---|---|"]
     for row in r["rows"]:
         lines.append(f"| {row['row']} | {row['quantized_linears']} | {row['per_step_mean']:.4f} | "
