@@ -399,8 +399,33 @@ README_TABLE_HEADER = ("| config | spatial | object | goal | long | avg % | acti
                        "| model x FP32 | latency x FP32 (1T / 2T) | census |")
 
 
+def _mt10_readme_table(summary: dict) -> list[str]:
+    """README's MT10 table: successes per task (50 variations each), the average with its Wilson
+    interval, the per-step error and the paired comparison with FP32, chunk latency."""
+    (suite,) = summary["suites"]
+    names = next((v["tasks"] for c in summary["configs"] if (v := c["suites"].get(suite)) and v.get("tasks")), {})
+    ids = sorted(names, key=int)
+    L = ["Tasks: " + "; ".join(f"{t} = {names[t]['instruction']}" for t in ids) + ".", "",
+         "| config | " + " | ".join(ids) + " | avg % [95% CI] | action err mean / p95 | paired vs FP32: b / c, p "
+         "| latency x FP32 (1T / 2T) |", "|---" * (len(ids) + 5) + "|"]
+    for c in summary["configs"]:
+        v = c["suites"].get(suite) or {}
+        tasks = v.get("tasks") or {}
+        err = (c.get("pooled") or {}).get("per_step_error") or {}
+        lat = " / ".join("-" if not (c.get("latency") or {}).get(t) else f"{c['latency'][t]['ratio_to_fp32']:.2f}"
+                         for t in ("1", "2"))
+        avg = "-" if not v else f"{100 * v['success_rate']:.1f} [{100 * v['ci95'][0]:.1f}, {100 * v['ci95'][1]:.1f}]"
+        L.append(f"| {c['name']} | " + " | ".join(f"{tasks[t]['successes']}/{tasks[t]['episodes']}" if t in tasks
+                                                  else "-" for t in ids)
+                 + f" | {avg} | " + ("-" if err.get("mean") is None else f"{err['mean']:.4f} / {err['p95']:.3f}")
+                 + f" | {_paired_cell(c.get('paired')).split(' (')[0]} | {lat} |")
+    return L
+
+
 def readme_table(summary: dict) -> list[str]:
     """README's benchmark table, from summary.json (tests/test_bench.py keeps the README equal to it)."""
+    if summary.get("benchmark") == "mt10":
+        return _mt10_readme_table(summary)
     L = [README_TABLE_HEADER, "|---" * 11 + "|"]
     fp32_bytes = next(((c["compile"] or {}).get("bytes", {}).get("model_bytes") for c in summary["configs"]
                        if c["name"] == "fp32"), None)

@@ -548,3 +548,10 @@ def test_mt10_benchmark_runs_the_stages_on_mt10_and_reports_each_task(run_module
     assert "### mt10: success per task" in results and "7 = insert the peg into the hole from the side" in results
     rows = [line for line in results.splitlines() if line.startswith("| qv-w4a8 | ") and line.count("/") >= 10]
     assert rows, results
+    from bench.report import readme_table  # README's MT10 table: one column per task, the paired test
+
+    table = readme_table(summary)
+    assert table[0].startswith("Tasks: 0 = reach the goal; 1 = push the puck") and len(table) == 4 + 2
+    cells = [c.strip() for c in table[-1].split("|")[1:-1]]
+    assert cells[0] == "qv-w4a8" and cells[1:11] == [f"{result['tasks'][str(t)]['successes']}/1" for t in range(10)]
+    assert cells[11].startswith(f"{100 * result['success_rate']:.1f} [") and ", p = " in cells[13]
