@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import fcntl
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -203,7 +204,9 @@ def run_in_lanes(lanes: list[list[list[str]]], logs: list[Path]) -> int:
         while code == 0 and (running or any(queues)):
             for i, q in enumerate(queues):
                 if i not in running and q:
-                    running[i] = subprocess.Popen(q.pop(0), stdout=files[i], stderr=subprocess.STDOUT)
+                    # a session of its own: the stage's worker processes (demos' Pool) die with it below
+                    running[i] = subprocess.Popen(q.pop(0), stdout=files[i], stderr=subprocess.STDOUT,
+                                                  start_new_session=True)
             for i, proc in list(running.items()):
                 if proc.poll() is not None:
                     code = code or proc.returncode
@@ -211,7 +214,10 @@ def run_in_lanes(lanes: list[list[list[str]]], logs: list[Path]) -> int:
             time.sleep(0.2)
     finally:
         for proc in running.values():
-            proc.kill()
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)  # the child and every process it started
+            except ProcessLookupError:
+                pass
             proc.wait()
         for f in files:
             f.close()

@@ -7,6 +7,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -163,16 +164,29 @@ def test_lanes_kill_running_children_when_interrupted(tmp_path, monkeypatch):
         started.append(real_popen(*a, **kw))
         return started[-1]
 
-    def interrupted(_):
-        if started:
+    def interrupted(seconds):
+        if len(started) == 2 and (tmp_path / "grandchild").exists():
             raise SystemExit(143)
+        real_sleep(seconds)
+
+    real_sleep = reproduce.time.sleep
 
     monkeypatch.setattr(reproduce.subprocess, "Popen", popen)
     monkeypatch.setattr(reproduce.time, "sleep", interrupted)
     sleeper = [sys.executable, "-c", "import time; time.sleep(60)"]
+    # a stage whose own workers outlive a plain kill of it (demos' multiprocessing Pool)
+    forker = [sys.executable, "-c", f"import subprocess, sys, time; p = subprocess.Popen({sleeper!r}); "
+              f"open({str(tmp_path / 'grandchild')!r}, 'w').write(str(p.pid)); time.sleep(60)"]
     with pytest.raises(SystemExit):
-        reproduce.run_in_lanes([[sleeper], [sleeper]], [tmp_path / "a.log", tmp_path / "b.log"])
+        reproduce.run_in_lanes([[sleeper], [forker]], [tmp_path / "a.log", tmp_path / "b.log"])
     assert len(started) == 2 and all(p.poll() is not None for p in started)
+    grandchild = Path(f"/proc/{(tmp_path / 'grandchild').read_text()}/stat")
+    for _ in range(50):  # killed: gone, or a zombie until init reaps it
+        if not grandchild.exists() or grandchild.read_text().split(")")[1].split()[0] == "Z":
+            break
+        real_sleep(0.1)
+    else:
+        raise AssertionError("the stage's own child outlived the interrupted stage")
 
 
 def test_suites_left_are_decided_when_the_stage_starts(tmp_path, monkeypatch):
