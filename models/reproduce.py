@@ -132,7 +132,9 @@ def stage_commands(args) -> dict[str, list[list[str]]]:
     spread = (["--ray", args.ray] if getattr(args, "ray", None) else ["--threads", "2"]) if len(eval_order(args)) == 1 \
         else ["--threads", "1"]
     evals = [PY + ["qvla_compiler.runtime.evaluate", str(lay.onnx), "--suite", s, "--episodes", str(args.episodes),
-                   "--seed", "0", *spread, "--no-progress", "--out", str(lay.eval(s))]
+                   "--seed", "0", *spread, "--no-progress", "--out", str(lay.eval(s)),
+                   # a stopped evaluation (500 MT10 episodes: most of an hour) keeps its finished shards
+                   "--keep-shards", str(lay.run / "eval" / "shards" / s)]
              for s in suites("eval", eval_order(args))]
     per_task = getattr(args, "episodes_per_task", None) or BENCHMARKS[getattr(args, "suite", "tabletop")]["per_task"]
     later = list(BENCHMARKS[getattr(args, "suite", "tabletop")]["later_args"])  # the restart's and fine-tune's own

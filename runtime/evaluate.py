@@ -67,7 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run the episodes as Ray tasks (one ORT thread each) on the cluster at ADDRESS, or on a local "
                         "instance with a worker per core (pip install -e .[ray])")
-    p.add_argument("--ray-shard", type=int, default=10, help="episodes per Ray task (default 10)")
+    p.add_argument("--ray-shard", type=int, default=10, help="episodes per Ray task, or per kept shard (default 10)")
+    p.add_argument("--keep-shards", metavar="DIR", default=None,
+                   help="keep every finished shard of --ray-shard episodes in DIR: rerun with the same command, a "
+                        "stopped run runs only the shards it had not finished (the same result)")
     return p
 
 
@@ -146,8 +149,9 @@ def run_shard(policy: OnnxPolicy, reference: OnnxPolicy | None, suite: str, indi
     return results
 
 
-def _run_everywhere(policy, reference, suites, episodes, seed, execute, max_steps, bar, ray, ray_shard):
-    """{suite: (its EpisodeResults in episode order, seconds)}: in this process, or as Ray tasks."""
+def _run_everywhere(policy, reference, suites, episodes, seed, execute, max_steps, bar, ray, ray_shard, store=None):
+    """{suite: (its EpisodeResults in episode order, seconds)}: in this process, or as Ray tasks;
+    with a ``store`` (fanout.ShardStore) shard by shard, the finished ones read back."""
     wins: dict[str, list[int]] = {s: [0, 0] for s in suites}
 
     def tick(suite, results):
@@ -157,7 +161,7 @@ def _run_everywhere(policy, reference, suites, episodes, seed, execute, max_step
             bar.update(1)
         bar.set_postfix_str(f"{suite} {wins[suite][0]}/{wins[suite][1]}")
 
-    if ray is None:
+    if ray is None and store is None:
         out = {}
         for suite in suites:
             start = time.perf_counter()
@@ -168,9 +172,27 @@ def _run_everywhere(policy, reference, suites, episodes, seed, execute, max_step
     from qvla_compiler.runtime import fanout
 
     shards = fanout.shards_of(suites, episodes, ray_shard)
-    spec = fanout.PolicySpec(str(policy.path), policy.runtime, getattr(policy.backend, "precision", "f32"))
-    parts = fanout.run_on_ray(ray, spec, str(reference.path) if reference else None, shards, seed, execute,
-                              max_steps, on_shard=lambda shard, results: tick(shard.suite, results))
+    parts = [None if store is None else store.load(shard) for shard in shards]
+    for shard, results in zip(shards, parts):
+        if results is not None:
+            tick(shard.suite, results)
+    todo = [k for k, rs in enumerate(parts) if rs is None]
+
+    def finished(k, results):
+        parts[k] = results
+        if store is not None:
+            store.save(shards[k], results)
+        tick(shards[k].suite, results)
+
+    if ray is None:
+        for k in todo:
+            finished(k, run_shard(policy, reference, shards[k].suite, shards[k].indices, seed, execute, max_steps))
+    elif todo:
+        spec = fanout.PolicySpec(str(policy.path), policy.runtime, getattr(policy.backend, "precision", "f32"))
+        index = {shards[k]: k for k in todo}
+        fanout.run_on_ray(ray, spec, str(reference.path) if reference else None, list(index), seed, execute,
+                          max_steps, on_shard=lambda shard, results: finished(index[shard], results))
+    # each suite's seconds: its episodes' own wall times (the shards may have run apart)
     return {suite: ([r for shard, rs in zip(shards, parts) if shard.suite == suite for r in rs],
                     sum(r.seconds for shard, rs in zip(shards, parts) if shard.suite == suite for r in rs))
             for suite in suites}
@@ -178,7 +200,7 @@ def _run_everywhere(policy, reference, suites, episodes, seed, execute, max_step
 
 def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: OnnxPolicy | None = None,
              max_steps: int | None = None, execute: int | None = None, progress: bool = True,
-             ray: str | None = None, ray_shard: int = 10) -> dict:
+             ray: str | None = None, ray_shard: int = 10, store=None) -> dict:
     """Run the protocol; returns the result dict (without the command-line fields). ``ray``: run
     the episodes as Ray tasks on that cluster address ("local": a local instance)."""
     from tqdm import tqdm
@@ -190,7 +212,7 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
               f"{', '.join(uneven)}; tasks get unequal episode counts", file=sys.stderr)
     bar = tqdm(total=len(suites) * episodes, desc="qvla-eval", unit="ep", disable=not progress, file=sys.stderr)
     per_suite, records, all_results = {}, [], []
-    ran = _run_everywhere(policy, reference, suites, episodes, seed, execute, max_steps, bar, ray, ray_shard)
+    ran = _run_everywhere(policy, reference, suites, episodes, seed, execute, max_steps, bar, ray, ray_shard, store)
     for suite in suites:
         instructions = suite_instructions(suite)
         n_tasks = len(instructions)
@@ -258,9 +280,19 @@ def run(args) -> int:
             raise QvlaInputError(f"reference horizon {reference.horizon} differs from the model's {policy.horizon}")
     import onnxruntime
 
+    store = None
+    if args.keep_shards:
+        from qvla_compiler.runtime.fanout import ShardStore
+
+        # everything that fixes an episode's outcome and errors; not --out, --paired or the progress bar
+        store = ShardStore(args.keep_shards, {
+            "model": file_sha256(args.model), "reference": file_sha256(args.reference) if args.reference else None,
+            "seed": args.seed, "execute": args.execute, "max_steps": args.max_steps, "runtime": args.runtime,
+            "ov_precision": args.ov_precision, "threads": 1 if args.ray else args.threads,
+            "versions": [importlib.metadata.version(m) for m in ("onnxruntime", "mujoco", "numpy")]})
     result = evaluate(policy, suites_named(args.suite), args.episodes, args.seed, reference,
                       args.max_steps, args.execute, progress=not args.no_progress, ray=args.ray,
-                      ray_shard=args.ray_shard)
+                      ray_shard=args.ray_shard, store=store)
     payload = {
         "command": ["qvla-eval", *args.argv],
         "model": str(args.model),

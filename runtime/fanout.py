@@ -9,12 +9,20 @@ the result is the same JSON up to the wall-clock fields (latencies, seconds).
 
 ``ADDRESS`` is a running cluster's (``ray start --head`` prints it); without one a local Ray
 instance is started with a worker per core.
+
+``ShardStore`` (``qvla-eval --keep-shards DIR``) keeps each finished shard's EpisodeResults on disk
+under a key of everything that fixes its episodes, so a stopped 500-episode run, rerun with the
+same command, runs only the shards it had not finished.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import pickle
 from dataclasses import dataclass
+from pathlib import Path
 
 LOCAL = "local"
 
@@ -88,3 +96,33 @@ def run_on_ray(address: str | None, spec: PolicySpec, reference: str | None, sha
         if on_shard is not None:
             on_shard(shards[k], out[k])
     return out
+
+
+class ShardStore:
+    """Finished shards of one evaluation in a folder: ``<suite>.<first>-<last>.pkl`` each, holding
+    the shard's EpisodeResults under ``key`` (the model and reference digests, seed, execute, max
+    steps, runtime, threads, versions: whatever changes an episode). A file of another key is never
+    read back; it is replaced when that shard is run again. The files are pickles this tool wrote:
+    point --keep-shards only at a folder of your own."""
+
+    def __init__(self, folder: str | os.PathLike, key: dict):
+        self.folder = Path(folder)
+        self.key = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+
+    def path(self, shard: Shard) -> Path:
+        return self.folder / f"{shard.suite}.{shard.indices[0]}-{shard.indices[-1]}.pkl"
+
+    def load(self, shard: Shard) -> list | None:
+        try:
+            with open(self.path(shard), "rb") as f:
+                saved = pickle.load(f)
+        except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError):
+            return None
+        ok = isinstance(saved, dict) and saved.get("key") == self.key and len(saved.get("results", ())) == len(shard.indices)
+        return saved["results"] if ok else None
+
+    def save(self, shard: Shard, results: list) -> None:
+        from qvla_compiler.core.atomic import atomic_path
+
+        with atomic_path(self.path(shard)) as tmp:
+            tmp.write_bytes(pickle.dumps({"key": self.key, "results": results}))

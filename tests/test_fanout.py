@@ -50,3 +50,36 @@ def test_a_local_ray_instance_with_two_workers_gives_the_single_process_json(tmp
     assert one["action_error"]["mean_abs"] > 0 and len(one["episodes"]) == 24
     assert _without_wall_clock(fanned) == _without_wall_clock(one)
     assert fanned["suites"]["goal"]["seconds"] > 0
+
+
+def test_kept_shards_resume_a_stopped_run_to_the_single_process_json(tmp_path, monkeypatch):
+    """--keep-shards: a run stopped after some shards, rerun with the same command, runs only the
+    others and writes the uninterrupted run's result; another seed reads none of them back."""
+    model, reference = stand_in_policy(tmp_path / "a.onnx", seed=0), stand_in_policy(tmp_path / "b.onnx", seed=1)
+    common = [str(model), "--reference", str(reference), "--suite", "spatial", "--episodes", "8", "--max-steps", "12",
+              "--threads", "1", "--no-progress", "--ray-shard", "3"]
+    assert evaluate.main([*common, "--out", str(tmp_path / "one.json")]) == 0
+    real, ran, stop_after = evaluate.run_shard, [], [2]
+
+    def stopping(policy, reference, suite, indices, *a, **kw):
+        if len(ran) == stop_after[0]:
+            raise KeyboardInterrupt  # the run is stopped while its third shard runs
+        ran.append(tuple(indices))
+        return real(policy, reference, suite, indices, *a, **kw)
+
+    monkeypatch.setattr(evaluate, "run_shard", stopping)
+    kept = ["--keep-shards", str(tmp_path / "shards")]
+    with pytest.raises(SystemExit) as stopped:
+        evaluate.main([*common, *kept, "--out", str(tmp_path / "kept.json")])
+    assert stopped.value.code == 130
+    assert not (tmp_path / "kept.json").exists() and ran == [(0, 1, 2), (3, 4, 5)]
+    assert sorted(p.name for p in (tmp_path / "shards").iterdir()) == ["spatial.0-2.pkl", "spatial.3-5.pkl"]
+    ran.clear()
+    stop_after[0] = None
+    assert evaluate.main([*common, *kept, "--out", str(tmp_path / "kept.json")]) == 0
+    assert ran == [(6, 7)]  # only the shard the stopped run had not finished
+    one, resumed = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("one", "kept"))
+    assert _without_wall_clock(resumed) == _without_wall_clock(one)
+    ran.clear()
+    assert evaluate.main([*common[:-2], "--ray-shard", "3", "--seed", "5", *kept, "--out", str(tmp_path / "s5.json")]) == 0
+    assert ran == [(0, 1, 2), (3, 4, 5), (6, 7)]  # another seed: no shard of the first run is read back

@@ -240,6 +240,7 @@ def test_the_mt10_plan_runs_the_same_recipe_on_metaworld(tmp_path, capsys):
     assert len(evals) == 1 and "--suite mt10 --episodes 500 --seed 0 --threads 2" in evals[0]
     assert reproduce.main(args + ["--plan", "--ray"]) == 0
     assert "--suite mt10 --episodes 500 --seed 0 --ray local" in capsys.readouterr().out
+    assert f"--keep-shards {tmp_path}/run/eval/shards/mt10" in evals[0]  # a stopped evaluation resumes
     # the spelling, `qvla-reproduce --suite metaworld`, is the same plan
     assert reproduce.main(["--suite", "metaworld", *args[2:], "--plan"]) == 0
     assert capsys.readouterr().out.splitlines() == lines
