@@ -3,11 +3,12 @@
 Per-step action error: for each executed step, |a - a_FP32| averaged over the 4 action dims, with
 a_FP32 from the float model on the very same feeds (qvla-eval --reference); the mean over steps is
 qvla-eval's `action_error.mean_abs` (checked), the 95th percentile is over the same steps.
+Finished shards of 10 episodes are kept in BUILD/eval-shards/<config>.<suite>/ (runtime/fanout.py
+ShardStore, keyed by the row's resume key): a stopped run, resumed, runs only the shards left.
 """
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 import time
@@ -20,36 +21,6 @@ from bench.context import Bench, rel
 from bench.resume import BENCH, REPO, log, run_once, sha256, stage_key
 from bench import stage_report
 from qvla_compiler.core.atomic import atomic_path
-
-
-def _recording_policy_class():
-    from qvla_compiler.runtime.policy import OnnxPolicy
-
-    class RecordingPolicy(OnnxPolicy):
-        """An OnnxPolicy that keeps every action chunk it returns, in call order."""
-
-        def __init__(self, path, threads=None):
-            super().__init__(path, threads=threads)
-            self.chunks: list[np.ndarray] = []
-
-        def run(self, feeds):
-            out = super().run(feeds)
-            self.chunks.append(np.array(out[0], dtype=np.float64))
-            return out
-
-    return RecordingPolicy
-
-
-def per_step_errors(result: dict, chunks: list[np.ndarray], ref_chunks: list[np.ndarray]) -> np.ndarray:
-    """|a - a_ref| averaged over action dims, for every executed step, from the recorded chunks."""
-    execute = result["execute"]
-    counts = [min(execute, ep["steps"] - c * execute) for ep in result["episodes"]
-              for c in range(math.ceil(ep["steps"] / execute))]
-    if len(counts) != len(chunks) or len(counts) != len(ref_chunks):
-        raise RuntimeError(f"recorded {len(chunks)} chunks ({len(ref_chunks)} reference), "
-                           f"the episodes account for {len(counts)}")
-    errors = [np.abs(a - r)[:n].mean(axis=-1) for a, r, n in zip(chunks, ref_chunks, counts)]
-    return np.concatenate(errors) if errors else np.zeros(0)
 
 
 def eval_command(b: Bench, config: Config, suite: str) -> list[str]:
@@ -67,19 +38,25 @@ def _evaluate(b: Bench, config: Config, suite: str, payload: dict, errors_path: 
     import onnxruntime
 
     from qvla_compiler.runtime.evaluate import evaluate
+    from qvla_compiler.runtime.fanout import ShardStore
+    from qvla_compiler.runtime.policy import OnnxPolicy
 
     model, ref, a = b.model_path(config), b.reference_of(config), b.args
-    Policy = _recording_policy_class()
-    policy = Policy(model, threads=a.threads)
-    reference = Policy(ref, threads=a.threads) if ref else None
+    policy = OnnxPolicy(model, threads=a.threads)
+    reference = OnnxPolicy(ref, threads=a.threads) if ref else None
+    # finished shards of 10 episodes survive a stop (500 MT10 episodes are most of an hour per config)
+    store = ShardStore(b.build / "eval-shards" / f"{config.name}.{suite}",
+                       {"key": payload["key"], "versions": [importlib.metadata.version(m)
+                                                            for m in ("onnxruntime", "mujoco", "numpy")]})
     start = time.perf_counter()
-    result = evaluate(policy, (suite,), a.episodes, a.seed, reference, a.max_steps, progress=False)
+    result = evaluate(policy, (suite,), a.episodes, a.seed, reference, a.max_steps, progress=False, store=store,
+                      step_errors=True)
+    err = result.pop("step_errors")
     payload.update({"seconds": round(time.perf_counter() - start, 1), "revision": b.revision,
                     "versions": {"onnxruntime": onnxruntime.__version__,
                                  "mujoco": importlib.metadata.version("mujoco")},
                     **result["suites"][suite], "latency_ms": result["latency_ms"], "episode_records": result["episodes"]})
     if ref:
-        err = per_step_errors(result, policy.chunks, reference.chunks)
         expected = result["action_error"]
         if err.size != expected["count"] or not np.isclose(err.mean(), expected["mean_abs"], rtol=1e-9, atol=1e-15):
             raise RuntimeError(f"per-step errors disagree with qvla-eval's: {err.mean()} vs {expected['mean_abs']}")

@@ -200,9 +200,11 @@ def _run_everywhere(policy, reference, suites, episodes, seed, execute, max_step
 
 def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: OnnxPolicy | None = None,
              max_steps: int | None = None, execute: int | None = None, progress: bool = True,
-             ray: str | None = None, ray_shard: int = 10, store=None) -> dict:
+             ray: str | None = None, ray_shard: int = 10, store=None, step_errors: bool = False) -> dict:
     """Run the protocol; returns the result dict (without the command-line fields). ``ray``: run
-    the episodes as Ray tasks on that cluster address ("local": a local instance)."""
+    the episodes as Ray tasks on that cluster address ("local": a local instance); ``store``: a
+    fanout.ShardStore to resume from; ``step_errors``: add "step_errors", every executed step's
+    |a - a_ref| averaged over the action dims, in episode order (a numpy array, not JSON)."""
     from tqdm import tqdm
 
     execute = EXECUTE if execute is None else execute
@@ -235,6 +237,10 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
         all_results += results
     bar.close()
     lat = np.array([x for r in all_results for x in r.latencies]) * 1e3
+    extra = {}
+    if step_errors:
+        per_step = [e.mean() for r in all_results for e in r.abs_errors]
+        extra["step_errors"] = np.asarray(per_step, dtype=np.float64)
     ref_lat = np.array([x for r in all_results for x in r.reference_latencies]) * 1e3
     total = sum(r.success for r in all_results)
     return {
@@ -250,6 +256,7 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
         "chunk": policy.horizon,
         "execute": min(execute, policy.horizon),
         "episodes": records,
+        **extra,
     }
 
 

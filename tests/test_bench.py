@@ -149,17 +149,6 @@ def test_unknown_config_is_a_usage_error(run_module):
     assert exc.value.code == 2
 
 
-def test_per_step_errors_follow_the_executed_actions(eval_stage):
-    # two episodes of 5 and 3 steps, 4 actions executed per chunk: chunks execute 4+1 and 3 actions
-    result = {"execute": 4, "episodes": [{"steps": 5}, {"steps": 3}]}
-    chunks = [np.full((8, 4), v, dtype=np.float64) for v in (1.0, 2.0, 3.0)]
-    refs = [np.zeros((8, 4))] * 3
-    err = eval_stage.per_step_errors(result, chunks, refs)
-    assert err.tolist() == [1, 1, 1, 1, 2, 3, 3, 3]
-    with pytest.raises(RuntimeError):
-        eval_stage.per_step_errors(result, chunks[:2], refs[:2])
-
-
 def _int4(name, q):
     return h.make_tensor(name, T.INT4, list(q.shape), q.flatten().tolist())
 
@@ -540,6 +529,8 @@ def test_mt10_benchmark_runs_the_stages_on_mt10_and_reports_each_task(run_module
     calib = _json(out / "calib.json")["command"]
     assert calib[calib.index("--suite") + 1] == "mt10"
     result = _json(out / "eval" / "qv-w4a8" / "mt10.json")
+    # the finished shards a stopped run would resume from (runtime/fanout.py ShardStore)
+    assert sorted(p.name for p in (build / "eval-shards" / "qv-w4a8.mt10").iterdir()) == ["mt10.0-9.pkl"]
     assert len(result["tasks"]) == 10 and [r["task"] for r in result["episode_records"]] == list(range(10))
     summary = _json(out / "summary.json")
     assert summary["benchmark"] == "mt10" and summary["suites"] == ["mt10"]

@@ -134,6 +134,27 @@ def test_eval_writes_result_json_and_zero_error_against_itself(tmp_path, models)
     assert s["seconds"] > 0 and s["seconds_per_episode"] == s["seconds"] / 2
 
 
+def test_step_errors_are_the_executed_actions_distance_to_the_reference(models):
+    """evaluate(step_errors=True): every executed step's |a - a_ref| averaged over the action dims,
+    in episode order; recomputed here from the chunks both policies returned (4 of 8 executed,
+    the last chunk of a 10-step episode executes 2)."""
+    from qvla_compiler.runtime.policy import OnnxPolicy
+
+    class Recording(OnnxPolicy):
+        def run(self, feeds):
+            out = super().run(feeds)
+            self.chunks = getattr(self, "chunks", []) + [out[0].astype(np.float64)]
+            return out
+
+    policy, reference = Recording(models[0], threads=1), Recording(models[1], threads=1)
+    res = evaluate.evaluate(policy, ("spatial",), 2, 0, reference, max_steps=10, progress=False, step_errors=True)
+    executed = [4, 4, 2] * 2
+    want = np.concatenate([np.abs(a - r)[:n].mean(axis=-1) for a, r, n in zip(policy.chunks, reference.chunks, executed)])
+    assert res["step_errors"].shape == (20,) and np.allclose(res["step_errors"], want, rtol=0, atol=1e-12)
+    assert res["step_errors"].mean() == pytest.approx(res["action_error"]["mean_abs"], rel=1e-12)
+    assert "step_errors" not in evaluate.evaluate(policy, ("spatial",), 1, 0, reference, max_steps=4, progress=False)
+
+
 def test_eval_reference_error_is_positive_and_runs_are_repeatable(tmp_path, models):
     res = _eval(tmp_path, models[0], "--reference", str(models[1]))
     assert res["action_error"]["mean_abs"] > 1e-3
