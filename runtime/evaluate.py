@@ -12,7 +12,8 @@ the result adds the paired comparison: episodes only one of the two solved and t
 p-value (stats.paired_outcomes). ``--runtime openvino`` runs the policy in OpenVINO's CPU plugin instead of ONNX Runtime (the optional
 extra ``pip install -e .[handoff]``); the reference stays in ONNX Runtime. ``--ray [ADDRESS]`` runs
 the episodes as Ray tasks, in shards of ``--ray-shard`` (runtime/fanout.py): the same result up to
-the wall-clock fields, each suite's ``seconds`` then summing its shards' times.
+the wall-clock fields, each suite's ``seconds`` then summing its shards' times. ``--keep-shards DIR``
+keeps each finished shard (fanout.ShardStore): the same command after a stop runs only the rest.
 
 Exit status: 0 on success; 2 with one line on stderr for bad input.
 """
