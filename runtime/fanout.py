@@ -116,7 +116,7 @@ class ShardStore:
         try:
             with open(self.path(shard), "rb") as f:
                 saved = pickle.load(f)
-        except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError):
+        except Exception:  # noqa: BLE001 - a missing, truncated or foreign file is a shard to run again
             return None
         ok = isinstance(saved, dict) and saved.get("key") == self.key and len(saved.get("results", ())) == len(shard.indices)
         return saved["results"] if ok else None
