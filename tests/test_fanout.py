@@ -76,8 +76,9 @@ def test_kept_shards_resume_a_stopped_run_to_the_single_process_json(tmp_path, m
     assert sorted(p.name for p in (tmp_path / "shards").iterdir()) == ["spatial.0-2.pkl", "spatial.3-5.pkl"]
     ran.clear()
     stop_after[0] = None
+    (tmp_path / "shards" / "spatial.3-5.pkl").write_bytes(b"truncated")  # an unreadable shard is run again
     assert evaluate.main([*common, *kept, "--out", str(tmp_path / "kept.json")]) == 0
-    assert ran == [(6, 7)]  # only the shard the stopped run had not finished
+    assert ran == [(3, 4, 5), (6, 7)]  # only the shards the stopped run had not (readably) finished
     one, resumed = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("one", "kept"))
     assert _without_wall_clock(resumed) == _without_wall_clock(one)
     ran.clear()
