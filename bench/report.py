@@ -318,11 +318,16 @@ def _closed_loop(summary: dict) -> list[str]:
     return L
 
 
+def _task_names(summary: dict, suite: str) -> dict | None:
+    """{task id: its entry (instruction, ...)} from the first config whose result lists the suite's tasks."""
+    return next((v["tasks"] for c in summary["configs"] if (v := c["suites"].get(suite)) and v.get("tasks")), None)
+
+
 def _per_task(summary: dict) -> list[str]:
     """Success per task for the suites whose results carry their tasks (MT10's ten)."""
     L = []
     for s in summary["suites"]:
-        names = next((v["tasks"] for c in summary["configs"] if (v := c["suites"].get(s)) and v.get("tasks")), None)
+        names = _task_names(summary, s)
         if not names or len(names) < 2:
             continue
         ids = sorted(names, key=int)
@@ -403,7 +408,7 @@ def _mt10_readme_table(summary: dict) -> list[str]:
     """README's MT10 table: successes per task (50 variations each), the average with its Wilson
     interval, the per-step error and the paired comparison with FP32, chunk latency."""
     (suite,) = summary["suites"]
-    names = next((v["tasks"] for c in summary["configs"] if (v := c["suites"].get(suite)) and v.get("tasks")), {})
+    names = _task_names(summary, suite) or {}
     ids = sorted(names, key=int)
     L = ["Tasks: " + "; ".join(f"{t} = {names[t]['instruction']}" for t in ids) + ".", "",
          "| config | " + " | ".join(ids) + " | avg % [95% CI] | action err mean / p95 | paired vs FP32: b / c, p "

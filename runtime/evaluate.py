@@ -288,13 +288,14 @@ def run(args) -> int:
             raise QvlaInputError(f"reference horizon {reference.horizon} differs from the model's {policy.horizon}")
     import onnxruntime
 
+    model_sha, reference_sha = file_sha256(args.model), file_sha256(args.reference) if args.reference else None
     store = None
     if args.keep_shards:
         from qvla_compiler.runtime.fanout import ShardStore
 
         # everything that fixes an episode's outcome and errors; not --out, --paired or the progress bar
         store = ShardStore(args.keep_shards, {
-            "model": file_sha256(args.model), "reference": file_sha256(args.reference) if args.reference else None,
+            "model": model_sha, "reference": reference_sha,
             "seed": args.seed, "execute": args.execute, "max_steps": args.max_steps, "runtime": args.runtime,
             "ov_precision": args.ov_precision, "threads": 1 if args.ray else args.threads,
             "versions": [importlib.metadata.version(m) for m in ("onnxruntime", "mujoco", "numpy")]})
@@ -304,9 +305,9 @@ def run(args) -> int:
     payload = {
         "command": ["qvla-eval", *args.argv],
         "model": str(args.model),
-        "model_sha256": file_sha256(args.model),
+        "model_sha256": model_sha,
         "reference": args.reference,
-        "reference_sha256": file_sha256(args.reference) if args.reference else None,
+        "reference_sha256": reference_sha,
         "seed": args.seed,
         "episodes_per_suite": args.episodes,
         "max_steps": args.max_steps,
