@@ -343,10 +343,12 @@ def _per_task(summary: dict) -> list[str]:
     return L
 
 
-def _paired_cell(paired: dict | None) -> str:
+def _paired_cell(paired: dict | None, against: bool = True) -> str:
+    """b / c (episodes only the reference / only the model solved), McNemar's p, and (against) whom."""
     if not paired:
         return "-"
-    return f"{paired['reference_only']} / {paired['model_only']}, p = {paired['mcnemar_p']:.3g} ({paired['reference']})"
+    cell = f"{paired['reference_only']} / {paired['model_only']}, p = {paired['mcnemar_p']:.3g}"
+    return f"{cell} ({paired['reference']})" if against else cell
 
 
 def _deployment_row(c: dict, fp32_bytes) -> str:
@@ -423,7 +425,7 @@ def _mt10_readme_table(summary: dict) -> list[str]:
         L.append(f"| {c['name']} | " + " | ".join(f"{tasks[t]['successes']}/{tasks[t]['episodes']}" if t in tasks
                                                   else "-" for t in ids)
                  + f" | {avg} | " + ("-" if err.get("mean") is None else f"{err['mean']:.4f} / {err['p95']:.3f}")
-                 + f" | {_paired_cell(c.get('paired')).split(' (')[0]} | {lat} |")
+                 + f" | {_paired_cell(c.get('paired'), against=False)} | {lat} |")
     return L
 
 

@@ -387,9 +387,11 @@ def test_resume_redoes_a_step_whose_artifact_is_not_the_recorded_file(tmp_path):
     assert done(True, result, key, [model]) is not None  # presence alone cannot tell
 
 
-def test_readme_benchmark_table_is_the_committed_results(report_module):
-    """README's table is `bench/report.py`'s readme_table of the committed summary.json, row for row."""
-    summary = json.loads((REPO / "bench" / "results" / "summary.json").read_text())
+@pytest.mark.parametrize("results", ["", "mt10"], ids=["tabletop", "mt10"])
+def test_readme_benchmark_table_is_the_committed_results(report_module, results):
+    """README's tables are `bench/report.py`'s readme_table of the committed summary.json files
+    (the tabletop's and MT10's), row for row."""
+    summary = json.loads((REPO / "bench" / "results" / results / "summary.json").read_text())
     table = "\n".join(report_module.readme_table(summary))
     assert table in (REPO / "README.md").read_text()
 
