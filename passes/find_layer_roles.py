@@ -14,7 +14,8 @@ Roles
   of a prefix cache with the expert's own K gives both; a cache that is a graph input gives
   none). The MatMul reading the Softmax output has the V side -> `v`; linears reading that
   MatMul's output through the head merge -> `o`. A linear on several sides keeps the first of
-  q, k, v, o (so a fused QKV projection is `q`).
+  q, k, v, o (so a fused QKV projection is `q`) and lists the sides as its `parts`; Gather picks
+  a part out of a packed output (torch's in_proj: proj[0], proj[1], proj[2]).
 - Fused attention, per node (ONNX Attention, opset 23; com.microsoft MultiHeadAttention,
   GroupQueryAttention; qvla_compiler.ir.fused_attention): the same walks start at its inputs, Q
   giving `q`, K (and past_key: a prefix cache the op concatenates) `k`, V (and past_value) `v`,
@@ -186,11 +187,26 @@ def _find_mlps(layers: dict[ir.Node, LinearLayer], is_linear, taken: set[ir.Node
         stream = walk.reached
         # a Skip norm the walk passed normalizes a sum it also outputs: that sum is the stream too
         stream |= {n.outputs[3] for n in walk.passed if n.op_type in ops.SKIP_NORM_OPS and len(n.outputs) > 3}
-        residual = g.walk_forward([layer.output], lambda n: n.op_type in ops.RESIDUAL_PATH_OPS and not _is_residual_add(n),
-                                  _is_residual_add, max_depth=4)
-        if any(v in stream and v not in residual.reached for add in residual.hits for v in _summands(add)):
+        if _joins_stream(layer.output, stream):
             found.update([node, *ups])
     return found
+
+
+def _joins_stream(value: ir.Value, stream: set[ir.Value], max_sums: int = 3) -> bool:
+    """`value` reaches, through bias/gate/cast/reshape ops, a residual Add with an operand in `stream`.
+    An Add of branches none of which is the stream (parallel residual: attn + mlp, then + x) is
+    followed to the Add where that sum joins the stream, over at most `max_sums` Adds."""
+    starts = [value]
+    for _ in range(max_sums):
+        walk = g.walk_forward(starts, lambda n: n.op_type in ops.RESIDUAL_PATH_OPS and not _is_residual_add(n),
+                              _is_residual_add, max_depth=4)
+        if any(v in stream and v not in walk.reached for add in walk.hits for v in _summands(add)):
+            return True
+        starts = [add.outputs[3] if add.op_type in ops.SKIP_NORM_OPS else add.outputs[0] for add in walk.hits
+                  if add.op_type not in ops.SKIP_NORM_OPS or len(add.outputs) > 3]
+        if not starts:
+            return False
+    return False
 
 
 def _region_step(layer: LinearLayer, masks, attentions: list[_Attention]) -> tuple[str, int | None]:
@@ -209,6 +225,17 @@ def _region_step(layer: LinearLayer, masks, attentions: list[_Attention]) -> tup
     return ("vision" if mask & _IMAGE else "io"), None
 
 
+def _disambiguate_names(layers: list[LinearLayer]) -> None:
+    """Distinct weights under one module name (torch's MultiheadAttention calls its in_proj and
+    out_proj from its own scope) are told apart by what they compute: `.qkv`, `.q`, `.kv`, `.o`."""
+    weights: dict[str, set[str]] = {}
+    for layer in layers:
+        weights.setdefault(layer.name, set()).add(layer.weight_key)
+    for layer in layers:
+        if len(weights[layer.name]) > 1:
+            layer.name = f"{layer.name}.{''.join(layer.parts) or layer.role}"
+
+
 def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (), *,
                      noise_input: str | None = None) -> list[LinearLayer]:
     """Every linear of `model.graph` in graph order, with role, region and step (see module doc).
@@ -223,14 +250,20 @@ def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (),
     if not layers:
         raise LayerRoleError("no linear layer (MatMul/Gemm with a constant weight) in the graph")
     attentions = _find_attentions(graph, lambda n: n in layers)
+    sides: dict[ir.Node, set[str]] = {}
     for role in ("o", "v", "k", "q"):  # later assignments win: q, then k, v, o
         for attention in attentions:
             for node in attention.members[role]:
                 layers[node].role = role
+                sides.setdefault(node, set()).add(role)
+    for node, found in sides.items():
+        if len(found & {"q", "k", "v"}) > 1:
+            layers[node].parts = tuple(r for r in ("q", "k", "v") if r in found)
     for node, role in _reprojected_kv(layers, lambda n: n in layers).items():
         layers[node].role = role
     for node in _find_mlps(layers, lambda n: n in layers, {n for n, lay in layers.items() if lay.role != "other"}):
         layers[node].role = "mlp"
+    _disambiguate_names(list(layers.values()))
     structural = any(layer.role != "other" for layer in layers.values())
     overridden = False
     for layer in layers.values():

@@ -367,3 +367,109 @@ def test_mlp_behind_a_castlike_norm_and_with_a_cast_bias():
     y = b.op("Add", [y, b.op("Cast", [b.const("fc2.bias", np.zeros(D))], to=ir.DataType.FLOAT16)], name="fc2.add")
     out = b.op("Add", [x, y])
     assert _roles(find_layer_roles(b.model(out))) == {"fc1": "mlp", "fc2": "mlp"}
+
+
+def test_steps_follow_the_euler_chain_through_the_output_de_normalisation():
+    """clamp(x_N * std + mean), as a policy returns actions in env units: the steps stay told apart."""
+    model = _cross_attention_policy()
+    b_out = model.graph.outputs.pop()
+    std = ir.Value(name="std", shape=ir.Shape([D]), type=ir.TensorType(ir.DataType.FLOAT), const_value=ir.tensor(np.ones(D, np.float32) * 2, name="std"))
+    mean = ir.Value(name="mean", shape=ir.Shape([D]), type=ir.TensorType(ir.DataType.FLOAT), const_value=ir.tensor(np.zeros(D, np.float32), name="mean"))
+    model.graph.register_initializer(std), model.graph.register_initializer(mean)
+    scaled = ir.node("Mul", [b_out, std])
+    shifted = ir.node("Add", [scaled.outputs[0], mean])
+    clamped = ir.node("Clip", [shifted.outputs[0]])
+    for node in (scaled, shifted, clamped):
+        model.graph.append(node)
+    model.graph.outputs.append(clamped.outputs[0])
+    layers = {layer.name: layer for layer in find_layer_roles(model)}
+    assert [layers[f"s{step}.q_proj"].step for step in range(2)] == [0, 1]
+    assert [layers[f"out_proj{step}"].step for step in range(2)] == [0, 1]
+
+
+def _mlp_branch(b, h, prefix):
+    return b.linear(b.op("Gelu", [b.linear(h, f"{prefix}fc1", n=2 * D)]), f"{prefix}fc2", k=2 * D)
+
+
+def _layer_norm(b, x, name):
+    return b.op("LayerNormalization", [x, b.const(f"{name}.g", np.ones(D)), b.const(f"{name}.b", np.zeros(D))], axis=-1)
+
+
+@pytest.mark.parametrize("form", ["gptj", "neox", "falcon"])
+def test_parallel_residual_block_mlp_is_found(form):
+    """x + attn(ln(x)) + mlp(ln(x)): GPT-J / Phi (one norm, (attn + mlp) + x), GPT-NeoX (a norm each,
+    (mlp + attn) + x), Falcon (mlp += attn; x + mlp). The MLP's sum joins the stream one Add later."""
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    for layer in range(2):
+        h = _layer_norm(b, x, f"ln{layer}")
+        attn = b.attention(h, f"l{layer}.")
+        mlp = _mlp_branch(b, _layer_norm(b, x, f"ln{layer}m") if form == "neox" else h, f"l{layer}.")
+        if form == "gptj":
+            x = b.op("Add", [b.op("Add", [attn, mlp]), x])
+        elif form == "neox":
+            x = b.op("Add", [b.op("Add", [mlp, attn]), x])
+        else:
+            x = b.op("Add", [x, b.op("Add", [mlp, attn])])
+    roles = _roles(find_layer_roles(b.model(x)))
+    assert roles == {f"l{i}.{n}": r for i in range(2) for n, r in (("q_proj", "q"), ("k_proj", "k"), ("v_proj", "v"),
+                                                                  ("o_proj", "o"), ("fc1", "mlp"), ("fc2", "mlp"))}
+
+
+def test_two_activation_branches_summed_without_the_stream_are_not_an_mlp():
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    y = b.op("Add", [_mlp_branch(b, x, "a."), _mlp_branch(b, x, "b.")])
+    with pytest.raises(LayerRoleError, match="no Softmax attention or MLP"):
+        find_layer_roles(b.model(b.op("Add", [y, y])))
+
+
+def _packed_attention(b, x, name, split):
+    """One in_proj (D -> 3D) picked apart into q, k, v; torch's nn.MultiheadAttention (`gather`:
+    Reshape (.., 3, D) then proj[0], proj[1], proj[2]) or a Slice per part (`slice`)."""
+    qkv = b.linear(x, f"{name}.in_proj", n=3 * D, bias=True)
+    if split == "gather":
+        packed = b.op("Transpose", [b.op("Reshape", [qkv, b.const("p3", [0, 0, 3, D], np.int64)])], perm=[2, 0, 1, 3])
+        q, k, v = (b.op("Gather", [packed, b.const(f"i{i}", i, np.int64)], axis=0) for i in range(3))
+    else:
+        q, k, v = (b.op("Slice", [qkv, b.const(f"s{i}", [i * D], np.int64), b.const(f"e{i}", [(i + 1) * D], np.int64),
+                                  b.const("axis", [-1], np.int64)]) for i in range(3))
+    probs = b.op("Softmax", [b.op("MatMul", [q, b.op("Transpose", [k], perm=[0, 2, 1])])], axis=-1)
+    return b.linear(b.op("MatMul", [probs, v]), f"{name}.out_proj")
+
+
+@pytest.mark.parametrize("split", ["gather", "slice"])
+def test_packed_in_proj_is_q_with_its_parts_and_q_channels(split):
+    from qvla_compiler.ir.attention_sites import packed_q_channels
+
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    layers = {layer.name: layer for layer in find_layer_roles(b.model(b.op("Add", [x, _packed_attention(b, x, "attn", split)])))}
+    packed = layers["attn.in_proj"]
+    assert (packed.role, packed.parts, layers["attn.out_proj"].role) == ("q", ("q", "k", "v"), "o")
+    assert packed_q_channels(packed) == D  # ATM scales the Q columns alone
+
+
+def test_interleaved_packed_qkv_has_no_leading_q_block():
+    """GPT-NeoX's query_key_value: heads-major (.., H, 3 * d), q = [..., :d] of each head."""
+    from qvla_compiler.ir.attention_sites import packed_q_channels
+
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    heads = b.op("Reshape", [b.linear(x, "qkv", n=3 * D), b.const("hs", [0, 0, 2, 3 * D // 2], np.int64)])
+    q, k, v = (b.op("Slice", [heads, b.const(f"s{i}", [i * D // 2], np.int64), b.const(f"e{i}", [(i + 1) * D // 2], np.int64),
+                              b.const("axis", [-1], np.int64)]) for i in range(3))
+    probs = b.op("Softmax", [b.op("MatMul", [q, b.op("Transpose", [k], perm=[0, 1, 3, 2])])], axis=-1)
+    merged = b.op("Reshape", [b.op("MatMul", [probs, v]), b.const("ms", [0, 0, D], np.int64)])
+    layers = {l.name: l for l in find_layer_roles(b.model(b.linear(merged, "dense")))}
+    assert layers["qkv"].parts == ("q", "k", "v") and packed_q_channels(layers["qkv"]) is None
+
+
+def test_distinct_weights_under_one_module_name_are_told_apart_by_part():
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    out = b.op("Add", [x, _packed_attention(b, x, "attn", "gather")])
+    for node in b.graph:
+        if node.name in ("attn.in_proj", "attn.out_proj"):
+            node.name = f"/attn/{node.op_type}"  # the legacy exporter's scope: one module for both
+    assert sorted(_roles(find_layer_roles(b.model(out))).items()) == [("attn.o", "o"), ("attn.qkv", "q")]

@@ -295,3 +295,24 @@ def test_bundled_checkpoint_dynamo_export_matches_pytorch(tmp_path):
     model = load_checkpoint(BUNDLED)
     path = vla_export.export_onnx(model, tmp_path / "vla.onnx")
     assert vla_export.check_onnx(model, path) <= 1e-4
+
+
+@pytest.mark.skipif(not BUNDLED.exists(), reason="no bundled checkpoint")
+@pytest.mark.parametrize("legacy", [True, False], ids=["torchscript", "dynamo"])
+def test_bundled_export_gives_every_unrolled_step_one_copy_of_each_action_linear(tmp_path, legacy):
+    """The Euler chain is followed through the output's de-normalisation and clamp
+    (clamp(x_N * std + mean)), so the unrolled steps are told apart."""
+    import onnx_ir as ir
+
+    from qvla_compiler.passes.find_layer_roles import find_layer_roles
+
+    model = load_checkpoint(BUNDLED)
+    path = vla_export.export_onnx(model, tmp_path / "vla.onnx", legacy=legacy)
+    action = [l for l in find_layer_roles(ir.load(str(path))) if l.region == "action"]
+    per_step = {s: sorted(l.name for l in action if l.step == s) for s in {l.step for l in action}}
+    steps = model.cfg.num_steps
+    assert sorted(s for s in per_step if s is not None) == list(range(steps))
+    assert all(per_step[s] == per_step[0] for s in range(steps)) and len(set(per_step[0])) == len(per_step[0])
+    # only the cross-attention K/V over the backbone's features are computed once for every step
+    assert all(l.role in ("k", "v") for l in action if l.step is None)
+    assert len(action) == steps * len(per_step[0]) + len(per_step.get(None, []))

@@ -85,6 +85,61 @@ class Sites:
         fused_attention.expand_for_probes(graph, self.fused)
 
 
+_REGROUP_OPS = frozenset({"Reshape", "Transpose", "Squeeze", "Unsqueeze", "Identity"}) | ops.CAST_OPS
+
+
+def packed_q_channels(layer: LinearLayer) -> int | None:
+    """How many leading output channels of a packed projection are its Q part: the part picked by
+    the selector (Slice, Split, or Gather of a parts-major Reshape (..., P, C/P), torch's in_proj)
+    whose output is the left operand of QK^T. None when the Q part is not a leading block."""
+    width, parts = layer.out_features, None
+    walk = g.walk_forward([layer.output], lambda n: n.op_type in _REGROUP_OPS,
+                          lambda n: n.op_type in ("Slice", "Split", "Gather"), max_depth=8)
+    for node in walk.passed:
+        if node.op_type == "Reshape":
+            target = g.constant_tensor(node.inputs[1])
+            dims = [] if target is None else [int(d) for d in target.numpy().ravel()]
+            if len(dims) >= 2 and dims[-1] > 0 and dims[-2] > 0 and dims[-2] * dims[-1] == width and dims[-1] != width:
+                parts = dims[-2]
+            elif not dims or dims[-1] != width:
+                return None  # a regrouping of the channels this rule does not follow
+    for node in walk.hits:
+        for k, out in enumerate(node.outputs):
+            if not _is_query_operand(out):
+                continue
+            if node.op_type == "Gather" and parts is not None:
+                index = g.constant_tensor(node.inputs[1])
+                return width // parts if index is not None and index.size == 1 and int(index.numpy().ravel()[0]) == 0 else None
+            if parts is None and node.op_type == "Slice" and _on_last_axis(node, 3):
+                start, end = (g.constant_tensor(node.inputs[i]) for i in (1, 2))
+                if start is not None and end is not None and start.size == end.size == 1 and int(start.numpy().ravel()[0]) == 0:
+                    return min(int(end.numpy().ravel()[0]), width)
+            if parts is None and node.op_type == "Split" and k == 0 and _on_last_axis(node, None):
+                sizes = g.constant_tensor(node.inputs[1]) if len(node.inputs) > 1 else None
+                return int(sizes.numpy().ravel()[0]) if sizes is not None else width // len(node.outputs)
+            return None
+    return None
+
+
+def _on_last_axis(node: ir.Node, axes_input: int | None) -> bool:
+    rank = len(node.inputs[0].shape) if node.inputs[0].shape is not None else None
+    if axes_input is None:
+        attr = node.attributes.get("axis")
+        axes = [attr.as_int() if attr is not None else 0]
+    else:
+        tensor = g.constant_tensor(node.inputs[axes_input]) if len(node.inputs) > axes_input else None
+        axes = [] if tensor is None else [int(a) for a in tensor.numpy().ravel()]
+    return len(axes) == 1 and (axes[0] == -1 or (rank is not None and axes[0] == rank - 1))
+
+
+def _is_query_operand(value: ir.Value) -> bool:
+    """`value` reaches, through the projection ops, the left operand of a MatMul of two activations
+    (QK^T) that feeds a Softmax."""
+    walk = g.walk_forward([value], lambda n: n.op_type in ops.PROJECTION_OPS,
+                          lambda n: n.op_type == "MatMul" and g.trace_weight(n.inputs[1]) is None, max_depth=24)
+    return any(n.inputs[0] in walk.reached and n.inputs[1] not in walk.reached for n in walk.hits)
+
+
 def find_sites(layers: list[LinearLayer]) -> Sites:
     sites = Sites({}, defaultdict(list), {}, defaultdict(list))
     for layer in layers:
@@ -109,6 +164,13 @@ def find_sites(layers: list[LinearLayer]) -> Sites:
                 continue
             softmax = softmax_reached_from(layer.output)
             if softmax is not None:
+                if layer.parts:  # packed QKV: alpha goes to the Q columns alone
+                    q_channels = packed_q_channels(layer)
+                    if q_channels is None:
+                        sites.skipped[layer.name] = (f"packed {'/'.join(layer.parts)} projection whose Q part is not "
+                                                     "its leading output channels")
+                        continue
+                    sites.q_channels[key] = q_channels
                 sites.q.setdefault(key, layer)
                 sites.logits[key].append(softmax.inputs[0].name)
         elif layer.role == "o":

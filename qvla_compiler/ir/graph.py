@@ -231,27 +231,42 @@ def reachability(graph: ir.Graph, seeds: Mapping[ir.Value, int]) -> dict[ir.Valu
 
 def euler_chain(graph: ir.Graph, noise: ir.Value | None = None) -> list[ir.Value]:
     """[x_0, x_1, ..., x_N] for an unrolled integrator x_{i+1} = x_i +/- c * v_i ending at a
-    graph output and starting at a graph input (`noise` when given); [] when there is none."""
+    graph output and starting at a graph input (`noise` when given); [] when there is none.
+    Between the updates (and before the first, after the last) the walk passes elementwise maps
+    of one tensor and constants: casts, Clip, and Add/Sub/Mul/Div with a constant operand (the
+    de-normalisation x * std + mean of the output, a clamp, a normalised noise). An update never
+    has a constant operand, so the two cannot be confused."""
     for output in graph.outputs:
         chain = [output]
-        value = output
-        while (node := value.producer()) is not None:
-            if node.op_type in ("Identity", "Cast", "CastLike"):
-                value = node.inputs[0]
-                continue
-            if node.op_type not in ("Add", "Sub"):
-                break
+        value = _through_constant_maps(output)
+        while (node := value.producer()) is not None and node.op_type in ("Add", "Sub"):
             is_update = [_is_scaled(v) for v in node.inputs]
             if node.op_type == "Sub":
                 is_update[0] = False
             if sum(is_update) != 1:
                 break
-            value = node.inputs[is_update.index(False)]
-            chain.append(value)
-        start = chain[-1]
-        if len(chain) >= 2 and is_graph_input(start) and (noise is None or start is noise):
+            chain.append(node.inputs[is_update.index(False)])
+            value = _through_constant_maps(chain[-1])
+        chain[-1] = value
+        if len(chain) >= 2 and is_graph_input(value) and (noise is None or value is noise):
             return chain[::-1]
     return []
+
+
+_ELEMENTWISE_AFFINE_OPS = frozenset({"Add", "Sub", "Mul", "Div"})
+
+
+def _through_constant_maps(value: ir.Value) -> ir.Value:
+    """Back from `value` through casts, Clip, and binary elementwise ops with one constant operand."""
+    while (node := value.producer()) is not None:
+        if node.op_type in WEIGHT_PASS_OPS or node.op_type == "Clip":
+            value = node.inputs[0]
+        elif node.op_type in _ELEMENTWISE_AFFINE_OPS and len(node.inputs) == 2 and \
+                [is_cast_constant(v) for v in node.inputs].count(True) == 1:
+            value = next(v for v in node.inputs if not is_cast_constant(v))
+        else:
+            break
+    return value
 
 
 _FLOATS = frozenset({ir.DataType.FLOAT, ir.DataType.FLOAT16, ir.DataType.BFLOAT16, ir.DataType.DOUBLE})

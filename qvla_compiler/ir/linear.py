@@ -5,6 +5,7 @@ passes/find_layer_roles.py and read by every later pass.
     weight     the rank-2 constant W is read from (maybe behind Identity/Cast and one Transpose)
     transposed whether that constant is stored (N, K) rather than (K, N)
     bias       Gemm's C, or the constant of the single Add after a MatMul (`bias_add`)
+    parts      the sides of attention a packed projection's output is split into ((): not packed)
     output     the layer's result: the bias Add's output when there is one, else the node's
 
 Unrolled denoising steps that read one stored weight are one quantization group: `weight_key`
@@ -35,6 +36,9 @@ class LinearLayer:
     name: str
     in_features: int
     out_features: int
+    # a packed projection (one weight whose output is split into q, k and v, or k and v): the
+    # attention sides its output reaches, in q/k/v order; its role is the first of them
+    parts: tuple[str, ...] = ()
 
     @property
     def input(self) -> ir.Value:

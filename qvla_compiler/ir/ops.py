@@ -45,8 +45,9 @@ FUSED_ATTENTION_OPS = frozenset({("", "Attention"), ("com.microsoft", "MultiHead
 # Between QK^T and Softmax: scale, mask, soft-capping, casts and reshapes of the scores.
 SCORE_OPS = frozenset({"Mul", "Div", "Add", "Sub", "Where", "Identity", "Reshape", "Transpose",
                        "Unsqueeze", "Squeeze", "Expand", "Tanh", "Clip", "Min", "Max", "Neg"}) | CAST_OPS
-# Between a q/k projection and QK^T: shaping, norms, RoPE arithmetic (also written with ScatterND).
-PROJECTION_OPS = SHAPING_OPS | NORM_OPS | {"Mul", "Div", "Add", "Sub", "Neg", "ScatterND"}
+# Between a q/k projection and QK^T: shaping, norms, RoPE arithmetic (also written with ScatterND),
+# and Gather, which picks q, k or v out of a packed projection (torch's in_proj: proj[0], proj[1], ...).
+PROJECTION_OPS = SHAPING_OPS | NORM_OPS | {"Mul", "Div", "Add", "Sub", "Neg", "ScatterND", "Gather"}
 # Between PV and the O projection: the head merge (no repeat).
 HEAD_MERGE_OPS = SHAPING_OPS - {"Expand", "Tile"}
 # Between an MLP's down projection and its residual Add: bias, gate, cast, reshape.
