@@ -31,7 +31,9 @@ Roles
   (Gelu, Erf, Tanh, Sigmoid, Relu, ...), of linear outputs A only (gate/up/fc1; row views such as
   a Reshape of a flattened 2-D input may sit between them), and B's output
   reaches, through bias/gate/Cast/Reshape ops, an Add whose other operand is a value A's input
-  is normalized from (the residual stream). A and B are `mlp`. All other linears are `other`.
+  is normalized from (the residual stream), directly or after Adds of parallel branches (x + attn
+  + mlp: GPT-J, NeoX, Phi, Falcon). A and B are `mlp`. All other linears are `other`.
+  Each linear records which entry of RULES gave its role (`rule`).
   ORT's fused Skip(Simplified)LayerNormalization is that Add and the next norm in one node: its
   inputs 0 and 1 are the Add's operands, its output 3 the sum (the residual stream).
 
@@ -74,12 +76,29 @@ class LayerRoleError(QvlaInputError):
     """Roles cannot be found from the graph's structure."""
 
 
+# The rules, as data: what each one matched (a linear's `rule`; --explain and the report show it).
+RULES = {
+    "attention-q": "reaches the left operand of QK^T (the MatMul of two activations before a Softmax)",
+    "attention-k": "reaches the right operand of QK^T",
+    "attention-v": "reaches the right operand of the MatMul that reads the Softmax",
+    "attention-o": "reads the attention output through the head merge",
+    "fused-attention": "reaches an input of (q/k/v) or reads (o) one attention node: ONNX Attention, MultiHeadAttention, GQA",
+    "packed": "one projection picked apart (Split/Slice/Gather) into several attention sides: the first side's role",
+    "reprojected-kv": "computes a K (V) that only k (v) linears project again",
+    "mlp": "reads an activation of linear outputs, and its output joins the residual stream they read",
+    "mlp-parallel": "as mlp, its branch summed with another (attention) before that sum joins the stream",
+    "override": "named by --role-override",
+    "unmatched": "no rule matched: role other",
+}
+
+
 @dataclasses.dataclass
 class _Attention:
     q_side: ir.Value | None
     k_sides: tuple[ir.Value, ...]  # the values the K side is computed from
     v_sides: tuple[ir.Value, ...]
     members: dict[str, list[ir.Node]]
+    fused: bool = False
 
 
 def _ops(names):
@@ -139,7 +158,7 @@ def _find_attentions(graph: ir.Graph, is_linear) -> list[_Attention]:
                    "k": [n for v in (() if fa.packed else fa.k_sides) for n in side(v)],
                    "v": [n for v in (() if fa.packed else fa.v_sides) for n in side(v)],
                    "o": [n for n in merge.hits if n.inputs[0] in merge.reached]}
-        found.append(_Attention(fa.query, fa.k_sides, fa.v_sides, members))
+        found.append(_Attention(fa.query, fa.k_sides, fa.v_sides, members, fused=True))
     return found
 
 
@@ -170,8 +189,9 @@ def _summands(node: ir.Node) -> list[ir.Value | None]:
     return list(node.inputs[:2]) if node.op_type in ops.SKIP_NORM_OPS else list(node.inputs)
 
 
-def _find_mlps(layers: dict[ir.Node, LinearLayer], is_linear, taken: set[ir.Node]) -> set[ir.Node]:
-    found: set[ir.Node] = set()
+def _find_mlps(layers: dict[ir.Node, LinearLayer], is_linear, taken: set[ir.Node]) -> dict[ir.Node, str]:
+    """{linear: "mlp" | "mlp-parallel"} of the MLP blocks found (RULES)."""
+    found: dict[ir.Node, str] = {}
     for node, layer in layers.items():
         if node in taken:
             continue
@@ -187,26 +207,27 @@ def _find_mlps(layers: dict[ir.Node, LinearLayer], is_linear, taken: set[ir.Node
         stream = walk.reached
         # a Skip norm the walk passed normalizes a sum it also outputs: that sum is the stream too
         stream |= {n.outputs[3] for n in walk.passed if n.op_type in ops.SKIP_NORM_OPS and len(n.outputs) > 3}
-        if _joins_stream(layer.output, stream):
-            found.update([node, *ups])
+        sums = _sums_to_stream(layer.output, stream)
+        if sums:
+            found.update(dict.fromkeys([node, *ups], "mlp" if sums == 1 else "mlp-parallel"))
     return found
 
 
-def _joins_stream(value: ir.Value, stream: set[ir.Value], max_sums: int = 3) -> bool:
-    """`value` reaches, through bias/gate/cast/reshape ops, a residual Add with an operand in `stream`.
-    An Add of branches none of which is the stream (parallel residual: attn + mlp, then + x) is
-    followed to the Add where that sum joins the stream, over at most `max_sums` Adds."""
+def _sums_to_stream(value: ir.Value, stream: set[ir.Value], max_sums: int = 3) -> int:
+    """How many residual Adds `value` passes, through bias/gate/cast/reshape ops, until one has an
+    operand in `stream` (0: none within `max_sums`). An Add of branches none of which is the
+    stream (parallel residual: attn + mlp, then + x) is followed to the Add where that sum joins."""
     starts = [value]
-    for _ in range(max_sums):
+    for sums in range(1, max_sums + 1):
         walk = g.walk_forward(starts, lambda n: n.op_type in ops.RESIDUAL_PATH_OPS and not _is_residual_add(n),
                               _is_residual_add, max_depth=4)
         if any(v in stream and v not in walk.reached for add in walk.hits for v in _summands(add)):
-            return True
+            return sums
         starts = [add.outputs[3] if add.op_type in ops.SKIP_NORM_OPS else add.outputs[0] for add in walk.hits
                   if add.op_type not in ops.SKIP_NORM_OPS or len(add.outputs) > 3]
         if not starts:
-            return False
-    return False
+            return 0
+    return 0
 
 
 def _region_step(layer: LinearLayer, masks, attentions: list[_Attention]) -> tuple[str, int | None]:
@@ -227,13 +248,17 @@ def _region_step(layer: LinearLayer, masks, attentions: list[_Attention]) -> tup
 
 def _disambiguate_names(layers: list[LinearLayer]) -> None:
     """Distinct weights under one module name (torch's MultiheadAttention calls its in_proj and
-    out_proj from its own scope) are told apart by what they compute: `.qkv`, `.q`, `.kv`, `.o`."""
-    weights: dict[str, set[str]] = {}
-    for layer in layers:
-        weights.setdefault(layer.name, set()).add(layer.weight_key)
-    for layer in layers:
-        if len(weights[layer.name]) > 1:
-            layer.name = f"{layer.name}.{''.join(layer.parts) or layer.role}"
+    out_proj from its own scope) are told apart by what they compute (`.qkv`, `.q`, `.kv`, `.o`,
+    `.mlp`), then by order of first use (`.mlp.0`, `.mlp.1`) where that is not enough."""
+    for tell in (lambda l: "".join(l.parts) or l.role, lambda l: str(order[l.name].index(l.weight_key))):
+        order: dict[str, list[str]] = {}
+        for layer in layers:
+            keys = order.setdefault(layer.name, [])
+            if layer.weight_key not in keys:
+                keys.append(layer.weight_key)
+        for layer in layers:
+            if len(order[layer.name]) > 1:
+                layer.name = f"{layer.name}.{tell(layer)}"
 
 
 def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (), *,
@@ -255,21 +280,23 @@ def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (),
         for attention in attentions:
             for node in attention.members[role]:
                 layers[node].role = role
+                layers[node].rule = "fused-attention" if attention.fused else f"attention-{role}"
                 sides.setdefault(node, set()).add(role)
     for node, found in sides.items():
         if len(found & {"q", "k", "v"}) > 1:
             layers[node].parts = tuple(r for r in ("q", "k", "v") if r in found)
+            layers[node].rule = "packed"
     for node, role in _reprojected_kv(layers, lambda n: n in layers).items():
-        layers[node].role = role
-    for node in _find_mlps(layers, lambda n: n in layers, {n for n, lay in layers.items() if lay.role != "other"}):
-        layers[node].role = "mlp"
+        layers[node].role, layers[node].rule = role, "reprojected-kv"
+    for node, rule in _find_mlps(layers, lambda n: n in layers, {n for n, lay in layers.items() if lay.role != "other"}).items():
+        layers[node].role, layers[node].rule = "mlp", rule
     _disambiguate_names(list(layers.values()))
     structural = any(layer.role != "other" for layer in layers.values())
     overridden = False
     for layer in layers.values():
         for pattern, role in overrides:
             if fnmatch.fnmatchcase(layer.name, pattern) or fnmatch.fnmatchcase(layer.node.name or "", pattern):
-                layer.role, overridden = role, True
+                layer.role, layer.rule, overridden = role, "override", True
     if not structural and not overridden:
         raise LayerRoleError(f"no Softmax attention or MLP block found among {len(layers)} linear layers: "
                              "cannot tell q/k/v/o/mlp apart; use --role-override")

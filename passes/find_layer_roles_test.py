@@ -136,6 +136,7 @@ def test_swiglu_gate_up_down_are_mlp():
     hidden = b.op("Mul", [b.op("Mul", [gate, b.op("Sigmoid", [gate])]), up])
     layers = find_layer_roles(b.model(b.op("Add", [x, b.linear(hidden, "down_proj", k=2 * D)])))
     assert _roles(layers) == {"gate_proj": "mlp", "up_proj": "mlp", "down_proj": "mlp"}
+    assert {l.rule for l in layers} == {"mlp"}
 
 
 def test_activation_chain_without_residual_is_not_an_mlp():
@@ -411,7 +412,9 @@ def test_parallel_residual_block_mlp_is_found(form):
             x = b.op("Add", [b.op("Add", [mlp, attn]), x])
         else:
             x = b.op("Add", [x, b.op("Add", [mlp, attn])])
-    roles = _roles(find_layer_roles(b.model(x)))
+    layers = find_layer_roles(b.model(x))
+    assert {l.rule for l in layers if l.role == "mlp"} == {"mlp-parallel"}
+    roles = _roles(layers)
     assert roles == {f"l{i}.{n}": r for i in range(2) for n, r in (("q_proj", "q"), ("k_proj", "k"), ("v_proj", "v"),
                                                                   ("o_proj", "o"), ("fc1", "mlp"), ("fc2", "mlp"))}
 
@@ -447,6 +450,7 @@ def test_packed_in_proj_is_q_with_its_parts_and_q_channels(split):
     layers = {layer.name: layer for layer in find_layer_roles(b.model(b.op("Add", [x, _packed_attention(b, x, "attn", split)])))}
     packed = layers["attn.in_proj"]
     assert (packed.role, packed.parts, layers["attn.out_proj"].role) == ("q", ("q", "k", "v"), "o")
+    assert (packed.rule, layers["attn.out_proj"].rule) == ("packed", "attention-o")
     assert packed_q_channels(packed) == D  # ATM scales the Q columns alone
 
 
@@ -473,3 +477,13 @@ def test_distinct_weights_under_one_module_name_are_told_apart_by_part():
         if node.name in ("attn.in_proj", "attn.out_proj"):
             node.name = f"/attn/{node.op_type}"  # the legacy exporter's scope: one module for both
     assert sorted(_roles(find_layer_roles(b.model(out))).items()) == [("attn.o", "o"), ("attn.qkv", "q")]
+
+
+def test_two_mlp_weights_under_one_module_name_are_numbered_by_first_use():
+    b = _Builder()
+    x = b.input("x", ["B", 4, D])
+    out = b.op("Add", [x, _mlp_branch(b, x, "")])
+    for node in b.graph:
+        if node.name in ("fc1", "fc2"):
+            node.name = "/head/MatMul"
+    assert sorted(_roles(find_layer_roles(b.model(out)))) == ["head.mlp.0", "head.mlp.1"]

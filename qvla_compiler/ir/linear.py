@@ -39,6 +39,8 @@ class LinearLayer:
     # a packed projection (one weight whose output is split into q, k and v, or k and v): the
     # attention sides its output reaches, in q/k/v order; its role is the first of them
     parts: tuple[str, ...] = ()
+    # which of find_layer_roles.RULES gave the role
+    rule: str = "unmatched"
 
     @property
     def input(self) -> ir.Value:
