@@ -13,12 +13,12 @@ else the first ORT's graph has.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 
 import onnx
 import onnx_ir as ir
 
+from qvla_compiler.core import leftovers
 from qvla_compiler.core.probes import make_session
 from qvla_compiler.ir import graph as g
 from qvla_compiler.ir.linear import LinearLayer
@@ -31,7 +31,7 @@ INTEGER_KERNELS = frozenset(
 def kernels_in_ort(model: ir.Model, outputs: Mapping[str, str | Sequence[str]]) -> dict[str, str]:
     """Map each key of `outputs` (layer -> output tensor name, or several names) to the op type
     producing them in ORT's optimized graph (module docstring; "?": none of them is there)."""
-    with tempfile.TemporaryDirectory(prefix="qvla-census-") as tmp:
+    with leftovers.temporary_directory("qvla-census-") as tmp:
         path = os.path.join(tmp, "optimized.onnx")
         make_session(model, threads=1, optimized_path=path)
         optimized = onnx.load(path, load_external_data=False)

@@ -177,3 +177,16 @@ def test_noise_input_is_named_when_the_graph_cannot_tell(tmp_path, capsys):
     layers = json.loads(report.read_text())["layers"]
     assert {(l["name"], l["role"], l["region"], l["quantized"]) for l in layers} == {
         ("fc1", "mlp", "action", True), ("fc2", "mlp", "action", True)}
+
+
+@pytest.mark.parametrize("value", ["nan", "-1", "0", "inf"])
+def test_calib_max_mb_must_be_a_positive_number(tmp_path, capsys, model_path, value):
+    buf = _buffer(tmp_path, x=_good_x())
+    _expect_error(capsys, [str(model_path), "--calib", str(buf), "--calib-max-mb", value, "-o", str(tmp_path / "o.onnx")],
+                  "--calib-max-mb", [model_path, buf])
+
+
+def test_a_buffer_over_calib_max_mb_is_refused_before_it_is_read(tmp_path, capsys, model_path):
+    buf = _buffer(tmp_path, x=np.zeros((4096, 3, 64), np.float32))  # 3 MiB of arrays
+    _expect_error(capsys, [str(model_path), "--calib", str(buf), "--calib-max-mb", "1", "-o", str(tmp_path / "o.onnx")],
+                  "buf.npz", [model_path, buf])

@@ -1,14 +1,23 @@
 """The I/O contract of the qvla commands (issue 18, item 3): hostile inputs never destroy a file, never
-end in a traceback. One test (or parametrized family) per probe finding 1-10."""
+end in a traceback. One test (or parametrized family) per probe finding 1-10; then issue 34's bounded
+buffers, model + data pairs replaced whole, and leftovers of killed runs."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import os
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import textwrap
+import time
+import tracemalloc
+import zipfile
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -462,3 +471,408 @@ def test_eval_accepts_a_policy_that_fits(tmp_path, capsys):
 
     policy = OnnxPolicy(_policy(tmp_path / "p.onnx"), threads=1)
     assert policy.horizon == 8
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 34: bounded reading of buffers (item 1), a model and its data replaced as a pair (item 3),
+# leftovers of killed runs removed by the next run (item 4).
+
+@contextlib.contextmanager
+def _deadline(seconds=60):
+    """A hang (a FIFO opened for reading) fails the test instead of blocking the suite."""
+    def expire(signum, frame):
+        raise TimeoutError(f"still running after {seconds} s")
+
+    old = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def _entries(*folders):
+    return {p for f in folders for p in f.iterdir()}
+
+
+def _npy_bytes(array, version=None):
+    out = io.BytesIO()
+    np.lib.format.write_array(out, array, version=version, allow_pickle=True)
+    return out.getvalue()
+
+
+def _npz(path, members):
+    """An .npz of raw members (name -> bytes), written as np.savez_compressed would."""
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+    return path
+
+
+def _zip_bomb(path, shape=(2**21, 8)):
+    """A valid .npz whose int64 `tokens` of zeros (128 MiB) deflates to ~130 KB, written in 1 MiB blocks."""
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<i8", "fortran_order": False, "shape": shape})
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z, z.open("tokens.npy", "w", force_zip64=True) as f:
+        f.write(header.getvalue())
+        for _ in range(int(np.prod(shape)) * 8 // 2**20):
+            f.write(bytes(2**20))
+    return path
+
+
+@pytest.mark.parametrize("kind,needle", [
+    ("not_npy", "member 'tokens' is not a .npy array"),
+    ("no_npy_header", "is not a readable .npy array"),
+    ("object_dtype", "holds Python objects"),
+    ("truncated", "but the member holds only"),
+    ("zip_bomb", "a zip bomb?"),
+    ("past_limit", "the default limit for this model"),
+])
+def test_buffer_members_are_checked_before_they_are_read(model, tmp_path, capsys, monkeypatch, kind, needle):
+    """Every member's header and sizes are read first: what is not a .npy array, a pickle, a header the
+    member cannot hold, a zip bomb or more than the model's limit is exit 2 with one line, not a load."""
+    from qvla_compiler.core import calib_buffer
+
+    buf = tmp_path / "bad.npz"
+    if kind == "not_npy":  # was exit 1: AttributeError 'bytes' object has no attribute 'ndim'
+        _npz(buf, {"tokens": b"hello"})
+    elif kind == "no_npy_header":
+        _npz(buf, {"tokens.npy": b"hello"})
+    elif kind == "object_dtype":
+        _npz(buf, {"tokens.npy": _npy_bytes(np.array([[1, 2]], dtype=object))})
+    elif kind == "truncated":
+        _npz(buf, {"tokens.npy": _npy_bytes(tokens())[:-8]})
+    elif kind == "zip_bomb":
+        _zip_bomb(buf)
+    else:  # the default limit, shrunk to 4 samples of this model's input
+        monkeypatch.setattr(calib_buffer, "SAMPLE_CAP", 1)
+        monkeypatch.setattr(calib_buffer, "MIN_MAX_BYTES", 0)
+        np.savez(buf, tokens=tokens(n=5, t=1024))
+    before = _entries(tmp_path)
+    with _deadline():
+        _refused(capsys, [model, "--calib", buf, "-o", tmp_path / "o.onnx"], needle, [model, buf])
+    assert _entries(tmp_path) == before
+
+
+def test_a_zip_bomb_is_refused_from_its_header_in_bounded_memory(tmp_path):
+    """The member's sizes are read, not its data: a bomb costs neither its size nor time; an explicit
+    limit trusts the ratio but still bounds the bytes."""
+    from qvla_compiler.core.calib_buffer import load_calibration_buffer
+    from qvla_compiler.core.errors import QvlaInputError
+    from qvla_compiler.core.model_io import load_model
+
+    model = load_model(mlp_model(tmp_path / "m.onnx"))
+    bomb = _zip_bomb(tmp_path / "bomb.npz")
+    for max_bytes, needle in [(None, "ratio"), (64 * 2**20, "more than 64.0 MiB, the limit given")]:
+        tracemalloc.start()
+        start = time.perf_counter()
+        with pytest.raises(QvlaInputError, match=needle):
+            load_calibration_buffer(bomb, model, max_bytes=max_bytes)
+        seconds, peak = time.perf_counter() - start, tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        assert seconds < 1.0 and peak < 4 * 2**20, (seconds, peak)  # 128 MiB declared
+
+
+def test_buffer_reading_costs_the_arrays_once(tmp_path):
+    """A folder of files (C and Fortran order, .npy format 1.0 and 2.0, deflated or stored, one through a
+    symlink inside the folder, a hidden write in progress skipped) reads back exactly as np.load gives
+    it, allocating the concatenated arrays once: no second copy (a Fortran-order file is read whole
+    first, then transposed into place)."""
+    from qvla_compiler.core.calib_buffer import load_calibration_buffer
+    from qvla_compiler.core.model_io import load_model
+
+    model = load_model(_reshape_mlp(tmp_path / "m.onnx"))
+    folder = tmp_path / "calib"
+    (folder / "real").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    parts = [rng.standard_normal((n, 16, 256)).astype(np.float32) for n in (400, 300, 100, 200)]
+    np.savez(folder / "a.npz", x=parts[0])
+    np.savez_compressed(folder / "b.npz", x=np.asfortranarray(parts[1]))
+    _npz(folder / "c.npz", {"x.npy": _npy_bytes(parts[2], version=(2, 0))})
+    np.savez(folder / "real" / "d.npz", x=parts[3])
+    (folder / "d.npz").symlink_to(Path("real") / "d.npz")
+    (folder / ".e.npz.qvla-1-abcdef-x1.npz").write_bytes(b"a write in progress")
+    held = sum(p.nbytes for p in parts)
+    tracemalloc.start()
+    buffer = load_calibration_buffer(folder, model)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert np.array_equal(buffer.arrays["x"], np.concatenate(parts))
+    # the previous reader held 2x: the parts, then their concatenation
+    assert peak < held + parts[1].nbytes + 4 * 2**20, (peak, held)
+
+
+@pytest.mark.parametrize("kind,needle", [
+    ("fifo_in_folder", "b.npz is a FIFO"),
+    ("socket_in_folder", "b.npz is a socket"),
+    ("fifo_given", "fifo.npz is a FIFO"),
+    ("device_given", "/dev/null is a character device"),
+    ("symlink_outside", "outside the calibration folder"),
+    ("symlink_loop", "cannot be read"),
+])
+def test_only_regular_files_are_read_from_a_buffer(model, buf, tmp_path, capsys, monkeypatch, kind, needle):
+    """A FIFO named b.npz in a calibration folder hung the compile forever; FIFOs, sockets and devices
+    are named and refused, and a folder's symlinks stay inside the folder (as external data does)."""
+    folder = tmp_path / "calib"
+    folder.mkdir()
+    np.savez(folder / "a.npz", tokens=tokens())
+    calib, keep = folder, [model, buf, folder / "a.npz"]
+    if kind == "fifo_in_folder":
+        os.mkfifo(folder / "b.npz")
+    elif kind == "socket_in_folder":
+        monkeypatch.chdir(folder)  # a socket's path must be short
+        server = socket.socket(socket.AF_UNIX)
+        server.bind("b.npz")
+        monkeypatch.chdir(tmp_path)
+    elif kind == "fifo_given":
+        os.mkfifo(tmp_path / "fifo.npz")
+        calib = tmp_path / "fifo.npz"
+    elif kind == "device_given":
+        calib, keep = Path("/dev/null"), [model, buf]
+    elif kind == "symlink_outside":
+        (folder / "b.npz").symlink_to(buf)
+    else:
+        (folder / "b.npz").symlink_to(folder / "c.npz")
+        (folder / "c.npz").symlink_to(folder / "b.npz")
+    before = _entries(tmp_path, folder)
+    with _deadline():
+        _refused(capsys, [model, "--calib", calib, "-o", tmp_path / "o.onnx"], needle, keep)
+    assert _entries(tmp_path, folder) == before
+
+
+def _linear_ir(seed):
+    """x (B, 32) -> MatMul W (32, 16 + 8 seed): a model whose weight goes to external data; models of
+    different seeds lay their data out differently, so a model reading another's data is seen."""
+    import onnx_ir as ir
+
+    n = 16 + 8 * seed
+    w = np.random.default_rng(seed).standard_normal((32, n)).astype(np.float32)
+    x = ir.Value(name="x", shape=ir.Shape(["B", 32]), type=ir.TensorType(ir.DataType.FLOAT))
+    weight = ir.Value(name="W", shape=ir.Shape([32, n]), type=ir.TensorType(ir.DataType.FLOAT),
+                      const_value=ir.tensor(w, name="W"))
+    node = ir.node("MatMul", [x, weight], name="mm")
+    node.outputs[0].name, node.outputs[0].dtype, node.outputs[0].shape = "y", ir.DataType.FLOAT, ir.Shape(["B", n])
+    graph = ir.Graph([x], [node.outputs[0]], nodes=[node], initializers=[weight], opset_imports={"": 21})
+    return ir.Model(graph, ir_version=10)
+
+
+def _pair_output(path):
+    """What the model at `path` computes with its data (None: it does not load or run)."""
+    import onnxruntime as ort
+
+    try:
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        return session.run(None, {"x": np.ones((1, 32), np.float32)})[0].tobytes()
+    except Exception:
+        return None
+
+
+def _old_pair(folder):
+    from qvla_compiler.core.model_io import save_model
+
+    folder.mkdir()
+    save_model(_linear_ir(0), folder / "o.onnx", external_data=True)
+    return folder / "o.onnx"
+
+
+class _FailAt:
+    """os.replace / os.link raising OSError at call `k` (and every later one if `after`)."""
+
+    def __init__(self, monkeypatch, k, after=False):
+        self.calls, self.k, self.after = 0, k, after
+        for name in ("replace", "link"):
+            real = getattr(os, name)
+            monkeypatch.setattr(os, name, self._wrap(real))
+
+    def _wrap(self, real):
+        def step(*args, **kwargs):
+            self.calls += 1
+            if self.calls - 1 == self.k or self.after and self.calls - 1 > self.k:
+                raise OSError(5, "injected failure")
+            return real(*args, **kwargs)
+        return step
+
+
+@pytest.mark.parametrize("after", [False, True], ids=["one_failure", "failures_from_then_on"])
+def test_a_failure_at_any_step_leaves_a_whole_pair(tmp_path, monkeypatch, after):
+    """Saving onto an existing OUT.onnx + OUT.onnx.data pair: a failure at any rename or link (and, with
+    `after`, at every one after it, so the restore fails too) leaves a pair that runs as the old model or
+    as the new one; once a restore completes, the old pair is byte-identical and nothing else is left
+    (a failed hard link falls back to a copy, and the save goes on)."""
+    from qvla_compiler.core.model_io import save_model
+
+    reference = _old_pair(tmp_path / "ref")
+    old = _pair_output(reference)
+    save_model(_linear_ir(1), tmp_path / "ref" / "new.onnx", external_data=True)
+    new = _pair_output(tmp_path / "ref" / "new.onnx")
+    path = _old_pair(tmp_path / "count")
+    with monkeypatch.context() as m:
+        counter = _FailAt(m, k=10**6)
+        save_model(_linear_ir(1), path, external_data=True)
+    assert counter.calls >= 5  # ir.save's own data rename, two links, three renames
+    for k in range(counter.calls):
+        path = _old_pair(tmp_path / f"k{k}")
+        digests = {p: _digest(p) for p in (path, path.with_name("o.onnx.data"))}
+        with monkeypatch.context() as m:
+            _FailAt(m, k, after)
+            try:
+                save_model(_linear_ir(1), path, external_data=True)
+                failed = False
+            except OSError as exc:
+                assert "injected" in str(exc)
+                failed = True
+        got = _pair_output(path)
+        assert got in (old, new) and got is not None, k
+        left = {p.name for p in path.parent.iterdir()} - {"o.onnx", "o.onnx.data"}
+        if not failed:  # a failed hard link is replaced by a copy
+            assert got == new and not left, (k, left)
+        elif not after:
+            assert got == old and {p: _digest(p) for p in digests} == digests, k
+            assert not left, (k, left)
+        else:  # what is left is what the model reads
+            assert all(n.startswith(".o.onnx.data.qvla-old-") for n in left), (k, left)
+            assert got == old or not left, k
+
+
+def _killed_save(path, k):
+    """Save the new model onto `path` in a forked child that SIGKILLs itself at its k-th rename, link or
+    removal; returns the child's wait status (0: it finished with fewer steps)."""
+    from qvla_compiler.core.model_io import save_model
+
+    pid = os.fork()
+    if pid == 0:  # the child never returns into pytest
+        try:
+            calls = [0]
+
+            def step(real):
+                def run(*args, **kwargs):
+                    calls[0] += 1
+                    if calls[0] - 1 == k:
+                        os.kill(os.getpid(), signal.SIGKILL)
+                    return real(*args, **kwargs)
+                return run
+
+            for name in ("replace", "link", "unlink", "rmdir"):
+                setattr(os, name, step(getattr(os, name)))
+            save_model(_linear_ir(1), path, external_data=True)
+        finally:
+            os._exit(0)
+    return os.waitpid(pid, 0)[1]
+
+
+def test_a_kill_at_any_step_leaves_a_whole_pair_that_the_next_save_cleans(tmp_path):
+    """SIGKILL (nothing runs after it) at each rename, link and removal of a save onto an existing
+    pair: the pair on disk runs as the old model or the new one, and the next save there leaves only
+    its own pair (the killed run's staging folder and second name removed)."""
+    from qvla_compiler.core.model_io import save_model
+
+    reference = _old_pair(tmp_path / "ref")
+    old = _pair_output(reference)
+    save_model(_linear_ir(1), tmp_path / "ref" / "new.onnx", external_data=True)
+    new = _pair_output(tmp_path / "ref" / "new.onnx")
+    save_model(_linear_ir(2), tmp_path / "ref" / "next.onnx", external_data=True)
+    after_next = _pair_output(tmp_path / "ref" / "next.onnx")
+    seen, k = [], 0
+    while True:
+        path = _old_pair(tmp_path / f"k{k}")
+        status = _killed_save(path, k)
+        got = _pair_output(path)
+        assert got in (old, new) and got is not None, k
+        if status == 0:  # k past the last step: the save completed
+            assert got == new
+            break
+        assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, status
+        seen.append("old" if got == old else "new")
+        save_model(_linear_ir(2), path, external_data=True)
+        assert _pair_output(path) == after_next
+        assert sorted(p.name for p in path.parent.iterdir()) == ["o.onnx", "o.onnx.data"], k
+        k += 1
+    assert k >= 8 and "old" in seen and "new" in seen, seen
+
+
+def test_compiling_onto_a_pair_whose_model_cannot_be_replaced_keeps_the_old_pair(model, buf, tmp_path, capsys,
+                                                                                  monkeypatch):
+    """Was: exit 1 after OUT.onnx.data had been replaced, so the previous good model no longer loaded."""
+    out = tmp_path / "out" / "o.onnx"
+    assert compile_main([str(model), "--calib", str(buf), "-o", str(out), "--external-data", "--bits", "w8a8"]) == 0
+    capsys.readouterr()
+    pair = [out, out.with_name("o.onnx.data")]
+    digests = {p: _digest(p) for p in [model, buf, *pair]}
+    real = os.replace
+
+    def replace(src, dst, **kwargs):
+        if Path(dst) == out and Path(src).name == out.name and Path(src).parent != out.parent:  # the new model
+            raise PermissionError(13, "Permission denied", str(dst))
+        return real(src, dst, **kwargs)
+
+    monkeypatch.setattr(os, "replace", replace)
+    rc = compile_main([str(model), "--calib", str(buf), "-o", str(out), "--external-data", "--bits", "w4a8"])
+    err = capsys.readouterr().err.strip()
+    # exit 1 (README: an I/O error is reported as an internal error), 2 once issue 34 item 5 makes it bad input
+    assert rc in (1, 2) and len(err.splitlines()) == 1 and "Permission denied" in err, (rc, err)
+    assert {p: _digest(p) for p in digests} == digests
+    assert sorted(p.name for p in out.parent.iterdir()) == ["o.onnx", "o.onnx.data"]
+
+
+def _finished_pid():
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    return proc.pid
+
+
+def test_leftovers_of_dead_runs_are_removed_and_live_ones_kept(model, buf, tmp_path, monkeypatch):
+    """Temporary folders and files carry the owning process id: a run removes those whose process is
+    gone (TMPDIR's weight folders, the output folder's staging folders, temporary reports, second names
+    of an old model's data), and keeps a live process's, another host's and names it does not own."""
+    from qvla_compiler.core import leftovers, probes
+
+    probes._weights.path()  # this process's weight folder stays where it is
+    tmp, out = tmp_path / "tmp", tmp_path / "out"
+    tmp.mkdir(), out.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    live = subprocess.Popen(["sleep", "60"])
+    dead = _finished_pid()
+    names = {(tmp, "qvla-weights-"): "", (out, ".qvla-"): "", (out, ".r.json.qvla-"): ".json",
+             (out, ".o.onnx.data.qvla-old-"): ""}
+    try:
+        made = {}
+        for (folder, prefix), suffix in names.items():
+            for owner, pid in (("dead", dead), ("live", live.pid)):
+                path = folder / (leftovers.owner_prefix(prefix, pid) + "abc123" + suffix)
+                if suffix or "old" in prefix:
+                    path.write_bytes(b"x")
+                else:
+                    path.mkdir()
+                    (path / "weights.bin").write_bytes(b"x" * 1000)
+                made[path] = owner
+        foreign = [tmp / f"qvla-weights-{dead}-000000-abc123", tmp / "qvla-weights-abc123", out / ".qvla-abc123"]
+        for path in foreign:
+            path.mkdir()
+        rc = compile_main([str(model), "--calib", str(buf), "-o", str(out / "o.onnx"), "--report", str(out / "r.json"),
+                           "--external-data", "--bits", "w8a8"])
+        assert rc == 0
+        assert {p for p, owner in made.items() if p.exists()} == {p for p, owner in made.items() if owner == "live"}
+        assert all(p.exists() for p in foreign)
+    finally:
+        live.kill()
+        live.wait()
+
+
+def test_a_killed_compile_is_cleaned_by_the_next_run(model, buf, tmp_path, monkeypatch):
+    """SIGKILL mid-compile (nothing can catch it) left its weights copy in TMPDIR for good."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    proc = subprocess.Popen([sys.executable, "-c", _SLOW_COMPILE, str(model), "--calib", str(buf), "-o",
+                             str(tmp_path / "o.onnx")], env={**os.environ, "TMPDIR": str(tmp)},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
+    finally:
+        proc.kill()
+        proc.communicate(timeout=60)
+    assert [p.name for p in tmp.iterdir() if p.name.startswith(f"qvla-weights-{proc.pid}-")]
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    assert compile_main([str(model), "--calib", str(buf), "--explain"]) == 0
+    assert [p.name for p in tmp.iterdir() if "qvla" in p.name] == []  # (onnxruntime leaves a .ses file of its own)
+    assert not (tmp_path / "o.onnx").exists()

@@ -134,3 +134,22 @@ def test_external_data_input_is_read_not_written(tmp_path):
     got = probes.make_session(loaded, threads=1, level=BASIC).run(None, _feeds())[0]
     assert np.array_equal(got, reference)
     assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in tmp_path.iterdir()} == stamp
+
+
+def test_sessions_are_opened_with_ort_log_silenced(capfd):
+    """Every session qvla opens logs nothing itself: ORT's ERROR records (level 3) repeat a run
+    failure we catch and report, so only FATAL (4) remains; a failing run prints nothing."""
+    assert probes.ORT_LOG_SEVERITY == 4 and probes.session_options().log_severity_level == probes.ORT_LOG_SEVERITY
+    s = ir.Value(name="s", shape=ir.Shape([2]), type=ir.TensorType(ir.DataType.INT64))
+    x = ir.Value(name="x", shape=ir.Shape(["N"]), type=ir.TensorType(ir.DataType.FLOAT))
+    node = ir.node("Reshape", [x, s], name="reshape")
+    node.outputs[0].name, node.outputs[0].dtype = "y", ir.DataType.FLOAT
+    model = ir.Model(ir.Graph([x, s], [node.outputs[0]], nodes=[node], opset_imports={"": 18}), ir_version=10)
+    session = probes.make_session(model, level=BASIC)
+    try:
+        session.run(None, {"x": np.ones(6, np.float32), "s": np.array([4, 5], np.int64)})  # 6 values into (4, 5)
+    except Exception:  # ORT's own exception types
+        pass
+    else:
+        raise AssertionError("the reshape was to fail")
+    assert capfd.readouterr().err == ""

@@ -5,9 +5,10 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+
+from qvla_compiler.core import leftovers
 
 
 def umask() -> int:
@@ -18,13 +19,14 @@ def umask() -> int:
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
-    """Yield a temporary path beside `path`; on success it is renamed to `path`, else removed.
+    """Yield a temporary path beside `path` (`.<name>.qvla-<pid>-...`, core.leftovers: a killed
+    run's is removed by the next write there); on success it is renamed to `path`, else removed.
 
     `suffix` keeps writers that choose a format from the extension (np.savez adds ".npz") happy.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
+    fd, tmp = leftovers.mkstemp(f".{path.name}.qvla-", suffix=suffix or path.suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)

@@ -10,6 +10,8 @@
   that arrives while ONNX Runtime runs is handled when that run returns.
 - Any other exception: one line `prog: internal error: <Type>: <message> (run with --debug for the
   traceback)`, exit 1; with `--debug` the traceback is printed first.
+- Before the work: the temporary folders that runs killed by SIGKILL left in TMPDIR are removed
+  (core.leftovers; a live process's are kept).
 
 Usage in a command's main():
 
@@ -29,6 +31,7 @@ import traceback
 import types
 from collections.abc import Callable, Iterator, Sequence
 
+from qvla_compiler.core import leftovers
 from qvla_compiler.core.errors import QvlaInputError
 
 EXIT_INPUT = 2
@@ -126,6 +129,7 @@ def _say(line: str) -> None:
 
 def run_guarded(prog: str, body: Callable[[], int], *, debug: bool = False) -> int:
     """Run a command's body with the exit-status contract of the module docstring."""
+    leftovers.sweep_tmpdir()
     try:
         with _signals_as_exceptions():
             return body()

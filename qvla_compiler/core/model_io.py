@@ -4,21 +4,24 @@ Loading validates what a compiler needs before touching the graph: the file is O
 opset is one we support, and external data stays inside the model's folder (a tensor whose
 `location` climbs out with `..` or is absolute would make us read an arbitrary file).
 Saving never leaves a partial file: everything is written into a temporary folder beside the
-destination and renamed into place only once complete.
+destination (named after the process, core.leftovers) and renamed into place only once complete,
+a model and its external data so that the old pair or the new one is whole at any instant
+(core.model_replace).
 """
 
 from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import onnx
 import onnx_ir as ir
 
+from qvla_compiler.core import leftovers
 from qvla_compiler.core.atomic import umask
 from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.model_replace import replace_model
 
 # 17..23. Below 21, INT4 needs a conversion to 21 (passes/convert_opset.py); 22 and 23 are kept as
 # they are (23 brings the Attention and RMSNormalization ops, which ONNX Runtime 1.32 runs).
@@ -103,14 +106,12 @@ def save_model(model: ir.Model, path: str | os.PathLike, external_data: bool | N
     external = bool(external_data) or model_bytes(model) >= _EXTERNAL_DATA_THRESHOLD
     if not external:  # an external save copies each tensor's bytes into the new data file itself
         ir.external_data.load_to_model(model)
-    data_name = path.name + ".data"
-    staging = Path(tempfile.mkdtemp(prefix=".qvla-", dir=path.parent))
+    data = path.with_name(path.name + ".data") if external else None
+    staging = Path(leftovers.mkdtemp(".qvla-", dir=path.parent))
     try:
-        ir.save(model, staging / path.name, external_data=data_name if external else None)
+        ir.save(model, staging / path.name, external_data=data.name if external else None)
         for f in staging.iterdir():  # mkdtemp's 0700 folder must not make the outputs private
             os.chmod(f, 0o666 & ~umask())
-        if external:
-            os.replace(staging / data_name, path.parent / data_name)
-        os.replace(staging / path.name, path)
+        replace_model(staging, path, data)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

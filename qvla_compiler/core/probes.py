@@ -45,7 +45,6 @@ import math
 import os
 import re
 import shutil
-import tempfile
 import uuid
 import weakref
 from collections.abc import Callable, Sequence
@@ -55,12 +54,32 @@ import numpy as np
 import onnx_ir as ir
 import onnxruntime as ort
 
+from qvla_compiler.core import leftovers
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.float_types import convert_float_type, has_float_type
 
 _INLINE_LIMIT = 1024  # smaller tensors (shapes, scalars, scales) stay in the proto for ORT's checks
 _ALIGN = 64
+# ONNX Runtime's own log, FATAL records only: its warnings are about things we do on purpose (the
+# optimized-model dump of the census is hardware-specific), and its ERROR records repeat, in red
+# beside our one line, the exception we catch and report (a fused graph that fails to run:
+# "[E:onnxruntime:, sequential_executor.cc:677 ExecuteKernel] ..."). Level 3 (ERROR) still prints those.
+ORT_LOG_SEVERITY = 4
+
+
+def session_options() -> ort.SessionOptions:
+    """Options for every ORT session qvla opens (compile and runtime): ORT's log silenced."""
+    opts = ort.SessionOptions()
+    opts.log_severity_level = ORT_LOG_SEVERITY
+    return opts
+
+
+def silence_ort_default_logger() -> None:
+    """ORT's process-wide default logger at ORT_LOG_SEVERITY too: it logs for sessions opened with
+    default options by other libraries' helpers (onnxscript's eager evaluator) and before any
+    session exists. Process-wide, so the command lines call it, not the library."""
+    ort.set_default_logger_severity(ORT_LOG_SEVERITY)
 
 
 def make_session(model: ir.Model, threads: int = 0, optimized_path: str | None = None,
@@ -78,10 +97,9 @@ def make_session(model: ir.Model, threads: int = 0, optimized_path: str | None =
     """
     folder = _weights.path()
     _weights.back_with_files(model)
-    opts = ort.SessionOptions()
+    opts = session_options()
     opts.graph_optimization_level = level
     opts.intra_op_num_threads = threads
-    opts.log_severity_level = 3  # the optimized-model dump warns about hardware-specific ops; we know
     opts.enable_cpu_mem_arena = False
     if optimized_path:
         opts.optimized_model_filepath = optimized_path
@@ -121,7 +139,7 @@ class _WeightFolder:
 
     def path(self) -> str:
         if self._pid != os.getpid():
-            self._path, self._pid, self.files = tempfile.mkdtemp(prefix="qvla-weights-"), os.getpid(), weakref.WeakSet()
+            self._path, self._pid, self.files = leftovers.mkdtemp("qvla-weights-"), os.getpid(), weakref.WeakSet()
             atexit.register(_remove, self._path, self._pid)
         return self._path
 
