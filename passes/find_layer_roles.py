@@ -172,7 +172,7 @@ def _reprojected_kv(layers: dict[ir.Node, LinearLayer], is_linear) -> dict[ir.No
         fwd = g.walk_forward([layer.output], _ops(ops.PROJECTION_OPS),
                              lambda n: is_linear(n) or n.op_type in ops.SHAPE_ONLY_OPS, max_depth=24)
         readers = [n for n in fwd.hits if is_linear(n)]
-        roles = {layers[n].role for n in readers}
+        roles = {"".join(layers[n].parts) or layers[n].role for n in readers}  # a packed kv reader is neither
         if fwd.blocked or len(roles) != 1 or not roles <= {"k", "v"}:
             continue
         if all(g.walk_back([n.inputs[0]], _ops(ops.PROJECTION_OPS), is_linear, max_depth=24).hits == [node] for n in readers):

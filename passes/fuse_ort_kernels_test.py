@@ -253,7 +253,7 @@ def test_fusions_that_change_the_outputs_are_dropped_with_the_reason(monkeypatch
     check_model(model)
 
 
-def test_a_fused_graph_ort_cannot_run_is_dropped(tmp_path, monkeypatch):
+def test_a_fused_graph_ort_cannot_run_is_dropped(tmp_path, monkeypatch, capfd):
     import contextlib
 
     import qvla_compiler.passes.fuse_ort_kernels as fuse
@@ -263,8 +263,10 @@ def test_a_fused_graph_ort_cannot_run_is_dropped(tmp_path, monkeypatch):
             "prefix_pos": np.arange(6)[None], "suffix_pos": np.arange(6, 10)[None]}
     monkeypatch.setattr(fuse, "cos_sin_cache_per_site", contextlib.nullcontext)  # the RoPE repair taken away
     model, context = ir.load(path), _context(feed)
+    capfd.readouterr()  # the export's own log
     FuseOrtKernels(context)(model)
     assert context.calibration["fusions"]["dropped"].startswith("ONNX Runtime cannot run the fused graph")
+    assert capfd.readouterr().err == ""  # not ORT's own red ExecuteKernel line beside the compiler's note
     assert "RotaryEmbedding" not in op_types(model)
     for want, got in zip(run_ort(ir.load(path), feed), run_ort(model, feed)):
         assert rel_err(got, want) < 1e-6

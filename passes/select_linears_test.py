@@ -4,7 +4,7 @@ from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.ir.context import CompileContext
-from qvla_compiler.passes.select_linears import SelectLinears
+from qvla_compiler.passes.select_linears import SelectLinears, no_noise_hint
 from ir_testing import linear_graph, op_types
 
 
@@ -21,6 +21,17 @@ def test_empty_selection_is_bad_input_naming_the_layout():
     ctx = CompileContext(QuantConfig(layout="dit-mlp", bits="w4a16"), layers=list(layers))
     with pytest.raises(QvlaInputError, match="layout 'dit-mlp' selects none of the 1 linears.*--noise-input"):
         SelectLinears(ctx)(model)
+
+
+def test_a_vision_tower_alone_is_told_so_not_to_name_a_noise_input():
+    model, layers = linear_graph()
+    layers[0].region = "vision"  # every linear reads the images alone
+    ctx = CompileContext(QuantConfig(bits="w4a16"), layers=list(layers))
+    with pytest.raises(QvlaInputError, match="only linears are in regions no layout quantizes \\(1 vision;.*read the images alone") as exc:
+        SelectLinears(ctx)(model)
+    assert "--noise-input" not in str(exc.value)
+    layers[0].region = "io"  # nothing depends on a recognised input: a noise input may be unnamed
+    assert "--noise-input NAME" in no_noise_hint(model, layers)
 
 
 def test_activation_bits_need_a_buffer():

@@ -1,7 +1,9 @@
 """qvla-compile: ONNX in, selectively quantized ONNX out.
 
 Exit status: 0 on success; 2 with one line on stderr for bad input; 3 when the compile finished but
-a selected linear did not end on an ONNX Runtime integer kernel (the model is not written).
+a selected linear did not end on an ONNX Runtime integer kernel (the model is not written), or, with
+--strict, when the coverage check found linears the roles may have missed (nothing is written).
+Every coverage gap is a `qvla-compile: note:` line on stderr either way (passes/check_coverage.py).
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 
 from qvla_compiler.core.atomic import write_text_atomic
@@ -17,6 +20,7 @@ from qvla_compiler.compiler import analyze, compile_model
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.model_io import has_external_data, load_model, save_model
+from qvla_compiler.passes.check_coverage import coverage_note, find_coverage_gaps
 from qvla_compiler.passes.fix_inputs import FixInputs, buffer_without, check_on_buffer, parse_fixed_inputs
 from qvla_compiler.passes.select_linears import no_noise_hint
 
@@ -48,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qvla-compile", description="QuantVLA post-training quantization of an ONNX VLA policy.")
     p.add_argument("model", help="input ONNX model (never modified)")
     p.add_argument("--calib", help="calibration buffer: .npz keyed by input name, or a folder of them")
+    p.add_argument("--calib-max-mb", type=float, metavar="MB",
+                   help="most MB of arrays a calibration buffer may hold (default: 4 x 1024 samples of the model's "
+                        "inputs, at least 256); up to it the buffer's compression ratio is trusted")
     p.add_argument("-o", "--output", help="output ONNX model")
     p.add_argument("--external-data", action=argparse.BooleanOptionalAction, default=None,
                    help="weights in OUT.data beside the output (default: when the input keeps its weights in "
@@ -61,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="make a graph input a constant (e.g. an embodiment id; VALUE may be a comma-separated list) "
                         "and fold what depends on it; the buffer's samples must hold that value")
     p.add_argument("--report", help="write the compile report (JSON) here")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 3 and write nothing when the coverage check finds linears the roles may have missed "
+                        "(each is a note either way)")
     p.add_argument("--plot", metavar="DIR", help="write PNGs of ATM alpha, OHB beta and logit std to DIR")
     p.add_argument("--explain", action="store_true", help="print the layer-role table and exit without writing a model")
     p.add_argument("--explain-error", action="store_true",
@@ -102,7 +112,9 @@ def _columns(rows) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from qvla_compiler.core import io_contract
+    from qvla_compiler.core.probes import silence_ort_default_logger
 
+    silence_ort_default_logger()  # stderr holds only qvla-compile: lines (every session qvla opens is silenced too)
     overrides = _overrides(args.role_override)
     config = config_from_args(args)
     if args.explain_error:
@@ -117,7 +129,10 @@ def run(args: argparse.Namespace) -> int:
             folders={"--plot": (args.plot, io_contract.PLOT_FILES)}, companions={"-o": [f"{args.output}.data"]})
     io_contract.validate_model(args.model, model)
     fixed = parse_fixed_inputs(args.fix_input, model) if args.fix_input else {}
-    buffer = load_calibration_buffer(args.calib, model) if args.calib and not args.explain else None
+    if args.calib_max_mb is not None and not (math.isfinite(args.calib_max_mb) and args.calib_max_mb > 0):
+        raise QvlaInputError(f"--calib-max-mb must be a positive number of MB, got {args.calib_max_mb}")
+    max_bytes = None if args.calib_max_mb is None else int(args.calib_max_mb * 2**20)
+    buffer = load_calibration_buffer(args.calib, model, max_bytes=max_bytes) if args.calib and not args.explain else None
     if fixed:
         original = model.clone() if buffer is not None else None
         folding = FixInputs(fixed)
@@ -135,19 +150,23 @@ def run(args: argparse.Namespace) -> int:
         selected = sum(config.selects(l.region, l.role) for l in layers)
         hint = "" if args.noise_input else no_noise_hint(model, layers)
         print(f"\n{len(layers)} linears; layout {config.layout} selects {selected} for {config.bits}{hint}")
-        return 0
+        gaps = [gap.as_dict() for gap in find_coverage_gaps(model, layers, args.noise_input)]
+        for gap in gaps:
+            print(f"qvla-compile: note: {coverage_note(gap)}", file=sys.stderr)
+        return 3 if args.strict and gaps else 0
     if buffer is not None and buffer.fixed_batch not in (None, config.calib_batch):
         print(f"qvla-compile: the model's batch axis is fixed at {buffer.fixed_batch}: calibrating {buffer.fixed_batch} "
               "sample(s) per run")
     result = compile_model(model, buffer, config, overrides, noise_input=args.noise_input)
-    census = result.report["census"]
+    census, coverage = result.report["census"], result.report["coverage"]
+    refused = args.strict and not coverage["ok"]  # --strict: nothing is written
     if fixed:
         result.report["fixed_inputs"] = {"values": {k: v.reshape(-1).tolist() for k, v in fixed.items()},
                                          "folded_nodes": folding.folded_nodes,
                                          "shapes_redirected": folding.shapes_redirected}
-    if args.report:
+    if args.report and not refused:
         _write_json(args.report, result.report)
-    if args.plot:
+    if args.plot and not refused:
         from qvla_compiler.plots import write_plots
 
         write_plots(result.report, args.plot)
@@ -161,18 +180,38 @@ def run(args: argparse.Namespace) -> int:
               f"{got} ({len(b['measured'])} candidates measured); the output is calibrated on the whole buffer")
     rest = (f"; {census['weight_only']} more weight-only, {census['weight_only_on_integer_kernel']} of them on an "
             "integer kernel") if census.get("weight_only") else ""
-    print(f"qvla-compile: {census['selected']} of {census['linears']} linears quantized ({config.bits}, {config.layout}); "
+    print(f"qvla-compile: {census['selected']} of {census['linears'] + coverage['subgraph_linears']} linears quantized "
+          f"({config.bits}, {config.layout}{_unclassified(coverage)}); "
           f"{census['on_integer_kernel']} on an ORT integer kernel{rest}; {result.report['nodes_before']} -> "
           f"{result.report['nodes_after']} nodes in {result.report['compile_seconds']:.1f} s")
+    notes = [coverage_note(gap) for gap in coverage["gaps"]]
     dropped = result.report.get("fusions", {}).get("dropped")
     if dropped:
-        print(f"qvla-compile: note: the ORT kernel fusions were not applied: {dropped}", file=sys.stderr)
+        notes.append(f"the ORT kernel fusions were not applied: {dropped}")
+    for note in notes:
+        print(f"qvla-compile: note: {note}", file=sys.stderr)
+    if refused:
+        print(f"qvla-compile: error: --strict: {len(coverage['gaps'])} coverage gap(s) (notes above); nothing written",
+              file=sys.stderr)
+        return 3
     if config.target == "ort-cpu" and result.left_float:
         print(f"qvla-compile: error: {len(result.left_float)} selected linear(s) did not land on an integer kernel: "
               f"{', '.join(result.left_float[:5])}", file=sys.stderr)
         return 3
     save_model(result.model, args.output, external_data=external_data)
     return 0
+
+
+def _unclassified(coverage: dict) -> str:
+    """The summary's count of linears the layout could not place: role `other` (by region), and
+    those inside Loop/Scan/If bodies the roles pass does not enter."""
+    parts = []
+    if coverage["roles_other"]:
+        regions = ", ".join(f"{n} {region}" for region, n in coverage["roles_other_by_region"].items())
+        parts.append(f"{coverage['roles_other']} other: {regions}")
+    if coverage["subgraph_linears"]:
+        parts.append(f"{coverage['subgraph_linears']} in Loop/Scan/If bodies, not analyzed")
+    return "".join(f"; {p}" for p in parts)
 
 
 def _write_json(path: str, data: dict) -> None:

@@ -1,11 +1,15 @@
 """The compile pipeline: QuantVLA's method as an ordered list of passes over one ONNX model.
 
     pass                          what it does                                  method
-    LiftConstants, Deduplicate    one kind of constant; one copy of a shared weight
+    LiftConstants                 one kind of constant
+    InlineControlFlow             Loop/Scan/If holding linears unrolled/inlined; else exit 2
+    FoldWeightViews               a packed weight read in parts: one constant per part
+    Deduplicate                   one copy of a weight shared by unrolled steps
     ConvertOpset(21)              INT4 tensors, blocked DequantizeLinear and float16/bfloat16
                                   Q/DQ scales need it; checked in ORT against the original
     FindLayerRoles                structural roles and regions of every linear  roles from the graph
     SelectLinears                 the layout: (region, role) pairs quantized    LLM + DiT MLP, q/k/v/o float
+    CheckCoverage                 what the roles may have missed (gaps)         report `coverage`, --strict
     RotateResidual                X W = (X Q)(Q^T W) on the backbone stream     QuaRot, verified in ORT
     SmoothActivations             X W = (X L^-1)(L W), L chosen held-out        SmoothQuant, folded
     RotateHeads                   X W_o = (X R)(R^T W_o), R into V             DuQuant-style, folded
@@ -41,11 +45,14 @@ from qvla_compiler.ir.build import opset_version
 from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.linear import LinearLayer
 from qvla_compiler.passes.calibrate_activations import CalibrateActivations
+from qvla_compiler.passes.check_coverage import CheckCoverage, coverage_section
 from qvla_compiler.passes.convert_opset import ConvertOpset
 from qvla_compiler.passes.find_layer_roles import FindLayerRoles, find_layer_roles
+from qvla_compiler.passes.fold_weight_views import FoldWeightViews
 from qvla_compiler.passes.fold_attention_temperature import MatchAttentionTemperature
 from qvla_compiler.passes.fold_output_balance import BalanceOutputHeads
 from qvla_compiler.passes.fuse_ort_kernels import FuseOrtKernels
+from qvla_compiler.passes.inline_control_flow import InlineControlFlow
 from qvla_compiler.passes.insert_qdq import QuantizeLinears, weight_only_block
 from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
 from qvla_compiler.passes.measure_layer_error import MeasureLayerError
@@ -67,23 +74,38 @@ class CompileResult:
 
 
 def analyze(model: ir.Model, overrides=(), noise_input: str | None = None) -> list[LinearLayer]:
-    """Every linear with its role and region (the roles pass alone; the model is not changed)."""
+    """Every linear with its role and region, as a compile finds them: the model is normalized in
+    place first (normalization_passes: exact rewrites, no value changes), then the roles pass."""
+    for p in normalization_passes():
+        p(model)
     return find_layer_roles(model, overrides, noise_input=noise_input)
 
 
-def analysis_passes(ctx: CompileContext) -> list[ir.passes.PassBase]:
-    """Normalize constants, find roles, select: what every later pass reads."""
+def normalization_passes() -> list[ir.passes.PassBase]:
+    """Exact rewrites that make every linear a MatMul/Gemm of a stored constant."""
     return [
         # Weights stored as Constant nodes become initializers, so every pass sees one kind of constant
         # (and the opset conversion, which serializes the graph, keeps external-data weights by reference).
         ir.passes.common.LiftConstantsToInitializersPass(lift_all_constants=False, size_limit=16),
+        # Loop/Scan/If bodies holding linears become straight-line copies (or a one-line refusal).
+        InlineControlFlow(),
+        # A packed weight read in parts (Split/Slice/Gather of one constant) gives each part its own.
+        FoldWeightViews(),
         # Exporters may fold a shared weight's Transpose once per unrolled step; identical copies are
         # merged so every step's linear sees the same weight (quantized once, one scale group).
         ir.passes.common.DeduplicateHashedInitializersPass(),
+    ]
+
+
+def analysis_passes(ctx: CompileContext) -> list[ir.passes.PassBase]:
+    """Normalize the graph, find roles, select: what every later pass reads."""
+    return [
+        *normalization_passes(),
         # Before the roles: a conversion may rebuild the graph, and every later pass holds its nodes.
         ConvertOpset(21, ctx, when=_needs_opset_21),
         FindLayerRoles(ctx.overrides, ctx.noise_input, context=ctx, annotate=False),
         SelectLinears(ctx),
+        CheckCoverage(ctx),  # analysis only: what the roles may have missed (report `coverage`)
     ]
 
 
@@ -172,6 +194,7 @@ def _report(model: ir.Model, ctx: CompileContext) -> dict:
         "config": dataclasses.asdict(config) | {"weight_qmax": config.weight_qmax, "rotate_heads": config.rotate_heads},
         "layers": entries,
         "roles": dict(sorted(roles.items())),
+        "coverage": coverage_section(ctx),
         "census": {
             "linears": len(entries),
             "selected": len(sel),

@@ -40,7 +40,9 @@ def ort_session(path: Path, threads: int):
     """A CPU session for timing in turn with others (spinning off, one inter-op thread)."""
     import onnxruntime as ort
 
-    opts = ort.SessionOptions()
+    from qvla_compiler.core.probes import session_options
+
+    opts = session_options()
     opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
     for entry, value in SESSION_CONFIG.items():
         opts.add_session_config_entry(entry, value)

@@ -111,7 +111,9 @@ class _OrtSession:
     name = "onnxruntime"
 
     def __init__(self, path: Path, threads: int | None):
-        options = ort.SessionOptions()
+        from qvla_compiler.core.probes import session_options
+
+        options = session_options()
         if threads:
             options.intra_op_num_threads = int(threads)
             options.inter_op_num_threads = 1

@@ -152,3 +152,53 @@ def reparameterize(model: ir.Model, layers, selected, buffer, config) -> dict[st
     for p in reparameterization_passes(ctx):
         p(model)
     return ctx.transforms
+
+
+def block_model(act: str = "Relu", k_op: str | None = None, loop: bool = False) -> ir.Model:
+    """Token ids -> embedding h0 -> one pre-norm transformer block (single-head attention, then an
+    MLP fc1 -> `act` -> fc2, each added back to the stream) -> final norm -> lm_head (a graph
+    output). `k_op`: K computed by that op of the normed stream instead of a linear ("input": K is
+    the graph input `memory`, a cache fed from outside); `loop`: a Loop whose body holds a MatMul
+    of a constant weight, applied to the block's output."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    d, vocab = 8, 16
+    rng = np.random.default_rng(0)
+    shapes = {"emb": (vocab, d), "Wq": (d, d), "Wk": (d, d), "Wv": (d, d), "Wo": (d, d), "W1": (d, 2 * d),
+              "W2": (2 * d, d), "Wlm": (d, vocab)}
+    inits = [numpy_helper.from_array((rng.standard_normal(s) / np.sqrt(s[0])).astype(np.float32), n) for n, s in shapes.items()]
+    for i in (1, 2, 3):
+        inits += [numpy_helper.from_array(np.ones(d, np.float32), f"ln{i}_s"), numpy_helper.from_array(np.zeros(d, np.float32), f"ln{i}_b")]
+    inits.append(numpy_helper.from_array(np.array(1 / np.sqrt(d), np.float32), "scale"))
+    ln = lambda i, x, y: helper.make_node("LayerNormalization", [x, f"ln{i}_s", f"ln{i}_b"], [y], axis=-1, name=f"ln{i}")  # noqa: E731
+    mm = lambda x, w, y: helper.make_node("MatMul", [x, w], [y], name=y)  # noqa: E731
+    nodes = [helper.make_node("Gather", ["emb", "ids"], ["h0"]), ln(1, "h0", "n1"),
+             mm("n1", "Wq", "q_proj"), helper.make_node(k_op, ["n1"], ["k_proj"]) if k_op else mm("n1", "Wk", "k_proj"),
+             mm("n1", "Wv", "v_proj"),
+             helper.make_node("Transpose", ["memory" if k_op == "input" else "k_proj"], ["kt"], perm=[0, 2, 1]), mm("q_proj", "kt", "scores"),
+             helper.make_node("Mul", ["scores", "scale"], ["logits"]), helper.make_node("Softmax", ["logits"], ["p"], axis=-1),
+             mm("p", "v_proj", "attn"), mm("attn", "Wo", "o_proj"), helper.make_node("Add", ["h0", "o_proj"], ["h1"]),
+             ln(2, "h1", "n2"), mm("n2", "W1", "fc1"), helper.make_node(act, ["fc1"], ["hidden"]), mm("hidden", "W2", "fc2"),
+             helper.make_node("Add", ["h1", "fc2"], ["h2"])]
+    top = "h2"
+    if loop:
+        body = helper.make_graph(
+            [helper.make_node("Identity", ["cond_in"], ["cond_out"]), mm("x_in", "Wbody", "body_fc"),
+             helper.make_node("Add", ["x_in", "body_fc"], ["x_out"])],
+            "body", [helper.make_tensor_value_info("i", TensorProto.INT64, []),
+                     helper.make_tensor_value_info("cond_in", TensorProto.BOOL, []),
+                     helper.make_tensor_value_info("x_in", TensorProto.FLOAT, ["B", "T", d])],
+            [helper.make_tensor_value_info("cond_out", TensorProto.BOOL, []),
+             helper.make_tensor_value_info("x_out", TensorProto.FLOAT, ["B", "T", d])],
+            [numpy_helper.from_array(np.eye(d, dtype=np.float32), "Wbody")])
+        inits += [numpy_helper.from_array(np.array(2, np.int64), "trips"), numpy_helper.from_array(np.array(True), "true")]
+        nodes.append(helper.make_node("Loop", ["trips", "true", "h2"], ["h3"], name="refine", body=body))
+        top = "h3"
+    nodes += [ln(3, top, "n3"), mm("n3", "Wlm", "lm_head")]
+    inputs = [helper.make_tensor_value_info("ids", TensorProto.INT64, ["B", "T"])]
+    if k_op == "input":
+        nodes = [n for n in nodes if n.output[0] != "k_proj"]
+        inputs.append(helper.make_tensor_value_info("memory", TensorProto.FLOAT, ["B", "T", d]))
+    graph = helper.make_graph(nodes, "block", inputs,
+                              [helper.make_tensor_value_info("lm_head", TensorProto.FLOAT, ["B", "T", vocab])], inits)
+    return ir.from_proto(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=10))

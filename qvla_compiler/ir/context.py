@@ -8,6 +8,7 @@ them back through its attributes or editing another pass's objects. In pipeline 
                                              (rewrites keep that name) per node name
     selected, transforms                     SelectLinears: what the layout quantizes; one record
                                              per selected linear of what reparameterization did
+    coverage                                 CheckCoverage: what the roles may have missed (Gap list)
     smoothing                                SmoothActivations: lambda per smoothed linear's name
     act_scales, teacher, hessians            CalibrateActivations: static activation scale per
                                              MatMul node; the float model's ATM/OHB statistics;
@@ -42,6 +43,7 @@ class CompileContext:
     layers: list[LinearLayer] = dataclasses.field(default_factory=list)
     outputs: dict[str, str] = dataclasses.field(default_factory=dict)
     transforms: dict[str, dict] = dataclasses.field(default_factory=dict)
+    coverage: list = dataclasses.field(default_factory=list)  # passes/check_coverage.py Gap records
     smoothing: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     act_scales: dict[str, float] = dataclasses.field(default_factory=dict)
     hessians: dict[str, HessianAccumulator] = dataclasses.field(default_factory=dict)  # input name -> X^T X (gptq)

@@ -1,0 +1,90 @@
+import numpy as np
+
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
+from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.ir.attention_sites import Sites
+from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.passes.check_coverage import (CheckCoverage, atm_gaps, coverage_note, coverage_section,
+                                                 find_coverage_gaps)
+from qvla_compiler.passes.find_layer_roles import find_layer_roles
+from ir_testing import attention_graph, block_model
+
+def _gaps(model):
+    return {gap.kind: gap for gap in find_coverage_gaps(model, find_layer_roles(model))}
+
+
+def test_a_clean_block_and_its_lm_head_have_no_gap():
+    model = block_model()
+    layers = find_layer_roles(model)
+    assert {l.name: (l.role, l.region) for l in layers} == {
+        "q_proj": ("q", "llm"), "k_proj": ("k", "llm"), "v_proj": ("v", "llm"), "o_proj": ("o", "llm"),
+        "fc1": ("mlp", "llm"), "fc2": ("mlp", "llm"), "lm_head": ("other", "llm")}  # lm_head: expected `other`
+    assert find_coverage_gaps(model, layers) == []
+
+
+def test_a_block_whose_mlp_is_not_found_names_it():
+    model = block_model(act="Sin")  # Sin is no activation the MLP finder knows: fc1/fc2 stay `other`
+    gaps = find_coverage_gaps(model, find_layer_roles(model))
+    assert {g.kind for g in gaps} == {"mlp_missing", "unclassified_linear"}
+    assert any("llm: 1 attention block(s), 0 mlp linear(s)" in g.reason for g in gaps)
+    named = [n for g in gaps if g.kind == "unclassified_linear" for n in g.linears]
+    assert sorted(named) == ["fc1", "fc2"]  # not lm_head
+
+
+def test_an_other_by_role_override_is_no_gap():
+    model = block_model()
+    layers = find_layer_roles(model, [("fc*", "other")])  # the user keeps the MLP out of the roles
+    assert {g.kind for g in find_coverage_gaps(model, layers)} == {"mlp_missing"}
+
+
+def test_an_attention_whose_k_is_not_a_linear_is_incomplete():
+    gap = _gaps(block_model(k_op="Sin"))["attention_incomplete"]
+    assert gap.linears == ("q_proj", "v_proj", "o_proj") and "the k side is computed by Sin" in gap.reason
+
+
+def test_a_k_from_a_graph_input_is_no_gap():
+    model = block_model(k_op="input")  # a cache fed from outside: no k linear to find
+    layers = find_layer_roles(model)
+    assert "k_proj" not in {l.name for l in layers} and find_coverage_gaps(model, layers) == []
+
+
+def test_a_matmul_in_a_loop_body_is_a_gap():
+    gap = _gaps(block_model(loop=True))["subgraph_linears"]
+    assert gap.linears == ("refine/body_fc",) and "1 in the body of Loop refine" in gap.reason
+    assert coverage_note(gap.as_dict()).endswith(": refine/body_fc")
+
+
+def test_the_pass_stores_the_gaps_and_changes_nothing():
+    model = block_model(act="Sin")
+    ctx = CompileContext(QuantConfig(bits="w4a16"), layers=find_layer_roles(model))
+    before = [n.op_type for n in model.graph]
+    assert not CheckCoverage(ctx)(model).modified
+    assert [n.op_type for n in model.graph] == before and {g.kind for g in ctx.coverage} == {"mlp_missing", "unclassified_linear"}
+    section = coverage_section(ctx)
+    assert not section["ok"] and section["roles_other"] == 3 and section["roles_other_by_region"] == {"llm": 3}
+    assert {"kind", "linears", "reason", "sites"} == set(section["gaps"][0])
+
+
+def test_atm_gap_for_an_action_q_projection_without_a_temperature():
+    model, layers = attention_graph()  # linears of region action
+    q = layers["q"]
+    buffer = CalibrationBuffer({"x": np.zeros((2, 3, 16), np.float32)})
+    ctx = CompileContext(QuantConfig(bits="w4a8"), buffer, layers=list(layers.values()))
+    ctx.sites = Sites({}, {}, {}, {}, skipped={q.name: "the op's form is not expanded"})
+    [gap] = atm_gaps(ctx)
+    assert (gap.kind, gap.linears) == ("atm_skipped", ("q_proj",)) and "not expanded" in gap.reason
+    ctx.sites = Sites({q.weight_key: q}, {}, {}, {})  # a temperature folded: no gap
+    assert atm_gaps(ctx) == []
+    ctx = CompileContext(QuantConfig(bits="w4a8", atm=False), buffer, layers=list(layers.values()))
+    ctx.sites = Sites({}, {}, {}, {})
+    assert atm_gaps(ctx) == []  # ATM off: nothing was to be folded
+
+
+def test_an_other_linear_writing_the_stream_is_flagged():
+    model = block_model()
+    layers = find_layer_roles(model)
+    fc2 = next(l for l in layers if l.name == "fc2")
+    fc2.role = "other"  # as if the finder had missed the down projection alone
+    kinds = {g.kind: g for g in find_coverage_gaps(model, layers)}
+    assert kinds["unclassified_linear"].linears == ("fc2",)
+    assert "output added onto a residual stream" in kinds["unclassified_linear"].reason
