@@ -26,6 +26,10 @@ quantizes) unless noted:
                            (the reason ATM gives) or no Softmax was reached from it
     subgraph_linears       any region: MatMul/Gemm with a constant weight inside a Loop/Scan/If
                            body, which the roles pass does not enter (they stay float)
+    weights_not_linear     a MatMul/Gemm on llm/action activations whose other operand is a large
+                           constant read through Gather/Slice/reshapes (mixture-of-experts weights
+                           picked per token, a rank-3 batch of weights, a weight on the left): not a
+                           linear qvla quantizes, so it stays float
 
 `CheckCoverage(ctx)` stores the gaps in `ctx.coverage`; `coverage_section` is the report's
 `coverage` entry and the CLI prints one `note:` line per gap (`--strict`: exit 3, nothing written).
@@ -53,7 +57,13 @@ RULES = {
     "unclassified_linear": "linears of role `other`, left float, wired like a block's linears",
     "atm_skipped": "action-head q projections that got no ATM temperature",
     "subgraph_linears": "linears inside Loop/Scan/If bodies, left float: the roles pass does not enter them",
+    "weights_not_linear": "matrix products of activations and stored weights that are not linears qvla quantizes, "
+                          "left float",
 }
+# Between a stored weight and the MatMul that reads it when it is no linear: expert picks, batches.
+_WEIGHT_SELECT_OPS = frozenset({"Gather", "GatherElements", "Slice", "Reshape", "Transpose", "Squeeze", "Unsqueeze",
+                                "Expand", "Identity"}) | ops.CAST_OPS
+_WEIGHT_MIN_SIZE = 256  # elements: smaller constants are scales and masks, not weights
 QUANTIZED_REGIONS = ("llm", "action")  # the regions some layout quantizes (core.config)
 # Ops that normalize their input: fused norms, and ReduceMean, the core of every hand-written one.
 _NORMALIZERS = frozenset({"ReduceMean", "LayerNormalization", "RMSNormalization", "SimplifiedLayerNormalization"}) | ops.SKIP_NORM_OPS
@@ -99,6 +109,7 @@ def find_coverage_gaps(model: ir.Model, layers: Sequence[LinearLayer], noise_inp
     found.extend(_missing_mlps(Counter(regions), layers))
     found.extend(_unclassified(layers, is_linear))
     found.extend(_subgraph_linears(graph))
+    found.extend(_weights_not_linear(graph, is_linear, noise_input))
     return _merged(found)
 
 
@@ -149,12 +160,7 @@ def _attention_regions(graph: ir.Graph, attentions, nodes: dict[ir.Node, LinearL
             regions.append(member.region)
             continue
         if masks is None:
-            try:
-                inputs = g.policy_inputs(graph, noise_input)
-            except ValueError:
-                inputs = g.PolicyInputs([], [], [])
-            seeds = {v: 1 for v in inputs.images} | {v: 2 for v in inputs.tokens} | {v: 4 for v in inputs.chain}
-            masks = g.reachability(graph, seeds)
+            masks = _input_masks(graph, noise_input)
         mask = masks.get(attention.q_side, 0)
         regions.append("action" if mask & 4 else "llm" if mask & 2 else "vision" if mask & 1 else "io")
     return regions
@@ -206,7 +212,11 @@ def _unclassified(layers: Sequence[LinearLayer], is_linear) -> Iterator[Gap]:
 def _reads_and_closes_stream(layer: LinearLayer) -> str | None:
     """Its input is normalized from a stream that is later a summand of a residual Add its output
     reaches. The stream is a value a norm reads: conditioning that unrolled steps share (a state
-    token, a time embedding added in) is upstream of one step's head and a summand in the next's."""
+    token, a time embedding added in) is upstream of one step's head and a summand in the next's.
+    A mixture-of-experts router (its scores go to a TopK) is `other` by design."""
+    if g.walk_forward([layer.output], lambda n: n.op_type in ops.SCORE_OPS | {"Softmax"},
+                      lambda n: n.op_type == "TopK", max_depth=4).hits:
+        return None
     back = g.walk_back([layer.input], lambda n: n.op_type in ops.POINTWISE_OPS | ops.NORM_OPS | ops.SHAPING_OPS,
                        lambda n: False, max_depth=_STREAM_DEPTH)
     if not any(n.op_type in _NORMALIZERS for n in back.passed):
@@ -236,6 +246,42 @@ def _normalized(value: ir.Value) -> bool:
     walk = g.walk_forward([value], lambda n: n.op_type in ops.CAST_OPS | {"Pow", "Mul"}, lambda n: n.op_type in _NORMALIZERS,
                           max_depth=2)
     return bool(walk.hits)
+
+
+def _weights_not_linear(graph: ir.Graph, is_linear, noise_input: str | None) -> Iterator[Gap]:
+    masks = None
+    for node in graph:
+        if node.op_type not in ("MatMul", "Gemm") or node.domain not in ("", "ai.onnx") or is_linear(node):
+            continue
+        stored = [v for v in node.inputs[:2] if _stored_weight(v)]
+        if len(stored) != 1:
+            continue
+        if masks is None:
+            masks = _input_masks(graph, noise_input)
+        activation = next(v for v in node.inputs[:2] if v is not stored[0])
+        mask = masks.get(activation, 0)
+        if mask & 6:
+            region = "action" if mask & 4 else "llm"
+            how = "/".join(sorted({n.op_type for n in g.walk_back([stored[0]], lambda n: n.op_type in _WEIGHT_SELECT_OPS,
+                                                                 lambda n: False, max_depth=8).passed})) or "as is"
+            yield Gap("weights_not_linear", (node.name or "MatMul",), f"{region}: a weight read through {how}")
+
+
+def _stored_weight(value: ir.Value | None) -> bool:
+    """`value` is a large constant, or one read through selections and reshapes."""
+    walk = g.walk_back([value], lambda n: n.op_type in _WEIGHT_SELECT_OPS, lambda n: False, max_depth=8)
+    return any((t := g.constant_tensor(v)) is not None and len(t.shape) >= 2 and t.size >= _WEIGHT_MIN_SIZE
+               for v in walk.reached)
+
+
+def _input_masks(graph: ir.Graph, noise_input: str | None) -> dict[ir.Value, int]:
+    """Data dependence on the policy inputs: 1 images, 2 tokens, 4 the noise chain."""
+    try:
+        inputs = g.policy_inputs(graph, noise_input)
+    except ValueError:
+        inputs = g.PolicyInputs([], [], [])
+    seeds = {v: 1 for v in inputs.images} | {v: 2 for v in inputs.tokens} | {v: 4 for v in inputs.chain}
+    return g.reachability(graph, seeds)
 
 
 def _subgraph_linears(graph: ir.Graph) -> Iterator[Gap]:

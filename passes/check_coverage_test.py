@@ -88,3 +88,27 @@ def test_an_other_linear_writing_the_stream_is_flagged():
     kinds = {g.kind: g for g in find_coverage_gaps(model, layers)}
     assert kinds["unclassified_linear"].linears == ("fc2",)
     assert "output added onto a residual stream" in kinds["unclassified_linear"].reason
+
+
+def test_expert_weights_picked_per_token_are_a_gap_and_the_router_is_not():
+    """Mixture of experts as transformers writes it: expert weights (E, K, N) gathered by the
+    router's choice, then a MatMul of activations and gathered weights: no linear, left float."""
+    import onnx_ir as ir
+    from onnx import TensorProto, helper, numpy_helper
+
+    d, rng = 8, np.random.default_rng(0)
+    inits = [numpy_helper.from_array(rng.standard_normal(s).astype(np.float32), n)
+             for n, s in (("emb", (16, d)), ("Wr", (d, 4)), ("experts", (4, d, d)))]
+    inits.append(numpy_helper.from_array(np.array([-1], np.int64), "axis"))
+    nodes = [helper.make_node("Gather", ["emb", "ids"], ["h"]), helper.make_node("MatMul", ["h", "Wr"], ["router"], name="router"),
+             helper.make_node("ArgMax", ["router"], ["pick"], axis=-1, keepdims=0),
+             helper.make_node("Gather", ["experts", "pick"], ["w"], axis=0),
+             helper.make_node("Unsqueeze", ["h", "axis"], ["h4"]),
+             helper.make_node("MatMul", ["h4", "w"], ["y"], name="expert_matmul")]
+    graph = helper.make_graph(nodes, "moe", [helper.make_tensor_value_info("ids", TensorProto.INT64, ["B", "T"])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], inits)
+    model = ir.from_proto(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=10))
+    layers = [l for l in find_layer_roles(model, [("router", "other")])]
+    gaps = find_coverage_gaps(model, layers)
+    assert [(g.kind, g.linears) for g in gaps] == [("weights_not_linear", ("expert_matmul",))]
+    assert "llm: a weight read through Gather" in gaps[0].reason

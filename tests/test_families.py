@@ -94,6 +94,10 @@ def compile_problems(built: families.Built, run: families.CliRun) -> list[str]:
     if census["selected"] != want:
         problems.append(f"census selected {census['selected']} of {census['linears']} linears, the inventory's roles "
                         f"select {want}")
+    gaps = {gap["kind"] for gap in run.report["coverage"]["gaps"]}
+    if gaps != family.expected_gaps(built.exporter):
+        problems.append(f"coverage gaps {sorted(gaps)}, expected {sorted(family.expected_gaps(built.exporter))}: "
+                        + "; ".join(gap["reason"] for gap in run.report["coverage"]["gaps"]))
     if census["on_integer_kernel"] != census["selected"]:
         problems.append(f"{census['selected'] - census['on_integer_kernel']} selected linear(s) not on an integer "
                         "kernel")

@@ -97,8 +97,7 @@ def packed_q_channels(layer: LinearLayer) -> int | None:
                           lambda n: n.op_type in ("Slice", "Split", "Gather"), max_depth=8)
     for node in walk.passed:
         if node.op_type == "Reshape":
-            target = g.constant_tensor(node.inputs[1])
-            dims = [] if target is None else [int(d) for d in target.numpy().ravel()]
+            dims = _shape_tail(node.inputs[1])
             if len(dims) >= 2 and dims[-1] > 0 and dims[-2] > 0 and dims[-2] * dims[-1] == width and dims[-1] != width:
                 parts = dims[-2]
             elif not dims or dims[-1] != width:
@@ -119,6 +118,23 @@ def packed_q_channels(layer: LinearLayer) -> int | None:
                 return int(sizes.numpy().ravel()[0]) if sizes is not None else width // len(node.outputs)
             return None
     return None
+
+
+def _shape_tail(value: ir.Value) -> list[int]:
+    """The trailing dims of a Reshape target known as constants: all of a constant target, or the
+    constant inputs ending a Concat (TorchScript writes x.shape[:-1] + (3, E) so)."""
+    target = g.constant_tensor(value)
+    if target is not None:
+        return [int(d) for d in target.numpy().ravel()]
+    node = value.producer()
+    tail: list[int] = []
+    if node is not None and node.op_type == "Concat":
+        for part in reversed(node.inputs):
+            tensor = g.constant_tensor(part)
+            if tensor is None:
+                break
+            tail = [int(d) for d in tensor.numpy().ravel()] + tail
+    return tail
 
 
 def _on_last_axis(node: ir.Node, axes_input: int | None) -> bool:
