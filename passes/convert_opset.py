@@ -81,6 +81,7 @@ class ConvertOpset(ir.passes.InPlacePass):
             raise QvlaInputError(f"the model converted from opset {old} to {self.version} does not load in ONNX "
                                  f"Runtime: {_first_line(exc)}") from exc
         if before is not None:
+            _check_finite_outputs(model, before, feeds, from_buffer=self.context is not None and self.context.buffer is not None)
             after = session.run(None, feeds)
             for value, a, b in zip(model.graph.outputs, after, before):
                 err = float(np.abs(a.astype(np.float64) - b).max() / max(float(np.abs(b).max()), 1e-12)) if b.size else 0.0
@@ -148,3 +149,16 @@ def _run(model: ir.Model, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
 def _first_line(exc: Exception) -> str:
     text = str(exc).strip()
     return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _check_finite_outputs(model: ir.Model, outputs, feeds: dict[str, np.ndarray], from_buffer: bool) -> None:
+    """The float model's own outputs on the check's samples are finite, else the samples are the
+    problem (values the model overflows on), not the conversion: say which input holds what."""
+    for value, out in zip(model.graph.outputs, outputs):
+        if out.size and not np.isfinite(out).all():
+            floats = {k: v for k, v in feeds.items() if np.issubdtype(v.dtype, np.floating) and v.size}
+            name = max(floats, key=lambda k: float(np.abs(floats[k].astype(np.float64)).max())) if floats else None
+            held = f"; its largest input value is {float(np.abs(floats[name]).max()):.3g} in {name!r}" if name else ""
+            source = "the calibration buffer's first samples" if from_buffer else "a synthetic input"
+            raise QvlaInputError(f"the float model's output {value.name} is not finite on {source}{held}: "
+                                 "the model overflows on these values")

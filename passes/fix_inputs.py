@@ -47,9 +47,17 @@ def parse_fixed_inputs(items: list[str], model: ir.Model) -> dict[str, np.ndarra
         value = inputs[name]
         dtype = value.dtype.numpy() if value.dtype is not None else np.float32
         try:
-            flat = np.array([float(t) for t in text.split(",")]).astype(dtype)
+            numbers = np.array([float(t) for t in text.split(",")])
         except ValueError:
             raise QvlaInputError(f"--fix-input {name}: {text!r} is not a comma-separated list of numbers") from None
+        if not np.isfinite(numbers).all():
+            raise QvlaInputError(f"--fix-input {name}: {text!r} holds a value that is not a finite number")
+        if np.issubdtype(dtype, np.integer):
+            info = np.iinfo(dtype)
+            if (numbers != np.round(numbers)).any() or numbers.min() < info.min or numbers.max() > info.max:
+                raise QvlaInputError(f"--fix-input {name}: {text!r} are not all {np.dtype(dtype).name} values "
+                                     "(the input's type)")
+        flat = numbers.astype(dtype)
         dims = [] if value.shape is None else [d if isinstance(d, int) else None for d in value.shape]
         shape = [d if d is not None else 1 for d in dims]
         if len([d for d in dims if d is None]) == 1 and len(dims) == 1:

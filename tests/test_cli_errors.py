@@ -190,3 +190,66 @@ def test_a_buffer_over_calib_max_mb_is_refused_before_it_is_read(tmp_path, capsy
     buf = _buffer(tmp_path, x=np.zeros((4096, 3, 64), np.float32))  # 3 MiB of arrays
     _expect_error(capsys, [str(model_path), "--calib", str(buf), "--calib-max-mb", "1", "-o", str(tmp_path / "o.onnx")],
                   "buf.npz", [model_path, buf])
+
+
+@pytest.fixture
+def block_path(tmp_path):
+    from ir_testing import block_model
+
+    path = tmp_path / "block.onnx"
+    ir.save(block_model(), path)
+    buf = tmp_path / "ids.npz"
+    np.savez(buf, ids=np.random.default_rng(0).integers(0, 16, (8, 5)).astype(np.int64))
+    return path, buf
+
+
+@pytest.mark.parametrize("case", ["companion-dir", "name-too-long", "symlink-loop", "nul-byte"])
+def test_every_output_is_checked_before_the_work(tmp_path, capsys, block_path, case):
+    model, buf = block_path
+    out, needle = tmp_path / "o.onnx", None
+    if case == "companion-dir":
+        (tmp_path / "o.onnx.data").mkdir()
+        needle = "o.onnx.data is an existing directory"
+    elif case == "name-too-long":
+        out, needle = tmp_path / ("a" * 240 + ".onnx"), "this file system allows"
+    elif case == "symlink-loop":
+        os.symlink(tmp_path / "l1", tmp_path / "l2")
+        os.symlink(tmp_path / "l2", tmp_path / "l1")
+        out, needle = tmp_path / "l1", "a symlink loop"
+    else:
+        out, needle = str(tmp_path / "o\0.onnx"), "NUL byte"
+    report = tmp_path / "r.json"
+    _expect_error(capsys, [str(model), "--calib", str(buf), "-o", str(out), "--report", str(report)], needle, [model, buf])
+    assert not report.exists()  # nothing of a compile that is refused
+
+
+@pytest.mark.parametrize("option,value", [("--error-budget", "nan"), ("--smooth", "inf"), ("--gptq-damp", "nan"),
+                                          ("--fix-input", "ids=nan"), ("--fix-input", "ids=1.5")])
+def test_non_finite_and_ill_typed_numbers_are_refused(tmp_path, capsys, block_path, option, value):
+    model, buf = block_path
+    _expect_error(capsys, [str(model), "--calib", str(buf), option, value, "-o", str(tmp_path / "o.onnx")],
+                  option.lstrip("-").replace("-", "_") if option != "--fix-input" else "--fix-input ids", [model, buf])
+
+
+def test_a_file_size_limit_is_exit_2_naming_the_path_and_leaves_nothing(tmp_path, block_path):
+    import resource
+    import subprocess
+    import sys
+
+    model, buf = block_path
+    out = tmp_path / "o.onnx"
+    limit = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))  # noqa: E731
+    run = subprocess.run([sys.executable, "-m", "qvla_compiler.cli", str(model), "--calib", str(buf), "-o", str(out),
+                          "--no-fuse"], capture_output=True, text=True, preexec_fn=limit, timeout=300)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 2 and len(lines) == 1 and "File too large" in lines[0] and "/" in lines[0], run.stderr
+    assert not out.exists() and not [f for f in os.listdir(tmp_path) if f.startswith(".")]
+
+
+def test_an_overflowing_buffer_names_the_input_not_a_later_stage(tmp_path, capsys):
+    model, _ = linear_graph()
+    path = tmp_path / "m.onnx"
+    ir.save(model, path)
+    buf = _buffer(tmp_path, x=np.full((4, 3, 64), np.finfo(np.float32).max, np.float32))
+    _expect_error(capsys, [str(path), "--calib", str(buf), "--role-override", "*=mlp", "-o", str(tmp_path / "o.onnx")],
+                  "its largest input value is 3.4e+38 in 'x'", [path, buf])

@@ -8,6 +8,12 @@
   folders); then the private folder of weight files (core.probes) is removed, one line is
   printed, and the process exits (SystemExit) with status 143 (SIGTERM) or 130 (SIGINT). A signal
   that arrives while ONNX Runtime runs is handled when that run returns.
+- The machine's or the file system's refusal (a full disk, a file size limit, an I/O error, a
+  read-only or unreadable path, a name too long): one line `prog: error: <OS message>: <path>`,
+  exit 2, as bad input: nothing the program can fix.
+- Third-party chatter (Python warnings from numpy/onnx/onnxscript, `logging` records of libraries
+  with no handler of the caller's, ORT's default logger) is not printed: stderr holds the
+  command's own lines only (with --debug warnings are shown).
 - Any other exception: one line `prog: internal error: <Type>: <message> (run with --debug for the
   traceback)`, exit 1; with `--debug` the traceback is printed first.
 - Before the work: the temporary folders that runs killed by SIGKILL left in TMPDIR are removed
@@ -24,15 +30,22 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
+import logging
 import signal
 import sys
 import threading
 import traceback
 import types
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 
 from qvla_compiler.core import leftovers
 from qvla_compiler.core.errors import QvlaInputError
+
+# OS errors that are the machine's state or the user's paths, not a defect of the program.
+_ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EIO, errno.EROFS, errno.EACCES,
+                                 errno.EPERM, errno.ENAMETOOLONG, errno.ELOOP, errno.EMFILE, errno.ENFILE, errno.ENXIO})
 
 EXIT_INPUT = 2
 EXIT_INTERNAL = 1
@@ -127,12 +140,45 @@ def _say(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
+@contextlib.contextmanager
+def _quiet_third_parties(debug: bool) -> Iterator[None]:
+    """No warnings (unless debugging) and no library log records on stderr inside the block."""
+    root = logging.getLogger()
+    handler = None if root.handlers else logging.NullHandler()  # else logging's last resort prints WARNINGs
+    if handler is not None:
+        root.addHandler(handler)
+    with contextlib.suppress(ImportError):
+        from qvla_compiler.core.probes import silence_ort_default_logger
+
+        silence_ort_default_logger()
+    try:
+        with warnings.catch_warnings():
+            if not debug:
+                warnings.simplefilter("ignore")
+            yield
+    finally:
+        if handler is not None:
+            root.removeHandler(handler)
+
+
+def _os_message(exc: OSError) -> str:
+    where = ": ".join(str(f) for f in (exc.filename, exc.filename2) if f)
+    return f"{exc.strerror or exc}" + (f": {where}" if where else "")
+
+
 def run_guarded(prog: str, body: Callable[[], int], *, debug: bool = False) -> int:
     """Run a command's body with the exit-status contract of the module docstring."""
     leftovers.sweep_tmpdir()
     try:
-        with _signals_as_exceptions():
+        with _signals_as_exceptions(), _quiet_third_parties(debug):
             return body()
+    except OSError as exc:
+        if exc.errno not in _ENVIRONMENT_ERRNOS:
+            return _internal_error(prog, exc, debug)
+        if debug:
+            traceback.print_exc()
+        _say(f"{prog}: error: {one_line(_os_message(exc))}")
+        return EXIT_INPUT
     except QvlaInputError as exc:
         if debug:
             traceback.print_exc()
@@ -149,10 +195,14 @@ def run_guarded(prog: str, body: Callable[[], int], *, debug: bool = False) -> i
         # the benchmark) must not carry on with its next step.
         raise SystemExit(EXIT_SIGINT if interrupted else EXIT_SIGTERM) from None
     except Exception as exc:
-        if debug:
-            traceback.print_exc()
-            _say(f"{prog}: internal error: {type(exc).__name__}: {one_line(exc) or '(no message)'}")
-        else:
-            _say(f"{prog}: internal error: {type(exc).__name__}: {one_line(exc) or '(no message)'} "
-                 "(run with --debug for the traceback)")
-        return EXIT_INTERNAL
+        return _internal_error(prog, exc, debug)
+
+
+def _internal_error(prog: str, exc: BaseException, debug: bool) -> int:
+    if debug:
+        traceback.print_exc()
+        _say(f"{prog}: internal error: {type(exc).__name__}: {one_line(exc) or '(no message)'}")
+    else:
+        _say(f"{prog}: internal error: {type(exc).__name__}: {one_line(exc) or '(no message)'} "
+             "(run with --debug for the traceback)")
+    return EXIT_INTERNAL

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import platform
 
 from qvla_compiler.core.errors import QvlaInputError
@@ -96,17 +97,17 @@ class QuantConfig:
                          "memory = MatMulNBits keeping them 4-bit in memory, on the same static activation grid",
                          choices=PREFER)
     fuse: bool | None = option(None, "fuse the float remainder into ONNX Runtime's CPU contrib kernels after "
-                               "lowering (norms, GELU, attention core; onnxscript's ORT fusions; default: on for "
-                               "--target ort-cpu, which it needs)")
+                               "lowering (norms, GELU, attention core; onnxscript's ORT fusions; needs --target "
+                               "ort-cpu) (default: on with --target ort-cpu, off with qdq)")
     target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
                          "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
-    act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer")
+    act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer", metavar="P")
     # None = by activation bits (resolved_for): mse at A8 and A16, where it lowered the per-step action
     # error and raised closed-loop success over the 99.9th percentile; percentile at A4, where mse
     # lowered the mean per-step error but succeeded 6 pp less often (README, Defaults by measurement).
     act_clip: str | None = option(None, "how the static activation clip is chosen: mse (least expected squared "
-                                  "rounding + clipping error of x, per tensor) or percentile (--act-percentile); "
-                                  "default: percentile with 4-bit activations, else mse", choices=ACT_CLIPS)
+                                  "rounding + clipping error of x, per tensor) or percentile (--act-percentile) "
+                                  "(default: percentile with 4-bit activations, else mse)", choices=ACT_CLIPS)
     # Weight scale = maxabs / qmax / d, the d with least MSE wins (the official code's grid). Not an option.
     clip_divisors: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
     per_step_scales: bool = option(False, "one static activation scale per denoising step instead of one per layer")
@@ -119,7 +120,8 @@ class QuantConfig:
     # on for 8-bit weights, off for 4-bit ones, where the rotated weights fit the int4 grid worse
     # (README, reparameterization ablation: higher held-out error on two policies, and on the
     # earlier one a higher closed-loop action error).
-    rotate: bool | None = option(None, "rotate O-projection inputs (folded into V and W_o; default: for 8-bit weights only)")
+    rotate: bool | None = option(None, "rotate O-projection inputs (folded into V and W_o) (default: on for 8-bit weights, "
+                                 "off for 4-bit)")
     rotate_zigzag: bool = option(False, "DuQuant's zigzag permutation of each head's channels (by max|x| on the buffer) "
                                  "before the block rotation: spreads the largest over the blocks")
     rotate_block: int = option(64, "rotation block size (a power of two dividing the head size)", choices=ROTATE_BLOCKS)
@@ -127,7 +129,7 @@ class QuantConfig:
     # quantized; passes/rotate_head_channels.py). Off by default until measured end to end
     # (README, reparameterization ablation).
     rotate_heldout: bool = option(False, "keep each head rotation only where it lowers a held-out split's layer error "
-                                  "(default off: keep every rotation --rotate makes)")
+                                  "(off: keep every rotation --rotate makes)")
     rotate_residual: bool = option(False, "QuaRot rotation of the backbone's residual stream (folded into every "
                                    "linear around it)")
     atm: bool = option(True, "attention temperature matching on the action head's heads")
@@ -146,7 +148,8 @@ class QuantConfig:
     layer_error: bool = option(False, "measure each quantized linear's output error on the buffer: SQNR vs the float "
                                "model and its own rounding's SQNR (report: layers[].sqnr_db, local_sqnr_db; costs a "
                                "second copy of the model in memory and one more pass over the buffer)")
-    calib_batch: int = option(8, "samples per ORT run during calibration (memory grows with it)")
+    calib_batch: int = option(8, "samples per ORT run during calibration (memory grows with it; a model exported "
+                              "with a fixed batch runs at its own)", metavar="N")
     # 7-bit int8 weights (|q| <= 63) for ORT's U8S8 integer GEMM: on x86 CPUs without VNNI it sums
     # pairs of u8 x s8 products in int16 with saturation (255 * 127 * 2 > 32767), which distorts
     # W8A8 outputs; 255 * 63 * 2 fits. None = decide from `cpu` (reduce unless it has VNNI/AMX or is ARM).
@@ -159,6 +162,11 @@ class QuantConfig:
                       "vnni/amx/arm allow full-range int8 weights)", choices=CPUS)
 
     def __post_init__(self):
+        for field in dataclasses.fields(self):  # NaN passes every `<` test: refuse non-finite numbers first
+            values = getattr(self, field.name)
+            for value in values if isinstance(values, tuple) else (values,):
+                if isinstance(value, float) and not math.isfinite(value):
+                    raise QvlaInputError(f"{field.name} must be a finite number, got {value}")
         for name, allowed in (("bits", BITS), ("layout", LAYOUTS), ("target", TARGETS), ("weight_block", WEIGHT_BLOCKS),
                               ("weights", (None, *WEIGHT_METHODS)), ("act_clip", (None, *ACT_CLIPS)),
                               ("kept_float_weights", KEPT_FLOAT_WEIGHTS), ("attention_weights", ATTENTION_WEIGHTS),

@@ -125,7 +125,9 @@ def check_output_paths(outputs: Mapping[str, str | os.PathLike | None], inputs: 
             continue
         target = _check_location(flag, path, is_folder=False, create_folders=create_folders)
         written.append((flag, target))
-        written += [(flag, _resolved(c)) for c in companions.get(flag, ())]
+        for companion in companions.get(flag, ()):
+            written.append((flag, _check_location(f"{flag} (its companion {os.path.basename(os.fspath(companion))})",
+                                                  companion, is_folder=False, create_folders=create_folders)))
     for flag, (path, names) in folders.items():
         if path is None or path == "":
             continue
@@ -143,9 +145,19 @@ def check_output_paths(outputs: Mapping[str, str | os.PathLike | None], inputs: 
                 raise QvlaInputError(f"{flag} and {other_flag} would both write {target}; each output needs its own path")
 
 
+# Room a staging name needs beside an output's own (`.NAME.qvla-<pid>-<host>-<random>`, core.leftovers).
+_STAGING_NAME_ROOM = 48
+
+
 def _check_location(flag: str, path: str | os.PathLike, *, is_folder: bool, create_folders: bool) -> Path:
     raw = os.fspath(path)
-    target = _resolved(raw)
+    if "\0" in raw:
+        raise QvlaInputError(f"{flag} {raw!r}: a path cannot hold a NUL byte")
+    try:
+        target = _resolved(raw)
+    except (RuntimeError, OSError) as exc:  # pathlib: "Symlink loop from ..." (RuntimeError on 3.11)
+        raise QvlaInputError(f"{flag} {raw}: {exc.strerror if isinstance(exc, OSError) else 'a symlink loop'}") from None
+    _check_name_length(flag, raw, target)
     for root in VIRTUAL_FILE_SYSTEMS:
         if target == Path(root) or Path(root) in target.parents:
             raise QvlaInputError(f"{flag} {raw} is under {root}, a virtual file system; write to a real folder")
@@ -174,6 +186,23 @@ def _check_location(flag: str, path: str | os.PathLike, *, is_folder: bool, crea
     if not os.access(existing, os.W_OK | os.X_OK):
         raise QvlaInputError(f"{flag} {raw}: output folder {existing} is not writable")
     return target
+
+
+def _check_name_length(flag: str, raw: str, target: Path) -> None:
+    """The file system's NAME_MAX / PATH_MAX, with room for the staging names written beside it."""
+    existing = target.parent
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    try:
+        name_max, path_max = os.pathconf(existing, "PC_NAME_MAX"), os.pathconf(existing, "PC_PATH_MAX")
+    except (OSError, ValueError):
+        name_max, path_max = 255, 4096
+    longest = max(len(os.fsencode(part)) for part in target.parts)
+    if longest + _STAGING_NAME_ROOM > name_max:
+        raise QvlaInputError(f"{flag} {raw[:60]}...: a name of {longest} bytes; this file system allows {name_max}, "
+                             f"{name_max - _STAGING_NAME_ROOM} with the staging names written beside it")
+    if len(os.fsencode(str(target))) + _STAGING_NAME_ROOM > path_max:
+        raise QvlaInputError(f"{flag} {raw[:60]}...: the path is longer than this file system allows ({path_max})")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -109,7 +109,10 @@ def save_model(model: ir.Model, path: str | os.PathLike, external_data: bool | N
     data = path.with_name(path.name + ".data") if external else None
     staging = Path(leftovers.mkdtemp(".qvla-", dir=path.parent))
     try:
-        ir.save(model, staging / path.name, external_data=data.name if external else None)
+        try:
+            ir.save(model, staging / path.name, external_data=data.name if external else None)
+        except OSError as exc:  # a write refused (disk full, file size limit): name the output, not the staging file
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
         for f in staging.iterdir():  # mkdtemp's 0700 folder must not make the outputs private
             os.chmod(f, 0o666 & ~umask())
         replace_model(staging, path, data)

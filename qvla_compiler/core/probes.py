@@ -117,9 +117,12 @@ def make_session(model: ir.Model, threads: int = 0, optimized_path: str | None =
         _dequantize_just_in_time(graph)
     stem = os.path.join(folder, f"session-{uuid.uuid4().hex}")
     try:
-        _externalize(view, stem + ".data")
-        with open(stem + ".onnx", "wb") as f:
-            f.write(ir.serde.serialize_model(view).SerializeToString())
+        try:
+            _externalize(view, stem + ".data")
+            with open(stem + ".onnx", "wb") as f:
+                f.write(ir.serde.serialize_model(view).SerializeToString())
+        except OSError as exc:  # a full TMPDIR or a file size limit: say where
+            raise OSError(exc.errno, f"{exc.strerror} (ONNX Runtime's session copy of the model)", folder) from exc
         try:
             session = ort.InferenceSession(stem + ".onnx", opts, providers=["CPUExecutionProvider"])
             return _Float32Feeds(session, float32_feeds) if float32_feeds is not None else session
