@@ -253,3 +253,19 @@ def test_an_overflowing_buffer_names_the_input_not_a_later_stage(tmp_path, capsy
     buf = _buffer(tmp_path, x=np.full((4, 3, 64), np.finfo(np.float32).max, np.float32))
     _expect_error(capsys, [str(path), "--calib", str(buf), "--role-override", "*=mlp", "-o", str(tmp_path / "o.onnx")],
                   "its largest input value is 3.4e+38 in 'x'", [path, buf])
+
+
+def test_a_closed_stdout_reader_is_no_internal_error(block_path):
+    """`qvla-compile --explain | head`: the reader may be gone before the table is written."""
+    import subprocess
+    import sys
+
+    model, _ = block_path
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        run = subprocess.run([sys.executable, "-m", "qvla_compiler.cli", str(model), "--explain"], stdout=write,
+                             stderr=subprocess.PIPE, text=True, timeout=300)
+    finally:
+        os.close(write)
+    assert run.returncode == 141 and run.stderr == "", run.stderr

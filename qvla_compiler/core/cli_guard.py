@@ -32,6 +32,7 @@ import argparse
 import contextlib
 import errno
 import logging
+import os
 import signal
 import sys
 import threading
@@ -51,6 +52,7 @@ EXIT_INPUT = 2
 EXIT_INTERNAL = 1
 EXIT_SIGINT = 128 + signal.SIGINT  # 130
 EXIT_SIGTERM = 128 + signal.SIGTERM  # 143
+EXIT_SIGPIPE = 128 + signal.SIGPIPE  # 141
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -172,6 +174,10 @@ def run_guarded(prog: str, body: Callable[[], int], *, debug: bool = False) -> i
     try:
         with _signals_as_exceptions(), _quiet_third_parties(debug):
             return body()
+    except BrokenPipeError:  # `qvla-compile --explain | head`: the reader is gone; say nothing, as SIGPIPE would
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_SIGPIPE
     except OSError as exc:
         if exc.errno not in _ENVIRONMENT_ERRNOS:
             return _internal_error(prog, exc, debug)
