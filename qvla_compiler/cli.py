@@ -12,6 +12,7 @@ import argparse
 import dataclasses
 import json
 import math
+import re
 import sys
 
 from qvla_compiler.core.atomic import write_text_atomic
@@ -48,17 +49,47 @@ def add_config_options(p: argparse.ArgumentParser) -> None:
             p.add_argument(flag, type=_TYPES[str(f.type)], default=f.default, help=f.metadata["help"], **extra)
 
 
+# An option's help ends with "(default: X)" where the default depends on other options or the input;
+# otherwise --help (DefaultsHelpFormatter) and docs/options.md (tools/gen_options.py) add the value.
+DEFAULT_CLAUSE = re.compile(r"\s*\(default: (.*)\)$")
+
+
+def shown_default(value) -> str:
+    """An option's default as --help shows it: on/off for flags, none for no value."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    if value is None or value == []:
+        return "none"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def help_with_default(action: argparse.Action) -> str:
+    """The option's help, ending with its default."""
+    text = (action.help or "").replace(" (default: %(default)s)", "")  # BooleanOptionalAction's own, Python < 3.11
+    if not action.option_strings or action.default is argparse.SUPPRESS or DEFAULT_CLAUSE.search(text):
+        return text
+    return f"{text} (default: {shown_default(action.default)})"
+
+
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """--help with every option's default."""
+
+    def _get_help_string(self, action):
+        return help_with_default(action).replace("%", "%%")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="qvla-compile", description="QuantVLA post-training quantization of an ONNX VLA policy.")
+    p = argparse.ArgumentParser(prog="qvla-compile", description="QuantVLA post-training quantization of an ONNX VLA policy.",
+                                formatter_class=DefaultsHelpFormatter)
     p.add_argument("model", help="input ONNX model (never modified)")
     p.add_argument("--calib", help="calibration buffer: .npz keyed by input name, or a folder of them")
     p.add_argument("--calib-max-mb", type=float, metavar="MB",
-                   help="most MB of arrays a calibration buffer may hold (default: 4 x 1024 samples of the model's "
-                        "inputs, at least 256); up to it the buffer's compression ratio is trusted")
-    p.add_argument("-o", "--output", help="output ONNX model")
+                   help="most MB of arrays a calibration buffer may hold; up to it the buffer's compression ratio is "
+                        "trusted (default: 4 x 1024 samples of the model's inputs, at least 256)")
+    p.add_argument("-o", "--output", help="output ONNX model; required unless --explain")
     p.add_argument("--external-data", action=argparse.BooleanOptionalAction, default=None,
-                   help="weights in OUT.data beside the output (default: when the input keeps its weights in "
-                        "external data; always past 2 GB); a big model's ORT session is smaller with it")
+                   help="weights in OUT.data beside the output; a big model's ORT session is smaller with it "
+                        "(default: when the input keeps its weights in external data; always past 2 GB)")
     add_config_options(p)
     p.add_argument("--role-override", action="append", default=[], metavar="PATTERN=ROLE",
                    help="force the role of linears whose name matches the fnmatch PATTERN")
@@ -164,12 +195,6 @@ def run(args: argparse.Namespace) -> int:
         result.report["fixed_inputs"] = {"values": {k: v.reshape(-1).tolist() for k, v in fixed.items()},
                                          "folded_nodes": folding.folded_nodes,
                                          "shapes_redirected": folding.shapes_redirected}
-    if args.report and not refused:
-        _write_json(args.report, result.report)
-    if args.plot and not refused:
-        from qvla_compiler.plots import write_plots
-
-        write_plots(result.report, args.plot)
     if args.explain_error:
         print(error_table(result.report["layers"]))
     if "error_budget" in result.report:
@@ -195,10 +220,19 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 3
     if config.target == "ort-cpu" and result.left_float:
+        if args.report:  # no model, but the report shows which linears stayed float
+            _write_json(args.report, result.report)
         print(f"qvla-compile: error: {len(result.left_float)} selected linear(s) did not land on an integer kernel: "
               f"{', '.join(result.left_float[:5])}", file=sys.stderr)
         return 3
+    # the model first: a report or plots never describe a model that was not written
     save_model(result.model, args.output, external_data=external_data)
+    if args.report:
+        _write_json(args.report, result.report)
+    if args.plot:
+        from qvla_compiler.plots import write_plots
+
+        write_plots(result.report, args.plot)
     return 0
 
 
