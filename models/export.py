@@ -7,6 +7,10 @@ wrist view); output ``actions`` (B,H,4). The N Euler steps are unrolled, so ever
 initializer consumed N times. Batch (axis 0) is dynamic.
 
     qvla-export [--checkpoint models/checkpoints/vla.pt] -o build/vla.onnx [--steps N] [--legacy]
+
+A LeRobot policy folder (config.json + model.safetensors, what policy.save_pretrained writes) is
+exported with ``--lerobot DIR -o OUT [--unroll N]``: its prefix and denoise-step graphs (and, with
+--unroll, the whole chunk) and their I/O contract, OUT/contract.json (models/lerobot.py).
 """
 
 from __future__ import annotations
@@ -154,7 +158,15 @@ def main(argv=None) -> int:
     p.add_argument("--legacy", action="store_true", help="use the TorchScript exporter instead of dynamo")
     p.add_argument("--opset", type=int, default=18)
     p.add_argument("--no-check", action="store_true", help="skip the ONNX Runtime comparison")
+    p.add_argument("--lerobot", metavar="DIR", help="a LeRobot policy folder (config.json + model.safetensors): "
+                   "write its deployment graphs and OUT/contract.json into the folder -o OUT (models/lerobot.py)")
+    p.add_argument("--unroll", type=int, metavar="N", help="with --lerobot: also OUT/chunk.onnx, the whole sampling "
+                   "loop with N denoise steps unrolled")
     args = parse_args(p, argv)
+    if args.lerobot is not None:
+        from .lerobot import run_export
+
+        return run_guarded("qvla-export", lambda: run_export(args), debug=args.debug)
     return run_guarded("qvla-export", lambda: run(args), debug=args.debug)
 
 
@@ -163,6 +175,8 @@ def run(args) -> int:
     from qvla_compiler.core.cli_guard import one_line
     from qvla_compiler.core.errors import QvlaInputError
 
+    if getattr(args, "unroll", None) is not None:
+        raise QvlaInputError("--unroll needs --lerobot (the bundled policy's export unrolls --steps)")
     if not os.path.isfile(args.checkpoint):
         raise QvlaInputError(f"checkpoint not found: {args.checkpoint}")
     if args.steps is not None and args.steps < 1:

@@ -9,6 +9,14 @@ are the model's input names and whose axis 0 concatenates the samples along the 
 (the format qvla_compiler.core.calib_buffer reads), deflated. The file is written to a temporary name
 beside the destination and renamed into place when complete.
 
+With ``--lerobot-dataset DATASET`` the model is the folder ``qvla-export --lerobot DIR -o OUT`` wrote
+(OUT, or OUT/contract.json): ``--frames`` frames spread over the dataset's episodes (seeded) run
+through the policy's own preprocessing and the exported float graphs, and every graph's feeds are
+recorded: ``-o buffer.npz`` writes buffer.prefix.npz (one sample a frame), buffer.denoise.npz (one
+a denoise step: frames x steps), buffer.chunk.npz when OUT has the unrolled chunk graph, and
+buffer.json, the provenance (dataset, frames, seed, the policy's and graphs' hashes).
+runtime/lerobot_runner.py.
+
 Exit status: 0 on success; 2 with one line on stderr for bad input.
 """
 
@@ -32,7 +40,7 @@ DEFAULT_SEED = 500_000
 
 def build_parser():
     p = OneLineParser(prog="qvla-calib", description="Record a calibration buffer (model input feeds) from float-model rollouts.")
-    p.add_argument("model", help="float ONNX policy")
+    p.add_argument("model", help="float ONNX policy (with --lerobot-dataset: the qvla-export --lerobot output folder)")
     p.add_argument("-o", "--output", required=True, help="calibration buffer to write (.npz)")
     p.add_argument("--samples", type=int, default=128, help="number of samples (default 128)")
     p.add_argument("--per-task", type=int, default=5, help="at most this many episodes per task (default 5)")
@@ -42,7 +50,58 @@ def build_parser():
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
     p.add_argument("--no-progress", action="store_true")
+    g = p.add_argument_group("a LeRobot policy (qvla-export --lerobot) calibrated on its own dataset")
+    g.add_argument("--lerobot-dataset", metavar="DATASET", help="a local LeRobotDataset folder (meta/info.json, "
+                   "data/; PNG images; videos need a working torchvision or torchcodec)")
+    g.add_argument("--lerobot", metavar="DIR", help="the LeRobot policy folder (default: the one the export's "
+                   "contract.json names)")
+    g.add_argument("--frames", type=int, default=32, help="dataset frames to record (default 32)")
+    g.add_argument("--episodes", help="comma-separated episode indices to draw frames from (default: all)")
     return p
+
+
+def parse_episodes(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        episodes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise QvlaInputError(f"--episodes must be comma-separated integers, got {text!r}") from None
+    if not episodes or min(episodes) < 0:
+        raise QvlaInputError(f"--episodes must list episode indices >= 0, got {text!r}")
+    return episodes
+
+
+def run_lerobot(args) -> int:
+    """qvla-calib OUT --lerobot-dataset DATASET -o buffer.npz: the buffers of every exported graph."""
+    from qvla_compiler.core import io_contract
+    from qvla_compiler.core.atomic import write_json_atomic
+    from qvla_compiler.runtime.lerobot_contract import load_contract
+    from qvla_compiler.runtime import lerobot_runner as lr
+
+    if args.seed < 0:
+        raise QvlaInputError(f"--seed must be >= 0, got {args.seed}")
+    contract, base = load_contract(args.model)
+    episodes = parse_episodes(args.episodes)
+    paths = lr.buffer_paths(args.output, contract["graphs"])
+    provenance = lr.provenance_path(args.output)
+    graphs = [(f"the {g} graph", base / e["file"]) for g, e in contract["graphs"].items()]
+    io_contract.check_output_paths({**{f"-o ({g})": p for g, p in paths.items()}, "-o (provenance)": provenance},
+                                   graphs + [("the contract", base / "contract.json")], create_folders=False)
+    arrays, record = lr.record_buffers(args.model, args.lerobot_dataset, args.frames, args.seed, args.lerobot,
+                                       episodes, threads=args.threads, progress=not args.no_progress)
+    for graph, path in paths.items():
+        save_npz_atomic(path, arrays[graph], compressed=True)
+        record["graphs"][graph]["buffer"] = str(path)
+    record["command"] = ["qvla-calib", *args.argv]
+    write_json_atomic(provenance, record)
+    for graph, path in paths.items():
+        a = arrays[graph]
+        print(f"wrote {path}: {record['samples'][graph]} samples for {graph} ({len(a)} inputs, "
+              f"{sum(v.nbytes for v in a.values()) / 2**20:.1f} MiB)")
+    print(f"wrote {provenance}: {len(record['frames'])} frames of {record['dataset']['total_frames']} in "
+          f"{record['dataset']['total_episodes']} episodes, seed {args.seed}")
+    return 0
 
 
 def record_feeds(policy: OnnxPolicy, suites, per_task: int, seed: int, max_steps: int | None = None,
@@ -77,6 +136,10 @@ def select_samples(feeds: list[dict[str, np.ndarray]], samples: int, seed: int) 
 
 
 def run(args) -> int:
+    if args.lerobot_dataset is not None:
+        return run_lerobot(args)
+    if args.lerobot is not None:
+        raise QvlaInputError("--lerobot needs --lerobot-dataset (the dataset to calibrate on)")
     if args.samples < 1:
         raise QvlaInputError(f"--samples must be >= 1, got {args.samples}")
     if args.per_task < 1:
@@ -104,7 +167,9 @@ def main(argv=None) -> int:
     traceback); 143 / 130 on SIGTERM / SIGINT."""
     from qvla_compiler.core.cli_guard import parse_args, run_guarded
 
-    args = parse_args(build_parser(), sys.argv[1:] if argv is None else argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_args(build_parser(), argv)
+    args.argv = argv
     return run_guarded("qvla-calib", lambda: run(args), debug=args.debug)
 
 

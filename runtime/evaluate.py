@@ -15,6 +15,13 @@ the episodes as Ray tasks, in shards of ``--ray-shard`` (runtime/fanout.py): the
 the wall-clock fields, each suite's ``seconds`` then summing its shards' times. ``--keep-shards DIR``
 keeps each finished shard (fanout.ShardStore): the same command after a stop runs only the rest.
 
+``--lerobot-dataset DATASET`` (the model: the folder ``qvla-export --lerobot DIR -o OUT`` wrote) is the
+offline accuracy instead: the exported FP32 graphs and the ``--compiled GRAPH=FILE`` ones run on the
+same held-out dataset frames with the same noise, through the policy's own pre- and postprocessing
+(runtime/lerobot_runner.py); reported: the action error |a - a_fp32| in the dataset's units, each
+one's error against the dataset's own action chunk, and the graphs' time per chunk. ``--calib-json
+buffer.json`` (qvla-calib's provenance) keeps its calibration frames out.
+
 Exit status: 0 on success; 2 with one line on stderr for bad input.
 """
 
@@ -72,7 +79,54 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-shards", metavar="DIR", default=None,
                    help="keep every finished shard of --ray-shard episodes in DIR: rerun with the same command, a "
                         "stopped run runs only the shards it had not finished (the same result)")
+    g = p.add_argument_group("a LeRobot policy (qvla-export --lerobot): FP32 vs compiled on held-out dataset frames")
+    g.add_argument("--lerobot-dataset", metavar="DATASET", help="a local LeRobotDataset folder; the model is the "
+                   "qvla-export --lerobot output folder")
+    g.add_argument("--compiled", action="append", default=[], metavar="GRAPH=FILE",
+                   help="a compiled graph in place of the exported one (GRAPH: prefix, denoise or chunk); repeatable")
+    g.add_argument("--lerobot", metavar="DIR", help="the LeRobot policy folder (default: the one the contract names)")
+    g.add_argument("--frames", type=int, default=16, help="held-out dataset frames (default 16)")
+    g.add_argument("--calib-json", metavar="BUFFER.json", help="qvla-calib's provenance: its frames are not evaluated")
     return p
+
+
+def run_lerobot(args) -> int:
+    """qvla-eval OUT --lerobot-dataset DATASET --compiled prefix=... --compiled denoise=..."""
+    from qvla_compiler.runtime import lerobot_runner as lr
+
+    if args.seed < 0:
+        raise QvlaInputError(f"--seed must be >= 0, got {args.seed}")
+    compiled = {}
+    for item in args.compiled:
+        graph, sep, path = item.partition("=")
+        if not sep or not graph or not path:
+            raise QvlaInputError(f"--compiled must be GRAPH=FILE, got {item!r}")
+        compiled[graph] = path
+    if not compiled:
+        raise QvlaInputError("--lerobot-dataset needs --compiled GRAPH=FILE (the compiled graphs to evaluate)")
+    if "chunk" in compiled and len(compiled) > 1:
+        raise QvlaInputError("--compiled chunk=FILE runs the whole chunk: give it alone, or prefix/denoise without it")
+    exclude = lr.calibration_frames(args.calib_json) if args.calib_json else []
+    from qvla_compiler.core import io_contract
+
+    io_contract.check_output_paths({"--out": args.out}, [(f"the {g} graph", Path(f).resolve()) for g, f in compiled.items()],
+                                   create_folders=False)
+    result = lr.evaluate_frames(args.model, args.lerobot_dataset, compiled, args.frames, args.seed, exclude,
+                                args.lerobot, None,
+                                threads=args.threads, progress=not args.no_progress)
+    e, d, ms = result["action_error"], result["vs_dataset"], result["latency_ms"]
+    print(f"{len(result['frames'])} held-out frames" + (f" ({result['excluded_frames']} calibration frames left out)"
+                                                         if exclude else "")
+          + ": " + ", ".join(f"{g}={Path(f).name}" for g, f in result["graphs"].items()))
+    print(f"compiled vs FP32: mean |a - a_fp32| {e['mean_abs']:.4g}, max {e['max_abs']:.4g}, "
+          f"relative {e['relative']:.4g} (mean error / FP32 action std)")
+    print(f"vs the dataset's actions (mean abs over {d['steps']} steps): FP32 {d['fp32']['mean_abs']:.4g}, "
+          f"compiled {d['compiled']['mean_abs']:.4g}")
+    print(f"graphs per chunk: FP32 {ms['fp32']:.2f} ms, compiled {ms['compiled']:.2f} ms")
+    if args.out:
+        write_json_atomic(args.out, {"command": ["qvla-eval", *args.argv], "model": str(args.model),
+                                     "dataset": str(Path(args.lerobot_dataset).resolve()), **result})
+    return 0
 
 
 def _validate(args) -> None:
@@ -275,6 +329,8 @@ def summary_table(result: dict) -> str:
 
 
 def run(args) -> int:
+    if args.lerobot_dataset is not None:
+        return run_lerobot(args)
     _validate(args)
     policy = OnnxPolicy(args.model, threads=args.threads, runtime=args.runtime, ov_precision=args.ov_precision)
     reference = None

@@ -25,11 +25,14 @@ Results: bench/results/real_graphs.json and bench/results/real_graphs.md.
     nice -n 19 python -m bench.real_graphs --policy pi0 [--full] [--graph denoise|loop|both]
 
 (from the repo root; `python bench/real_graphs ...` runs the same). Modules: offline_stubs (the
-torchvision stub, offline hub), openpi_gemma (the Gemma patch below), common (sizes, shared build
-helpers), pi / smolvla / groot (each policy's builder, graph wrappers and random inputs), export
-(the dynamo export), inventory (the module-path ground truth and the report check), measure
-(qvla-compile in a subprocess, ORT runs), policies (the table of the four), results (the JSON and
-its Markdown table), runner (one graph end to end, and the command line).
+torchvision stub, offline hub: the package's qvla_compiler/runtime/lerobot_env.py), openpi_gemma (the
+Gemma patch below), common (sizes, shared build helpers), pi / smolvla / groot (each policy's
+builder, graph wrappers and random inputs; SmolVLA's graph modules are the package's,
+qvla_compiler/models/lerobot_graphs.py, which `qvla-export --lerobot` exports from a saved folder),
+inventory (the module-path ground truth and the report check), measure (qvla-compile in a
+subprocess, ORT runs), policies (the table of the four), results (the JSON and its Markdown table),
+runner (one graph end to end, and the command line; the dynamo export is the package's,
+qvla_compiler/models/dynamo_export.py).
 
 Install (the policies' extra dependencies; never part of the default install):
     pip install -r bench/requirements-real-graphs.txt && pip install --no-deps lerobot==0.4.4
@@ -42,5 +45,5 @@ Two pieces of LeRobot's environment cannot be installed here and are supplied by
 - lerobot imports torchvision at module level (datasets, transforms), but the only torchvision
   wheels reachable are CUDA builds that do not load against the CPU torch. None of the four
   policies calls torchvision on these paths, so an import stub stands in for it; any call into
-  it raises.
+  it raises, except transforms.ToTensor (reading a LeRobotDataset's PNG frames; lerobot_env.py).
 """

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
+
+from qvla_compiler.runtime.lerobot_env import patched  # noqa: F401  (the policy builders' helper)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,14 +55,3 @@ def randomize_norms(model, seed: int = 0, std: float = 0.1):
             for param in module.parameters(recurse=False):
                 param.add_(torch.randn(param.shape, generator=gen) * std)
     return model
-
-
-@contextlib.contextmanager
-def patched(obj, name, value):
-    """``obj.name = value`` inside the block, restored after it."""
-    old = getattr(obj, name)
-    setattr(obj, name, value)
-    try:
-        yield
-    finally:
-        setattr(obj, name, old)

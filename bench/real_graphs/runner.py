@@ -14,13 +14,13 @@ import numpy as np
 
 from bench import real_graphs
 from bench.real_graphs.common import Scale
-from bench.real_graphs.export import export_onnx
 from bench.real_graphs.inventory import check_report, module_paths
 from bench.real_graphs.measure import (cli_has_option, file_bytes, output_error, run_api_compile, run_cli,
                                        run_samples)
 from bench.real_graphs.offline_stubs import lerobot_available
 from bench.real_graphs.policies import POLICIES, Policy
 from bench.real_graphs.results import save_results
+from qvla_compiler.models.dynamo_export import export_batch_or_one
 
 CALIB_SAMPLES = 8
 BITS = ("w8a8", "w4a8")
@@ -33,12 +33,7 @@ def run_graph(policy: Policy, model, scale: Scale, graph: str, workdir: Path, bi
     module, make_inputs = policy.graphs[graph](model, scale)
     onnx_path = workdir / f"{policy.name}-{scale.label}-{graph}.onnx"
     entry: dict = {"scale": dataclasses.asdict(scale)}
-    entry["export"] = export_onnx(module, make_inputs(2, 0), onnx_path)
-    if not entry["export"]["dynamic_batch"]:
-        # The exporter specialized the batch (model code loops over it in Python): export what a
-        # user deploying at batch 1 would have.
-        entry["export"] = export_onnx(module, make_inputs(1, 0), onnx_path, dynamic_batch=False)
-        entry["export"]["batch_specialized"] = "torch.export specialized the batch axis; exported at batch 1"
+    entry["export"] = export_batch_or_one(module, lambda batch: make_inputs(batch, 0), onnx_path)
     entry["onnx_bytes"] = file_bytes(onnx_path)
     held_out = [make_inputs(1, 100 + i) for i in range(4)]
     with torch.no_grad():

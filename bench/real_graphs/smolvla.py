@@ -9,6 +9,7 @@ import numpy as np
 
 from bench.real_graphs.common import Scale, patched, randomize_norms
 from bench.real_graphs.offline_stubs import prepare_offline_imports
+from qvla_compiler.models.lerobot_graphs import SmolVLAGraphs
 
 # HuggingFaceTB/SmolVLM2-500M-Video-Instruct: SmolLM2-360M text model (960 wide, 15 heads, 5 KV
 # heads of 64) and a SigLIP base-patch16-512 vision tower, pixel shuffle by 4. LeRobot reads this
@@ -65,24 +66,11 @@ def build_smolvla(scale: Scale, seed: int = 0):
 
 class SmolDenoiseStep:
     """nn.Module factory: one SmolVLA denoise step given every VLM layer's K/V (B, P, KV heads, 64).
-    Inputs: x_t, timestep, prefix_pad_mask, past_k_0, past_v_0, ..."""
+    Inputs: x_t, timestep, prefix_pad_mask, past_k_0, past_v_0, ... (qvla_compiler.models.lerobot_graphs)."""
 
     @staticmethod
     def make(model):
-        from torch import nn
-
-        class DenoiseStep(nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.model = model
-
-            def forward(self, *args):
-                x_t, timestep, prefix_pad_mask, *kv = args
-                cache = {i: {"key_states": kv[2 * i], "value_states": kv[2 * i + 1]} for i in range(len(kv) // 2)}
-                return self.model.denoise_step(prefix_pad_masks=prefix_pad_mask, past_key_values=cache, x_t=x_t,
-                                               timestep=timestep)
-
-        return DenoiseStep().eval()
+        return SmolVLAGraphs(model, cameras=0).denoise_module()
 
 
 def _smol_image_tokens(model) -> int:
@@ -108,23 +96,11 @@ def smol_denoise_inputs(model, scale: Scale, batch: int, seed: int = 0) -> dict[
 
 class SmolSampleLoop:
     """nn.Module factory: SmolVLA's sample_actions. Inputs: image_0.., image_masks (B, C) bool,
-    lang_tokens, lang_masks, state, noise."""
+    lang_tokens, lang_masks, state, noise (qvla_compiler.models.lerobot_graphs)."""
 
     @staticmethod
     def make(model, cameras: int):
-        from torch import nn
-
-        class SampleLoop(nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.model = model
-
-            def forward(self, *args):
-                images, (image_masks, lang_tokens, lang_masks, state, noise) = list(args[:cameras]), args[cameras:]
-                masks = [image_masks[:, i] for i in range(cameras)]
-                return self.model.sample_actions(images, masks, lang_tokens, lang_masks, state, noise=noise)
-
-        return SampleLoop().eval()
+        return SmolVLAGraphs(model, cameras=cameras).chunk_module()
 
 
 def smol_loop_inputs(model, scale: Scale, batch: int, seed: int = 0) -> dict[str, np.ndarray]:

@@ -1,4 +1,4 @@
-"""The dynamo export of a policy graph, and what the exported file says about itself."""
+"""The dynamo export of an nn.Module with named inputs and outputs (the LeRobot graphs, bench/real_graphs)."""
 
 from __future__ import annotations
 
@@ -11,14 +11,21 @@ from pathlib import Path
 import numpy as np
 
 
-def export_onnx(module, inputs: dict[str, np.ndarray], path: Path, output_name: str = "actions",
+def export_onnx(module, inputs: dict[str, np.ndarray], path: Path, output_name: str | list[str] = "actions",
                 dynamic_batch: bool = True, optimize: bool = True) -> dict:
-    """Dynamo export with named inputs and a dynamic batch axis; weights go to external data
-    (`<name>.data` beside the model) when the model is over 2 GB. Written to a temporary name first."""
+    """Dynamo export with named inputs (``inputs``' keys, in order: the module takes them as *args)
+    and outputs, a dynamic batch axis (axis 0 of every input) unless ``dynamic_batch`` is False;
+    weights go to external data (`<name>.data` beside the model) when the model is over 2 GB.
+    Written to a temporary name first. The nodes' recorded Python stack traces are dropped (they
+    change with every checkout path; the name scopes stay)."""
     import torch
 
+    from .export import _drop_stack_traces
+
+    path = Path(path)
     args = tuple(torch.from_numpy(v) for v in inputs.values())
     names = list(inputs)
+    outputs = [output_name] if isinstance(output_name, str) else list(output_name)
     dynamic = None
     if dynamic_batch:
         batch = torch.export.Dim("batch", min=1, max=1024)
@@ -30,8 +37,9 @@ def export_onnx(module, inputs: dict[str, np.ndarray], path: Path, output_name: 
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
-        program = torch.onnx.export(module, args, dynamo=True, input_names=names, output_names=[output_name],
+        program = torch.onnx.export(module, args, dynamo=True, input_names=names, output_names=outputs,
                                     dynamic_shapes=dynamic, optimize=optimize, verbose=False)
+        _drop_stack_traces(program.model)
         program.save(str(tmp), external_data=external)
     seconds = time.perf_counter() - start
     data_tmp = tmp.with_name(tmp.name + ".data")
@@ -40,6 +48,18 @@ def export_onnx(module, inputs: dict[str, np.ndarray], path: Path, output_name: 
         data_tmp.replace(path.with_name(path.name + ".data"))
     tmp.replace(path)
     return {"export_seconds": round(seconds, 1), "external_data": external, "dynamic_batch": _has_dynamic_batch(path)}
+
+
+def export_batch_or_one(module, make_inputs, path: Path, output_name: str | list[str] = "actions",
+                        try_dynamic: bool = True) -> dict:
+    """Export at a dynamic batch (example inputs of batch 2); where torch.export specializes the batch
+    (model code looping over it in Python), export what a deployment at batch 1 has. ``make_inputs(batch)``;
+    ``try_dynamic`` False: a graph known to specialize, exported at batch 1 straight away."""
+    info = export_onnx(module, make_inputs(2), path, output_name) if try_dynamic else {"dynamic_batch": False}
+    if not info["dynamic_batch"]:
+        info = export_onnx(module, make_inputs(1), path, output_name, dynamic_batch=False)
+        info["batch_specialized"] = "torch.export specialized the batch axis; exported at batch 1"
+    return info
 
 
 def _has_dynamic_batch(path: Path) -> bool:
@@ -58,4 +78,3 @@ def _rewrite_external_location(model_path: Path, old: str, new: str) -> None:
             if entry.key == "location" and entry.value == old:
                 entry.value = new
     onnx.save(model, str(model_path))
-
