@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from qvla_compiler.runtime.latency import INT8_FLAGS
+from qvla_compiler.core.cpu import INT8_FLAGS, cpu_flags, cpu_model
+from qvla_compiler.core.hashing import file_sha256
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"
@@ -73,24 +74,10 @@ def feeds_command(build: str, feeds: str, samples: int) -> list[str]:
 
 
 def cpu_info() -> dict:
-    flags, model = set(), platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("flags") and not flags:
-                flags = set(line.split(":", 1)[1].split())
-            elif line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return {"model": model, "cpu_count": os.cpu_count(),
+    flags = cpu_flags()
+    return {"model": cpu_model(), "cpu_count": os.cpu_count(),
             "int8_flags": {f: f in flags for f in INT8_FLAGS}, "other_flags": {f: f in flags for f in OTHER_FLAGS},
             "int8_dot_product": any(f in flags for f in INT8_FLAGS)}
-
-
-def sha256(path) -> str:
-    from qvla_compiler.core.hashing import file_sha256
-
-    return file_sha256(path)
 
 
 def prepare(cfgs: dict, build: str, feeds: str, samples: int, run_missing: bool) -> list[dict]:
@@ -109,7 +96,7 @@ def make_missing(steps: list[tuple[str, list[str]]], run_missing: bool, script: 
                 sys.exit(f"{script}: {path} is missing; make it with `{sh(cmd)}` or pass --prepare")
             print(f"[{Path(script).stem}] {sh(cmd)}", flush=True)
             subprocess.run(cmd, cwd=REPO, check=True, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
-        done.append({"path": path, "command": sh(cmd), "sha256": sha256(REPO / path)})
+        done.append({"path": path, "command": sh(cmd), "sha256": file_sha256(REPO / path)})
     return done
 
 
@@ -280,7 +267,7 @@ def closed_loop(cfgs: dict, names: list[str], suites: list[str], episodes: int, 
         out = f"bench/results/handoff.eval.{suite}.{name}.{runtime}.json"
         cmd = eval_command(model, runtime, None if name == "fp32" else reference, suite, episodes, out)
         res = json.loads((REPO / out).read_text()) if (REPO / out).exists() else None
-        fresh = not (reuse and res and res.get("command") == cmd and res.get("model_sha256") == sha256(REPO / model))
+        fresh = not (reuse and res and res.get("command") == cmd and res.get("model_sha256") == file_sha256(REPO / model))
         if fresh:
             print(f"[handoff] {sh(cmd)}", flush=True)
             subprocess.run(cmd, cwd=REPO, check=True, env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})

@@ -28,17 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
+from qvla_compiler.core.hashing import file_sha256
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.runtime.lerobot_contract import CONTRACT, CONTRACT_FORMAT, load_config, read_policy_type
 from qvla_compiler.runtime.lerobot_env import LEROBOT_VERSION, smolvla_processor_as_tokenizer
 
 CHECK_RTOL = 1e-3
-
-
-def _sha256(path: Path) -> str:
-    from qvla_compiler.core.hashing import file_sha256
-
-    return file_sha256(str(path))
 
 
 def load_policy(folder: str | os.PathLike, config=None):
@@ -208,8 +203,8 @@ def build_contract(folder: Path, kind: str, config, g, graphs: dict, prefix_len:
     empty = [k for k in image_keys if k.rsplit(".", 1)[-1].startswith("empty_camera_")]
     return {
         "format": CONTRACT_FORMAT,
-        "policy": {"type": kind, "folder": str(folder), "config_sha256": _sha256(folder / "config.json"),
-                   "weights_sha256": _sha256(folder / "model.safetensors"), "lerobot": version("lerobot"),
+        "policy": {"type": kind, "folder": str(folder), "config_sha256": file_sha256(folder / "config.json"),
+                   "weights_sha256": file_sha256(folder / "model.safetensors"), "lerobot": version("lerobot"),
                    "lerobot_tested": LEROBOT_VERSION},
         "observation": {
             "images": [k for k in image_keys if k not in empty], "empty_cameras": empty,

@@ -18,16 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
+from qvla_compiler.core.cpu import INT8_FLAGS, cpu_flags
+
 SESSION_CONFIG = {"session.intra_op.allow_spinning": "0"}
-INT8_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")
 
 
 def cpu_int8_features() -> dict:
     """Which int8 dot-product instructions this CPU has (x86 flags from /proc/cpuinfo)."""
-    try:
-        flags = set(next((l for l in open("/proc/cpuinfo") if l.startswith("flags")), "").split())
-    except OSError:
-        flags = set()
+    flags = cpu_flags()
     return {"machine": platform.machine(), **{f: f in flags for f in INT8_FLAGS}}
 
 

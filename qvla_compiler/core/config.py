@@ -11,8 +11,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import platform
 
+from qvla_compiler.core import cpu
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.quant_math import ACT_CLIPS
 
@@ -48,14 +48,7 @@ _LAYOUT_SELECTION["llm+dit-mlp"] = _LAYOUT_SELECTION["llm"] | _LAYOUT_SELECTION[
 def u8s8_saturates() -> bool:
     """Whether *this* CPU is x86 without VNNI/AMX-INT8, where ORT's U8S8 GEMM saturates int16 pairs
     (benchmarks record it; a compile never reads it: its output depends on `cpu`, not on the host)."""
-    machine = platform.machine().lower()
-    if machine not in ("x86_64", "amd64", "i686", "x86"):
-        return False
-    try:
-        flags = next((l for l in open("/proc/cpuinfo") if l.startswith("flags")), "").split()
-    except OSError:
-        return False
-    return not {"avx512_vnni", "avx_vnni", "amx_int8"} & set(flags)
+    return cpu.is_x86() and bool(cpu.cpu_flags()) and not set(cpu.INT8_FLAGS) & cpu.cpu_flags()
 
 
 def option(default, help: str, **argparse_kwargs):
@@ -71,8 +64,8 @@ class QuantConfig:
     weight_block: int = option(0, "0 = one scale per output channel, else blocks of this many along K",
                                choices=WEIGHT_BLOCKS)
     # None = gptq when a calibration buffer is given, else rtn (resolved_for): GPTQ lowered the
-    # per-step action error and raised success at every 4-bit setting measured (README, Defaults by
-    # measurement).
+    # per-step action error and raised success at every 4-bit setting measured (docs/benchmarks.md,
+    # Defaults by measurement).
     weights: str | None = option(None, "rtn: round each weight to nearest on the MSE-clipped grid; gptq: the same "
                                  "grid, rounding errors fed back through the calibration inputs' Hessian X^T X "
                                  "(default: gptq with --calib, else rtn)", choices=WEIGHT_METHODS)
@@ -104,7 +97,7 @@ class QuantConfig:
     act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer", metavar="P")
     # None = by activation bits (resolved_for): mse at A8 and A16, where it lowered the per-step action
     # error and raised closed-loop success over the 99.9th percentile; percentile at A4, where mse
-    # lowered the mean per-step error but succeeded 6 pp less often (README, Defaults by measurement).
+    # lowered the mean per-step error but succeeded 6 pp less often (docs/benchmarks.md, Defaults by measurement).
     act_clip: str | None = option(None, "how the static activation clip is chosen: mse (least expected squared "
                                   "rounding + clipping error of x, per tensor) or percentile (--act-percentile) "
                                   "(default: percentile with 4-bit activations, else mse)", choices=ACT_CLIPS)
@@ -118,7 +111,7 @@ class QuantConfig:
                                   "the buffer (--no-smooth-heldout: plain SmoothQuant at ALPHA everywhere)")
     # Block-diagonal rotation of O-projection inputs, folded into V and W_o. None = by weight bits:
     # on for 8-bit weights, off for 4-bit ones, where the rotated weights fit the int4 grid worse
-    # (README, reparameterization ablation: higher held-out error on two policies, and on the
+    # (docs/benchmarks.md, reparameterization ablation: higher held-out error on two policies, and on the
     # earlier one a higher closed-loop action error).
     rotate: bool | None = option(None, "rotate O-projection inputs (folded into V and W_o) (default: on for 8-bit weights, "
                                  "off for 4-bit)")
@@ -127,7 +120,7 @@ class QuantConfig:
     rotate_block: int = option(64, "rotation block size (a power of two dividing the head size)", choices=ROTATE_BLOCKS)
     # Keep each head rotation only where it lowers the two-fold held-out layer error (O, plus V where
     # quantized; passes/rotate_head_channels.py). Off by default until measured end to end
-    # (README, reparameterization ablation).
+    # (docs/benchmarks.md, reparameterization ablation).
     rotate_heldout: bool = option(False, "keep each head rotation only where it lowers a held-out split's layer error "
                                   "(off: keep every rotation --rotate makes)")
     rotate_residual: bool = option(False, "QuaRot rotation of the backbone's residual stream (folded into every "
@@ -220,9 +213,8 @@ class QuantConfig:
         """The weight grid's limit when narrower than the bits' own (None: the full range). Only
         W8A8 meets the saturating U8S8 GEMM: weight-only W8A16 runs DequantizeLinear + MatMul in
         the `qdq` form and MatMulNBits in ORT (accuracy level 4: its int8 products do not saturate
-        on all-+127 codes at K=1024, passes/lower_ort_cpu_test.py), so 7 bits would only double its rounding
-        error (LeRobot's pi0 reduced denoise graph: W8A16 output error 0.033 on ±63 in an ad-hoc run
-        before this change, 0.018 on the full grid: bench/results/real_graphs_sensitivity.md)."""
+        on all-+127 codes at K=1024, passes/lower_ort_cpu_test.py), so 7 bits would only add rounding
+        error (docs/design-notes.md, *7-bit weights*)."""
         reduce = self.cpu in _SATURATING_CPUS if self.reduce_range is None else self.reduce_range
         return 63 if reduce and self.weight_bits == 8 and self.act_bits == 8 else None
 
