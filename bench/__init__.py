@@ -1,4 +1,4 @@
-"""The qvla benchmarks, writing bench/results/ (README, *Benchmark*).
+"""The qvla benchmarks, writing bench/results/ (docs/benchmarks.md).
 
 A package, so its modules import each other as ``bench.*``; run from the repository root:
 ``python bench/run.py ...`` (README's form: run as a file, it puts the root on sys.path) or

@@ -66,7 +66,7 @@ CONFIGS = {c.name: c for c in [
     Config("qv-w4a8-no-fuse", "QuantVLA W4A8 default with --no-fuse (the float remainder as exported)", "qvla",
            ("--no-fuse",), weight_bits=4, group="fusion"),
     # issue 16's weight-only rows: the linears the layout keeps float get INT8 weights (MatMulNBits),
-    # and the memory-first build (README, bench/real_latency.py's qvla-w4a8-memory)
+    # and the memory-first build (docs/benchmarks.md, bench/real_latency.py's qvla-w4a8-memory)
     Config("qv-w4a8-wo8", "QuantVLA W4A8 default, --kept-float-weights int8", "qvla",
            ("--kept-float-weights", "int8"), weight_bits=4, group="weight-only"),
     Config("qv-w4a8-memory", "QuantVLA W4A8 memory-first (--kept-float-weights int4 --attention-weights int8 "

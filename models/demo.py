@@ -38,9 +38,11 @@ def _row(name: str, result: dict | None, suites) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="qvla-demo", description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=20, help="episodes per suite (default 20)")
-    p.add_argument("--bits", default="w4a8")
+    p.add_argument("--bits", default="w4a8", help="the compiled model's qvla-compile --bits (default w4a8)")
     p.add_argument("--build", default=None, help="artifact folder (default build/, or build/mt10 with --suite mt10)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="first episode seed: episode i of a suite runs on seed SEED+i, the same for float and "
+                        "compiled (default 0)")
     p.add_argument("--suite", choices=("tabletop", "mt10"), default="tabletop",
                    help="tabletop: the four bundled suites (default); mt10: Meta-World's MT10 (the metaworld extra)")
     p.add_argument("--checkpoint", type=Path, default=None,

@@ -8,7 +8,7 @@ also come from the scripted expert:
 3. ``restart``:  a second cosine cycle on the same data from stage 1's EMA (``--steps1b``; a warm
                  restart as in SGDR, Loshchilov & Hutter 2017). The bundled lineage trained ~9700
                  behaviour-cloning steps in several such cycles; one 5000-step cycle followed by
-                 the DAgger fine-tune reached only 27.5% (README);
+                 the DAgger fine-tune reached only 27.5% (docs/bundled-policy.md);
 4. ``dagger``:   480 episodes in which the restart's policy drives for a random number of steps and
                  the expert then takes over; only the expert's recovery is trained on, i.e. the
                  states the policy itself reaches are labelled by the expert;

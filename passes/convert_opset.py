@@ -1,22 +1,18 @@
 """Convert the model's default-domain opset up to the version a later pass needs, and prove it.
 
 INT4 tensors and DequantizeLinear's `block_size` exist from opset 21 on, float16/bfloat16 Q/DQ
-scales from 19. onnxscript's version
-converter adapts models from opset 18 on; an older model (opset 17: ReduceMean/Split/Squeeze-style
-attribute-to-input changes) goes through onnx's C++ version converter, which has adapters for
-every op change (onnxscript's ConvertVersionPass with fallback). The C++ converter refuses ops it
-has no schema for (ORT's SimplifiedLayerNormalization, which ORT's transformer optimizer writes
-into the default domain): such nodes cross the conversion in a private domain and come back
-unchanged (their semantics are ORT's, not the opset's). If the C++ converter refuses anyway,
-onnxscript's converter, which carries unknown ops over unchanged, is tried. Neither is trusted
-blindly:
+scales from 19. A model from opset 18 on goes through onnxscript's version converter; an older one
+(opset 17) through onnx's C++ version converter (onnxscript's ConvertVersionPass with fallback), with
+ops that have no ONNX schema (ORT's SimplifiedLayerNormalization in the default domain) carried
+across in a private domain and returned unchanged; if the C++ converter refuses anyway, onnxscript's
+is tried. Neither is trusted blindly:
 
     the converted model must load in ONNX Runtime and give the original's outputs
     (max |y' - y| / max |y| <= 1e-5) on calibration samples (or, without a buffer, on a
     synthetic feed when the original runs on one)
 
-else the compile stops with one line naming what ORT refused (the op that did not convert) or
-how far the outputs moved.
+else the compile stops with one line (exit 2) naming what ORT refused (the op that did not convert)
+or how far the outputs moved. Why two converters: docs/design-notes.md, *Opset conversion*.
 """
 
 from __future__ import annotations

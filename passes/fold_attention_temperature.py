@@ -9,15 +9,11 @@ so the softmax temperature. On the calibration buffer, per head h,
 with masked logits excluded. Multiplying head h's logits by alpha_h is exactly multiplying the
 q projection's output channels of head h (columns h*d .. (h+1)*d - 1 of W_q, and b_q) by alpha_h,
 because L is linear in q. So the fold changes constants only: no node is added or reordered.
-
 Attention written as one node (ONNX Attention, com.microsoft MultiHeadAttention /
-GroupQueryAttention): the logits are measured on an expansion of that node in the probe copy only
-(qvla_compiler.ir.attention_sites) and alpha still folds into W_q (for a packed QKV projection,
-into its Q columns only). The op's `scale` attribute is the other place a temperature could go,
-but it is one scalar for all heads while alpha is per head, a change of it would be a change of
-the op (W_q keeps the node untouched, so the compiled graph's ops and attributes are the float
-model's), and W_q is where the hand-written pattern's fold goes, shared weights of unrolled steps
-included. Forms the expansion does not cover get no ATM; the report's `atm_skipped` says why.
+GroupQueryAttention) is measured on an expansion of it in the probe copy only
+(qvla_compiler.ir.attention_sites), alpha still folding into W_q (a packed QKV projection's Q
+columns); forms the expansion does not cover get no ATM, the report's `atm_skipped` says why. Why
+W_q and not the op's `scale`: docs/design-notes.md, *ATM on fused attention*.
 
 On a compile (MatchAttentionTemperature): the teacher is the float model's statistics
 (context.teacher, from CalibrateActivations), the student the QDQ model measured here; the logit

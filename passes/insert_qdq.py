@@ -4,42 +4,24 @@ For a linear y = x @ W (+ b) the pass writes
 
     W_q, s_w     = integer weight and its scale(s)          (computed before the pass)
     x_dq         = DequantizeLinear(QuantizeLinear(x, s_x, 128), s_x, 128)  A8: uint8 zero point 128
-                 = DequantizeLinear(QuantizeLinear(x, s_x, output_dtype=INT4), s_x)   A4 (below)
+                 = DequantizeLinear(QuantizeLinear(x, s_x, output_dtype=INT4), s_x)   A4: no zero point
     y            = MatMul(x_dq, DequantizeLinear(W_q, s_w)) (+ b)
 
 so the float value of every quantized linear is exactly x_dq @ (s_w * W_q). Gemm linears are first
-rewritten as MatMul(+Add) (passes/split_gemm.py), the form every runtime's QDQ fusion recognises. Weights shared by several
-MatMuls (one per unrolled denoising step) get one DequantizeLinear; inputs shared by several
-linears with the same activation scale (q/k/v reading one norm output) get one Q/DQ pair.
-Weight-only schemes (activation bits None) skip the activation pair.
-
-Scales are stored in the float type of the tensor they scale, so a float16 or bfloat16 model stays
-in its type (QuantizeLinear / DequantizeLinear take float16 and bfloat16 scales from opset 19;
-a model below 19 is converted to 21 before its roles are found): the weight scale in the type the MatMul computes in,
-the activation scale in x's. The clip search rounds to the scales as stored
-(core.quant_math.representable_scale).
-
-A8 activations are uint8 with zero point 128: the same grid as int8 with zero point 0 (q_u8 =
-q_s8 + 128, both saturate at x/s_x in [-128, 127]), and the type ORT's own CPU kernels and its
-quantize_static use. The int8 form is not safe in ONNX Runtime (1.32, CPU, default level): on a
-model with a fixed batch MatMulAddFusion reshapes a linear's input, QDQPropagation copies the
-QuantizeLinear across that Reshape with `output_dtype` INT8, then QDQS8ToU8 turns its zero point
-into uint8 and leaves the attribute, and session creation fails ("output_dtype INT8 does not match
-y_zero_point type UINT8"). With a uint8 zero point QDQS8ToU8 has nothing to convert.
-
-A4 activations carry no zero-point input: the int4 type comes from `output_dtype` and the zero
-point is the default 0. With an explicit INT4 zero point 0, ONNX Runtime (1.32, CPU provider,
-ORT_ENABLE_EXTENDED and above: the default) computes a different model: its ReluQuantFusion
-removes a Relu feeding a QuantizeLinear whose zero point is the minimum of its type, and it checks
-that only for (u)int8 and (u)int16 zero points, so a Relu before an int4 Q with zero point 0 (not
-the int4 minimum -8) is dropped and negative pre-activations quantize to -1..-8 instead of 0. The
-fusion requires a 3-input QuantizeLinear; the 2-input form is the same ONNX function and every ORT
-level runs it as written (passes/insert_qdq_test.py checks each level against numpy).
+rewritten as MatMul(+Add) (passes/split_gemm.py), the form every runtime's QDQ fusion recognises.
+Weights shared by several MatMuls (one per unrolled denoising step) get one DequantizeLinear; inputs
+shared by several linears with the same activation scale (q/k/v reading one norm output) get one
+Q/DQ pair. Weight-only schemes (activation bits None) skip the activation pair. Scales are stored in
+the float type of the tensor they scale (the weight scale in the type the MatMul computes in, the
+activation scale in x's), so a float16 or bfloat16 model stays in its type; the clip search rounds to
+the scales as stored (core.quant_math.representable_scale). The uint8 A8 grid equals int8 with zero
+point 0 (q_u8 = q_s8 + 128). Why uint8 at A8 and the 2-input QuantizeLinear at A4 (ONNX Runtime
+rewrites that compute another model otherwise): docs/design-notes.md, *QDQ zero points*.
 
 On a compile (QuantizeLinears) each stored weight is rounded once, to nearest on the symmetric
 grid with the MSE-searched clip of core.quant_math.quantize_weight (--weights gptq: onto the same
-grid with GPTQ's error feedback, core.gptq), and every step copy reading it
-shares that one QuantizedWeight; activation scales come from CalibrateActivations.
+grid with GPTQ's error feedback, core.gptq), and every step copy reading it shares that one
+QuantizedWeight; activation scales come from CalibrateActivations.
 """
 
 from __future__ import annotations

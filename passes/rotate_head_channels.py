@@ -5,38 +5,18 @@ orthogonal R acting within each head (block diagonal, blocks dividing the head s
 
     X R = merge_heads(P (V R)),   so   W_v' = W_v R,  b_v' = b_v R,  W_o' = R^T W_o
 
-and X W_o = (X R)(R^T W_o) exactly. A rotation spreads an outlier channel over its block, which
-flattens the per-tensor activation range of X before it is quantized (the DuQuant/QuaRot effect).
-R's blocks are normalised Hadamard matrices (power-of-two size) or seeded random orthogonal ones.
-With --rotate-zigzag, R = P B: DuQuant's zigzag permutation P (within each head, by the O input's
-per-channel max|x| on the buffer; qvla_compiler.core.rotation) deals the largest channels evenly
-over the blocks before B rotates within them; P is orthogonal and acts within a head, so R folds the
-same way.
-The block is the configured size's gcd with the head size (read from V split into heads). Unrolled
-steps that share V's and O's weights share one rotation, folded once per weight.
+and X W_o = (X R)(R^T W_o) exactly. R's blocks are normalised Hadamard matrices (power-of-two size)
+or seeded random orthogonal ones, of the configured size's gcd with the head size; with
+--rotate-zigzag R = P B, DuQuant's zigzag permutation P of each head's channels by max|x| on the
+buffer (qvla_compiler.core.rotation) before B. Unrolled steps sharing V's and O's weights share one
+rotation, folded once per weight. Through a fused attention node (ONNX Attention, com.microsoft
+MultiHeadAttention / GroupQueryAttention) the identity is the same (head h of the output reads head h
+of V alone). An O projection whose block shares no factor with the head size, or whose fused V cannot
+absorb R (packed QKV, a past cache, the op's own V bias, ...), is left alone with the reason recorded.
 
-Through a fused attention node (ONNX Attention, com.microsoft MultiHeadAttention /
-GroupQueryAttention; qvla_compiler.ir.producers) the identity is the same: the op computes head h
-of its output from head h of V alone, so R inside each head commutes with it. With 4-D inputs V
-is split into heads before the op, and the head size is its last axis as above; with 3-D inputs
-the op splits V itself, head-major, into kv_num_heads (num_heads) heads, so the head size is V's
-width over that count. A block that shares no factor with the head size (gcd 1) is no rotation:
-such an O projection, and one whose fused attention V cannot absorb R (packed QKV, a past cache,
-the op's own V bias, ...), is left alone with the reason recorded.
-
-Held-out check (`rotate_heldout`, qvla_compiler.core.heldout for the folds): keep R only if it
-lowers the two-fold held-out error on both folds,
-
-    E_f(R) = || Q_x(X'_f R) Q_w(R^T W_o) - X'_f W_o ||^2 / || X'_f W_o ||^2
-           + the same for V where V is quantized: || Q_x(X'_v) Q_w(W_v R) - X'_v W_v R ||^2 / ...
-
-measured on the inputs and weights as smoothing left them (X = the smoothed O input, W_o with
-diag(lambda) on its rows; V's weight with the O smoothing's 1/lambda on its columns). The rotation
-is folded into W_v's columns too, so a quantized V (the backbone's) pays for it in its own
-per-column weight scales. The two relative errors add (V's error reaches O's input through the
-softmax average, to first order with its relative size). A rotation spreads an outlier channel
-over its block, which helps when X has outlier channels and costs weight resolution when it has
-none (README: head rotation alone raised the bundled policy's W4A8 action error).
+With `rotate_heldout` R is kept only where it lowers the two-fold held-out error of O (plus V where V
+is quantized) on both folds (qvla_compiler.core.heldout), measured on the smoothed inputs and
+weights. The head-size rules and the held-out error: docs/design-notes.md, *Head rotation*.
 """
 
 from __future__ import annotations

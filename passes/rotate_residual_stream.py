@@ -9,9 +9,9 @@ by RMS norms and linears:
             norm(h') = norm(h) Q  and  W' = Q^T diag(g) W, g' = 1
 
 The rotated model computes the same function; every reader of the stream now sees rotated,
-outlier-spread channels (the point: flat activation ranges before int4/int8 rounding). A stream
-that reaches anything else (a LayerNorm, which subtracts the mean, a graph output, a non-linear
-op) cannot be rotated; `plan_residual_rotation` then raises CannotRotate with the reason.
+outlier-spread channels (flat activation ranges before int4/int8 rounding). A stream that reaches
+anything else (a LayerNorm, which subtracts the mean, a graph output, a non-linear op) cannot be
+rotated; `plan_residual_rotation` then raises CannotRotate with the reason.
 
 On a compile (RotateResidual): the stream is the one the first selected, RMS-normed backbone
 linear reads; Q is block-diagonal over the whole width (one block: a Hadamard or seeded random

@@ -6,50 +6,20 @@ For linears reading one input X (q/k/v after a norm, gate/up after a norm, ...):
     lambda_j = max(a_j^alpha / w_j^(1-alpha), rho * median_k lambda_k),   rho = 1/2
     a_j = max over the calibration buffer of |X_j|,   w_j = max over the group's weights of |W_j,:|
 
-moves activation outliers into the weights before both are quantized. diag(lambda) W is folded
-into each weight's rows; X diag(1/lambda) into X's producer (qvla_compiler.ir.producers): a norm's
-weight (hand-written, or the scale of LayerNormalization, RMSNormalization, ORT's
-Simplified/Skip(Simplified)LayerNormalization), a preceding linear's output channels (also `v` for
-the O projection, through a hand-written attention or an Attention / MultiHeadAttention /
-GroupQueryAttention node, and `up` through a SwiGLU/GeGLU gate). In floating point the rewritten model computes the same function (tested to
-~1e-5). A channel never active on the buffer (a_j = 0) gets the median lambda: nothing is known
-about it, and the median keeps the rule invariant to a global rescaling of X or W.
+diag(lambda) W is folded into each weight's rows, X diag(1/lambda) into X's producer
+(qvla_compiler.ir.producers: a norm's scale, a preceding linear's output channels, `v` for the O
+projection, `up` through a SwiGLU/GeGLU gate). Exact in float (tested to ~1e-5). A channel never
+active on the buffer (a_j = 0) gets the median lambda. The copies of a linear in unrolled steps share
+one lambda (statistics pooled), folded once into the shared weight and each fold constant; a group
+whose producer absorbs nothing, or whose input, weights or fold constants are used outside it, is
+not smoothed, with the reason in `skipped`.
 
-Unrolled denoising steps run one copy of a linear per step, all reading the same stored weight:
-they are smoothed together or not at all. One lambda (statistics pooled over every copy's input)
-is folded once into the shared weights and once into each distinct fold constant, which must be
-used by the copies' producers only (a norm weight shared by the steps' norms, an `up` weight
-shared by the steps' gates). Inputs whose producer absorbs nothing, that feed other consumers
-too, or whose weights or fold constants are also used outside the group get no smoothing, with
-the reason recorded in `skipped`.
-
-Why plain SmoothQuant overfits a small buffer: a_j is an extreme-value statistic of a few
-samples. Without smoothing, one per-tensor clip range c (the act percentile of |X|) is set by the
-loudest channels, so a quiet channel that exceeds its calibration maximum on a new input still
-mostly fits under c. Smoothing equalizes the channels' calibration maxima a_j / lambda_j, which
-removes that headroom: c now sits near every channel's own calibration maximum, and a channel
-louder on a new input is clipped. On LeRobot pi0's denoise step (random weights, 8 calibration
-samples) GeGLU channels reach 5-14x their calibration maximum on fresh samples: held-out error
-0.17 with alpha = 0.5 against 0.07 unsmoothed (issue 6). A channel nearly silent on the whole
-buffer gets lambda_j -> 0, and a new input that uses it is amplified by 1/lambda_j far past c.
-The floor rho bounds that amplification to 1/rho times the median channel's; with alpha = 1/2
-(and comparable weight rows) a revived channel of median size then still fits under c whenever
-the layer's loudest channel is >= 1/rho^2 = 4x its median one.
-
-Held-out choice of alpha, per group (qvla_compiler.core.heldout: the folds and E_f): for each
-alpha in {0, a/4, a/2, 3a/4, a} (a = the configured strength; alpha = 0 means lambda = 1) and
-each fold f, E_f(alpha) with T = Lambda_f^-1 fitted on fold f (its a_j); E(alpha) pools both
-folds (sum of squared errors over sum of squared references). An alpha > 0 is admissible only if
-it lowers the error on *both* folds (E_f(alpha) < E_f(0) for f = 0, 1): a gain that one lucky fold
-carries is noise. The group gets the admissible alpha (or 0) of least E, refitted on the whole
-buffer; alpha = 0 leaves it unsmoothed, with the errors recorded. Fitting on half the buffer
-overfits more than the final fit on all of it, so the check errs toward less smoothing. With a
-single sample nothing is held out: alpha = a, recorded as not validated. The choice ignores a
-later head rotation of O inputs (passes/rotate_head_channels.py checks that one on the smoothed
-inputs) and uses one activation scale per weight (as without --per-step-scales).
-
-The statistics come from one ORT pass over the calibration buffer on the model as it is before
-this pass (after a residual rotation); every group's choice is made before any group is folded.
+Strength, per group: the alpha in {0, a/4, a/2, 3a/4, a} (a = --smooth) of least two-fold held-out
+error (qvla_compiler.core.heldout), admissible only if it lowers the error on both folds, then
+refitted on the whole buffer; with one sample alpha = a, recorded as not validated. Input: the model
+as it is before this pass (after a residual rotation) and one ORT pass over the buffer; every
+group's choice is made before any group is folded. Why the floor and the check:
+docs/design-notes.md, *Smoothing and small buffers*.
 """
 
 from __future__ import annotations

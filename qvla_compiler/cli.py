@@ -88,8 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "trusted (default: 4 x 1024 samples of the model's inputs, at least 256)")
     p.add_argument("-o", "--output", help="output ONNX model; required unless --explain")
     p.add_argument("--external-data", action=argparse.BooleanOptionalAction, default=None,
-                   help="weights in OUT.data beside the output; a big model's ORT session is smaller with it "
-                        "(default: when the input keeps its weights in external data; always past 2 GB)")
+                   help="weights in OUT.onnx.data beside the output OUT.onnx; a big model's ORT session is smaller "
+                        "with it (default: when the input keeps its weights in external data; always past 2 GB)")
     add_config_options(p)
     p.add_argument("--role-override", action="append", default=[], metavar="PATTERN=ROLE",
                    help="force the role of linears whose name matches the fnmatch PATTERN")

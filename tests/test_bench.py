@@ -328,7 +328,7 @@ def test_eval_spread_over_workers_writes_the_same_results(run_module, bench_run,
 
 def test_committed_results_keep_their_commands_and_keys(run_module, monkeypatch):
     """For every committed result in bench/results/, the stage code builds the very command it
-    records from README's benchmark command, and the resume key of that command and the recorded
+    records from docs/benchmarks.md's benchmark command, and the resume key of that command and the recorded
     input hashes is the recorded key: a resumed run counts it as done when its inputs are the same."""
     from bench import stage_calib, stage_compile, stage_eval, stage_export, stage_latency
     from bench.configs import CONFIGS
@@ -336,7 +336,7 @@ def test_committed_results_keep_their_commands_and_keys(run_module, monkeypatch)
     from bench.resume import pool_key, read_json, stage_key
 
     results = REPO / "bench" / "results"
-    monkeypatch.setattr(Path, "mkdir", lambda *a, **k: None)  # README's --out and --build, not created here
+    monkeypatch.setattr(Path, "mkdir", lambda *a, **k: None)  # the benchmark command's --out and --build, not created here
     args = run_module.parse_args(["--episodes", "100", "--suites", "all", "--checkpoint",
                                   str(REPO / "models" / "checkpoints" / "vla.pt"), "--resume", "--jobs", "2"])
     b = Bench(args)
@@ -390,10 +390,15 @@ def test_resume_redoes_a_step_whose_artifact_is_not_the_recorded_file(tmp_path):
 @pytest.mark.parametrize("results", ["", "mt10"], ids=["tabletop", "mt10"])
 def test_readme_benchmark_table_is_the_committed_results(report_module, results):
     """README's tables are `bench/report.py`'s readme_table of the committed summary.json files
-    (the tabletop's and MT10's), row for row."""
+    (the tabletop's and MT10's), row for row; a legend line above a table (MT10's task names) may
+    be wrapped in the README's prose."""
     summary = json.loads((REPO / "bench" / "results" / results / "summary.json").read_text())
-    table = "\n".join(report_module.readme_table(summary))
-    assert table in (REPO / "README.md").read_text()
+    lines = report_module.readme_table(summary)
+    first_row = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    readme = (REPO / "README.md").read_text()
+    assert "\n".join(lines[first_row:]) in readme
+    for legend in filter(None, lines[:first_row]):
+        assert " ".join(legend.split()) in " ".join(readme.split())
 
 
 def test_attention_drift_reads_the_compile_reports_logit_std(report_module):

@@ -809,7 +809,7 @@ def test_compiling_onto_a_pair_whose_model_cannot_be_replaced_keeps_the_old_pair
     monkeypatch.setattr(os, "replace", replace)
     rc = compile_main([str(model), "--calib", str(buf), "-o", str(out), "--external-data", "--bits", "w4a8"])
     err = capsys.readouterr().err.strip()
-    # exit 1 (README: an I/O error is reported as an internal error), 2 once issue 34 item 5 makes it bad input
+    # exit 1 (docs/io-contract.md: an I/O error is reported as an internal error), 2 once issue 34 item 5 makes it bad input
     assert rc in (1, 2) and len(err.splitlines()) == 1 and "Permission denied" in err, (rc, err)
     assert {p: _digest(p) for p in digests} == digests
     assert sorted(p.name for p in out.parent.iterdir()) == ["o.onnx", "o.onnx.data"]

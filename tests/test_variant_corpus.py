@@ -70,7 +70,7 @@ SLICE = _slice()
 SLICE_CASES = {name: [(BITS[i % len(BITS)], t) for t in TARGETS] for i, name in enumerate(SLICE)}
 
 
-# Defects the corpus found and this tree does not fix yet, by class (README, "What goes in"): each
+# Defects the corpus found and this tree does not fix yet, by class (docs/io-contract.md, "What goes in"): each
 # case of a class is an expected failure, strict in the default slice (a fix makes it XPASS and
 # the slice fails until the entry goes), not strict in the slow matrix (a class may hold cases
 # that pass).

@@ -1,0 +1,110 @@
+"""The README and docs/ say what the code and the results files say: docs/options.md's table is
+generated from qvla-compile's parser, --help shows a default for every option, the README's option
+defaults and real-size figures are the generated table's and bench/results/real_latency.md's, and
+the README stays short with every link resolving."""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+from qvla_compiler.cli import build_parser
+
+REPO = Path(__file__).resolve().parents[1]
+README = REPO / "README.md"
+
+
+@pytest.fixture(scope="module")
+def gen_options():
+    spec = importlib.util.spec_from_file_location("qvla_tools_gen_options", REPO / "tools" / "gen_options.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_options_doc_is_the_generated_table(gen_options):
+    doc = (REPO / "docs" / "options.md").read_text()
+    assert gen_options.render(doc) == doc, "docs/options.md is stale: run python tools/gen_options.py"
+    assert gen_options.main(["--check"]) == 0
+
+
+def _help_entries(text: str) -> dict[str, str]:
+    """--help's options section as {invocation: its help text, joined over its wrapped lines}."""
+    entries, current = {}, None
+    for line in text.split("options:", 1)[1].splitlines():
+        if re.match(r"  -", line):
+            current, _, rest = line.strip().partition("  ")
+            entries[current] = rest.strip()
+        elif current is not None and line.strip():
+            entries[current] = (entries[current] + " " + line.strip()).strip()
+    return entries
+
+
+def test_compile_help_gives_every_option_a_help_and_its_default():
+    entries = _help_entries(build_parser().format_help())
+    assert len(entries) > 40
+    for invocation, text in entries.items():
+        assert text, invocation
+        if not invocation.startswith("-h"):
+            assert re.search(r"\(default: [^)]+", text), (invocation, text)
+
+
+def test_demo_help_gives_every_option_a_help(capsys):
+    from qvla_compiler.models import demo
+
+    with pytest.raises(SystemExit):
+        demo.main(["--help"])
+    entries = _help_entries(capsys.readouterr().out)
+    assert "--bits BITS" in entries and "--seed SEED" in entries
+    assert all(entries.values()), entries
+
+
+def test_readme_option_defaults_are_the_generated_ones(gen_options):
+    generated = {row.split("`")[1].split()[0]: row.split(" | ")[1] for row in gen_options.table()[2:]}
+    rows = [line for line in README.read_text().splitlines() if line.startswith("| `--")]
+    assert len(rows) >= 8
+    for row in rows:
+        flag = row.split("`")[1].split()[0]
+        assert row.split(" | ")[1] == generated[flag], row
+
+
+REAL_SIZE_GRAPHS = {"pi0.5": "pi05-full-denoise", "pi0": "pi0-full-denoise", "SmolVLA": "smolvla-full-denoise",
+                    "GR00T N1.5": "groot-full-denoise"}
+
+
+def real_size_rows() -> list[str]:
+    """The README's real-size rows, from bench/results/real_latency.md (its first section per graph)."""
+    md = (REPO / "bench" / "results" / "real_latency.md").read_text()
+    rows = []
+    for name, graph in REAL_SIZE_GRAPHS.items():
+        section = md.split(f"\n## {graph}\n", 1)[1].split("\n## ", 1)[0]
+        cells = {line.split(" | ")[0].lstrip("| "): [c.strip() for c in line.strip("|").split("|")]
+                 for line in section.splitlines() if line.startswith("| ")}
+        ratio = lambda variant, i: float(cells[variant][i].split()[0])  # noqa: E731
+        ms = lambda i: cells["fp32"][i].split("(")[1].split()[0]  # noqa: E731
+        ratios = lambda v: f"{ratio(v, 1):.2f}x / {ratio(v, 2):.2f}x"  # noqa: E731
+        mb = lambda variant, i: f"{float(cells[variant][i]):.0f} MB"  # noqa: E731
+        rows.append(f"| {name} | {mb('fp32', 3)} | {ms(1)} / {ms(2)} ms | {ratios('qvla-w4a8')} | "
+                    f"{ratios('ort-int4-b128')} | {ratios('ort-static-w8a8')} | "
+                    f"{mb('qvla-w4a8', 3)}, {mb('qvla-w4a8', 4)} ({mb('fp32', 4)}) |")
+    return rows
+
+
+def test_readme_real_size_table_is_the_results_file():
+    assert "\n".join(real_size_rows()) in README.read_text()
+
+
+def test_readme_is_short_and_its_links_resolve():
+    text = README.read_text()
+    lines = text.splitlines()
+    assert len(lines) <= 300, len(lines)
+    assert max(map(len, lines)) <= 200, max(lines, key=len)
+    for doc in [README, *sorted((REPO / "docs").glob("*.md"))]:
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", doc.read_text()):
+            if "://" not in target:
+                assert (doc.parent / target).exists(), (doc.name, target)
