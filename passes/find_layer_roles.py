@@ -299,7 +299,8 @@ def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (),
                 layer.role, layer.rule, overridden = role, "override", True
     if not structural and not overridden:
         raise LayerRoleError(f"no Softmax attention or MLP block found among {len(layers)} linear layers: "
-                             "cannot tell q/k/v/o/mlp apart; use --role-override")
+                             "cannot tell q/k/v/o/mlp apart (an attention-free mixer, e.g. a state-space or "
+                             "convolution block, has no layout); use --role-override")
     try:
         inputs = g.policy_inputs(graph, noise_input)
     except ValueError as exc:

@@ -30,7 +30,7 @@ pytest.importorskip("torch")
 DEFAULT_DYNAMO = {"torch-decoder-postnorm"}
 # compile smokes run by default (TorchScript): one per kind of model; the others are slow
 DEFAULT_COMPILE = {"gpt-neox", "falcon", "t5", "mixtral", "torch-decoder-postnorm", "diffusers-basic-block",
-                   "siglip-vision"}
+                   "siglip-vision", "mamba"}
 
 
 def _cases(default) -> list:
@@ -71,6 +71,12 @@ def found_layers(built: families.Built):
 @pytest.mark.parametrize("name,exporter", ROLE_CASES)
 def test_roles_match_the_family_inventory(family_export, name, exporter):
     built = family_export(name, exporter)
+    if built.family.refused == families._REFUSED_NO_BLOCKS:  # no block the roles know: refused, never guessed
+        from qvla_compiler.passes.find_layer_roles import LayerRoleError
+
+        with pytest.raises(LayerRoleError, match=built.family.refused):
+            found_layers(built)
+        return
     layers = found_layers(built)
     problems = families.role_problems(built.family, layers, built.weights)
     table = families.inventory_table(built.family, layers, built.weights)
