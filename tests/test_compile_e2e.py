@@ -305,13 +305,15 @@ def test_weight_only_options_leave_kept_float_weights_float(gr00t_dynamo_onnx):
 
 def test_fuse_keeps_every_integer_kernel_and_the_float_numbers(gr00t_dynamo_onnx, tmp_path):
     """--fuse: the float remainder fused into ORT's contrib kernels; the census and the integer
-    weights are those of the unfused build; weight-only (no activation rounding to flip) agrees
-    to 1e-5, W4A8 to its rounding; the saved file passes onnx.checker and loads in ORT."""
+    weights are those of the unfused build; weight-only agrees to 1e-3 (ORT runs it as MatMulNBits
+    at accuracy level 4, which rounds its input to int8 per block at run time: a 1e-7 difference of
+    the fused float remainder can flip one rounding; 8.5e-5 measured on an AVX-512 VNNI CPU), W4A8
+    to its rounding; the saved file passes onnx.checker and loads in ORT."""
     from qvla_compiler.core.model_io import save_model
 
     buf = _buffer(gr00t_dynamo_onnx, 8)
     feeds = tiny_vla.make_inputs(gr00t_dynamo_onnx, batch=4, seed=9)
-    for bits, tol in (("w4a16", 1e-5), ("w4a8", 2e-2)):
+    for bits, tol in (("w4a16", 1e-3), ("w4a8", 2e-2)):
         plain = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits=bits, fuse=False))
         fused = compile_model(load_model(gr00t_dynamo_onnx), buf, QuantConfig(bits=bits, fuse=True))
         assert fused.report["fusions"] and fused.report["census"] == plain.report["census"]
