@@ -8,9 +8,12 @@ Run on the float model as reparameterization left it (smoothed, rotated), before
                                         squared error (core/quant_math.py)
 
 |x| is streamed into one histogram per distinct input tensor (no activation of the whole buffer
-is held). With --weights gptq the same stream accumulates H = X^T X per distinct input tensor of
-the selected linears (core/gptq.py; 8 K^2 bytes each), for the first group of weights that fits
---gptq-memory (QuantizeLinears collects the others, a group at a time). The same pass probes the sites ATM and OHB compare against (qvla_compiler.ir.
+is held). With --weights gptq the same stream accumulates H = sum X^T X per distinct *set* of
+inputs a selected weight multiplies (`hessian_inputs`: q/k/v reading one norm share one; a weight
+shared by unrolled denoise steps sums its steps' inputs into one, batch by batch in the set's
+order, so the memory does not grow with the steps; core/gptq.py; 8 K^2 bytes each), for the
+first group of weights that fits --gptq-memory (QuantizeLinears collects the others, a group at a
+time). The same pass probes the sites ATM and OHB compare against (qvla_compiler.ir.
 attention_sites: action-head logits per q weight, O outputs per o weight): the teacher.
 """
 
@@ -44,19 +47,19 @@ class CalibrateActivations(ir.passes.InPlacePass):
         if config.weights == "gptq":
             # the layout's linears only: a weight-only float remainder (the vision tower among it)
             # would add 8 K^2 bytes per input (GB at real size); it is rounded to nearest
-            readers = [(l.weight_key, l.input.name, l.in_features) for l in selected]
+            width = {l.weight_key: l.in_features for l in selected}
+            readers = [(key, names, width[key]) for key, names in hessian_inputs(selected).items()]
             ctx.hessian_groups = hessian_groups(readers, hessian_budget(model_bytes(model), config.gptq_memory))
             ctx.calibration["gptq"] = {"hessian_groups": len(ctx.hessian_groups),
                                        "largest_group_mb": round(max((g.bytes for g in ctx.hessian_groups), default=0) / 2**20, 1)}
-            ctx.hessians = {n: HessianAccumulator() for n in ctx.hessian_groups[0].inputs} if readers else {}
-        probes = list(dict.fromkeys([*hists, *ctx.hessians]))
+            ctx.hessians = {names: HessianAccumulator() for names in ctx.hessian_groups[0].inputs} if readers else {}
+        probes = list(dict.fromkeys([*hists, *(n for names in ctx.hessians for n in names)]))
 
         def observe(values):
             for name, v in values.items():
                 if name in hists:
                     hists[name].update(v)
-                if name in ctx.hessians:
-                    ctx.hessians[name].update(v)
+            _accumulate(ctx.hessians, values)
 
         ctx.teacher = measure(model, ctx.sites, ctx.buffer, config.calib_batch, extra_probes=probes, on_extra=observe)
         if hists:
@@ -66,16 +69,30 @@ class CalibrateActivations(ir.passes.InPlacePass):
         return ir.passes.PassResult(model, modified=False)
 
 
-def accumulate_hessians(model: ir.Model, names, ctx: CompileContext) -> None:
-    """X^T X of the tensors `names` into ctx.hessians: one ORT pass over the buffer (the model is
+def hessian_inputs(selected: list[LinearLayer]) -> dict[str, tuple[str, ...]]:
+    """Weight key -> the distinct input tensors its linears multiply (first-seen order): the key of
+    its Hessian in ctx.hessians, shared by the weights multiplying the same set."""
+    inputs: dict[str, dict] = {}
+    for l in selected:
+        inputs.setdefault(l.weight_key, {})[l.input.name] = None
+    return {k: tuple(v) for k, v in inputs.items()}
+
+
+def _accumulate(hessians: dict[tuple[str, ...], HessianAccumulator], values: dict) -> None:
+    """One batch into each set's H, its inputs in the set's order (the same sums whichever pass
+    collects a set)."""
+    for names, accumulator in hessians.items():
+        for name in names:
+            if name in values:
+                accumulator.update(values[name])
+
+
+def accumulate_hessians(model: ir.Model, sets, ctx: CompileContext) -> None:
+    """H of each input set in `sets` into ctx.hessians: one ORT pass over the buffer (the model is
     still float: QuantizeLinears collects a group before it inserts any QDQ)."""
-    fresh = {n: HessianAccumulator() for n in names}
-
-    def observe(values):
-        for name, v in values.items():
-            fresh[name].update(v)
-
-    run_with_probes(model, list(fresh), ctx.buffer, ctx.config.calib_batch, observe)
+    fresh = {names: HessianAccumulator() for names in sets}
+    run_with_probes(model, list(dict.fromkeys(n for names in fresh for n in names)), ctx.buffer, ctx.config.calib_batch,
+                    lambda values: _accumulate(fresh, values))
     ctx.hessians.update(fresh)
 
 

@@ -75,3 +75,33 @@ def test_mse_clip_scale_is_the_histograms_mse_clip_over_qmax():
     assert scales["mse"] == pytest.approx(hist.mse_clip(7) / 7, rel=1e-6)
     assert scales["percentile"] == pytest.approx(hist.percentile(99.9) / 7, rel=1e-6)
     assert scales["mse"] < 0.8 * scales["percentile"]  # A4 on a heavy tail: the MSE clip cuts deeper
+
+
+def test_a_weight_shared_by_steps_has_one_hessian_of_its_steps_inputs_summed():
+    """--weights gptq: one H per set of inputs a weight multiplies (two steps, two inputs: one
+    8 K^2 accumulator, not one per step), equal to the sum of each input's X^T X."""
+    import onnx
+    import onnx_ir as ir
+    from onnx import helper
+
+    from ir_testing import linear_layer
+
+    rng = np.random.default_rng(4)
+    w = onnx.numpy_helper.from_array((rng.standard_normal((64, 32)) / 8).astype(np.float32), "W")
+    nodes = [helper.make_node("MatMul", ["x", "W"], ["y0"], name="mm0"), helper.make_node("Tanh", ["x"], ["h"], name="t"),
+             helper.make_node("MatMul", ["h", "W"], ["y1"], name="mm1")]
+    value = lambda name, k: helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, ["B", 5, k])  # noqa: E731
+    model = ir.from_proto(helper.make_model(helper.make_graph(nodes, "steps", [value("x", 64)],
+                                                              [value("y0", 32), value("y1", 32)], [w]),
+                                            opset_imports=[helper.make_opsetid("", 18)]))
+    layers = [linear_layer(model, "mm0", region="action"), linear_layer(model, "mm1", region="action")]
+    x = rng.standard_normal((6, 5, 64)).astype(np.float32)
+    ctx = CompileContext(QuantConfig(bits="w4a8", weights="gptq", atm=False, ohb=False), CalibrationBuffer({"x": x}),
+                         layers=layers)
+    CalibrateActivations(ctx)(model)
+    assert list(ctx.hessians) == [("x", "h")]
+    assert [g.bytes for g in ctx.hessian_groups] == [8 * 64**2]
+    rows = x.reshape(-1, 64).astype(np.float64)
+    steps = np.tanh(x.reshape(-1, 64)).astype(np.float64)  # ORT's float32 Tanh: within float32 rounding
+    expected = rows.T @ rows + steps.T @ steps
+    np.testing.assert_allclose(ctx.hessians[("x", "h")].h, expected, rtol=0, atol=1e-5 * np.abs(expected).max())

@@ -28,6 +28,13 @@ An RMSNorm after a residual Add stays fused (com.microsoft.SkipSimplifiedLayerNo
 Where onnxscript 0.7's rules go wrong (a transposed Gemm weight dropped, small INT4 weights widened,
 one RoPE cache sized for the first of several sites) `qvla_compiler.ir.ort_fusion_repairs` puts
 them right around `optimize_for_ort`.
+
+Time linear in the graph (issue 34): onnxscript's multi-output matcher rescans the whole graph at
+every node of every sweep, and every rule goes through the matcher at every node;
+`qvla_compiler.ir.ort_fusion_speed` makes both linear with the same rewrites. An elementwise
+remainder far from anything a fusion grows from (`qvla_compiler.ir.fusible_region`) is held out of
+`optimize_for_ort` altogether and left as it was; the report's `fusions.held_out` says how many
+nodes that was (absent when none).
 """
 
 from __future__ import annotations
@@ -41,6 +48,8 @@ from onnxscript.rewriter import pattern
 from qvla_compiler.core.quiet import quiet_logger
 from qvla_compiler.ir.ort_fusion_repairs import (cos_sin_cache_per_site, narrow_weight_casts, restore_narrow_weights,
                                                  untranspose_reshaped_gemms)
+from qvla_compiler.ir.fusible_region import fusible_region
+from qvla_compiler.ir.ort_fusion_speed import linear_pattern_matching
 
 
 class StandardRmsNorm(pattern.RewriteRuleClassBase):
@@ -103,16 +112,21 @@ class FuseOrtKernels(ir.passes.InPlacePass):
         unfused = model.clone() if sample is not None else None  # shares the tensors
         untranspose_reshaped_gemms(model.graph)
         narrow = narrow_weight_casts(model.graph)
-        with quiet_logger("onnxscript"), cos_sin_cache_per_site():  # the optimizer logs every node it does not fold
-            fused, counts = optimize_for_ort(model)
-        if fused is not model:  # the pass is in place: keep the caller's model object
-            raise RuntimeError("optimize_for_ort returned a new model")
-        restore_narrow_weights(model.graph, narrow)
-        self.fusions = {k: v for k, v in counts.items() if v}
-        opset = model.opset_imports.get("", 1)
-        standardized = pattern.RewriteRuleSet([StandardRmsNorm.rule(opset)]).apply_to_model(model)
+        # the optimizer logs every node it does not fold; the rewriting made linear (ort_fusion_speed);
+        # the elementwise remainder no fusion can reach held out (fusible_region)
+        with quiet_logger("onnxscript"), cos_sin_cache_per_site(), linear_pattern_matching():
+            with fusible_region(model) as held:
+                fused, counts = optimize_for_ort(model)
+            if fused is not model:  # the pass is in place: keep the caller's model object
+                raise RuntimeError("optimize_for_ort returned a new model")
+            restore_narrow_weights(model.graph, narrow)
+            self.fusions = {k: v for k, v in counts.items() if v}
+            opset = model.opset_imports.get("", 1)
+            standardized = pattern.RewriteRuleSet([StandardRmsNorm.rule(opset)]).apply_to_model(model)
         if standardized:
             self.fusions["rms_normalization_standard"] = standardized
+        if held.note():
+            self.fusions["held_out"] = held.note()
         problem = fused_disagreement(unfused, model, sample) if sample is not None else None
         if problem:
             model.graph = unfused.graph

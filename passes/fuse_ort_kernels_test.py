@@ -270,3 +270,223 @@ def test_a_fused_graph_ort_cannot_run_is_dropped(tmp_path, monkeypatch, capfd):
     assert "RotaryEmbedding" not in op_types(model)
     for want, got in zip(run_ort(ir.load(path), feed), run_ort(model, feed)):
         assert rel_err(got, want) < 1e-6
+
+
+# Compile time linear in the graph (issue 34): onnxscript's multi-output matcher and rule dispatch
+# made linear (qvla_compiler.ir.ort_fusion_speed), the elementwise remainder held out of the
+# fusions (qvla_compiler.ir.fusible_region); each gives the bytes the plain fusions give.
+
+def _serialized(model: ir.Model) -> bytes:
+    return ir.serde.serialize_model(model).SerializeToString()
+
+
+def _sliced(cuts) -> ir.Model:
+    """x (2, 5, 16) -> one Slice per (begin, end) along the last axis -> Relu -> an output each."""
+    nodes, inits, outputs = [], [], []
+    axes = onnx.numpy_helper.from_array(np.array([-1], np.int64), "axes")
+    inits.append(axes)
+    for i, (b, e) in enumerate(cuts):
+        inits += [onnx.numpy_helper.from_array(np.array([b], np.int64), f"b{i}"),
+                  onnx.numpy_helper.from_array(np.array([e], np.int64), f"e{i}")]
+        nodes += [helper.make_node("Slice", ["x", f"b{i}", f"e{i}", "axes"], [f"s{i}"], name=f"slice{i}"),
+                  helper.make_node("Relu", [f"s{i}"], [f"y{i}"], name=f"relu{i}")]
+        outputs.append(helper.make_tensor_value_info(f"y{i}", onnx.TensorProto.FLOAT, [2, 5, e - b]))
+    graph = helper.make_graph(nodes, "slices", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [2, 5, 16])],
+                              outputs, inits)
+    return ir.from_proto(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]))
+
+
+@pytest.mark.parametrize("cuts", [[(0, 8), (8, 16)], [(8, 16), (0, 8)], [(0, 8), (0, 4), (8, 16)],
+                                  [(0, 4), (4, 16), (0, 8), (8, 16)], [(4, 16), (0, 8), (8, 16), (0, 4)]])
+def test_the_linear_multi_output_matcher_rewrites_what_onnxscripts_does(cuts):
+    """SlicesSplit (two Slices of one x -> Split), the optimizer's multi-output rule: same first
+    match at every node, same optimized graph, whatever the order of the sibling Slices."""
+    from onnxscript import optimizer
+    from onnxscript.rewriter.rules.common import _basic_rules
+
+    from qvla_compiler.ir.ort_fusion_speed import linear_pattern_matching
+
+    rule = _basic_rules.slice_split_rule
+    model = _sliced(cuts)
+    upstream = [rule._matcher.match(model, model.graph, n) for n in model.graph]
+    with linear_pattern_matching():
+        linear = [rule._matcher.match(model, model.graph, n) for n in model.graph]
+    assert [bool(m) for m in linear] == [bool(m) for m in upstream]
+    assert [m.nodes for m in linear if m] == [m.nodes for m in upstream if m]
+    plain, fast = _sliced(cuts), _sliced(cuts)
+    optimizer.optimize(plain)
+    with linear_pattern_matching():
+        optimizer.optimize(fast)
+    assert _serialized(fast) == _serialized(plain)
+    # upstream tries the first Slice of x in graph order (the node itself, when it comes first) and stops
+    # at the rule's check: it fires when the second half is sliced first
+    assert ("Split" in op_types(fast)) == (cuts == [(8, 16), (0, 8)])
+
+
+def test_the_linear_matcher_keeps_upstreams_order_where_a_position_has_no_bound_input():
+    """A three-output pattern whose third node shares no input with the first two: its candidates
+    are every node of its op, in graph order (upstream's list), and the first match is upstream's."""
+    from onnxscript.rewriter import pattern as rewriter_pattern
+
+    from qvla_compiler.ir.ort_fusion_speed import linear_pattern_matching
+
+    def target(op, x, y):
+        return op.Relu(x), op.Neg(x), op.Abs(y)
+
+    def replacement(op, x, y):
+        return op.Relu(x), op.Neg(x), op.Abs(y)
+
+    rule = rewriter_pattern.RewriteRule(target, replacement)
+    nodes = [helper.make_node("Abs", ["a"], ["a1"], name="abs0"), helper.make_node("Relu", ["x"], ["r"], name="relu"),
+             helper.make_node("Abs", ["b"], ["b1"], name="abs1"), helper.make_node("Neg", ["x"], ["n"], name="neg")]
+    value = lambda name: helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, [4])  # noqa: E731
+    graph = helper.make_graph(nodes, "g", [value("x"), value("a"), value("b")], [value(v) for v in ("a1", "r", "b1", "n")])
+    model = ir.from_proto(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)]))
+    upstream = [rule._matcher.match(model, model.graph, n) for n in model.graph]
+    with linear_pattern_matching():
+        linear = [rule._matcher.match(model, model.graph, n) for n in model.graph]
+    assert [m.nodes for m in linear if m] == [m.nodes for m in upstream if m] != []
+
+
+def test_the_fusions_with_linear_matching_write_the_same_bytes(tmp_path):
+    """optimize_for_ort on exported RMSNorm and shared-RoPE graphs (RoPE's halves are Slice
+    siblings): the same model with the matcher and the dispatch by first op as without."""
+    from onnxscript.rewriter.ort_fusions import optimize_for_ort
+
+    from qvla_compiler.ir.ort_fusion_speed import linear_pattern_matching
+
+    for path in (_exported_rms_norm(tmp_path), _exported_shared_rope(tmp_path)):
+        plain, fast = ir.load(str(path)), ir.load(str(path))
+        plain_counts = optimize_for_ort(plain)[1]
+        with linear_pattern_matching():
+            fast_counts = optimize_for_ort(fast)[1]
+        assert fast_counts == plain_counts and any(plain_counts.values())
+        assert _serialized(fast) == _serialized(plain)
+
+
+def _head_and_tail(tail: int, extra: tuple[str, ...] = (), second_head: bool = False) -> ir.Model:
+    """x (2, 4, 16) -> RMSNorm -> MatMul -> erf-GELU -> MatMul -> `tail` elementwise nodes (Mul, Add,
+    Tanh, Relu) -> `extra` (at the end) -> y. "mul1": a Mul by 1; "relu2": Relu(Relu(.)).
+    second_head: the tail's end goes through another MatMul -> erf-GELU (the region reads the
+    remainder) and the tail's own end is a second output."""
+    rng = np.random.default_rng(0)
+    inits, nodes = [], []
+
+    def const(name, array):
+        inits.append(onnx.numpy_helper.from_array(np.asarray(array, np.float32), name))
+        return name
+
+    def node(op, inputs, name, **attrs):
+        nodes.append(helper.make_node(op, inputs, [f"{name}_y"], name=name, **attrs))
+        return f"{name}_y"
+
+    ms = node("ReduceMean", [node("Mul", ["x", "x"], "sq")], "ms", axes=[-1], keepdims=1)
+    h = node("Mul", ["x", node("Reciprocal", [node("Sqrt", [node("Add", [ms, const("eps", 1e-6)], "eps_add")], "sqrt")],
+                              "inv")], "normed")
+    h = node("Mul", [h, const("g", np.linspace(0.5, 1.5, 16))], "norm_scale")
+    h = node("MatMul", [h, const("w1", rng.standard_normal((16, 32)) / 4)], "fc1")
+    g = node("Erf", [node("Div", [h, const("sqrt2", np.sqrt(2.0))], "gelu_div")], "erf")
+    h = node("Mul", [node("Mul", [h, node("Add", [g, const("one", 1.0)], "gelu_add")], "gelu_mul"),
+                     const("half", 0.5)], "gelu")
+    y = node("MatMul", [h, const("w2", rng.standard_normal((32, 16)) / 6)], "fc2")
+    scalars = {"Mul": const("scale", 1.001), "Add": const("shift", 0.01)}
+    for i in range(tail):
+        op = ("Mul", "Add", "Tanh", "Relu")[i % 4]
+        y = node(op, [y, scalars[op]] if op in scalars else [y], f"tail{i}")
+    for i, kind in enumerate(extra):
+        if kind == "mul1":
+            y = node("Mul", [y, const("unit", 1.0)], f"mul_one{i}")
+        else:
+            y = node("Relu", [node("Relu", [y], f"relu_a{i}")], f"relu_b{i}")
+    outputs = [y]
+    if second_head:
+        h = node("MatMul", [y, const("w3", rng.standard_normal((16, 16)) / 4)], "fc3")
+        g = node("Erf", [node("Div", [h, "sqrt2"], "gelu2_div")], "erf2")
+        outputs.insert(0, node("Mul", [node("Mul", [h, node("Add", [g, "one"], "gelu2_add")], "gelu2_mul"), "half"],
+                               "gelu2"))
+    graph = helper.make_graph(nodes, "head_and_tail", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [2, 4, 16])],
+                              [helper.make_tensor_value_info(v, onnx.TensorProto.FLOAT, [2, 4, 16]) for v in outputs], inits)
+    return ir.from_proto(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]))
+
+
+@pytest.mark.parametrize("second_head", [False, True])
+def test_the_elementwise_remainder_is_held_out_and_the_fused_model_is_the_same(monkeypatch, second_head):
+    from qvla_compiler.ir import fusible_region
+
+    held, whole = _head_and_tail(600, second_head=second_head), _head_and_tail(600, second_head=second_head)
+    for model in (held, whole):  # as a compile's earlier passes leave it: the remainder gets no shape inference
+        ir.passes.common.ShapeInferencePass()(model)
+    fusing = FuseOrtKernels()
+    fusing(held)
+    assert fusing.fusions["gelu"] == 1 + second_head
+    # tail i is i + 1 nodes from fc2 (and 600 - i from fc3)
+    assert fusing.fusions["held_out"].startswith(f"{600 - (1 + second_head) * fusible_region.RADIUS} of ")
+    monkeypatch.setattr(fusible_region, "MIN_OUTSIDE", 10**9)  # nothing held out: the whole graph
+    plain = FuseOrtKernels()
+    plain(whole)
+    assert "held_out" not in plain.fusions
+    assert {k: v for k, v in fusing.fusions.items() if k != "held_out"} == plain.fusions
+    assert _serialized(held) == _serialized(whole)
+
+
+def test_a_held_out_remainder_is_left_as_it_was_and_computes_the_same():
+    """What only the clean-ups would change there (a Mul by 1, Relu of Relu) stays: exact either way."""
+    model = _head_and_tail(600, extra=("mul1", "relu2"))
+    x = np.random.default_rng(1).standard_normal((2, 4, 16)).astype(np.float32)
+    expected = run_ort(_head_and_tail(600, extra=("mul1", "relu2")), {"x": x})[0]
+    fusing = FuseOrtKernels()
+    fusing(model)
+    assert "held_out" in fusing.fusions
+    assert {"mul_one0", "relu_a1", "relu_b1"} <= {n.name for n in model.graph}
+    check_model(model)
+    assert rel_err(run_ort(model, {"x": x})[0], expected) < 1e-5
+
+
+def test_the_region_is_restored_with_unique_names_and_the_signature_it_had():
+    """Inside the block: the region only, the remainder values it reads as graph inputs; a new node
+    taking a name the remainder has is renamed on the way out; inputs and outputs as before."""
+    from qvla_compiler.ir.fusible_region import fusible_region
+
+    model = _head_and_tail(400)
+    graph = model.graph
+    inputs, outputs, count = [v.name for v in graph.inputs], [v.name for v in graph.outputs], len(graph)
+    with fusible_region(model, min_outside=1) as held:
+        assert 0 < held.nodes < count and len(graph) == count - held.nodes
+        assert graph.outputs == [] and len(graph.inputs) == len(inputs)  # y is the remainder's; it reads none
+        mm = next(n for n in graph if n.name == "fc2")
+        clash = ir.node("Identity", [mm.outputs[0]], name="tail399")
+        clash.outputs[0].name = "tail398_y"
+        graph.append(clash)
+    assert [v.name for v in graph.inputs] == inputs and [v.name for v in graph.outputs] == outputs
+    assert len(graph) == count + 1
+    names = [n.name for n in graph]
+    values = [v.name for n in graph for v in n.outputs]
+    assert len(set(names)) == len(names) and len(set(values)) == len(values)
+    assert clash.name == "tail399__1" and clash.outputs[0].name == "tail398_y__1"
+    check_model(model)
+
+
+def test_every_fusion_pattern_holds_an_op_the_remainder_has_not():
+    """fusible_region's premise, checked on the installed onnxscript: no ORT fusion pattern consists
+    of plain elementwise ops alone, and RADIUS is at least twice the largest pattern."""
+    import importlib
+    import pkgutil
+
+    import onnxscript.rewriter.ort_fusions as ort_fusions
+    from onnxscript.rewriter import _rewrite_rule
+
+    from qvla_compiler.ir.fusible_region import INERT_OPS, RADIUS
+
+    rules = []
+    for info in pkgutil.iter_modules(ort_fusions.__path__):
+        module = importlib.import_module(f"{ort_fusions.__name__}.{info.name}")
+        for obj in vars(module).values():
+            if isinstance(obj, _rewrite_rule.RewriteRuleSet):
+                rules += obj.rules
+            elif isinstance(obj, _rewrite_rule.RewriteRule):
+                rules.append(obj)
+    assert len(rules) > 30
+    for rule in rules:
+        ops = {str(n.op) for n in rule._target_pattern._nodes}
+        assert ops - INERT_OPS, f"{rule.name}: {sorted(ops)}"
+        assert 2 * len(rule._target_pattern._nodes) <= RADIUS, rule.name

@@ -38,7 +38,7 @@ from qvla_compiler.ir.build import add_initializer, opset_version, remove_dead
 from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.core.float_types import graph_float_types, linear_float_type, np_dtype, type_name
 from qvla_compiler.ir.linear import LinearLayer
-from qvla_compiler.passes.calibrate_activations import accumulate_hessians
+from qvla_compiler.passes.calibrate_activations import accumulate_hessians, hessian_inputs
 from qvla_compiler.passes.split_gemm import split_gemm
 
 _INT_TYPES = {4: ir.DataType.INT4, 8: ir.DataType.INT8}
@@ -126,7 +126,7 @@ class QuantizeLinears(ir.passes.InPlacePass):
         super().__init__()
         self.context = context
         self._groups = None  # weight key -> its HessianGroup, built on first use
-        self._factors: dict[tuple[str, ...], HessianFactor] = {}  # a weight's input names -> their factored H
+        self._factors: dict[tuple[str, ...], HessianFactor] = {}  # a weight's input set -> its factored H
         self._inputs: dict[str, tuple[str, ...]] | None = None
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
@@ -161,34 +161,25 @@ class QuantizeLinears(ir.passes.InPlacePass):
         return InsertQdqPass(plans)(model)
 
     def _hessian(self, model: ir.Model, weight_key: str) -> HessianFactor:
-        """X^T X of every input the weight multiplies, factored: each distinct tensor once (q/k/v may
-        share one), the unrolled steps that share the weight summed. A group not collected yet is
-        collected now, in one pass over the buffer (the model has no QDQ before InsertQdqPass).
-        Weights reading the same inputs share one factorisation; where no weight reads those inputs
-        in another combination, the sum and the factorisation reuse the accumulators' memory (at
-        K = 16384 each H is 2 GB)."""
+        """H = sum X^T X over every input the weight multiplies (each distinct tensor once: q/k/v may
+        share one; the unrolled steps that share the weight summed), factored. Accumulated per set
+        of inputs (calibrate_activations.hessian_inputs): a group not collected yet is collected now,
+        in one pass over the buffer (the model has no QDQ before InsertQdqPass). Weights reading the
+        same inputs share one factorisation, which reuses the accumulator's memory (at K = 16384
+        each H is 2 GB)."""
         ctx, config = self.context, self.context.config
         names = self._inputs_of(weight_key)
         if names not in self._factors:
-            if any(n not in ctx.hessians for n in names):
+            if names not in ctx.hessians:
                 group = self._group_of(weight_key)
-                accumulate_hessians(model, [n for n in group.inputs if n not in ctx.hessians], ctx)
-            sole = all(self._inputs_of(l.weight_key) == names for l in ctx.selected if l.input.name in names)
-            h = ctx.hessians[names[0]].h if sole else ctx.hessians[names[0]].h.copy()
-            for name in names[1:]:
-                h += ctx.hessians[name].h
-            if sole:
-                for name in names:
-                    ctx.hessians[name].h = None
+                accumulate_hessians(model, [s for s in group.inputs if s not in ctx.hessians], ctx)
+            h, ctx.hessians[names].h = ctx.hessians[names].h, None
             self._factors[names] = factor_hessian(h, config.gptq_damp, config.act_order, overwrite=True)
         return self._factors[names]
 
     def _inputs_of(self, weight_key: str) -> tuple[str, ...]:
         if self._inputs is None:  # weight key -> the distinct inputs it multiplies, built once
-            inputs: dict[str, dict] = {}
-            for l in self.context.selected:
-                inputs.setdefault(l.weight_key, {})[l.input.name] = None
-            self._inputs = {k: tuple(v) for k, v in inputs.items()}
+            self._inputs = hessian_inputs(self.context.selected)
         return self._inputs[weight_key]
 
     def _release(self, weight_key: str, quantized: dict) -> None:
@@ -196,10 +187,9 @@ class QuantizeLinears(ir.passes.InPlacePass):
         one group)."""
         group = self._group_of(weight_key)
         if all(k in quantized for k in group.weights):
-            for name in group.inputs:
-                self.context.hessians.pop(name, None)
-            for names in [n for n in self._factors if set(n) <= set(group.inputs)]:
-                del self._factors[names]
+            for names in group.inputs:
+                self.context.hessians.pop(names, None)
+                self._factors.pop(names, None)
 
     def _group_of(self, weight_key: str):
         if self._groups is None:

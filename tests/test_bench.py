@@ -553,3 +553,18 @@ def test_mt10_benchmark_runs_the_stages_on_mt10_and_reports_each_task(run_module
     cells = [c.strip() for c in table[-1].split("|")[1:-1]]
     assert cells[0] == "qv-w4a8" and cells[1:11] == [f"{result['tasks'][str(t)]['successes']}/1" for t in range(10)]
     assert cells[11].startswith(f"{100 * result['success_rate']:.1f} [") and ", p = " in cells[13]
+
+
+def test_scale_sweeps_float_remainder_model_and_its_slope(tmp_path):
+    """bench/scale.py --sweep: the float-remainder graph is valid ONNX with the asked-for tail, its
+    buffer matches its input, and the fitted slope of a linear series is 1."""
+    scale = _bench("scale")
+    model, buffer = tmp_path / "m.onnx", tmp_path / "m.npz"
+    nodes = scale.float_remainder_model(50, model, buffer)
+    proto = onnx.load(str(model))
+    onnx.checker.check_model(proto)
+    assert nodes == len(proto.graph.node) and sum(n.name.startswith("tail") for n in proto.graph.node) == 50
+    assert np.load(buffer)["noise"].shape == (scale.CALIB_SAMPLES, 8, 32)
+    rows = [{"nodes": n, "cpu_seconds": 0.002 * n, "rc": 0} for n in (1000, 2000, 5000, 20000)]
+    fit = scale._fit(rows, "cpu_seconds")
+    assert fit["loglog_slope"] == pytest.approx(1.0) and fit["seconds_per_1000_nodes"] == pytest.approx(2.0)

@@ -74,7 +74,7 @@ class QuantConfig:
     # model about twice (the IR and an ORT session), so its peak stays within a small multiple of
     # the model's size, and a real-size model is not cut into a pass over the buffer per layer
     gptq_memory: float | None = option(None, "GPTQ: at most this many MB of Hessians (8 K^2 bytes per distinct "
-                                       "input) held at once; weights beyond it are rounded in further groups, one "
+                                       "set of inputs a weight multiplies) held at once; weights beyond it are rounded in further groups, one "
                                        "more pass over the buffer each (default: half the model's weight bytes, "
                                        "at least 256)", metavar="MB")
     act_order: bool = option(False, "GPTQ: round input rows by decreasing diag(H) (largest activations first)")

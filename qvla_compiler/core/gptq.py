@@ -20,8 +20,8 @@ The integer grid and the scales are the RTN ones of `quant_math.quantize_weight`
 clip per channel or per block, computed from the float weight), so the stored format, the kernels
 and every later pass are unchanged: only which integer each weight rounds to differs.
 
-Memory: H is float64 K x K per distinct input tensor (8 K^2 bytes: 32 MB at K = 2048, 2 GB at a
-real-size MLP's K = 16384), one per unrolled step of a shared weight. Holding every H of a model at
+Memory: H is float64 K x K per distinct set of inputs a weight multiplies (8 K^2 bytes: 32 MB at
+K = 2048, 2 GB at a real-size MLP's K = 16384); the unrolled steps of a shared weight share one. Holding every H of a model at
 once is what made a compile's peak memory grow with depth, so the weights are rounded in groups
 (`hessian_groups`) whose Hessians fit a budget: each group's inputs are accumulated in one pass
 over the calibration buffer (the first group's during the activation calibration pass itself), its

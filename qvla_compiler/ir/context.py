@@ -12,7 +12,7 @@ them back through its attributes or editing another pass's objects. In pipeline 
     smoothing                                SmoothActivations: lambda per smoothed linear's name
     act_scales, teacher, hessians            CalibrateActivations: static activation scale per
                                              MatMul node; the float model's ATM/OHB statistics;
-                                             X^T X per selected input of the first
+                                             X^T X per weight's input set of the first
                                              group (--weights gptq; QuantizeLinears
                                              collects the other groups and frees each)
     student                                  the QDQ model's statistics after the last fold
@@ -46,7 +46,8 @@ class CompileContext:
     coverage: list = dataclasses.field(default_factory=list)  # passes/check_coverage.py Gap records
     smoothing: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     act_scales: dict[str, float] = dataclasses.field(default_factory=dict)
-    hessians: dict[str, HessianAccumulator] = dataclasses.field(default_factory=dict)  # input name -> X^T X (gptq)
+    # gptq: a weight's input set (calibrate_activations.hessian_inputs) -> sum X^T X over those inputs
+    hessians: dict[tuple[str, ...], HessianAccumulator] = dataclasses.field(default_factory=dict)
     # gptq: the weights rounded together and the inputs their Hessians need, within --gptq-memory
     hessian_groups: list[HessianGroup] = dataclasses.field(default_factory=list)
     sites: Sites | None = None
