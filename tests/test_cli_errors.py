@@ -269,3 +269,17 @@ def test_a_closed_stdout_reader_is_no_internal_error(block_path):
     finally:
         os.close(write)
     assert run.returncode == 141 and run.stderr == "", run.stderr
+
+
+def test_an_op_onnx_runtime_does_not_have_is_refused_before_the_work(tmp_path, capsys, block_path):
+    from onnx import TensorProto, helper
+
+    model, buf = block_path
+    proto = onnx.load(model)
+    proto.graph.node.append(helper.make_node("Foo", ["lm_head"], ["extra"], domain="my.custom", name="foo"))
+    proto.graph.output.append(helper.make_tensor_value_info("extra", TensorProto.FLOAT, None))
+    proto.opset_import.append(helper.make_opsetid("my.custom", 1))
+    custom = tmp_path / "custom.onnx"
+    onnx.save(proto, custom)
+    _expect_error(capsys, [str(custom), "--calib", str(buf), "-o", str(tmp_path / "o.onnx")],
+                  "op 'Foo' of domain 'my.custom', which ONNX Runtime's CPU provider does not have", [custom, buf])

@@ -23,6 +23,8 @@ Every refusal is a QvlaInputError: one line, exit status 2.
 
 from __future__ import annotations
 
+import functools
+
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -273,6 +275,7 @@ def validate_model(path: str | os.PathLike, model: ir.Model) -> None:
         message = " ".join(str(exc).split()) or type(exc).__name__
         raise QvlaInputError(f"{path} fails the ONNX checker (with shape inference): {_clip(message)}") from exc
     _check_finite(model)
+    _check_ops_known_to_ort(path, model)
 
 
 _INLINE_FOR_CHECK = 64 * 1024  # tensors the checker's copy keeps (shape operands, small constants)
@@ -366,6 +369,36 @@ def _proto_nodes(graph: onnx.GraphProto):
         for attr in node.attribute:
             for sub in [attr.g] if attr.type == onnx.AttributeProto.GRAPH else list(attr.graphs):
                 yield from _proto_nodes(sub)
+
+
+def _check_ops_known_to_ort(path: Path, model: ir.Model) -> None:
+    """Every node's op is one ONNX Runtime's CPU provider has (or a function the model defines):
+    the compile runs the model in ORT to calibrate it, and a deployment would too."""
+    known = _ort_ops()
+    local = {(f.domain, f.name) for f in model.functions.values()}
+    for graph in model.graphs():
+        for node in graph:
+            domain = "" if node.domain == "ai.onnx" else node.domain
+            if (domain, node.op_type) not in known and (node.domain, node.op_type) not in local:
+                raise QvlaInputError(f"{path}: node {node.name or node.op_type!r} is op {node.op_type!r} of domain "
+                                     f"{domain or 'ai.onnx'!r}, which ONNX Runtime's CPU provider does not have (qvla "
+                                     "runs the model in it to calibrate); export the model without it")
+
+
+@functools.cache
+def _ort_ops() -> frozenset[tuple[str, str]]:
+    """(domain, op type) of every op ONNX Runtime registers a schema for ('' = the ONNX domain)."""
+    try:
+        from onnxruntime.capi.onnxruntime_pybind11_state import get_all_operator_schema
+
+        return frozenset(("" if s.domain == "ai.onnx" else s.domain, s.name) for s in get_all_operator_schema())
+    except Exception:  # a build without schemas: check nothing rather than refuse a good model
+        return _AnyOp()
+
+
+class _AnyOp(frozenset):
+    def __contains__(self, item) -> bool:
+        return True
 
 
 def _ort_default_domain_ops() -> set[str]:
