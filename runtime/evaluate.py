@@ -318,9 +318,10 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
 def summary_table(result: dict) -> str:
     lines = [f"{'suite':<8} {'success':>9} {'95% CI':>15} {'mean |a-a_ref|':>15}"]
     for suite, s in result["suites"].items():
-        err = s["action_error"]["mean_abs"] if s["action_error"] else float("nan")
+        # no reference model, no error to show: a dash, not nan
+        err = f"{s['action_error']['mean_abs']:.3g}" if s["action_error"] else "-"
         lines.append(f"{suite:<8} {s['successes']:>3}/{s['episodes']:<5} "
-                     f"[{s['ci95'][0]:.3f}, {s['ci95'][1]:.3f}] {err:>15.3g}")
+                     f"[{s['ci95'][0]:.3f}, {s['ci95'][1]:.3f}] {err:>15}")
     o = result["overall"]
     lines.append(f"{'all':<8} {o['successes']:>3}/{o['episodes']:<5} [{o['ci95'][0]:.3f}, {o['ci95'][1]:.3f}]"
                  f"   avg {result['average_success_rate']:.3f}")

@@ -297,3 +297,14 @@ def test_episodes_skip_the_renders_no_policy_reads_and_stay_the_same(models, sui
     assert (a.success, a.steps, a.chunks) == (b.success, b.steps, b.chunks) and a.steps == 14
     assert all(np.array_equal(x[k], y[k]) for x, y in zip(feeds_a, feeds_b, strict=True) for k in x)
     assert renders_b == 2 * (1 + a.steps) and renders_a == 2 * (1 + a.steps // 4)  # reset + each full chunk's last step
+
+
+def test_summary_table_shows_a_dash_not_nan_without_a_reference():
+    from qvla_compiler.runtime.evaluate import summary_table
+
+    suite = {"successes": 3, "episodes": 4, "ci95": [0.3, 0.95], "action_error": None}
+    result = {"suites": {"long": suite, "spatial": {**suite, "action_error": {"mean_abs": 0.0123}}},
+              "overall": {"successes": 6, "episodes": 8, "ci95": [0.4, 0.9]}, "average_success_rate": 0.75,
+              "latency_ms": {"mean_chunk": 1.0, "chunks": 8}}
+    table = summary_table(result)
+    assert "nan" not in table and table.splitlines()[1].rstrip().endswith("-") and "0.0123" in table
