@@ -60,9 +60,6 @@ RULES = {
     "weights_not_linear": "matrix products of activations and stored weights that are not linears qvla quantizes, "
                           "left float",
 }
-# Between a stored weight and the MatMul that reads it when it is no linear: expert picks, batches.
-_WEIGHT_SELECT_OPS = frozenset({"Gather", "GatherElements", "Slice", "Reshape", "Transpose", "Squeeze", "Unsqueeze",
-                                "Expand", "Identity"}) | ops.CAST_OPS
 _WEIGHT_MIN_SIZE = 256  # elements: smaller constants are scales and masks, not weights
 QUANTIZED_REGIONS = ("llm", "action")  # the regions some layout quantizes (core.config)
 # Ops that normalize their input: fused norms, and ReduceMean, the core of every hand-written one.
@@ -262,14 +259,14 @@ def _weights_not_linear(graph: ir.Graph, is_linear, noise_input: str | None) -> 
         mask = masks.get(activation, 0)
         if mask & 6:
             region = "action" if mask & 4 else "llm"
-            how = "/".join(sorted({n.op_type for n in g.walk_back([stored[0]], lambda n: n.op_type in _WEIGHT_SELECT_OPS,
+            how = "/".join(sorted({n.op_type for n in g.walk_back([stored[0]], lambda n: n.op_type in ops.WEIGHT_SELECT_OPS,
                                                                  lambda n: False, max_depth=8).passed})) or "as is"
             yield Gap("weights_not_linear", (node.name or "MatMul",), f"{region}: a weight read through {how}")
 
 
 def _stored_weight(value: ir.Value | None) -> bool:
     """`value` is a large constant, or one read through selections and reshapes."""
-    walk = g.walk_back([value], lambda n: n.op_type in _WEIGHT_SELECT_OPS, lambda n: False, max_depth=8)
+    walk = g.walk_back([value], lambda n: n.op_type in ops.WEIGHT_SELECT_OPS, lambda n: False, max_depth=8)
     return any((t := g.constant_tensor(v)) is not None and len(t.shape) >= 2 and t.size >= _WEIGHT_MIN_SIZE
                for v in walk.reached)
 

@@ -22,9 +22,8 @@ import onnx_ir as ir
 
 from qvla_compiler.ir import graph as g
 from qvla_compiler.ir import ops
+from qvla_compiler.ir.build import unique_name
 
-# Ops that take part of a tensor or regroup it: the ones folded.
-_VIEW_OPS = frozenset({"Split", "Slice", "Gather", "Reshape", "Squeeze", "Unsqueeze"})
 # Ops passed between a folded view and the linear that reads it (not folded themselves).
 _PASS_OPS = ops.WEIGHT_PASS_OPS | {"Transpose"}
 
@@ -39,7 +38,7 @@ def _reads_as_weight(value: ir.Value, node: ir.Node) -> bool:
 
 
 def feeds_a_linear(node: ir.Node) -> bool:
-    walk = g.walk_forward(node.outputs, lambda n: n.op_type in _PASS_OPS | _VIEW_OPS,
+    walk = g.walk_forward(node.outputs, lambda n: n.op_type in _PASS_OPS | ops.WEIGHT_VIEW_OPS,
                           lambda n: n.op_type in ("MatMul", "Gemm", "Add"), max_depth=8)
     return any(_reads_as_weight(v, n) for n in walk.hits for v in n.inputs if v in walk.reached)
 
@@ -51,16 +50,15 @@ class FoldWeightViews(ir.passes.InPlacePass):
         graph = model.graph
         opset = model.opset_imports.get("", 18)
         known: dict[ir.Value, np.ndarray] = {}
-        taken = {v.name for node in graph for v in node.outputs} | set(graph.initializers) | {v.name for v in graph.inputs}
         modified = False
         for node in list(graph):
-            if node.op_type not in _VIEW_OPS or node.domain not in ("", "ai.onnx") or not feeds_a_linear(node):
+            if node.op_type not in ops.WEIGHT_VIEW_OPS or node.domain not in ("", "ai.onnx") or not feeds_a_linear(node):
                 continue
             inputs = [None if v is None else _constant_array(v, known, opset) for v in node.inputs]
             if any(a is None for v, a in zip(node.inputs, inputs) if v is not None):
                 continue
-            for out, array in zip(node.outputs, _evaluate(node, inputs, opset)):
-                name = _unique_name(taken, f"{_root_name(node.inputs[0])}.{node.op_type.lower()}")
+            for k, (out, array) in enumerate(zip(node.outputs, _evaluate(node, inputs, opset))):
+                name = unique_name(graph, f"{_root_name(node.inputs[0])}.{node.op_type.lower()}{k}")
                 tensor = ir.tensor(array, name=name)
                 folded = ir.Value(name=name, shape=tensor.shape, type=ir.TensorType(tensor.dtype), const_value=tensor)
                 graph.register_initializer(folded)
@@ -107,11 +105,3 @@ def _root_name(value: ir.Value) -> str:
     while (node := value.producer()) is not None and node.inputs and node.inputs[0] is not None:
         value = node.inputs[0]
     return value.name or "weight"
-
-
-def _unique_name(taken: set[str], stem: str) -> str:
-    k = 0
-    while f"{stem}{k}" in taken:
-        k += 1
-    taken.add(f"{stem}{k}")
-    return f"{stem}{k}"

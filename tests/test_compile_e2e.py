@@ -307,7 +307,7 @@ def test_fuse_keeps_every_integer_kernel_and_the_float_numbers(gr00t_dynamo_onnx
     """--fuse: the float remainder fused into ORT's contrib kernels; the census and the integer
     weights are those of the unfused build; weight-only agrees to 1e-3 (ORT runs it as MatMulNBits
     at accuracy level 4, which rounds its input to int8 per block at run time: a 1e-7 difference of
-    the fused float remainder can flip one rounding; 8.5e-5 measured on an AVX-512 VNNI CPU), W4A8
+    the fused float remainder can flip one rounding on a CPU with VNNI), W4A8
     to its rounding; the saved file passes onnx.checker and loads in ORT."""
     from qvla_compiler.core.model_io import save_model
 

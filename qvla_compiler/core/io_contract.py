@@ -375,6 +375,8 @@ def _check_ops_known_to_ort(path: Path, model: ir.Model) -> None:
     """Every node's op is one ONNX Runtime's CPU provider has (or a function the model defines):
     the compile runs the model in ORT to calibrate it, and a deployment would too."""
     known = _ort_ops()
+    if known is None:  # a build without schemas: check nothing rather than refuse a good model
+        return
     local = {(f.domain, f.name) for f in model.functions.values()}
     for graph in model.graphs():
         for node in graph:
@@ -386,19 +388,14 @@ def _check_ops_known_to_ort(path: Path, model: ir.Model) -> None:
 
 
 @functools.cache
-def _ort_ops() -> frozenset[tuple[str, str]]:
+def _ort_ops() -> frozenset[tuple[str, str]] | None:
     """(domain, op type) of every op ONNX Runtime registers a schema for ('' = the ONNX domain)."""
     try:
         from onnxruntime.capi.onnxruntime_pybind11_state import get_all_operator_schema
 
         return frozenset(("" if s.domain == "ai.onnx" else s.domain, s.name) for s in get_all_operator_schema())
-    except Exception:  # a build without schemas: check nothing rather than refuse a good model
-        return _AnyOp()
-
-
-class _AnyOp(frozenset):
-    def __contains__(self, item) -> bool:
-        return True
+    except Exception:
+        return None
 
 
 def _ort_default_domain_ops() -> set[str]:

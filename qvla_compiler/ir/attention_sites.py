@@ -85,15 +85,12 @@ class Sites:
         fused_attention.expand_for_probes(graph, self.fused)
 
 
-_REGROUP_OPS = frozenset({"Reshape", "Transpose", "Squeeze", "Unsqueeze", "Identity"}) | ops.CAST_OPS
-
-
 def packed_q_channels(layer: LinearLayer) -> int | None:
     """How many leading output channels of a packed projection are its Q part: the part picked by
     the selector (Slice, Split, or Gather of a parts-major Reshape (..., P, C/P), torch's in_proj)
     whose output is the left operand of QK^T. None when the Q part is not a leading block."""
     width, parts = layer.out_features, None
-    walk = g.walk_forward([layer.output], lambda n: n.op_type in _REGROUP_OPS,
+    walk = g.walk_forward([layer.output], lambda n: n.op_type in ops.LAYOUT_OPS | ops.CAST_OPS,
                           lambda n: n.op_type in ("Slice", "Split", "Gather"), max_depth=8)
     for node in walk.passed:
         if node.op_type == "Reshape":

@@ -1,8 +1,8 @@
 """The part of a graph ONNX Runtime's fusions can touch, and the rest held out of them.
 
-onnxscript's `optimize_for_ort` (passes/fuse_ort_kernels.py) costs ~1 ms of CPU per node however
-little of the graph its rules can match (three constant-folding rounds with per-node shape
-inference, ~25 rewrite sweeps, whole-model shape inference). Its fusions are local: each pattern is
+onnxscript's `optimize_for_ort` (passes/fuse_ort_kernels.py) costs CPU time per node however
+little of the graph its rules can match (constant-folding rounds with per-node shape inference,
+rewrite sweeps, whole-model shape inference; measured in docs/design-notes.md). Its fusions are local: each pattern is
 a few to a dozen nodes around an op no plain elementwise chain has (RMSNorm/LayerNorm: ReduceMean;
 tanh-GELU: Pow; erf-GELU: Erf; attention: Softmax, MatMul; RoPE: Slice/Concat/Neg, Sin/Cos;
 FusedMatMul: MatMul/Transpose; Gemm), and a later fusion grows only from an earlier one's node.

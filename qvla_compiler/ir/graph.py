@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import onnx_ir as ir
 
-from qvla_compiler.ir.ops import SHAPE_ONLY_OPS, WEIGHT_PASS_OPS
+from qvla_compiler.ir.ops import ELEMENTWISE_AFFINE_OPS, SHAPE_ONLY_OPS, WEIGHT_PASS_OPS
 
 
 # Ops whose inputs after the first are shapes, axes, indices or bounds, not data.
@@ -253,15 +253,12 @@ def euler_chain(graph: ir.Graph, noise: ir.Value | None = None) -> list[ir.Value
     return []
 
 
-_ELEMENTWISE_AFFINE_OPS = frozenset({"Add", "Sub", "Mul", "Div"})
-
-
 def _through_constant_maps(value: ir.Value) -> ir.Value:
     """Back from `value` through casts, Clip, and binary elementwise ops with one constant operand."""
     while (node := value.producer()) is not None:
         if node.op_type in WEIGHT_PASS_OPS or node.op_type == "Clip":
             value = node.inputs[0]
-        elif node.op_type in _ELEMENTWISE_AFFINE_OPS and len(node.inputs) == 2 and \
+        elif node.op_type in ELEMENTWISE_AFFINE_OPS and len(node.inputs) == 2 and \
                 [is_cast_constant(v) for v in node.inputs].count(True) == 1:
             value = next(v for v in node.inputs if not is_cast_constant(v))
         else:

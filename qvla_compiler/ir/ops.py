@@ -48,6 +48,13 @@ SCORE_OPS = frozenset({"Mul", "Div", "Add", "Sub", "Where", "Identity", "Reshape
 # Between a q/k projection and QK^T: shaping, norms, RoPE arithmetic (also written with ScatterND),
 # and Gather, which picks q, k or v out of a packed projection (torch's in_proj: proj[0], proj[1], ...).
 PROJECTION_OPS = SHAPING_OPS | NORM_OPS | {"Mul", "Div", "Add", "Sub", "Neg", "ScatterND", "Gather"}
+# Binary elementwise maps that, with one constant operand, keep an Euler chain's x (x * std + mean).
+ELEMENTWISE_AFFINE_OPS = frozenset({"Add", "Sub", "Mul", "Div"})
+# Views that take part of a constant or regroup it (a packed weight read in parts): folded into weights.
+WEIGHT_VIEW_OPS = frozenset({"Split", "Slice", "Gather", "Reshape", "Squeeze", "Unsqueeze"})
+# Between a stored weight and a MatMul that reads it when it is no linear: expert picks, batches.
+WEIGHT_SELECT_OPS = frozenset({"Gather", "GatherElements", "Slice", "Reshape", "Transpose", "Squeeze", "Unsqueeze",
+                               "Expand", "Identity"}) | CAST_OPS
 # Between PV and the O projection: the head merge (no repeat).
 HEAD_MERGE_OPS = SHAPING_OPS - {"Expand", "Tile"}
 # Between an MLP's down projection and its residual Add: bias, gate, cast, reshape.

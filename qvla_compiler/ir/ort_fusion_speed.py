@@ -1,8 +1,7 @@
 """onnxscript 0.7's pattern rewriting in time linear in the graph, with the same rewrites.
 
 `optimize_for_ort` (passes/fuse_ort_kernels.py) applies ~25 rewrite sweeps, each trying every rule
-at every node. Two costs grew with the graph (issue 34's profile of a 5,000-node float remainder:
-95% of the compile, tens of minutes at 50,000 nodes):
+at every node. Two costs grew with the graph (the profile is in docs/design-notes.md):
 
 - For a rule whose pattern has several output nodes (the optimizer's SlicesSplit: two Slices of one
   x -> Split), `SimplePatternMatcher.match` indexes every node of the graph by op type on *every*
