@@ -1,7 +1,7 @@
 """What does a float16 model pay for ORT's float32-only integer kernel? Measure, don't guess.
 
 One linear y = x @ W + b (x: M x K) is built in float32 and in float16 and compiled by the
-compiler's own passes (InsertQdqPass, LowerToOrtCpuPass), so each form is what qvla emits:
+compiler's own passes (InsertQdqPass, LowerOrtCpuPass), so each form is what qvla emits:
 
     W8A8     QuantizeLinear + MatMulIntegerToFloat (float32-only kernel)
     W4A16    MatMulNBits, accuracy_level 4 (level 0 before ff10998: its results were measured so)
@@ -33,7 +33,7 @@ from qvla_compiler.core.quant_math import quantize_weight
 from qvla_compiler.core.float_types import convert_float_type
 from qvla_compiler.ir.linear import LinearLayer
 from qvla_compiler.passes.insert_qdq import InsertQdqPass, LinearQuantPlan
-from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
+from qvla_compiler.passes.lower_ort_cpu import LowerOrtCpuPass
 
 SHAPES = [(32, 256, 256), (160, 256, 1024), (160, 1024, 256), (32, 2048, 2048)]
 F16 = ir.DataType.FLOAT16
@@ -65,7 +65,7 @@ def linear(m: int, k: int, n: int, dtype: ir.DataType, bits: int, act_bits: int 
     if bits:
         qw = quantize_weight(w, bits, block, scale_dtype=np.float16)
         InsertQdqPass([LinearQuantPlan(layer, qw, 0.05 if act_bits else None, act_bits)])(model)
-        LowerToOrtCpuPass()(model)
+        LowerOrtCpuPass()(model)
     return model
 
 

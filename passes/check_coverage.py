@@ -31,7 +31,7 @@ quantizes) unless noted:
                            picked per token, a rank-3 batch of weights, a weight on the left): not a
                            linear qvla quantizes, so it stays float
 
-`CheckCoverage(ctx)` stores the gaps in `ctx.coverage`; `coverage_section` is the report's
+`CheckCoverage` writes the gaps as `Coverage`; `coverage_section` is the report's
 `coverage` entry and the CLI prints one `note:` line per gap (`--strict`: exit 3, nothing written).
 """
 
@@ -46,7 +46,7 @@ import onnx_ir as ir
 from qvla_compiler.ir import fused_attention
 from qvla_compiler.ir import graph as g
 from qvla_compiler.ir import ops
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.results import AttentionSites, CompileInputs, CompilePass, Coverage, Results, Roles
 from qvla_compiler.ir.linear import LinearLayer
 from qvla_compiler.passes.find_layer_roles import _as_linear, _find_attentions, _is_residual_add, _summands
 
@@ -110,38 +110,38 @@ def find_coverage_gaps(model: ir.Model, layers: Sequence[LinearLayer], noise_inp
     return _merged(found)
 
 
-def atm_gaps(ctx: CompileContext) -> list[Gap]:
+def atm_gaps(results: Results) -> list[Gap]:
     """After the compile: the action-region q projections ATM was to fold a temperature into and
-    did not (ATM on, a buffer given: passes/fold_attention_temperature.py)."""
-    if not ctx.config.atm or ctx.buffer is None or ctx.sites is None:
+    did not (ATM on, sites found: passes/fold_attention_temperature.py)."""
+    found = results.get(AttentionSites)
+    if not results.config.atm or results.buffer is None or found is None:
         return []
-    folded = {l.weight_key for l in ctx.sites.q.values()}
-    missed = [l for l in ctx.layers if l.region == "action" and l.role == "q" and l.weight_key not in folded]
+    folded = {l.weight_key for l in found.sites.q.values()}
+    missed = [l for l in results[Roles].layers if l.region == "action" and l.role == "q" and l.weight_key not in folded]
     by_why: dict[str, list[str]] = {}
     for l in missed:
-        by_why.setdefault(ctx.sites.skipped.get(l.name, "no Softmax is reached from its output"), []).append(l.name)
+        by_why.setdefault(found.sites.skipped.get(l.name, "no Softmax is reached from its output"), []).append(l.name)
     return [Gap("atm_skipped", tuple(dict.fromkeys(names)), why, len(names)) for why, names in by_why.items()]
 
 
-def coverage_section(ctx: CompileContext) -> dict:
+def coverage_section(results: Results) -> dict:
     """The report's `coverage`: the gaps (structural and ATM), and the counts behind the summary."""
-    gaps = [*ctx.coverage, *atm_gaps(ctx)]
-    other = Counter(l.region for l in ctx.layers if l.role == "other")
+    gaps = [*results[Coverage].gaps, *atm_gaps(results)]
+    other = Counter(l.region for l in results[Roles].layers if l.role == "other")
     inside = sum(len(gap.linears) for gap in gaps if gap.kind == "subgraph_linears")
     return {"ok": not gaps, "gaps": [gap.as_dict() for gap in gaps], "roles_other": sum(other.values()),
             "roles_other_by_region": dict(sorted(other.items())), "subgraph_linears": inside}
 
 
-class CheckCoverage(ir.passes.InPlacePass):
-    """Store `find_coverage_gaps` of the compile's layers in `context.coverage`; the model is unchanged."""
+class CheckCoverage(CompilePass):
+    """`find_coverage_gaps` of the compile's layers as `Coverage`; the model is unchanged."""
 
-    def __init__(self, context: CompileContext):
-        super().__init__()
-        self.context = context
+    reads = (CompileInputs, Roles)
+    writes = (Coverage,)
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        ctx = self.context
-        ctx.coverage = find_coverage_gaps(model, ctx.layers, ctx.noise_input)
+        gaps = find_coverage_gaps(model, self.results[Roles].layers, self.results.inputs.noise_input)
+        self.results.put(Coverage(gaps))
         return ir.passes.PassResult(model, modified=False)
 
 

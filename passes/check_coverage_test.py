@@ -3,11 +3,11 @@ import numpy as np
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.ir.attention_sites import Sites
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.results import AttentionSites, Coverage
 from qvla_compiler.passes.check_coverage import (CheckCoverage, atm_gaps, coverage_note, coverage_section,
                                                  find_coverage_gaps)
 from qvla_compiler.passes.find_layer_roles import find_layer_roles
-from ir_testing import attention_graph, block_model
+from ir_testing import attention_graph, block_model, compile_results
 
 def _gaps(model):
     return {gap.kind: gap for gap in find_coverage_gaps(model, find_layer_roles(model))}
@@ -56,11 +56,12 @@ def test_a_matmul_in_a_loop_body_is_a_gap():
 
 def test_the_pass_stores_the_gaps_and_changes_nothing():
     model = block_model(act="Sin")
-    ctx = CompileContext(QuantConfig(bits="w4a16"), layers=find_layer_roles(model))
+    results = compile_results(QuantConfig(bits="w4a16"), layers=find_layer_roles(model), select=False)
     before = [n.op_type for n in model.graph]
-    assert not CheckCoverage(ctx)(model).modified
-    assert [n.op_type for n in model.graph] == before and {g.kind for g in ctx.coverage} == {"mlp_missing", "unclassified_linear"}
-    section = coverage_section(ctx)
+    assert not CheckCoverage(results)(model).modified
+    assert [n.op_type for n in model.graph] == before
+    assert {g.kind for g in results[Coverage].gaps} == {"mlp_missing", "unclassified_linear"}
+    section = coverage_section(results)
     assert not section["ok"] and section["roles_other"] == 3 and section["roles_other_by_region"] == {"llm": 3}
     assert {"kind", "linears", "reason", "sites"} == set(section["gaps"][0])
 
@@ -69,15 +70,15 @@ def test_atm_gap_for_an_action_q_projection_without_a_temperature():
     model, layers = attention_graph()  # linears of region action
     q = layers["q"]
     buffer = CalibrationBuffer({"x": np.zeros((2, 3, 16), np.float32)})
-    ctx = CompileContext(QuantConfig(bits="w4a8"), buffer, layers=list(layers.values()))
-    ctx.sites = Sites({}, {}, {}, {}, skipped={q.name: "the op's form is not expanded"})
-    [gap] = atm_gaps(ctx)
+    results = compile_results(QuantConfig(bits="w4a8"), buffer, layers.values())
+    results.put(AttentionSites(Sites({}, {}, {}, {}, skipped={q.name: "the op's form is not expanded"})))
+    [gap] = atm_gaps(results)
     assert (gap.kind, gap.linears) == ("atm_skipped", ("q_proj",)) and "not expanded" in gap.reason
-    ctx.sites = Sites({q.weight_key: q}, {}, {}, {})  # a temperature folded: no gap
-    assert atm_gaps(ctx) == []
-    ctx = CompileContext(QuantConfig(bits="w4a8", atm=False), buffer, layers=list(layers.values()))
-    ctx.sites = Sites({}, {}, {}, {})
-    assert atm_gaps(ctx) == []  # ATM off: nothing was to be folded
+    results.put(AttentionSites(Sites({q.weight_key: q}, {}, {}, {})))  # a temperature folded: no gap
+    assert atm_gaps(results) == []
+    results = compile_results(QuantConfig(bits="w4a8", atm=False), buffer, layers.values())
+    results.put(AttentionSites(Sites({}, {}, {}, {})))
+    assert atm_gaps(results) == []  # ATM off: nothing was to be folded
 
 
 def test_an_other_linear_writing_the_stream_is_flagged():

@@ -23,33 +23,33 @@ import numpy as np
 import onnx
 import onnx_ir as ir
 import onnxruntime as ort
+from onnxscript.version_converter import ConvertVersionPass, _version_converter
 
+from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.probes import make_session
 from qvla_compiler.core.quiet import quiet_logger
 from qvla_compiler.ir.build import opset_version
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.results import CompileInputs, CompilePass, OpsetConversion, Results
 
 _CHECK_SAMPLES = 2
 _TOLERANCE = 1e-5
 
 
-class ConvertOpset(ir.passes.InPlacePass):
-    """Convert to `version` (when `when(model, context.config)` holds, if given); the opset it
-    came from is recorded as `context.opset_converted_from`."""
+class ConvertOpsetPass(ir.passes.InPlacePass):
+    """Convert to `version`, checked in ORT on a few samples of `buffer` (else a synthetic feed);
+    the opset it came from is kept in `converted_from`."""
 
-    def __init__(self, version: int, context: CompileContext | None = None,
-                 when: Callable[[ir.Model, QuantConfig], bool] | None = None):
+    def __init__(self, version: int, buffer: CalibrationBuffer | None = None):
         super().__init__()
-        self.version, self.context, self.when = version, context, when
+        self.version, self.buffer = version, buffer
+        self.converted_from: int | None = None
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         old = opset_version(model)
-        if old >= self.version or (self.when is not None and not self.when(model, self.context.config)):
+        if old >= self.version:
             return ir.passes.PassResult(model, modified=False)
-        from onnxscript.version_converter import ConvertVersionPass, _version_converter
-
         feeds = self._feeds(model)
         before = _run(model, feeds) if feeds is not None else None
         # the converters report a refused conversion through logging (with a traceback): the
@@ -77,22 +77,20 @@ class ConvertOpset(ir.passes.InPlacePass):
             raise QvlaInputError(f"the model converted from opset {old} to {self.version} does not load in ONNX "
                                  f"Runtime: {_first_line(exc)}") from exc
         if before is not None:
-            _check_finite_outputs(model, before, feeds, from_buffer=self.context is not None and self.context.buffer is not None)
+            _check_finite_outputs(model, before, feeds, from_buffer=self.buffer is not None)
             after = session.run(None, feeds)
             for value, a, b in zip(model.graph.outputs, after, before):
                 err = float(np.abs(a.astype(np.float64) - b).max() / max(float(np.abs(b).max()), 1e-12)) if b.size else 0.0
                 if not err <= _TOLERANCE:
                     raise QvlaInputError(f"converting the model from opset {old} to {self.version} changed output "
                                          f"{value.name} by {err:.1e} (relative): not an exact conversion")
-        if self.context is not None:
-            self.context.opset_converted_from = old
+        self.converted_from = old
         return ir.passes.PassResult(model, modified=True)
 
     def _feeds(self, model: ir.Model) -> dict[str, np.ndarray] | None:
         """A few calibration samples, else a synthetic feed (None when the original cannot run it)."""
-        buffer = self.context.buffer if self.context is not None else None
-        if buffer is not None:
-            return next(buffer.batches(_CHECK_SAMPLES))
+        if self.buffer is not None:
+            return next(self.buffer.batches(_CHECK_SAMPLES))
         feeds = {}
         rng = np.random.default_rng(0)
         for value in model.graph.inputs:
@@ -113,6 +111,25 @@ class ConvertOpset(ir.passes.InPlacePass):
 
 _IR_FOR_OPSET = {21: 10, 22: 10, 23: 11}  # onnx.helper.VERSION_TABLE: the IR version each opset came with
 _CARRIED_DOMAIN = "qvla.carried"
+
+
+class ConvertOpset(CompilePass):
+    """On a compile: convert to `version` when `when(model, config)` holds (the forms the config
+    needs exist from that opset on), checked on the buffer."""
+
+    reads = (CompileInputs,)
+    writes = (OpsetConversion,)
+
+    def __init__(self, results: Results, version: int, when: Callable[[ir.Model, QuantConfig], bool]):
+        super().__init__(results)
+        self.version, self.when = version, when
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        conversion = ConvertOpsetPass(self.version, self.results.buffer)
+        result = (conversion(model) if self.when(model, self.results.config)
+                  else ir.passes.PassResult(model, modified=False))
+        self.results.put(OpsetConversion(conversion.converted_from))
+        return result
 
 
 def _hide_schemaless_ops(model: ir.Model) -> int:

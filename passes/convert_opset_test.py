@@ -4,11 +4,9 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
-from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
-from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.passes import convert_opset
-from qvla_compiler.passes.convert_opset import ConvertOpset
+from qvla_compiler.passes.convert_opset import ConvertOpsetPass
 from ir_testing import rel_err, run_ort
 
 
@@ -38,7 +36,7 @@ def _buffer():
 def test_opset_17_reduce_mean_axes_attribute_becomes_an_input_and_outputs_are_unchanged():
     model, buf = _rmsnorm_linear(17), _buffer()
     ref = run_ort(model, buf.arrays)[0]
-    assert ConvertOpset(21, CompileContext(QuantConfig(), buf))(model).modified
+    assert ConvertOpsetPass(21, buf)(model).modified
     assert model.opset_imports[""] == 21
     reduce = next(n for n in model.graph if n.op_type == "ReduceMean")
     assert "axes" not in reduce.attributes and len(reduce.inputs) == 2
@@ -47,8 +45,8 @@ def test_opset_17_reduce_mean_axes_attribute_becomes_an_input_and_outputs_are_un
 
 def test_no_buffer_checks_on_a_synthetic_feed():
     model = _rmsnorm_linear(18)
-    assert ConvertOpset(21)(model).modified and model.opset_imports[""] == 21
-    assert not ConvertOpset(21)(model).modified  # already there
+    assert ConvertOpsetPass(21)(model).modified and model.opset_imports[""] == 21
+    assert not ConvertOpsetPass(21)(model).modified  # already there
 
 
 def test_a_conversion_that_leaves_an_op_behind_is_one_line_naming_it(monkeypatch):
@@ -61,11 +59,9 @@ def test_a_conversion_that_leaves_an_op_behind_is_one_line_naming_it(monkeypatch
             for node in model.graph:
                 node.version = None
 
-    import onnxscript.version_converter
-
-    monkeypatch.setattr(onnxscript.version_converter, "ConvertVersionPass", BumpOnly)
+    monkeypatch.setattr(convert_opset, "ConvertVersionPass", BumpOnly)
     with pytest.raises(QvlaInputError, match="does not load in ONNX Runtime.*ReduceMean") as err:
-        ConvertOpset(21, CompileContext(QuantConfig(), _buffer()))(_rmsnorm_linear(17))
+        ConvertOpsetPass(21, _buffer())(_rmsnorm_linear(17))
     assert "\n" not in str(err.value)
 
 
@@ -74,7 +70,7 @@ def test_a_conversion_that_moves_the_outputs_is_refused(monkeypatch):
     # the reference taken before converting is off by 1e-3: what a converter that changed the math gives
     monkeypatch.setattr(convert_opset, "_run", lambda model, feeds: [o * (1 + 1e-3) for o in real(model, feeds)])
     with pytest.raises(QvlaInputError, match=r"changed output y by 1.0e-03"):
-        ConvertOpset(21, CompileContext(QuantConfig(), _buffer()))(_rmsnorm_linear(17))
+        ConvertOpsetPass(21, _buffer())(_rmsnorm_linear(17))
 
 
 def test_an_op_the_cxx_converter_has_no_schema_for_is_carried_over(capfd):
@@ -90,7 +86,7 @@ def test_an_op_the_cxx_converter_has_no_schema_for_is_carried_over(capfd):
     model = ir.from_proto(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], ir_version=8))
     buf = _buffer()
     ref = run_ort(model, buf.arrays)[0]
-    assert ConvertOpset(21, CompileContext(QuantConfig(), buf))(model).modified and model.opset_imports[""] == 21
+    assert ConvertOpsetPass(21, buf)(model).modified and model.opset_imports[""] == 21
     assert rel_err(run_ort(model, buf.arrays)[0], ref) < 1e-6
     assert "Traceback" not in capfd.readouterr().err
 
@@ -110,7 +106,7 @@ def test_a_schemaless_op_beside_an_op_that_changed_converts_both():
     model.graph.outputs[0] = norm.outputs[0]
     buf = _buffer()
     ref = run_ort(model, buf.arrays)[0]
-    assert ConvertOpset(21, CompileContext(QuantConfig(), buf))(model).modified
+    assert ConvertOpsetPass(21, buf)(model).modified
     assert model.opset_imports == {"": 21}  # the private domain is gone
     ops = {n.op_type: n for n in model.graph}
     assert ops["SimplifiedLayerNormalization"].domain == "" and "axes" not in ops["ReduceMean"].attributes
@@ -124,7 +120,10 @@ def test_external_data_constant_weights_convert_through_the_compile_order(tmp_pa
     first, which the conversion keeps by reference."""
     import onnx
 
-    from qvla_compiler.compiler import analysis_passes
+    from qvla_compiler.core.config import QuantConfig
+    from qvla_compiler.ir.results import OpsetConversion, Results
+    from qvla_compiler.passes.convert_opset import ConvertOpset
+    from qvla_compiler.pipeline import analysis_passes, compile_inputs
 
     proto = ir.serde.serialize_model(_rmsnorm_linear(17))
     w = next(t for t in proto.graph.initializer if t.name == "W")
@@ -138,12 +137,12 @@ def test_external_data_constant_weights_convert_through_the_compile_order(tmp_pa
     model, buf = ir.load(str(path)), _buffer()
     assert any(n.op_type == "Constant" for n in model.graph)
     ref = run_ort(model, buf.arrays)[0]
-    ctx = CompileContext(QuantConfig(bits="w4a8"), buf)
-    for p in analysis_passes(ctx):  # the compile's passes up to the conversion
+    results = Results(compile_inputs(buf, QuantConfig(bits="w4a8")))
+    for p in analysis_passes(results):  # the compile's passes up to the conversion
         p(model)
         if isinstance(p, ConvertOpset):
             break
-    assert ctx.opset_converted_from == 17 and model.opset_imports[""] == 21
+    assert results[OpsetConversion].converted_from == 17 and model.opset_imports[""] == 21
     assert rel_err(run_ort(model, buf.arrays)[0], ref) < 1e-6
 
 
@@ -153,5 +152,5 @@ def test_conversion_to_opset_21_raises_an_older_ir_version_to_10():
 
     model, _ = linear_graph(opset=18)
     model.ir_version = 8
-    assert ConvertOpset(21)(model).modified
+    assert ConvertOpsetPass(21)(model).modified
     assert model.ir_version == 10

@@ -65,7 +65,7 @@ from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.ir import fused_attention
 from qvla_compiler.ir import graph as g
 from qvla_compiler.ir import ops
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.results import CompileInputs, CompilePass, Roles
 from qvla_compiler.ir.linear import REGIONS, ROLES, LinearLayer
 
 
@@ -313,28 +313,18 @@ def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (),
     return list(layers.values())
 
 
-class FindLayerRoles(ir.passes.InPlacePass):
+class FindLayerRolesPass(ir.passes.InPlacePass):
     """Annotate each linear node's metadata_props with qvla.role / qvla.region / qvla.step /
-    qvla.name. The found layers are kept in `self.layers` after the call, and in a compile's
-    `context` (with each linear's output tensor name) when one is given; `annotate=False` leaves
-    the nodes as they are (a compile's output carries no qvla metadata)."""
+    qvla.name; the found layers are kept in `self.layers` after the call."""
 
-    def __init__(self, overrides: Sequence[tuple[str, str]] = (), noise_input: str | None = None, *,
-                 context: CompileContext | None = None, annotate: bool = True):
+    def __init__(self, overrides: Sequence[tuple[str, str]] = (), noise_input: str | None = None):
         super().__init__()
         self.overrides, self.noise_input = tuple(overrides), noise_input
-        self.context, self.annotate = context, annotate
         self.layers: list[LinearLayer] = []
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         self.layers = find_layer_roles(model, self.overrides, noise_input=self.noise_input)
-        if self.context is not None:
-            self.context.layers = list(self.layers)
-            # rewrites keep each linear's final output tensor name: the census finds it by that
-            self.context.outputs = {l.node.name: l.output.name for l in self.layers}
         modified = False
-        if not self.annotate:
-            return ir.passes.PassResult(model, modified)
         for layer in self.layers:
             props = layer.node.metadata_props
             wanted = {"qvla.role": layer.role, "qvla.region": layer.region, "qvla.name": layer.name}
@@ -347,3 +337,18 @@ class FindLayerRoles(ir.passes.InPlacePass):
                     props[key] = value
                     modified = True
         return ir.passes.PassResult(model, modified)
+
+
+class FindLayerRoles(CompilePass):
+    """On a compile: the roles as `Roles`, the nodes left as they are (the output carries no qvla
+    metadata); each linear's final output tensor name is kept, which rewrites preserve and the
+    census finds the linear by."""
+
+    reads = (CompileInputs,)
+    writes = (Roles,)
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        inputs = self.results.inputs
+        layers = find_layer_roles(model, inputs.overrides, noise_input=inputs.noise_input)
+        self.results.put(Roles(list(layers), {l.node.name: l.output.name for l in layers}))
+        return ir.passes.PassResult(model, modified=False)

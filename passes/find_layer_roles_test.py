@@ -2,7 +2,7 @@ import numpy as np
 import onnx_ir as ir
 import pytest
 
-from qvla_compiler.passes.find_layer_roles import FindLayerRoles, LayerRoleError, find_layer_roles
+from qvla_compiler.passes.find_layer_roles import FindLayerRolesPass, LayerRoleError, find_layer_roles
 
 D = 8
 
@@ -198,12 +198,12 @@ def test_regions_and_steps_follow_the_euler_chain():
 
 def test_pass_writes_metadata_once():
     model = _cross_attention_policy(steps=1)
-    first = FindLayerRoles()(model)
+    first = FindLayerRolesPass()(model)
     assert first.modified
     props = {n.name: dict(n.metadata_props) for n in model.graph if "qvla.role" in n.metadata_props}
     assert props["s0.k_proj"] == {"qvla.role": "k", "qvla.region": "action", "qvla.step": "0", "qvla.name": "s0.k_proj"}
     assert props["ctx_proj"] == {"qvla.role": "other", "qvla.region": "llm", "qvla.name": "ctx_proj"}
-    assert not FindLayerRoles()(model).modified
+    assert not FindLayerRolesPass()(model).modified
 
 
 def _rope_scatter(b, x, name):

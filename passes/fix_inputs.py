@@ -13,22 +13,29 @@ Shape(embodiment_id)), the Shape reads it off another input with the same symbol
 and the model keeps running at any batch. Only the nodes downstream of the fixed inputs fold
 (onnxscript's constant folder, without its size limits for those nodes), so the rest of the graph is
 exactly as exported. The folded model must give the original's outputs on feeds whose fixed inputs
-hold the value (checked by the caller on the calibration buffer: `check_on_buffer`).
+hold the value: on a compile (FixInputs) it is checked on the calibration buffer (`check_on_buffer`),
+and the buffer loses the fixed inputs (`buffer_without`); FixInputsPass is the fold alone.
 
     qvla-compile model.onnx --fix-input embodiment_id=3 --calib buffer.npz -o out.onnx
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 
 import numpy as np
 import onnx_ir as ir
+import onnxruntime as ort
+from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
+from onnxscript.optimizer import fold_constants
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.ir import graph as g
+from qvla_compiler.core.probes import make_session
 from qvla_compiler.ir.build import opset_version
+from qvla_compiler.ir.results import CompileInputs, CompilePass, FixedInputsRecord
 
 _NO_LIMIT = 2**62
 _TOLERANCE = 1e-5
@@ -69,7 +76,7 @@ def parse_fixed_inputs(items: list[str], model: ir.Model) -> dict[str, np.ndarra
     return out
 
 
-class FixInputs(ir.passes.InPlacePass):
+class FixInputsPass(ir.passes.InPlacePass):
     """Replace the named graph inputs by constants and fold the nodes that depend on them."""
 
     def __init__(self, values: Mapping[str, np.ndarray]):
@@ -82,8 +89,6 @@ class FixInputs(ir.passes.InPlacePass):
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         if not self.values:
             return ir.passes.PassResult(model, modified=False)
-        from onnxscript.optimizer import fold_constants
-
         graph = model.graph
         fixed = [v for v in graph.inputs if v.name in self.values]
         opset = opset_version(model)
@@ -101,6 +106,31 @@ class FixInputs(ir.passes.InPlacePass):
         self.folded_nodes = nodes_before - graph.num_nodes()
         self.squeezed = _squeeze_gathered_weights(graph)
         return ir.passes.PassResult(model, modified=True)
+
+
+class FixInputs(CompilePass):
+    """--fix-input on a compile: the fold, checked on the buffer, and the buffer without the fixed
+    inputs for every later pass; the values and fold counts go to the report (`fixed_inputs`)."""
+
+    reads = (CompileInputs,)
+    writes = (CompileInputs, FixedInputsRecord)
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        inputs = self.results.inputs
+        if not inputs.fixed_inputs:
+            return ir.passes.PassResult(model, modified=False)
+        values, buffer = inputs.fixed_inputs, inputs.buffer
+        original = model.clone() if buffer is not None else None
+        fold = FixInputsPass(values)
+        result = fold(model)
+        if buffer is not None:
+            buffer = buffer_without(buffer, values)
+            check_on_buffer(original, model, buffer, values)
+        self.results.put(dataclasses.replace(inputs, buffer=buffer))
+        self.results.put(FixedInputsRecord({"fixed_inputs": {
+            "values": {k: v.reshape(-1).tolist() for k, v in values.items()},
+            "folded_nodes": fold.folded_nodes, "shapes_redirected": fold.shapes_redirected}}))
+        return result
 
 
 def _redirect_shapes(graph: ir.Graph, value: ir.Value, opset: int) -> int:
@@ -205,10 +235,6 @@ def buffer_without(buffer: CalibrationBuffer, values: Mapping[str, np.ndarray]) 
 def check_on_buffer(original: ir.Model, fixed: ir.Model, buffer: CalibrationBuffer, values: Mapping[str, np.ndarray],
                     samples: int = 2) -> None:
     """The folded model gives the original's outputs on buffer samples (max rel. error 1e-5)."""
-    import onnxruntime as ort
-
-    from qvla_compiler.core.probes import make_session
-
     feeds = next(buffer.batches(samples))
     n = next(iter(feeds.values())).shape[0]
     if n < samples and buffer.fixed_batch is None:  # a batch of one cannot show a batch size frozen by the fold
@@ -217,8 +243,6 @@ def check_on_buffer(original: ir.Model, fixed: ir.Model, buffer: CalibrationBuff
     full = {**feeds, **{k: np.broadcast_to(v, (n, *v.shape[1:])) if v.ndim else v for k, v in values.items()}}
     level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
     want = make_session(original, level=level).run(None, {k: np.ascontiguousarray(v) for k, v in full.items()})
-    from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
-
     session = make_session(fixed, level=level)
     try:
         got = session.run(None, feeds)

@@ -7,7 +7,7 @@ import pytest
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.passes.find_layer_roles import find_layer_roles
-from qvla_compiler.passes.fix_inputs import FixInputs, buffer_without, check_on_buffer, parse_fixed_inputs
+from qvla_compiler.passes.fix_inputs import FixInputsPass, buffer_without, check_on_buffer, parse_fixed_inputs
 from ir_testing import check_model, op_types, rel_err, run_ort
 
 E, K, N = 4, 16, 32
@@ -56,7 +56,7 @@ def test_a_fixed_embodiment_makes_the_gathered_weight_an_ordinary_linear():
     ref = run_ort(model, {"x": x, "embodiment": np.full(3, 2, np.int64)})[0]
     assert [l.name for l in find_layer_roles(model, [("*", "mlp")], noise_input="x")] == ["down"]  # up: no weight
     values = parse_fixed_inputs(["embodiment=2"], model)
-    fold = FixInputs(values)
+    fold = FixInputsPass(values)
     assert fold(model).modified
     assert [v.name for v in model.graph.inputs] == ["x"] and "W_up_all" not in model.graph.initializers
     assert op_types(model) == ["Add", "MatMul", "MatMul", "Relu"] and fold.squeezed == 1
@@ -72,7 +72,7 @@ def test_the_buffer_must_hold_the_fixed_value_and_the_fold_is_checked_on_it():
     buf = CalibrationBuffer({"x": x, "embodiment": np.full(4, 1, np.int64)})
     values = parse_fixed_inputs(["embodiment=1"], model)
     original = model.clone()
-    FixInputs(values)(model)
+    FixInputsPass(values)(model)
     rest = buffer_without(buf, values)
     assert set(rest.arrays) == {"x"}
     check_on_buffer(original, model, rest, values)  # passes: the fold is exact
@@ -104,7 +104,7 @@ def test_a_batch_read_off_the_fixed_input_is_read_off_another_input_of_that_batc
     model = _tokens_expanded_to_the_embodiments_batch(opset)
     x = np.random.default_rng(4).standard_normal((3, 1, K)).astype(np.float32)
     ref = run_ort(model, {"x": x, "embodiment": np.full(3, 2, np.int64)})[0]
-    fold = FixInputs(parse_fixed_inputs(["embodiment=2"], model))
+    fold = FixInputsPass(parse_fixed_inputs(["embodiment=2"], model))
     fold(model)
     assert fold.shapes_redirected == 1 and fold.squeezed == 1 and "W_all" not in model.graph.initializers
     assert [n.inputs[0].name for n in model.graph if n.op_type == "Shape"] == ["x"]
@@ -115,7 +115,7 @@ def test_a_batch_read_off_the_fixed_input_is_read_off_another_input_of_that_batc
 
 def test_a_batch_no_other_input_carries_is_left_to_the_constant():
     model = _tokens_expanded_to_the_embodiments_batch(18, emb_dim="E")  # x's batch is another dim
-    fold = FixInputs(parse_fixed_inputs(["embodiment=2"], model))
+    fold = FixInputsPass(parse_fixed_inputs(["embodiment=2"], model))
     fold(model)
     assert fold.shapes_redirected == 0 and not any(n.op_type == "Shape" for n in model.graph)
 
@@ -184,7 +184,7 @@ def test_a_rank2_fixed_input_read_by_shape_or_size_keeps_the_batch(read, opset):
     model = _reshaped_by_a_rank2_fixed_input(read, opset)
     values = parse_fixed_inputs(["mask=1,0"], model)
     assert values["mask"].shape == (1, 2)
-    fold = FixInputs(values)
+    fold = FixInputsPass(values)
     fold(model)
     assert fold.shapes_redirected == 1 and [v.name for v in model.graph.inputs] == ["x"]
     check_model(model)
@@ -204,8 +204,24 @@ def test_a_fold_that_freezes_the_batch_is_one_line_not_a_runtime_error():
     model = _model(graph, [ir.node("Concat", [x, mask], {"axis": 1}, name="cat")], ["B", K + 2])
     values = parse_fixed_inputs(["mask=1,0"], model)
     original = model.clone()
-    FixInputs(values)(model)
+    FixInputsPass(values)(model)
     buf = CalibrationBuffer({"x": np.ones((1, K), np.float32), "mask": np.array([[1, 0]], np.float32)})
     with pytest.raises(QvlaInputError, match="does not run at a batch of 2") as err:
         check_on_buffer(original, model, buffer_without(buf, values), values)
     assert "\n" not in str(err.value)
+
+
+def test_compile_model_folds_fixed_inputs_as_the_cli_does(tmp_path, capsys):
+    """FixInputs is the pipeline's first pass: the Python API and the CLI write the same bytes,
+    through the pipeline and through the mixed-precision search above it."""
+    from test_pipeline import cli_and_api_bytes
+
+    src, buf = tmp_path / "m.onnx", tmp_path / "b.npz"
+    ir.save(_embodiment_mlp(), src)
+    x = np.random.default_rng(3).standard_normal((8, 5, K)).astype(np.float32)
+    np.savez(buf, x=x, embodiment=np.full(8, 2, np.int64))
+    argv = ["--layout", "all", "--noise-input", "x", "--bits", "w8a8", "--fix-input", "embodiment=2"]
+    for extra in ([], ["--keep-float", "1"]):
+        cli, api = cli_and_api_bytes(tmp_path, src, buf, argv + extra)
+        assert cli == api
+    assert "fixed embodiment=[2]: " in capsys.readouterr().out

@@ -15,10 +15,10 @@ GroupQueryAttention) is measured on an expansion of it in the probe copy only
 columns); forms the expansion does not cover get no ATM, the report's `atm_skipped` says why. Why
 W_q and not the op's `scale`: docs/design-notes.md, *ATM on fused attention*.
 
-On a compile (MatchAttentionTemperature): the teacher is the float model's statistics
-(context.teacher, from CalibrateActivations), the student the QDQ model measured here; the logit
-std of teacher, student and student after the fold go to the report for every q site, also with
-ATM off (then nothing folds), so OHB and the plots see the drift either way.
+On a compile (FoldAttentionTemperature, reads AttentionSites and TeacherStats): the student is
+the QDQ model measured here; the logit std of teacher, student and student after the fold go to
+the report (`logit_std`) for every q site, the alphas to `atm`, and the statistics after the fold
+to StudentStats, which OHB balances from. `--no-atm` leaves this pass out of the pipeline.
 """
 
 from __future__ import annotations
@@ -30,16 +30,16 @@ import numpy as np
 import onnx_ir as ir
 
 from qvla_compiler.ir.attention_sites import measure
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.ir.fold import scale_output_channels
 from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.ir.results import AtmRecord, AttentionSites, CompileInputs, CompilePass, OutputGains, StudentStats, TeacherStats
 
 ALPHA_CLIP = (0.8, 1.25)
-ALPHA_NEUTRAL = 0.05
 
 
 def attention_temperature(std_teacher: np.ndarray, std_student: np.ndarray, clip=ALPHA_CLIP,
-                          neutral: float = ALPHA_NEUTRAL) -> np.ndarray:
+                          neutral: float = QuantConfig.atm_neutral) -> np.ndarray:
     alpha = np.asarray(std_teacher, np.float64) / (np.asarray(std_student, np.float64) + 1e-6)
     alpha = np.clip(alpha, *clip)
     return np.where(np.abs(alpha - 1.0) < neutral, 1.0, alpha).astype(np.float32)
@@ -76,38 +76,34 @@ class FoldAttentionTemperaturePass(ir.passes.InPlacePass):
         return ir.passes.PassResult(model, modified=modified)
 
 
-class MatchAttentionTemperature(ir.passes.InPlacePass):
+class FoldAttentionTemperature(CompilePass):
     """ATM on a compile: alpha per head of every action-head q weight, from the teacher's and the
-    QDQ student's logit std; the student statistics after the fold go to `context.student`."""
+    QDQ student's logit std."""
 
-    def __init__(self, context: CompileContext):
-        super().__init__()
-        self.context = context
+    reads = (CompileInputs, AttentionSites, TeacherStats)
+    optional = (OutputGains,)
+    writes = (AtmRecord, StudentStats, OutputGains)
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        ctx = self.context
-        if ctx.teacher is None or not (ctx.sites.q or ctx.sites.o):
+        sites, teacher = self.results[AttentionSites].sites, self.results[TeacherStats].stats
+        if not (sites.q or sites.o):
             return ir.passes.PassResult(model, modified=False)
-        batch = ctx.config.calib_batch
-        report = ctx.calibration  # entries earlier passes wrote stay (QuantizeLinears' "dtype")
-        report.update(atm={}, ohb={}, logit_std={})
-        if ctx.sites.skipped:
-            report["atm_skipped"] = dict(ctx.sites.skipped)
-        student = measure(model, ctx.sites, ctx.buffer, batch)
-        result = ir.passes.PassResult(model, modified=False)
-        after = student
-        if ctx.config.atm:
-            folds = [HeadScale(ctx.sites.q[k], attention_temperature(ctx.teacher.logit_std[k], student.logit_std[k],
-                                                                         neutral=ctx.config.atm_neutral),
-                               ctx.sites.q_channels.get(k)) for k in ctx.sites.q]
-            fold_pass = FoldAttentionTemperaturePass(folds)
-            result = fold_pass(model)
-            ctx.record_output_gains(fold_pass.factors)
-            report["atm"] = {f.q.name: f.alpha.tolist() for f in folds}
-            after = measure(model, ctx.sites, ctx.buffer, batch)
-        for k, q in ctx.sites.q.items():
-            report["logit_std"][q.name] = {"teacher": ctx.teacher.logit_std[k].tolist(),
-                                           "student": student.logit_std[k].tolist(),
-                                           "student_atm": after.logit_std[k].tolist()}
-        ctx.student = after
+        config, buffer = self.results.config, self.results.buffer
+        student = measure(model, sites, buffer, config.calib_batch)
+        folds = [HeadScale(sites.q[k], attention_temperature(teacher.logit_std[k], student.logit_std[k],
+                                                             neutral=config.atm_neutral), sites.q_channels.get(k))
+                 for k in sites.q]
+        fold_pass = FoldAttentionTemperaturePass(folds)
+        result = fold_pass(model)
+        gains = self.results.get(OutputGains) or OutputGains()
+        gains.record(fold_pass.factors)
+        self.results.put(gains)
+        after = measure(model, sites, buffer, config.calib_batch)
+        report = {"atm": {f.q.name: f.alpha.tolist() for f in folds},
+                  "logit_std": {q.name: {"teacher": teacher.logit_std[k].tolist(), "student": student.logit_std[k].tolist(),
+                                         "student_atm": after.logit_std[k].tolist()} for k, q in sites.q.items()}}
+        if sites.skipped:
+            report["atm_skipped"] = dict(sites.skipped)
+        self.results.put(AtmRecord(report))
+        self.results.put(StudentStats(after))
         return result

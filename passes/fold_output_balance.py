@@ -9,8 +9,9 @@ calibration buffer, per DiT attention layer, with y the O projection's output,
 and y' = beta * y is folded into the O projection's weight and bias (or its dequantize scale):
 constants only, no node added.
 
-On a compile (BalanceOutputHeads) the student is the QDQ model after ATM (context.student, which
-MatchAttentionTemperature measured after its fold), so beta corrects what ATM left.
+On a compile (FoldOutputBalance, reads AttentionSites and TeacherStats) the student is the QDQ
+model after ATM (StudentStats, which ATM measured after its fold), so beta corrects what ATM left;
+with --no-atm this pass measures the student itself. The betas go to the report (`ohb`).
 """
 
 from __future__ import annotations
@@ -21,16 +22,17 @@ from collections.abc import Sequence
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.ir.attention_sites import measure
 from qvla_compiler.ir.fold import scale_output_channels
 from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.ir.results import AttentionSites, CompileInputs, CompilePass, OhbRecord, OutputGains, StudentStats, TeacherStats
 
 LOG_BETA_CLAMP = 0.3
-LOG_BETA_NEUTRAL = 0.03
 
 
 def output_balance(rms_teacher: float, rms_student: float, clamp: float = LOG_BETA_CLAMP,
-                   neutral: float = LOG_BETA_NEUTRAL) -> float:
+                   neutral: float = QuantConfig.ohb_neutral) -> float:
     log_beta = float(np.clip(np.log(rms_teacher / max(rms_student, 1e-12)), -clamp, clamp))
     return 1.0 if abs(log_beta) < neutral else float(np.exp(log_beta))
 
@@ -59,23 +61,29 @@ class FoldOutputBalancePass(ir.passes.InPlacePass):
         return ir.passes.PassResult(model, modified=modified)
 
 
-class BalanceOutputHeads(ir.passes.InPlacePass):
+class FoldOutputBalance(CompilePass):
     """OHB on a compile: beta per action-head O weight, from the teacher's and the student's
-    output RMS (after ATM); the betas go to the report."""
+    output RMS (after ATM when it ran)."""
 
-    def __init__(self, context: CompileContext):
-        super().__init__()
-        self.context = context
+    reads = (CompileInputs, AttentionSites, TeacherStats)
+    optional = (StudentStats, OutputGains)
+    writes = (OhbRecord, OutputGains)
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        ctx = self.context
-        if not ctx.config.ohb or ctx.student is None:
+        sites, teacher = self.results[AttentionSites].sites, self.results[TeacherStats].stats
+        if not (sites.q or sites.o):
             return ir.passes.PassResult(model, modified=False)
-        gains = [LayerGain(ctx.sites.o[k], output_balance(ctx.teacher.output_rms[k], ctx.student.output_rms[k],
-                                                                neutral=ctx.config.ohb_neutral))
-                 for k in ctx.sites.o]
-        ctx.calibration["ohb"] = {g.o.name: g.beta for g in gains}
+        config = self.results.config
+        student = self.results.get(StudentStats)
+        student = (student.stats if student is not None
+                   else measure(model, sites, self.results.buffer, config.calib_batch))
+        gains = [LayerGain(sites.o[k], output_balance(teacher.output_rms[k], student.output_rms[k],
+                                                      neutral=config.ohb_neutral))
+                 for k in sites.o]
+        self.results.put(OhbRecord({"ohb": {g.o.name: g.beta for g in gains}}))
         fold_pass = FoldOutputBalancePass(gains)
         result = fold_pass(model)
-        ctx.record_output_gains(fold_pass.factors)
+        recorded = self.results.get(OutputGains) or OutputGains()
+        recorded.record(fold_pass.factors)
+        self.results.put(recorded)
         return result

@@ -44,12 +44,15 @@ from collections import Counter
 import numpy as np
 import onnx_ir as ir
 from onnxscript.rewriter import pattern
+from onnxscript.rewriter.ort_fusions import optimize_for_ort
 
+from qvla_compiler.core.probes import make_session
 from qvla_compiler.core.quiet import quiet_logger
 from qvla_compiler.ir.ort_fusion_repairs import (cos_sin_cache_per_site, narrow_weight_casts, restore_narrow_weights,
                                                  untranspose_reshaped_gemms)
 from qvla_compiler.ir.fusible_region import fusible_region
 from qvla_compiler.ir.ort_fusion_speed import linear_pattern_matching
+from qvla_compiler.ir.results import CompileInputs, CompilePass, FusionRecord
 
 
 class StandardRmsNorm(pattern.RewriteRuleClassBase):
@@ -90,25 +93,20 @@ class StandardRmsNorm(pattern.RewriteRuleClassBase):
         return op.Mul(normalized, scale)
 
 
-class FuseOrtKernels(ir.passes.InPlacePass):
-    """The fusions, then a check on one calibration sample that ORT runs the fused graph to the
-    unfused one's outputs (`fused_disagreement`); where it does not, the unfused graph is kept and
-    the report says why (`fusions: {"dropped": reason}`): a fault of the rewriter costs speed, never
+class FuseOrtKernelsPass(ir.passes.InPlacePass):
+    """The fusions, then a check on `sample` (a feed; None: no check) that ORT runs the fused graph
+    to the unfused one's outputs (`fused_disagreement`); where it does not, the unfused graph is
+    kept and `fusions` says why (`{"dropped": reason}`): a fault of the rewriter costs speed, never
     a wrong or unloadable output."""
 
-    def __init__(self, context=None):
-        """`context` (a CompileContext): the fusion counts go to its report (`calibration["fusions"]`);
-        its calibration buffer's first sample is the check's feed (no buffer: no check)."""
+    def __init__(self, sample: dict[str, np.ndarray] | None = None):
         super().__init__()
-        self.context = context
+        self.sample = sample
         self.fusions: dict[str, int | str] = {}
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        from onnxscript.rewriter.ort_fusions import optimize_for_ort
-
         before = Counter(n.op_type for n in model.graph)
-        buffer = getattr(self.context, "buffer", None)
-        sample = next(buffer.batches(1)) if buffer is not None else None
+        sample = self.sample
         unfused = model.clone() if sample is not None else None  # shares the tensors
         untranspose_reshaped_gemms(model.graph)
         narrow = narrow_weight_casts(model.graph)
@@ -131,9 +129,22 @@ class FuseOrtKernels(ir.passes.InPlacePass):
         if problem:
             model.graph = unfused.graph
             self.fusions = {"dropped": problem}
-        if self.context is not None:
-            self.context.calibration["fusions"] = self.fusions
         return ir.passes.PassResult(model, modified=Counter(n.op_type for n in model.graph) != before)
+
+
+class FuseOrtKernels(CompilePass):
+    """On a compile: the fusions checked on the buffer's first sample (no buffer: no check); the
+    counts, or why the fusions were dropped, go to the report's `fusions`."""
+
+    reads = (CompileInputs,)
+    writes = (FusionRecord,)
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        buffer = self.results.buffer
+        fusing = FuseOrtKernelsPass(next(buffer.batches(1)) if buffer is not None else None)
+        result = fusing(model)
+        self.results.put(FusionRecord({"fusions": fusing.fusions}))
+        return result
 
 
 FUSED_TOLERANCE = 2e-2  # relative: a W4A8 activation next to a rounding boundary may flip one step
@@ -142,8 +153,6 @@ FUSED_TOLERANCE = 2e-2  # relative: a W4A8 activation next to a rounding boundar
 def fused_disagreement(unfused: ir.Model, fused: ir.Model, feed: dict[str, np.ndarray]) -> str | None:
     """Why the fused graph is not the unfused one in ORT on `feed` (it fails to load or run, or an
     output's sum |fused - unfused| / sum |unfused| exceeds FUSED_TOLERANCE), else None."""
-    from qvla_compiler.core.probes import make_session
-
     want = make_session(unfused).run(None, feed)
     try:
         got = make_session(fused).run(None, feed)

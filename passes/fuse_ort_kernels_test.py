@@ -6,7 +6,8 @@ import onnx_ir as ir
 import pytest
 from onnx import helper
 
-from qvla_compiler.passes.fuse_ort_kernels import FuseOrtKernels
+from qvla_compiler.ir.results import FusionRecord
+from qvla_compiler.passes.fuse_ort_kernels import FuseOrtKernels, FuseOrtKernelsPass
 from ir_testing import check_model, op_types, rel_err, run_ort
 
 
@@ -49,7 +50,7 @@ def test_a_lone_rms_norm_is_fused_then_written_as_standard_onnx_exactly(tmp_path
     name = ir.load(str(path)).graph.inputs[0].name
     expected = run_ort(ir.load(str(path)), {name: x})[0]
     model = ir.load(str(path))
-    fusing = FuseOrtKernels()
+    fusing = FuseOrtKernelsPass()
     fusing(model)
     assert fusing.fusions == {"rms_normalization": 1, "rms_normalization_standard": 1}
     assert "SimplifiedLayerNormalization" not in op_types(model)
@@ -66,7 +67,7 @@ def test_a_lone_rms_norm_is_fused_then_written_as_standard_onnx_exactly(tmp_path
 def test_the_schema_less_norm_becomes_rms_normalization_from_opset_23_else_primitives(opset, ops):
     model = _lone_simplified_norm(opset)
     x = np.random.default_rng(2).standard_normal((2, 3, 16)).astype(np.float32)
-    assert FuseOrtKernels()(model).modified
+    assert FuseOrtKernelsPass()(model).modified
     assert op_types(model) == ops
     check_model(model)
     assert rel_err(run_ort(model, {"x": x})[0], _rms(x)) < 1e-5
@@ -75,7 +76,7 @@ def test_the_schema_less_norm_becomes_rms_normalization_from_opset_23_else_primi
 def test_a_half_precision_norm_is_computed_in_its_stash_type():
     model = _lone_simplified_norm(18, x_type=onnx.TensorProto.FLOAT16)
     x = np.random.default_rng(3).standard_normal((2, 3, 16)).astype(np.float16)
-    FuseOrtKernels()(model)
+    FuseOrtKernelsPass()(model)
     assert op_types(model).count("Cast") == 1 and "SimplifiedLayerNormalization" not in op_types(model)
     check_model(model)
     assert rel_err(run_ort(model, {"x": x})[0], _rms(x)) < 1e-3  # the fp16 input's own rounding
@@ -84,7 +85,7 @@ def test_a_half_precision_norm_is_computed_in_its_stash_type():
 def test_a_norm_over_more_than_the_last_axis_is_left_to_ort():
     model = _lone_simplified_norm(18)
     next(iter(model.graph)).attributes["axis"] = ir.AttrInt64("axis", 1)
-    FuseOrtKernels()(model)
+    FuseOrtKernelsPass()(model)
     assert op_types(model) == ["SimplifiedLayerNormalization"]
 
 
@@ -93,7 +94,7 @@ def test_a_graph_without_patterns_is_not_modified():
 
     model, _ = linear_graph()
     before = op_types(model)
-    assert not FuseOrtKernels()(model).modified and op_types(model) == before
+    assert not FuseOrtKernelsPass()(model).modified and op_types(model) == before
 
 
 W_FED = np.random.default_rng(8).standard_normal((8, 8)).astype(np.float32)
@@ -127,13 +128,13 @@ def test_a_reshaped_gemm_with_a_transposed_weight_stays_exact(trans_b, monkeypat
     x = np.random.default_rng(5).standard_normal((2, 3, 8)).astype(np.float32)
     expected = run_ort(_reshaped_gemm(trans_b), {"x": x})[0]
     model = _reshaped_gemm(trans_b)
-    FuseOrtKernels()(model)
+    FuseOrtKernelsPass()(model)
     assert "Gemm" not in op_types(model) and "MatMul" in op_types(model)
     assert rel_err(run_ort(model, {"x": x})[0], expected) < 1e-5
     if trans_b:  # the guard is what keeps it exact
         monkeypatch.setattr(fuse, "untranspose_reshaped_gemms", lambda graph: 0)
         unguarded = _reshaped_gemm(trans_b)
-        FuseOrtKernels()(unguarded)
+        FuseOrtKernelsPass()(unguarded)
         assert rel_err(run_ort(unguarded, {"x": x})[0], expected) > 0.1
 
 
@@ -162,13 +163,13 @@ def test_a_small_int4_weight_stays_4bit_behind_its_cast(monkeypatch):
 
     expected = x.astype(np.int32) @ w.astype(np.int32)
     fused = model()
-    FuseOrtKernels()(fused)
+    FuseOrtKernelsPass()(fused)
     assert op_types(fused) == ["Cast", "MatMulInteger"]
     assert [v.dtype for v in fused.graph.initializers.values()] == [ir.DataType.INT4]
     assert np.array_equal(run_ort(fused, {"x": x})[0], expected)
     monkeypatch.setattr(fuse, "restore_narrow_weights", lambda graph, casts: 0)
     folded = model()
-    FuseOrtKernels()(folded)
+    FuseOrtKernelsPass()(folded)
     assert [v.dtype for v in folded.graph.initializers.values()] == [ir.DataType.INT8]  # what the restore undoes
 
 
@@ -177,7 +178,7 @@ def test_a_reshaped_gemm_whose_weight_is_no_constant_gets_a_transpose_node():
     feeds = {"x": x, "w": W_FED}
     expected = run_ort(_reshaped_gemm(1, weight_fed=True), feeds)[0]
     model = _reshaped_gemm(1, weight_fed=True)
-    FuseOrtKernels()(model)
+    FuseOrtKernelsPass()(model)
     assert "Transpose" in op_types(model)  # transB taken out through a node, whatever the rule then does
     assert rel_err(run_ort(model, feeds)[0], expected) < 1e-5
 
@@ -221,20 +222,20 @@ def test_rope_sites_sharing_inv_freq_each_get_a_cache_of_their_own_positions(tmp
             "prefix_pos": np.arange(6)[None], "suffix_pos": np.arange(6, 10)[None]}
     ref = run_ort(ir.load(path), feed)
     model = ir.load(path)
-    fuse = FuseOrtKernels()
+    fuse = FuseOrtKernelsPass()
     fuse(model)
     assert fuse.fusions.get("cos_sin_cache") == 2 and op_types(model).count("RotaryEmbedding") == 2
     for want, got in zip(ref, run_ort(model, feed)):
         assert rel_err(got, want) < 1e-5
 
 
-def _context(feed: dict, fixed_batch: int | None = None):
-    """What FuseOrtKernels reads of a compile's context: the buffer (its first sample) and the report."""
-    import types
-
+def _results(feed: dict, fixed_batch: int | None = None):
+    """What FuseOrtKernels reads of a compile: the buffer (its first sample is the check's feed)."""
     from qvla_compiler.core.calib_buffer import CalibrationBuffer
+    from qvla_compiler.core.config import QuantConfig
+    from ir_testing import compile_results
 
-    return types.SimpleNamespace(buffer=CalibrationBuffer(feed, fixed_batch), calibration={})
+    return compile_results(QuantConfig(), CalibrationBuffer(feed, fixed_batch), select=False)
 
 
 def test_fusions_that_change_the_outputs_are_dropped_with_the_reason(monkeypatch):
@@ -245,10 +246,10 @@ def test_fusions_that_change_the_outputs_are_dropped_with_the_reason(monkeypatch
     x = np.random.default_rng(5).standard_normal((2, 3, 8)).astype(np.float32)
     expected = run_ort(_reshaped_gemm(1), {"x": x})[0]
     monkeypatch.setattr(fuse, "untranspose_reshaped_gemms", lambda graph: 0)
-    model, context = _reshaped_gemm(1), _context({"x": x}, fixed_batch=2)
+    model, results = _reshaped_gemm(1), _results({"x": x}, fixed_batch=2)
     before = op_types(model)
-    assert not FuseOrtKernels(context)(model).modified and op_types(model) == before
-    assert "differs from the unfused graph's" in context.calibration["fusions"]["dropped"]
+    assert not FuseOrtKernels(results)(model).modified and op_types(model) == before
+    assert "differs from the unfused graph's" in results[FusionRecord].entries["fusions"]["dropped"]
     assert rel_err(run_ort(model, {"x": x})[0], expected) < 1e-6
     check_model(model)
 
@@ -262,10 +263,10 @@ def test_a_fused_graph_ort_cannot_run_is_dropped(tmp_path, monkeypatch, capfd):
     feed = {"prefix": np.ones((1, 6, 32), np.float32), "suffix": np.ones((1, 4, 32), np.float32),
             "prefix_pos": np.arange(6)[None], "suffix_pos": np.arange(6, 10)[None]}
     monkeypatch.setattr(fuse, "cos_sin_cache_per_site", contextlib.nullcontext)  # the RoPE repair taken away
-    model, context = ir.load(path), _context(feed)
+    model, results = ir.load(path), _results(feed)
     capfd.readouterr()  # the export's own log
-    FuseOrtKernels(context)(model)
-    assert context.calibration["fusions"]["dropped"].startswith("ONNX Runtime cannot run the fused graph")
+    FuseOrtKernels(results)(model)
+    assert results[FusionRecord].entries["fusions"]["dropped"].startswith("ONNX Runtime cannot run the fused graph")
     assert capfd.readouterr().err == ""  # not ORT's own red ExecuteKernel line beside the compiler's note
     assert "RotaryEmbedding" not in op_types(model)
     for want, got in zip(run_ort(ir.load(path), feed), run_ort(model, feed)):
@@ -416,13 +417,13 @@ def test_the_elementwise_remainder_is_held_out_and_the_fused_model_is_the_same(m
     held, whole = _head_and_tail(600, second_head=second_head), _head_and_tail(600, second_head=second_head)
     for model in (held, whole):  # as a compile's earlier passes leave it: the remainder gets no shape inference
         ir.passes.common.ShapeInferencePass()(model)
-    fusing = FuseOrtKernels()
+    fusing = FuseOrtKernelsPass()
     fusing(held)
     assert fusing.fusions["gelu"] == 1 + second_head
     # tail i is i + 1 nodes from fc2 (and 600 - i from fc3)
     assert fusing.fusions["held_out"].startswith(f"{600 - (1 + second_head) * fusible_region.RADIUS} of ")
     monkeypatch.setattr(fusible_region, "MIN_OUTSIDE", 10**9)  # nothing held out: the whole graph
-    plain = FuseOrtKernels()
+    plain = FuseOrtKernelsPass()
     plain(whole)
     assert "held_out" not in plain.fusions
     assert {k: v for k, v in fusing.fusions.items() if k != "held_out"} == plain.fusions
@@ -434,7 +435,7 @@ def test_a_held_out_remainder_is_left_as_it_was_and_computes_the_same():
     model = _head_and_tail(600, extra=("mul1", "relu2"))
     x = np.random.default_rng(1).standard_normal((2, 4, 16)).astype(np.float32)
     expected = run_ort(_head_and_tail(600, extra=("mul1", "relu2")), {"x": x})[0]
-    fusing = FuseOrtKernels()
+    fusing = FuseOrtKernelsPass()
     fusing(model)
     assert "held_out" in fusing.fusions
     assert {"mul_one0", "relu_a1", "relu_b1"} <= {n.name for n in model.graph}

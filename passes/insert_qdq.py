@@ -7,8 +7,8 @@ For a linear y = x @ W (+ b) the pass writes
                  = DequantizeLinear(QuantizeLinear(x, s_x, output_dtype=INT4), s_x)   A4: no zero point
     y            = MatMul(x_dq, DequantizeLinear(W_q, s_w)) (+ b)
 
-so the float value of every quantized linear is exactly x_dq @ (s_w * W_q). Gemm linears are first
-rewritten as MatMul(+Add) (passes/split_gemm.py), the form every runtime's QDQ fusion recognises.
+so the float value of every quantized linear is exactly x_dq @ (s_w * W_q). The linear is a MatMul
+(a Gemm is split first: passes/split_gemm.py), the form every runtime's QDQ fusion recognises.
 Weights shared by several MatMuls (one per unrolled denoising step) get one DequantizeLinear; inputs
 shared by several linears with the same activation scale (q/k/v reading one norm output) get one
 Q/DQ pair. Weight-only schemes (activation bits None) skip the activation pair. Scales are stored in
@@ -18,28 +18,31 @@ the scales as stored (core.quant_math.representable_scale). The uint8 A8 grid eq
 point 0 (q_u8 = q_s8 + 128). Why uint8 at A8 and the 2-input QuantizeLinear at A4 (ONNX Runtime
 rewrites that compute another model otherwise): docs/design-notes.md, *QDQ zero points*.
 
-On a compile (QuantizeLinears) each stored weight is rounded once, to nearest on the symmetric
-grid with the MSE-searched clip of core.quant_math.quantize_weight (--weights gptq: onto the same
-grid with GPTQ's error feedback, core.gptq), and every step copy reading it shares that one
-QuantizedWeight; activation scales come from CalibrateActivations.
+On a compile (InsertQdq) the weights come rounded (passes/round_weights.py: every step copy of a
+weight shares its one QuantizedWeight) and the activation scales from `ActivationRanges`, an
+observer of the float run (passes/calibrate_float_model.py):
+
+    s_x = c(|x|) / qmax      one scale per stored weight (its unrolled steps pooled), or per MatMul
+                             node with --per-step-scales; c = the --act-percentile of |x|, or with
+                             --act-clip mse the clip of least expected squared error
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections import defaultdict
 from collections.abc import Sequence
 
 import numpy as np
 import onnx_ir as ir
 
-from qvla_compiler.core.gptq import HessianFactor, factor_hessian, gptq_quantize
-from qvla_compiler.core.quant_math import QuantizedWeight, quantize_weight, representable_scale
-from qvla_compiler.ir.build import add_initializer, opset_version, remove_dead
-from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.core.float_types import graph_float_types, linear_float_type, np_dtype, type_name
+from qvla_compiler.core.quant_math import (QuantizedWeight, StreamingAbsHistogram, activation_clip, activation_scale,
+                                           representable_scale)
+from qvla_compiler.ir.build import add_initializer, opset_version, remove_dead
 from qvla_compiler.ir.linear import LinearLayer
-from qvla_compiler.passes.calibrate_activations import accumulate_hessians, hessian_inputs
-from qvla_compiler.passes.split_gemm import split_gemm
+from qvla_compiler.ir.results import (ActivationScales, CompilePass, DtypeRecord, Observer, OpsetConversion,
+                                      QuantizedWeights, Results, Selection)
 
 _INT_TYPES = {4: ir.DataType.INT4, 8: ir.DataType.INT8}
 _ACT_ZERO_POINT_U8 = 128  # A8 activations: uint8, zero point 128 = int8's grid (module docstring)
@@ -64,8 +67,8 @@ class InsertQdqPass(ir.passes.InPlacePass):
         act_dq: dict[tuple[str, float, int], ir.Value] = {}
         for plan in self.plans:
             node = plan.layer.node
-            if node.op_type == "Gemm":
-                node = split_gemm(graph, plan.layer).node
+            if node.op_type != "MatMul":
+                raise ValueError(f"{node.name}: QDQ goes on a MatMul; split a {node.op_type} first (SplitGemm)")
             key = id(plan.weight)
             if key not in weight_dq:
                 weight_dq[key] = _dequantized_weight(graph, node, plan)
@@ -119,96 +122,72 @@ def _fake_quant(graph: ir.Graph, node: ir.Node, x: ir.Value, scale: float, bits:
     return dq.outputs[0]
 
 
-class QuantizeLinears(ir.passes.InPlacePass):
-    """QDQ on every selected linear of a compile (its Gemms already split)."""
+class ActivationRanges(Observer):
+    """|x| of every selected linear's input streamed into one histogram per distinct tensor (no
+    activation of the whole buffer is held); the static scales from them (`activation_scales`)."""
 
-    def __init__(self, context: CompileContext):
-        super().__init__()
-        self.context = context
-        self._groups = None  # weight key -> its HessianGroup, built on first use
-        self._factors: dict[tuple[str, ...], HessianFactor] = {}  # a weight's input set -> its factored H
-        self._inputs: dict[str, tuple[str, ...]] | None = None
+    reads = (Selection,)
+    writes = (ActivationScales,)
+
+    def start(self, model: ir.Model, results: Results) -> list[str]:
+        self.selected = results[Selection].selected
+        self.hists = {l.input.name: StreamingAbsHistogram() for l in self.selected}
+        return list(self.hists)
+
+    def update(self, values) -> None:
+        for name, v in values.items():
+            if name in self.hists:
+                self.hists[name].update(v)
+
+    def finish(self, results: Results) -> None:
+        results.put(ActivationScales(activation_scales(self.selected, self.hists, results.config)))
+
+
+def activation_scales(selected: list[LinearLayer], hists: dict[str, StreamingAbsHistogram], config) -> dict[str, float]:
+    """Static activation scale per selected MatMul node name (shared by a weight's steps unless per-step)."""
+    groups: dict[str, list[LinearLayer]] = defaultdict(list)
+    for l in selected:
+        groups[l.node.name if config.per_step_scales else l.weight_key].append(l)
+    scales = {}
+    for members in groups.values():
+        merged = StreamingAbsHistogram()
+        for value_name in dict.fromkeys(l.input.name for l in members):
+            merged = merged.merge(hists[value_name])
+        clip = activation_clip(merged, config.act_clip, config.act_percentile, config.act_bits)
+        scale = float(activation_scale(clip, config.act_bits))
+        scales.update({l.node.name: scale for l in members})
+    return scales
+
+
+class InsertQdq(CompilePass):
+    """QDQ on every weight-quantized linear of a compile (its Gemms already split): the rounded
+    weights (RoundWeights), the static activation scales (ActivationRanges) on the selection."""
+
+    reads = (Selection, QuantizedWeights, OpsetConversion)
+    optional = (ActivationScales,)
+    writes = (DtypeRecord,)
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        ctx, config = self.context, self.context.config
-        rest = {id(l) for l in ctx.weight_only}
-        layers = ctx.weight_quantized
+        config, selection = self.results.config, self.results[Selection]
+        weights = self.results[QuantizedWeights].weights
+        scales = self.results.get(ActivationScales)
+        scales = scales.scales if scales is not None else {}
+        rest = {id(l) for l in selection.weight_only}
+        layers = selection.weight_quantized
         types = {l.node.name: linear_float_type(l.node) for l in layers}
-        self._check_opset(model, set(types.values()))
-        quantized: dict[str, QuantizedWeight] = {}
-        plans = []
-        for layer in layers:
-            key, weight_only = layer.weight_key, id(layer) in rest
-            if key not in quantized:
-                w = layer.weight.const_value.numpy().astype(np.float32)
-                w = w.T if layer.transposed else w
-                if config.layer_error and not weight_only:  # MeasureLayerError reads the layout's linears
-                    ctx.float_weights[key] = w
-                # the weight-only rest meets no U8S8 GEMM (float in `qdq`, MatMulNBits in ORT, which
-                # does not saturate on full-range int8 codes: tested), so the full grid
-                bits = config.weight_only_bits(layer.region, layer.role) if weight_only else config.weight_bits
-                grid = dict(bits=bits, block=weight_only_block(config, bits) if weight_only else config.weight_block,
-                            divisors=config.clip_divisors, qmax=None if weight_only else config.weight_qmax,
-                            scale_dtype=np_dtype(types[layer.node.name]))
-                if config.weights == "gptq" and not weight_only:
-                    quantized[key] = gptq_quantize(w, self._hessian(model, key), **grid)
-                    self._release(key, quantized)
-                else:
-                    quantized[key] = quantize_weight(w, **grid)
-            plans.append(LinearQuantPlan(layer, quantized[key], None if weight_only else ctx.act_scales.get(layer.node.name),
-                                         None if weight_only else config.act_bits))
-        ctx.calibration["dtype"] = dtype_report(model, types, ctx.opset_converted_from)
+        _check_opset(model, set(types.values()))
+        plans = [LinearQuantPlan(l, weights[l.weight_key], None if id(l) in rest else scales.get(l.node.name),
+                                 None if id(l) in rest else config.act_bits) for l in layers]
+        self.results.put(DtypeRecord({"dtype": dtype_report(model, types, self.results[OpsetConversion].converted_from)}))
         return InsertQdqPass(plans)(model)
 
-    def _hessian(self, model: ir.Model, weight_key: str) -> HessianFactor:
-        """H = sum X^T X over every input the weight multiplies (each distinct tensor once: q/k/v may
-        share one; the unrolled steps that share the weight summed), factored. Accumulated per set
-        of inputs (calibrate_activations.hessian_inputs): a group not collected yet is collected now,
-        in one pass over the buffer (the model has no QDQ before InsertQdqPass). Weights reading the
-        same inputs share one factorisation, which reuses the accumulator's memory (at K = 16384
-        each H is 2 GB)."""
-        ctx, config = self.context, self.context.config
-        names = self._inputs_of(weight_key)
-        if names not in self._factors:
-            if names not in ctx.hessians:
-                group = self._group_of(weight_key)
-                accumulate_hessians(model, [s for s in group.inputs if s not in ctx.hessians], ctx)
-            h, ctx.hessians[names].h = ctx.hessians[names].h, None
-            self._factors[names] = factor_hessian(h, config.gptq_damp, config.act_order, overwrite=True)
-        return self._factors[names]
 
-    def _inputs_of(self, weight_key: str) -> tuple[str, ...]:
-        if self._inputs is None:  # weight key -> the distinct inputs it multiplies, built once
-            self._inputs = hessian_inputs(self.context.selected)
-        return self._inputs[weight_key]
-
-    def _release(self, weight_key: str, quantized: dict) -> None:
-        """Free a group's Hessians and factors once all of its weights are rounded (the budget holds
-        one group)."""
-        group = self._group_of(weight_key)
-        if all(k in quantized for k in group.weights):
-            for names in group.inputs:
-                self.context.hessians.pop(names, None)
-                self._factors.pop(names, None)
-
-    def _group_of(self, weight_key: str):
-        if self._groups is None:
-            self._groups = {k: g for g in self.context.hessian_groups for k in g.weights}
-        return self._groups[weight_key]
-
-    @staticmethod
-    def _check_opset(model: ir.Model, types: set[ir.DataType]) -> None:
-        """QuantizeLinear / DequantizeLinear take float16 / bfloat16 from opset 19: the compile
-        converts such a model first (compiler._needs_opset_21), before any pass holds its nodes."""
-        if opset_version(model) < 19 and not types <= {ir.DataType.FLOAT}:
-            raise RuntimeError(f"{'/'.join(sorted(map(type_name, types)))} linears at opset "
-                               f"{opset_version(model)}: ConvertOpset(21) did not run")
-
-
-def weight_only_block(config, bits: int) -> int:
-    """Weight-only int4 gets blocks of 32 along K unless --weight-block says otherwise: MatMulNBits
-    runs blocks anyway (a per-channel scale is repeated per block), so they cost no time."""
-    return config.weight_block or (32 if bits == 4 else 0)
+def _check_opset(model: ir.Model, types: set[ir.DataType]) -> None:
+    """QuantizeLinear / DequantizeLinear take float16 / bfloat16 from opset 19: the compile
+    converts such a model first (ConvertOpset), before any pass holds its nodes."""
+    if opset_version(model) < 19 and not types <= {ir.DataType.FLOAT}:
+        raise RuntimeError(f"{'/'.join(sorted(map(type_name, types)))} linears at opset "
+                           f"{opset_version(model)}: ConvertOpset(21) did not run")
 
 
 def dtype_report(model: ir.Model, types: dict[str, ir.DataType], converted_from: int | None) -> dict:

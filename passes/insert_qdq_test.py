@@ -5,6 +5,7 @@ import pytest
 
 from qvla_compiler.passes.insert_qdq import InsertQdqPass, LinearQuantPlan
 from qvla_compiler.core.quant_math import quantize_weight
+from qvla_compiler.passes.split_gemm import split_gemm
 from ir_testing import check_model, linear_graph, op_types, rel_err, run_ort
 
 
@@ -49,12 +50,15 @@ def test_weight_shared_by_steps_through_transpose_gets_one_dequantize():
     np.testing.assert_array_equal(outs[0], outs[2])
 
 
-def test_gemm_trans_b_becomes_matmul_add():
+def test_a_gemm_is_refused_and_once_split_gets_qdq_on_its_matmul():
     model, layers = linear_graph(gemm=True)
     x = np.random.default_rng(3).standard_normal((3, 64)).astype(np.float32)
     plans, qw = _plans(layers, act_bits=None)
+    with pytest.raises(ValueError, match="split a Gemm first"):
+        InsertQdqPass(plans)(model)
+    plans, qw = _plans([split_gemm(model.graph, layers[0])], act_bits=None)
     InsertQdqPass(plans)(model)
-    assert op_types(model) == ["Add", "DequantizeLinear", "MatMul"]
+    assert op_types(model) == ["Add", "DequantizeLinear", "MatMul"]  # the Transpose is folded into W_q
     check_model(model)
     ref = x @ qw.dequantize() + layers[0].bias.const_value.numpy()
     assert rel_err(run_ort(model, {"x": x})[0], ref) < 1e-5

@@ -46,7 +46,7 @@ QuantizeLinear run float16 natively (the latter slowly), nothing arithmetic runs
   bfloat16:  the graph computes in float32 behind a Cast after each bfloat16 graph input and
              before each output (its interface stays bfloat16); then lowered as float32.
 The report's dtype entry counts those Casts (`kernel_casts`); the census reads the kernel's own
-output (context.outputs is pointed past the boundary Cast).
+output (the compile's `Roles.outputs` is pointed past the boundary Cast).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ import numpy as np
 import onnx_ir as ir
 
 from qvla_compiler.ir.build import add_initializer, remove_dead, trim_optional
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.results import CompileInputs, CompilePass, DtypeRecord, LoweringRecord, Roles
 from qvla_compiler.core.float_types import float32_behind_casts, has_float_type, linear_float_type
 
 MS = "com.microsoft"
@@ -115,24 +115,23 @@ def _quantized_type(q: ir.Node) -> ir.DataType:
     return ir.DataType(q.attributes.get_int("output_dtype", ir.DataType.UINT8))
 
 
-class LowerToOrtCpuPass(ir.passes.InPlacePass):
+class LowerOrtCpuPass(ir.passes.InPlacePass):
     """Rewrite every QDQ linear into MatMulIntegerToFloat or MatMulNBits (see module docstring)."""
 
-    def __init__(self, context: CompileContext | None = None, prefer: str | None = None):
-        """`prefer`: "speed" or "memory" (default: the context's config, else speed)."""
+    def __init__(self, prefer: str = "speed"):
+        """`prefer`: "speed" or "memory" (--prefer)."""
         super().__init__()
-        self.context = context
-        # linear node name -> reason no rule applied (the compile's context.not_lowered, when given)
-        self.skipped: dict[str, str] = {} if context is None else context.not_lowered
+        self.skipped: dict[str, str] = {}  # linear node name -> reason no rule applied
         # linear node name -> the tensor its integer kernel writes, where that is not the linear's
         # output (a float16 MatMulIntegerToFloat behind its boundary Cast)
         self.kernel_outputs: dict[str, str] = {}
         self.kernel_casts = 0
-        self.prefer_memory = (prefer or (context.config.prefer if context is not None else "speed")) == "memory"
+        self.bfloat16 = False  # computed in float32 behind a bfloat16 interface
+        self.prefer_memory = prefer == "memory"
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         graph = model.graph
-        bfloat16 = has_float_type(model, ir.DataType.BFLOAT16)
+        self.bfloat16 = bfloat16 = has_float_type(model, ir.DataType.BFLOAT16)
         renamed: dict[str, str] = {}  # graph outputs now written by a boundary Cast: their float32 value inside
         if bfloat16:  # no bfloat16 arithmetic on ORT's CPU provider: float32 inside, bfloat16 interface
             self.kernel_casts += float32_behind_casts(model, ir.DataType.BFLOAT16, renamed)
@@ -180,15 +179,30 @@ class LowerToOrtCpuPass(ir.passes.InPlacePass):
         self.kernel_casts += sum(k[0] == "f32 input" for k in shared)
         if any(n.domain == MS for n in graph):
             model.opset_imports.setdefault(MS, 1)
-        if self.context is not None:
-            for node_name, tensor in self.kernel_outputs.items():
-                if node_name in self.context.outputs:
-                    self.context.outputs[node_name] = tensor
-            entry = self.context.calibration.setdefault("dtype", {"model": "float32", "scales": "float32"})
-            entry["kernel_casts"] = self.kernel_casts
-            if bfloat16:
-                entry["compute"] = "float32"
         return ir.passes.PassResult(model, modified=bool(lowered) or bfloat16)
+
+
+class LowerOrtCpu(CompilePass):
+    """On a compile: the lowering with --prefer; the census's output tensor of each linear moves to
+    its kernel's own output where a boundary Cast follows it, the Casts go to the report's `dtype`,
+    the linears left in QDQ form (and why) to `LoweringRecord`."""
+
+    reads = (CompileInputs, Roles)
+    optional = (DtypeRecord,)
+    writes = (Roles, DtypeRecord, LoweringRecord)
+
+    def call(self, model: ir.Model) -> ir.passes.PassResult:
+        lowering = LowerOrtCpuPass(self.results.config.prefer)
+        result = lowering(model)
+        outputs = self.results[Roles].outputs
+        outputs.update({k: v for k, v in lowering.kernel_outputs.items() if k in outputs})
+        record = self.results.get(DtypeRecord) or DtypeRecord({"dtype": {"model": "float32", "scales": "float32"}})
+        record.entries["dtype"]["kernel_casts"] = lowering.kernel_casts
+        if lowering.bfloat16:
+            record.entries["dtype"]["compute"] = "float32"
+        self.results.put(record)
+        self.results.put(LoweringRecord(lowering.skipped))
+        return result
 
 
 def check(m: QdqLinear) -> str | None:

@@ -3,7 +3,7 @@ import pytest
 
 from qvla_compiler.census import INTEGER_KERNELS, kernels_in_ort
 from qvla_compiler.passes.insert_qdq import InsertQdqPass, LinearQuantPlan
-from qvla_compiler.passes.lower_ort_cpu import LowerToOrtCpuPass
+from qvla_compiler.passes.lower_ort_cpu import LowerOrtCpuPass
 from qvla_compiler.core.quant_math import quantize_weight
 from ir_testing import check_model, linear_graph, op_types, rel_err, run_ort
 
@@ -39,7 +39,7 @@ def test_qdq_linear_lowers_to_one_integer_kernel(bits, act_bits, block):
     qdq = _qdq_model(bits, act_bits, block)
     expected = run_ort(qdq, {"x": X})[0]
     model = _qdq_model(bits, act_bits, block)
-    lowering = LowerToOrtCpuPass()
+    lowering = LowerOrtCpuPass()
     assert lowering(model).modified
     ops, tol = CASES[(bits, act_bits, block)]
     assert op_types(model) == sorted(ops)
@@ -52,7 +52,7 @@ def test_qdq_linear_lowers_to_one_integer_kernel(bits, act_bits, block):
 
 def test_steps_sharing_weight_all_lowered_and_transpose_gone():
     model = _qdq_model(8, 8, 0, opset=18, transposed=True, steps=3)
-    LowerToOrtCpuPass()(model)
+    LowerOrtCpuPass()(model)
     # one quantized activation serves the three steps reading the same input
     assert op_types(model) == ["MatMulIntegerToFloat"] * 3 + ["QuantizeLinear"]
     kernels = kernels_in_ort(model, {f"y{s}": f"y{s}" for s in range(3)})
@@ -61,19 +61,19 @@ def test_steps_sharing_weight_all_lowered_and_transpose_gone():
 
 def test_int4_weight_shared_by_steps_is_widened_once():
     model = _qdq_model(4, 8, 0, opset=21, transposed=True, steps=3)
-    LowerToOrtCpuPass()(model)
+    LowerOrtCpuPass()(model)
     assert op_types(model) == ["Cast"] + ["MatMulIntegerToFloat"] * 3 + ["QuantizeLinear"]
 
 
 def test_float_graph_is_left_alone():
     model, _ = linear_graph()
-    assert not LowerToOrtCpuPass()(model).modified
+    assert not LowerOrtCpuPass()(model).modified
     assert op_types(model) == ["Add", "MatMul"]
 
 
 def test_k_below_nbits_block_is_reported_not_lowered():
     model = _qdq_model(4, None, 0, k=8)
-    lowering = LowerToOrtCpuPass()
+    lowering = LowerOrtCpuPass()
     lowering(model)
     assert "mm0" in lowering.skipped and "MatMul" in op_types(model)
 
@@ -83,7 +83,9 @@ def test_k_below_nbits_block_is_reported_not_lowered():
 import onnx_ir as ir  # noqa: E402
 
 from qvla_compiler.core.config import QuantConfig  # noqa: E402
-from qvla_compiler.ir.context import CompileContext  # noqa: E402
+from qvla_compiler.ir.results import DtypeRecord, Roles  # noqa: E402
+from qvla_compiler.passes.lower_ort_cpu import LowerOrtCpu  # noqa: E402
+from ir_testing import compile_results  # noqa: E402
 from qvla_compiler.core.float_types import convert_float_type, np_dtype  # noqa: E402
 
 F16, BF16 = ir.DataType.FLOAT16, ir.DataType.BFLOAT16
@@ -108,7 +110,7 @@ def test_float16_linear_runs_its_kernel_in_float32_between_casts(bits, act_bits,
     x = X.astype(np.float16)
     expected = run_ort(_low_precision_qdq_model(F16, bits, act_bits, block), {"x": x})[0].astype(np.float32)
     model = _low_precision_qdq_model(F16, bits, act_bits, block)
-    lowering = LowerToOrtCpuPass()
+    lowering = LowerOrtCpuPass()
     assert lowering(model).modified
     ops, tol = CASES[(bits, act_bits, block)]
     # x -> Cast(float32) -> [QuantizeLinear] -> kernel -> Cast(float16): one Cast each side
@@ -136,36 +138,36 @@ def test_bfloat16_graph_computes_in_float32_behind_its_bfloat16_interface(bits, 
     qdq = _low_precision_qdq_model(BF16, bits, act_bits, block)
     expected = run_ort(qdq, {"x": x})[0]  # ORT runs the session's exact float32 copy of the bfloat16 QDQ model
     model = _low_precision_qdq_model(BF16, bits, act_bits, block)
-    ctx = CompileContext(QuantConfig(bits="w4a8"))
-    ctx.outputs = {"mm0": "y0"}
-    LowerToOrtCpuPass(ctx)(model)
+    results = compile_results(QuantConfig(bits="w4a8"), select=False)
+    results[Roles].outputs.update({"mm0": "y0"})
+    LowerOrtCpu(results)(model)
     ops, tol = CASES[(bits, act_bits, block)]
     assert op_types(model) == sorted(ops + ["Cast", "Cast"])  # Cast after the input, before the output
     assert model.graph.inputs[0].dtype == BF16 and model.graph.outputs[0].dtype == BF16
     assert model.graph.outputs[0].name == "y0"
     assert not any(v.const_value.dtype == BF16 for v in model.graph.initializers.values())
-    assert ctx.calibration["dtype"] == {"model": "float32", "scales": "float32", "kernel_casts": 2, "compute": "float32"}
+    assert results[DtypeRecord].entries["dtype"] == {"model": "float32", "scales": "float32", "kernel_casts": 2,
+                                                     "compute": "float32"}
     check_model(model)
     assert rel_err(run_ort(model, {"x": x})[0], expected) < tol
-    assert kernels_in_ort(model, ctx.outputs)["mm0"] in INTEGER_KERNELS
+    assert kernels_in_ort(model, results[Roles].outputs)["mm0"] in INTEGER_KERNELS
 
 
 def test_float16_steps_sharing_weight_and_input_share_the_casts_and_the_quantized_input():
     model = _low_precision_qdq_model(F16, 4, 8, 0, transposed=True, steps=3)
-    ctx = CompileContext(QuantConfig(bits="w4a8"))
-    ctx.outputs = {f"mm{s}": f"y{s}" for s in range(3)}
-    lowering = LowerToOrtCpuPass(ctx)
-    lowering(model)
+    results = compile_results(QuantConfig(bits="w4a8"), select=False)
+    results[Roles].outputs.update({f"mm{s}": f"y{s}" for s in range(3)})
+    LowerOrtCpu(results)(model)
     # one input Cast and one QuantizeLinear for the shared x, one INT4 widening, a Cast back per step
     assert op_types(model) == sorted(["Cast"] * 5 + ["MatMulIntegerToFloat"] * 3 + ["QuantizeLinear"])
-    assert ctx.calibration["dtype"]["kernel_casts"] == 4
-    assert ctx.outputs == {f"mm{s}": f"y{s}/float32" for s in range(3)}
-    assert set(kernels_in_ort(model, ctx.outputs).values()) == {"MatMulIntegerToFloat"}
+    assert results[DtypeRecord].entries["dtype"]["kernel_casts"] == 4
+    assert results[Roles].outputs == {f"mm{s}": f"y{s}/float32" for s in range(3)}
+    assert set(kernels_in_ort(model, results[Roles].outputs).values()) == {"MatMulIntegerToFloat"}
 
 
 def test_float32_model_gets_no_casts():
     model = _qdq_model(8, 8, 0)
-    lowering = LowerToOrtCpuPass()
+    lowering = LowerOrtCpuPass()
     lowering(model)
     assert lowering.kernel_casts == 0 and lowering.kernel_outputs == {}
     assert op_types(model) == ["MatMulIntegerToFloat", "QuantizeLinear"]
@@ -191,7 +193,7 @@ def test_census_follows_a_cast_bias_that_ort_folds_into_the_kernel():
     model.graph.extend([cast, add])
     add.outputs[0].name, add.outputs[0].dtype, add.outputs[0].shape = "z", ir.DataType.FLOAT, y.shape
     model.graph.outputs[0] = add.outputs[0]
-    LowerToOrtCpuPass()(model)
+    LowerOrtCpuPass()(model)
     assert kernels_in_ort(model, {"mm0": "y0"})["mm0"] == "?"  # fused away
     names = census_names(model, layers, {"mm0": "y0"})
     assert names == {"mm0": ["y0", "z"]} and kernels_in_ort(model, names)["mm0"] == "MatMulNBits"
@@ -217,14 +219,14 @@ def test_prefer_memory_keeps_int4_weights_4bit_on_the_static_activation_grid(act
     per-block re-quantization of that input (NBITS_TOL)."""
     expected = run_ort(_qdq_model(4, act_bits, 0), {"x": X})[0]
     model = _qdq_model(4, act_bits, 0)
-    assert LowerToOrtCpuPass(prefer="memory")(model).modified
+    assert LowerOrtCpuPass(prefer="memory")(model).modified
     assert op_types(model) == ["DequantizeLinear", "MatMulNBits", "QuantizeLinear"]
     check_model(model)
     for optimize in (False, True):
         assert rel_err(run_ort(model, {"x": X}, optimize=optimize)[0], expected) < NBITS_TOL
     assert kernels_in_ort(model, {"y0": "y0"})["y0"] == "MatMulNBits"
     w8 = _qdq_model(8, 8, 0)  # int8 weights are 1 byte either way: the integer GEMM stays
-    LowerToOrtCpuPass(prefer="memory")(w8)
+    LowerOrtCpuPass(prefer="memory")(w8)
     assert op_types(w8) == ["MatMulIntegerToFloat", "QuantizeLinear"]
 
 
@@ -233,7 +235,7 @@ def test_nbits_weight_shared_by_steps_is_packed_once(act_bits, prefer):
     """Unrolled steps sharing a weight read one packed MatMulNBits weight, not one copy per step."""
     expected = run_ort(_qdq_model(4, act_bits, 0, steps=3), {"x": X})
     model = _qdq_model(4, act_bits, 0, steps=3)
-    LowerToOrtCpuPass(prefer=prefer)(model)
+    LowerOrtCpuPass(prefer=prefer)(model)
     nbits = [n for n in model.graph if n.op_type == "MatMulNBits"]
     assert len(nbits) == 3 and len({n.inputs[1].name for n in nbits}) == 1 and len({n.inputs[2].name for n in nbits}) == 1
     assert len([v for v in model.graph.initializers.values() if v.name.endswith("_nbits")]) == 1
@@ -266,7 +268,7 @@ def test_weight_only_linears_chained_directly_both_lower(bits):
     x = rng.standard_normal((2, 64)).astype(np.float32)
     expected = run_ort(ir.serde.deserialize_model(proto), {"x": x})[0]
     model = ir.serde.deserialize_model(proto)
-    LowerToOrtCpuPass()(model)
+    LowerOrtCpuPass()(model)
     assert op_types(model) == ["MatMulNBits", "MatMulNBits"]
     nbits = [n for n in model.graph if n.op_type == "MatMulNBits"]
     assert nbits[1].inputs[0] is nbits[0].outputs[0]
@@ -302,7 +304,7 @@ def test_weight_only_int8_full_range_codes_do_not_saturate():
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, n])],
         [numpy_helper.from_array(np.full((k, n), 127, np.int8), "w"), numpy_helper.from_array(np.full(n, 0.01, np.float32), "s")])
     model = ir.serde.deserialize_model(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 21)], ir_version=10))
-    LowerToOrtCpuPass()(model)
+    LowerOrtCpuPass()(model)
     assert op_types(model) == ["MatMulNBits"]
     y = run_ort(model, {"x": np.ones((1, k), np.float32)})[0]
     assert rel_err(y, np.full((1, n), k * 1.27, np.float32)) < 1e-5

@@ -13,9 +13,9 @@ quantization-noise ratios (dB, 10 log10 of signal energy over error energy):
 
 Both come from one pass over the buffer with the float and the quantized (QDQ) model run in turn
 on each batch; the quantized model runs at ORT's basic level, which executes QDQ as written (the
-ort-cpu lowering computes the same integers). The float model is a copy CalibrateActivations keeps
-when the option is on (the memory of a second model), and the float weights are kept by
-QuantizeLinears.
+ort-cpu lowering computes the same integers). The float model and its weights are kept by
+`FloatReferenceObserver`, one of CalibrateFloatModel's observers (the memory of a second model),
+and released after the measurement.
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ import onnx_ir as ir
 import onnxruntime as ort
 
 from qvla_compiler.core.probes import as_float32, make_session
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.results import (CompileInputs, CompilePass, FloatReference, LayerErrors, Observer, OutputGains,
+                                      Results, Roles, Selection)
 
 
 class _Energy:
@@ -43,40 +44,59 @@ class _Energy:
         return float("inf") if self.noise == 0.0 else 10.0 * float(np.log10(self.signal / self.noise))
 
 
-class MeasureLayerError(ir.passes.InPlacePass):
-    def __init__(self, context: CompileContext):
-        super().__init__()
-        self.context = context
+class FloatReferenceObserver(Observer):
+    """The float model as calibrated (a copy) and the float (K, N) weights of the layout's linears."""
+
+    reads = (Selection,)
+    writes = (FloatReference,)
+
+    def start(self, model: ir.Model, results: Results) -> list[str]:
+        self.model = model
+        self.weights = {}
+        for l in results[Selection].selected:
+            w = l.weight.const_value.numpy().astype(np.float32)
+            self.weights.setdefault(l.weight_key, w.T if l.transposed else w)
+        return []
+
+    def finish(self, results: Results) -> None:
+        results.put(FloatReference(self.model.clone(), self.weights))
+        self.model = None
+
+
+class MeasureLayerError(CompilePass):
+    reads = (CompileInputs, Roles, Selection, FloatReference)
+    optional = (OutputGains,)
+    writes = (LayerErrors, FloatReference)  # the reference is released
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        ctx = self.context
-        if not ctx.config.layer_error or ctx.buffer is None or ctx.float_model is None:
-            return ir.passes.PassResult(model, modified=False)
-        layers = ctx.selected
-        outputs = list(dict.fromkeys(ctx.outputs[l.node.name] for l in layers))
+        reference, config, buffer = self.results[FloatReference], self.results.config, self.results.buffer
+        outputs_of = self.results[Roles].outputs
+        gains = self.results.get(OutputGains) or OutputGains()
+        layers = self.results[Selection].selected
+        outputs = list(dict.fromkeys(outputs_of[l.node.name] for l in layers))
         sources = {l.node.name: _float_input(l) for l in layers}
         inputs = list(dict.fromkeys(v.name for v in sources.values()))
         level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
-        teacher = make_session(ctx.float_model, level=level, extra_outputs=outputs)
+        teacher = make_session(reference.model, level=level, extra_outputs=outputs)
         student = make_session(model, level=level, extra_outputs=[*outputs, *inputs])
         cumulative = {l.node.name: _Energy() for l in layers}
         local = {l.node.name: _Energy() for l in layers}
-        for feeds in ctx.buffer.batches(ctx.config.calib_batch):
+        for feeds in buffer.batches(config.calib_batch):
             ref = dict(zip(outputs, map(as_float32, teacher.run(outputs, feeds))))
             names = [*outputs, *[n for n in inputs if n not in feeds]]
             got = dict(zip(names, map(as_float32, student.run(names, feeds))))
             got.update({n: as_float32(feeds[n]) for n in inputs if n in feeds})
             for l in layers:
-                y = got[ctx.outputs[l.node.name]]
-                cumulative[l.node.name].add(ref[ctx.outputs[l.node.name]], y)
-                own = got[sources[l.node.name].name].astype(np.float64) @ ctx.float_weights[l.weight_key]
-                own = own * ctx.output_gains.get(l.weight_key, 1.0)  # ATM/OHB's folds (the bias has them)
+                y = got[outputs_of[l.node.name]]
+                cumulative[l.node.name].add(ref[outputs_of[l.node.name]], y)
+                own = got[sources[l.node.name].name].astype(np.float64) @ reference.weights[l.weight_key]
+                own = own * gains.gains.get(l.weight_key, 1.0)  # ATM/OHB's folds (the bias has them)
                 if l.bias is not None:
                     own = own + l.bias.const_value.numpy()
                 local[l.node.name].add(own, y)
-        ctx.layer_error = {name: {"sqnr_db": cumulative[name].db(), "local_sqnr_db": local[name].db()}
-                           for name in cumulative}
-        ctx.float_model = None  # the copy is not needed any more
+        self.results.put(LayerErrors({name: {"sqnr_db": cumulative[name].db(), "local_sqnr_db": local[name].db()}
+                                      for name in cumulative}))
+        reference.model, reference.weights = None, {}  # the copy is not needed any more
         return ir.passes.PassResult(model, modified=False)
 
 

@@ -31,7 +31,7 @@ import onnx_ir as ir
 from qvla_compiler.core.heldout import FOLDS, ChannelStats, ChannelStatsObserver, check_columns, fold_rows, quantized_error
 from qvla_compiler.core.probes import run_with_probes
 from qvla_compiler.core.rotation import permuted_block_rotation, zigzag_permutation
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.results import CompileInputs, CompilePass, Results, Roles, Selection
 from qvla_compiler.ir.fold import rotate_input_channels, rotate_output_channels, weight_matrix
 from qvla_compiler.ir.linear import LinearLayer, by_output
 from qvla_compiler.ir.producers import find_producer
@@ -108,43 +108,47 @@ def _fold_errors(stats: ChannelStats, weight: np.ndarray, lam: np.ndarray | None
     return out
 
 
-class RotateHeads(ir.passes.InPlacePass):
+class RotateHeadChannels(CompilePass):
     """The whole transform on a compile: find the O projections whose input is an attention's
     merged heads over a `v` linear, size each rotation by the head, check it on held-out samples
-    when asked, fold; what each O projection got goes to `context.transforms`."""
+    when asked, fold; what each O projection got goes to its `transforms` record."""
 
-    def __init__(self, context: CompileContext, seed: int = 0):
-        super().__init__()
-        self.context, self.seed = context, seed
+    reads = (CompileInputs, Roles, Selection)
+    writes = (Selection,)  # the transforms records
+
+    def __init__(self, results: Results, seed: int = 0):
+        super().__init__(results)
+        self.seed = seed
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        ctx, config = self.context, self.context.config
-        if ctx.buffer is None:
+        config, buffer, selection = self.results.config, self.results.buffer, self.results[Selection]
+        transforms = selection.transforms
+        if buffer is None:
             return ir.passes.PassResult(model, modified=False)
         if not config.rotate_heads:
             if config.rotate is None:
-                for l in ctx.selected:
-                    if l.role == "o" and not ctx.transforms[l.name]["rotated"]:
-                        ctx.transforms[l.name]["rotate_skipped"] = _NO_ROTATION_AT_W4
+                for l in selection.selected:
+                    if l.role == "o" and not transforms[l.name]["rotated"]:
+                        transforms[l.name]["rotate_skipped"] = _NO_ROTATION_AT_W4
             return ir.passes.PassResult(model, modified=False)
-        outputs = by_output(ctx.layers)
+        outputs = by_output(self.results[Roles].layers)
         # (V weight, O weight) -> every step's (o, v, heads, head size known from a fused op or None)
         shared: dict[tuple[str, str], list[tuple]] = {}
         fused: set[tuple[str, str]] = set()
-        for o in (l for l in ctx.selected if l.role == "o"):
+        for o in (l for l in selection.selected if l.role == "o"):
             p = find_producer(o.input, o.in_features, outputs)
             if p.through_attention:
                 key = (p.linear.weight.name, o.weight.name)
                 shared.setdefault(key, []).append((o, p.linear, p.heads_value, p.head_size))
                 if p.fused is not None:
                     fused.add(key)
-            elif p.fused is not None and not ctx.transforms[o.name]["rotated"]:
-                ctx.transforms[o.name]["rotate_skipped"] = f"no head rotation through {p.fused}: {p.reason}"
-        heldout = config.rotate_heldout and ctx.buffer.num_samples > 1
+            elif p.fused is not None and not transforms[o.name]["rotated"]:
+                transforms[o.name]["rotate_skipped"] = f"no head rotation through {p.fused}: {p.reason}"
+        heldout = config.rotate_heldout and buffer.num_samples > 1
         if config.rotate_heldout and not heldout:
             for copies in shared.values():
                 for o, *_ in copies:
-                    ctx.transforms[o.name]["rotate_validation"] = _NOT_VALIDATED
+                    transforms[o.name]["rotate_validation"] = _NOT_VALIDATED
         observed = self._measure(model, shared, heldout or config.rotate_zigzag)
         rotations = []
         for key, copies in shared.items():
@@ -153,7 +157,7 @@ class RotateHeads(ir.passes.InPlacePass):
             block = math.gcd(config.rotate_block, head)
             if key in fused and block < 2:
                 for o, *_ in copies:
-                    ctx.transforms[o.name]["rotate_skipped"] = (
+                    transforms[o.name]["rotate_skipped"] = (
                         f"head size {head} shares no factor with the rotation block {config.rotate_block}")
                 continue
             rot = HeadRotation(v, o, block)
@@ -162,9 +166,9 @@ class RotateHeads(ir.passes.InPlacePass):
             if not heldout or self._keep(rot, copies, observed.stats):
                 rotations.append(rot)
                 for o, v, *_ in copies:
-                    ctx.transforms[o.name].update(rotated=True, rotate_block=rot.block, rotate_into=v.name,
+                    transforms[o.name].update(rotated=True, rotate_block=rot.block, rotate_into=v.name,
                                                   **({"rotate_zigzag": True} if rot.perm is not None else {}))
-        for t in ctx.transforms.values():
+        for t in transforms.values():
             if not t["rotated"]:
                 t.setdefault("rotate_skipped", _NO_ROTATION)
         return RotateHeadChannelsPass(rotations, self.seed)(model)
@@ -172,17 +176,17 @@ class RotateHeads(ir.passes.InPlacePass):
     def _measure(self, model: ir.Model, shared: dict, heldout: bool) -> ChannelStatsObserver:
         """One ORT pass: each head value's last axis, and for the held-out check and the zigzag order
         the O input (and V's, where V is quantized) pooled over the step copies sharing the weights."""
-        ctx = self.context
+        buffer, config, transforms = self.results.buffer, self.results.config, self.results[Selection].transforms
         pooled = {}
         for key, copies in shared.items() if heldout else ():
             o, v, *_ = copies[0]
             pooled[f"o:{key}"] = (o.in_features, [c[0].input for c in copies])
-            if v.name in ctx.transforms:
+            if v.name in transforms:
                 pooled[f"v:{key}"] = (v.in_features, [c[1].input for c in copies])
-        observed = ChannelStatsObserver(pooled, ctx.buffer, ctx.config.calib_batch)
+        observed = ChannelStatsObserver(pooled, buffer, config.calib_batch)
         probes = [*observed.readers, *(c[2].name for copies in shared.values() for c in copies if c[3] is None)]
         if probes:
-            run_with_probes(model, list(dict.fromkeys(probes)), ctx.buffer, ctx.config.calib_batch, observed)
+            run_with_probes(model, list(dict.fromkeys(probes)), buffer, config.calib_batch, observed)
         return observed
 
     def _keep(self, rot: HeadRotation, copies: list[tuple], stats: dict[str, ChannelStats]) -> bool:
@@ -190,7 +194,7 @@ class RotateHeads(ir.passes.InPlacePass):
         key = (rot.v.weight.name, rot.o.weight.name)
         v_term = (stats[f"v:{key}"], weight_matrix(rot.v.node), None) if f"v:{key}" in stats else None
         choice = choose_rotation(stats[f"o:{key}"], weight_matrix(rot.o.node), None, rot.matrix(self.seed),
-                                 self.context.config, v=v_term)
+                                 self.results.config, v=v_term)
         entry = ({"rotate_heldout_error": {k: round(e, 5) for k, e in choice.heldout_error.items()}}
                  if choice.validated else {"rotate_validation": _NOT_VALIDATED})
         if not choice.rotate:
@@ -198,5 +202,5 @@ class RotateHeads(ir.passes.InPlacePass):
                 "head rotation did not lower the held-out error (O, plus V where quantized) on both folds "
                 f"({choice.heldout_error['none']:.4f} without, {choice.heldout_error['rotated']:.4f} with)")
         for o, *_ in copies:
-            self.context.transforms[o.name].update(entry)
+            self.results[Selection].transforms[o.name].update(entry)
         return choice.rotate

@@ -13,7 +13,7 @@ outlier-spread channels (flat activation ranges before int4/int8 rounding). A st
 anything else (a LayerNorm, which subtracts the mean, a graph output, a non-linear op) cannot be
 rotated; `plan_residual_rotation` then raises CannotRotate with the reason.
 
-On a compile (RotateResidual): the stream is the one the first selected, RMS-normed backbone
+On a compile (RotateResidualStream): the stream is the one the first selected, RMS-normed backbone
 linear reads; Q is block-diagonal over the whole width (one block: a Hadamard or seeded random
 orthogonal C x C). The rotated model is run in ORT on a few buffer samples and the rotation undone
 if the outputs moved (a stream that is not purely RMS-normed), the reason going to the report.
@@ -31,7 +31,7 @@ from qvla_compiler.core.probes import make_session
 from qvla_compiler.core.rotation import block_diagonal_rotation
 from qvla_compiler.ir import graph as g
 from qvla_compiler.ir import ops
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.results import CompileInputs, CompilePass, Results, Roles, Selection
 from qvla_compiler.ir.fold import rotate_input_channels, rotate_output_channels, scale_input_channels
 from qvla_compiler.ir.linear import LinearLayer, by_output
 from qvla_compiler.ir.producers import data_uses, find_producer
@@ -210,20 +210,22 @@ class RotateResidualStreamPass(ir.passes.InPlacePass):
         return ir.passes.PassResult(model, modified=True)
 
 
-class RotateResidual(ir.passes.InPlacePass):
+class RotateResidualStream(CompilePass):
     """The whole transform on a compile: plan the rotation of the stream the selected backbone
     linears read, fold it, verify in ORT, undo it if the outputs moved; the report says why not."""
 
-    def __init__(self, context: CompileContext, seed: int = 0):
-        super().__init__()
-        self.context, self.seed = context, seed
+    reads = (CompileInputs, Roles, Selection)
+    writes = (Selection,)  # the transforms records
+
+    def __init__(self, results: Results, seed: int = 0):
+        super().__init__(results)
+        self.seed = seed
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        ctx = self.context
-        if ctx.buffer is None or not ctx.config.rotate_residual:
+        if self.results.buffer is None or not self.results.config.rotate_residual:
             return ir.passes.PassResult(model, modified=False)
         on_stream, why = self._rotate(model)
-        for name, t in ctx.transforms.items():
+        for name, t in self.results[Selection].transforms.items():
             if name in on_stream:
                 t.update(rotated=True, rotate_into="residual stream")
             if why:
@@ -232,10 +234,10 @@ class RotateResidual(ir.passes.InPlacePass):
 
     def _rotate(self, model: ir.Model) -> tuple[set[str], str | None]:
         """The names of linears now reading the rotated stream, or the reason nothing was rotated."""
-        ctx = self.context
-        outputs = by_output(ctx.layers)
+        layers, buffer = self.results[Roles].layers, self.results.buffer
+        outputs = by_output(layers)
         seeds = []
-        for l in ctx.selected:
+        for l in self.results[Selection].selected:
             p = find_producer(l.input, l.in_features, outputs)
             if l.region == "llm" and p.kind == "norm" and p.beta is None:
                 normed = next(i for i in l.input.producer().inputs if i is not p.gamma)
@@ -245,10 +247,10 @@ class RotateResidual(ir.passes.InPlacePass):
             return set(), "no RMS-normed backbone stream found"
         channels, stream = seeds[0]
         try:
-            plan = plan_residual_rotation(stream, ctx.layers, channels)
+            plan = plan_residual_rotation(stream, layers, channels)
         except CannotRotate as exc:
             return set(), f"residual stream not rotated: {exc}"
-        feeds = next(ctx.buffer.batches(_VERIFY_SAMPLES))
+        feeds = next(buffer.batches(_VERIFY_SAMPLES))
         before = make_session(model, level=ort.GraphOptimizationLevel.ORT_ENABLE_BASIC).run(None, feeds)
         saved = {name: v.const_value for name, v in model.graph.initializers.items()}
         RotateResidualStreamPass(plan, block_diagonal_rotation(channels, channels, self.seed))(model)

@@ -18,29 +18,31 @@ import onnx_ir as ir
 
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.ir import graph as g
-from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.ir.results import CompileInputs, CompilePass, Roles, Selection
 
 
-class SelectLinears(ir.passes.InPlacePass):
-    """Check the selection and open a `context.transforms` record per selected linear."""
+class SelectLinears(CompilePass):
+    """Check the selection and open a `transforms` record per selected linear."""
 
-    def __init__(self, context: CompileContext):
-        super().__init__()
-        self.context = context
+    reads = (CompileInputs, Roles)
+    writes = (Selection,)
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        ctx = self.context
-        selected = ctx.selected
+        inputs, roles = self.results.inputs, self.results[Roles]
+        config = inputs.config
+        selection = Selection(roles, config, {})
+        selected = selection.selected
         if not selected:
-            raise QvlaInputError(f"layout {ctx.config.layout!r} selects none of the {len(ctx.layers)} linears found"
-                                 + ("" if ctx.noise_input else no_noise_hint(model, ctx.layers)))
-        if ctx.config.act_bits is not None and ctx.buffer is None:
-            raise QvlaInputError(f"{ctx.config.bits} quantizes activations: a calibration buffer (--calib) is required")
-        if ctx.config.weights == "gptq" and ctx.buffer is None:
+            raise QvlaInputError(f"layout {config.layout!r} selects none of the {len(roles.layers)} linears found"
+                                 + ("" if inputs.noise_input else no_noise_hint(model, roles.layers)))
+        if config.act_bits is not None and inputs.buffer is None:
+            raise QvlaInputError(f"{config.bits} quantizes activations: a calibration buffer (--calib) is required")
+        if config.weights == "gptq" and inputs.buffer is None:
             raise QvlaInputError("--weights gptq rounds by the calibration inputs' Hessian: a calibration buffer (--calib) "
                                  "is required")
-        ctx.transforms = {l.name: {"smoothed": False, "rotated": False} for l in selected}
+        selection.transforms.update({l.name: {"smoothed": False, "rotated": False} for l in selected})
+        self.results.put(selection)
         return ir.passes.PassResult(model, modified=False)
 
 

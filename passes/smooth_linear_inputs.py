@@ -33,7 +33,7 @@ import onnx_ir as ir
 
 from qvla_compiler.core.heldout import FOLDS, ChannelStats, ChannelStatsObserver, check_columns, fold_rows, quantized_error
 from qvla_compiler.core.probes import run_with_probes
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.results import CompileInputs, CompilePass, Roles, Selection
 from qvla_compiler.ir.fold import scale_constant, scale_input_channels, scale_output_channels, weight_matrix
 from qvla_compiler.ir.linear import LinearLayer, by_output
 from qvla_compiler.ir.producers import Producer, data_uses, find_producer
@@ -223,26 +223,25 @@ class SmoothLinearInputsPass(ir.passes.InPlacePass):
 _NOT_VALIDATED = "alpha not validated: no held-out calibration samples (a single one), or smooth_heldout is off"
 
 
-class SmoothActivations(ir.passes.InPlacePass):
+class SmoothLinearInputs(CompilePass):
     """The whole transform on a compile: group the selected linears by input, measure each group's
-    input on the buffer, choose its strength, fold; what each linear got goes to
-    `context.transforms`, its lambda to `context.smoothing`."""
+    input on the buffer (its own run: the model as the residual rotation left it), choose its
+    strength, fold; what each linear got goes to its `transforms` record."""
 
-    def __init__(self, context: CompileContext):
-        super().__init__()
-        self.context = context
+    reads = (CompileInputs, Roles, Selection)
+    writes = (Selection,)  # the transforms records
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        ctx, config = self.context, self.context.config
-        if ctx.buffer is None or config.smooth <= 0:
+        config, buffer, selection = self.results.config, self.results.buffer, self.results[Selection]
+        if buffer is None or config.smooth <= 0:
             return ir.passes.PassResult(model, modified=False)
-        groups, skipped = input_groups(ctx.selected, ctx.layers)
+        groups, skipped = input_groups(selection.selected, self.results[Roles].layers)
         for name, why in skipped.items():
-            ctx.transforms[name]["smooth_skipped"] = why
-        observed = ChannelStatsObserver({g.key: (g.linears[0].in_features, g.xs) for g in groups}, ctx.buffer,
+            selection.transforms[name]["smooth_skipped"] = why
+        observed = ChannelStatsObserver({g.key: (g.linears[0].in_features, g.xs) for g in groups}, buffer,
                                         config.calib_batch)
         if observed.readers:
-            run_with_probes(model, list(observed.readers), ctx.buffer, config.calib_batch, observed)
+            run_with_probes(model, list(observed.readers), buffer, config.calib_batch, observed)
         factors = {}
         for g in groups:
             weight = np.concatenate([weight_matrix(l.node) for l in g.linears], axis=1)
@@ -251,10 +250,9 @@ class SmoothActivations(ir.passes.InPlacePass):
             else:
                 lam = smoothing_factors(observed.stats[g.key].total_absmax, np.abs(weight).max(axis=1), config.smooth)
                 choice = SmoothingChoice(config.smooth, {}, lam)
-            _record(ctx.transforms, g, choice)
+            _record(selection.transforms, g, choice)
             if choice.factors is not None:
                 factors[g.key] = choice.factors
-                ctx.smoothing.update({l.name: choice.factors for l in g.members})
         return SmoothLinearInputsPass(groups, factors)(model)
 
 

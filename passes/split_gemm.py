@@ -7,7 +7,7 @@ left float. The MatMul keeps the Gemm's name and metadata and the final output k
 name, so the report and the census find the linear as before. transA, alpha != 1 or beta != 1 are
 not a plain linear (the roles pass does not call them linears). Only the selected linears are
 rewritten: the others keep ORT's fused Gemm. This runs after the float statistics are measured
-(the teacher sees the graph as exported) and updates the compile's analysis (context.replace_layer).
+(the teacher sees the graph as exported) and updates the compile's `Roles` (the MatMul the Gemm became).
 Written on the IR rather than as an onnxscript rewrite rule: the rule would name the new nodes
 itself, and the report and census key each linear by its node name.
 """
@@ -18,8 +18,8 @@ import dataclasses
 
 import onnx_ir as ir
 
-from qvla_compiler.ir.context import CompileContext
 from qvla_compiler.ir.linear import LinearLayer
+from qvla_compiler.ir.results import CompilePass, Roles, Selection
 
 
 def split_gemm(graph: ir.Graph, layer: LinearLayer) -> LinearLayer:
@@ -52,13 +52,13 @@ def split_gemm(graph: ir.Graph, layer: LinearLayer) -> LinearLayer:
     return dataclasses.replace(layer, node=matmul, bias_add=bias_add)
 
 
-class SplitGemm(ir.passes.InPlacePass):
-    def __init__(self, context: CompileContext):
-        super().__init__()
-        self.context = context
+class SplitGemm(CompilePass):
+    reads = (Roles, Selection)
+    writes = (Roles,)
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        gemms = [l for l in self.context.weight_quantized if l.node.op_type == "Gemm"]
+        roles = self.results[Roles]
+        gemms = [l for l in self.results[Selection].weight_quantized if l.node.op_type == "Gemm"]
         for layer in gemms:
-            self.context.replace_layer(layer, split_gemm(model.graph, layer))
+            roles.replace(layer, split_gemm(model.graph, layer))
         return ir.passes.PassResult(model, modified=bool(gemms))

@@ -1,9 +1,9 @@
 import numpy as np
 
 from qvla_compiler.core.config import QuantConfig
-from qvla_compiler.ir.context import CompileContext
+from qvla_compiler.ir.results import Roles
 from qvla_compiler.passes.split_gemm import SplitGemm, split_gemm
-from ir_testing import linear_graph, op_types, rel_err, run_ort
+from ir_testing import compile_results, linear_graph, op_types, rel_err, run_ort
 
 
 def test_gemm_trans_b_becomes_transpose_matmul_add_exactly():
@@ -17,16 +17,16 @@ def test_gemm_trans_b_becomes_transpose_matmul_add_exactly():
     assert rel_err(run_ort(model, {"x": x})[0], ref) < 1e-6
 
 
-def test_pass_rewrites_selected_gemms_and_updates_the_context():
+def test_pass_rewrites_selected_gemms_and_updates_the_roles():
     model, layers = linear_graph(gemm=True)
-    ctx = CompileContext(QuantConfig(), layers=list(layers))
-    assert SplitGemm(ctx)(model).modified
-    assert [l.node.op_type for l in ctx.layers] == ["MatMul"]
-    assert not SplitGemm(ctx)(model).modified  # nothing left to split
+    results = compile_results(QuantConfig(), layers=layers)
+    assert SplitGemm(results)(model).modified
+    assert [l.node.op_type for l in results[Roles].layers] == ["MatMul"]
+    assert not SplitGemm(results)(model).modified  # nothing left to split
 
 
 def test_unselected_gemm_is_left_alone():
     model, layers = linear_graph(gemm=True)
-    ctx = CompileContext(QuantConfig(layout="dit-mlp"), layers=list(layers))  # an llm linear: not selected
-    assert not SplitGemm(ctx)(model).modified
+    results = compile_results(QuantConfig(layout="dit-mlp"), layers=layers)  # an llm linear: not selected
+    assert not SplitGemm(results)(model).modified
     assert op_types(model) == ["Gemm"]

@@ -17,13 +17,15 @@ import sys
 
 from qvla_compiler.core.atomic import write_text_atomic
 from qvla_compiler.core.calib_buffer import load_calibration_buffer
-from qvla_compiler.compiler import analyze, compile_model
+from qvla_compiler.compiler import compile_model
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.model_io import has_external_data, load_model, save_model
-from qvla_compiler.passes.check_coverage import coverage_note, find_coverage_gaps
-from qvla_compiler.passes.fix_inputs import FixInputs, buffer_without, check_on_buffer, parse_fixed_inputs
+from qvla_compiler.ir.results import Coverage, Roles
+from qvla_compiler.passes.check_coverage import coverage_note
+from qvla_compiler.passes.fix_inputs import parse_fixed_inputs
 from qvla_compiler.passes.select_linears import no_noise_hint
+from qvla_compiler.pipeline import analyze, compile_inputs
 
 
 # QuantConfig fields the command line sets: every field declared with config.option(), each
@@ -164,37 +166,28 @@ def run(args: argparse.Namespace) -> int:
         raise QvlaInputError(f"--calib-max-mb must be a positive number of MB, got {args.calib_max_mb}")
     max_bytes = None if args.calib_max_mb is None else int(args.calib_max_mb * 2**20)
     buffer = load_calibration_buffer(args.calib, model, max_bytes=max_bytes) if args.calib and not args.explain else None
-    if fixed:
-        original = model.clone() if buffer is not None else None
-        folding = FixInputs(fixed)
-        folding(model)
-        if buffer is not None:
-            buffer = buffer_without(buffer, fixed)
-            check_on_buffer(original, model, buffer, fixed)
-            del original
-        print(f"qvla-compile: fixed {', '.join(f'{k}={v.reshape(-1).tolist()}' for k, v in fixed.items())}: "
-              f"{folding.folded_nodes} node(s) folded"
-              + (f", {folding.shapes_redirected} batch size(s) read off another input" if folding.shapes_redirected else ""))
     if args.explain:
-        layers = analyze(model, overrides, args.noise_input)
+        analysis = analyze(model, compile_inputs(None, config, overrides, args.noise_input, fixed or None))
+        layers = analysis[Roles].layers
         print(explain_table(layers))
         selected = sum(config.selects(l.region, l.role) for l in layers)
         hint = "" if args.noise_input else no_noise_hint(model, layers)
         print(f"\n{len(layers)} linears; layout {config.layout} selects {selected} for {config.bits}{hint}")
-        gaps = [gap.as_dict() for gap in find_coverage_gaps(model, layers, args.noise_input)]
+        gaps = [gap.as_dict() for gap in analysis[Coverage].gaps]
         for gap in gaps:
             print(f"qvla-compile: note: {coverage_note(gap)}", file=sys.stderr)
         return 3 if args.strict and gaps else 0
     if buffer is not None and buffer.fixed_batch not in (None, config.calib_batch):
         print(f"qvla-compile: the model's batch axis is fixed at {buffer.fixed_batch}: calibrating {buffer.fixed_batch} "
               "sample(s) per run")
-    result = compile_model(model, buffer, config, overrides, noise_input=args.noise_input)
+    result = compile_model(model, buffer, config, overrides, noise_input=args.noise_input, fixed_inputs=fixed or None)
     census, coverage = result.report["census"], result.report["coverage"]
     refused = args.strict and not coverage["ok"]  # --strict: nothing is written
-    if fixed:
-        result.report["fixed_inputs"] = {"values": {k: v.reshape(-1).tolist() for k, v in fixed.items()},
-                                         "folded_nodes": folding.folded_nodes,
-                                         "shapes_redirected": folding.shapes_redirected}
+    if "fixed_inputs" in result.report:
+        f = result.report["fixed_inputs"]
+        print(f"qvla-compile: fixed {', '.join(f'{k}={v}' for k, v in f['values'].items())}: {f['folded_nodes']} "
+              "node(s) folded" + (f", {f['shapes_redirected']} batch size(s) read off another input"
+                                  if f["shapes_redirected"] else ""))
     if args.explain_error:
         print(error_table(result.report["layers"]))
     if "error_budget" in result.report:

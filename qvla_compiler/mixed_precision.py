@@ -34,14 +34,14 @@ from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.probes import as_float32, make_session
+from qvla_compiler.ir.graph import policy_inputs
+from qvla_compiler.pipeline import compile_inputs, run_pipeline
 
 
 def rank_weights(model: ir.Model, buffer: CalibrationBuffer, config: QuantConfig, overrides, noise_input) -> list[dict]:
     """Quantized weights, lowest own-rounding SQNR first (a probe compile of a copy, qdq form)."""
-    from qvla_compiler.compiler import compile_model
-
-    probe = compile_model(model.clone(), buffer, _plain(config, layer_error=True, target="qdq"), overrides,
-                          noise_input=noise_input)
+    probe = run_pipeline(model.clone(), compile_inputs(buffer, _plain(config, layer_error=True, target="qdq"), overrides,
+                                                       noise_input))
     worst: dict[str, dict] = {}
     for entry in probe.report["layers"]:
         if entry["quantized"] and entry.get("local_sqnr_db") is not None:
@@ -55,8 +55,6 @@ def rank_weights(model: ir.Model, buffer: CalibrationBuffer, config: QuantConfig
 def compile_keeping_float(model: ir.Model, buffer: CalibrationBuffer | None, config: QuantConfig, overrides,
                           noise_input):
     """--keep-float N or --error-budget E (module docstring)."""
-    from qvla_compiler.compiler import compile_model
-
     start = time.perf_counter()
     flag = "--error-budget" if config.error_budget else "--keep-float"
     if buffer is None:
@@ -69,8 +67,8 @@ def compile_keeping_float(model: ir.Model, buffer: CalibrationBuffer | None, con
         kept = ranking[:budget["kept"]]
     else:
         kept = rank_weights(model, buffer, config, overrides, noise_input)[:config.keep_float]
-    result = compile_model(model, buffer, _plain(config, kept_float=tuple(w["weight"] for w in kept)), overrides,
-                           noise_input=noise_input)
+    result = run_pipeline(model, compile_inputs(buffer, _plain(config, kept_float=tuple(w["weight"] for w in kept)),
+                                                overrides, noise_input))
     result.report["kept_float"] = kept
     result.report["config"].update(keep_float=config.keep_float, error_budget=config.error_budget)
     if budget is not None:
@@ -106,9 +104,6 @@ def _search_budget(model, fit, heldout, config, ranking, overrides, noise_input)
     Keeping all of them gives the float model only when nothing else is quantized (no weight-only
     options): then e = 0 without a compile; otherwise the budget can be out of reach ("met": false),
     and the candidate that came closest is the result."""
-    from qvla_compiler.compiler import compile_model
-    from qvla_compiler.ir.graph import policy_inputs
-
     chain = policy_inputs(model.graph, noise_input).chain
     # x_0 only where an Euler chain carries the noise to the output (a one-step denoise graph's
     # output is a velocity: its own norm is the reference)
@@ -127,9 +122,9 @@ def _search_budget(model, fit, heldout, config, ranking, overrides, noise_input)
             elif k >= n:
                 measured[k] = float("inf")  # every ranked weight float, the weight-only ones still quantized
             else:
-                cand = compile_model(model.clone(), fit, _plain(config, target="qdq", layer_error=False,
-                                                               kept_float=tuple(w["weight"] for w in ranking[:k])),
-                                     overrides, noise_input=noise_input)
+                cand = run_pipeline(model.clone(), compile_inputs(fit, _plain(
+                    config, target="qdq", layer_error=False, kept_float=tuple(w["weight"] for w in ranking[:k])),
+                    overrides, noise_input))
                 measured[k] = relative_action_error(_outputs(cand.model, feeds), reference, noise)
         return measured[k]
 

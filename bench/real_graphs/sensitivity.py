@@ -30,6 +30,15 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import onnx_ir as ir
+
+from qvla_compiler.compiler import compile_model
+from qvla_compiler.core.calib_buffer import load_calibration_buffer
+from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.core.model_io import load_model
+from qvla_compiler.core.probes import make_session
+from qvla_compiler.ir.results import Roles, Selection
+from qvla_compiler.pipeline import analyze, compile_inputs
 
 REPO = Path(__file__).resolve().parents[2]
 GRAPHS = ("pi0-reduced-denoise", "pi05-reduced-denoise", "smolvla-reduced-denoise")
@@ -42,8 +51,6 @@ ROWS = {  # label -> QuantConfig fields (target qdq)
 
 
 def _session_outputs(model, feeds: dict) -> np.ndarray:
-    from qvla_compiler.core.probes import make_session
-
     return make_session(model).run(None, feeds)[0]
 
 
@@ -59,11 +66,6 @@ def _kind(name: str) -> str:
 
 
 def measure_graph(onnx_path: Path, calib_path: Path) -> dict:
-    from qvla_compiler.compiler import compile_model
-    from qvla_compiler.core.calib_buffer import load_calibration_buffer
-    from qvla_compiler.core.config import QuantConfig
-    from qvla_compiler.core.model_io import load_model
-
     buf = load_calibration_buffer(calib_path, load_model(onnx_path))
     feeds = buf.arrays
     ref = _session_outputs(load_model(onnx_path), feeds)
@@ -89,20 +91,12 @@ def measure_graph(onnx_path: Path, calib_path: Path) -> dict:
 def _weight_noise_error(onnx_path: Path, feeds: dict, ref: np.ndarray) -> float:
     """The layout's linears found as a compile finds them (constants lifted, shared copies merged),
     each weight perturbed once by 1% of its output channel's RMS."""
-    import onnx_ir as ir
-
-    from qvla_compiler.compiler import analysis_passes
-    from qvla_compiler.core.config import QuantConfig
-    from qvla_compiler.core.model_io import load_model
-    from qvla_compiler.ir.context import CompileContext
-
     model = load_model(onnx_path)
-    ctx = CompileContext(QuantConfig(bits="w8a16"), None)  # weight-only: the roles need no buffer
-    for p in analysis_passes(ctx):
-        p(model)
+    config = QuantConfig(bits="w8a16")  # weight-only: the roles need no buffer
+    results = analyze(model, compile_inputs(None, config))
     rng = np.random.default_rng(0)
     done = set()
-    for layer in ctx.selected:
+    for layer in Selection(results[Roles], results.config, {}).selected:
         if layer.weight_key in done:
             continue
         done.add(layer.weight_key)

@@ -213,32 +213,36 @@ class ScaleStats:
     output_rms: dict[str, float]  # o weight key -> RMS
 
 
-def measure(model: ir.Model, sites: Sites, buffer: CalibrationBuffer, batch: int, extra_probes=(), on_extra=None) -> ScaleStats:
-    """One ORT pass over the buffer: logit std per head and output RMS per site.
+class SiteStats:
+    """Logit std per head and output RMS per site, from batches of probed values (`update`)."""
 
-    `extra_probes` / `on_extra` let the caller piggy-back other statistics (activation ranges) on
-    the same run.
-    """
-    logit = {k: _Moments() for k in sites.logits}
-    rms = {k: _Moments() for k in sites.o_outputs}
-    owner = {n: k for k, names in sites.logits.items() for n in names}
-    o_owner = {n: k for k, names in sites.o_outputs.items() for n in names}
+    def __init__(self, sites: Sites):
+        self.sites = sites
+        self.logit = {k: _Moments() for k in sites.logits}
+        self.rms = {k: _Moments() for k in sites.o_outputs}
+        self.owner = {n: k for k, names in sites.logits.items() for n in names}
+        self.o_owner = {n: k for k, names in sites.o_outputs.items() for n in names}
 
-    def observe(values):
+    def update(self, values: dict[str, np.ndarray]) -> None:
         for name, v in values.items():
-            if name in owner:
+            if name in self.owner:
                 v = v.astype(np.float64)
                 heads = int(np.prod(v.shape[1:-2])) if v.ndim >= 4 else 1
                 v = v.reshape(v.shape[0], heads, -1).transpose(1, 0, 2).reshape(heads, -1)
                 keep = v > _MASKED
                 x = np.where(keep, v, 0.0)
-                logit[owner[name]].add(keep.sum(1), x.sum(1), (x * x).sum(1))
-            if name in o_owner:
+                self.logit[self.owner[name]].add(keep.sum(1), x.sum(1), (x * x).sum(1))
+            if name in self.o_owner:
                 v = v.astype(np.float64)
-                rms[o_owner[name]].add(v.size, v.sum(), (v * v).sum())
-        if on_extra is not None:
-            on_extra(values)
+                self.rms[self.o_owner[name]].add(v.size, v.sum(), (v * v).sum())
 
-    probes = list(dict.fromkeys([*sites.probe_names(), *extra_probes]))
-    run_with_probes(model, probes, buffer, batch, observe, prepare=sites.expand_fused if sites.fused else None)
-    return ScaleStats({k: m.std() for k, m in logit.items()}, {k: m.rms() for k, m in rms.items()})
+    def stats(self) -> ScaleStats:
+        return ScaleStats({k: m.std() for k, m in self.logit.items()}, {k: m.rms() for k, m in self.rms.items()})
+
+
+def measure(model: ir.Model, sites: Sites, buffer: CalibrationBuffer, batch: int) -> ScaleStats:
+    """One ORT pass over the buffer: logit std per head and output RMS per site."""
+    observed = SiteStats(sites)
+    run_with_probes(model, sites.probe_names(), buffer, batch, observed.update,
+                    prepare=sites.expand_fused if sites.fused else None)
+    return observed.stats()

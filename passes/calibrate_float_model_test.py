@@ -3,9 +3,23 @@ import pytest
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
-from qvla_compiler.ir.context import CompileContext
-from qvla_compiler.passes.calibrate_activations import CalibrateActivations
-from ir_testing import linear_graph, op_types
+from qvla_compiler.ir.results import ActivationScales, QuantizedWeights, Selection, TeacherStats
+from qvla_compiler.passes import calibrate_float_model
+from qvla_compiler.passes.calibrate_float_model import CalibrateFloatModel
+from qvla_compiler.passes.insert_qdq import ActivationRanges
+from qvla_compiler.passes.round_weights import GptqHessians, HessianObserver
+from ir_testing import compile_results, linear_graph, op_types
+
+
+def _calibrate(model, layers, config, buffer, observers=None):
+    """CalibrateFloatModel with the activation-range observer (or `observers`) on given layers."""
+    results = compile_results(config, buffer, layers)
+    assert not CalibrateFloatModel(results, [ActivationRanges()] if observers is None else observers)(model).modified
+    return results
+
+
+def _scales(results):
+    return results[ActivationScales].scales if ActivationScales in results else {}
 
 
 @pytest.mark.parametrize("per_step", [False, True])
@@ -13,20 +27,35 @@ def test_scale_is_the_percentile_over_qmax_pooled_by_weight(per_step):
     model, layers = linear_graph(steps=2)  # two steps read one x and share the weight
     x = np.random.default_rng(0).standard_normal((4, 5, 64)).astype(np.float32)
     config = QuantConfig(bits="w8a8", act_percentile=100.0, per_step_scales=per_step, atm=False, ohb=False)
-    ctx = CompileContext(config, CalibrationBuffer({"x": x}), layers=list(layers))
     before = op_types(model)
-    assert not CalibrateActivations(ctx)(model).modified
+    scales = _scales(_calibrate(model, layers, config, CalibrationBuffer({"x": x})))
     assert op_types(model) == before
-    assert set(ctx.act_scales) == {"mm0", "mm1"}
-    for scale in ctx.act_scales.values():
+    assert set(scales) == {"mm0", "mm1"}
+    for scale in scales.values():
         assert scale == pytest.approx(np.abs(x).max() / 127, rel=2e-2)  # histogram bins bound the error
 
 
-def test_weight_only_needs_no_scales_and_no_buffer_needs_no_run():
+def test_no_buffer_needs_no_run_and_the_pass_declares_its_observers_results(monkeypatch):
     model, layers = linear_graph()
-    ctx = CompileContext(QuantConfig(bits="w4a16"), None, layers=list(layers))
-    CalibrateActivations(ctx)(model)
-    assert ctx.act_scales == {} and ctx.teacher is None
+    monkeypatch.setattr(calibrate_float_model, "run_with_probes", lambda *a, **k: pytest.fail("no buffer: no run"))
+    results = _calibrate(model, layers, QuantConfig(bits="w4a16"), None)
+    assert ActivationScales not in results and TeacherStats not in results
+    calibrate = CalibrateFloatModel(results, [ActivationRanges(), HessianObserver()])
+    assert set(calibrate.reads) >= {Selection} and calibrate.writes == (ActivationScales, GptqHessians)
+
+
+def test_every_observer_is_fed_by_one_run_over_the_buffer(monkeypatch):
+    """Activation ranges and GPTQ's Hessians from the same batches: one ORT session, not one each."""
+    model, layers = linear_graph(steps=2)
+    x = np.random.default_rng(1).standard_normal((4, 5, 64)).astype(np.float32)
+    runs = []
+    real = calibrate_float_model.run_with_probes
+    monkeypatch.setattr(calibrate_float_model, "run_with_probes", lambda *a, **k: runs.append(a[1]) or real(*a, **k))
+    config = QuantConfig(bits="w8a8", weights="gptq", atm=False, ohb=False)
+    results = _calibrate(model, layers, config, CalibrationBuffer({"x": x}), [ActivationRanges(), HessianObserver()])
+    assert runs == [["x"]]  # both observers probe x: one probe, one run
+    assert set(_scales(results)) == {"mm0", "mm1"} and list(results[GptqHessians].hessians) == [("x",)]
+    assert QuantizedWeights not in results  # the rounding is RoundWeights' (passes/round_weights.py)
 
 
 @pytest.mark.parametrize("dtype", ["float16", "bfloat16"])
@@ -50,9 +79,7 @@ def test_float16_and_bfloat16_models_calibrate_like_float32(dtype):
         feed = x.astype(np_type)
         if dtype == "bfloat16" and name == dtype:
             feed = feed.view(np.dtype("V2"))  # what np.load returns for a saved bfloat16 array
-        ctx = CompileContext(config, CalibrationBuffer({"x": feed}), layers=list(layers))
-        CalibrateActivations(ctx)(model)
-        scales[name] = ctx.act_scales
+        scales[name] = _scales(_calibrate(model, layers, config, CalibrationBuffer({"x": feed})))
     assert set(scales[dtype]) == {"mm0", "mm1"}
     for node, scale in scales[dtype].items():
         assert scale == pytest.approx(scales["float32"][node], rel=1e-2)
@@ -66,10 +93,8 @@ def test_mse_clip_scale_is_the_histograms_mse_clip_over_qmax():
     x = (rng.standard_normal((8, 5, 64)) * rng.standard_normal((8, 5, 64))).astype(np.float32)
     scales = {}
     for clip in ("percentile", "mse"):
-        ctx = CompileContext(QuantConfig(bits="w4a4", act_clip=clip, atm=False, ohb=False), CalibrationBuffer({"x": x}),
-                             layers=list(layers))
-        CalibrateActivations(ctx)(model)
-        scales[clip] = ctx.act_scales["mm0"]
+        config = QuantConfig(bits="w4a4", act_clip=clip, atm=False, ohb=False)
+        scales[clip] = _scales(_calibrate(model, layers, config, CalibrationBuffer({"x": x})))["mm0"]
     hist = StreamingAbsHistogram()
     hist.update(x)
     assert scales["mse"] == pytest.approx(hist.mse_clip(7) / 7, rel=1e-6)
@@ -96,12 +121,11 @@ def test_a_weight_shared_by_steps_has_one_hessian_of_its_steps_inputs_summed():
                                             opset_imports=[helper.make_opsetid("", 18)]))
     layers = [linear_layer(model, "mm0", region="action"), linear_layer(model, "mm1", region="action")]
     x = rng.standard_normal((6, 5, 64)).astype(np.float32)
-    ctx = CompileContext(QuantConfig(bits="w4a8", weights="gptq", atm=False, ohb=False), CalibrationBuffer({"x": x}),
-                         layers=layers)
-    CalibrateActivations(ctx)(model)
-    assert list(ctx.hessians) == [("x", "h")]
-    assert [g.bytes for g in ctx.hessian_groups] == [8 * 64**2]
+    config = QuantConfig(bits="w4a8", weights="gptq", atm=False, ohb=False)
+    gptq = _calibrate(model, layers, config, CalibrationBuffer({"x": x}), [HessianObserver()])[GptqHessians]
+    assert list(gptq.hessians) == [("x", "h")]
+    assert [g.bytes for g in gptq.groups] == [8 * 64**2]
     rows = x.reshape(-1, 64).astype(np.float64)
     steps = np.tanh(x.reshape(-1, 64)).astype(np.float64)  # ORT's float32 Tanh: within float32 rounding
     expected = rows.T @ rows + steps.T @ steps
-    np.testing.assert_allclose(ctx.hessians[("x", "h")].h, expected, rtol=0, atol=1e-5 * np.abs(expected).max())
+    np.testing.assert_allclose(gptq.hessians[("x", "h")].h, expected, rtol=0, atol=1e-5 * np.abs(expected).max())
