@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import tempfile
@@ -31,7 +32,10 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import onnxruntime as ort
 from onnx import TensorProto
+from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_static
+from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
 
 from qvla_compiler.core.atomic import atomic_path
 from qvla_compiler.census import INTEGER_KERNELS
@@ -78,8 +82,6 @@ class BufferReader:
 
 def ort_quantize_static(fp32: str | os.PathLike, buffer: str | os.PathLike, out: str | os.PathLike) -> dict:
     """ORT's static QDQ W8A8 of every MatMul; returns the settings used."""
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_static
-
     with tempfile.TemporaryDirectory(prefix="bench-ort-static-") as work, atomic_path(out) as tmp:
         pre = Path(work) / "preprocessed.onnx"
         quant_pre_process(str(fp32), str(pre))
@@ -93,10 +95,6 @@ def ort_quantize_static(fp32: str | os.PathLike, buffer: str | os.PathLike, out:
 
 def ort_int4_weight_only(fp32: str | os.PathLike, out: str | os.PathLike) -> dict:
     """ORT's int4 weight-only quantizer (MatMulNBits); returns the settings used."""
-    import logging
-
-    from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
-
     logging.getLogger("onnxruntime.quantization.matmul_nbits_quantizer").setLevel(logging.WARNING)
     s = ORT_INT4_SETTINGS
     quantizer = MatMulNBitsQuantizer(onnx.load(str(fp32)), bits=s["bits"], block_size=s["block_size"],
@@ -233,8 +231,6 @@ def weight_accounting(path: str | os.PathLike) -> dict:
 
 def ort_kernel_census(path: str | os.PathLike) -> dict:
     """From ORT's own optimized graph: how many of the file's quantized weights feed an integer kernel."""
-    import onnxruntime as ort
-
     file_weights = len(quantized_weights(onnx.load(str(path), load_external_data=False)))
     with tempfile.TemporaryDirectory(prefix="bench-census-") as tmp:
         opts = ort.SessionOptions()

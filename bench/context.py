@@ -22,7 +22,7 @@ def git_revision() -> str:
 
 def checkpoint_step(path) -> int | None:
     """The training step a qvla checkpoint was saved at (its ``step`` entry), if recorded."""
-    import torch
+    import torch  # optional: torch (the sim extra), read only for provenance
 
     try:
         step = torch.load(path, map_location="cpu", weights_only=False).get("step")
@@ -39,7 +39,7 @@ def rel(path) -> str:
 
 def default_checkpoint(benchmark: str = "tabletop") -> str:
     """The bundled policy of a benchmark (tabletop: else a local training run's)."""
-    from qvla_compiler.models.export import DEFAULT_CHECKPOINT, MT10_CHECKPOINT
+    from qvla_compiler.models.export import DEFAULT_CHECKPOINT, MT10_CHECKPOINT  # optional: torch, which export imports
 
     if benchmark == "mt10":
         return str(MT10_CHECKPOINT)

@@ -3,9 +3,11 @@ with and without --fuse, and fused W4A8 with the linears the layout leaves float
 (`--kept-float-weights int8|int4`, `--attention-weights int8`, the memory-first build), timed
 interleaved in one process (runtime/latency.py) at 1 and 2 threads.
 
-    python bench/fuse_latency.py [--model build/bench/fp32.onnx] [--calib build/bench/calib.npz]
+    python -m bench.fuse_latency [--model build/bench/fp32.onnx] [--calib build/bench/calib.npz]
                                  [--build build/fuse] [--rounds 60] [--feeds build/heldout_feeds.npz]
                                  [--out bench/results/fuse_latency]
+
+from the repository root.
 
 `fp32-fused` is the float export through the same fusions (onnxscript's `optimize_for_ort`), so
 the gain from quantization (vs fp32-fused) and the total gain (vs the export) are shown apart.
@@ -26,11 +28,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import onnx_ir as ir
+from onnxscript.rewriter.ort_fusions import optimize_for_ort
 
-if not __package__:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from bench.open_loop import FEEDS_COMMAND  # noqa: E402
+from bench.open_loop import FEEDS_COMMAND, actions, errors
+from qvla_compiler.runtime.latency import cpu_int8_features, describe_cpu, interleaved_latency
 
 VARIANTS = {"qvla-w4a8": ["--no-fuse"], "qvla-w4a8-fused": ["--fuse"], "qvla-w8a8": ["--bits", "w8a8", "--no-fuse"],
             "qvla-w8a8-fused": ["--bits", "w8a8", "--fuse"],
@@ -42,9 +44,6 @@ VARIANTS = {"qvla-w4a8": ["--no-fuse"], "qvla-w4a8-fused": ["--fuse"], "qvla-w8a
 
 
 def build(model: Path, calib: Path, work: Path) -> dict[str, dict]:
-    import onnx_ir as ir
-    from onnxscript.rewriter.ort_fusions import optimize_for_ort
-
     work.mkdir(parents=True, exist_ok=True)
     out = {"fp32": {"path": model}}
     fused = work / "fp32-fused.onnx"
@@ -64,8 +63,6 @@ def build(model: Path, calib: Path, work: Path) -> dict[str, dict]:
 
 def action_errors(variants: dict[str, dict], feeds_path: Path) -> dict:
     """Each model's per-step error against the FP32 export on the held-out feeds ({} without them)."""
-    from bench.open_loop import actions, errors
-
     if not feeds_path.exists():
         return {}
     with np.load(feeds_path) as data:
@@ -76,8 +73,6 @@ def action_errors(variants: dict[str, dict], feeds_path: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    from qvla_compiler.runtime.latency import cpu_int8_features, describe_cpu, interleaved_latency
-
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", type=Path, default=Path("build/bench/fp32.onnx"))
     p.add_argument("--calib", type=Path, default=Path("build/bench/calib.npz"))
@@ -92,7 +87,7 @@ def main(argv=None) -> int:
         feed = {k: data[k][:1] for k in data.files}
     load = os.getloadavg()
     timing = {t: interleaved_latency({n: v["path"] for n, v in variants.items()}, feed, t, args.rounds) for t in (1, 2)}
-    result = {"command": shlex.join(["python", "bench/fuse_latency.py", *(argv if argv is not None else sys.argv[1:])]),
+    result = {"command": shlex.join(["python", "-m", "bench.fuse_latency", *(argv if argv is not None else sys.argv[1:])]),
               "cpu": cpu_int8_features(), "load_average": load, "rounds": args.rounds,
               "variants": {n: {k: str(v) for k, v in d.items()} for n, d in variants.items()},
               "latency": {str(t): r for t, r in timing.items()}, "feeds": str(args.feeds), "action_error": accuracy}

@@ -15,7 +15,9 @@ What it measures, all in one process on one thread per session (CPU int8 feature
   optimizations: the ONNX semantics), and each vs the float model;
 - closed loop: `qvla-eval MODEL --runtime {onnxruntime,openvino}` on the same seeds.
 
-    python bench/handoff.py --prepare          # runs the missing export / compile / feed-recording commands first
+    python -m bench.handoff --prepare          # runs the missing export / compile / feed-recording commands first
+
+from the repository root.
 
 Writes bench/results/handoff.json and handoff.md (every number with the command that made it) and
 bench/results/handoff.eval.<config>.<runtime>.json (the qvla-eval result files).
@@ -35,9 +37,20 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import onnx
+import onnx_ir as ir
+import onnxruntime as ort
+from onnx import numpy_helper, version_converter
+from onnx.reference import ReferenceEvaluator
 
+from bench.block_graphs import attention_graph, linear_graph
+from qvla_compiler.cli import main as compile_main
+from qvla_compiler.core.atomic import write_json_atomic
 from qvla_compiler.core.cpu import INT8_FLAGS, cpu_flags, cpu_model
+from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.hashing import file_sha256
+from qvla_compiler.runtime.latency import summarize, time_in_turn
+from qvla_compiler.runtime.policy import OnnxPolicy, import_openvino
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "bench" / "results"
@@ -101,8 +114,6 @@ def make_missing(steps: list[tuple[str, list[str]]], run_missing: bool, script: 
 
 
 def ort_session(path, as_written: bool = False, optimized_path: str | None = None):
-    import onnxruntime as ort
-
     opts = ort.SessionOptions()
     opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
@@ -116,8 +127,6 @@ def ort_session(path, as_written: bool = False, optimized_path: str | None = Non
 
 def ort_integer_ops(path) -> dict:
     """Integer ops in ORT's own optimized graph (what its CPU provider runs)."""
-    import onnx
-
     with tempfile.TemporaryDirectory() as tmp:
         opt = str(Path(tmp) / "optimized.onnx")
         ort_session(path, optimized_path=opt)
@@ -155,8 +164,6 @@ def openvino_census(compiled) -> dict:
 
 
 def time_interleaved(calls: dict, reps: int, warmup: int = 3) -> dict:
-    from qvla_compiler.runtime.latency import summarize, time_in_turn
-
     return {k: {**summarize(v), "calls": reps} for k, v in time_in_turn(calls, reps, warmup).items()}
 
 
@@ -179,9 +186,6 @@ def error_summary(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict:
 def fit_int16(src, dst) -> int:
     """Copy of a W8A8 qdq model with its int8 weights re-quantized to |q| <= 63 (q/2, scale*2), so
     pairs of u8 x s8 products fit int16 (255 * 63 * 2 < 32767). Returns how many weights changed."""
-    import onnx
-    from onnx import numpy_helper
-
     model = onnx.load(str(src))
     inits = {i.name: i for i in model.graph.initializer}
     changed = 0
@@ -199,18 +203,9 @@ def fit_int16(src, dst) -> int:
 
 
 def small_graphs(ov) -> list[dict]:
-    """tests/ir_testing.py's linear and attention blocks (as tests/test_handoff.py builds them), compiled
+    """bench/block_graphs.py's linear and attention blocks (as tests/test_handoff.py builds them), compiled
     with --target qdq: OpenVINO, ORT's default level and the ONNX reference evaluator vs ORT executing the
     QDQ as written; W8A8 with the default 7-bit weights and with --cpu vnni's full-range ones. Error: max |a - b| / max |b|."""
-    import onnx_ir as ir
-    from onnx import version_converter
-    import onnx
-    from onnx.reference import ReferenceEvaluator
-
-    sys.path.insert(0, str(REPO / "tests"))
-    from ir_testing import attention_graph, linear_graph
-    from qvla_compiler.cli import main as compile_main
-
     def ov_run(path, feeds):
         core = ov.Core()
         cm = core.compile_model(core.read_model(str(path)), "CPU", {"INFERENCE_NUM_THREADS": 1, "NUM_STREAMS": 1,
@@ -300,17 +295,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="bench/results/handoff")
     p.add_argument("--render-only", action="store_true", help="rewrite OUT.md from OUT.json, measuring nothing")
     args = p.parse_args(argv)
-    command = sh(["python", "bench/handoff.py", *(argv if argv is not None else sys.argv[1:])])
+    command = sh(["python", "-m", "bench.handoff", *(argv if argv is not None else sys.argv[1:])])
     os.chdir(REPO)
     if args.render_only:
         out = Path(args.out)
         out.with_suffix(".md").write_text(render_md(json.loads(out.with_suffix(".json").read_text()), configs(args.build)))
         return 0
-
-    from qvla_compiler.runtime.policy import OnnxPolicy, import_openvino
-    import onnxruntime
-
-    from qvla_compiler.core.errors import QvlaInputError
 
     try:
         ov = import_openvino()
@@ -373,7 +363,7 @@ def main(argv=None) -> int:
                      "onnxruntime_vs_fp32": round(o["median_ms"] / latency["fp32/onnxruntime"]["median_ms"], 3),
                      "openvino_vs_fp32": round(v["median_ms"] / latency["fp32/openvino"]["median_ms"], 3)})
     result = {"command": command, "cpu": cpu, "load_average_before": load_before, "load_average_after_timing": load_after_timing,
-              "versions": {"onnxruntime": onnxruntime.__version__, "openvino": ov.get_version(), "numpy": np.__version__,
+              "versions": {"onnxruntime": ort.__version__, "openvino": ov.get_version(), "numpy": np.__version__,
                            "python": platform.python_version()},
               "runtime_info": runtime_info, "artifacts": artifacts, "feeds": {"path": args.feeds, "samples": n},
               "latency": {"rows": rows, "raw": latency, "reps": args.reps, "threads": 1,
@@ -384,8 +374,6 @@ def main(argv=None) -> int:
               "small_graphs": small,
               "closed_loop": evals}
     out = Path(args.out)
-    from qvla_compiler.core.atomic import write_json_atomic
-
     write_json_atomic(out.with_suffix(".json"), result)
     out.with_suffix(".md").write_text(render_md(result, cfgs))
     print(f"[handoff] wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
@@ -443,7 +431,7 @@ def render_md(r: dict, cfgs: dict) -> str:
                  f"{cell(e, 'onnxruntime_vs_as_written')} | {cell(e, 'openvino_vs_fp32')} | {cell(e, 'onnxruntime_vs_fp32')} | "
                  f"{cell(e, 'as_written_vs_fp32')} |")
     if r.get("small_graphs"):
-        L += ["", "## Small graphs (tests/ir_testing.py's blocks, built as tests/test_handoff.py does; command above)", "",
+        L += ["", "## Small graphs (bench/block_graphs.py's blocks, built as tests/test_handoff.py does; command above)", "",
               "max |a - b| / max |b| on 2 random feeds, each vs ORT executing the compiled QDQ graph as written.", "",
               "| graph | compile flags | as written vs float | reference evaluator | OpenVINO | ORT default level |",
               "|---|---|---|---|---|---|"]

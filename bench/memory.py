@@ -18,14 +18,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import subprocess
 import sys
 from pathlib import Path
 
-if not __package__:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
+import onnxruntime  # noqa: F401  (the library's own pages are in before the first RSS reading)
+
+from qvla_compiler.runtime.latency import cpu_int8_features, model_runner
+from qvla_compiler.runtime.policy import import_openvino
 
 
 def _rss_mb(field: str = "VmRSS") -> float:
@@ -45,19 +47,11 @@ def file_bytes(path) -> int:
 def measure_here(model: str, feeds: str | None, threads: int, runtime: str = "onnxruntime") -> dict:
     """In this process: RSS around session creation (an ORT session, or OpenVINO's compiled model)
     and one call."""
-    import numpy as np
-
     if runtime == "openvino":  # the library, its ONNX reader and CPU plugin loaded first: not the model's
-        from qvla_compiler.runtime.policy import import_openvino
-
         import_openvino().Core().get_property("CPU", "FULL_DEVICE_NAME")
-        from openvino.frontend import FrontEndManager
+        from openvino.frontend import FrontEndManager  # optional: openvino (the handoff/openvino extras)
 
         FrontEndManager().load_by_framework("onnx")
-    else:
-        import onnxruntime  # noqa: F401  (the library's own pages before the first RSS reading)
-    from qvla_compiler.runtime.latency import model_runner
-
     before = _rss_mb()
     call = model_runner(Path(model), threads, runtime)  # feed -> first output (the model's own inputs)
     created = _rss_mb()
@@ -81,8 +75,6 @@ def main(argv=None) -> int:
     if args.child:  # one model, this process: print the JSON line
         print(json.dumps(measure_here(args.models[0], args.feeds, args.threads, args.runtime)))
         return 0
-    from qvla_compiler.runtime.latency import cpu_int8_features
-
     command = shlex.join(["python", "bench/memory.py", *(argv if argv is not None else sys.argv[1:])])
     rows = []
     for model in args.models:

@@ -22,10 +22,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-if not __package__:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from qvla_compiler.core.atomic import write_json_atomic, write_text_atomic  # noqa: E402
+from qvla_compiler.core.atomic import write_json_atomic, write_text_atomic
 
 BENCH = Path(__file__).resolve().parent
 

@@ -8,7 +8,7 @@ buffer qvla calibrates on) -> QDQ int8 weights and activations. `--io-float` put
 qvla's roles call `other` (state / action / time projections, adaLN conditioning, the vision
 projection) into NNCF's ignored scope, as qvla's layout keeps them float.
 
-    python bench/nncf_baseline.py FP32.onnx --calib BUFFER.npz -o OUT.onnx [--io-float]
+    python -m bench.nncf_baseline FP32.onnx --calib BUFFER.npz -o OUT.onnx [--io-float]   # from the repo root
 
 Kept apart from bench/baselines.py, whose bytes key the benchmark's compiled results.
 """
@@ -19,17 +19,15 @@ import argparse
 import json
 import logging
 import os
-import sys
 import tempfile
 from pathlib import Path
 
 import onnx
+from onnxruntime.quantization import quant_pre_process
 
-if not __package__:  # run as a script: make `bench` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from bench.baselines import BufferReader, weight_accounting  # noqa: E402
-from qvla_compiler.core.atomic import atomic_path  # noqa: E402
+from bench.baselines import BufferReader, weight_accounting
+from qvla_compiler import analyze, load_model
+from qvla_compiler.core.atomic import atomic_path
 
 _BIG = 2**31 - 2**26  # protobuf's 2 GB limit, with room for the graph itself
 
@@ -39,10 +37,7 @@ def nncf_int8(fp32: str | os.PathLike, buffer: str | os.PathLike, out: str | os.
     """Writes NNCF's int8 model of `fp32` to `out`; returns the settings used (module docstring).
     `pre_processed`: quant_pre_process's output of `fp32`, made already (bench/real_latency.py
     shares one between its baselines); a model past protobuf's 2 GB is written with external data."""
-    import nncf
-    from onnxruntime.quantization import quant_pre_process
-
-    from qvla_compiler import analyze, load_model
+    import nncf  # optional: nncf (the openvino extra)
 
     nncf.set_log_level(logging.WARNING)
     ignored = sorted(l.node.name for l in analyze(load_model(fp32)) if l.role == "other") if io_float else []

@@ -1,8 +1,10 @@
 """Open-loop accuracy rows on the bundled policy: weight rounding (qvla's RTN vs its GPTQ vs ONNX
 Runtime's own GPTQ), mixed precision (--keep-float N), and ATM/OHB where attention drifts.
 
-    python bench/open_loop.py [--model build/vla.onnx] [--calib models/checkpoints/calib.npz]
+    python -m bench.open_loop [--model build/vla.onnx] [--calib models/checkpoints/calib.npz]
                               [--feeds build/heldout_feeds.npz] [--out bench/results/open_loop] [--only ROWS]
+
+from the repository root.
 
 Every model is run on the same held-out feeds (policy inputs recorded from float rollouts with
 another seed than the calibration buffer: `--feeds`, made by the command printed in the result),
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import shlex
 import subprocess
 import sys
@@ -38,11 +41,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import onnx
+import onnxruntime as ort
+from onnxruntime.quantization.matmul_nbits_quantizer import (GPTQWeightOnlyQuantConfig, MatMulNBitsQuantizer,
+                                                             RTNWeightOnlyQuantConfig)
 
-if not __package__:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.baselines import BufferReader
+from qvla_compiler.runtime.latency import cpu_int8_features
 
-REPO = Path(__file__).resolve().parents[1]
 # How the default --feeds were recorded (float rollouts, a seed range the calibration buffer does not use)
 FEEDS_COMMAND = "qvla-calib build/vla.onnx -o build/heldout_feeds.npz --samples 256 --seed 800000 --threads 1 --no-progress"
 
@@ -88,14 +94,6 @@ def compile_qvla(model: str, calib: str, out: Path, flags: list[str]) -> tuple[l
 
 
 def compile_ort(model: str, calib: str, out: Path, block: int, algo: str, nodes: list[str]) -> tuple[str, float]:
-    import logging
-
-    import onnx
-    from onnxruntime.quantization.matmul_nbits_quantizer import (GPTQWeightOnlyQuantConfig, MatMulNBitsQuantizer,
-                                                                 RTNWeightOnlyQuantConfig)
-
-    from bench.baselines import BufferReader
-
     logging.getLogger("onnxruntime.quantization").setLevel(logging.WARNING)
     proto = onnx.load(model)
     names = [i.name for i in proto.graph.input]
@@ -114,8 +112,6 @@ def compile_ort(model: str, calib: str, out: Path, block: int, algo: str, nodes:
 
 
 def actions(path: Path | str, feeds: dict[str, np.ndarray]) -> np.ndarray:
-    import onnxruntime as ort
-
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
@@ -132,8 +128,6 @@ def errors(got: np.ndarray, ref: np.ndarray) -> dict:
 
 
 def quantized_integers(path: Path) -> int:
-    import onnx
-
     m = onnx.load(str(path), load_external_data=False)
     return sum(1 for n in m.graph.node if n.op_type in ("MatMulIntegerToFloat", "MatMulNBits", "DequantizeLinear"))
 
@@ -151,9 +145,7 @@ def main(argv=None) -> int:
         out = Path(args.out)
         out.with_suffix(".md").write_text(render_md(json.loads(out.with_suffix(".json").read_text())))
         return 0
-    command = shlex.join(["python", "bench/open_loop.py", *(argv if argv is not None else sys.argv[1:])])
-    from qvla_compiler.runtime.latency import cpu_int8_features
-
+    command = shlex.join(["python", "-m", "bench.open_loop", *(argv if argv is not None else sys.argv[1:])])
     with np.load(args.feeds) as data:
         feeds = {k: data[k] for k in data.files}
     ref = actions(args.model, feeds)

@@ -1,15 +1,17 @@
 """OpenVINO as a deployment target and a peer (issue 16 item 4): the bundled policy's FP32 export,
 NNCF's int8 PTQ of it and qvla's outputs, each in ONNX Runtime and in OpenVINO's CPU plugin.
 
-    python bench/openvino_peer.py [--prepare] [--build build] [--feeds build/heldout_feeds.npz]
+    python -m bench.openvino_peer [--prepare] [--build build] [--feeds build/heldout_feeds.npz]
                                   [--threads 1 2] [--rounds 60] [--samples N] [--out bench/results/openvino_peer]
+
+from the repository root.
 
 Why: a user on an Intel CPU may pick OpenVINO instead of ORT, and OpenVINO's own quantizer (NNCF)
 instead of qvla; qvla's outputs should be the fastest thing there at no worse action error.
 
 Models (bench/handoff.py's files and commands; `--prepare` runs the missing ones, from the repo root):
 - fp32: `qvla-export -o build/vla.onnx`;
-- nncf-int8: `python bench/nncf_baseline.py build/vla.onnx --calib models/checkpoints/calib.npz -o ...`
+- nncf-int8: `python -m bench.nncf_baseline build/vla.onnx --calib models/checkpoints/calib.npz -o ...`
   (quant_pre_process, then nncf.quantize with model_type TRANSFORMER on every sample of the buffer
   qvla calibrates on: each sample i is the feed {input: array[i:i+1]}, bench/baselines.py BufferReader);
 - nncf-int8-io-float: the same with `--io-float` (NNCF's ignored_scope = the linears of role
@@ -38,12 +40,15 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import onnxruntime
 
-if not __package__:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from bench.handoff import CALIB, REPO, configs, make_missing, openvino_census, sh  # noqa: E402
-from bench.open_loop import FEEDS_COMMAND, errors  # noqa: E402
+from bench.baselines import ort_kernel_census, weight_accounting
+from bench.handoff import CALIB, REPO, configs, make_missing, openvino_census, sh
+from bench.memory import file_bytes
+from bench.open_loop import FEEDS_COMMAND, errors
+from qvla_compiler.core.atomic import write_json_atomic
+from qvla_compiler.runtime.latency import cpu_int8_features, describe_cpu, model_runner, summarize, time_in_turn
+from qvla_compiler.runtime.policy import OnnxPolicy, import_openvino
 
 RUNTIMES = {"ort": "ONNX Runtime", "ov": "OpenVINO, default precision", "ov-f32": "OpenVINO, f32"}
 QVLA = {"qvla-w4a8": "w4a8-ort-cpu", "qvla-w8a8": "w8a8-ort-cpu", "qvla-w4a8-qdq": "w4a8", "qvla-w8a8-qdq": "w8a8"}  # name -> handoff config
@@ -57,7 +62,7 @@ def models(build: str) -> dict[str, dict]:
     out = {"fp32": cfgs["fp32"]}
     for name, flags in (("nncf-int8", []), ("nncf-int8-io-float", ["--io-float"])):
         path = f"{build}/vla.{name}.onnx"
-        out[name] = {"path": path, "command": ["python", "bench/nncf_baseline.py", cfgs["fp32"]["path"], "--calib",
+        out[name] = {"path": path, "command": ["python", "-m", "bench.nncf_baseline", cfgs["fp32"]["path"], "--calib",
                                                CALIB, "-o", path, *flags]}
     return {**out, **{name: cfgs[c] for name, c in QVLA.items()}}
 
@@ -75,14 +80,8 @@ def prepare(cfgs: dict, feeds: str, run_missing: bool) -> list[dict]:
 def session(path: str, runtime: str, threads: int):
     """(call(feed) -> actions, runtime info) for one model in one runtime."""
     if runtime == "ort":
-        import onnxruntime
-
-        from qvla_compiler.runtime.latency import model_runner
-
         # the bundled policy's first output is its actions
         return model_runner(Path(path), threads), {"name": "onnxruntime", "version": onnxruntime.__version__}
-    from qvla_compiler.runtime.policy import OnnxPolicy
-
     policy = OnnxPolicy(path, threads=threads, runtime="openvino", ov_precision="auto" if runtime == "ov" else "f32")
     info = policy.runtime_info()
     info["linear_nodes"] = openvino_census(policy.session)["linear_nodes_by_kind"]
@@ -91,8 +90,6 @@ def session(path: str, runtime: str, threads: int):
 
 def measure(cfgs: dict, feeds: dict, threads: list[int], rounds: int) -> tuple[dict, dict, dict]:
     """latency[threads][model/runtime], error[model/runtime], info[model/runtime] (sessions that fail to load: info error)."""
-    from qvla_compiler.runtime.latency import summarize, time_in_turn
-
     n = len(feeds["noise"])
     samples = [{k: v[i:i + 1] for k, v in feeds.items()} for i in range(n)]
     latency, error, info = {}, {}, {}
@@ -131,11 +128,6 @@ def fastest(latency: dict, names) -> dict:
 
 
 def main(argv=None) -> int:
-    from bench.baselines import ort_kernel_census, weight_accounting
-    from bench.real_latency import file_bytes
-    from qvla_compiler.runtime.latency import cpu_int8_features
-    from qvla_compiler.runtime.policy import import_openvino
-
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--build", default="build")
     p.add_argument("--feeds", default=DEFAULT_FEEDS, help=f"held-out feeds (the default made by `{FEEDS_COMMAND}`)")
@@ -152,10 +144,9 @@ def main(argv=None) -> int:
         out.with_suffix(".md").write_text(render(json.loads(out.with_suffix(".json").read_text())))
         return 0
     ov = import_openvino()
-    import nncf
-    import onnxruntime
+    import nncf  # optional: nncf (the openvino extra), for its version
 
-    command = sh(["python", "bench/openvino_peer.py", *(argv if argv is not None else sys.argv[1:])])
+    command = sh(["python", "-m", "bench.openvino_peer", *(argv if argv is not None else sys.argv[1:])])
     cfgs = models(args.build)
     load_before = os.getloadavg()
     artifacts = prepare(cfgs, args.feeds, args.prepare)
@@ -179,8 +170,6 @@ def main(argv=None) -> int:
               "artifacts": artifacts, "models": rows, "runtimes": RUNTIMES, "session_info": info,
               "latency": {str(t): v for t, v in latency.items()}, "error_vs_ort_fp32": error,
               "fastest": {str(t): v for t, v in fastest(latency, cfgs).items()}}
-    from qvla_compiler.core.atomic import write_json_atomic
-
     write_json_atomic(out.with_suffix(".json"), result)
     out.with_suffix(".md").write_text(render(result))
     print(f"[openvino_peer] wrote {out.with_suffix('.json')} and {out.with_suffix('.md')}")
@@ -188,8 +177,6 @@ def main(argv=None) -> int:
 
 
 def render(r: dict) -> str:
-    from qvla_compiler.runtime.latency import describe_cpu
-
     threads, lat, err = [str(t) for t in r["threads"]], r["latency"], r["error_vs_ort_fp32"]
     dev = r["openvino_device"]
     lines = ["# OpenVINO as a target and a peer: the bundled policy in ONNX Runtime and OpenVINO", "",

@@ -15,10 +15,10 @@ import numpy as np
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # optional: matplotlib (the sim extra), only when plots are drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # optional: as above, after the Agg backend is chosen
 
     return plt
 

@@ -1,7 +1,9 @@
 """Latency and memory at real size: LeRobot's full denoise graphs, qvla against ONNX Runtime's tools.
 
-    python bench/real_latency.py [--workdir /tmp/qvla-real-graphs] [--graphs pi05-full-denoise,...]
+    python -m bench.real_latency [--workdir /tmp/qvla-real-graphs] [--graphs pi05-full-denoise,...]
                                  [--threads 1 2] [--rounds 20] [--out bench/results/real_latency]
+
+from the repository root.
 
 Inputs: the float graphs and 8-sample calibration buffers `python -m bench.real_graphs` leaves in
 --workdir (random weights: speed and memory do not depend on them): the full-size denoise steps
@@ -46,8 +48,9 @@ from __future__ import annotations
 
 import argparse
 import functools
+import importlib.util
 import json
-import os
+import logging
 import shlex
 import subprocess
 import sys
@@ -56,11 +59,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+import onnx
+import onnxruntime
+from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_static
+from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
 
-if not __package__:
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from bench.memory import file_bytes  # noqa: E402
+from bench.baselines import BufferReader, ort_kernel_census
+from bench.memory import file_bytes
+from bench.stage_latency import profile_ops
+from qvla_compiler.core.atomic import atomic_path
+from qvla_compiler.runtime.latency import cpu_int8_features, describe_cpu, interleaved_latency, model_runner
 
 REPO = Path(__file__).resolve().parents[1]
 POLICIES = ("pi05", "pi0", "smolvla", "groot")
@@ -110,8 +118,6 @@ def _pre_process(fp32: Path, work: Path) -> Path:
     """ORT's quant_pre_process, as its docs ask before quantizing. Where its symbolic shape inference
     fails on the graph, the same with `skip_symbolic_shape=True` (ONNX shape inference and ORT's
     optimizer only); the note beside the file says which ran."""
-    from onnxruntime.quantization import quant_pre_process
-
     pre = work / f"{fp32.stem}.pre.onnx"
     if not pre.exists():
         big = file_bytes(fp32) > _BIG
@@ -141,8 +147,6 @@ def fixed_buffer(calib: Path, names: tuple[str, ...], work: Path) -> tuple[Path,
     with np.load(calib) as data:  # an npz reads an array only when asked for it
         firsts = {name: data[name][:1] for name in names}
         if not current:
-            from qvla_compiler.core.atomic import atomic_path
-
             arrays = {k: np.broadcast_to(firsts[k], data[k].shape).copy() if k in firsts else data[k] for k in data.files}
             with atomic_path(path, suffix=".npz") as tmp:
                 np.savez(tmp, **arrays)
@@ -181,10 +185,6 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
     A build that fails (a tool's error, out of memory) is left out, its reason in `failures`."""
     failures = {} if failures is None else failures
     wanted = lambda name: only is None or name in only  # noqa: E731
-    import onnx
-
-    from bench.baselines import BufferReader
-
     work.mkdir(parents=True, exist_ok=True)
     out: dict[str, dict] = {"fp32": {"path": fp32}}
     for name, args in qvla_variants(fp32, calib, work, fixed).items():
@@ -209,8 +209,6 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
     path = work / f"{fp32.stem}.ort-static-w8a8.onnx"
 
     def static(path=path):
-        from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-
         log(f"ORT quantize_static on {fp32.name}")
         src = pre_processed()
         names = [i.name for i in onnx.load(str(src), load_external_data=False).graph.input]
@@ -228,10 +226,6 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
         path = work / f"{fp32.stem}.ort-int4-b{block}.onnx"
 
         def int4(path=path, block=block):
-            import logging
-
-            from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
-
             logging.getLogger("onnxruntime.quantization.matmul_nbits_quantizer").setLevel(logging.WARNING)
             log(f"ORT MatMulNBits block {block} on {fp32.name}")
             src = pre_processed()
@@ -246,11 +240,13 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
     if _has_openvino() and (wanted("nncf-int8") or wanted("ov-nncf-int8")):
         path = work / f"{fp32.stem}.nncf-int8.onnx"
 
-        cmd = [sys.executable, str(REPO / "bench" / "nncf_baseline.py"), str(fp32), "--calib", str(calib), "-o", str(path)]
+        cmd = [sys.executable, "-m", "bench.nncf_baseline", str(fp32.resolve()), "--calib", str(calib.resolve()),
+               "-o", str(path.resolve())]
 
         def nncf(path=path, cmd=cmd):  # its own process: where it runs out of memory, only this variant is lost
             log(f"NNCF int8 PTQ of {fp32.name}")
-            done = subprocess.run([*cmd, "--pre-processed", str(pre_processed())], capture_output=True, text=True)
+            done = subprocess.run([*cmd, "--pre-processed", str(pre_processed().resolve())], cwd=REPO,
+                                  capture_output=True, text=True)
             if done.returncode != 0:
                 why = "killed (out of memory?)" if done.returncode < 0 else done.stderr.strip()[-300:]
                 failures["nncf-int8"] = f"bench/nncf_baseline.py exit {done.returncode}: {why}"
@@ -268,16 +264,12 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
 
 
 def _has_openvino() -> bool:
-    import importlib.util
-
     return all(importlib.util.find_spec(m) is not None for m in ("openvino", "nncf"))
 
 
 def float_linears(path: Path) -> int:
     """Distinct weights of the float graph's MatMul/Gemm nodes (an initializer, directly or via a
     Transpose): unrolled steps sharing a weight count once, as the census counts weights."""
-    import onnx
-
     g = onnx.load(str(path), load_external_data=False).graph
     inits = {i.name for i in g.initializer}
     transposed = {n.output[0] for n in g.node if n.op_type == "Transpose" and n.input[0] in inits}
@@ -287,8 +279,6 @@ def float_linears(path: Path) -> int:
 
 
 def profile_split(path: Path, feed: dict, reps: int) -> dict:
-    from bench.stage_latency import profile_ops
-
     prof = profile_ops(path, feed, reps)
     split = dict.fromkeys([*CATEGORIES, "elementwise and other"], 0.0)
     for op, us in prof["by_op_us"].items():
@@ -314,9 +304,6 @@ def _mem_available() -> int:
 
 def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], rounds: int,
                   fixed: tuple[str, ...] = (), only: set[str] | None = None) -> dict:
-    from bench.baselines import ort_kernel_census
-    from qvla_compiler.runtime.latency import interleaved_latency
-
     failures: dict[str, str] = {}
     variants = build_variants(fp32, calib, work, fixed, only, failures)
     with np.load(calib) as data:
@@ -363,15 +350,11 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
 
 def model_outputs(model: tuple[Path, str], samples: list[dict]) -> np.ndarray:
     """The first output of `model` (path, runtime) on each sample, concatenated (one session, 1 thread)."""
-    from qvla_compiler.runtime.latency import model_runner
-
     run = model_runner(model[0], 1, model[1])
     return np.concatenate([np.asarray(run(sample)) for sample in samples])
 
 
 def render(result: dict) -> str:
-    from qvla_compiler.runtime.latency import describe_cpu
-
     lines = ["# Latency and memory at real size (ONNX Runtime CPU, random weights)", "",
              "Latency: median of the interleaved calls, ratio to FP32 in the same run (ms in brackets); each "
              "graph states the run and CPU that measured it, and ratios compare only within a graph. "
@@ -412,10 +395,6 @@ def render(result: dict) -> str:
 
 
 def main(argv=None) -> int:
-    import onnxruntime
-
-    from qvla_compiler.runtime.latency import cpu_int8_features
-
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "qvla-real-graphs")
     p.add_argument("--graphs", default=",".join(GRAPHS))
@@ -427,7 +406,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     only = set(args.variants.split(",")) if args.variants else None
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    run = {"command": shlex.join(["python", "bench/real_latency.py", *(argv if argv is not None else sys.argv[1:])]),
+    run = {"command": shlex.join(["python", "-m", "bench.real_latency", *(argv if argv is not None else sys.argv[1:])]),
            "cpu": cpu_int8_features(), "onnxruntime": onnxruntime.__version__, "rounds": args.rounds,
            "date": time.strftime("%Y-%m-%d")}
     previous = args.out.with_suffix(".json")

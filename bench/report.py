@@ -1,270 +1,17 @@
-"""summary.json and RESULTS.md, read back from the (current) stage JSONs under --out.
+"""RESULTS.md and README's benchmark table, from summary.json (bench/summary.py).
 
-summarize()  every number the table, the targets and the plots need (summary.json)
-targets()    the issue's performance targets, each with its measured number
-markdown()   RESULTS.md: closed loop, deployment, targets, latency breakdown, scale, commands
+markdown()       RESULTS.md: closed loop, per task, deployment, targets, ATM/OHB drift, latency
+                 breakdown, scale, commands (SECTIONS, one function each)
+readme_table()   README's table (tests/test_bench.py keeps the README equal to it)
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
-from bench.configs import CONFIGS, Config
-from bench.resume import pool_key, read_json
-from qvla_compiler.runtime.stats import episode_outcomes, paired_outcomes
-
-# ------------------------------------------------------------------------------------------------
-# summary.json
-
-
-def _latency_rows(out: Path) -> tuple[dict, dict | None]:
-    lat = read_json(out / "latency.json")
-    rows = {}
-    for r in (lat or {}).get("rows", []):
-        rows.setdefault(r["config"], {})[str(r["threads"])] = r
-    return rows, lat
-
-
-def current_chain(out: Path) -> tuple[dict, dict]:
-    """sha256 of each config's current model, following export -> calib -> compile; and the exports'.
-
-    A compile result counts only if its inputs are the current export and buffer, so results left
-    over from an earlier checkpoint (a resumed run redoes them one by one) never mix into the table.
-    """
-    exports = {}
-    for path in out.glob("export.s*.json"):
-        e = read_json(path)
-        if e:
-            exports[None if path.stem == "export.sdefault" else int(path.stem.split(".s")[1])] = e["model_sha256"]
-    calib = (read_json(out / "calib.json") or {}).get("buffer_sha256")
-    models = {}
-    for name, c in CONFIGS.items():
-        src = exports.get(c.steps)
-        if c.kind == "fp32":
-            models[name] = src
-            continue
-        comp = read_json(out / "compile" / f"{name}.json")
-        if comp and comp.get("ok") and comp["inputs_sha256"].get("model") == src and \
-                comp["inputs_sha256"].get("calib", calib) == calib:
-            models[name] = comp["output_sha256"]
-    return models, exports
-
-
-def _compile_entry(out: Path, c, models: dict, stale: list) -> dict | None:
-    """A config's build: its compile JSON if current (else listed as stale), its export for FP32."""
-    comp = read_json(out / "compile" / f"{c.name}.json")
-    if c.kind == "fp32":
-        exp = read_json(out / f"export.s{c.steps or 'default'}.json")
-        return None if exp is None else {"ok": True, "command": exp["command"], "seconds": exp["seconds"],
-                                         "bytes": {"model_bytes": exp.get("model_bytes")}}
-    if comp is not None and comp.get("ok") and c.name not in models:
-        stale.append(f"compile/{c.name}.json")
-        return None
-    return comp
-
-
-def _suite_entries(b, c, sha, ref_sha, stale: list) -> dict:
-    """A config's suite results made by its current model against its current reference."""
-    suites = {}
-    for s in b.args.suites:
-        v = read_json(b.out / "eval" / c.name / f"{s}.json")
-        if v is None:
-            continue
-        if sha is None or v["inputs_sha256"].get("model") != sha or v["inputs_sha256"].get("reference") != ref_sha:
-            stale.append(f"eval/{c.name}/{s}.json")
-            continue
-        suites[s] = v
-    return suites
-
-
-def _pooled_entry(b, c, suites: dict) -> dict | None:
-    """The pooled result, if it pools exactly these suite results."""
-    pooled = read_json(b.out / "eval" / c.name / "pooled.json")
-    if pooled and (set(pooled.get("suites", [])) != set(suites) or set(suites) != set(b.args.suites) or
-                   pooled["key"] != pool_key(b.args.suites, suites)):
-        return None
-    return pooled
-
-
-def summarize(b) -> dict:
-    """Everything the table, the targets and the plots need, read back from the (current) stage JSONs."""
-    out = b.out
-    models, exports = current_chain(out)
-    lat_rows, lat = _latency_rows(out)
-    lat_inputs = (lat or {}).get("inputs_sha256", {})
-    configs, stale, outcomes = [], [], {}
-    for c in CONFIGS.values():
-        comp = _compile_entry(out, c, models, stale)
-        sha = models.get(c.name)
-        ref = b.reference_of(c)
-        ref_sha = None if ref is None else exports.get(None if c.kind == "fp32" else c.steps)
-        suites = _suite_entries(b, c, sha, ref_sha, stale)
-        pooled = _pooled_entry(b, c, suites)
-        latency = lat_rows.get(c.name, {}) if sha is not None and lat_inputs.get(c.name) == sha else {}
-        if comp is None and not suites and not latency:
-            continue
-        outcomes[c.name] = episode_outcomes(r for v in suites.values() for r in v.get("episode_records", []))
-        configs.append({
-            "name": c.name, "label": c.label, "group": c.group, "kind": c.kind, "steps": c.steps,
-            "weight_bits": c.weight_bits, "compile": comp, "latency": latency,
-            "suites": {s: {k: v[k] for k in ("successes", "episodes", "success_rate", "ci95", "command", "per_step_error",
-                                             "tasks") if k in v} for s, v in suites.items()},
-            "pooled": pooled,
-        })
-    for entry in configs:
-        ref = _paired_reference(entry, outcomes)
-        if ref is not None and outcomes[entry["name"]]:
-            entry["paired"] = {"reference": ref, **paired_outcomes(outcomes[ref], outcomes[entry["name"]])}
-    summary = {"benchmark": getattr(b.args, "benchmark", "tabletop"), "suites": b.args.suites, "configs": configs, "calib": read_json(out / "calib.json"),
-               "export": read_json(out / "export.sdefault.json"),
-               "latency_command": lat["command"] if lat else None,
-               "latency_load_average": lat.get("load_average") if lat else None,
-               "latency_cpu": lat.get("cpu") if lat else None,
-               "scale": read_json(out / "scale.json"), "revision": b.revision, "stale": stale}
-    bd = read_json(out / "latency_breakdown.json")
-    if bd and all(models.get(n) == sha for n, sha in bd["inputs_sha256"].items() if n != "feed"):
-        summary["latency_breakdown"] = bd
-    summary["targets"] = mt10_targets(summary) if summary["benchmark"] == "mt10" else targets(summary)
-    return summary
-
-
-def _paired_reference(entry: dict, outcomes: dict) -> str | None:
-    """The FP32 row a config's episodes pair with: the FP32 export with the same denoising steps
-    (the same seeds and noise), for an FP32 row with other steps the default FP32."""
-    if entry["kind"] == "fp32":
-        return "fp32" if entry["name"] != "fp32" and "fp32" in outcomes else None
-    same_steps = next((n for n, c in CONFIGS.items() if c.kind == "fp32" and c.steps == entry["steps"]), None)
-    return same_steps if same_steps in outcomes else None
-
-
-# ------------------------------------------------------------------------------------------------
-# targets
-
-
-def _find(summary: dict, name: str) -> dict | None:
-    return next((c for c in summary["configs"] if c["name"] == name), None)
-
-
-def _lat_ratio(c: dict | None, threads: str) -> float | None:
-    r = (c or {}).get("latency", {}).get(threads)
-    return r["ratio_to_fp32"] if r else None
-
-
-def _avg(c: dict | None) -> float | None:
-    return c["pooled"]["average_success_rate"] if c and c.get("pooled") else None
-
-
-def _err(c: dict | None, key: str = "mean") -> float | None:
-    return c["pooled"].get("per_step_error", {}).get(key) if c and c.get("pooled") else None
-
-
-def _arg(config: Config, flag: str) -> str | None:
-    """The value a benchmark config gives `flag` (None: the compiler's default)."""
-    args = list(config.args)
-    return args[args.index(flag) + 1] if flag in args else None
-
-
-def _success_of(summary: dict, chosen) -> dict[str, float]:
-    """Average success of the measured rows whose Config satisfies `chosen`."""
-    rows = {n: _avg(_find(summary, n)) for n, c in CONFIGS.items() if chosen(c)}
-    return {n: a for n, a in rows.items() if a is not None}
-
-
-def _target(name: str, measured, limit, ok, detail: str = "") -> dict:
-    """One target row; `met` is None while anything it measures is missing."""
-    return {"target": name, "measured": measured, "limit": limit,
-            "met": None if measured is None or any(m is None for m in np.atleast_1d(measured)) else bool(ok),
-            "detail": detail}
-
-
-def _success_drop(summary: dict, cfg: str, pp: float) -> dict:
-    """Target: `cfg`'s average success at most `pp` percentage points below FP32's (with the paired
-    McNemar p of its episodes against FP32's, when paired)."""
-    a, fp = _avg(_find(summary, cfg)), _avg(_find(summary, "fp32"))
-    d = None if a is None or fp is None else round(100 * (a - fp), 2)
-    p = ((_find(summary, cfg) or {}).get("paired") or {}).get("mcnemar_p")
-    return _target(f"{cfg} average success >= FP32 - {pp:g} pp", d, -pp, d is not None and d >= -pp,
-                   "measured = difference in percentage points" + ("" if p is None else f"; paired McNemar p = {p:.3g}"))
-
-
-def targets(summary: dict) -> list[dict]:
-    """The issue's performance targets, each with the measured number (None = not measured yet)."""
-    f = lambda n: _find(summary, n)  # noqa: E731
-    rows = []
-
-    def add(*row, **kw):
-        rows.append(_target(*row, **kw))
-
-    breakdown = (summary.get("latency_breakdown") or {}).get("rows", {})
-    for cfg, limit in (("qv-w4a8", 0.5), ("qv-w8a8", 0.35)):
-        r = [_lat_ratio(f(cfg), t) for t in ("1", "2")]
-        floor = breakdown.get(cfg, {}).get("floor_ratio_to_fp32")
-        add(f"{cfg} chunk latency <= {limit}x FP32 (1 thread, 2 threads)", r, limit,
-            None not in r and max(r) <= limit,
-            "" if floor is None else f"profiler: with free integer kernels it would still be {floor:.3f}x FP32")
-    qs, qv = f("ort-static-w8a8"), f("qv-w4a8")
-    speed = []
-    for t in ("1", "2"):
-        a, q = (qs or {}).get("latency", {}).get(t), (qv or {}).get("latency", {}).get(t)
-        speed.append(round(a["median_ms"] / q["median_ms"], 3) if a and q else None)
-    add("qv-w4a8 >= 3x faster than ORT quantize_static's output (1 thread, 2 threads)", speed, 3.0,
-        None not in speed and min(speed) >= 3.0)
-    part = ((qv or {}).get("compile") or {}).get("bytes", {}).get("quantized_parts_vs_fp32")
-    add("W4 quantized parts' weights <= 15% of their FP32 bytes (qv-w4a8)", part, 0.15, part is not None and part <= 0.15)
-    secs = ((qv or {}).get("compile") or {}).get("seconds")
-    add("compile of the bundled model, calibration on the buffer included, <= 60 s (qv-w4a8, wall)", secs, 60.0,
-        secs is not None and secs <= 60.0,
-        "the buffer's recording (qvla-calib rollouts) is separate: " +
-        (f"{summary['calib']['seconds']:.0f} s" if summary.get("calib") else "not run"))
-    fp = _avg(f("fp32"))
-    rows += [_success_drop(summary, "qv-w4a8", 1.0), _success_drop(summary, "qv-w4a4", 3.0)]
-    w4a4 = _success_of(summary, lambda c: c.kind == "qvla" and _arg(c, "--bits") == "w4a4")
-    best = max(w4a4, key=w4a4.get) if w4a4 else None
-    d = None if best is None or fp is None else round(100 * (w4a4[best] - fp), 2)
-    add("best qvla W4A4 row average success >= FP32 - 3 pp", d, -3.0, d is not None and d >= -3.0,
-        f"measured = difference in percentage points, row {best}" if best else "")
-    every = _success_of(summary, lambda c: c.kind == "qvla" and _arg(c, "--layout") == "all"
-                        and "--no-atm" not in c.args and "--no-ohb" not in c.args)
-    best = max(every, key=every.get) if every else None
-    d = None if best is None or fp is None else round(100 * (every[best] - fp), 2)
-    add("best qvla `all` row (DiT attention quantized, ATM+OHB) average success >= FP32 - 2 pp", d, -2.0,
-        d is not None and d >= -2.0, f"measured = difference in percentage points, row {best}" if best else "")
-    for bits, ours, others in ((4, "qv-w4a8", ("duquant-w4a8-all", "ort-int4")),
-                               (8, "qv-w8a8", ("sq-w8a8-llm", "sq-w8a8", "ort-static-w8a8"))):
-        mine = _err(f(ours))
-        theirs = {o: _err(f(o)) for o in others}
-        vals = [mine, *theirs.values()]
-        add(f"W{bits}: {ours} per-step action error (mean) below every baseline ({', '.join(others)})",
-            vals, None, None not in vals and all(mine < v for v in theirs.values()),
-            "measured = [ours, " + ", ".join(others) + "]")
-    fused, plain = _err(f("qv-w4a8")), _err(f("qv-w4a8-no-fuse"))
-    d = None if fused is None or plain is None else round(abs(fused - plain), 6)
-    add("the fusions leave W4A8's per-step action error within 1e-4 of the unfused build (mean)", d, 1e-4,
-        d is not None and d <= 1e-4, "measured = |error(qv-w4a8) - error(qv-w4a8-no-fuse)|, closed loop: "
-        "each build's own trajectories (on identical feeds: bench/fuse_latency.py --feeds)")
-    sc = summary.get("scale")
-    ratio = sc.get("peak_rss_ratio") if sc else None
-    add("scale: compile peak RSS <= 3x the model's bytes", ratio, 3.0, ratio is not None and ratio <= 3.0)
-    return rows
-
-
-def mt10_targets(summary: dict) -> list[dict]:
-    """Issue 19's targets on MT10: the float policy's level, and W4A8 / W8A8 against it."""
-    fp = _avg(_find(summary, "fp32"))
-    tasks = [t["success_rate"] for v in ((_find(summary, "fp32") or {}).get("suites") or {}).values()
-             for t in (v.get("tasks") or {}).values()]
-    worst = min(tasks) if tasks else None
-    return [_target("FP32 average success over the MT10 tasks >= 80%", fp, 0.8, fp is not None and fp >= 0.8),
-            _target("FP32: no MT10 task below 40%", worst, 0.4, worst is not None and worst >= 0.4,
-                    "measured = the worst task"),
-            _success_drop(summary, "qv-w4a8", 1.0), _success_drop(summary, "qv-w8a8", 0.5)]
-
-
-# ------------------------------------------------------------------------------------------------
-# RESULTS.md, one function per section
+from qvla_compiler.runtime.latency import describe_cpu
 
 
 def _pct(x) -> str:
@@ -284,8 +31,8 @@ def _cell(s: dict | None) -> str:
 def _header(summary: dict) -> list[str]:
     title = {"mt10": "# qvla benchmark results: Meta-World MT10"}.get(summary.get("benchmark"), "# qvla benchmark results")
     L = [title, "",
-         f"Re-create every file here: `python bench/run.py --resume` (a row whose inputs changed is redone). Last "
-         f"written by `{summary.get('bench_command', 'python bench/run.py --resume')}` (code revision "
+         f"Re-create every file here: `python -m bench.run --resume` (a row whose inputs changed is redone). Last "
+         f"written by `{summary.get('bench_command', 'python -m bench.run --resume')}` (code revision "
          f"{summary['revision']}), which may have redone only some rows. Every number below comes from the command listed for its row "
          "under *Commands* (success and action error: that row's `qvla-eval` commands; bytes, compile time and "
          "census: its compile command; latency: the latency command).", ""]
@@ -386,8 +133,6 @@ def _deployment(summary: dict) -> list[str]:
          "integer kernel / quantized weights, from ORT's optimized graph.", "",
          ]
     if summary.get("latency_cpu"):
-        from qvla_compiler.runtime.latency import describe_cpu
-
         L += [f"Latency measured on: {describe_cpu(summary['latency_cpu'])} (the int8 dot product decides the "
               "integer kernels' speed; ratios compare only within this run).", ""]
     load = summary.get("latency_load_average")

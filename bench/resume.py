@@ -19,6 +19,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from qvla_compiler.core.atomic import write_json_atomic
+from qvla_compiler.core.hashing import file_sha256
 
 BENCH = Path(__file__).resolve().parent
 REPO = BENCH.parent
@@ -36,8 +37,6 @@ def sha256(path) -> str:
     st = os.stat(path)
     key = (str(Path(path).resolve()), st.st_size, st.st_mtime_ns)
     if key not in _SHA_CACHE:
-        from qvla_compiler.core.hashing import file_sha256
-
         _SHA_CACHE[key] = file_sha256(path)
     return _SHA_CACHE[key]
 

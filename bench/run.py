@@ -1,20 +1,23 @@
 """The qvla benchmark: every configuration on the same seeds and the same calibration buffer.
 
-    python bench/run.py [--episodes 100] [--suites all] [--configs a,b,...] [--checkpoint PATH]
+    python -m bench.run [--episodes 100] [--suites all] [--configs a,b,...] [--checkpoint PATH]
                         [--out bench/results] [--build build/bench] [--resume] [--stages ...]
                         [--jobs 2 | --ray [ADDRESS]] [--benchmark {tabletop,mt10}]
+
+from the repository root.
 
 `--benchmark mt10` runs the same stages on Meta-World's MT10 (the metaworld extra): the MT10 policy
 (models/checkpoints/vla-mt10.pt), a buffer from MT10 rollouts, 500 episodes = the benchmark's 50
 seeded variations of each of its 10 tasks, results under bench/results/mt10 (per task as well).
 
-(or `python -m bench.run ...` from the repo root). Stages, each writing its own small JSON under
---out (models and buffers go to --build), one module each (bench/stage_<name>.py, its `run(b)`):
+The benchmarks, their suites, episodes and folders are qvla-reproduce's registry (models/reproduce.py
+BENCHMARKS); their rows are bench/configs.py's. Stages, each writing its own small JSON under --out
+(models and buffers go to --build), one module each (bench/stage_<name>.py, its `run(b)`):
     export    qvla-export of the checkpoint (once per denoising-step count)   export.sN.json
     calib     qvla-calib on the float model: the one buffer every config uses  calib.json
     compile   qvla-compile per config / ORT's quantizers for the baselines    compile/<config>.json
     latency   every model's chunk latency, interleaved in one process          latency.json
-    scale     bench/scale.py: the compiler on a >= 100M-parameter random VLA    scale.json
+    scale     bench.scale: the compiler on a >= 100M-parameter random VLA     scale.json
     eval      closed loop per config and suite (qvla-eval protocol)           eval/<config>/<suite>.json
     report    summary.json, RESULTS.md and the PNG plots from the JSONs above
               (also refreshed after each config's evaluation, so partial results are readable)
@@ -31,25 +34,16 @@ qvla-eval's `action_error.mean_abs` (checked), the 95th percentile is over the s
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
-if not __package__:  # run as a file (README's form): import as `python -m bench.run` does from the repo root
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from bench.configs import CONFIGS, MT10_CONFIGS  # noqa: E402
-from bench.context import Bench, default_checkpoint  # noqa: E402
-from bench.resume import BENCH, REPO, log  # noqa: E402
-from bench import (stage_calib, stage_compile, stage_eval, stage_export, stage_latency,  # noqa: E402
-                   stage_report, stage_scale)
-
-# --benchmark: the folders a run defaults to and the stages it leaves out (its suites and episode
-# count are qvla-reproduce's, models/reproduce.py BENCHMARKS); scale is the compiler's, not a benchmark's
-BENCHMARKS = {
-    "tabletop": {"out": BENCH / "results", "build": REPO / "build" / "bench", "skip": ()},
-    "mt10": {"out": BENCH / "results" / "mt10", "build": REPO / "build" / "bench-mt10", "skip": ("scale",),
-             "configs": MT10_CONFIGS},
-}
+from bench import stage_calib, stage_compile, stage_eval, stage_export, stage_latency, stage_report, stage_scale
+from bench.configs import CONFIGS, MT10_CONFIGS
+from bench.context import Bench, default_checkpoint
+from bench.resume import REPO, log
+from qvla_compiler.models.reproduce import BENCHMARKS
+from qvla_compiler.runtime.envs import SUITES
 
 STAGES = {"export": stage_export.run, "calib": stage_calib.run, "compile": stage_compile.run,
           "latency": stage_latency.run, "scale": stage_scale.run, "eval": stage_eval.run, "report": stage_report.run}
@@ -88,21 +82,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    from qvla_compiler.runtime.envs import SUITES
-
     argv = list(sys.argv[1:] if argv is None else argv)
     p = build_parser()
     args = p.parse_args(argv)
-    args.command = " ".join(["python", "bench/run.py", *argv])
-    from qvla_compiler.models.reproduce import BENCHMARKS as RECIPES
-
-    bench, recipe = BENCHMARKS[args.benchmark], RECIPES[args.benchmark]
+    args.command = " ".join(["python", "-m", "bench.run", *argv])
+    recipe = BENCHMARKS[args.benchmark]
+    bench = recipe["bench"]
     suites = SUITES if args.benchmark == "tabletop" else recipe["suites"]  # the tabletop's in SUITES' order
+    rows = MT10_CONFIGS if args.benchmark == "mt10" else CONFIGS  # a public benchmark's rows: bench/configs.py
     args.checkpoint = args.checkpoint or default_checkpoint(args.benchmark)
     args.episodes = args.episodes or recipe["episodes"]
-    args.out, args.build = args.out or str(bench["out"]), args.build or str(bench["build"])
+    args.out, args.build = args.out or str(REPO / bench["out"]), args.build or str(REPO / bench["build"])
     args.suites = list(suites) if args.suites == "all" else args.suites.split(",")
-    args.configs = list(bench.get("configs", CONFIGS)) if args.configs == "all" else args.configs.split(",")
+    args.configs = list(rows) if args.configs == "all" else args.configs.split(",")
     args.stages = args.stages.split(",") if args.stages else [n for n in STAGES if n not in bench["skip"]]
     for values, allowed, what in ((args.suites, suites, "suite"), (args.configs, CONFIGS, "config"),
                                   (args.stages, STAGES, "stage")):
@@ -126,8 +118,6 @@ def _log_termination(signum, frame):
 
 
 def main(argv=None) -> int:
-    import signal
-
     args = parse_args(argv)
     b = Bench(args)
     if __name__ == "__main__":  # a background run says why it stopped

@@ -6,6 +6,7 @@ import time
 
 from bench.context import Bench, rel
 from bench.resume import run_once, sha256, stage_key
+from qvla_compiler.runtime import calibrate
 
 
 def calib_command(b: Bench) -> list[str]:
@@ -17,8 +18,6 @@ def calib_command(b: Bench) -> list[str]:
 
 
 def run(b: Bench) -> None:
-    from qvla_compiler.runtime import calibrate
-
     model, out = b.fp32_path(None), b.calib_path
     command = calib_command(b)
     key = stage_key(command, {"model": sha256(model)})

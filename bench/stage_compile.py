@@ -5,9 +5,11 @@ from __future__ import annotations
 import os
 import time
 
+from bench.baselines import ort_int4_weight_only, ort_kernel_census, ort_quantize_static, weight_accounting
 from bench.configs import Config
 from bench.context import Bench, rel
 from bench.resume import compiler_digest, log, read_json, run_once, sha256, stage_key
+from qvla_compiler import cli
 
 
 def _count(items) -> dict:
@@ -54,9 +56,6 @@ def compile_command(b: Bench, config: Config) -> list[str]:
 
 def _build(b: Bench, config: Config, command: list[str], payload: dict) -> dict:
     """Run the compile of ``command`` and add its outcome and accounting to ``payload``."""
-    from bench.baselines import ort_int4_weight_only, ort_kernel_census, ort_quantize_static, weight_accounting
-    from qvla_compiler import cli
-
     src, out, calib = b.fp32_path(config.steps), b.model_path(config), b.calib_path
     report_path = b.build / f"{config.name}.report.json"
     for stale in (out, report_path):

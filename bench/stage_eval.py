@@ -9,18 +9,23 @@ ShardStore, keyed by the row's resume key): a stopped run, resumed, runs only th
 
 from __future__ import annotations
 
+import importlib.metadata
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import onnxruntime
 
+from bench import stage_report
 from bench.configs import Config
 from bench.context import Bench, rel
-from bench.resume import BENCH, REPO, log, run_once, sha256, stage_key
-from bench import stage_report
+from bench.resume import REPO, log, run_once, sha256, stage_key
 from qvla_compiler.core.atomic import atomic_path
+from qvla_compiler.runtime import fanout
+from qvla_compiler.runtime.evaluate import evaluate
+from qvla_compiler.runtime.policy import OnnxPolicy
 
 
 def eval_command(b: Bench, config: Config, suite: str) -> list[str]:
@@ -33,21 +38,13 @@ def eval_command(b: Bench, config: Config, suite: str) -> list[str]:
 
 def _evaluate(b: Bench, config: Config, suite: str, payload: dict, errors_path: Path) -> dict:
     """Run the closed loop; the result and (with a reference) the per-step errors join ``payload``."""
-    import importlib.metadata
-
-    import onnxruntime
-
-    from qvla_compiler.runtime.evaluate import evaluate
-    from qvla_compiler.runtime.fanout import ShardStore
-    from qvla_compiler.runtime.policy import OnnxPolicy
-
     model, ref, a = b.model_path(config), b.reference_of(config), b.args
     policy = OnnxPolicy(model, threads=a.threads)
     reference = OnnxPolicy(ref, threads=a.threads) if ref else None
     # finished shards of 10 episodes survive a stop (500 MT10 episodes are most of an hour per config)
-    store = ShardStore(b.build / "eval-shards" / f"{config.name}.{suite}",
-                       {"key": payload["key"], "versions": [importlib.metadata.version(m)
-                                                            for m in ("onnxruntime", "mujoco", "numpy")]})
+    store = fanout.ShardStore(b.build / "eval-shards" / f"{config.name}.{suite}",
+                              {"key": payload["key"], "versions": [importlib.metadata.version(m)
+                                                                   for m in ("onnxruntime", "mujoco", "numpy")]})
     start = time.perf_counter()
     result = evaluate(policy, (suite,), a.episodes, a.seed, reference, a.max_steps, progress=False, store=store,
                       step_errors=True)
@@ -113,7 +110,7 @@ def eval_lanes(configs: list[Config], jobs: int) -> list[list[Config]]:
 
 
 def _eval_in_workers(b: Bench, configs: list[Config]) -> None:
-    """--jobs N: N worker processes of bench/run.py (one ORT thread each), each evaluating its lane;
+    """--jobs N: N worker processes of bench.run (one ORT thread each), each evaluating its lane;
     the results are the same files a single process writes (same keys, same seeds)."""
     a = b.args
     common = ["--benchmark", a.benchmark, "--checkpoint", str(Path(a.checkpoint).resolve()), "--episodes", str(a.episodes),
@@ -122,7 +119,7 @@ def _eval_in_workers(b: Bench, configs: list[Config]) -> None:
               "--seed", str(a.seed), "--threads", str(a.threads), "--stages", "eval", "--jobs", "1"]
     common += ["--max-steps", str(a.max_steps)] if a.max_steps else []
     common += ["--resume"] if a.resume else []
-    procs = [subprocess.Popen([sys.executable, str(BENCH / "run.py"), *common, "--lane", ",".join(c.name for c in lane)],
+    procs = [subprocess.Popen([sys.executable, "-m", "bench.run", *common, "--lane", ",".join(c.name for c in lane)],
                               cwd=REPO) for lane in eval_lanes(configs, a.jobs)]
     try:
         codes = [p.wait() for p in procs]
@@ -144,8 +141,6 @@ def _eval_in_workers(b: Bench, configs: list[Config]) -> None:
 def _eval_on_ray(b: Bench, configs: list[Config]) -> None:
     """--ray: every (config, suite) evaluation a Ray task of one core, costliest first; each task
     writes its result files as eval_one does in this process (same keys, same seeds)."""
-    from qvla_compiler.runtime import fanout
-
     ray = fanout.start(b.args.ray, {"PYTHONPATH": str(REPO)})  # workers import bench/ from this checkout
     task = ray.remote(num_cpus=1)(eval_one)
     refs = [task.remote(b, c, s) for c in sorted(configs, key=lambda c: -eval_cost(c)) for s in b.args.suites]

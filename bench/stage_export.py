@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from bench.baselines import weight_accounting
 from bench.context import Bench, checkpoint_step, rel
 from bench.resume import run_once, sha256, stage_key
 
@@ -15,8 +16,7 @@ def export_command(b: Bench, steps: int | None) -> list[str]:
 
 
 def export_one(b: Bench, steps: int | None) -> None:
-    from bench.baselines import weight_accounting
-    from qvla_compiler.models import export
+    from qvla_compiler.models import export  # optional: torch, not needed at the driver's start
 
     ckpt, out = Path(b.args.checkpoint), b.fp32_path(steps)
     command = export_command(b, steps)

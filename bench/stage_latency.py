@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 
 from bench.configs import CONFIGS
 from bench.context import Bench
@@ -16,6 +17,7 @@ from bench.resume import run_once, sha256, stage_key
 # Round-robin over many sessions: a spinning pool would take the cores from the session timed next
 # (bench/thread_spinning.py).
 from qvla_compiler.runtime.latency import SESSION_CONFIG as LATENCY_SESSION_CONFIG  # enters the resume key
+from qvla_compiler.runtime.latency import cpu_int8_features, ort_session, time_in_turn
 
 INTEGER_PATH_OPS = ("MatMulIntegerToFloat", "QuantizeLinear", "MatMulNBits", "QLinearMatMul", "DynamicQuantizeLinear",
                     "MatMulInteger", "DequantizeLinear", "Clip")
@@ -37,8 +39,6 @@ def _feed(b: Bench) -> dict:
 
 def _time_round_robin(b: Bench, configs, models: dict, threads: int, reps: int, feed_all: dict) -> list[dict]:
     """One row per config: median (p10, p90) of ``reps`` calls, the sessions called in turn."""
-    from qvla_compiler.runtime.latency import ort_session, time_in_turn
-
     calls = {}
     for name, p in models.items():
         session = ort_session(p, threads)
@@ -68,15 +68,11 @@ def latency(b: Bench) -> None:
     key = stage_key(command, inputs | LATENCY_SESSION_CONFIG)  # a result timed otherwise is not resumed
 
     def make() -> dict:
-        import onnxruntime
-
         load_before = list(os.getloadavg())  # before timing: afterwards it counts this stage's own threads
         feed_all = _feed(b)
         rows = [row for t in threads for row in _time_round_robin(b, configs, models, t, reps, feed_all)]
-        from qvla_compiler.runtime.latency import cpu_int8_features
-
         return {"stage": "latency", "key": key, "command": command, "inputs_sha256": inputs,
-                "onnxruntime": onnxruntime.__version__, "cpu_count": os.cpu_count(), "cpu": cpu_int8_features(),
+                "onnxruntime": ort.__version__, "cpu_count": os.cpu_count(), "cpu": cpu_int8_features(),
                 "load_average": load_before, "rows": rows, "revision": b.revision,
                 "note": "ratio_to_fp32 is against the FP32 export with the same denoising steps; "
                         "feed = sample 0 of the calibration buffer (batch 1); ORT thread spinning off"}
@@ -87,8 +83,6 @@ def latency(b: Bench) -> None:
 
 def profile_ops(path: Path, feed: dict, reps: int) -> dict:
     """Per-call time by op type of one model in ORT's own profiler (1 thread)."""
-    import onnxruntime as ort
-
     opts = ort.SessionOptions()
     opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1
     opts.enable_profiling = True

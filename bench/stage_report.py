@@ -8,16 +8,17 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import plots
 from bench.configs import Config
 from bench.context import Bench
-from bench.report import markdown, summarize
+from bench.report import markdown
 from bench.resume import REPO, log, pool_key, read_json, run_once, write_json
+from bench.summary import summarize
 from qvla_compiler.core.atomic import write_text_atomic
+from qvla_compiler.runtime.stats import wilson_interval
 
 
 def _pooled(config: Config, parts: dict, key: str) -> dict | None:
-    from qvla_compiler.runtime.stats import wilson_interval
-
     succ, eps = sum(p["successes"] for p in parts.values()), sum(p["episodes"] for p in parts.values())
     payload = {"stage": "pool", "config": config.name, "key": key, "suites": list(parts),
                "successes": succ, "episodes": eps, "success_rate": succ / eps, "ci95": list(wilson_interval(succ, eps)),
@@ -43,8 +44,6 @@ def pool_one(b: Bench, config: Config) -> None:
 
 
 def run(b: Bench) -> None:
-    from bench import plots
-
     for config in b.configs:
         pool_one(b, config)
     summary = summarize(b)

@@ -1,7 +1,7 @@
-"""Stage scale: bench/scale.py, the compiler on a >= 100M-parameter random VLA (scale.json).
+"""Stage scale: bench.scale, the compiler on a >= 100M-parameter random VLA (scale.json).
 
-scale.py keeps its own resume key (its model and measurements), so it runs as a subprocess with
---resume passed through."""
+bench/scale.py keeps its own resume key (its model and measurements), so it runs as a subprocess
+(`python -m bench.scale`) with --resume passed through."""
 
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ import subprocess
 import sys
 
 from bench.context import Bench, rel
-from bench.resume import BENCH, REPO, log
+from bench.resume import REPO, log
 
 
 def run(b: Bench) -> None:
-    command = [sys.executable, str(BENCH / "scale.py"), "--out", rel(b.out / "scale.json"),
+    command = [sys.executable, "-m", "bench.scale", "--out", rel(b.out / "scale.json"),
                "--build", rel(b.build / "scale")] + (["--resume"] if b.args.resume else [])
     log("scale: " + " ".join(command))
     rc = subprocess.run(command, cwd=REPO).returncode

@@ -46,21 +46,27 @@ from pathlib import Path
 
 from qvla_compiler.core.atomic import write_json_atomic, write_text_atomic
 from qvla_compiler.runtime.envs import SUITES
+from qvla_compiler.runtime.stats import wilson_interval
 
 # eval runs two processes on one core each, process k taking EVAL_ORDER[k::2]: (long, goal) and
 # (spatial, object), which balances them (long's episodes are the slowest)
 EVAL_ORDER = ("long", "spatial", "goal", "object")
-# --suite: the benchmark a run reproduces, with its suites (in evaluation order) and defaults
+# The benchmarks: qvla-reproduce --suite and bench/run.py --benchmark (which reads this registry).
+# Each with its suites (in evaluation order) and episodes per suite; qvla-reproduce's data and run
+# folders, demonstrations per task and the arguments of the training stages after the first; and
+# under "bench" bench/run.py's results and build folders (relative to the repository) and the
+# stages it leaves out (scale measures the compiler, not a benchmark: the tabletop run has it).
 BENCHMARKS = {
     "tabletop": {"suites": EVAL_ORDER, "data": "data", "run": "runs/repro", "episodes": 100, "per_task": 150,
-                 "later_args": ()},
+                 "later_args": (), "bench": {"out": "bench/results", "build": "build/bench", "skip": ()}},
     # 50 episodes per task = the 500 (task, variation) pairs; 100 demonstrations per task (~4 GB in memory).
     # From the restart on the policy also sees the gripper camera: the corner camera shows a reach or
     # pick-place goal as one pixel, with its depth unresolved, while the gripper view shows it large
     # as the hand closes in (stage 1 at 2000 steps: reach, push, pick-place 0/3 each, the other
     # seven tasks 19/21; at 5000 steps 22/30, push and pick-place still 0/3)
     "mt10": {"suites": ("mt10",), "data": "data/mt10", "run": "runs/repro-mt10", "episodes": 500, "per_task": 100,
-             "later_args": ("--wrist",)},
+             "later_args": ("--wrist",),
+             "bench": {"out": "bench/results/mt10", "build": "build/bench-mt10", "skip": ("scale",)}},
 }
 
 
@@ -71,6 +77,8 @@ def suites_of(args) -> tuple[str, ...]:
 
 def eval_order(args) -> tuple[str, ...]:
     return BENCHMARKS[getattr(args, "suite", "tabletop")]["suites"]
+
+
 PY = [sys.executable, "-m"]
 # each training stage: its run folder under RUN and the argument holding its step budget
 TRAINING = {"train": ("stage1", "steps1"), "restart": ("stage1b", "steps1b"), "finetune": ("stage2", "steps2")}
@@ -162,7 +170,7 @@ def _last_checkpoint_field(run: Path, key: str, default):
     last = run / "last.pt"
     if not last.exists():
         return default
-    import torch  # only here: the driver's other work needs no torch
+    import torch  # optional: torch (the sim extra), only here: the driver's other work needs none
 
     # mmap: only the field is read, not the 100 MB of weights and optimizer state
     return torch.load(last, map_location="cpu", weights_only=False, mmap=True).get(key, default)
@@ -239,8 +247,6 @@ def run_stage(name: str, commands: list[list[str]], run: Path) -> None:
 
 def write_report(args, commands: dict[str, list[list[str]]], times: dict[str, float]) -> Path:
     """RUN/REPRODUCE.md: the success table, each stage's command and wall time."""
-    from qvla_compiler.runtime.stats import wilson_interval
-
     run = Path(args.run)
     rows, total = [], 0.0
     for s in suites_of(args):

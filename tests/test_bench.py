@@ -1,4 +1,4 @@
-"""bench/run.py (its stage_*.py, resume.py, report.py) end to end on a freshly initialised tiny VLA
+"""bench.run (its stage_*.py, resume.py, summary.py, targets.py, report.py) end to end on a freshly initialised tiny VLA
 (models/vla.py), plus its accounting.
 
 The end-to-end run is the real pipeline at toy size: qvla-export -> qvla-calib -> qvla-compile
@@ -43,6 +43,11 @@ def eval_stage():
 @pytest.fixture(scope="module")
 def report_module():
     return _bench("report")
+
+
+@pytest.fixture(scope="module")
+def targets_module():
+    return _bench("targets")
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +124,7 @@ def test_results_markdown_and_plots(bench_run):
     out, _ = bench_run
     md = (out / "RESULTS.md").read_text()
     for needle in ("| config | spatial |", "| qv-w4a8 |", "| ort-int4 |", "## Targets", "qvla-compile ",
-                   "qvla-eval ", "python bench/run.py"):
+                   "qvla-eval ", "python -m bench.run"):
         assert needle in md, needle
     summary = _json(out / "summary.json")
     assert {c["name"] for c in summary["configs"]} == set(CONFIGS.split(","))
@@ -180,7 +185,7 @@ def test_weight_accounting_counts_int4_scales_and_bias(tmp_path):
     assert acc["model_bytes"] == whole
 
 
-def test_targets_report_met_missed_and_pending(report_module):
+def test_targets_report_met_missed_and_pending(targets_module):
     def cfg(name, avg=None, err=None, lat=None, part=None, secs=None, ms=None):
         return {"name": name, "latency": {t: {"ratio_to_fp32": lat, "median_ms": ms} for t in ("1", "2")} if lat else {},
                 "pooled": {"average_success_rate": avg, "per_step_error": {"mean": err}} if avg is not None else None,
@@ -191,7 +196,7 @@ def test_targets_report_met_missed_and_pending(report_module):
                            cfg("ort-static-w8a8", avg=0.7, err=0.02, lat=2.0, ms=20.0),
                            cfg("duquant-w4a8-all", avg=0.5, err=0.05), cfg("ort-int4", avg=0.78, err=0.009)],
                "calib": None, "scale": None}
-    t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
+    t = {r["target"].split(" (")[0]: r for r in targets_module.targets(summary)}
     by_start = lambda s: next(r for k, r in t.items() if k.startswith(s))  # noqa: E731
     assert by_start("qv-w4a8 chunk latency")["met"] is True
     assert by_start("qv-w8a8 chunk latency")["met"] is None
@@ -203,24 +208,23 @@ def test_targets_report_met_missed_and_pending(report_module):
     assert math.isclose(by_start("W4: qv-w4a8 per-step")["measured"][0], 0.01)
     assert by_start("best qvla W4A4")["met"] is None and by_start("best qvla `all`")["met"] is None  # not run
     summary["configs"] += [cfg("qv-w4a4", avg=0.70), cfg("qv-w4a4-kf8", avg=0.78), cfg("qv-w4a8-all", avg=0.77)]
-    t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
+    t = {r["target"].split(" (")[0]: r for r in targets_module.targets(summary)}
     best = by_start("best qvla W4A4")
     assert best["met"] is True and best["measured"] == pytest.approx(-2.0) and "qv-w4a4-kf8" in best["detail"]
     assert by_start("best qvla `all`")["met"] is False and by_start("best qvla `all`")["measured"] == pytest.approx(-3.0)
     summary["configs"] += [cfg("qv-w4a8-all-rtn", avg=0.79), cfg("duquant-w4a8-all", avg=0.80)]  # no ATM: not a candidate
-    t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
+    t = {r["target"].split(" (")[0]: r for r in targets_module.targets(summary)}
     assert by_start("best qvla `all`")["met"] is True and "qv-w4a8-all-rtn" in by_start("best qvla `all`")["detail"]
     assert by_start("the fusions leave")["met"] is None  # no unfused row yet
     summary["configs"] += [cfg("qv-w4a8-no-fuse", avg=0.795, err=0.01004)]
-    t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
+    t = {r["target"].split(" (")[0]: r for r in targets_module.targets(summary)}
     assert by_start("the fusions leave")["met"] is True and by_start("the fusions leave")["measured"] == pytest.approx(4e-5)
     summary["configs"][-1] = cfg("qv-w4a8-no-fuse", avg=0.795, err=0.0102)
-    t = {r["target"].split(" (")[0]: r for r in report_module.targets(summary)}
+    t = {r["target"].split(" (")[0]: r for r in targets_module.targets(summary)}
     assert by_start("the fusions leave")["met"] is False
 
 
-def test_results_of_an_older_model_are_left_out_as_stale(run_module, report_module, bench_run, tiny_checkpoint,
-                                                         tmp_path):
+def test_results_of_an_older_model_are_left_out_as_stale(run_module, bench_run, tiny_checkpoint, tmp_path):
     import shutil
 
     out, build = bench_run
@@ -230,7 +234,7 @@ def test_results_of_an_older_model_are_left_out_as_stale(run_module, report_modu
     comp["inputs_sha256"]["model"] = "0" * 64  # as if compiled from an earlier export
     (copy / "compile" / "qv-w4a8.json").write_text(json.dumps(comp))
     args = run_module.parse_args(_argv(tiny_checkpoint, copy, build) + ["--stages", "report"])
-    summary = report_module.summarize(_bench("context").Bench(args))
+    summary = _bench("summary").summarize(_bench("context").Bench(args))
     names = {c["name"]: c for c in summary["configs"]}
     assert "qv-w4a8" not in names and names["ort-int4"]["suites"]
     assert "compile/qv-w4a8.json" in summary["stale"] and "eval/qv-w4a8/spatial.json" in summary["stale"]
@@ -556,9 +560,9 @@ def test_mt10_benchmark_runs_the_stages_on_mt10_and_reports_each_task(run_module
 
 
 def test_scale_sweeps_float_remainder_model_and_its_slope(tmp_path):
-    """bench/scale.py --sweep: the float-remainder graph is valid ONNX with the asked-for tail, its
-    buffer matches its input, and the fitted slope of a linear series is 1."""
-    scale = _bench("scale")
+    """bench.scale --sweep (bench/scale_sweep.py): the float-remainder graph is valid ONNX with the
+    asked-for tail, its buffer matches its input, and the fitted slope of a linear series is 1."""
+    scale = _bench("scale_sweep")
     model, buffer = tmp_path / "m.onnx", tmp_path / "m.npz"
     nodes = scale.float_remainder_model(50, model, buffer)
     proto = onnx.load(str(model))

@@ -1,6 +1,6 @@
 """Handoff: the `--target qdq` output runs in OpenVINO and in the ONNX reference evaluator, not only in ORT.
 
-Small graphs (tests/ir_testing.py's linear and attention blocks, conftest's tiny GR00T- and pi0-shaped
+Small graphs (bench/block_graphs.py's linear and attention blocks, conftest's tiny GR00T- and pi0-shaped
 exports) are compiled with `qvla_compiler.cli.main` at W8A8 and W4A8 and run on the same feeds in:
 - ORT with basic optimizations, which executes the QDQ graph as written (float arithmetic on the
   dequantized integers): the ONNX semantics, checked against `onnx.reference.ReferenceEvaluator`;
@@ -32,7 +32,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 import tiny_vla
-from ir_testing import attention_graph, linear_graph
+from bench.block_graphs import attention_graph, linear_graph
 from qvla_compiler.cli import main as compile_main
 
 try:

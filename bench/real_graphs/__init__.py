@@ -24,7 +24,7 @@ Results: bench/results/real_graphs.json and bench/results/real_graphs.md.
 
     nice -n 19 python -m bench.real_graphs --policy pi0 [--full] [--graph denoise|loop|both]
 
-(from the repo root; `python bench/real_graphs ...` runs the same). Modules: offline_stubs (the
+(from the repo root). Modules: offline_stubs (the
 torchvision stub, offline hub: the package's qvla_compiler/runtime/lerobot_env.py), openpi_gemma (the
 Gemma patch below), common (sizes, shared build helpers), pi / smolvla / groot (each policy's
 builder, graph wrappers and random inputs; SmolVLA's graph modules are the package's,

@@ -45,7 +45,7 @@ def randomize_norms(model, seed: int = 0, std: float = 0.1):
     Gemma's 1 + w), so all norms of a graph hold one identical tensor, which dedup merges into a
     single shared initializer: nothing a trained policy has, and it stops smoothing from folding
     into them. Each norm parameter gets N(0, std) added."""
-    import torch
+    import torch  # optional: torch (the lerobot extra)
 
     gen = torch.Generator().manual_seed(seed)
     with torch.no_grad():

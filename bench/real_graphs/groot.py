@@ -43,9 +43,10 @@ GROOT_ACTION_HEAD = dict(
 def build_groot(scale: Scale, seed: int = 0):
     """LeRobot's GR00TN15 from config objects with random weights (backbone weights off), float32.
     LLM depth = select_layer (LeRobot drops the layers above it)."""
-    import torch
+    import torch  # optional: torch (the lerobot extra)
 
     prepare_offline_imports()
+    # optional: lerobot (the lerobot extra)
     from lerobot.policies.groot import groot_n1
     from lerobot.policies.groot.eagle2_hg_model.configuration_eagle2_5_vl import Eagle25VLConfig
     from lerobot.policies.groot.eagle2_hg_model.modeling_eagle2_5_vl import Eagle25VLForConditionalGeneration
@@ -73,7 +74,7 @@ def build_groot(scale: Scale, seed: int = 0):
         action_head_cfg=head, action_horizon=head["action_horizon"], action_dim=head["action_dim"],
         compute_dtype="float32")
     auto_config = types.SimpleNamespace(from_pretrained=lambda *a, **k: eagle)
-    from transformers import SiglipVisionModel
+    from transformers import SiglipVisionModel  # optional: transformers (the lerobot extra)
 
     # Eagle sets flash-attention on a SigLIP tower it builds itself (no such kernel on CPU); a tower
     # built beforehand with eager attention is passed in instead.
@@ -94,7 +95,7 @@ class GrootDenoiseStep:
 
     @staticmethod
     def make(model):
-        from torch import nn
+        from torch import nn  # optional: torch (the lerobot extra)
 
         head = model.action_head
 
@@ -104,7 +105,7 @@ class GrootDenoiseStep:
                 self.action_head = head
 
             def forward(self, *args):
-                import torch
+                import torch  # optional: torch (the lerobot extra)
 
                 vl_embs, state, embodiment_id, actions, timesteps = args
                 h = self.action_head
@@ -146,6 +147,7 @@ class GrootSampleLoop:
 
     @staticmethod
     def make(model):
+        # optional: torch, transformers (the lerobot extra)
         from torch import nn
         from transformers.feature_extraction_utils import BatchFeature
 
@@ -155,7 +157,7 @@ class GrootSampleLoop:
                 self.model = model
 
             def forward(self, *args):
-                import torch
+                import torch  # optional: torch (the lerobot extra)
 
                 pixel_values, input_ids, attention_mask, state, embodiment_id, noise = args
                 vl = BatchFeature(data={"eagle_pixel_values": pixel_values, "eagle_input_ids": input_ids,

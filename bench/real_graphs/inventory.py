@@ -8,6 +8,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import onnx
+
 _ATTN_LEAF = {"q_proj": "q", "k_proj": "k", "v_proj": "v", "o_proj": "o", "out_proj": "o",
               "to_q": "q", "to_k": "k", "to_v": "v", "to_out.0": "o"}
 
@@ -15,8 +17,6 @@ _ATTN_LEAF = {"q_proj": "q", "k_proj": "k", "v_proj": "v", "o_proj": "o", "out_p
 def module_paths(model_path: Path) -> dict[str, str]:
     """ONNX node name -> module path of every MatMul/Gemm, from the dynamo exporter's
     pkg.torch.onnx.name_scopes (the innermost scope is the op; the one above it the module)."""
-    import onnx
-
     model = onnx.load(str(model_path), load_external_data=False)
     paths = {}
     for node in model.graph.node:

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -43,8 +44,6 @@ def run_python(code: str, args: list[str]) -> dict:
 
 
 def ort_session(path: Path):
-    import onnxruntime as ort
-
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])

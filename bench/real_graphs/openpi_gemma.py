@@ -19,6 +19,7 @@ def install_openpi_gemma() -> None:
     x + y * gate; `adarms_cond` threaded through model and layers; a prefix K/V cache read by
     concatenation when use_cache is False; no sqrt(hidden) scaling of inputs_embeds (the caller
     scales token embeddings). Idempotent."""
+    # optional: torch, transformers (the lerobot extra)
     import torch
     from torch import nn
     from transformers.cache_utils import DynamicCache
@@ -138,7 +139,7 @@ def install_openpi_gemma() -> None:
     check = types.ModuleType("transformers.models.siglip.check")
     check.check_whether_transformers_replace_is_installed_correctly = lambda: True
     sys.modules[check.__name__] = check
-    import transformers.models.siglip as siglip
+    import transformers.models.siglip as siglip  # optional: transformers (the lerobot extra)
     siglip.check = check
     mg._qvla_openpi = True
 

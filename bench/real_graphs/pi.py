@@ -12,15 +12,17 @@ from bench.real_graphs.openpi_gemma import install_openpi_gemma
 
 def build_pi(kind: str, scale: Scale, seed: int = 0):
     """LeRobot's PI0Pytorch / PI05Pytorch from config objects, random weights, float32, eval."""
-    import torch
+    import torch  # optional: torch (the lerobot extra)
 
     prepare_offline_imports()
     install_openpi_gemma()
     if kind == "pi0":
+        # optional: lerobot (the lerobot extra)
         from lerobot.policies.pi0 import modeling_pi0 as mod
         from lerobot.policies.pi0.configuration_pi0 import PI0Config as Config
         core = mod.PI0Pytorch
     else:
+        # optional: lerobot (the lerobot extra)
         from lerobot.policies.pi05 import modeling_pi05 as mod
         from lerobot.policies.pi05.configuration_pi05 import PI05Config as Config
         core = mod.PI05Pytorch
@@ -68,7 +70,7 @@ class PiDenoiseStep:
 
     @staticmethod
     def make(model, kind: str):
-        from torch import nn
+        from torch import nn  # optional: torch (the lerobot extra)
 
         class DenoiseStep(nn.Module):
             def __init__(self):
@@ -116,7 +118,7 @@ class PiSampleLoop:
 
     @staticmethod
     def make(model, kind: str, cameras: int):
-        from torch import nn
+        from torch import nn  # optional: torch (the lerobot extra)
 
         class SampleLoop(nn.Module):
             def __init__(self):

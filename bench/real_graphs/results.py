@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import json
 import sys
+from importlib.metadata import version
 from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 
 def versions() -> dict:
-    from importlib.metadata import version
-
     out = {"python": sys.version.split()[0]}
     for dist in ("torch", "onnx", "onnxruntime", "onnxscript", "onnx-ir", "transformers", "lerobot"):
         try:

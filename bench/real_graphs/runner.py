@@ -28,7 +28,7 @@ BITS = ("w8a8", "w4a8")
 
 def run_graph(policy: Policy, model, scale: Scale, graph: str, workdir: Path, bits=BITS) -> dict:
     """Export one graph, check it against eager, explain it, compile it and check the result."""
-    import torch
+    import torch  # optional: torch (the lerobot extra)
 
     module, make_inputs = policy.graphs[graph](model, scale)
     onnx_path = workdir / f"{policy.name}-{scale.label}-{graph}.onnx"

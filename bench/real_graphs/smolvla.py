@@ -23,7 +23,7 @@ SMOLVLM2_500M_VISION = dict(hidden_size=768, intermediate_size=3072, num_hidden_
 
 
 def smolvlm_config(scale: Scale):
-    from transformers import SmolVLMConfig
+    from transformers import SmolVLMConfig  # optional: transformers (the lerobot extra)
 
     text = dict(SMOLVLM2_500M_TEXT, vocab_size=scale.vocab)
     # LeRobot keeps the first num_vlm_layers (16) text layers; the rest are never run, so they are
@@ -41,9 +41,10 @@ def build_smolvla(scale: Scale, seed: int = 0):
     """LeRobot's VLAFlowMatching (SmolVLA's core) from a config object, random weights, float32.
     The tokenizer's two special-token ids it reads are set to ids inside the small vocabulary
     (they are embedded only with add_image_special_tokens, off by default)."""
-    import torch
+    import torch  # optional: torch (the lerobot extra)
 
     prepare_offline_imports()
+    # optional: lerobot (the lerobot extra)
     from lerobot.policies.smolvla import smolvlm_with_expert as swe
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.modeling_smolvla import VLAFlowMatching
