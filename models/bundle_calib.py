@@ -22,6 +22,9 @@ from pathlib import Path
 from qvla_compiler.core.atomic import write_json_atomic
 from qvla_compiler.core.hashing import file_sha256
 
+from qvla_compiler.runtime import calibrate
+
+from . import export
 from .export import DEFAULT_CHECKPOINT, MT10_CHECKPOINT
 
 DEFAULT_CALIBRATION = DEFAULT_CHECKPOINT.with_name("calib.npz")
@@ -53,9 +56,6 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     checkpoint, output, suite_args = BUNDLED[args.suite]
     args.checkpoint, args.output = args.checkpoint or checkpoint, args.output or output
-    from qvla_compiler.models import export
-    from qvla_compiler.runtime import calibrate
-
     digest = file_sha256(args.checkpoint)
     with tempfile.TemporaryDirectory() as tmp:
         onnx = str(Path(tmp) / "vla.onnx")

@@ -18,6 +18,18 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from qvla_compiler import cli
+from qvla_compiler.core.atomic import write_text_atomic
+from qvla_compiler.core.config import BITS
+from qvla_compiler.core.hashing import file_sha256
+from qvla_compiler.runtime import calibrate, evaluate
+from qvla_compiler.runtime.latency import (busy_warning, cpu_int8_features, describe_cpu, interleaved_latency,
+                                           load_snapshot, other_load)
+from qvla_compiler.runtime.stats import paired_cell
+
+from . import bundle_calib, export
 from .export import MT10_CHECKPOINT
 
 
@@ -25,36 +37,43 @@ def _step(title: str) -> None:
     print(f"\n== {title}", flush=True)
 
 
+SUITE_CELL = 22  # a suite's cell, " 18/20  [0.70,0.97]", right-aligned
+
+
 def _row(name: str, result: dict | None, suites) -> str:
+    """The model's cells: successes and 95% Wilson interval per suite, the average rate, the mean
+    |a - a_float|, the paired comparison with float; a dash where there is none (never nan)."""
     if result is None:
-        return f"{name:<22}" + "".join(f"{'-':>22}" for _ in suites)
+        return f"{name:<10}" + "".join(f"{'-':>{SUITE_CELL}}" for _ in suites) + f"{'-':>9}{'-':>15}{'-':>22}"
     cells = []
     for s in suites:
         r = result["suites"][s]
-        cells.append(f"{r['successes']:>3}/{r['episodes']:<3} [{r['ci95'][0]:.2f},{r['ci95'][1]:.2f}]".rjust(22))
-    return f"{name:<22}" + "".join(cells)
+        cells.append(f"{r['successes']:>3}/{r['episodes']:<3} [{r['ci95'][0]:.2f},{r['ci95'][1]:.2f}]".rjust(SUITE_CELL))
+    err = evaluate.format_cell((result.get("action_error") or {}).get("mean_abs"), ".4f")
+    return (f"{name:<10}" + "".join(cells) + f"{result['average_success_rate']:>9.3f}{err:>15}"
+            f"{paired_cell(result.get('paired')):>22}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="qvla-demo", description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=20, help="episodes per suite, for each model (default: %(default)s)")
+    p.add_argument("--bits", default="w4a8", choices=BITS, metavar="BITS",
+                   help="the compiled model's qvla-compile --bits: " + ", ".join(BITS) + " (default: %(default)s)")
+    p.add_argument("--build", default=None,
+                   help="artifact folder, reused on the next run (default: build/, or build/mt10 with --suite mt10)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="first episode seed: episode i of a suite runs on seed SEED+i, the same for float and "
+                        "compiled (default: %(default)s)")
+    p.add_argument("--suite", choices=("tabletop", "mt10"), default="tabletop",
+                   help="tabletop: the four bundled suites; mt10: Meta-World's MT10 (the metaworld extra) "
+                        "(default: %(default)s)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="policy checkpoint (default: the suite's bundled one, models/checkpoints/vla.pt or vla-mt10.pt)")
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="qvla-demo", description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=20, help="episodes per suite (default 20)")
-    p.add_argument("--bits", default="w4a8", help="the compiled model's qvla-compile --bits (default w4a8)")
-    p.add_argument("--build", default=None, help="artifact folder (default build/, or build/mt10 with --suite mt10)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="first episode seed: episode i of a suite runs on seed SEED+i, the same for float and "
-                        "compiled (default 0)")
-    p.add_argument("--suite", choices=("tabletop", "mt10"), default="tabletop",
-                   help="tabletop: the four bundled suites (default); mt10: Meta-World's MT10 (the metaworld extra)")
-    p.add_argument("--checkpoint", type=Path, default=None,
-                   help="policy checkpoint (default: the bundled one of the suite)")
-    args = p.parse_args(argv)
-
-    from qvla_compiler import cli
-    from qvla_compiler.core.atomic import write_text_atomic
-    from qvla_compiler.core.hashing import file_sha256
-    from qvla_compiler.models import bundle_calib, export
-    from qvla_compiler.runtime import calibrate, evaluate
-
+    args = build_parser().parse_args(argv)
     mt10 = args.suite == "mt10"
     checkpoint = args.checkpoint or (MT10_CHECKPOINT if mt10 else export.DEFAULT_CHECKPOINT)
     if not checkpoint.is_file():
@@ -91,28 +110,19 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for name, model, ref in (("float", float_model, None), (args.bits, quant_model, float_model)):
         if name != "float" and not compiled:
-            print(f"\n(compile failed: no {args.bits} column)")
+            print(f"\n(compile failed: no {args.bits} row)")
             results[name] = None
             continue
         _step(f"qvla-eval {name}")
         out = build / f"eval.{name}.json"
         cmd = [str(model), "--episodes", str(args.episodes), "--seed", str(args.seed), "--out", str(out), *suite_args]
-        cmd += ["--reference", str(ref)] if ref else []
+        # the compiled model: actions against float on the same feeds, successes paired with float's on the same seeds
+        cmd += ["--reference", str(ref), "--paired", str(build / "eval.float.json")] if ref else []
         print("qvla-eval " + " ".join(cmd))
         if evaluate.main(cmd) != 0:
             return 1
         results[name] = json.loads(out.read_text())
-    suites = list(results["float"]["suites"])
-    print(f"\n== success per suite ({args.episodes} episodes each, seeds {args.seed}..{args.seed + args.episodes - 1}, 95% Wilson CI)")
-    # the in-loop chunk time shares the cores with rendering, physics and the float reference: it is
-    # what it is, not the latency (measured apart below)
-    print(f"{'model':<22}" + "".join(f"{s:>22}" for s in suites) + f"{'average':>10}{'|a - a_float|':>15}{'in-loop ms':>11}")
-    for name, r in results.items():
-        if r is None:
-            print(_row(name, None, suites))
-            continue
-        err = r["action_error"]["mean_abs"] if r.get("action_error") else 0.0
-        print(_row(name, r, suites) + f"{r['average_success_rate']:>10.3f}{err:>15.4f}{r['latency_ms']['mean_chunk']:>11.2f}")
+    print_table(results, args.episodes, args.seed)
     if compiled:
         print_latency({"float": float_model, args.bits: quant_model}, buffer)
         census = json.loads(report.read_text())["census"]
@@ -120,22 +130,45 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if compiled else 3
 
 
+def print_table(results: dict[str, dict | None], episodes: int, seed: int) -> None:
+    """Success per suite of float and compiled (None: the compile failed) on the same seeds, the
+    paired test, and under the table the in-loop time of a chunk call, said for what it is."""
+    suites = list(results["float"]["suites"])
+    compiled = next(name for name in results if name != "float")
+    print(f"\n== success per suite ({episodes} episodes each, seeds {seed}..{seed + episodes - 1}; "
+          "successes with the 95% Wilson interval)")
+    print(f"{'model':<10}" + "".join(f"{s:>{SUITE_CELL}}" for s in suites)
+          + f"{'average':>9}{'|a - a_float|':>15}{'paired vs float':>22}")
+    for name, r in results.items():
+        print(_row(name, r, suites))
+    paired = (results[compiled] or {}).get("paired")
+    if paired:
+        print(f"paired vs float: b / c = episodes only float / only {compiled} solved, of {paired['pairs']} on the same "
+              "seeds; p = exact McNemar, two-sided (above 0.05: the difference in successes is within noise)")
+    times = ", ".join(f"{name} {evaluate.format_cell(r['latency_ms'].get('mean_chunk'), '.2f')}"
+                      for name, r in results.items() if r is not None)
+    below = ", which is measured apart below" if results[compiled] is not None else ""
+    print(f"in-loop time per chunk call (ms): {times}: {evaluate.IN_LOOP_NOTE}{below}")
+
+
 def print_latency(models: dict, buffer: Path, rounds: int = 50) -> dict:
-    """Latency apart from the closed loop: the models called in turn on one recorded sample."""
-    import numpy as np
-
-    from qvla_compiler.runtime.latency import cpu_int8_features, describe_cpu, interleaved_latency
-
+    """Latency apart from the closed loop: the models called in turn on one recorded sample; one
+    warning line when other processes took cores the measurement needed (runtime/latency.py)."""
     with np.load(buffer) as data:
         feed = {k: data[k][:1] for k in data.files}
     cpu = cpu_int8_features()
     print(f"\n== latency per chunk call, apart from the loop ({rounds} interleaved calls on one recorded sample, "
           f"ORT CPU; {describe_cpu(cpu)})")
-    out = {}
+    out, loads = {}, {}
     for threads in (1, 2):
+        before = load_snapshot()
         rows = interleaved_latency(models, feed, threads=threads, rounds=rounds)
+        loads[threads] = other_load(before, load_snapshot(), threads)
         out[threads] = rows
         print(f"{threads} thread(s): " + ", ".join(f"{n} {r['median_ms']:.2f} ms (x{r['ratio']:.2f})" for n, r in rows.items()))
+    warning = busy_warning(loads)
+    if warning:
+        print(warning)
     return out
 
 

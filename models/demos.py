@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from qvla_compiler.core.atomic import save_npz_atomic
+from qvla_compiler.runtime.envs import STREAMS, SUITES, make_env, suite_instructions
+from qvla_compiler.runtime.envs.expert import expert_action as tabletop_expert_action
 
 TRAIN_SEED_BASE = 1_000_000
 MODES = ("clean", "noisy", "burst")
@@ -115,12 +117,11 @@ def tabletop_goal_positions(env) -> np.ndarray:
 def suite_expert(suite: str):
     """(expert_action(env), goal_positions(env), env kwargs) of a suite's scripted expert."""
     if suite == "mt10":
+        # optional: metaworld (the metaworld extra)
         from qvla_compiler.runtime.envs.metaworld_expert import expert_action, goal_positions
 
         return expert_action, goal_positions, {"variations": "sampled"}
-    from qvla_compiler.runtime.envs.expert import expert_action
-
-    return expert_action, tabletop_goal_positions, {}
+    return tabletop_expert_action, tabletop_goal_positions, {}
 
 
 def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0,
@@ -132,12 +133,11 @@ def collect_suite(suite: str, episodes_per_task: int, seed_offset: int = 0,
     With ``policy_checkpoint`` every episode starts under that policy and the expert takes over
     at a random step (DAgger-lite: the expert's recovery from the policy's own states).
     """
-    from qvla_compiler.runtime.envs import STREAMS, make_env, suite_instructions
-
     expert_action, goal_positions, env_kwargs = suite_expert(suite)
 
     perturber = None
     if policy_checkpoint:
+        # optional: torch only for --policy; the expert rollouts (and their worker processes) run without it
         import torch
 
         from .rollout import TorchPolicy
@@ -215,24 +215,21 @@ def _job(args):
 
 
 def main(argv=None) -> int:
-    from qvla_compiler.runtime.envs import STREAMS, SUITES
-
     p = argparse.ArgumentParser(description="Collect scripted-expert demonstrations (one npz per suite).")
-    p.add_argument("-o", "--out", default="data/demos")
-    p.add_argument("--episodes-per-task", type=int, default=150)
+    p.add_argument("-o", "--out", default="data/demos", help="output folder (default: %(default)s)")
+    p.add_argument("--episodes-per-task", type=int, default=150,
+                   help="successful episodes kept per task (default: %(default)s)")
     p.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(STREAMS),
-                   help="default: the four tabletop suites; mt10 = Meta-World's MT10 (the metaworld extra)")
-    p.add_argument("--seed-offset", type=int, default=0, help="added to the training seeds (>= 0)")
-    p.add_argument("--workers", type=int, default=2)
+                   help="mt10 = Meta-World's MT10 (the metaworld extra) (default: the four tabletop suites)")
+    p.add_argument("--seed-offset", type=int, default=0, help="added to the training seeds, >= 0 (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=2, help="processes, one (suite, task) job each (default: %(default)s)")
     p.add_argument("--policy", default=None,
-                   help="checkpoint that drives each episode until the expert takes over (DAgger-lite)")
-    p.add_argument("--tag", default="", help="suffix of the output file names (<suite><tag>.npz)")
+                   help="checkpoint that drives each episode until the expert takes over, DAgger-lite (default: none)")
+    p.add_argument("--tag", default="", help="suffix of the output file names, <suite><tag>.npz (default: none)")
     args = p.parse_args(argv)
     if args.seed_offset < 0:
         p.error("--seed-offset must be >= 0 (training seeds start at 1_000_000)")
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    from qvla_compiler.runtime.envs import suite_instructions
-
     # one job per (suite, task): MT10's ten tasks spread over the workers too
     n_tasks = {s: len(suite_instructions(s)) for s in args.suites}
     part = {(s, t): _part_path(args.out, s, args.tag, t) for s in args.suites for t in range(n_tasks[s])}

@@ -4,11 +4,47 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+import onnx
+import onnx_ir as ir
+import torch
+
+# torch.onnx's op registry logs a WARNING for each torchvision op it skips when torchvision is not
+# installed (4 lines an export): nothing a qvla export uses. `quiet_registry` drops those records,
+# for the duration of an export only.
+_REGISTRY_LOGGER = "torch.onnx._internal.exporter._registration"
+
+
+def _not_torchvision_skip(record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith("torchvision is not installed")
+
+
+@contextlib.contextmanager
+def quiet_registry():
+    """Inside the block, torch.onnx's "torchvision is not installed. Skipping torchvision::..." lines
+    are not logged; every other record of that logger is."""
+    logger = logging.getLogger(_REGISTRY_LOGGER)
+    logger.addFilter(_not_torchvision_skip)
+    try:
+        yield
+    finally:
+        logger.removeFilter(_not_torchvision_skip)
+
+
+# The dynamo exporter records each node's Python stack (file paths and line numbers of the code
+# that traced it): the bytes would change with every edit of the model code and every checkout
+# path while the graph stays the same. The name scopes (module paths), which qvla reads, stay.
+_STACK_TRACE = "pkg.torch.onnx.stack_trace"
+
+
+def drop_stack_traces(model) -> None:
+    for node in ir.traversal.RecursiveGraphIterator(model.graph):
+        node.metadata_props.pop(_STACK_TRACE, None)
 
 
 def export_onnx(module, inputs: dict[str, np.ndarray], path: Path, output_name: str | list[str] = "actions",
@@ -18,10 +54,6 @@ def export_onnx(module, inputs: dict[str, np.ndarray], path: Path, output_name: 
     weights go to external data (`<name>.data` beside the model) when the model is over 2 GB.
     Written to a temporary name first. The nodes' recorded Python stack traces are dropped (they
     change with every checkout path; the name scopes stay)."""
-    import torch
-
-    from .export import _drop_stack_traces
-
     path = Path(path)
     args = tuple(torch.from_numpy(v) for v in inputs.values())
     names = list(inputs)
@@ -35,11 +67,11 @@ def export_onnx(module, inputs: dict[str, np.ndarray], path: Path, output_name: 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.onnx")
     start = time.perf_counter()
-    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings(), torch.no_grad():
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings(), torch.no_grad(), quiet_registry():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(module, args, dynamo=True, input_names=names, output_names=outputs,
                                     dynamic_shapes=dynamic, optimize=optimize, verbose=False)
-        _drop_stack_traces(program.model)
+        drop_stack_traces(program.model)
         program.save(str(tmp), external_data=external)
     seconds = time.perf_counter() - start
     data_tmp = tmp.with_name(tmp.name + ".data")
@@ -63,15 +95,11 @@ def export_batch_or_one(module, make_inputs, path: Path, output_name: str | list
 
 
 def _has_dynamic_batch(path: Path) -> bool:
-    import onnx
-
     graph = onnx.load(str(path), load_external_data=False).graph
     return all(bool(v.type.tensor_type.shape.dim[0].dim_param) for v in graph.input if v.type.tensor_type.shape.dim)
 
 
 def _rewrite_external_location(model_path: Path, old: str, new: str) -> None:
-    import onnx
-
     model = onnx.load(str(model_path), load_external_data=False)
     for tensor in model.graph.initializer:
         for entry in tensor.external_data:

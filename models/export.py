@@ -21,11 +21,18 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import onnx
+import onnxruntime as ort
 import torch
 
+from qvla_compiler.core import io_contract
 from qvla_compiler.core.atomic import atomic_path
+from qvla_compiler.core.cli_guard import OneLineParser, one_line, parse_args, run_guarded
+from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.runtime.tokenizer import VOCAB_METADATA_KEY
 
+from .dynamo_export import drop_stack_traces, quiet_registry
+from .lerobot import run_export
 from .vla import VLA, ExportPolicy, load_checkpoint
 
 DEFAULT_CHECKPOINT = Path(__file__).with_name("checkpoints") / "vla.pt"
@@ -80,7 +87,7 @@ def _write_onnx(model: VLA, out: Path, steps: int | None, legacy: bool, opset: i
     names = input_names(model)
     ex = example_inputs(model)
     args = tuple(ex[n] for n in names)
-    with torch.no_grad(), warnings.catch_warnings():
+    with torch.no_grad(), warnings.catch_warnings(), quiet_registry():
         warnings.simplefilter("ignore")
         if legacy:
             torch.onnx.export(
@@ -94,7 +101,7 @@ def _write_onnx(model: VLA, out: Path, steps: int | None, legacy: bool, opset: i
                 policy, args, dynamo=True, opset_version=opset, input_names=names,
                 output_names=["actions"], dynamic_shapes=dyn, optimize=True,
                 verbose=False)
-            _drop_stack_traces(onnx_program.model)
+            drop_stack_traces(onnx_program.model)
             if model.cfg.vocab:  # a vocabulary of its own travels with the policy (runtime/tokenizer.py)
                 onnx_program.model.metadata_props[VOCAB_METADATA_KEY] = "\n".join(model.cfg.vocab)
             onnx_program.save(str(out), external_data=False)
@@ -103,8 +110,6 @@ def _write_onnx(model: VLA, out: Path, steps: int | None, legacy: bool, opset: i
 
 
 def _set_metadata(path: Path, entries: dict[str, str]) -> None:
-    import onnx
-
     proto = onnx.load(str(path))
     kept = [p for p in proto.metadata_props if p.key not in entries]
     del proto.metadata_props[:]
@@ -114,24 +119,9 @@ def _set_metadata(path: Path, entries: dict[str, str]) -> None:
     onnx.save(proto, str(path))
 
 
-# The dynamo exporter records each node's Python stack (file paths and line numbers of the code
-# that traced it): the bytes would change with every edit of the model code and every checkout
-# path while the graph stays the same. The name scopes (module paths), which qvla reads, stay.
-_STACK_TRACE = "pkg.torch.onnx.stack_trace"
-
-
-def _drop_stack_traces(model) -> None:
-    import onnx_ir as ir
-
-    for node in ir.traversal.RecursiveGraphIterator(model.graph):
-        node.metadata_props.pop(_STACK_TRACE, None)
-
-
 def check_onnx(model: VLA, path: str | Path, steps: int | None = None, batch: int = 3,
                rtol: float = 1e-4) -> float:
     """Run ``path`` in ONNX Runtime against the PyTorch model; returns the max relative error."""
-    import onnxruntime as ort
-
     steps = model.cfg.num_steps if steps is None else steps
     ex = example_inputs(model, batch=batch, seed=1)
     with torch.no_grad():
@@ -146,35 +136,34 @@ def check_onnx(model: VLA, path: str | Path, steps: int | None = None, batch: in
     return err
 
 
+def build_parser() -> OneLineParser:
+    p = OneLineParser(prog="qvla-export", description=__doc__.split("\n\n")[0])
+    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
+                   help="checkpoint (.pt) to export (default: the bundled policy, models/checkpoints/vla.pt)")
+    p.add_argument("-o", "--output", required=True,
+                   help="output .onnx path (with --lerobot: the output folder); required")
+    p.add_argument("--steps", type=int, default=None, help="Euler steps to unroll (default: the model's, 4)")
+    p.add_argument("--legacy", action="store_true", help="use the TorchScript exporter instead of dynamo")
+    p.add_argument("--opset", type=int, default=18, help="ONNX opset of the exported graph (default: %(default)s)")
+    p.add_argument("--no-check", action="store_true", help="skip the ONNX Runtime comparison with PyTorch")
+    p.add_argument("--lerobot", metavar="DIR", help="a LeRobot policy folder (config.json + model.safetensors): "
+                   "write its deployment graphs and OUT/contract.json into the folder -o OUT (models/lerobot.py) "
+                   "(default: none, the bundled policy's export)")
+    p.add_argument("--unroll", type=int, metavar="N", help="with --lerobot: also OUT/chunk.onnx, the whole sampling "
+                   "loop with N denoise steps unrolled (default: none, no chunk graph)")
+    return p
+
+
 def main(argv=None) -> int:
     """Exit status: 0; 2 bad input or usage (one line); 1 when the export or its check fails, or on an
     internal error (one line, --debug for the traceback); 143 / 130 on SIGTERM / SIGINT."""
-    from qvla_compiler.core.cli_guard import OneLineParser, parse_args, run_guarded
-
-    p = OneLineParser(prog="qvla-export", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="checkpoint (.pt) to export")
-    p.add_argument("-o", "--output", required=True, help="output .onnx path")
-    p.add_argument("--steps", type=int, default=None, help="Euler steps to unroll (default: the model's, 4)")
-    p.add_argument("--legacy", action="store_true", help="use the TorchScript exporter instead of dynamo")
-    p.add_argument("--opset", type=int, default=18)
-    p.add_argument("--no-check", action="store_true", help="skip the ONNX Runtime comparison")
-    p.add_argument("--lerobot", metavar="DIR", help="a LeRobot policy folder (config.json + model.safetensors): "
-                   "write its deployment graphs and OUT/contract.json into the folder -o OUT (models/lerobot.py)")
-    p.add_argument("--unroll", type=int, metavar="N", help="with --lerobot: also OUT/chunk.onnx, the whole sampling "
-                   "loop with N denoise steps unrolled")
-    args = parse_args(p, argv)
+    args = parse_args(build_parser(), argv)
     if args.lerobot is not None:
-        from .lerobot import run_export
-
         return run_guarded("qvla-export", lambda: run_export(args), debug=args.debug)
     return run_guarded("qvla-export", lambda: run(args), debug=args.debug)
 
 
 def run(args) -> int:
-    from qvla_compiler.core import io_contract
-    from qvla_compiler.core.cli_guard import one_line
-    from qvla_compiler.core.errors import QvlaInputError
-
     if getattr(args, "unroll", None) is not None:
         raise QvlaInputError("--unroll needs --lerobot (the bundled policy's export unrolls --steps)")
     if not os.path.isfile(args.checkpoint):

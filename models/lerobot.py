@@ -24,14 +24,22 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
+import torch
 
+from qvla_compiler.core import io_contract
+from qvla_compiler.core.atomic import write_json_atomic
 from qvla_compiler.core.hashing import file_sha256
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.runtime.lerobot_contract import CONTRACT, CONTRACT_FORMAT, load_config, read_policy_type
 from qvla_compiler.runtime.lerobot_env import LEROBOT_VERSION, smolvla_processor_as_tokenizer
+
+from .dynamo_export import export_batch_or_one
+from .lerobot_graphs import SmolVLAGraphs
 
 CHECK_RTOL = 1e-3
 
@@ -40,7 +48,7 @@ def load_policy(folder: str | os.PathLike, config=None):
     """The LeRobot policy in ``folder`` with its weights, float32, eval, on the CPU."""
     config = config or load_config(folder)
     if config.type == "smolvla":
-        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # optional: the lerobot extra
 
         try:  # LeRobot prints what it loads ("Reducing the number of VLM layers", ...): not this command's output
             with smolvla_processor_as_tokenizer(), contextlib.redirect_stdout(io.StringIO()):
@@ -55,16 +63,12 @@ def load_policy(folder: str | os.PathLike, config=None):
 
 
 def graphs_of(policy):
-    from .lerobot_graphs import SmolVLAGraphs
-
     return SmolVLAGraphs(policy.model)
 
 
 # --- the check against PyTorch ---
 
 def _torch_outputs(module, inputs: dict[str, np.ndarray]) -> list[np.ndarray]:
-    import torch
-
     with torch.no_grad():
         out = module(*[torch.from_numpy(v) for v in inputs.values()])
     out = out if isinstance(out, (tuple, list)) else (out,)
@@ -72,8 +76,6 @@ def _torch_outputs(module, inputs: dict[str, np.ndarray]) -> list[np.ndarray]:
 
 
 def _ort_outputs(path: Path, inputs: dict[str, np.ndarray], threads: int = 2) -> list[np.ndarray]:
-    import onnxruntime as ort
-
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
@@ -106,8 +108,6 @@ def check_graph(module, path: Path, inputs: dict[str, np.ndarray], name: str) ->
 def export_lerobot(folder: str | os.PathLike, out: str | os.PathLike, unroll: int | None = None, seed: int = 0,
                    log=print) -> dict:
     """Export ``folder``'s graphs into ``out``, check each against PyTorch, write the contract; returns it."""
-    from .dynamo_export import export_batch_or_one
-
     folder, out = Path(folder).resolve(), Path(out)
     kind = read_policy_type(folder)
     config = load_config(folder)
@@ -171,8 +171,6 @@ def export_lerobot(folder: str | os.PathLike, out: str | os.PathLike, unroll: in
             config.num_steps = steps
     graphs = {name: _fix_batch(entry) for name, entry in graphs.items()}
     contract = build_contract(folder, kind, config, g, graphs, prefix_len)
-    from qvla_compiler.core.atomic import write_json_atomic
-
     write_json_atomic(out / CONTRACT, contract)
     for name, entry in graphs.items():
         batch = "dynamic batch" if entry["batch"] == "dynamic" else f"batch {entry['batch']}"
@@ -196,8 +194,6 @@ def _fix_batch(entry: dict) -> dict:
 
 
 def build_contract(folder: Path, kind: str, config, g, graphs: dict, prefix_len: int) -> dict:
-    from importlib.metadata import version
-
     steps = int(config.num_steps)
     image_keys = list(config.image_features)
     empty = [k for k in image_keys if k.rsplit(".", 1)[-1].startswith("empty_camera_")]
@@ -224,8 +220,6 @@ def build_contract(folder: Path, kind: str, config, g, graphs: dict, prefix_len:
 
 def run_export(args) -> int:
     """qvla-export --lerobot DIR -o OUT [--unroll N] (models/export.py's command line)."""
-    from qvla_compiler.core import io_contract
-
     read_policy_type(args.lerobot)
     out = Path(args.output)
     if out.exists() and not out.is_dir():

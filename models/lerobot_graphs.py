@@ -21,6 +21,8 @@ post-processing around the graphs.
 from __future__ import annotations
 
 import numpy as np
+import torch
+from torch import nn
 
 FLOAT, BOOL, INT64 = "float32", "bool", "int64"
 
@@ -28,8 +30,6 @@ FLOAT, BOOL, INT64 = "float32", "bool", "int64"
 def graph_module(model, body, name: str):
     """An eval nn.Module holding ``model`` (as ``.model``: the module paths of the export's name scopes)
     whose forward(*args) is ``body(model, *args)``."""
-    from torch import nn
-
     class Graph(nn.Module):
         def __init__(self):
             super().__init__()
@@ -71,8 +71,7 @@ class SmolVLAGraphs:
     # --- the modules ---
 
     def prefix_module(self):
-        import torch
-        from lerobot.policies.smolvla.modeling_smolvla import make_att_2d_masks
+        from lerobot.policies.smolvla.modeling_smolvla import make_att_2d_masks  # optional: the lerobot extra
 
         cameras = self.cameras
 

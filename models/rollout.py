@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from qvla_compiler.runtime.contract import EXECUTE, policy_inputs
+from qvla_compiler.runtime.envs import SUITES, make_env
 
 from .vla import VLA, load_checkpoint
 
@@ -51,8 +52,6 @@ class TorchPolicy:
 
 
 def run_suite(policy: TorchPolicy, suite: str, episodes: int, seed: int = 0) -> dict:
-    from qvla_compiler.runtime.envs import make_env
-
     env = make_env(suite)
     successes, lengths = [], []
     for i in range(episodes):
@@ -72,8 +71,6 @@ def run_suite(policy: TorchPolicy, suite: str, episodes: int, seed: int = 0) -> 
 
 
 def main(argv=None) -> int:
-    from qvla_compiler.runtime.envs import SUITES
-
     p = argparse.ArgumentParser(description="Closed-loop success of a PyTorch VLA checkpoint.")
     p.add_argument("--checkpoint", default="runs/vla/policy.pt")
     p.add_argument("--suites", nargs="+", default=list(SUITES), choices=list(SUITES))

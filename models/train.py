@@ -327,33 +327,46 @@ def train(args) -> Path:
     return run / "policy.pt"
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qvla-train", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", nargs="+", default=["data/demos"],
-                   help="folder(s) of demonstration .npz files (models/demos.py)")
-    p.add_argument("--run", default="runs/vla", help="run folder (logs, last.pt, policy.pt); resumed if present")
-    p.add_argument("--steps", type=int, default=8000)
-    p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--flow-samples", type=int, default=4, help="DiT passes (t, noise) per backbone pass")
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--warmup", type=int, default=300)
-    p.add_argument("--weight-decay", type=float, default=0.01)
-    p.add_argument("--ema", type=float, default=0.999)
-    p.add_argument("--shift", type=int, default=0, help="random image shift augmentation (pixels; 0: off)")
+                   help="folder(s) of demonstration .npz files, models/demos.py (default: data/demos)")
+    p.add_argument("--run", default="runs/vla",
+                   help="run folder (logs, last.pt, policy.pt); resumed if present (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=8000, help="optimiser steps in all (default: %(default)s)")
+    p.add_argument("--batch", type=int, default=64, help="samples per step (default: %(default)s)")
+    p.add_argument("--flow-samples", type=int, default=4,
+                   help="DiT passes (t, noise) per backbone pass (default: %(default)s)")
+    p.add_argument("--lr", type=float, default=3e-4, help="peak AdamW learning rate (default: %(default)s)")
+    p.add_argument("--warmup", type=int, default=300,
+                   help="linear warm-up steps before the cosine decay (default: %(default)s)")
+    p.add_argument("--weight-decay", type=float, default=0.01, help="AdamW weight decay (default: %(default)s)")
+    p.add_argument("--ema", type=float, default=0.999,
+                   help="decay of the weights' EMA, what policy.pt holds (default: %(default)s)")
+    p.add_argument("--shift", type=int, default=0,
+                   help="random image shift augmentation in pixels; 0: off (default: %(default)s)")
     p.add_argument("--aux-weight", type=float, default=1.0,
-                   help="weight of the auxiliary goal-position loss (needs goal_pos in the demos; 0: off)")
+                   help="weight of the auxiliary goal-position loss (needs goal_pos in the demos; 0: off) "
+                        "(default: %(default)s)")
     p.add_argument("--wrist", action="store_true", help="also feed the wrist camera")
-    p.add_argument("--init", default="", help="warm-start weights from this checkpoint (new runs only)")
-    p.add_argument("--config", default="", help="JSON overrides of VLAConfig fields")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--init", default="",
+                   help="warm-start weights from this checkpoint, new runs only (default: none, from scratch)")
+    p.add_argument("--config", default="", help="JSON overrides of VLAConfig fields (default: none)")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default: %(default)s)")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                    help="bf16 autocast (default: only on a CPU with native bf16, AMX or AVX512-BF16; "
                         "emulated bf16 is ~3x slower than float32)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--log-every", type=int, default=25)
-    p.add_argument("--save-every", type=int, default=200)
-    p.add_argument("--keep-every", type=int, default=1000, help="also keep policy_<step>.pt (0: never)")
-    args = p.parse_args(argv)
+    p.add_argument("--seed", type=int, default=0, help="seed of the initial weights and batches (default: %(default)s)")
+    p.add_argument("--log-every", type=int, default=25, help="steps between log lines (default: %(default)s)")
+    p.add_argument("--save-every", type=int, default=200,
+                   help="steps between saves of last.pt and policy.pt (default: %(default)s)")
+    p.add_argument("--keep-every", type=int, default=1000,
+                   help="also keep policy_<step>.pt every this many steps; 0: never (default: %(default)s)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     missing = [d for d in args.data if not os.path.isdir(d)]
     if missing:
         print(f"qvla-train: demonstration folder not found: {missing[0]}", file=sys.stderr)

@@ -31,7 +31,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from qvla_compiler.core.atomic import atomic_path
 from qvla_compiler.runtime.contract import CHUNK, MAX_TOKENS, USE_WRIST
+from qvla_compiler.runtime.tokenizer import Tokenizer, default_tokenizer
 
 
 @dataclass
@@ -94,8 +96,6 @@ class VLAConfig:
     @functools.cached_property
     def tokenizer(self):
         """Built once per config: TorchPolicy asks for it on every chunk."""
-        from qvla_compiler.runtime.tokenizer import Tokenizer, default_tokenizer
-
         return Tokenizer(list(self.vocab)) if self.vocab else default_tokenizer()
 
     @property
@@ -403,8 +403,6 @@ class ExportPolicy(nn.Module):
 
 def save_checkpoint(path, model: VLA, **extra) -> None:
     """fp32 state dict + config dict (+ extra metadata), written via a temp file + rename."""
-    from qvla_compiler.core.atomic import atomic_path
-
     with atomic_path(path, suffix=".pt") as tmp:
         torch.save({"config": model.cfg.to_dict(), "state_dict": model.state_dict(), **extra}, tmp)
 

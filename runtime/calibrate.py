@@ -26,13 +26,18 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from qvla_compiler.core.atomic import save_npz_atomic
+from qvla_compiler.core import io_contract
+from qvla_compiler.core.atomic import save_npz_atomic, write_json_atomic
+from qvla_compiler.core.cli_guard import OneLineParser, parse_args, run_guarded
 from qvla_compiler.core.errors import QvlaInputError
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
 from qvla_compiler.runtime.envs import STREAMS, SUITE_CHOICES, make_env, suite_instructions, suites_named
+from qvla_compiler.runtime import lerobot_runner as lr
 from qvla_compiler.runtime.contract import EXECUTE
-from qvla_compiler.runtime.evaluate import OneLineParser
+from qvla_compiler.runtime.evaluate import show_progress
+from qvla_compiler.runtime.lerobot_contract import load_contract
 from qvla_compiler.runtime.policy import OnnxPolicy, run_episode
 
 DEFAULT_SEED = 500_000
@@ -41,21 +46,24 @@ DEFAULT_SEED = 500_000
 def build_parser():
     p = OneLineParser(prog="qvla-calib", description="Record a calibration buffer (model input feeds) from float-model rollouts.")
     p.add_argument("model", help="float ONNX policy (with --lerobot-dataset: the qvla-export --lerobot output folder)")
-    p.add_argument("-o", "--output", required=True, help="calibration buffer to write (.npz)")
-    p.add_argument("--samples", type=int, default=128, help="number of samples (default 128)")
-    p.add_argument("--per-task", type=int, default=5, help="at most this many episodes per task (default 5)")
-    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"first episode seed (default {DEFAULT_SEED})")
+    p.add_argument("-o", "--output", required=True, help="calibration buffer to write (.npz); required")
+    p.add_argument("--samples", type=int, default=128, help="number of samples (default: %(default)s)")
+    p.add_argument("--per-task", type=int, default=5, help="at most this many episodes per task (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                   help="first episode seed, clear of the evaluation and training seeds (default: %(default)s)")
     p.add_argument("--suite", choices=SUITE_CHOICES, default="all",
-                   help="all = the four tabletop suites (default); mt10 = Meta-World's MT10 (the metaworld extra)")
-    p.add_argument("--threads", type=int, default=2)
+                   help="all = the four tabletop suites; mt10 = Meta-World's MT10 (the metaworld extra) "
+                        "(default: %(default)s)")
+    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (default: %(default)s)")
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
     g = p.add_argument_group("a LeRobot policy (qvla-export --lerobot) calibrated on its own dataset")
     g.add_argument("--lerobot-dataset", metavar="DATASET", help="a local LeRobotDataset folder (meta/info.json, "
-                   "data/; PNG images; videos need a working torchvision or torchcodec)")
+                   "data/; PNG images; videos need a working torchvision or torchcodec) (default: none, the "
+                   "simulated suites)")
     g.add_argument("--lerobot", metavar="DIR", help="the LeRobot policy folder (default: the one the export's "
                    "contract.json names)")
-    g.add_argument("--frames", type=int, default=32, help="dataset frames to record (default 32)")
+    g.add_argument("--frames", type=int, default=32, help="dataset frames to record (default: %(default)s)")
     g.add_argument("--episodes", help="comma-separated episode indices to draw frames from (default: all)")
     return p
 
@@ -74,11 +82,6 @@ def parse_episodes(text: str | None) -> list[int] | None:
 
 def run_lerobot(args) -> int:
     """qvla-calib OUT --lerobot-dataset DATASET -o buffer.npz: the buffers of every exported graph."""
-    from qvla_compiler.core import io_contract
-    from qvla_compiler.core.atomic import write_json_atomic
-    from qvla_compiler.runtime.lerobot_contract import load_contract
-    from qvla_compiler.runtime import lerobot_runner as lr
-
     if args.seed < 0:
         raise QvlaInputError(f"--seed must be >= 0, got {args.seed}")
     contract, base = load_contract(args.model)
@@ -89,7 +92,7 @@ def run_lerobot(args) -> int:
     io_contract.check_output_paths({**{f"-o ({g})": p for g, p in paths.items()}, "-o (provenance)": provenance},
                                    graphs + [("the contract", base / "contract.json")], create_folders=False)
     arrays, record = lr.record_buffers(args.model, args.lerobot_dataset, args.frames, args.seed, args.lerobot,
-                                       episodes, threads=args.threads, progress=not args.no_progress)
+                                       episodes, threads=args.threads, progress=show_progress(args))
     for graph, path in paths.items():
         save_npz_atomic(path, arrays[graph], compressed=True)
         record["graphs"][graph]["buffer"] = str(path)
@@ -106,13 +109,13 @@ def run_lerobot(args) -> int:
 
 def record_feeds(policy: OnnxPolicy, suites, per_task: int, seed: int, max_steps: int | None = None,
                  progress: bool = True) -> list[dict[str, np.ndarray]]:
-    """The feed dict of every chunk of ``per_task`` episodes per task, in rollout order."""
-    from tqdm import tqdm
-
+    """The feed dict of every chunk of ``per_task`` episodes per task, in rollout order (a progress bar,
+    with ``progress``, only when stderr is a terminal)."""
     n_episodes = per_task * sum(len(suite_instructions(s)) for s in suites)
     feeds: list[dict[str, np.ndarray]] = []
     kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
-    with tqdm(total=n_episodes, desc="qvla-calib", unit="ep", disable=not progress, file=sys.stderr) as bar:
+    with tqdm(total=n_episodes, desc="qvla-calib", unit="ep", disable=None if progress else True,
+              file=sys.stderr) as bar:  # None: tqdm's own check, off unless stderr is a terminal
         for suite in suites:
             env = make_env(suite, **kwargs)
             for task in range(len(suite_instructions(suite))):
@@ -148,13 +151,11 @@ def run(args) -> int:
         raise QvlaInputError(f"--seed must be >= 0, got {args.seed}")
     if args.max_steps is not None and args.max_steps < 1:
         raise QvlaInputError(f"--max-steps must be >= 1, got {args.max_steps}")
-    from qvla_compiler.core import io_contract
-
     out = Path(args.output)
     io_contract.check_output_paths({"-o": out}, io_contract.model_files(args.model), create_folders=False)
     policy = OnnxPolicy(args.model, threads=args.threads)
     feeds = record_feeds(policy, suites_named(args.suite), args.per_task, args.seed, args.max_steps,
-                         progress=not args.no_progress)
+                         progress=show_progress(args))
     arrays = select_samples(feeds, args.samples, args.seed)
     save_npz_atomic(out, arrays, compressed=True)  # rendered frames deflate ~40x: a buffer to keep or ship
     shapes = ", ".join(f"{k} {tuple(v.shape)} {v.dtype}" for k, v in arrays.items())
@@ -165,8 +166,6 @@ def run(args) -> int:
 def main(argv=None) -> int:
     """Exit status: 0; 2 bad input or usage (one line); 1 internal error (one line, --debug for the
     traceback); 143 / 130 on SIGTERM / SIGINT."""
-    from qvla_compiler.core.cli_guard import parse_args, run_guarded
-
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(build_parser(), argv)
     args.argv = argv

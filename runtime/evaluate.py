@@ -29,24 +29,29 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import json
+import math
 import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import onnxruntime
+from tqdm import tqdm
 
+from qvla_compiler.core import io_contract
 from qvla_compiler.core.atomic import write_json_atomic
+from qvla_compiler.core.cli_guard import OneLineParser, parse_args, run_guarded
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.hashing import file_sha256
 # imported before anything that may import mujoco: it selects the headless GL backend (EGL)
 from qvla_compiler.runtime.envs import STREAMS, SUITE_CHOICES, make_env, suite_instructions, suites_named
+from qvla_compiler.runtime import fanout
+from qvla_compiler.runtime import lerobot_runner as lr
 from qvla_compiler.runtime.contract import EXECUTE
 from qvla_compiler.runtime.policy import OV_PRECISIONS, RUNTIMES, EpisodeResult, OnnxPolicy, run_episode
-from qvla_compiler.runtime.stats import episode_outcomes, paired_outcomes, wilson_interval
-
-
-from qvla_compiler.core.cli_guard import OneLineParser  # noqa: E402  (moved to core/cli_guard.py; re-exported)
+from qvla_compiler.runtime.stats import episode_outcomes, paired_by_suite, paired_cell, paired_outcomes, wilson_interval
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,46 +59,56 @@ def build_parser() -> argparse.ArgumentParser:
                       "suites or Meta-World's MT10.")
     p.add_argument("model", help="ONNX policy to evaluate")
     p.add_argument("--suite", choices=SUITE_CHOICES, default="all",
-                   help="all = the four tabletop suites (default); mt10 = Meta-World's MT10 (the metaworld extra)")
-    p.add_argument("--episodes", type=int, default=20, help="episodes per suite (tasks cycled; default 20)")
-    p.add_argument("--seed", type=int, default=0, help="episode i of a suite uses seed SEED+i (default 0)")
-    p.add_argument("--reference", help="float ONNX policy to compare actions against on the same feeds")
-    p.add_argument("--out", help="write the result JSON here")
+                   help="all = the four tabletop suites; mt10 = Meta-World's MT10 (the metaworld extra) "
+                        "(default: %(default)s)")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per suite, tasks cycled (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="episode i of a suite uses seed SEED+i (default: %(default)s)")
+    p.add_argument("--reference", help="float ONNX policy to compare actions against on the same feeds (default: none)")
+    p.add_argument("--out", help="write the result JSON here (default: none, the table only)")
     p.add_argument("--paired", metavar="RESULT.json",
                    help="another qvla-eval result on the same suites and seeds (e.g. the float policy's): add the "
-                        "paired comparison (discordant episodes, exact McNemar p-value) to this result")
-    p.add_argument("--threads", type=int, default=2, help="intra-op (ONNX Runtime) or inference (OpenVINO) threads (default 2)")
+                        "paired comparison (discordant episodes, exact McNemar p-value) to this result and its "
+                        "table (default: none)")
+    p.add_argument("--threads", type=int, default=2,
+                   help="intra-op (ONNX Runtime) or inference (OpenVINO) threads (default: %(default)s)")
     p.add_argument("--runtime", choices=RUNTIMES, default="onnxruntime",
-                   help="what runs the policy: ONNX Runtime's CPU provider (default) or OpenVINO's CPU plugin "
-                        "(pip install -e .[handoff]); the --reference always runs in ONNX Runtime")
+                   help="what runs the policy: ONNX Runtime's CPU provider or OpenVINO's CPU plugin "
+                        "(pip install -e .[handoff]); the --reference always runs in ONNX Runtime (default: %(default)s)")
     p.add_argument("--ov-precision", choices=OV_PRECISIONS, default="f32",
-                   help="OpenVINO's INFERENCE_PRECISION_HINT (default f32; auto: the plugin's own choice, bf16 on "
-                        "CPUs with AMX or AVX512-BF16)")
+                   help="OpenVINO's INFERENCE_PRECISION_HINT; auto: the plugin's own choice, bf16 on CPUs with AMX or "
+                        "AVX512-BF16 (default: %(default)s)")
     p.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the suite's)")
-    p.add_argument("--execute", type=int, default=None, help="actions executed per chunk (default: runtime.contract.EXECUTE)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--execute", type=int, default=None,
+                   help=f"actions executed per chunk (default: {EXECUTE}, runtime/contract.py's EXECUTE)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (there is none when stderr is not a terminal)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run the episodes as Ray tasks (one ORT thread each) on the cluster at ADDRESS, or on a local "
-                        "instance with a worker per core (pip install -e .[ray])")
-    p.add_argument("--ray-shard", type=int, default=10, help="episodes per Ray task, or per kept shard (default 10)")
+                        "instance with a worker per core (pip install -e .[ray]) (default: none, in this process)")
+    p.add_argument("--ray-shard", type=int, default=10,
+                   help="episodes per Ray task, or per kept shard (default: %(default)s)")
     p.add_argument("--keep-shards", metavar="DIR", default=None,
                    help="keep every finished shard of --ray-shard episodes in DIR: rerun with the same command, a "
-                        "stopped run runs only the shards it had not finished (the same result)")
+                        "stopped run runs only the shards it had not finished (the same result) (default: none)")
     g = p.add_argument_group("a LeRobot policy (qvla-export --lerobot): FP32 vs compiled on held-out dataset frames")
     g.add_argument("--lerobot-dataset", metavar="DATASET", help="a local LeRobotDataset folder; the model is the "
-                   "qvla-export --lerobot output folder")
+                   "qvla-export --lerobot output folder (default: none, the simulated suites)")
     g.add_argument("--compiled", action="append", default=[], metavar="GRAPH=FILE",
-                   help="a compiled graph in place of the exported one (GRAPH: prefix, denoise or chunk); repeatable")
+                   help="a compiled graph in place of the exported one (GRAPH: prefix, denoise or chunk); repeatable "
+                        "(default: none)")
     g.add_argument("--lerobot", metavar="DIR", help="the LeRobot policy folder (default: the one the contract names)")
-    g.add_argument("--frames", type=int, default=16, help="held-out dataset frames (default 16)")
-    g.add_argument("--calib-json", metavar="BUFFER.json", help="qvla-calib's provenance: its frames are not evaluated")
+    g.add_argument("--frames", type=int, default=16, help="held-out dataset frames (default: %(default)s)")
+    g.add_argument("--calib-json", metavar="BUFFER.json",
+                   help="qvla-calib's provenance: its frames are not evaluated (default: none)")
     return p
+
+
+def show_progress(args) -> bool:
+    """A progress bar only when asked for and stderr is a terminal: a log file gets no carriage returns."""
+    return not args.no_progress and sys.stderr.isatty()
 
 
 def run_lerobot(args) -> int:
     """qvla-eval OUT --lerobot-dataset DATASET --compiled prefix=... --compiled denoise=..."""
-    from qvla_compiler.runtime import lerobot_runner as lr
-
     if args.seed < 0:
         raise QvlaInputError(f"--seed must be >= 0, got {args.seed}")
     compiled = {}
@@ -107,13 +122,11 @@ def run_lerobot(args) -> int:
     if "chunk" in compiled and len(compiled) > 1:
         raise QvlaInputError("--compiled chunk=FILE runs the whole chunk: give it alone, or prefix/denoise without it")
     exclude = lr.calibration_frames(args.calib_json) if args.calib_json else []
-    from qvla_compiler.core import io_contract
-
     io_contract.check_output_paths({"--out": args.out}, [(f"the {g} graph", Path(f).resolve()) for g, f in compiled.items()],
                                    create_folders=False)
     result = lr.evaluate_frames(args.model, args.lerobot_dataset, compiled, args.frames, args.seed, exclude,
                                 args.lerobot, None,
-                                threads=args.threads, progress=not args.no_progress)
+                                threads=args.threads, progress=show_progress(args))
     e, d, ms = result["action_error"], result["vs_dataset"], result["latency_ms"]
     print(f"{len(result['frames'])} held-out frames" + (f" ({result['excluded_frames']} calibration frames left out)"
                                                          if exclude else "")
@@ -143,11 +156,7 @@ def _validate(args) -> None:
     if args.ray_shard < 1:
         raise QvlaInputError(f"--ray-shard must be >= 1, got {args.ray_shard}")
     if args.ray:
-        from qvla_compiler.runtime.fanout import import_ray
-
-        import_ray()  # a missing install is the error to report, before any model is loaded
-    from qvla_compiler.core import io_contract
-
+        fanout.import_ray()  # a missing install is the error to report, before any model is loaded
     inputs = io_contract.model_files(args.model) + io_contract.model_files(args.reference, "the reference model")
     if args.paired:
         inputs.append(("the --paired result", Path(args.paired).resolve()))
@@ -157,8 +166,6 @@ def _validate(args) -> None:
 
 def _episode_outcomes(path: str) -> dict[tuple[str, int], bool]:
     """Success per (suite, seed) of a qvla-eval result file (bench eval files too)."""
-    import json
-
     try:
         with open(path) as f:
             data = json.load(f)
@@ -224,8 +231,6 @@ def _run_everywhere(policy, reference, suites, episodes, seed, execute, max_step
                                 on_episode=lambda s, r: tick(s, [r]))
             out[suite] = (results, time.perf_counter() - start)  # rendering, physics, policy, reference
         return out
-    from qvla_compiler.runtime import fanout
-
     shards = fanout.shards_of(suites, episodes, ray_shard)
     parts = [None if store is None else store.load(shard) for shard in shards]
     for shard, results in zip(shards, parts):
@@ -259,15 +264,15 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
     """Run the protocol; returns the result dict (without the command-line fields). ``ray``: run
     the episodes as Ray tasks on that cluster address ("local": a local instance); ``store``: a
     fanout.ShardStore to resume from; ``step_errors``: add "step_errors", every executed step's
-    |a - a_ref| averaged over the action dims, in episode order (a numpy array, not JSON)."""
-    from tqdm import tqdm
-
+    |a - a_ref| averaged over the action dims, in episode order (a numpy array, not JSON). The
+    progress bar (``progress``) shows only when stderr is a terminal."""
     execute = EXECUTE if execute is None else execute
     uneven = [s for s in suites if episodes % len(suite_instructions(s))]
     if uneven:
         print(f"qvla-eval: warning: {episodes} episodes is not a multiple of the task count of "
               f"{', '.join(uneven)}; tasks get unequal episode counts", file=sys.stderr)
-    bar = tqdm(total=len(suites) * episodes, desc="qvla-eval", unit="ep", disable=not progress, file=sys.stderr)
+    bar = tqdm(total=len(suites) * episodes, desc="qvla-eval", unit="ep", disable=None if progress else True,
+               file=sys.stderr)  # None: tqdm's own check, off unless stderr is a terminal
     per_suite, records, all_results = {}, [], []
     ran = _run_everywhere(policy, reference, suites, episodes, seed, execute, max_steps, bar, ray, ray_shard, store)
     for suite in suites:
@@ -315,17 +320,40 @@ def evaluate(policy: OnnxPolicy, suites, episodes: int, seed: int, reference: On
     }
 
 
+def format_cell(value, spec: str) -> str:
+    """``value`` formatted, or a dash where there is none (no reference, nothing paired): never nan."""
+    return "-" if value is None or not math.isfinite(value) else format(value, spec)
+
+
+# what the in-loop time of a chunk call is, said under every table that shows it
+IN_LOOP_NOTE = ("wall time in the simulator loop, sharing the cores with rendering, physics and any reference model; "
+                "not the latency")
+
+
 def summary_table(result: dict) -> str:
-    lines = [f"{'suite':<8} {'success':>9} {'95% CI':>15} {'mean |a-a_ref|':>15}"]
+    """Success per suite with its 95% Wilson interval, the mean |a - a_ref| (with --reference) and, when
+    ``result`` has a "paired" comparison (--paired), its b / c and exact McNemar p per suite; under the
+    table the average rate and the in-loop time of a chunk call, said for what it is."""
+    paired = result.get("paired")
+    per_suite = (paired or {}).get("suites", {})
+    head = f"{'suite':<8} {'success':>9} {'95% Wilson CI':>14} {'mean |a-a_ref|':>15}"
+    lines = [head + (f"   paired vs {Path(paired['against']).name}: b / c, p" if paired else "")]
+
+    def row(name, s, err, pair):
+        line = (f"{name:<8} {s['successes']:>4}/{s['episodes']:<4} [{s['ci95'][0]:.3f}, {s['ci95'][1]:.3f}]"
+                f" {format_cell((err or {}).get('mean_abs'), '.3g'):>15}")
+        return line + (f"   {paired_cell(pair)}" if paired else "")
+
     for suite, s in result["suites"].items():
-        # no reference model, no error to show: a dash, not nan
-        err = f"{s['action_error']['mean_abs']:.3g}" if s["action_error"] else "-"
-        lines.append(f"{suite:<8} {s['successes']:>3}/{s['episodes']:<5} "
-                     f"[{s['ci95'][0]:.3f}, {s['ci95'][1]:.3f}] {err:>15}")
-    o = result["overall"]
-    lines.append(f"{'all':<8} {o['successes']:>3}/{o['episodes']:<5} [{o['ci95'][0]:.3f}, {o['ci95'][1]:.3f}]"
-                 f"   avg {result['average_success_rate']:.3f}")
-    lines.append(f"mean chunk latency {result['latency_ms']['mean_chunk']:.2f} ms over {result['latency_ms']['chunks']} chunks")
+        lines.append(row(suite, s, s["action_error"], per_suite.get(suite)))
+    lines.append(row("all", result["overall"], result.get("action_error"), paired))
+    lines.append(f"average success rate over the suites {result['average_success_rate']:.3f}")
+    if paired:
+        lines.append(f"paired vs {paired['against']}: {paired['pairs']} episodes on the same seeds; b / c = episodes "
+                     f"only it / only this model solved; exact McNemar p = {paired['mcnemar_p']:.3g} over all suites")
+    lat = result["latency_ms"]
+    lines.append(f"in-loop time per chunk call {format_cell(lat.get('mean_chunk'), '.2f')} ms (mean of {lat.get('chunks', 0)} "
+                 f"calls): {IN_LOOP_NOTE} (measured apart: runtime/latency.py)")
     return "\n".join(lines)
 
 
@@ -343,21 +371,17 @@ def run(args) -> int:
         reference = OnnxPolicy(args.reference, threads=1)
         if reference.horizon != policy.horizon:
             raise QvlaInputError(f"reference horizon {reference.horizon} differs from the model's {policy.horizon}")
-    import onnxruntime
-
     model_sha, reference_sha = file_sha256(args.model), file_sha256(args.reference) if args.reference else None
     store = None
     if args.keep_shards:
-        from qvla_compiler.runtime.fanout import ShardStore
-
         # everything that fixes an episode's outcome and errors; not --out, --paired or the progress bar
-        store = ShardStore(args.keep_shards, {
+        store = fanout.ShardStore(args.keep_shards, {
             "model": model_sha, "reference": reference_sha,
             "seed": args.seed, "execute": args.execute, "max_steps": args.max_steps, "runtime": args.runtime,
             "ov_precision": args.ov_precision, "threads": 1 if args.ray else args.threads,
             "versions": [importlib.metadata.version(m) for m in ("onnxruntime", "mujoco", "numpy")]})
     result = evaluate(policy, suites_named(args.suite), args.episodes, args.seed, reference,
-                      args.max_steps, args.execute, progress=not args.no_progress, ray=args.ray,
+                      args.max_steps, args.execute, progress=show_progress(args), ray=args.ray,
                       ray_shard=args.ray_shard, store=store)
     payload = {
         "command": ["qvla-eval", *args.argv],
@@ -379,15 +403,12 @@ def run(args) -> int:
         **result,
     }
     if args.paired:
-        paired = paired_outcomes(args.paired_outcomes, episode_outcomes(result["episodes"]))
+        outcomes = episode_outcomes(result["episodes"])
+        paired = paired_outcomes(args.paired_outcomes, outcomes)
         if paired["pairs"] == 0:
             raise QvlaInputError(f"--paired {args.paired}: no episode on the same suite and seed as this run")
-        payload["paired"] = {"against": args.paired, **paired}
-    print(summary_table(result))
-    if args.paired:
-        p = payload["paired"]
-        print(f"paired vs {args.paired}: {p['pairs']} episodes on the same seeds; it alone succeeded in "
-              f"{p['reference_only']}, this model alone in {p['model_only']}; exact McNemar p = {p['mcnemar_p']:.3g}")
+        payload["paired"] = {"against": args.paired, **paired, "suites": paired_by_suite(args.paired_outcomes, outcomes)}
+    print(summary_table(payload))
     info = payload["runtime_info"]
     print(f"runtime {info['name']} {info['version']}" + (f" (CPU plugin, INFERENCE_PRECISION_HINT {info['inference_precision_hint']})"
                                                          if info["name"] == "openvino" else ""))
@@ -399,8 +420,6 @@ def run(args) -> int:
 def main(argv=None) -> int:
     """Exit status: 0; 2 bad input or usage (one line); 1 internal error (one line, --debug for the
     traceback); 143 / 130 on SIGTERM / SIGINT."""
-    from qvla_compiler.core.cli_guard import parse_args, run_guarded
-
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(build_parser(), argv)
     args.argv = argv

@@ -24,6 +24,10 @@ import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
+from qvla_compiler.core.atomic import atomic_path
+from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.runtime.policy import OnnxPolicy
+
 LOCAL = "local"
 
 
@@ -49,10 +53,8 @@ def shards_of(suites, episodes: int, size: int) -> list[Shard]:
 
 
 def import_ray():
-    from qvla_compiler.core.errors import QvlaInputError
-
     try:
-        import ray
+        import ray  # optional: the ray extra (qvla-eval --ray)
     except ImportError:
         raise QvlaInputError("--ray needs Ray: pip install -e '.[ray]'") from None
     return ray
@@ -73,8 +75,7 @@ def start(address: str | None, env_vars: dict[str, str] | None = None):
 
 def _run_shard(spec: PolicySpec, reference: str | None, shard: Shard, seed: int, execute: int,
                max_steps: int | None):
-    from qvla_compiler.runtime.evaluate import run_shard
-    from qvla_compiler.runtime.policy import OnnxPolicy
+    from qvla_compiler.runtime.evaluate import run_shard  # late: evaluate imports this module
 
     policy = OnnxPolicy(spec.path, threads=1, runtime=spec.runtime, ov_precision=spec.ov_precision)
     ref = OnnxPolicy(reference, threads=1) if reference else None
@@ -122,7 +123,5 @@ class ShardStore:
         return saved["results"] if ok else None
 
     def save(self, shard: Shard, results: list) -> None:
-        from qvla_compiler.core.atomic import atomic_path
-
         with atomic_path(self.path(shard)) as tmp:
             tmp.write_bytes(pickle.dumps({"key": self.key, "results": results}))

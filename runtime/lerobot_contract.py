@@ -51,7 +51,7 @@ def load_config(folder: str | os.PathLike):
     """The policy's LeRobot config (PreTrainedConfig subclass), device cpu."""
     kind = read_policy_type(folder)
     import_lerobot()
-    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.configs.policies import PreTrainedConfig  # optional: the lerobot extra
 
     importlib.import_module(CONFIG_MODULES[kind])  # registers the type's config class with draccus
 

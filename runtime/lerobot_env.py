@@ -32,6 +32,11 @@ import importlib.machinery
 import os
 import sys
 import types
+from importlib.metadata import version as dist_version
+
+import numpy as np
+
+from qvla_compiler.core.errors import QvlaInputError
 
 LEROBOT_VERSION = "0.4.4"
 
@@ -41,8 +46,7 @@ def _to_tensor_class():
         """torchvision.transforms.ToTensor for PIL images and HWC uint8 arrays: float32 CHW in [0, 1]."""
 
         def __call__(self, pic):
-            import numpy as np
-            import torch
+            import torch  # optional: the runtime never imports torch unless a LeRobot policy is run
 
             if hasattr(pic, "convert"):  # PIL image
                 pic = np.asarray(pic.convert("RGB") if pic.mode not in ("L", "RGB") else pic)
@@ -106,7 +110,7 @@ def prepare_offline_imports() -> None:
     if any(isinstance(f, _StubFinder) for f in sys.meta_path):
         return
     try:
-        import torchvision  # noqa: F401
+        import torchvision  # noqa: F401  # optional: what this module stands in for when it cannot load
     except Exception:  # missing, or a CUDA build failing to register its ops on the CPU torch
         for name in [m for m in sys.modules if m == "torchvision" or m.startswith("torchvision.")]:
             del sys.modules[name]
@@ -117,12 +121,11 @@ def lerobot_available() -> str | None:
     """None when lerobot (the version this project targets) imports, else the reason it does not."""
     prepare_offline_imports()
     try:
-        import lerobot
+        import lerobot  # optional: the lerobot extra
     except Exception as exc:
         return f"lerobot is not importable: {type(exc).__name__}: {exc}"
     version = getattr(lerobot, "__version__", None)
     if version is None:
-        from importlib.metadata import version as dist_version
         version = dist_version("lerobot")
     if version != LEROBOT_VERSION:
         return f"lerobot {version} is installed; qvla targets {LEROBOT_VERSION}"
@@ -132,11 +135,9 @@ def lerobot_available() -> str | None:
 def import_lerobot():
     """lerobot, imported in this environment (any version; 0.4.4 is the one tested); QvlaInputError
     (exit 2) naming the install when it does not import."""
-    from qvla_compiler.core.errors import QvlaInputError
-
     prepare_offline_imports()
     try:
-        import lerobot
+        import lerobot  # optional: the lerobot extra
     except Exception as exc:
         raise QvlaInputError(f"lerobot is not importable ({type(exc).__name__}: {exc}); install it with: "
                              f"pip install -e \".[lerobot]\" && pip install --no-deps lerobot=={LEROBOT_VERSION}") from None
@@ -147,8 +148,8 @@ def import_lerobot():
 def smolvla_processor_as_tokenizer():
     """While a SmolVLA is built: AutoProcessor.from_pretrained(vlm) gives the VLM's tokenizer alone
     (the only part SmolVLA reads)."""
-    from lerobot.policies.smolvla import smolvlm_with_expert as swe
-    from transformers import AutoTokenizer
+    from lerobot.policies.smolvla import smolvlm_with_expert as swe  # optional: the lerobot extra
+    from transformers import AutoTokenizer  # optional: the lerobot extra
 
     def from_pretrained(name, *args, **kwargs):
         return types.SimpleNamespace(tokenizer=AutoTokenizer.from_pretrained(name))

@@ -29,21 +29,28 @@ the episodes, seeded), ``frame_noise`` (the noise of frame i, the same for every
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
+import logging
 import os
 import time
 import types
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
+from tqdm import tqdm
 
 from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.hashing import file_sha256
+from qvla_compiler.runtime.lerobot_contract import load_config, load_contract
+from qvla_compiler.runtime.lerobot_env import import_lerobot
 
 
 class LeRobotRunner:
     def __init__(self, export: str | os.PathLike, graphs: dict[str, str | os.PathLike] | None = None, *,
                  lerobot_dir: str | os.PathLike | None = None, dataset_stats: dict | None = None, threads: int = 2):
-        from qvla_compiler.runtime.lerobot_contract import load_config, load_contract
-
         self.contract, base = load_contract(export)
         graphs = dict(graphs or {})
         unknown = sorted(set(graphs) - set(self.contract["graphs"]))
@@ -73,8 +80,8 @@ class LeRobotRunner:
 
     def observation_inputs(self, observation: dict) -> dict[str, np.ndarray]:
         """The prefix graph's inputs (batch 1) for one observation, by the policy's own preprocessing."""
-        import torch
-        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+        import torch  # optional: the runtime imports torch only to run a LeRobot policy
+        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # optional: the lerobot extra
 
         obs = self.contract["observation"]
         needed = list(obs["images"]) + ([obs["state"]] if obs["state"] else [])
@@ -136,8 +143,8 @@ class LeRobotRunner:
 
     def postprocess(self, actions: np.ndarray) -> np.ndarray:
         """(1, chunk, padded) normalized -> (chunk, action dim) in the dataset's units (LeRobot's postprocessor)."""
-        import torch
-        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+        import torch  # optional: the runtime imports torch only to run a LeRobot policy
+        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # optional: the lerobot extra
 
         out = torch.from_numpy(np.ascontiguousarray(actions[:, :, : self.contract["action"]["dim"]]))
         if getattr(self.config, "adapt_to_pi_aloha", False):
@@ -155,8 +162,6 @@ class LeRobotRunner:
 
 
 def _session(path: Path, threads: int):
-    import onnxruntime as ort
-
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.log_severity_level = 3
@@ -164,7 +169,7 @@ def _session(path: Path, threads: int):
 
 
 def _image_tensor(image):
-    import torch
+    import torch  # optional: the runtime imports torch only to run a LeRobot policy
 
     array = image.numpy() if hasattr(image, "numpy") else np.asarray(image)
     if array.dtype == np.uint8:  # (H, W, C) uint8, as a camera gives it
@@ -178,8 +183,8 @@ def make_processors(config, folder: Path, dataset_stats: dict | None):
     """LeRobot's pre/postprocessor of the policy: the folder's saved pipelines (policy_preprocessor.json,
     their normalization stats) when it has them, else built from the config with ``dataset_stats``.
     The tokenizer pads to tokenizer_max_length (the graphs' language length)."""
-    from lerobot.policies.factory import make_pre_post_processors
-    from lerobot.processor import TokenizerProcessorStep
+    from lerobot.policies.factory import make_pre_post_processors  # optional: the lerobot extra
+    from lerobot.processor import TokenizerProcessorStep  # optional: the lerobot extra
 
     saved = (folder / "policy_preprocessor.json").is_file()
     if not saved and dataset_stats is None:
@@ -197,17 +202,11 @@ def make_processors(config, folder: Path, dataset_stats: dict | None):
 
 def open_dataset(root: str | os.PathLike, contract: dict):
     """The LeRobotDataset at ``root`` (read offline), checked to hold every input feature of the policy."""
-    from qvla_compiler.runtime.lerobot_env import import_lerobot
-
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
         raise QvlaInputError(f"--lerobot-dataset {root}: not a LeRobotDataset folder (no meta/info.json)")
     import_lerobot()
-    import contextlib
-    import io
-    import logging
-
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset  # optional: the lerobot extra
 
     logging.getLogger().setLevel(logging.ERROR)  # lerobot logs its decoder choice on every open
     with contextlib.redirect_stderr(io.StringIO()):
@@ -317,11 +316,6 @@ def record_buffers(export: str | os.PathLike, dataset_root: str | os.PathLike, f
     the prefix's once a frame, the denoise step's at each step of the sampling loop (x_t, t and the
     prefix K/V as the float policy produces them), the chunk graph's (with the frame's noise) once a
     frame. Returns ({graph: arrays stacked on axis 0}, provenance)."""
-    from tqdm import tqdm
-
-    from qvla_compiler.core.hashing import file_sha256
-    from qvla_compiler.runtime.lerobot_contract import load_contract
-
     contract, _ = load_contract(export)
     dataset = open_dataset(dataset_root, contract)
     runner = LeRobotRunner(export, lerobot_dir=lerobot_dir, dataset_stats=dataset.meta.stats, threads=threads)
@@ -360,8 +354,6 @@ def record_buffers(export: str | os.PathLike, dataset_root: str | os.PathLike, f
 
 def calibration_frames(path: str | os.PathLike) -> list[int]:
     """The frames a qvla-calib provenance JSON (buffer.json) lists."""
-    import json
-
     try:
         return [int(f) for f in json.loads(Path(path).read_text())["frames"]]
     except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -373,10 +365,6 @@ def evaluate_frames(export, dataset_root, compiled: dict[str, str], frames: int,
     """FP32 (the exported graphs) vs ``compiled`` (graph -> file) on held-out dataset frames, same
     observations and noise: the action error in the dataset's units, and each against the dataset's
     own action chunk."""
-    from tqdm import tqdm
-
-    from qvla_compiler.runtime.lerobot_contract import load_contract
-
     contract, base = load_contract(export)
     dataset = open_dataset(dataset_root, contract)
     stats = dataset.meta.stats

@@ -16,9 +16,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 
 from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.probes import session_options
 from qvla_compiler.runtime.contract import ACTION_DIM, CHUNK, OUTPUT, REQUIRED_INPUTS, policy_inputs
 from qvla_compiler.runtime.tokenizer import from_metadata
 
@@ -32,7 +34,8 @@ def chunk_noise(episode_seed: int, chunk: int, horizon: int, stream: int = 0) ->
 def _fed_inputs() -> dict[str, tuple[str, tuple[int | None, ...]]]:
     """What the runtime feeds each policy input: its ORT type and the sizes of axes 1.. (None: the
     policy's own, read from the model); axis 0 is the batch, 1 (runtime/contract.py)."""
-    from qvla_compiler.runtime.envs import IMAGE_SIZE, STATE_DIM  # the observations the feeds come from
+    # the observations the feeds come from; optional: runtime.envs imports gymnasium and mujoco (the sim extra)
+    from qvla_compiler.runtime.envs import IMAGE_SIZE, STATE_DIM
 
     image = ("tensor(float)", (3, IMAGE_SIZE, IMAGE_SIZE))
     return {"image": image, "wrist": image, "tokens": ("tensor(int64)", (None,)),
@@ -84,7 +87,7 @@ class InputSpec:
 def import_openvino():
     """The openvino module, or a one-line input error naming the optional extra that installs it."""
     try:
-        import openvino
+        import openvino  # optional: the handoff extra (--runtime openvino)
     except ImportError as exc:
         raise QvlaInputError(f"--runtime openvino needs the OpenVINO package, which is not installed: "
                              f"{HANDOFF_INSTALL}") from exc
@@ -100,8 +103,6 @@ def _load_error(path: Path, runtime: str, exc: Exception) -> QvlaInputError:
 def onnx_metadata(path: Path) -> dict[str, str]:
     """The model's metadata_props (what ONNX Runtime's custom_metadata_map holds), read without
     its external data."""
-    import onnx
-
     return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
 
 
@@ -111,8 +112,6 @@ class _OrtSession:
     name = "onnxruntime"
 
     def __init__(self, path: Path, threads: int | None):
-        from qvla_compiler.core.probes import session_options
-
         options = session_options()
         if threads:
             options.intra_op_num_threads = int(threads)

@@ -61,3 +61,18 @@ def paired_outcomes(reference: dict, model: dict) -> dict:
     b = sum(1 for k in keys if reference[k] and not model[k])
     c = sum(1 for k in keys if model[k] and not reference[k])
     return {"pairs": len(keys), "reference_only": b, "model_only": c, "mcnemar_p": mcnemar_exact(b, c)}
+
+
+def paired_by_suite(reference: dict, model: dict) -> dict[str, dict]:
+    """`paired_outcomes` of each suite apart, for (suite, seed) keys: {suite: its comparison}, the
+    suites the model ran in order of first appearance."""
+    suites = dict.fromkeys(k[0] for k in model)
+    return {s: paired_outcomes({k: v for k, v in reference.items() if k[0] == s},
+                               {k: v for k, v in model.items() if k[0] == s}) for s in suites}
+
+
+def paired_cell(paired: dict | None) -> str:
+    """"b / c, p = P" of a paired comparison (b: only the reference solved, c: only the model), "-" without one."""
+    if not paired or not paired.get("pairs"):
+        return "-"
+    return f"{paired['reference_only']} / {paired['model_only']}, p = {paired['mcnemar_p']:.3g}"

@@ -169,8 +169,12 @@ def test_eval_paired_comparison_against_another_run(tmp_path, capsys, models):
                                               {"suite": "spatial", "seed": 1, "success": False},
                                               {"suite": "goal", "seed": 0, "success": True}]}))
     res = _eval(tmp_path, models[0], "--paired", str(other))
-    assert res["paired"] == {"against": str(other), "pairs": 2, "reference_only": 1, "model_only": 0, "mcnemar_p": 1.0}
-    assert "exact McNemar p = 1" in capsys.readouterr().out
+    assert res["paired"] == {"against": str(other), "pairs": 2, "reference_only": 1, "model_only": 0, "mcnemar_p": 1.0,
+                             "suites": {"spatial": {"pairs": 2, "reference_only": 1, "model_only": 0, "mcnemar_p": 1.0}}}
+    table = capsys.readouterr().out
+    assert "exact McNemar p = 1" in table and table.splitlines()[0].endswith("paired vs float.json: b / c, p")
+    assert [line for line in table.splitlines() if line.startswith(("spatial", "all"))] == \
+        [line for line in table.splitlines() if line.endswith("1 / 0, p = 1")]  # goal: not in this run
     bad = tmp_path / "bad.json"
     bad.write_text("{}")
     for argv in (["--paired", str(bad)], ["--paired", str(other), "--out", str(other)]):
@@ -305,6 +309,70 @@ def test_summary_table_shows_a_dash_not_nan_without_a_reference():
     suite = {"successes": 3, "episodes": 4, "ci95": [0.3, 0.95], "action_error": None}
     result = {"suites": {"long": suite, "spatial": {**suite, "action_error": {"mean_abs": 0.0123}}},
               "overall": {"successes": 6, "episodes": 8, "ci95": [0.4, 0.9]}, "average_success_rate": 0.75,
-              "latency_ms": {"mean_chunk": 1.0, "chunks": 8}}
+              "action_error": None, "latency_ms": {"mean_chunk": float("nan"), "chunks": 0}}
     table = summary_table(result)
     assert "nan" not in table and table.splitlines()[1].rstrip().endswith("-") and "0.0123" in table
+    assert "paired" not in table  # nothing to pair with: no column
+
+
+def test_summary_table_pairs_each_suite_and_says_what_the_in_loop_time_is():
+    """Successes with their Wilson interval, b / c and the exact McNemar p per suite and over all, and the
+    in-loop chunk time under the table, named for what it is (not the latency)."""
+    from qvla_compiler.runtime.evaluate import summary_table
+
+    suite = {"successes": 17, "episodes": 20, "ci95": list(wilson_interval(17, 20)), "action_error": {"mean_abs": 0.011}}
+    paired = {"against": "build/eval.float.json", "pairs": 40, "reference_only": 3, "model_only": 1, "mcnemar_p": 0.625,
+              "suites": {"goal": {"pairs": 20, "reference_only": 3, "model_only": 0, "mcnemar_p": 0.25},
+                         "long": {"pairs": 20, "reference_only": 0, "model_only": 1, "mcnemar_p": 1.0}}}
+    result = {"suites": {"goal": suite, "long": suite}, "overall": {"successes": 34, "episodes": 40, "ci95": [0.71, 0.93]},
+              "average_success_rate": 0.85, "action_error": {"mean_abs": 0.011}, "paired": paired,
+              "latency_ms": {"mean_chunk": 12.345, "chunks": 240}}
+    lines = summary_table(result).splitlines()
+    assert lines[0].split() == ["suite", "success", "95%", "Wilson", "CI", "mean", "|a-a_ref|", "paired", "vs",
+                                "eval.float.json:", "b", "/", "c,", "p"]
+    rows = {line.split()[0]: line for line in lines[1:4]}
+    assert rows["goal"].split()[1:4] == ["17/20", "[0.640,", "0.948]"] and rows["goal"].endswith("3 / 0, p = 0.25")
+    assert rows["long"].endswith("0 / 1, p = 1") and rows["all"].endswith("3 / 1, p = 0.625")
+    in_loop = [line for line in lines if line.startswith("in-loop")]
+    assert len(in_loop) == 1 and "12.35 ms (mean of 240 calls)" in in_loop[0] and "not the latency" in in_loop[0]
+    assert "nan" not in "\n".join(lines)
+
+
+def test_paired_by_suite_and_its_cell():
+    from qvla_compiler.runtime.stats import paired_by_suite, paired_cell
+
+    ref = {("goal", s): s < 8 for s in range(10)} | {("long", s): False for s in range(10)}
+    model = {("goal", s): s < 5 for s in range(10)} | {("long", s): s == 0 for s in range(10)} | {("object", 0): True}
+    by = paired_by_suite(ref, model)
+    assert list(by) == ["goal", "long", "object"]
+    assert by["goal"] == {"pairs": 10, "reference_only": 3, "model_only": 0, "mcnemar_p": 0.25}  # 2 * (1/2)^3
+    assert by["long"]["mcnemar_p"] == 1.0 and by["object"]["pairs"] == 0
+    assert paired_cell(by["goal"]) == "3 / 0, p = 0.25" and paired_cell(by["object"]) == "-" and paired_cell(None) == "-"
+    assert paired_cell({"pairs": 100, "reference_only": 42, "model_only": 18, "mcnemar_p": 0.0026711}) == "42 / 18, p = 0.00267"
+
+
+def test_busy_warning_counts_the_cores_other_processes_took():
+    """Other processes' cores = (the machine's busy CPU time - this process's) / wall time; busy when they
+    and the measuring threads need more than the machine's cores (BUSY_MARGIN of slack)."""
+    from qvla_compiler.runtime import latency
+
+    before, after = {"wall": 10.0, "own": 1.0, "busy": 100.0}, {"wall": 12.0, "own": 4.0, "busy": 104.5}
+    load = latency.other_load(before, after, threads=2)
+    assert load["others"] == pytest.approx(0.75) and load["cpus"] >= 1  # (4.5 - 3) / 2
+    idle = {"others": 0.1, "load1": 2.9, "cpus": 2}  # a high load average left by the loop before: not busy
+    assert latency.busy_warning({1: idle, 2: idle}) is None
+    assert latency.busy_warning({1: {"others": 1.2, "load1": 2.0, "cpus": 2}}) is None  # 1 + 1.2 <= 2 + 0.25
+    line = latency.busy_warning({1: {"others": 1.2, "load1": 2.0, "cpus": 2}, 2: {"others": 0.75, "load1": 3.1, "cpus": 2}})
+    assert line.startswith("warning: the machine was busy") and "\n" not in line
+    assert "0.8 of its 2 cores beside the 2 measuring thread(s), load average 3.10" in line
+    snap = latency.load_snapshot()  # the real counters: this process's CPU time never exceeds the machine's
+    assert snap["busy"] is None or snap["busy"] >= snap["own"] > 0
+
+
+def test_busy_without_proc_stat_reads_the_load_average(monkeypatch):
+    from qvla_compiler.runtime import latency
+
+    monkeypatch.setattr(latency.os, "getloadavg", lambda: (3.5, 2.0, 1.0))
+    none = {"wall": 0.0, "own": 0.0, "busy": None}
+    assert latency.other_load(none, {**none, "wall": 1.0}, threads=2) == {"others": 1.5, "load1": 3.5,
+                                                                           "cpus": latency.os.cpu_count()}

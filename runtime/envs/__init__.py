@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from qvla_compiler.core.errors import QvlaInputError
+
 from .tabletop import ACTION_DIM, IMAGE_SIZE, STATE_DIM
 
 SUITES = ("spatial", "object", "goal", "long")  # the bundled policy's suites: what "all" means
@@ -78,8 +80,6 @@ def suite_env_class(suite: str):
     try:
         return gym.envs.registration.load_env_creator(_ENTRY[suite])
     except ImportError as exc:  # an optional suite without its dependency: the one line saying so
-        from qvla_compiler.core.errors import QvlaInputError
-
         raise QvlaInputError(f"suite {suite!r}: {exc}") from None
 
 

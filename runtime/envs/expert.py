@@ -11,8 +11,12 @@ by its largest component so the gripper moves in a straight line at <= MAX_DELTA
 
 from __future__ import annotations
 
+import argparse
+import time
+
 import numpy as np
 
+from . import SUITES, make_env, suite_instructions
 from .tabletop import BIN_INNER_HALF, CUBE_HALF, MAX_DELTA, PLATE_RADIUS, PLATE_TOP, Subgoal, TabletopEnv
 
 APPROACH_Z = 0.12  # gripper height when travelling empty (cube tops are at 0.06)
@@ -117,11 +121,6 @@ def run_expert(env, action_of, seed: int, task: int, rng: np.random.Generator | 
 
 def main(argv=None) -> int:
     """`python -m qvla_compiler.runtime.envs.expert`: expert success, episode length and timing."""
-    import argparse
-    import time
-
-    from . import SUITES, make_env, suite_instructions
-
     p = argparse.ArgumentParser(prog="python -m qvla_compiler.runtime.envs.expert",
                                 description="Roll out the scripted expert; print success, steps and wall time per episode.")
     p.add_argument("--suite", choices=(*SUITES, "all"), default="all")

@@ -15,14 +15,24 @@ noise to the motion, never to the grip, as the tabletop expert does.
 
 from __future__ import annotations
 
+import argparse
 import functools
+import sys
+import time
 import warnings
 
+import gymnasium as gym
+import mujoco
 import numpy as np
+from metaworld.env_dict import MT10_V3
 from metaworld.policies import ENV_POLICY_MAP
 
+from qvla_compiler.core.atomic import write_json_atomic
+
+from . import MT10_ENV_ID
 from .expert import run_expert as _run_expert
-from .metaworld_mt10 import TASKS
+from .metaworld_mt10 import TASKS, apply_render_speedups, benchmark_variations
+from .tabletop import IMAGE_SIZE
 
 
 @functools.lru_cache(maxsize=None)
@@ -63,14 +73,6 @@ def goal_positions(env) -> np.ndarray:
 
 def render_fps(env_name: str = "pick-place-v3", frames: int = 200, speedups: bool = True) -> float:
     """64x64 frames per second of one camera (corner) of a reset Meta-World env."""
-    import time
-
-    import mujoco
-    from metaworld.env_dict import MT10_V3
-
-    from .metaworld_mt10 import apply_render_speedups, benchmark_variations
-    from .tabletop import IMAGE_SIZE
-
     env = MT10_V3[env_name]()
     if speedups:
         apply_render_speedups(env.model)
@@ -91,14 +93,6 @@ def render_fps(env_name: str = "pick-place-v3", frames: int = 200, speedups: boo
 
 def main(argv=None) -> int:
     """Print the expert's success and episode length per task, and the env's steps/s."""
-    import argparse
-    import time
-
-    import gymnasium as gym
-
-    from . import MT10_ENV_ID
-    from .metaworld_mt10 import benchmark_variations
-
     p = argparse.ArgumentParser(prog="python -m qvla_compiler.runtime.envs.metaworld_expert",
                                 description="Roll out Meta-World's scripted experts in qvla/MetaWorldMT10-v0.")
     p.add_argument("--episodes", type=int, default=5, help="per task: seeds 10*v + task, v = 0..N-1 (variation v)")
@@ -127,13 +121,6 @@ def main(argv=None) -> int:
         rows.append({"task": task.env_name, "successes": wins, "episodes": args.episodes, "steps": lengths})
     env.close()
     if args.out:
-        import json
-        import sys
-
-        import mujoco
-
-        from qvla_compiler.core.atomic import write_json_atomic
-
         write_json_atomic(args.out, {"command": ["python", "-m", "qvla_compiler.runtime.envs.metaworld_expert",
                                                  *(sys.argv[1:] if argv is None else argv)],
                                      "mujoco": mujoco.__version__, "tasks": rows})
