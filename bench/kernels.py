@@ -5,6 +5,9 @@ interleaved in one process (round-robin, so machine load hits every variant alik
 `--reps` calls is reported as a ratio to fp32, with the max relative error vs the fp32 output.
 
     python bench/kernels.py [--threads 1 2] [--reps 50] [--shapes M,K,N ...] [--out bench/results/kernels.json]
+
+Its one-linear builders (fp32_linear, integer_to_float_linear, nbits_linear, qdq_float_linear) also
+build the forms bench/kernel_table.py times for qvla_compiler/core/kernel_choice.py.
 """
 
 from __future__ import annotations
@@ -30,76 +33,120 @@ from qvla_compiler.core.config import u8s8_saturates
 SHAPES = [(32, 256, 256), (160, 256, 1024), (160, 1024, 256), (32, 2048, 2048), (1, 1024, 3072), (50, 1024, 2048)]
 
 
-def _model(nodes, inits, k, n, opset=17):
+def linear_model(nodes, inits, k, n, opset=17) -> onnx.ModelProto:
+    """One linear x (M, K) -> y (M, N) from `nodes`, M dynamic."""
     graph = h.make_graph(nodes, "linear", [h.make_tensor_value_info("x", T.FLOAT, ["M", k])],
                          [h.make_tensor_value_info("y", T.FLOAT, ["M", n])], inits)
     return h.make_model(graph, opset_imports=[h.make_opsetid("", opset), h.make_opsetid("com.microsoft", 1)])
 
 
-def _c(name, arr):
+def const(name, arr):
     return nh.from_array(np.asarray(arr), name)
+
+
+def int4_tensor(name: str, q: np.ndarray) -> onnx.TensorProto:
+    """An INT4 initializer of int codes in [-8, 7], packed two a byte (the first in the low nibble)."""
+    flat = (np.asarray(q, np.int8).reshape(-1) & 0x0F).astype(np.uint8)
+    if flat.size % 2:
+        flat = np.append(flat, np.uint8(0))
+    return h.make_tensor(name, T.INT4, list(q.shape), (flat[0::2] | (flat[1::2] << 4)).tobytes(), raw=True)
+
+
+def per_channel(w: np.ndarray, bits: int) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric per-output-channel int codes (K, N) on the full +-(2^(bits-1) - 1) grid and their scales."""
+    qmax = 2 ** (bits - 1) - 1
+    s = (np.abs(w).max(0) / qmax).astype(np.float32)
+    return np.clip(np.round(w / s), -qmax - 1, qmax).astype(np.int8), s
+
+
+def fp32_linear(w: np.ndarray, b: np.ndarray) -> onnx.ModelProto:
+    k, n = w.shape
+    return linear_model([h.make_node("MatMul", ["x", "W"], ["t"]), h.make_node("Add", ["t", "b"], ["y"])],
+                        [const("W", w), const("b", b)], k, n)
+
+
+def _act_qdq(sx: float, zx: int, dequantize: bool) -> tuple[list, list]:
+    """x -> xq (QuantizeLinear; uint8 at zero point 128, int8 at 0) [-> xd (DequantizeLinear)]."""
+    inits = [const("sx", np.float32(sx)), const("zx", (np.uint8 if zx else np.int8)(zx))]
+    nodes = [h.make_node("QuantizeLinear", ["x", "sx", "zx"], ["xq"])]
+    if dequantize:
+        nodes.append(h.make_node("DequantizeLinear", ["xq", "sx", "zx"], ["xd"]))
+    return nodes, inits
+
+
+def integer_to_float_linear(wq, sw, b, sx: float, zx: int, int4: bool = False) -> onnx.ModelProto:
+    """QuantizeLinear -> com.microsoft MatMulIntegerToFloat; `int4`: the codes stored as INT4 and
+    widened by a Cast ORT folds at load (passes/lower_ort_cpu.py's W4A8 form, opset 21)."""
+    k, n = wq.shape
+    nodes, inits = _act_qdq(sx, zx, dequantize=False)
+    inits += [const("sw", sw), const("b", b)]
+    if int4:
+        inits.append(int4_tensor("W4", wq))
+        nodes.append(h.make_node("Cast", ["W4"], ["Wq"], to=T.INT8))
+    else:
+        inits.append(const("Wq", wq))
+    nodes.append(h.make_node("MatMulIntegerToFloat", ["xq", "Wq", "sx", "sw", "zx", "", "b"], ["y"], domain="com.microsoft"))
+    return linear_model(nodes, inits, k, n, 21 if int4 else 17)
+
+
+def nbits_linear(w, b, bits: int, block: int, accuracy_level: int, act_qdq: float | None = None) -> onnx.ModelProto:
+    """com.microsoft MatMulNBits on symmetric `block`-wise codes of w (zero point 2^(bits-1));
+    `act_qdq` = s_x: it reads QuantizeLinear -> DequantizeLinear(x) (uint8, zero point 128)."""
+    k, n = w.shape
+    qmax, zp = 2 ** (bits - 1) - 1, 2 ** (bits - 1)
+    wb = w.T.reshape(n, k // block, block)
+    s = (np.abs(wb).max(-1) / qmax).astype(np.float32)
+    q = np.clip(np.round(wb / s[..., None]), -zp, qmax).astype(np.int16) + zp
+    packed = (q[..., 0::2] | (q[..., 1::2] << 4)) if bits == 4 else q
+    nodes, inits = _act_qdq(act_qdq, 128, dequantize=True) if act_qdq is not None else ([], [])
+    nodes.append(h.make_node("MatMulNBits", ["xd" if nodes else "x", "B", "S", "", "", "b"], ["y"], domain="com.microsoft",
+                             K=k, N=n, bits=bits, block_size=block, accuracy_level=accuracy_level))
+    return linear_model(nodes, inits + [const("B", packed.astype(np.uint8)), const("S", s), const("b", b)], k, n)
+
+
+def qdq_float_linear(w, b, sx: float) -> onnx.ModelProto:
+    """QuantizeLinear -> DequantizeLinear(x) -> float MatMul + Add: a static-A8 linear kept float."""
+    k, n = w.shape
+    nodes, inits = _act_qdq(sx, 128, dequantize=True)
+    nodes += [h.make_node("MatMul", ["xd", "W"], ["t"]), h.make_node("Add", ["t", "b"], ["y"])]
+    return linear_model(nodes, inits + [const("W", w), const("b", b)], k, n)
 
 
 def variants(w: np.ndarray, b: np.ndarray, sx: float) -> dict[str, onnx.ModelProto]:
     k, n = w.shape
-    sw8 = (np.abs(w).max(0) / 127).astype(np.float32)
-    w8 = np.clip(np.round(w / sw8), -128, 127).astype(np.int8)
-    sw4 = (np.abs(w).max(0) / 7).astype(np.float32)
-    w4 = np.clip(np.round(w / sw4), -8, 7).astype(np.int8)
-    out = {"fp32 MatMul+Add": _model([h.make_node("MatMul", ["x", "W"], ["t"]), h.make_node("Add", ["t", "b"], ["y"])],
-                                     [_c("W", w), _c("b", b)], k, n)}
-
-    def mmitf(name, wq, sw, zx, opset=17, cast=False):
-        zdt = np.uint8 if zx else np.int8
-        nodes = [h.make_node("QuantizeLinear", ["x", "sx", "zx"], ["xq"])]
-        inits = [_c("sx", np.float32(sx)), _c("zx", zdt(zx)), _c("sw", sw), _c("b", b)]
-        if cast:
-            inits.append(h.make_tensor("W4", T.INT4, list(wq.shape), wq.flatten().tolist()))
-            nodes.append(h.make_node("Cast", ["W4"], ["Wq"], to=T.INT8))
-        else:
-            inits.append(_c("Wq", wq))
-        nodes.append(h.make_node("MatMulIntegerToFloat", ["xq", "Wq", "sx", "sw", "zx", "", "b"], ["y"], domain="com.microsoft"))
-        out[name] = _model(nodes, inits, k, n, opset)
-
-    mmitf("W8A8 MatMulIntegerToFloat S8S8", w8, sw8, 0)
-    mmitf("W8A8 MatMulIntegerToFloat U8S8", w8, sw8, 128)
-    mmitf("W4A8 INT4->Cast->MatMulIntegerToFloat U8S8", w4, sw4, 128, opset=21, cast=True)
+    w8, sw8 = per_channel(w, 8)
+    w4, sw4 = per_channel(w, 4)
+    out = {"fp32 MatMul+Add": fp32_linear(w, b),
+           "W8A8 MatMulIntegerToFloat S8S8": integer_to_float_linear(w8, sw8, b, sx, 0),
+           "W8A8 MatMulIntegerToFloat U8S8": integer_to_float_linear(w8, sw8, b, sx, 128),
+           "W4A8 INT4->Cast->MatMulIntegerToFloat U8S8": integer_to_float_linear(w4, sw4, b, sx, 128, int4=True)}
     # MatMulNBits, symmetric blocks: 4-bit (the blocked / weight-only W4 paths) and 8-bit
     # (--kept-float-weights int8), at accuracy level 0 (float compute) and 4 (int8 compute)
     for bits in (4, 8):
-        qmax, zp = 2 ** (bits - 1) - 1, 2 ** (bits - 1)
         for bs in (32, 128):
             if k % bs:
                 continue
-            wb = w.T.reshape(n, k // bs, bs)
-            s = (np.abs(wb).max(-1) / qmax).astype(np.float32)
-            q = np.clip(np.round(wb / s[..., None]), -zp, qmax).astype(np.int16) + zp
-            packed = (q[..., 0::2] | (q[..., 1::2] << 4)) if bits == 4 else q
             for acc in (0, 4):
-                node = h.make_node("MatMulNBits", ["x", "B", "S", "", "", "b"], ["y"], domain="com.microsoft",
-                                   K=k, N=n, bits=bits, block_size=bs, accuracy_level=acc)
-                out[f"W{bits} MatMulNBits block {bs} accuracy_level {acc}"] = _model(
-                    [node], [_c("B", packed.astype(np.uint8)), _c("S", s), _c("b", b)], k, n)
+                out[f"W{bits} MatMulNBits block {bs} accuracy_level {acc}"] = nbits_linear(w, b, bits, bs, acc)
     # the weight-only QDQ form (what `--target qdq` emits): ORT turns it into MatMulNBits at accuracy
     # level 4 itself (its session.qdq_matmulnbits_accuracy_level), so these rows time that kernel
     nodes = [h.make_node("DequantizeLinear", ["Wq", "sw"], ["Wd"], axis=1), h.make_node("MatMul", ["x", "Wd"], ["t"]),
              h.make_node("Add", ["t", "b"], ["y"])]
-    out["W8 weight-only DequantizeLinear->MatMul+Add"] = _model(nodes, [_c("Wq", w8), _c("sw", sw8), _c("b", b)], k, n)
-    out["W4 weight-only INT4 DequantizeLinear->MatMul+Add"] = _model(
-        nodes, [h.make_tensor("Wq", T.INT4, [k, n], w4.flatten().tolist()), _c("sw", sw4), _c("b", b)], k, n, 21)
+    out["W8 weight-only DequantizeLinear->MatMul+Add"] = linear_model(nodes, [const("Wq", w8), const("sw", sw8), const("b", b)], k, n)
+    out["W4 weight-only INT4 DequantizeLinear->MatMul+Add"] = linear_model(
+        nodes, [int4_tensor("Wq", w4), const("sw", sw4), const("b", b)], k, n, 21)
     # the canonical static W4A8 QDQ that ORT does not fuse
     s = (np.abs(w.reshape(k // 32, 32, n)).max(1) / 7).astype(np.float32)
     q = np.clip(np.round(w / np.repeat(s, 32, 0)), -8, 7).astype(np.int8)
-    nodes = [h.make_node("QuantizeLinear", ["x", "sx", "zx"], ["xq"]), h.make_node("DequantizeLinear", ["xq", "sx", "zx"], ["xd"]),
-             h.make_node("DequantizeLinear", ["Wq", "sw"], ["Wd"], axis=0, block_size=32),
+    a_nodes, a_inits = _act_qdq(sx, 0, dequantize=True)
+    nodes = [*a_nodes, h.make_node("DequantizeLinear", ["Wq", "sw"], ["Wd"], axis=0, block_size=32),
              h.make_node("MatMul", ["xd", "Wd"], ["t"]), h.make_node("Add", ["t", "b"], ["y"])]
-    out["W4A8 static QDQ (ORT fusion)"] = _model(nodes, [h.make_tensor("Wq", T.INT4, [k, n], q.flatten().tolist()), _c("sw", s),
-                                                        _c("sx", np.float32(sx)), _c("zx", np.int8(0)), _c("b", b)], k, n, 21)
-    nodes = [h.make_node("QuantizeLinear", ["x", "sx", "zx"], ["xq"]), h.make_node("DequantizeLinear", ["xq", "sx", "zx"], ["xd"]),
-             h.make_node("DequantizeLinear", ["Wq", "sw"], ["Wd"], axis=1), h.make_node("MatMul", ["xd", "Wd"], ["t"]),
+    out["W4A8 static QDQ (ORT fusion)"] = linear_model(
+        nodes, [int4_tensor("Wq", q), const("sw", s), *a_inits, const("b", b)], k, n, 21)
+    a_nodes, a_inits = _act_qdq(sx, 128, dequantize=True)
+    nodes = [*a_nodes, h.make_node("DequantizeLinear", ["Wq", "sw"], ["Wd"], axis=1), h.make_node("MatMul", ["xd", "Wd"], ["t"]),
              h.make_node("Add", ["t", "b"], ["y"])]
-    out["W8A8 static QDQ MatMul+Add (ORT fusion)"] = _model(nodes, [_c("Wq", w8), _c("sw", sw8), _c("sx", np.float32(sx)),
-                                                                   _c("zx", np.uint8(128)), _c("b", b)], k, n)
+    out["W8A8 static QDQ MatMul+Add (ORT fusion)"] = linear_model(nodes, [const("Wq", w8), const("sw", sw8), *a_inits, const("b", b)], k, n)
     return out
 
 
