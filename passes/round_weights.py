@@ -17,18 +17,81 @@ each H once per input set, and frees a group's Hessians and factors once its wei
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 import onnx_ir as ir
 
 from qvla_compiler.core.float_types import linear_float_type, np_dtype
-from qvla_compiler.core.gptq import (HessianAccumulator, HessianFactor, HessianGroup, factor_hessian, gptq_quantize,
-                                     hessian_budget, hessian_groups)
+from qvla_compiler.core.gptq import HessianFactor, factor_hessian, gptq_quantize
 from qvla_compiler.core.model_io import model_bytes
 from qvla_compiler.core.probes import run_with_probes
 from qvla_compiler.core.quant_math import QuantizedWeight, quantize_weight
 from qvla_compiler.ir.linear import LinearLayer
 from qvla_compiler.ir.results import CompileInputs, CompilePass, Observer, QuantizedWeights, Result, Results, Selection
+
+
+class HessianAccumulator:
+    """H = sum X^T X over streamed activations (..., K) (float64), and how many rows made it."""
+
+    def __init__(self):
+        self.h: np.ndarray | None = None
+        self.rows = 0
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64)
+        x = x.reshape(-1, x.shape[-1])
+        if self.h is None:
+            self.h = np.zeros((x.shape[1], x.shape[1]), np.float64)
+        self.h += x.T @ x
+        self.rows += x.shape[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class HessianGroup:
+    """Weights rounded together, and the distinct inputs whose X^T X they need."""
+
+    weights: tuple[str, ...]
+    inputs: tuple[str, ...]
+    bytes: int  # the inputs' float64 Hessians together
+
+
+def hessian_budget(weight_bytes: int, megabytes: float | None) -> int:
+    """Bytes of Hessians held at once: `megabytes`, or by default half the float model's weight
+    bytes, at least 256 MB."""
+    if megabytes is not None:
+        return int(megabytes * 2**20)
+    return max(256 * 2**20, weight_bytes // 2)
+
+
+def hessian_groups(readers: Sequence[tuple[str, str, int]], budget_bytes: int) -> list[HessianGroup]:
+    """`readers` = (weight key, input name, K) per linear, in the order their weights are rounded:
+    the weights in that order, packed greedily into groups whose Hessians (8 K^2 bytes per distinct
+    input) fit `budget_bytes`. Weights linked through a shared input form one unit (never split); a
+    unit larger than the budget is a group of its own."""
+    parent: dict[str, str] = {}
+
+    def root(node: str) -> str:
+        while parent.setdefault(node, node) != node:
+            node = parent[node]
+        return node
+
+    width = {name: k for _, name, k in readers}
+    for key, name, _ in readers:  # union-find over weights and the inputs they read
+        parent[root(f"w:{key}")] = root(f"x:{name}")
+    units: dict[str, tuple[dict, dict]] = {}  # root -> (weight keys, input names), first-seen order
+    for key, name, _ in readers:
+        keys, names = units.setdefault(root(f"w:{key}"), ({}, {}))
+        keys[key] = names[name] = None
+    groups: list[HessianGroup] = []
+    for keys, names in units.values():
+        size = sum(8 * width[n] ** 2 for n in names)
+        if groups and groups[-1].bytes + size <= budget_bytes:
+            last = groups.pop()
+            groups.append(HessianGroup((*last.weights, *keys), (*last.inputs, *names), last.bytes + size))
+        else:
+            groups.append(HessianGroup(tuple(keys), tuple(names), size))
+    return groups
 
 
 @dataclasses.dataclass

@@ -12,7 +12,7 @@ import numpy as np
 
 
 def write_plots(report: dict, folder: str | Path) -> list[Path]:
-    import matplotlib
+    import matplotlib  # late: pyplot's import costs ~1 s, paid only when --plot is given
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

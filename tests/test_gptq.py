@@ -12,8 +12,8 @@ from qvla_compiler.compiler import compile_model
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
-from qvla_compiler.core.gptq import (HessianAccumulator, HessianGroup, _upper_cholesky_of_inverse, factor_hessian,
-                                    gptq_quantize, hessian_budget, hessian_groups, output_error)
+from qvla_compiler.core.gptq import _upper_cholesky_of_inverse, factor_hessian, gptq_quantize, output_error
+from qvla_compiler.passes.round_weights import HessianAccumulator, HessianGroup, hessian_budget, hessian_groups
 from qvla_compiler.core.model_io import load_model
 from qvla_compiler.core.quant_math import qrange, quantize_weight
 from ir_testing import run_ort

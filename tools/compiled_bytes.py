@@ -14,7 +14,6 @@ tree's code (the old commit's package laid out as installed). --against exits 1 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import subprocess
 import sys
@@ -22,12 +21,9 @@ import tempfile
 from pathlib import Path
 
 from bench.configs import CONFIGS
+from qvla_compiler.core.hashing import file_sha256
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def main(argv=None) -> int:
@@ -46,7 +42,7 @@ def main(argv=None) -> int:
             out = Path(tmp) / f"{c.name}.onnx"
             subprocess.run([sys.executable, "-m", "qvla_compiler.cli", str(export), "--calib", str(ROOT / "models/checkpoints/calib.npz"),
                             "-o", str(out), *c.args], check=True, stdout=subprocess.DEVNULL, cwd=tmp)
-            hashes[c.name] = sha256(out)
+            hashes[c.name] = file_sha256(out)
             print(f"{c.name:24s} {hashes[c.name][:16]}", flush=True)
     args.output.write_text(json.dumps(hashes, indent=1) + "\n")
     if args.against:

@@ -8,6 +8,8 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
+
 from qvla_compiler.core import leftovers
 
 
@@ -49,7 +51,5 @@ def write_json_atomic(path: str | os.PathLike, payload: dict) -> None:
 
 def save_npz_atomic(path: str | os.PathLike, arrays: dict, compressed: bool = False) -> None:
     """`arrays` as an .npz (deflated if `compressed`), all or nothing."""
-    import numpy as np
-
     with atomic_path(path, suffix=".npz") as tmp:
         (np.savez_compressed if compressed else np.savez)(tmp, **arrays)

@@ -125,7 +125,7 @@ def _signals_ignored() -> Iterator[None]:
 def remove_temporary_files() -> None:
     """Remove this process's temporary folders now instead of at exit (core.probes' weight files).
     Only for a command that is stopping: live models may still read weights from that folder."""
-    from qvla_compiler.core import probes
+    from qvla_compiler.core import probes  # late: probes loads ONNX Runtime, which qvla-train never needs
 
     probes.remove_weight_folder()
 
@@ -150,7 +150,7 @@ def _quiet_third_parties(debug: bool) -> Iterator[None]:
     if handler is not None:
         root.addHandler(handler)
     with contextlib.suppress(ImportError):
-        from qvla_compiler.core.probes import silence_ort_default_logger
+        from qvla_compiler.core.probes import silence_ort_default_logger  # late: as above
 
         silence_ort_default_logger()
     try:

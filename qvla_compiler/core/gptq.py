@@ -20,94 +20,19 @@ The integer grid and the scales are the RTN ones of `quant_math.quantize_weight`
 clip per channel or per block, computed from the float weight), so the stored format, the kernels
 and every later pass are unchanged: only which integer each weight rounds to differs.
 
-Memory: H is float64 K x K per distinct set of inputs a weight multiplies (8 K^2 bytes: 32 MB at
-K = 2048, 2 GB at a real-size MLP's K = 16384); the unrolled steps of a shared weight share one. Holding every H of a model at
-once is what made a compile's peak memory grow with depth, so the weights are rounded in groups
-(`hessian_groups`) whose Hessians fit a budget: each group's inputs are accumulated in one pass
-over the calibration buffer (the first group's during the activation calibration pass itself), its
-weights rounded, its Hessians freed. Weights that share an input (q/k/v after one norm) stay in one
-group, so no input is accumulated twice. Every H is the same sum whatever the grouping. The default
-budget is half the float model's weight bytes (at least 256 MB): the compile holds the model about
-twice anyway, and a real-size model is not cut into a pass over the buffer per layer (pi0.5's full
-action expert: 18 groups at 256 MB, 541 s under load, each pass building an ORT session of the
-1.7 GB graph; 3 groups by default, 126 s idle, the same integer weights). Each H is factored once
-(`factor_hessian`) for all the weights that read it, in its own memory: pi0's reduced loop (K = 16384)
-compiles with GPTQ at a 7.5 GB peak RSS where copies of H ran it out of memory at 13.9 GB.
+This module is the rounding; the compile's GPTQ (which inputs' H to accumulate, in groups that fit
+--gptq-memory, each H factored once by `factor_hessian` and freed after its group) is
+passes/round_weights.py. Why groups, with the measurements: docs/design-notes.md, *GPTQ memory*.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
-
 import numpy as np
 
 from qvla_compiler.core.quant_math import QuantizedWeight, qrange, quantize_weight
 
 _BLOCK_ROWS = 128  # rows rounded before the lazy update of the rest (speed only; same result)
-
-
-class HessianAccumulator:
-    """H = sum X^T X over streamed activations (..., K) (float64), and how many rows made it."""
-
-    def __init__(self):
-        self.h: np.ndarray | None = None
-        self.rows = 0
-
-    def update(self, x: np.ndarray) -> None:
-        x = np.asarray(x, np.float64)
-        x = x.reshape(-1, x.shape[-1])
-        if self.h is None:
-            self.h = np.zeros((x.shape[1], x.shape[1]), np.float64)
-        self.h += x.T @ x
-        self.rows += x.shape[0]
-
-
-@dataclasses.dataclass(frozen=True)
-class HessianGroup:
-    """Weights rounded together, and the distinct inputs whose X^T X they need."""
-
-    weights: tuple[str, ...]
-    inputs: tuple[str, ...]
-    bytes: int  # the inputs' float64 Hessians together
-
-
-def hessian_budget(weight_bytes: int, megabytes: float | None) -> int:
-    """Bytes of Hessians held at once: `megabytes`, or by default half the float model's weight
-    bytes, at least 256 MB."""
-    if megabytes is not None:
-        return int(megabytes * 2**20)
-    return max(256 * 2**20, weight_bytes // 2)
-
-
-def hessian_groups(readers: Sequence[tuple[str, str, int]], budget_bytes: int) -> list[HessianGroup]:
-    """`readers` = (weight key, input name, K) per linear, in the order their weights are rounded:
-    the weights in that order, packed greedily into groups whose Hessians (8 K^2 bytes per distinct
-    input) fit `budget_bytes`. Weights linked through a shared input form one unit (never split); a
-    unit larger than the budget is a group of its own."""
-    parent: dict[str, str] = {}
-
-    def root(node: str) -> str:
-        while parent.setdefault(node, node) != node:
-            node = parent[node]
-        return node
-
-    width = {name: k for _, name, k in readers}
-    for key, name, _ in readers:  # union-find over weights and the inputs they read
-        parent[root(f"w:{key}")] = root(f"x:{name}")
-    units: dict[str, tuple[dict, dict]] = {}  # root -> (weight keys, input names), first-seen order
-    for key, name, _ in readers:
-        keys, names = units.setdefault(root(f"w:{key}"), ({}, {}))
-        keys[key] = names[name] = None
-    groups: list[HessianGroup] = []
-    for keys, names in units.values():
-        size = sum(8 * width[n] ** 2 for n in names)
-        if groups and groups[-1].bytes + size <= budget_bytes:
-            last = groups.pop()
-            groups.append(HessianGroup((*last.weights, *keys), (*last.inputs, *names), last.bytes + size))
-        else:
-            groups.append(HessianGroup(tuple(keys), tuple(names), size))
-    return groups
 
 
 @dataclasses.dataclass(frozen=True)

@@ -97,7 +97,7 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 
 
 def _external_locations(proto: onnx.ModelProto):
-    from qvla_compiler.core.model_io import proto_tensors
+    from qvla_compiler.core.model_io import proto_tensors  # late: model_io imports this module
 
     for tensor in proto_tensors(proto.graph):
         if tensor.data_location == onnx.TensorProto.EXTERNAL:

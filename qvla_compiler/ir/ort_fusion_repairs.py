@@ -5,13 +5,11 @@ passes/fuse_ort_kernels_test.py that fails without it.
 - `untranspose_reshaped_gemms`: its gemm_to_matmul_add rule drops a Gemm's transA/transB.
 - `narrow_weight_casts` / `restore_narrow_weights`: its constant folding widens small INT4 weights
   to INT8 initializers.
-- RoPE -> com.microsoft.RotaryEmbedding(x, position_ids, cos_cache, sin_cache) indexes a cache of
-  rows cos(p * inv_freq), p = 0..max(position_ids). onnxscript 0.7's CosSinCacheFusion builds that
-  cache once per inv_freq and reuses it for every site reading the same inv_freq, sized by the first
-  site's positions: a VLA's prefix (positions 0..P-1) and its action suffix (P..P+H-1) share one
-  inv_freq, so the suffix's RotaryEmbedding fails at run time ("position_ids value P ... out of range
-  [0, P)"; pi0's loop graph). `cos_sin_cache_per_site` makes it build each site's cache from that
-  site's own positions (identical constant caches are deduplicated afterwards by the optimizer).
+- `cos_sin_cache_per_site`: its CosSinCacheFusion builds one RoPE cache (rows cos(p * inv_freq),
+  p = 0..max(position_ids)) per inv_freq, sized by the first site's positions, and reuses it for
+  every site of that inv_freq; each site gets a cache of its own positions instead (identical
+  caches are deduplicated afterwards by the optimizer). What each fault broke:
+  docs/design-notes.md, *onnxscript's ORT fusions*.
 """
 
 from __future__ import annotations
@@ -101,7 +99,7 @@ def cos_sin_cache_per_site():
     docstring). The rules hold bound methods of their CosSinCacheFusion instances, so the cache is
     swapped on those instances; a version without it (the bug fixed, the attribute renamed) runs
     unchanged, and `fuse_ort_kernels_test.py` checks the outputs either way."""
-    from onnxscript.rewriter.ort_fusions import cos_sin_cache
+    from onnxscript.rewriter.ort_fusions import cos_sin_cache  # late: a private module, read only when fusing
 
     fusions = {id(f): f for rule in cos_sin_cache.cos_sin_cache_rules.rules
                if hasattr(f := getattr(rule._condition_function, "__self__", None), "_inv_freq_cos_sin_cache")}

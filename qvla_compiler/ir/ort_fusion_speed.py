@@ -1,37 +1,20 @@
 """onnxscript 0.7's pattern rewriting in time linear in the graph, with the same rewrites.
 
 `optimize_for_ort` (passes/fuse_ort_kernels.py) applies ~25 rewrite sweeps, each trying every rule
-at every node. Two costs grew with the graph (the profile is in docs/design-notes.md):
-
-- For a rule whose pattern has several output nodes (the optimizer's SlicesSplit: two Slices of one
-  x -> Split), `SimplePatternMatcher.match` indexes every node of the graph by op type on *every*
-  call, before it looks at the node it was called for, then tries every combination of same-typed
-  nodes in graph order: a scan of the graph per node per sweep, quadratic.
-- Every rule is tried at every node through the whole matcher, which builds a match state and a
-  failure message only to find the node's op is not the pattern's.
+at every node. Two costs grew with the graph: a rule with several output nodes (SlicesSplit) made
+`SimplePatternMatcher.match` index every node of the graph by op type on every call (a graph scan per
+node per sweep), and every rule went through the whole matcher at every node only to find the node's
+op is not the pattern's.
 
 `linear_pattern_matching` replaces, for the duration of the block, `RewriteRule.try_rewrite` by one
-that returns "no rewrite" at once at a node whose op type or domain is not that of the rule's first
-output node (its matcher fails there first, whatever else), and the multi-output `match` by one that
-finds the same first match with work proportional to the candidates that can match:
-
-- the node it is called for must be of the first output node's op (else every combination fails at
-  its first node: failed at once, as upstream's would);
-- the candidates for a later output node are its op's nodes whose input `j` is the value the match so
-  far bound the pattern variable of input `j` to (each other node fails that binding: upstream
-  rejects it too), found from that value's uses instead of a scan; without such a variable, upstream's
-  candidate list (one scan, at most once per call);
-- combinations are tried in upstream's order (graph order in each position, the last position
-  varying fastest), each from a fresh match, and the first that matches is returned. Graph order
-  comes from a position index built once per rewrite sweep of a graph and rebuilt when a node it
-  does not hold (one the sweep inserted) is a candidate; a sweep only inserts and removes nodes, it
-  never reorders them, so the positions it holds stay in order.
-
-The rule's check then runs on that match exactly as before. Patterns with an output node of any op
-(no op identifier), rules with another matcher or match method, and traced (debug) matching run
-upstream's code unchanged; so does an onnxscript without these internals (looked up by name).
-passes/fuse_ort_kernels_test.py compares both on Slice siblings in every order and on the fusions
-of exported graphs (the same bytes).
+that returns "no rewrite" at once where the node's op type or domain is not that of the rule's first
+output node, and the multi-output `match` by one that finds upstream's first match (the same
+candidates, tried in the same order) from the uses of the values the match has bound instead of a
+scan. The rule's check then runs on that match exactly as before. Patterns with an output node of
+any op, rules with another matcher or match method, traced (debug) matching and an onnxscript without
+these internals run upstream's code unchanged. passes/fuse_ort_kernels_test.py compares both (the
+same bytes). The matcher in detail and the profile: docs/design-notes.md, *Compile time of the ORT
+fusions (issue 34)*.
 """
 
 from __future__ import annotations
@@ -70,7 +53,7 @@ def _plain_var(pattern_value, _pattern_ir):
 
 
 def _linear_match(original):
-    from onnxscript.rewriter import _basics, _pattern_ir
+    from onnxscript.rewriter import _basics, _pattern_ir  # late: private modules (see linear_pattern_matching)
 
     def match(self, model, graph_or_function, node, *, verbose=0, remove_nodes=True, tracer=None):
         pattern = self.pattern
@@ -167,7 +150,7 @@ def _first_op(rule, _matcher, _rewrite_rule):
 
 
 def _dispatching_try_rewrite(original):
-    from onnxscript.rewriter import _matcher, _rewrite_rule
+    from onnxscript.rewriter import _matcher, _rewrite_rule  # late: private modules (see linear_pattern_matching)
 
     def try_rewrite(self, model, graph_or_function, node, *, verbose=None, tracer=None):
         if tracer is None:
@@ -182,7 +165,7 @@ def _dispatching_try_rewrite(original):
 @contextlib.contextmanager
 def linear_pattern_matching():
     """Inside the block, onnxscript's pattern rewriting is the linear one (module docstring)."""
-    try:
+    try:  # private modules: a release without them runs onnxscript's own matcher
         from onnxscript.rewriter import _matcher, _rewrite_rule
     except ImportError:
         yield
