@@ -1,38 +1,24 @@
 """Coverage: what the roles pass found, checked against what the graph's structure implies.
 
-A graph the role finder only partly understands still compiles: the linears it could not place
-get role `other` and stay float. This pass (an analysis, after SelectLinears: it never changes the
-model) says where that happened, one `Gap` per suspicious finding, so a partly quantized model is
-never passed off as a whole one. The rules, in the llm and action regions (the only ones a layout
-quantizes) unless noted:
+A linear the role finder cannot place gets role `other` and stays float, so a graph it only partly
+understands still compiles. This pass (an analysis after SelectLinears: the model is unchanged) says
+where that happened, one `Gap` per finding, so a partly quantized model is never passed off as a
+whole one. The kinds (`RULES`), in the llm and action regions (the ones a layout quantizes) unless noted:
 
-    attention_incomplete   an attention block (a Softmax fed by a product of two activations, or a
-                           fused attention node: passes/find_layer_roles.py's walks) whose q, k or v
-                           side is computed by something that is not a linear and not a graph input
-                           or constant (a cache fed from outside, learned latents), or whose output
-                           reaches no O projection
-    mlp_missing            a region with attention blocks and no `mlp` linear, or fewer than one
-                           `mlp` linear per two attention blocks (a block's MLP has two or three)
-    unclassified_linear    a linear of role `other` reading a normalized residual stream (a norm on
-                           its input's pointwise path) whose output comes back, within a few
-                           blocks' depth, as a summand of a residual Add onto that stream; or one
-                           whose output is added (through bias/gate/reshape) onto a stream that a
-                           norm reads. A final head (lm head, the DiT's proj_out: the stream is not
-                           added to again) and the action in/out projections (no norm before them,
-                           their sum is no stream) are expected `other`, as is an `other` named by
-                           --role-override
-    atm_skipped            (after the compile, `atm_gaps`) ATM on with a buffer, but an action-region
-                           q projection got no temperature: its fused attention form is not expanded
-                           (the reason ATM gives) or no Softmax was reached from it
-    subgraph_linears       any region: MatMul/Gemm with a constant weight inside a Loop/Scan/If
-                           body, which the roles pass does not enter (they stay float)
-    weights_not_linear     a MatMul/Gemm on llm/action activations whose other operand is a large
-                           constant read through Gather/Slice/reshapes (mixture-of-experts weights
-                           picked per token, a rank-3 batch of weights, a weight on the left): not a
-                           linear qvla quantizes, so it stays float
+    attention_incomplete   an attention block whose q, k or v side is computed by something that is
+                           not a linear, graph input or constant, or whose output reaches no O projection
+    mlp_missing            a region with attention blocks and fewer than one `mlp` linear per two blocks
+    unclassified_linear    an `other` linear wired like a block's: it reads a normalized residual stream
+                           and writes back onto it, or adds onto a stream a norm reads (final heads, the
+                           action in/out projections and --role-override's `other`s are expected)
+    atm_skipped            (after the compile, `atm_gaps`) an action q projection given no ATM temperature
+    subgraph_linears       any region: a constant-weight MatMul/Gemm inside a Loop/Scan/If body (not entered)
+    weights_not_linear     a MatMul/Gemm of activations and a large constant read through Gather/Slice/
+                           reshapes (mixture-of-experts weights, a rank-3 batch of weights): left float
 
-`CheckCoverage` writes the gaps as `Coverage`; `coverage_section` is the report's
-`coverage` entry and the CLI prints one `note:` line per gap (`--strict`: exit 3, nothing written).
+`CheckCoverage` writes the gaps as `Coverage`; `coverage_section` is the report's `coverage` entry and
+the CLI prints one `note:` line per gap (`--strict`: exit 3, nothing written). Each rule in full:
+docs/design-notes.md, *Coverage rules*.
 """
 
 from __future__ import annotations

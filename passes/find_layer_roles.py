@@ -1,56 +1,23 @@
 """Find each linear layer's role (q/k/v/o/mlp/other) and region (vision/llm/action/io) from the
 ONNX graph's structure. Module names are only an override (`overrides`), never the mechanism.
 
-Linear: a MatMul/Gemm whose B operand is a rank-2 constant, directly or through Identity/Cast
-and at most one Transpose (dynamo shares one Transpose among the MatMuls of unrolled steps).
-Bias: Gemm's constant C, or the constant operand of the single Add that follows a MatMul.
-
-Roles
-- Attention, per Softmax: walk back through score ops (scale Mul/Div, mask Add/Where, Cast,
-  reshapes, soft-capping Tanh) to the QK^T MatMul (a MatMul of two activations). Walking its
-  left operand back through head split/merge reshapes, RoPE arithmetic (also when it writes its
-  halves with ScatterND: data and updates), Concat/Split/Slice, GQA Expand/Tile and QK-norms
-  gives the `q` linears, its right operand the `k` linears (a Concat
-  of a prefix cache with the expert's own K gives both; a cache that is a graph input gives
-  none). The MatMul reading the Softmax output has the V side -> `v`; linears reading that
-  MatMul's output through the head merge -> `o`. A linear on several sides keeps the first of
-  q, k, v, o (so a fused QKV projection is `q`) and lists the sides as its `parts`; Gather picks
-  a part out of a packed output (torch's in_proj: proj[0], proj[1], proj[2]).
-- Fused attention, per node (ONNX Attention, opset 23; com.microsoft MultiHeadAttention,
-  GroupQueryAttention; qvla_compiler.ir.fused_attention): the same walks start at its inputs, Q
-  giving `q`, K (and past_key: a prefix cache the op concatenates) `k`, V (and past_value) `v`,
-  with 3-D inputs and 4-D ones (head split before the op) alike; linears reading its output
-  through the head merge are `o`. Packed QKV (MultiHeadAttention / GroupQueryAttention without
-  a key input) gives one fused projection, `q` as above. com.microsoft Attention projects Q/K/V
-  inside the op (its weights are the op's input): only its `o`.
-- Re-projected K/V: a linear whose output reaches, through the same projection ops, only `k`
-  linears (resp. only `v`), each of which reads that linear alone, computes the K (V) that
-  reader projects again: it is `k` (`v`) too. SmolVLA's expert reads a VLM layer's K/V cache
-  through its own k_proj/v_proj; the VLM's k_proj/v_proj keep the region of their own input.
-- MLP: linear B is a down/fc2 when its input is a pointwise function, containing an activation
-  (Gelu, Erf, Tanh, Sigmoid, Relu, ...), of linear outputs A only (gate/up/fc1; row views such as
-  a Reshape of a flattened 2-D input may sit between them), and B's output
-  reaches, through bias/gate/Cast/Reshape ops, an Add whose other operand is a value A's input
-  is normalized from (the residual stream), directly or after Adds of parallel branches (x + attn
-  + mlp: GPT-J, NeoX, Phi, Falcon). A and B are `mlp`. All other linears are `other`.
-  Each linear records which entry of RULES gave its role (`rule`).
-  ORT's fused Skip(Simplified)LayerNormalization is that Add and the next norm in one node: its
-  inputs 0 and 1 are the Add's operands, its output 3 the sum (the residual stream).
-
-Regions, by data dependence (Shape/Size cut it) on the inputs `graph.policy_inputs` classifies:
-- images: float inputs of rank 4/5; tokens: integer inputs feeding a Gather's indices; noise:
-  the input a graph output is reached from by an Euler chain x_{i+1} = x_i +/- c*v_i (c a scalar
-  constant), else, if the graph is conditioned (images, tokens or any second input), the only
-  other float input with an output's shape (a denoise step's velocity is shaped like x_t);
-  `noise_input=` names it.
-- `action`: the linear's input depends on the noise; or the linear is k/v and every attention
-  it feeds has noise-dependent queries and a noise-free K (resp. V) side (cross-attention over
-  backbone features). pi0's prefix K/V meet the expert's own noisy K/V, so they stay `llm`.
-- `llm`: depends on tokens, not on the noise; `vision`: on images only; `io`: on none of them
-  (state/time embeddings, adaLN modulation of a constant time). Action in/out projections read
-  the noisy action: region `action`, role `other`.
-- step (action linears): the largest i with the input depending on x_i (x_0 = noise); for
-  noise-free cross K/V the step shared by the queries of all their attentions, else None.
+Linear: a MatMul/Gemm whose B operand is a rank-2 constant, directly or through Identity/Cast and
+at most one Transpose. Bias: Gemm's constant C, or the constant operand of the one Add after a MatMul.
+Roles, one pattern per entry of `RULES` (recorded per linear as `rule`): `q` / `k` reach the left /
+right operand of the QK^T MatMul before a Softmax, `v` the MatMul reading the Softmax, `o` reads the
+attention output through the head merge; the same walks from a fused attention node's inputs and
+output (qvla_compiler.ir.fused_attention). A packed projection keeps the first of q, k, v, o and lists
+its sides as `parts`; a linear whose output only k (v) linears project again is `k` (`v`); `mlp` are
+the linears around a pointwise activation whose output joins the residual stream they read. The rest
+are `other`.
+Regions, by data dependence on `graph.policy_inputs` (Shape/Size cut it): `action` = depends on the
+noise input (where an Euler chain x_{i+1} = x_i +/- c*v_i reaching an output starts, else the one other
+float input shaped like an output; `noise_input=` names it), or k/v read only by noise-dependent
+queries over a noise-free side; `llm` = on tokens, not the noise; `vision` = on images only; `io` =
+none. step (action linears): the largest i with the input depending on x_i (x_0 = noise).
+Output: `Roles` on a compile (the model unchanged), or qvla.* metadata (FindLayerRolesPass). The walks
+in full (the ops they cross, the fused forms, parallel residual branches): docs/design-notes.md,
+*Roles: the walks*.
 """
 
 from __future__ import annotations

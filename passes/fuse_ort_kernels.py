@@ -1,40 +1,23 @@
 """Fuse the float remainder into ONNX Runtime's CPU contrib kernels (--fuse, --target ort-cpu).
 
-After lowering, what the layout keeps float (norms, GELUs, the attention core, the residual adds)
-still runs as dozens of small ops: on the bundled policy they are half of the W4A8 model's time
-(issue 16's profile). onnxscript's ORT fusions (`onnxscript.rewriter.ort_fusions.optimize_for_ort`,
-the rules ONNX Runtime's own transformer optimizer applies to dynamo exports) rewrite them, each
-exact in float:
+What the layout keeps float after lowering (norms, GELUs, the attention core, the residual adds) is
+rewritten by onnxscript's ORT fusions (`onnxscript.rewriter.ort_fusions.optimize_for_ort`, the rules
+ONNX Runtime's own transformer optimizer applies to dynamo exports), each exact in float:
 
     RMSNorm (Pow, ReduceMean, Add eps, Sqrt, Reciprocal/Div, Mul)   -> SimplifiedLayerNormalization
     residual Add + (RMS/Layer)Norm                                  -> Skip(Simplified)LayerNormalization
     tanh-GELU / erf-GELU                                            -> FastGelu / Gelu
     scale, QK^T, mask, Softmax, PV and the head reshapes/transposes -> MultiHeadAttention / Attention
 
-The integer kernels (MatMulIntegerToFloat, MatMulNBits, QuantizeLinear) are no pattern of these
-rules, so none is undone: the compile's census, read from ORT's optimized graph afterwards, says
-so for every linear. A quantized activation may still round differently where a fused kernel's
-float result differs in the last bits (the fused and unfused graphs agree to ~1e-6 in float).
-The output is for ONNX Runtime (its contrib ops live in com.microsoft) and passes `onnx.checker`:
-the fusions write a lone RMSNorm as SimplifiedLayerNormalization in the *default* domain (where ORT
-registers it, with no ONNX schema), which the checker rejects. Each of those is rewritten back into
-standard ONNX (`StandardRmsNorm`): RMSNormalization from opset 23 on (the same contract: x: T,
-scale: V, y: V, normalized over the last axis in stash_type), below it the primitive form,
-
-    y = Cast(x_s * Reciprocal(Sqrt(ReduceMean(x_s * x_s, [-1]) + eps)), V) * scale,  x_s = Cast(x, stash)
-
-An RMSNorm after a residual Add stays fused (com.microsoft.SkipSimplifiedLayerNormalization).
-
-Where onnxscript 0.7's rules go wrong (a transposed Gemm weight dropped, small INT4 weights widened,
-one RoPE cache sized for the first of several sites) `qvla_compiler.ir.ort_fusion_repairs` puts
-them right around `optimize_for_ort`.
-
-Time linear in the graph (issue 34): onnxscript's multi-output matcher rescans the whole graph at
-every node of every sweep, and every rule goes through the matcher at every node;
-`qvla_compiler.ir.ort_fusion_speed` makes both linear with the same rewrites. An elementwise
-remainder far from anything a fusion grows from (`qvla_compiler.ir.fusible_region`) is held out of
-`optimize_for_ort` altogether and left as it was; the report's `fusions.held_out` says how many
-nodes that was (absent when none).
+The integer kernels (MatMulIntegerToFloat, MatMulNBits, QuantizeLinear) are no pattern of these rules,
+so none is undone (the census says so per linear); a quantized activation may still round differently
+where a fused kernel's float result differs in the last bits. A lone RMSNorm is written back as ONNX
+RMSNormalization (opset 23 on) or its primitive form (`StandardRmsNorm`), so the output passes
+`onnx.checker`. The fused graph is checked against the unfused one in ORT on a buffer sample and
+dropped where they disagree. Output: the report's `fusions` (counts; `dropped` and why; `held_out`,
+the nodes of an elementwise remainder left out: qvla_compiler.ir.fusible_region). The upstream faults
+repaired around the fusions (qvla_compiler.ir.ort_fusion_repairs) and their compile time
+(qvla_compiler.ir.ort_fusion_speed): docs/design-notes.md, *onnxscript's ORT fusions*.
 """
 
 from __future__ import annotations

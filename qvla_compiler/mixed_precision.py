@@ -16,10 +16,10 @@ candidate's, and x_0 the noise input when an Euler chain carries it to an output
 relative error), else 0 (a one-step denoise graph's velocity is compared with its own norm).
 e(k) is held out: the ranking and every candidate are calibrated on the buffer's fold 0 (samples
 i even; for a fixed batch axis, batches) and e(k) is measured on fold 1. k is found by doubling,
-then bisection, which assumes e falls as k grows. It does not everywhere (the bundled policy at
-W4A4, budget 0.08: e(8) = 0.141, e(16) = 0.156, since every compile recalibrates the rest), so k is
-the fewest measured k that meets E with k - 1 missing it, not a minimum over every k. The result is
-compiled with that k on the whole buffer, as --keep-float k would.
+then bisection, which assumes e falls as k grows. It need not (every compile recalibrates the rest:
+docs/design-notes.md, *Mixed precision search*), so k is the fewest measured k that meets E with
+k - 1 missing it, not a minimum over every k. The result is compiled with that k on the whole
+buffer, as --keep-float k would.
 """
 
 from __future__ import annotations

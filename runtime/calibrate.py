@@ -157,7 +157,7 @@ def run(args) -> int:
     feeds = record_feeds(policy, suites_named(args.suite), args.per_task, args.seed, args.max_steps,
                          progress=show_progress(args))
     arrays = select_samples(feeds, args.samples, args.seed)
-    save_npz_atomic(out, arrays, compressed=True)  # rendered frames deflate ~40x: a buffer to keep or ship
+    save_npz_atomic(out, arrays, compressed=True)  # rendered frames deflate well (docs/design-notes.md)
     shapes = ", ".join(f"{k} {tuple(v.shape)} {v.dtype}" for k, v in arrays.items())
     print(f"wrote {out}: {args.samples} samples of {len(feeds)} recorded ({shapes})")
     return 0

@@ -366,8 +366,7 @@ def run(args) -> int:
     if args.reference:
         # One thread: a pool of the reference's own would still be spinning when the policy runs next
         # and take its cores. A 1-thread session has no pool; only the reference's time grows
-        # (bench/thread_spinning.py: W4A8 at 2 threads 17.1 ms alone, 38.7 in turn with a 2-thread
-        # reference, 18.3 with a 1-thread one).
+        # (measured by bench/thread_spinning.py: bench/results/thread_spinning.md).
         reference = OnnxPolicy(args.reference, threads=1)
         if reference.horizon != policy.horizon:
             raise QvlaInputError(f"reference horizon {reference.horizon} differs from the model's {policy.horizon}")

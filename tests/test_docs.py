@@ -1,7 +1,8 @@
 """The README and docs/ say what the code and the results files say: docs/options.md's table is
 generated from qvla-compile's parser, --help shows a default for every option, the README's option
-defaults and real-size figures are the generated table's and bench/results/real_latency.md's, and
-the README stays short with every link resolving."""
+defaults and real-size figures are the generated table's and bench/results/real_latency.md's, the
+README pictures the pipeline near its top and stays short with every link resolving (its prose
+figures: tests/test_readme_figures.py)."""
 
 from __future__ import annotations
 
@@ -108,3 +109,21 @@ def test_readme_is_short_and_its_links_resolve():
         for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", doc.read_text()):
             if "://" not in target:
                 assert (doc.parent / target).exists(), (doc.name, target)
+
+
+PIPELINE_STAGES = ("normalize", "roles", "reparameterize", "calibrate", "round + QDQ", "ATM / OHB", "lower", "fuse")
+
+
+def test_readme_pictures_the_pipeline_near_the_top():
+    """A plain-ASCII picture of at most 12 lines in the README's first 30, from model.onnx through the
+    passes' stages in order to model.w4a8.onnx."""
+    lines = README.read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line == "```" and i + 1 < len(lines)
+                 and lines[i + 1].startswith("model.onnx"))
+    end = lines.index("```", start + 1)
+    picture = lines[start + 1:end]
+    assert end < 30 and len(picture) <= 12, (start, end)
+    assert all(line.isascii() for line in picture), picture
+    assert picture[0].startswith("model.onnx") and picture[-1].startswith("model.w4a8.onnx")
+    positions = [next(i for i, line in enumerate(picture) if f"  {stage}  " in line) for stage in PIPELINE_STAGES]
+    assert positions == sorted(positions), positions

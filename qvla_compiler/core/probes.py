@@ -6,27 +6,12 @@ graph (tensors shared, not copied), so the model being compiled never gains an o
 streamed batch by batch to a callback, one batch alive at a time, so no activation of the whole
 buffer is ever held in memory.
 
-Memory. A session costs ORT's own weights (prepacked for its MatMuls) plus one batch of
-activations; the IR's weights live in files (page cache) meanwhile. Measured on bench/scale.py
-(426 MB model), the compile's peak RSS went from 3.06x to 1.86x the model's bytes:
-- File-backed weights. Before each session, IR weights not yet in one of our files are written
-  to a new file in a private temporary folder, and their tensors become LazyTensors that read a
-  fresh read-only array from it on each access (same values, dtype and shape). So a pass that
-  reads a weight holds it only while it uses it, and the IR holds nothing resident; a file is
-  deleted when the last tensor reading from it is gone.
-- The model handed to ORT is written beside those files and refers to them as external data, so
-  no proto ever holds the weights and ORT reads each tensor itself (prepacks it, drops the
-  original) instead of copying it out of our memory. What is not in one of our files (INT4, whose
-  array is unpacked) goes to a per-session data file; tensors under 1 KiB stay inline. ORT keeps
-  its prepacked copy: MatMul without prepacking sums in another order, which would change the
-  calibration statistics in the last bits and so the compiled model.
-- Execution order (sessions that run). ORT's default order runs a node whose inputs are all
-  constant (the DequantizeLinear of a QDQ weight) as early as its node index allows, and gives a
-  DQ feeding several MatMuls (denoising steps sharing a weight) high-index duplicates; measured
-  on bench/scale.py, all dequantized weights were then alive at once (+280 MB). The session's
-  graph lists constant-only nodes first and gives each consumer its own DQ, so each DQ runs right
-  before its MatMul. Values are unchanged; only order and lifetimes are.
-- ORT's CPU memory arena is off: it grows by doubling and keeps its high-water mark.
+Memory: a session costs ORT's own (prepacked) weights plus one batch of activations. Before each
+session the IR's weights go to files in a private temporary folder (their tensors become LazyTensors
+reading them back, same values), the model is handed to ORT as external data referring to them,
+constant-only nodes are listed first and each consumer gets its own weight DequantizeLinear (so each
+runs right before its MatMul), and ORT's CPU memory arena is off. Values are unchanged. Why each, with
+the measurements: docs/design-notes.md, *Probe sessions' memory*.
 
 Float types. Probe values reach the callback as float32 whatever the model's float type (float16
 / bfloat16 statistics are accumulated in float32). A bfloat16 model's session runs an exact float32

@@ -1,32 +1,20 @@
 """The part of a graph ONNX Runtime's fusions can touch, and the rest held out of them.
 
-onnxscript's `optimize_for_ort` (passes/fuse_ort_kernels.py) costs CPU time per node however
-little of the graph its rules can match (constant-folding rounds with per-node shape inference,
-rewrite sweeps, whole-model shape inference; measured in docs/design-notes.md). Its fusions are local: each pattern is
-a few to a dozen nodes around an op no plain elementwise chain has (RMSNorm/LayerNorm: ReduceMean;
-tanh-GELU: Pow; erf-GELU: Erf; attention: Softmax, MatMul; RoPE: Slice/Concat/Neg, Sin/Cos;
-FusedMatMul: MatMul/Transpose; Gemm), and a later fusion grows only from an earlier one's node.
+onnxscript's `optimize_for_ort` (passes/fuse_ort_kernels.py) costs CPU time per node however little
+of the graph its rules can match. Its fusions are local: each pattern is a few to a dozen nodes around
+an op no plain elementwise chain has (ReduceMean, Pow, Erf, Softmax, MatMul, Slice/Concat/Neg,
+Sin/Cos, Transpose, Gemm), and a later fusion grows only from an earlier one's node.
 
-`fusible_region` holds out of the fusions the *remainder*: the nodes of a plain elementwise op
+`fusible_region(model)` holds out of the fusions the *remainder*: the nodes of a plain elementwise op
 (`INERT_OPS`: Add, Mul, Relu, Tanh, ...) farther than `RADIUS` nodes from any other node (counted
-along values in either direction: producer to consumer and between consumers of one value; not
-through constants, which many nodes may share). No fusion pattern consists of those ops alone, and
-every fusion's nodes lie within a few pattern sizes of the node it grows from, far inside `RADIUS`,
-so no fusion that the whole graph would get is lost. What the remainder does not get is the
-optimizer's generic clean-ups (constant folding, Mul-by-1 / successive-Relu style rules, CSE,
-Constant lifting) and its shape inference: exact either way, it stays as it was (a compile's
-earlier passes have inferred its shapes already). A remainder smaller than `MIN_OUTSIDE` nodes
-is not held out (the whole graph is optimized, as before), nor is anything in a graph with
-control flow (a subgraph may read any outer value).
-
-Inside the block the graph holds the region only: the remainder's nodes are detached in place (their
-inputs and the uses they register stay, so every pass still sees a region value the remainder reads
-as used, and a rewrite that replaces such a value rewires the remainder too); a remainder value the
-region reads is a graph input meanwhile (same name, type and shape), a graph output the remainder
-computes is set aside. On exit the inputs are wired back, the remainder rejoins the graph by its
-original positions (new region nodes beside the region nodes they follow), one stable topological
-sort puts any new node after what it reads, and a name a new region node or value took that the
-remainder already uses is made unique.
+along values in either direction, not through constants). No fusion the whole graph would get is
+lost; the remainder misses only the optimizer's generic clean-ups and shape inference, exact either
+way, and stays as it was. A remainder under `MIN_OUTSIDE` nodes, or any graph with control flow, is
+not held out. Inside the block the graph holds the region only (the remainder detached in place, its
+values the region reads as graph inputs); on exit the remainder rejoins at its original positions,
+one stable topological sort places new nodes, and clashing new names are made unique. Why no fusion
+is lost, the rejoin in detail and the cost measured: docs/design-notes.md, *Compile time of the ORT
+fusions (issue 34)*.
 """
 
 from __future__ import annotations
@@ -46,7 +34,7 @@ INERT_OPS = frozenset({
     "HardSigmoid", "HardSwish", "Softplus", "Softsign", "Mish", "Clip", "Max", "Min", "Mean", "Sum",
 })
 RADIUS = 64  # nodes; the largest fusion (Attention around MultiHeadAttention around SDPA) spans ~35
-MIN_OUTSIDE = 256  # a smaller remainder costs less than a second: optimized with the rest
+MIN_OUTSIDE = 256  # a smaller remainder costs < 0.4 s (1-1.5 ms a node, docs/design-notes.md): optimized with the rest
 
 
 @dataclasses.dataclass

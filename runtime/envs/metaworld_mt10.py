@@ -78,19 +78,15 @@ evaluation loop sets it for the steps whose observation no policy reads; renderi
 the physics).
 Each task's model is rendered with `vis.quality.shadowsize = 0`, `vis.quality.offsamples = 0`
 and `mat_reflectance[:] = 0`: shadows, multisampling and reflections carry nothing a 64x64 policy
-needs, and on software EGL (Mesa llvmpipe, 2 cores) they are most of a frame's cost: pick-place's
-corner camera at 64x64 ran at 14 fps by default and 147 with the three (issue 19, idle machine),
-3 and 48 with the machine loaded by a benchmark (`python -m
-qvla_compiler.runtime.envs.metaworld_expert --render-fps` measures it). What is left is the
-Sawyer's ~67k mesh triangles.
+needs and are most of a frame's cost on software EGL (`python -m
+qvla_compiler.runtime.envs.metaworld_expert --render-fps` measures it; the figures:
+docs/design-notes.md, *Meta-World MT10 and rendering*).
 
 ## MuJoCo version
 metaworld 3.1.1 pins mujoco==3.3.0; it runs under the project's mujoco 4.x with one change, made
-here at import: MuJoCo 3.17 widened `eq_data` rows from 11 to 12 fields (`mjNEQDATA`, the new
-last field: "recompute the weld's relative pose in mj_setConst"), and Meta-World's
-`reset_mocap_welds` writes an 11-value row, which no longer broadcasts. The replacement writes
-Meta-World's 11 values zero-padded to the row length (field 11 = 0 keeps the pose as written,
-which is MuJoCo 3.3's meaning).
+here at import: Meta-World's `reset_mocap_welds` writes its 11-value `eq_data` rows zero-padded to
+the row length (field 11 = 0 keeps the pose as written, MuJoCo 3.3's meaning). Why:
+docs/design-notes.md, *Meta-World MT10 and rendering*.
 """
 
 from __future__ import annotations

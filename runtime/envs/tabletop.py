@@ -144,7 +144,7 @@ class TabletopEnv(ReusableFrames, gym.Env):
         self.fixed_task = None if task is None else int(task)
         self.render_mode = render_mode
         self.model = mujoco.MjModel.from_xml_path(str(ASSET))
-        self.model.vis.quality.shadowsize = 0  # shadows make software rendering ~50x slower
+        self.model.vis.quality.shadowsize = 0  # shadows: most of a software-rendered frame (docs/design-notes.md)
         self.data = mujoco.MjData(self.model)
         self._renderer = None
 
