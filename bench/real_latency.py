@@ -68,7 +68,8 @@ from bench.baselines import BufferReader, ort_kernel_census
 from bench.memory import file_bytes
 from bench.stage_latency import profile_ops
 from qvla_compiler.core.atomic import atomic_path
-from qvla_compiler.runtime.latency import cpu_int8_features, describe_cpu, interleaved_latency, model_runner
+from bench.timing import RUNS, cell, cpu_record, measure, others_cores, protocol_text
+from qvla_compiler.runtime.latency import describe_cpu, model_runner
 
 REPO = Path(__file__).resolve().parents[1]
 POLICIES = ("pi05", "pi0", "smolvla", "groot")
@@ -303,7 +304,7 @@ def _mem_available() -> int:
 
 
 def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], rounds: int,
-                  fixed: tuple[str, ...] = (), only: set[str] | None = None) -> dict:
+                  fixed: tuple[str, ...] = (), only: set[str] | None = None, runs: int = RUNS) -> dict:
     failures: dict[str, str] = {}
     variants = build_variants(fp32, calib, work, fixed, only, failures)
     with np.load(calib) as data:
@@ -329,21 +330,27 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
     for name in variants:
         got = model_outputs(models[name], samples)
         rows[name]["error_relative"] = round(float(np.abs(got - reference).sum() / np.abs(reference).sum()), 5)
-    timing = {}
-    for t in threads:
-        log(f"timing at {t} thread(s), {'all variants together' if together else 'each against FP32'}")
-        if together:
-            timing[t] = interleaved_latency(models, feed, t, rounds)
-        else:
-            timing[t] = {"fp32": None}
-            for name in variants:
-                if name != "fp32":
-                    pair = interleaved_latency({"fp32": models["fp32"], name: models[name]}, feed, t, rounds)
-                    timing[t][name], timing[t]["fp32"] = pair[name], pair["fp32"]
+    def sessions(names, t):
+        return {n: functools.partial(model_runner(models[n][0], t, models[n][1]), feed) for n in names}
+
+    log(f"timing at {threads} thread(s), {'all variants together' if together else 'each against FP32'}")
+    if together:
+        timed = measure(lambda t: sessions(models, t), "fp32", threads, runs, rounds, log=log)
+        timing, rounds_ms, warnings = timed["rows"], timed["runs"], [timed["busy_warning"]]
+    else:
+        timing, rounds_ms, warnings = {t: {"fp32": None} for t in threads}, {}, []
+        for name in variants:
+            if name != "fp32":
+                pair = measure(lambda t, name=name: sessions(("fp32", name), t), "fp32", threads, runs, rounds, log=log)
+                for t in threads:
+                    timing[t][name], timing[t]["fp32"] = pair["rows"][t][name], pair["rows"][t]["fp32"]
+                rounds_ms[name], timed = pair["runs"], pair
+                warnings.append(pair["busy_warning"])
     profiles = {n: profile_split(variants[n]["path"], feed, max(3, rounds // 4)) for n in ("fp32", "qvla-w4a8")
                 if n in variants}
     every = [*QVLA, *(["qvla-w4a8-fixed"] if fixed else []), *ORT_VARIANTS, "nncf-int8", *OPENVINO_VARIANTS]
     return {"float_linears": float_linears(fp32), "variants": rows, "latency": timing, "timed_together": together,
+            "protocol": timed["protocol"], "busy_warning": next(filter(None, warnings), None), "rounds_ms": rounds_ms,
             "profile_1t": profiles, "feed": "the first calibration sample",
             "not_run": [n for n in every if n not in variants and n not in failures], "build_failures": failures}
 
@@ -356,7 +363,8 @@ def model_outputs(model: tuple[Path, str], samples: list[dict]) -> np.ndarray:
 
 def render(result: dict) -> str:
     lines = ["# Latency and memory at real size (ONNX Runtime CPU, random weights)", "",
-             "Latency: median of the interleaved calls, ratio to FP32 in the same run (ms in brackets); each "
+             "Latency: ratio to FP32 in the same run [its interval, where the graph was timed by bench/timing.py's "
+             "protocol] (median ms in brackets); each "
              "graph states the run and CPU that measured it, and ratios compare only within a graph. "
              "Session MB: resident memory a fresh process gains creating the session. Quantized: weights on an "
              "integer kernel in ORT's optimized graph / linears of the float graph with a constant weight. "
@@ -364,15 +372,25 @@ def render(result: dict) -> str:
              f"sum |a - a_FP32| / sum |a_FP32| on the first {ERROR_SAMPLES} calibration samples.", ""]
     for graph, g in result["graphs"].items():
         run, threads = g["run"], [int(t) for t in g["latency"]]
-        lines += [f"## {graph}", "", f"Command: `{run['command']}`; CPU {describe_cpu(run['cpu'])}; onnxruntime "
-                  f"{run['onnxruntime']}; {run['rounds']} rounds"
-                  + (f"; {run['date']}" if run.get("date") else "") + ".", "", "| variant | " + " | ".join(f"latency {t}T" for t in threads)
+        cpu = describe_cpu(run["cpu"]) + (f", class {run['cpu']['class']}" if run["cpu"].get("class") else "")
+        lines += [f"## {graph}", "", f"Command: `{run['command']}`; CPU {cpu}; onnxruntime "
+                  f"{run['onnxruntime']}; " + (f"{run['runs']} runs x " if run.get("runs") else "") + f"{run['rounds']} rounds"
+                  + (f"; {run['date']}" if run.get("date") else "") + ".", ""]
+        if g.get("protocol"):
+            runs = g["rounds_ms"] if g["timed_together"] else {f"{n} {t}": r for n, by in g["rounds_ms"].items()
+                                                              for t, r in by.items()}
+            lines += [protocol_text(g["protocol"], others_cores(runs), g.get("busy_warning")), ""]
+        lines += ["| variant | " + " | ".join(f"latency {t}T" for t in threads)
                   + " | file MB | session MB | quantized | error | build s |", "|---" * (len(threads) + 6) + "|"]
         for name, row in g["variants"].items():
             lat = []
             for t in threads:
                 x = g["latency"][str(t)].get(name)
-                lat.append("-" if x is None else f"{x.get('ratio', 1.0):.3g} ({x['median_ms']:.0f} ms)")
+                if x is None:
+                    lat.append("-")
+                    continue
+                ratio = cell(x, 3) if x.get("vs") not in (None, name) else f"{x.get('ratio', 1.0):.3g}"
+                lat.append(f"{ratio} ({x['median_ms']:.0f} ms)")
             q = "-" if row["census"] is None else f"{row['census']['weights_on_integer_kernel']}/{g['float_linears']}"
             built = "-" if row.get("build_seconds") is None else f"{row['build_seconds']:.0f}"
             error = "-" if row.get("error_relative") is None else f"{row['error_relative']:.4f}"
@@ -399,7 +417,8 @@ def main(argv=None) -> int:
     p.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "qvla-real-graphs")
     p.add_argument("--graphs", default=",".join(GRAPHS))
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    p.add_argument("--rounds", type=int, default=20)
+    p.add_argument("--rounds", type=int, default=20, help="rounds a run (default 20)")
+    p.add_argument("--runs", type=int, default=RUNS, help=f"runs of fresh sessions per thread count (default {RUNS})")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "real_latency")
     p.add_argument("--build-only", action="store_true", help="build the variants, measure nothing")
     p.add_argument("--variants", help="comma-separated variants to build and time (default: all; FP32 always)")
@@ -407,7 +426,7 @@ def main(argv=None) -> int:
     only = set(args.variants.split(",")) if args.variants else None
     args.out.parent.mkdir(parents=True, exist_ok=True)
     run = {"command": shlex.join(["python", "-m", "bench.real_latency", *(argv if argv is not None else sys.argv[1:])]),
-           "cpu": cpu_int8_features(), "onnxruntime": onnxruntime.__version__, "rounds": args.rounds,
+           "cpu": cpu_record(), "onnxruntime": onnxruntime.__version__, "runs": args.runs, "rounds": args.rounds,
            "date": time.strftime("%Y-%m-%d")}
     previous = args.out.with_suffix(".json")
     result = json.loads(previous.read_text()) if previous.exists() and not args.build_only else {"graphs": {}}
@@ -422,7 +441,7 @@ def main(argv=None) -> int:
         if args.build_only:
             build_variants(fp32, calib, args.workdir / "real_latency", fixed, only)
             continue
-        g = measure_graph(fp32, calib, args.workdir / "real_latency", args.threads, args.rounds, fixed, only)
+        g = measure_graph(fp32, calib, args.workdir / "real_latency", args.threads, args.rounds, fixed, only, args.runs)
         result["graphs"][graph] = {**json.loads(json.dumps(g, default=str)), "run": run}
         args.out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n")  # after each graph: partial results kept
         args.out.with_suffix(".md").write_text(render(result))

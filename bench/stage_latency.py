@@ -1,5 +1,10 @@
-"""Stage latency: every model's chunk latency, interleaved in one process (latency.json), and where
-a chunk's time goes by ORT's profiler (latency_breakdown.json)."""
+"""Stage latency: every model's chunk latency by bench/timing.py's protocol (latency.json: runs of
+fresh sessions, rounds in rotating order, ratios to FP32 with their intervals), and where a chunk's
+time goes by ORT's profiler (latency_breakdown.json).
+
+The recorded commands are `python -m bench.run ...`; results recorded as `python bench/run.py ...`
+(the single-run protocol before bench/timing.py) keep their rows for the tables, but their keys are
+not the current ones, so a resumed run re-times them (and re-profiles the breakdown)."""
 
 from __future__ import annotations
 
@@ -12,24 +17,27 @@ import onnxruntime as ort
 
 from bench.configs import CONFIGS
 from bench.context import Bench
-from bench.resume import run_once, sha256, stage_key
+from bench.resume import log, run_once, sha256, stage_key
+from bench.timing import RUNS, cpu_record, measure
 
 # Round-robin over many sessions: a spinning pool would take the cores from the session timed next
 # (bench/thread_spinning.py).
 from qvla_compiler.runtime.latency import SESSION_CONFIG as LATENCY_SESSION_CONFIG  # enters the resume key
-from qvla_compiler.runtime.latency import cpu_int8_features, ort_session, time_in_turn
+from qvla_compiler.runtime.latency import ort_session
 
 INTEGER_PATH_OPS = ("MatMulIntegerToFloat", "QuantizeLinear", "MatMulNBits", "QLinearMatMul", "DynamicQuantizeLinear",
                     "MatMulInteger", "DequantizeLinear", "Clip")
+# how the rows were timed: enters the resume key, so a result timed by another protocol is re-timed
+PROTOCOL = {"protocol": f"bench/timing.py: {RUNS} runs of fresh sessions, rotating order"}
 
 
 def latency_command(models, reps: int, threads) -> list[str]:
-    return ["python", "bench/run.py", "--stages", "latency", "--configs", ",".join(models), "--latency-reps", str(reps),
+    return ["python", "-m", "bench.run", "--stages", "latency", "--configs", ",".join(models), "--latency-reps", str(reps),
             "--latency-threads", *map(str, threads)]
 
 
 def breakdown_command(models) -> list[str]:
-    return ["python", "bench/run.py", "--stages", "latency", "--configs", ",".join(models)]
+    return ["python", "-m", "bench.run", "--stages", "latency", "--configs", ",".join(models)]
 
 
 def _feed(b: Bench) -> dict:
@@ -37,48 +45,62 @@ def _feed(b: Bench) -> dict:
         return {k: data[k][:1] for k in data.files}
 
 
-def _time_round_robin(b: Bench, configs, models: dict, threads: int, reps: int, feed_all: dict) -> list[dict]:
-    """One row per config: median (p10, p90) of ``reps`` calls, the sessions called in turn."""
+def _base(c, configs) -> str | None:
+    """The FP32 export with the config's denoising steps, if it is timed too."""
+    base = CONFIGS["fp32"] if c.steps is None else next((x for x in configs if x.kind == "fp32" and x.steps == c.steps), None)
+    return base.name if base is not None and base in configs else None
+
+
+def _sessions(models: dict, threads: int, feed_all: dict) -> dict:
     calls = {}
     for name, p in models.items():
         session = ort_session(p, threads)
         inputs = {i.name: feed_all[i.name] for i in session.get_inputs()}
         calls[name] = lambda s=session, f=inputs: s.run(None, f)
-    times = time_in_turn(calls, reps, warmup=3)
-    med = {n: float(np.median(v)) * 1e3 for n, v in times.items()}
+    return calls
+
+
+def _rows(configs, timed: dict) -> list[dict]:
+    """latency.json's rows: one per config and thread count (the fields bench/summary.py reads, and
+    the protocol's range and intervals)."""
     rows = []
-    for c in configs:
-        base = CONFIGS["fp32"] if c.steps is None else next((x for x in configs if x.kind == "fp32" and x.steps == c.steps), None)
-        base_ms = med.get(base.name) if base is not None else None
-        rows.append({"config": c.name, "threads": threads, "calls": reps, "median_ms": round(med[c.name], 3),
-                     "p10_ms": round(float(np.percentile(times[c.name], 10)) * 1e3, 3),
-                     "p90_ms": round(float(np.percentile(times[c.name], 90)) * 1e3, 3),
-                     "vs": base.name if base_ms else None,
-                     "ratio_to_fp32": round(med[c.name] / base_ms, 4) if base_ms else None})
+    for t, by_name in timed["rows"].items():
+        for c in configs:
+            r = by_name[c.name]
+            rows.append({"config": c.name, "threads": t, "calls": r["rounds"], "runs": r["runs"],
+                         "median_ms": r["median_ms"], "ms_range": r["ms_range"], "p10_ms": r["p10_ms"],
+                         "p90_ms": r["p90_ms"], "vs": r["vs"], "ratio_to_fp32": r.get("ratio"),
+                         **{k: r[k] for k in ("ratio_range", "ratio_ci95", "interval", "run_ratios") if k in r}})
     return rows
 
 
 def latency(b: Bench) -> None:
-    """Median chunk latency of every model, all sessions in this process, timed round-robin."""
+    """Every built model's chunk latency, all sessions in this process, by bench/timing.py's protocol."""
     configs = [c for c in b.configs if b.built(c)]
     models = {c.name: b.model_path(c) for c in configs}
     reps, threads = b.args.latency_reps, b.args.latency_threads
     command = latency_command(models, reps, threads)
     inputs = {name: sha256(p) for name, p in models.items()} | {"feed": sha256(b.calib_path)}
-    key = stage_key(command, inputs | LATENCY_SESSION_CONFIG)  # a result timed otherwise is not resumed
+    key = stage_key(command, inputs | LATENCY_SESSION_CONFIG | PROTOCOL)  # a result timed otherwise is not resumed
 
     def make() -> dict:
         load_before = list(os.getloadavg())  # before timing: afterwards it counts this stage's own threads
         feed_all = _feed(b)
-        rows = [row for t in threads for row in _time_round_robin(b, configs, models, t, reps, feed_all)]
+        timed = measure(lambda t: _sessions(models, t, feed_all), {c.name: _base(c, configs) for c in configs}, threads,
+                        RUNS, reps, log=lambda m: log(f"latency: {m}"))
+        if timed["busy_warning"]:
+            log(f"latency: {timed['busy_warning']}")
         return {"stage": "latency", "key": key, "command": command, "inputs_sha256": inputs,
-                "onnxruntime": ort.__version__, "cpu_count": os.cpu_count(), "cpu": cpu_int8_features(),
-                "load_average": load_before, "rows": rows, "revision": b.revision,
-                "note": "ratio_to_fp32 is against the FP32 export with the same denoising steps; "
-                        "feed = sample 0 of the calibration buffer (batch 1); ORT thread spinning off"}
+                "onnxruntime": ort.__version__, "cpu_count": os.cpu_count(), "cpu": cpu_record(),
+                "load_average": load_before, "protocol": timed["protocol"], "busy_warning": timed["busy_warning"],
+                "rows": _rows(configs, timed), "rounds_ms": {str(t): r for t, r in timed["runs"].items()},
+                "revision": b.revision,
+                "note": "ratio_to_fp32 is against the FP32 export with the same denoising steps (the median of the runs' "
+                        "median per-round ratios; interval: bench/timing.py); feed = sample 0 of the calibration buffer "
+                        "(batch 1); ORT thread spinning off"}
 
     run_once(b, b.out / "latency.json", key, make,
-             message=f"latency: {len(models)} models x threads {threads}, {reps} interleaved calls each")
+             message=f"latency: {len(models)} models x threads {threads}, {RUNS} runs x {reps} rounds each")
 
 
 def profile_ops(path: Path, feed: dict, reps: int) -> dict:

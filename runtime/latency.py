@@ -2,11 +2,13 @@
 
 In the closed loop a chunk's time includes whatever else shares the cores (rendering, physics, a
 float reference run in turn), so it is not a latency figure. Here every model gets its own
-ONNX Runtime session, they are called in turn on the same feed (round-robin, so a slow phase of
-the machine hits every model alike), ORT's thread spinning off (sessions called in turn would
+ONNX Runtime session, they are called in turn on the same feed (each round calls every model once,
+in an order rotated by one a round, so a slow phase of the machine hits every model alike:
+`paired_rounds`), ORT's thread spinning off (sessions called in turn would
 otherwise take each other's cores: bench/thread_spinning.py), after warm-up calls; each model's
 median (p10, p90) over `rounds` calls and its ratio to the first model are reported, with the
-CPU's int8 features (VNNI / AMX-INT8 decide how fast ORT's int8 GEMMs are).
+CPU's int8 features (VNNI / AMX-INT8 decide how fast ORT's int8 GEMMs are). The benchmarks repeat
+this over fresh sessions and report intervals (bench/timing.py).
 
 Whether the machine was free meanwhile (`load_snapshot` before and after, `busy_warning`): the CPU
 time other processes took during the measurement, the machine's busy time (/proc/stat, Linux) less
@@ -54,18 +56,33 @@ def ort_session(path: Path, threads: int):
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
-def time_in_turn(calls: dict, rounds: int, warmup: int = 3) -> dict[str, list[float]]:
-    """Seconds per call of each callable, called round-robin after `warmup` rounds."""
+def paired_rounds(calls: dict, rounds: int, feed=None, warmup: int = 3, order: str = "rotate",
+                  clock=time.perf_counter) -> dict[str, list[float]]:
+    """Seconds per call of each callable, round by round: each round calls every one once (with
+    ``feed`` when given), after ``warmup`` untimed rounds; entry i of each list is round i, so two
+    models' times of one round are a pair. ``order`` "rotate" starts round i at the (i mod n)-th
+    callable (over n rounds each takes every position once: no model always runs after the same
+    one), "fixed" calls them in the dict's order every round."""
+    if order not in ("rotate", "fixed"):
+        raise ValueError(f"order must be rotate or fixed, got {order!r}")
+    names = list(calls)
+    run = (lambda n: calls[n]()) if feed is None else (lambda n: calls[n](feed))
     for _ in range(warmup):
-        for call in calls.values():
-            call()
-    times: dict[str, list[float]] = {n: [] for n in calls}
-    for _ in range(rounds):
-        for n, call in calls.items():
-            start = time.perf_counter()
-            call()
-            times[n].append(time.perf_counter() - start)
+        for n in names:
+            run(n)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for i in range(rounds):
+        shift = i % len(names) if order == "rotate" and names else 0
+        for n in names[shift:] + names[:shift]:
+            start = clock()
+            run(n)
+            times[n].append(clock() - start)
     return times
+
+
+def time_in_turn(calls: dict, rounds: int, warmup: int = 3) -> dict[str, list[float]]:
+    """Seconds per call of each callable, called in turn (rotating order) after `warmup` rounds."""
+    return paired_rounds(calls, rounds, warmup=warmup)
 
 
 def summarize(times: list[float]) -> dict:

@@ -100,8 +100,13 @@ def test_every_stage_writes_its_json(bench_run):
     lat = _json(out / "latency.json")
     rows = {(r["config"], r["threads"]): r for r in lat["rows"]}
     assert set(rows) == {(c, t) for c in CONFIGS.split(",") for t in (1, 2)}
-    assert all(r["median_ms"] > 0 and r["calls"] == 3 for r in rows.values())
-    assert rows[("fp32", 1)]["ratio_to_fp32"] == 1.0
+    assert all(r["median_ms"] > 0 and r["calls"] == 3 and r["runs"] == 3 for r in rows.values())
+    assert rows[("fp32", 1)]["ratio_to_fp32"] == 1.0 and rows[("fp32", 1)]["interval"] == [1.0, 1.0]
+    q = rows[("qv-w4a8", 2)]  # bench/timing.py's row: the median of the run medians inside range and interval
+    assert q["vs"] == "fp32" and q["ratio_range"][0] <= q["ratio_to_fp32"] <= q["ratio_range"][1]
+    assert q["interval"][0] <= min(q["ratio_range"][0], q["ratio_ci95"][0]) and len(q["run_ratios"]) == 3
+    assert lat["command"][:3] == ["python", "-m", "bench.run"] and lat["cpu"]["class"] and "flags" in lat["cpu"]
+    assert len(lat["rounds_ms"]["1"]) == 3 and set(lat["rounds_ms"]["1"][0]["rounds_ms"]) == set(CONFIGS.split(","))
 
 
 def test_eval_json_has_success_interval_and_per_step_error(bench_run):
@@ -363,16 +368,28 @@ def test_committed_results_keep_their_commands_and_keys(run_module, monkeypatch)
             assert v["command"] == stage_eval.eval_command(b, config, suite)
             assert stage_key(v["command"], v["inputs_sha256"]) == v["key"], (config.name, suite)
         assert pool_key(args.suites, parts) == read_json(results / "eval" / config.name / "pooled.json")["key"]
+    # The latency stage's results: current (`python -m bench.run`, bench/timing.py's protocol in the key),
+    # or recorded before both (`python bench/run.py`, one run): then their keys are not the current
+    # ones and a resumed run re-times them (and re-profiles the breakdown); their rows stay in the tables.
+    legacy = lambda command: ["python", "bench/run.py", *command[3:]]  # noqa: E731
     bd = read_json(results / "latency_breakdown.json")
-    assert bd["command"] == stage_latency.breakdown_command(bd["rows"])
-    assert stage_key(bd["command"] + ["breakdown", str(bd["reps"])], bd["inputs_sha256"]) == bd["key"]
+    bd_command = stage_latency.breakdown_command(bd["rows"])
+    bd_key = lambda command: stage_key(command + ["breakdown", str(bd["reps"])], bd["inputs_sha256"])  # noqa: E731
+    if bd["command"] == bd_command:
+        assert bd["key"] == bd_key(bd_command)
+    else:
+        assert bd["command"] == legacy(bd_command) and bd["key"] == bd_key(legacy(bd_command)) != bd_key(bd_command)
     lat = read_json(results / "latency.json")
     timed = [n for n in CONFIGS if any(r["config"] == n for r in lat["rows"])]  # configs added since are not in it
-    assert lat["command"] == stage_latency.latency_command(timed, 40, [1, 2])
-    # The committed latency.json was timed before its session config entered the key (2fba24f), so a
-    # resumed run re-times it; one timed since holds the key with it.
-    assert lat["key"] in (stage_key(lat["command"], lat["inputs_sha256"] | stage_latency.LATENCY_SESSION_CONFIG),
-                          stage_key(lat["command"], lat["inputs_sha256"]))
+    command = stage_latency.latency_command(timed, 40, [1, 2])
+    current = stage_key(command, lat["inputs_sha256"] | stage_latency.LATENCY_SESSION_CONFIG | stage_latency.PROTOCOL)
+    if "protocol" in lat:
+        assert lat["command"] == command and lat["key"] == current
+    else:
+        # timed before its session config entered the key (2fba24f) or since, in either case re-timed
+        assert lat["command"] == legacy(command) and lat["key"] != current
+        assert lat["key"] in (stage_key(legacy(command), lat["inputs_sha256"] | stage_latency.LATENCY_SESSION_CONFIG),
+                              stage_key(legacy(command), lat["inputs_sha256"]))
 
 
 def test_resume_redoes_a_step_whose_artifact_is_not_the_recorded_file(tmp_path):

@@ -1,5 +1,6 @@
 """bench/openvino_peer.py on a tiny policy-shaped graph: bench/nncf_baseline.py's NNCF recipe quantizes it,
-and the interleaved timing / held-out error loop runs every model in ORT and OpenVINO (default and f32)."""
+and the timing (bench/timing.py's protocol) / held-out error loop runs every model in ORT and OpenVINO
+(default and f32)."""
 
 from __future__ import annotations
 
@@ -55,11 +56,17 @@ def test_nncf_recipe_and_timing_loop(tmp_path):
     assert weight_accounting(quantized)["quantized_weights"] >= 2  # int8 weights behind DequantizeLinear
 
     cfgs = {"fp32": {"path": str(fp32)}, "nncf-int8": {"path": str(quantized)}}
-    latency, error, info = measure(cfgs, feeds(4, 1), threads=[1], rounds=2)
+    latency, error, info, record = measure(cfgs, feeds(4, 1), threads=[1], rounds=2)
     keys = {f"{m}/{rt}" for m in cfgs for rt in RUNTIMES}
     assert set(latency[1]) == set(error) == set(info) == keys, info
-    assert latency[1]["fp32/ort"]["x_ort_fp32"] == 1.0
+    assert latency[1]["fp32/ort"]["x_ort_fp32"] == 1.0 and latency[1]["fp32/ort"]["interval"] == [1.0, 1.0]
+    # bench/timing.py's protocol: 3 runs of fresh sessions, every session in each, the rounds kept
+    assert record["protocol"]["runs"] == 3 and len(record["rounds_ms"]["1"]) == 3
+    assert all(set(run["rounds_ms"]) == keys and len(run["rounds_ms"]["nncf-int8/ov"]) == 2 for run in record["rounds_ms"]["1"])
+    row = latency[1]["nncf-int8/ov"]
+    assert row["runs"] == 3 and row["interval"][0] <= row["x_ort_fp32"] <= row["interval"][1]
     assert error["fp32/ov-f32"]["relative"] < 1e-5  # the same float graph in both runtimes
     assert 0 < error["nncf-int8/ort"]["relative"] < 0.1  # int8 rounding, not another computation
     assert info["fp32/ov"]["inference_precision_hint"] in ("f32", "bf16", "f16")
-    assert set(fastest(latency, cfgs)[1]) == set(cfgs)
+    best = fastest(latency, cfgs)
+    assert set(best[1]) == set(cfgs) and "interval" in best[1]["nncf-int8"]
