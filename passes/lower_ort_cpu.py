@@ -19,6 +19,17 @@ runs 4-10x slower than fp32). So each QDQ linear becomes one explicit contrib op
                               the static activation grid kept as QDQ, the weights 4-bit in memory
                               (the int8 path holds them as int8: 1 byte a weight).
 
+Which of those forms a linear takes (`--cpu`, qvla_compiler/core/kernel_choice.py): `generic` (the
+default) and `--prefer memory` keep the rule above; another class looks each linear up in its
+shipped table of measured ratios by (M, K, N, weight bits), M its rows per call (static shapes, else
+rows per sample in the float run over the buffer at batch 1, else unknown: the rule above), and
+may choose, from the candidates of its scheme,
+  matmul_nbits on a per-channel A8/A4 linear:  the --prefer memory form above (INT8 or INT4 weights)
+  float (static A8/A4 only):   y = MatMul(DequantizeLinear(QuantizeLinear(x)), W_float) (+ b), W_float
+                               = DequantizeLinear(W_q, s_w) stored (the QDQ model's numbers)
+Weight-only linears never go float (their bytes are the point), nor float16 ones (the tables time
+float32). A choice changes the kernel only: which linears are quantized and their codes stay.
+
 MatMulNBits always runs at accuracy level 4 (int8 compute, its input re-quantized per K block at
 run time), which is what ORT itself makes of a weight-only DequantizeLinear -> MatMul (its
 `session.qdq_matmulnbits_accuracy_level` defaults to 4; tested): the `qdq` form's numbers in ORT.
@@ -52,12 +63,17 @@ output (the compile's `Roles.outputs` is pointed past the boundary Cast).
 from __future__ import annotations
 
 import dataclasses
+from collections import defaultdict
+from collections.abc import Mapping
 
 import numpy as np
 import onnx_ir as ir
 
+from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.core.kernel_choice import KernelChoice, KernelTable, choose_kernel, load_table
 from qvla_compiler.ir.build import add_initializer, remove_dead, trim_optional
-from qvla_compiler.ir.results import CompileInputs, CompilePass, DtypeRecord, LoweringRecord, Roles
+from qvla_compiler.ir.results import (CompileInputs, CompilePass, DtypeRecord, LinearRows, LoweringRecord, Observer,
+                                      Results, Roles, Selection)
 from qvla_compiler.core.float_types import float32_behind_casts, has_float_type, linear_float_type
 
 MS = "com.microsoft"
@@ -116,11 +132,17 @@ def _quantized_type(q: ir.Node) -> ir.DataType:
 
 
 class LowerOrtCpuPass(ir.passes.InPlacePass):
-    """Rewrite every QDQ linear into MatMulIntegerToFloat or MatMulNBits (see module docstring)."""
+    """Rewrite every QDQ linear into the kernel chosen for it (see module docstring)."""
 
-    def __init__(self, prefer: str = "speed"):
-        """`prefer`: "speed" or "memory" (--prefer)."""
+    def __init__(self, prefer: str = "speed", kernels: KernelTable | None = None,
+                 rows: Mapping[str, int | None] | None = None):
+        """`prefer`: "speed" or "memory" (--prefer). `kernels`: the table choosing each linear's form
+        (None: the generic rule); `rows`: each linear's rows per call by MatMul node name, where its
+        input's shape does not say (absent or None: unknown)."""
         super().__init__()
+        self.kernels, self.rows = kernels, dict(rows or {})
+        self.choices: dict[str, KernelChoice] = {}  # linear node name -> its form and why
+        self.rows_used: dict[str, int | None] = {}  # linear node name -> the M it was chosen for
         self.skipped: dict[str, str] = {}  # linear node name -> reason no rule applied
         # linear node name -> the tensor its integer kernel writes, where that is not the linear's
         # output (a float16 MatMulIntegerToFloat behind its boundary Cast)
@@ -149,15 +171,19 @@ class LowerOrtCpuPass(ir.passes.InPlacePass):
                 self.skipped[m.matmul.name] = reason
                 continue
             name, out_name = m.matmul.name, m.output.name
+            choice = self.choices[name] = self._choose(m)
+            if choice.form == "float":  # the MatMul stays, on the dequantized weight: nothing else moves
+                _rewrite_float(graph, m, shared)
+                continue
             if out_name in renamed.values():  # its graph output is the boundary Cast's: the census reads this one
                 self.kernel_outputs[name] = out_name
-            if m.act_bits is not None and m.block == 0 and self.prefer_memory and m.weight_q.dtype == ir.DataType.INT4:
+            if choice.form == "matmul_nbits" and m.act_bits is not None and m.block == 0:
                 # the activation Q/DQ stays: MatMulNBits reads its dequantized (static-grid) values
                 new_out = _rewrite_nbits(graph, dataclasses.replace(m, x=m.matmul.inputs[0], act_bits=None), shared)
-            elif m.act_bits is not None and m.block == 0:
-                new_out = _rewrite_integer_to_float(graph, m, shared)
-            else:
+            elif choice.form == "matmul_nbits":
                 new_out = _rewrite_nbits(graph, m, shared)
+            else:  # matmul_integer_to_float, int4_cast
+                new_out = _rewrite_integer_to_float(graph, m, shared)
             old = m.output
             new_out.type, new_out.shape = old.type, old.shape
             old.replace_all_uses_with(new_out, replace_graph_outputs=True)
@@ -181,6 +207,74 @@ class LowerOrtCpuPass(ir.passes.InPlacePass):
             model.opset_imports.setdefault(MS, 1)
         return ir.passes.PassResult(model, modified=bool(lowered) or bfloat16)
 
+    def _choose(self, m: QdqLinear) -> KernelChoice:
+        """The form of one linear: the generic rule without a table and with --prefer memory (INT4
+        weights of A8/A4 linears then on MatMulNBits), else the table's at the linear's rows."""
+        k, n = m.weight_q.shape
+        bits = 4 if m.weight_q.dtype == ir.DataType.INT4 else 8
+        static = m.act_bits is not None and m.block == 0
+        if self.prefer_memory and static and bits == 4:
+            return KernelChoice("matmul_nbits", "--prefer memory: MatMulNBits keeps the INT4 weights 4-bit, on the "
+                                "static activation grid")
+        rows = self.rows_used[m.matmul.name] = static_rows(m.x) or self.rows.get(m.matmul.name)
+        table = self.kernels if self.kernels is not None and not self.prefer_memory else load_table("generic")
+        float32 = linear_float_type(m.matmul) == ir.DataType.FLOAT
+        exclude = () if m.act_bits is not None and float32 else ("float",)
+        choice = choose_kernel(rows, k, n, bits, m.act_bits, table, blocked=m.block > 0, exclude=exclude)
+        if self.prefer_memory and self.kernels is not None:
+            reason = f"--prefer memory: {choice.form}, the generic rule (the {self.kernels.name} table is not read)"
+            return KernelChoice(choice.form, reason)
+        if m.act_bits is not None and not float32 and table.isa != "generic":
+            return KernelChoice(choice.form, f"{choice.reason} (float not a candidate: the tables time float32)")
+        return choice
+
+
+def static_rows(x: ir.Value) -> int | None:
+    """M of one call of a linear reading `x` (..., K): the product of its leading dimensions when
+    every one is a number (None otherwise)."""
+    shape = x.shape
+    if shape is None or len(shape) == 0 or not all(isinstance(d, int) for d in shape[:-1]):
+        return None
+    return int(np.prod([int(d) for d in shape[:-1]], dtype=np.int64))
+
+
+class LinearRowsObserver(Observer):
+    """Rows per sample of every weight-quantized linear in the float run over the buffer: the
+    rows of its input (all but the last axis) over the run's samples (axis 0 of a graph input,
+    the buffer's batch axis). A linear whose rows are not a multiple of the samples in some run
+    (it does not scale with the batch) or differ between runs gets None: its kernel stays the
+    generic rule's. The deployment batch is 1 (a robot calls the policy once per action chunk)."""
+
+    reads = (Selection,)
+    writes = (LinearRows,)
+
+    def start(self, model: ir.Model, results: Results) -> list[str]:
+        self.inputs = {l.node.name: l.input.name for l in results[Selection].weight_quantized}
+        self.batch_input = next(iter(results.buffer.arrays), None)
+        self.seen: dict[str, set] = defaultdict(set)
+        return list(dict.fromkeys([*self.inputs.values(), *([self.batch_input] if self.batch_input else [])]))
+
+    def update(self, values) -> None:
+        samples = values[self.batch_input].shape[0] if self.batch_input in values else 0
+        for node, name in self.inputs.items():
+            v = values.get(name)
+            rows = v.size // v.shape[-1] if v is not None and v.ndim and v.shape[-1] else 0
+            self.seen[node].add(rows // samples if samples and rows and rows % samples == 0 else None)
+
+    def finish(self, results: Results) -> None:
+        results.put(LinearRows({node: next(iter(s)) if len(s) == 1 else None for node, s in self.seen.items()}))
+
+
+def kernel_table(config: QuantConfig) -> KernelTable | None:
+    """The table --cpu names (None: generic, the rule of the module docstring)."""
+    return None if config.cpu == "generic" else load_table(config.cpu)
+
+
+def reads_rows(config: QuantConfig) -> bool:
+    """Whether the lowering looks linears up in a measured table, so it needs their rows."""
+    table = kernel_table(config)
+    return config.target == "ort-cpu" and config.prefer != "memory" and table is not None and table.isa != "generic"
+
 
 class LowerOrtCpu(CompilePass):
     """On a compile: the lowering with --prefer; the census's output tensor of each linear moves to
@@ -188,11 +282,12 @@ class LowerOrtCpu(CompilePass):
     the linears left in QDQ form (and why) to `LoweringRecord`."""
 
     reads = (CompileInputs, Roles)
-    optional = (DtypeRecord,)
+    optional = (DtypeRecord, LinearRows)
     writes = (Roles, DtypeRecord, LoweringRecord)
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        lowering = LowerOrtCpuPass(self.results.config.prefer)
+        config, rows = self.results.config, self.results.get(LinearRows)
+        lowering = LowerOrtCpuPass(config.prefer, kernel_table(config), rows.rows if rows is not None else None)
         result = lowering(model)
         outputs = self.results[Roles].outputs
         outputs.update({k: v for k, v in lowering.kernel_outputs.items() if k in outputs})
@@ -201,7 +296,7 @@ class LowerOrtCpu(CompilePass):
         if lowering.bfloat16:
             record.entries["dtype"]["compute"] = "float32"
         self.results.put(record)
-        self.results.put(LoweringRecord(lowering.skipped))
+        self.results.put(LoweringRecord(lowering.skipped, lowering.choices, lowering.rows_used))
         return result
 
 
@@ -214,6 +309,22 @@ def check(m: QdqLinear) -> str | None:
     if (m.act_bits is None or m.block) and k < 16:
         return f"K={k} is below MatMulNBits' smallest block (16)"
     return None
+
+
+def _rewrite_float(graph: ir.Graph, m: QdqLinear, shared: dict) -> None:
+    """The weight's DequantizeLinear replaced by its values, stored in its float type (computed as
+    ONNX's DequantizeLinear does: q * s_w, per output channel or per block of K); the activation
+    Q/DQ, the MatMul and the bias Add stay, so ORT runs a float MatMul on the QDQ model's numbers."""
+    wkey = ("float", m.weight_q.name, m.weight_scale.name, m.block)
+    if wkey not in shared:  # unrolled steps sharing a weight share its float copy
+        q = m.weight_q.const_value.numpy().astype(np.float32)
+        scale = m.weight_scale.const_value.numpy()
+        rows = np.repeat(scale, m.block, axis=0)[: q.shape[0]] if m.block else scale[None, :]
+        w = (q * rows.astype(np.float32)).astype(scale.dtype)
+        shared[wkey] = add_initializer(graph, f"{m.matmul.name}_w_float", w)
+    old = m.matmul.inputs[1]
+    m.matmul.replace_input_with(1, shared[wkey])
+    remove_dead(graph, old)
 
 
 def _rewrite_integer_to_float(graph: ir.Graph, m: QdqLinear, shared: dict) -> ir.Value:

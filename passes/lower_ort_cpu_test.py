@@ -308,3 +308,159 @@ def test_weight_only_int8_full_range_codes_do_not_saturate():
     assert op_types(model) == ["MatMulNBits"]
     y = run_ort(model, {"x": np.ones((1, k), np.float32)})[0]
     assert rel_err(y, np.full((1, n), k * 1.27, np.float32)) < 1e-5
+
+
+# --cpu: a kernel per linear from the deployment class's table (qvla_compiler/core/kernel_choice.py)
+
+from qvla_compiler.core.calib_buffer import CalibrationBuffer  # noqa: E402
+from qvla_compiler.core.kernel_choice import TABLE_KEYS, KernelTable, load_table  # noqa: E402
+from qvla_compiler.ir.results import LinearRows, LoweringRecord  # noqa: E402
+from qvla_compiler.passes.lower_ort_cpu import LinearRowsObserver, static_rows  # noqa: E402
+
+
+def _bytes(model) -> bytes:
+    return ir.serde.serialize_model(model).SerializeToString()
+
+
+def _table(bits=(4, 8), **ratios) -> KernelTable:
+    """A class table of one cell per weight bits at 8x64x32: every key at 3x float32, but `ratios`."""
+    timing = {key: {"ratio": 3.0, "range": [2.9, 3.1]} for key in TABLE_KEYS}
+    timing.update({key: {"ratio": r, "range": [r * 0.99, r * 1.01]} for key, r in ratios.items()})
+    return KernelTable("vnni", "vnni", tuple({"M": 8, "K": 64, "N": 32, "bits": b, "ratios": timing} for b in bits))
+
+
+@pytest.mark.parametrize("bits,act_bits,block", list(CASES))
+@pytest.mark.parametrize("cpu", ["generic", "amx"])  # amx: no table measured, the generic rule
+def test_generic_table_lowers_every_linear_as_without_a_table(bits, act_bits, block, cpu):
+    plain, tabled = _qdq_model(bits, act_bits, block), _qdq_model(bits, act_bits, block)
+    LowerOrtCpuPass()(plain)
+    lowering = LowerOrtCpuPass(kernels=load_table(cpu), rows={"mm0": 1})
+    lowering(tabled)
+    assert _bytes(plain) == _bytes(tabled)
+    integer = "int4_cast" if bits == 4 else "matmul_integer_to_float"
+    assert lowering.choices["mm0"].form == (integer if act_bits and not block else "matmul_nbits")
+    assert lowering.choices["mm0"].reason.startswith(f"{cpu} table")
+
+
+def _gemv_w4a8(shape=(1, 1, 2048)):
+    """The W4A8 GEMV of 2048 x 2048 where the vnni table measured MatMulNBits 0.11-0.12x float32 and
+    the INT4 -> int8 MatMulIntegerToFloat 0.20x (bench/results/kernel_table_vnni.md)."""
+    model = _qdq_model(4, 8, 0, k=2048, n=2048)
+    model.graph.inputs[0].shape = ir.Shape(list(shape))
+    return model
+
+
+def test_vnni_table_runs_a_w4a8_gemv_on_matmul_nbits_with_the_layouts_numbers():
+    x = np.random.default_rng(1).standard_normal((1, 1, 2048)).astype(np.float32)
+    expected = run_ort(_gemv_w4a8(), {"x": x})[0]  # the QDQ model
+    model = _gemv_w4a8()
+    lowering = LowerOrtCpuPass(kernels=load_table("vnni"))
+    lowering(model)
+    choice = lowering.choices["mm0"]
+    assert choice.form == "matmul_nbits" and "M=1 K=2048 N=2048 W4" in choice.reason
+    assert lowering.rows_used == {"mm0": 1}  # from the input's static shape
+    # the static activation grid stays: MatMulNBits reads its dequantized values (as --prefer memory)
+    assert op_types(model) == ["DequantizeLinear", "MatMulNBits", "QuantizeLinear"]
+    check_model(model)
+    for optimize in (False, True):
+        assert rel_err(run_ort(model, {"x": x}, optimize=optimize)[0], expected) < NBITS_TOL
+    assert kernels_in_ort(model, {"y0": "y0"})["y0"] == "MatMulNBits"
+
+
+def test_rows_come_from_the_shape_else_the_calibration_run_else_the_generic_rule():
+    shape = ("B", "T", 2048)  # symbolic: the rows of a call are not in the graph
+    measured = LowerOrtCpuPass(kernels=load_table("vnni"), rows={"mm0": 1})
+    measured(_gemv_w4a8(shape))
+    assert measured.choices["mm0"].form == "matmul_nbits" and measured.rows_used == {"mm0": 1}
+    unknown = LowerOrtCpuPass(kernels=load_table("vnni"), rows={"mm0": None})
+    unknown(_gemv_w4a8(shape))
+    assert unknown.choices["mm0"].form == "int4_cast" and "rows unknown" in unknown.choices["mm0"].reason
+    static = LowerOrtCpuPass(kernels=load_table("vnni"), rows={"mm0": 1})  # the graph's 50 rows win
+    static(_gemv_w4a8((1, 50, 2048)))
+    assert static.rows_used == {"mm0": 50} and static.choices["mm0"].form == "int4_cast"
+    assert static_rows(ir.Value(shape=ir.Shape([2, 3, 7]))) == 6 and static_rows(ir.Value(shape=ir.Shape([7]))) == 1
+    assert static_rows(ir.Value(shape=ir.Shape(["B", 3, 7]))) is None and static_rows(ir.Value()) is None
+
+
+@pytest.mark.parametrize("bits,act_bits,block", [(8, 8, 0), (4, 8, 0), (4, 4, 0), (4, 8, 32)])
+def test_float_choice_keeps_the_qdq_models_numbers(bits, act_bits, block):
+    """`float`: the weight's DequantizeLinear becomes its float values; the activation Q/DQ, the
+    MatMul and the bias Add stay, so the outputs are the QDQ model's up to float rounding."""
+    expected = run_ort(_qdq_model(bits, act_bits, block), {"x": X})[0]
+    model = _qdq_model(bits, act_bits, block)
+    lowering = LowerOrtCpuPass(kernels=_table(qdq_float=1.0), rows={"mm0": 8})
+    lowering(model)
+    assert lowering.choices["mm0"].form == "float"
+    assert op_types(model) == ["Add", "DequantizeLinear", "MatMul", "QuantizeLinear"]
+    assert not [v for v in model.graph.initializers.values() if v.dtype in (ir.DataType.INT4, ir.DataType.INT8)]
+    check_model(model)
+    for optimize in (False, True):
+        assert rel_err(run_ort(model, {"x": X}, optimize=optimize)[0], expected) < 1e-6
+    assert kernels_in_ort(model, {"y0": "y0"})["y0"] not in INTEGER_KERNELS  # counted honestly by the census
+
+
+def test_float_copy_of_a_weight_shared_by_steps_is_stored_once():
+    expected = run_ort(_qdq_model(8, 8, 0, steps=3), {"x": X})
+    model = _qdq_model(8, 8, 0, steps=3)
+    LowerOrtCpuPass(kernels=_table(qdq_float=1.0), rows={f"mm{s}": 8 for s in range(3)})(model)
+    assert len([v for v in model.graph.initializers.values() if v.name.endswith("_w_float")]) == 1
+    assert max(rel_err(g, e) for g, e in zip(run_ort(model, {"x": X}), expected)) < 1e-6
+
+
+@pytest.mark.parametrize("bits", [8, 4])
+def test_weight_only_and_float16_linears_never_go_float(bits):
+    """A weight-only linear's bytes are the point of quantizing it; the tables time float32 linears."""
+    lowering = LowerOrtCpuPass(kernels=_table(matmul_nbits=3.0), rows={"mm0": 8})
+    lowering(_qdq_model(bits, None, 0))
+    assert lowering.choices["mm0"].form == "matmul_nbits"
+    f16 = LowerOrtCpuPass(kernels=_table(qdq_float=1.0), rows={"mm0": 8})
+    f16(_low_precision_qdq_model(F16, bits, 8, 0))
+    assert f16.choices["mm0"].form == ("int4_cast" if bits == 4 else "matmul_integer_to_float")
+    assert "float not a candidate" in f16.choices["mm0"].reason
+
+
+def test_a8_linear_the_table_puts_on_matmul_nbits_keeps_its_activation_grid():
+    """An INT8-weight A8 linear on MatMulNBits: the --prefer memory form, for 8-bit weights too."""
+    expected = run_ort(_qdq_model(8, 8, 0), {"x": X})[0]
+    model = _qdq_model(8, 8, 0)
+    lowering = LowerOrtCpuPass(kernels=_table(qdq_matmul_nbits=1.0), rows={"mm0": 8})
+    lowering(model)
+    assert lowering.choices["mm0"].form == "matmul_nbits"
+    assert op_types(model) == ["DequantizeLinear", "MatMulNBits", "QuantizeLinear"]
+    assert rel_err(run_ort(model, {"x": X})[0], expected) < NBITS_TOL
+
+
+@pytest.mark.parametrize("bits,act_bits", [(4, 8), (8, 8), (4, None)])
+def test_prefer_memory_does_not_read_the_table(bits, act_bits):
+    plain, tabled = _qdq_model(bits, act_bits, 0), _qdq_model(bits, act_bits, 0)
+    LowerOrtCpuPass(prefer="memory")(plain)
+    lowering = LowerOrtCpuPass(prefer="memory", kernels=_table(qdq_float=1.0, matmul_nbits=0.5), rows={"mm0": 8})
+    lowering(tabled)
+    assert _bytes(plain) == _bytes(tabled)
+    assert lowering.choices["mm0"].reason.startswith("--prefer memory")
+
+
+def test_rows_observer_measures_rows_per_sample():
+    model, layers = linear_graph()
+    s = np.zeros((2, 3), np.float32)  # the buffer's first input: its axis 0 counts the run's samples
+    results = compile_results(QuantConfig(), CalibrationBuffer({"s": s, "x": X}), layers)
+    observer = LinearRowsObserver()
+    assert observer.start(model, results) == ["x", "s"]
+    observer.update({"s": s, "x": X})  # (2, 5, 64): 5 rows a sample
+    observer.update({"s": s[:1], "x": X[:1]})
+    observer.finish(results)
+    assert results[LinearRows].rows == {"mm0": 5}
+    observer.update({"s": s, "x": X[:1]})  # 5 rows for 2 samples: not a per-sample count
+    observer.finish(results)
+    assert results[LinearRows].rows == {"mm0": None}
+
+
+def test_compile_pass_records_each_linears_choice():
+    model = _qdq_model(4, 8, 0)
+    results = compile_results(QuantConfig(cpu="vnni"), select=False)
+    results[Roles].outputs.update({"mm0": "y0"})
+    results.put(LinearRows({"mm0": 8}))
+    LowerOrtCpu(results)(model)
+    record = results[LoweringRecord]
+    assert record.kernel_choice("mm0") == {"form": "int4_cast", "reason": record.choices["mm0"].reason, "rows": 8}
+    assert record.choices["mm0"].reason.startswith("vnni table: M=8 K=256 N=256 W4 (nearest to M=8 K=64 N=32)")

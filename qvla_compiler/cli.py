@@ -1,7 +1,8 @@
 """qvla-compile: ONNX in, selectively quantized ONNX out.
 
 Exit status: 0 on success; 2 with one line on stderr for bad input; 3 when the compile finished but
-a selected linear did not end on an ONNX Runtime integer kernel (the model is not written), or, with
+a selected linear did not end on an ONNX Runtime integer kernel (the model is not written; a linear
+--cpu's kernel table runs float on purpose does not count), or, with
 --strict, when the coverage check found linears the roles may have missed (nothing is written).
 Every coverage gap is a `qvla-compile: note:` line on stderr either way (passes/check_coverage.py).
 """
@@ -200,7 +201,8 @@ def run(args: argparse.Namespace) -> int:
             "integer kernel") if census.get("weight_only") else ""
     print(f"qvla-compile: {census['selected']} of {census['linears'] + coverage['subgraph_linears']} linears quantized "
           f"({config.bits}, {config.layout}{_unclassified(coverage)}); "
-          f"{census['on_integer_kernel']} on an ORT integer kernel{rest}; {result.report['nodes_before']} -> "
+          f"{census['on_integer_kernel']} on an ORT integer kernel{_table_float(census, config)}{rest}; "
+          f"{result.report['nodes_before']} -> "
           f"{result.report['nodes_after']} nodes in {result.report['compile_seconds']:.1f} s")
     notes = [coverage_note(gap) for gap in coverage["gaps"]]
     dropped = result.report.get("fusions", {}).get("dropped")
@@ -227,6 +229,12 @@ def run(args: argparse.Namespace) -> int:
 
         write_plots(result.report, args.plot)
     return 0
+
+
+def _table_float(census: dict, config: QuantConfig) -> str:
+    """The summary's count of quantized linears --cpu's kernel table runs as float MatMuls."""
+    n = census.get("float_by_kernel_table", 0)
+    return f" ({n} float MatMul by the {config.cpu} kernel table: faster there)" if n else ""
 
 
 def _unclassified(coverage: dict) -> str:

@@ -12,14 +12,15 @@
     SmoothLinearInputs        Selection                             X W = (X L^-1)(L W), SmoothQuant        *
     RotateHeadChannels        Selection                             X W_o = (X R)(R^T W_o), R into V        *
     FindAttentionSites        Roles -> AttentionSites               the sites ATM/OHB compare
-    CalibrateFloatModel       observers -> ActivationScales, GptqHessians, TeacherStats, FloatReference  *
+    CalibrateFloatModel       observers -> ActivationScales, GptqHessians, TeacherStats, FloatReference,  *
+                                           LinearRows (rows per call, for --cpu's kernel table)
     SplitGemm                 Selection -> Roles                    Gemm -> MatMul + Add on the quantized
     RoundWeights              Selection -> QuantizedWeights         RTN (MSE clip) or GPTQ               (*)
     InsertQdq                 QuantizedWeights -> DtypeRecord       QDQ; --target qdq ends here
     FoldAttentionTemperature  TeacherStats -> StudentStats          ATM: alpha per head into W_q          *
     FoldOutputBalance         TeacherStats -> OutputGains           OHB: beta per layer into W_o          *
     MeasureLayerError         FloatReference -> LayerErrors         --layer-error                          *
-    LowerOrtCpu               Roles -> LoweringRecord               QDQ -> ORT CPU integer kernels
+    LowerOrtCpu               Roles -> LoweringRecord               QDQ -> ORT CPU kernels (--cpu's table)
     FuseOrtKernels            -> FusionRecord                       norms, GELU, attention (--no-fuse: off)
 
 (* runs the model over the calibration buffer; (*) GPTQ's later Hessian groups.) A pass is in the
@@ -56,7 +57,7 @@ from qvla_compiler.passes.fold_weight_views import FoldWeightViews
 from qvla_compiler.passes.fuse_ort_kernels import FuseOrtKernels
 from qvla_compiler.passes.inline_control_flow import InlineControlFlow
 from qvla_compiler.passes.insert_qdq import ActivationRanges, InsertQdq
-from qvla_compiler.passes.lower_ort_cpu import LowerOrtCpu
+from qvla_compiler.passes.lower_ort_cpu import LinearRowsObserver, LowerOrtCpu, reads_rows
 from qvla_compiler.passes.measure_layer_error import FloatReferenceObserver, MeasureLayerError
 from qvla_compiler.passes.rotate_head_channels import RotateHeadChannels
 from qvla_compiler.passes.rotate_residual_stream import RotateResidualStream
@@ -73,7 +74,9 @@ class CompileResult:
 
     @property
     def left_float(self) -> list[str]:
-        return [l["name"] for l in self.report["layers"] if l["quantized"] and not l["on_integer_kernel"]]
+        """Selected linears not on an integer kernel, less those --cpu's kernel table runs float."""
+        return [l["name"] for l in self.report["layers"] if l["quantized"] and not l["on_integer_kernel"]
+                and (l.get("kernel_choice") or {}).get("form") != "float"]
 
 
 class Pipeline(ir.passes.PassManager):
@@ -128,7 +131,8 @@ def quantization_passes(results: Results) -> list[ir.passes.PassBase]:
     observers = [*([ActivationRanges()] if config.act_bits else []),
                  *([HessianObserver()] if config.weights == "gptq" else []),
                  *([TeacherObserver()] if sites else []),
-                 *([FloatReferenceObserver()] if config.layer_error and calibrated else [])]
+                 *([FloatReferenceObserver()] if config.layer_error and calibrated else []),
+                 *([LinearRowsObserver()] if reads_rows(config) else [])]  # M per linear for --cpu's table
     return [
         SelectLinears(results),
         # exact-in-float rewrites before rounding; each decides from the buffer and records why
@@ -185,7 +189,7 @@ def needs_opset_21(model: ir.Model, config: QuantConfig) -> bool:
 def _report(model: ir.Model, results: Results) -> dict:
     config, roles, selection = results.config, results[Roles], results[Selection]
     act_scales = results.get(ActivationScales).scales if ActivationScales in results else {}
-    not_lowered = results.get(LoweringRecord).not_lowered if LoweringRecord in results else {}
+    lowering = results.get(LoweringRecord) or LoweringRecord({})
     layer_error = results.get(LayerErrors).errors if LayerErrors in results else {}
     chosen, rest = {id(l) for l in selection.selected}, {id(l) for l in selection.weight_only}
     kernels = kernels_in_ort(model, census_names(model, roles.layers, roles.outputs))
@@ -203,7 +207,8 @@ def _report(model: ir.Model, results: Results) -> dict:
             "weight_block": config.weight_block if q else weight_only_block(config, wo_bits) if weight_only else None,
             "act_scale": act_scales.get(l.node.name) if q else None,
             "kernel": kernel, "on_integer_kernel": kernel in INTEGER_KERNELS,
-            **({"not_lowered": not_lowered[l.node.name]} if l.node.name in not_lowered else {}),
+            **({"not_lowered": lowering.not_lowered[l.node.name]} if l.node.name in lowering.not_lowered else {}),
+            **({"kernel_choice": lowering.kernel_choice(l.node.name)} if l.node.name in lowering.choices else {}),
             **(layer_error.get(l.node.name, {}) if q else {}),
         })
     sel = [e for e in entries if e["quantized"]]
@@ -225,5 +230,7 @@ def _report(model: ir.Model, results: Results) -> dict:
             "weight_only_on_integer_kernel": sum(e["on_integer_kernel"] for e in rest_entries),
             "float_on_integer_kernel": sum(e["on_integer_kernel"] for e in entries
                                            if not e["quantized"] and not e["weight_only"]),
+            # quantized linears --cpu's kernel table runs as a float MatMul on their dequantized values
+            "float_by_kernel_table": sum((e.get("kernel_choice") or {}).get("form") == "float" for e in entries),
         },
     }

@@ -14,6 +14,7 @@ import math
 
 from qvla_compiler.core import cpu
 from qvla_compiler.core.errors import QvlaInputError
+from qvla_compiler.core.kernel_choice import CLASSES
 from qvla_compiler.core.quant_math import ACT_CLIPS
 
 BITS = ("w4a8", "w8a8", "w4a4", "w4a16", "w8a16")
@@ -21,9 +22,11 @@ LAYOUTS = ("llm+dit-mlp", "llm", "dit-mlp", "all")
 TARGETS = ("ort-cpu", "qdq")
 WEIGHT_BLOCKS = (0, 32, 64, 128)
 ROTATE_BLOCKS = (16, 32, 64, 128)  # Hadamard block sizes (a power of two dividing the head dim)
-# The CPU the compiled model is for. Only x86 CPUs with an int8 dot product (AVX512-VNNI, AVX-VNNI,
-# AMX-INT8) or ARM run ORT's U8S8 GEMM without int16 saturation; "generic" is any x86 CPU.
-CPUS = ("generic", "avx2", "avx512", "vnni", "amx", "arm")
+# The CPU the compiled model is for: the class whose kernel table (qvla_compiler/data/kernel_tables)
+# picks each linear's ORT kernel. Only x86 CPUs with an int8 dot product (AVX512-VNNI, AVX-VNNI,
+# AMX-INT8) or ARM run ORT's U8S8 GEMM without int16 saturation; "generic" is any x86 CPU. No
+# "auto": the bytes would depend on the machine that compiles, not on the command.
+CPUS = CLASSES
 _SATURATING_CPUS = {"generic", "avx2", "avx512"}
 ATTENTION_ROLES = ("q", "k", "v", "o")
 # Weight-only quantization of what the layout leaves float (activations stay float): the action
@@ -151,8 +154,10 @@ class QuantConfig:
     reduce_range: bool | None = option(None, "7-bit int8 weights for ORT's U8S8 GEMM (default: from --cpu: on unless "
                                        "the target CPU has VNNI/AMX-INT8 or is ARM, where full-range weights fit)")
     # The deployment CPU, never the compiling machine's: the same command gives the same bytes anywhere.
-    cpu: str = option("generic", "the CPU the model will run on (generic = any x86 CPU, the safe default; "
-                      "vnni/amx/arm allow full-range int8 weights)", choices=CPUS)
+    cpu: str = option("generic", "the CPU class the model will run on, never the compiling machine's (so no auto): "
+                      "ort-cpu picks each quantized linear's kernel from that class's measured table (generic = any "
+                      "x86 CPU: the integer kernel wherever the layout quantizes; amx and arm have no table yet: the "
+                      "same); vnni/amx/arm allow full-range int8 weights", choices=CPUS)
 
     def __post_init__(self):
         for field in dataclasses.fields(self):  # NaN passes every `<` test: refuse non-finite numbers first
@@ -183,6 +188,10 @@ class QuantConfig:
             raise QvlaInputError(f"smooth must be in [0, 1], got {self.smooth}")
         if self.rotate_block not in ROTATE_BLOCKS:
             raise QvlaInputError(f"rotate_block must be one of {', '.join(map(str, ROTATE_BLOCKS))}, got {self.rotate_block}")
+        if self.cpu == "auto":
+            raise QvlaInputError("cpu 'auto' is refused: the compiled bytes would depend on the machine that compiles "
+                                 "them; name the class of the CPU the model will run on "
+                                 f"({', '.join(CPUS)}; qvla_compiler.core.kernel_choice.host_class() on that CPU)")
         if self.cpu not in CPUS:
             raise QvlaInputError(f"cpu must be one of {', '.join(CPUS)}, got {self.cpu!r}")
         if self.keep_float < 0:

@@ -25,6 +25,7 @@ import onnx_ir as ir
 
 from qvla_compiler.core.calib_buffer import CalibrationBuffer
 from qvla_compiler.core.config import QuantConfig
+from qvla_compiler.core.kernel_choice import KernelChoice
 from qvla_compiler.core.quant_math import QuantizedWeight
 from qvla_compiler.ir.attention_sites import ScaleStats, Sites
 from qvla_compiler.ir.linear import LinearLayer
@@ -177,8 +178,24 @@ class DtypeRecord(ReportSection):
 
 
 @dataclasses.dataclass
+class LinearRows(Result):
+    """Rows per sample (M of one call at batch 1) of each weight-quantized linear whose input the
+    float run over the buffer saw, per MatMul node name; None where it did not scale with the
+    batch alike in every run (passes/lower_ort_cpu.py's LinearRowsObserver)."""
+    rows: dict[str, int | None]
+
+
+@dataclasses.dataclass
 class LoweringRecord(Result):
     not_lowered: dict[str, str]  # linear node name -> why the lowering left its QDQ form (report: per layer)
+    # linear node name -> the kernel the lowering chose (--cpu's table) and the rows it looked up
+    choices: dict[str, KernelChoice] = dataclasses.field(default_factory=dict)
+    rows: dict[str, int | None] = dataclasses.field(default_factory=dict)
+
+    def kernel_choice(self, name: str) -> dict | None:
+        """The report's `kernel_choice` of one linear (None: the lowering did not choose one)."""
+        choice = self.choices.get(name)
+        return None if choice is None else {"form": choice.form, "reason": choice.reason, "rows": self.rows.get(name)}
 
 
 class FusionRecord(ReportSection):
