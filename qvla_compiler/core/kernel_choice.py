@@ -89,10 +89,10 @@ def load_table(name: str) -> KernelTable:
 def conservative_form(weight_bits: int, act_bits: int | None, blocked: bool = False) -> str:
     """Today's lowering (passes/lower_ort_cpu.py, --prefer speed): an integer kernel wherever the
     layout quantizes."""
-    return _candidates(weight_bits, act_bits, blocked)[0][0]
+    return candidate_forms(weight_bits, act_bits, blocked)[0][0]
 
 
-def _candidates(weight_bits: int, act_bits: int | None, blocked: bool) -> list[tuple[str, str]]:
+def candidate_forms(weight_bits: int, act_bits: int | None, blocked: bool) -> list[tuple[str, str]]:
     """(form, the table key that times it), the conservative form first, float last."""
     if weight_bits not in (4, 8) or act_bits not in (None, 4, 8):
         raise QvlaInputError(f"no ORT CPU kernel for W{weight_bits}A{act_bits or 16}")
@@ -113,7 +113,7 @@ def nearest_cell(table: KernelTable, m: int, k: int, n: int, weight_bits: int) -
     return min((c for c in table.cells if c["bits"] == weight_bits), key=key, default=None)
 
 
-def _timing(cell: dict, key: str) -> tuple[float, float, float] | None:
+def cell_timing(cell: dict, key: str) -> tuple[float, float, float] | None:
     """(ratio, lowest, highest run) of `key` on `cell`; None where it is unknown."""
     if key == "float":
         return 1.0, 1.0, 1.0  # the float32 MatMul every ratio is measured against
@@ -133,7 +133,7 @@ def choose_kernel(m: int | None, k: int, n: int, weight_bits: int, act_bits: int
     per-block re-quantization of the static-grid input is unwanted); never the conservative one."""
     if min(k, n) < 1 or (m is not None and m < 1):
         raise QvlaInputError(f"a linear's M, K, N must be >= 1, got {m}, {k}, {n}")
-    candidates = _candidates(weight_bits, act_bits, blocked)
+    candidates = candidate_forms(weight_bits, act_bits, blocked)
     today = candidates[0][0]
     if today in exclude or set(exclude) - set(FORMS):
         raise QvlaInputError(f"exclude must name forms other than {today}, got {sorted(exclude)}")
@@ -146,7 +146,7 @@ def choose_kernel(m: int | None, k: int, n: int, weight_bits: int, act_bits: int
     cell = nearest_cell(table, m, k, n, weight_bits)
     if cell is None:
         return KernelChoice(today, f"{label}: no W{weight_bits} cell: {today} (the generic rule)")
-    timings = {form: _timing(cell, key) for form, key in candidates}
+    timings = {form: cell_timing(cell, key) for form, key in candidates}
     known = [(t[0], i, form) for i, (form, t) in enumerate(timings.items()) if t is not None]
     _, _, best = min(known) if known else (None, 0, today)
     form, now, new = today, timings[today], timings[best]
