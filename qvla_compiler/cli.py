@@ -16,17 +16,21 @@ import math
 import re
 import sys
 
+from qvla_compiler.core import io_contract
 from qvla_compiler.core.atomic import write_text_atomic
 from qvla_compiler.core.calib_buffer import load_calibration_buffer
+from qvla_compiler.core.cli_guard import parse_args, run_guarded
 from qvla_compiler.compiler import compile_model
 from qvla_compiler.core.config import QuantConfig
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.model_io import has_external_data, load_model, save_model
+from qvla_compiler.core.probes import silence_ort_default_logger
 from qvla_compiler.ir.results import Coverage, Roles
 from qvla_compiler.passes.check_coverage import coverage_note
 from qvla_compiler.passes.fix_inputs import parse_fixed_inputs
 from qvla_compiler.passes.select_linears import no_noise_hint
 from qvla_compiler.pipeline import analyze, compile_inputs
+from qvla_compiler.plots import write_plots
 
 
 # QuantConfig fields the command line sets: every field declared with config.option(), each
@@ -145,9 +149,6 @@ def _columns(rows) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from qvla_compiler.core import io_contract
-    from qvla_compiler.core.probes import silence_ort_default_logger
-
     silence_ort_default_logger()  # stderr holds only qvla-compile: lines (every session qvla opens is silenced too)
     overrides = _overrides(args.role_override)
     config = config_from_args(args)
@@ -225,8 +226,6 @@ def run(args: argparse.Namespace) -> int:
     if args.report:
         _write_json(args.report, result.report)
     if args.plot:
-        from qvla_compiler.plots import write_plots
-
         write_plots(result.report, args.plot)
     return 0
 
@@ -256,8 +255,6 @@ def _write_json(path: str, data: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Exit status: 0, 2 (bad input or usage, one line), 3 (see the module docstring), 1 (an internal
     error, one line; --debug prints its traceback), 143 / 130 (SIGTERM / SIGINT, temporary files removed)."""
-    from qvla_compiler.core.cli_guard import parse_args, run_guarded
-
     args = parse_args(build_parser(), argv)
     return run_guarded("qvla-compile", lambda: run(args), debug=args.debug)
 

@@ -15,7 +15,7 @@ def write_plots(report: dict, folder: str | Path) -> list[Path]:
     import matplotlib  # late: pyplot's import costs ~1 s, paid only when --plot is given
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # late: as above
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
