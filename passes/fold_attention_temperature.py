@@ -95,9 +95,7 @@ class FoldAttentionTemperature(CompilePass):
                  for k in sites.q]
         fold_pass = FoldAttentionTemperaturePass(folds)
         result = fold_pass(model)
-        gains = self.results.get(OutputGains) or OutputGains()
-        gains.record(fold_pass.factors)
-        self.results.put(gains)
+        self.results.setdefault(OutputGains()).record(fold_pass.factors)
         after = measure(model, sites, buffer, config.calib_batch)
         report = {"atm": {f.q.name: f.alpha.tolist() for f in folds},
                   "logit_std": {q.name: {"teacher": teacher.logit_std[k].tolist(), "student": student.logit_std[k].tolist(),

@@ -83,7 +83,5 @@ class FoldOutputBalance(CompilePass):
         self.results.put(OhbRecord({"ohb": {g.o.name: g.beta for g in gains}}))
         fold_pass = FoldOutputBalancePass(gains)
         result = fold_pass(model)
-        recorded = self.results.get(OutputGains) or OutputGains()
-        recorded.record(fold_pass.factors)
-        self.results.put(recorded)
+        self.results.setdefault(OutputGains()).record(fold_pass.factors)
         return result

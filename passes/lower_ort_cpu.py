@@ -291,11 +291,10 @@ class LowerOrtCpu(CompilePass):
         result = lowering(model)
         outputs = self.results[Roles].outputs
         outputs.update({k: v for k, v in lowering.kernel_outputs.items() if k in outputs})
-        record = self.results.get(DtypeRecord) or DtypeRecord({"dtype": {"model": "float32", "scales": "float32"}})
+        record = self.results.setdefault(DtypeRecord({"dtype": {"model": "float32", "scales": "float32"}}))
         record.entries["dtype"]["kernel_casts"] = lowering.kernel_casts
         if lowering.bfloat16:
             record.entries["dtype"]["compute"] = "float32"
-        self.results.put(record)
         self.results.put(LoweringRecord(lowering.skipped, lowering.choices, lowering.rows_used))
         return result
 

@@ -31,7 +31,7 @@ class SelectLinears(CompilePass):
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         inputs, roles = self.results.inputs, self.results[Roles]
         config = inputs.config
-        selection = Selection(roles, config, {})
+        selection = Selection.of(roles, config)
         selected = selection.selected
         if not selected:
             raise QvlaInputError(f"layout {config.layout!r} selects none of the {len(roles.layers)} linears found"
@@ -41,7 +41,6 @@ class SelectLinears(CompilePass):
         if config.weights == "gptq" and inputs.buffer is None:
             raise QvlaInputError("--weights gptq rounds by the calibration inputs' Hessian: a calibration buffer (--calib) "
                                  "is required")
-        selection.transforms.update({l.name: {"smoothed": False, "rotated": False} for l in selected})
         self.results.put(selection)
         return ir.passes.PassResult(model, modified=False)
 

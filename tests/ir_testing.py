@@ -53,9 +53,7 @@ def compile_results(config, buffer=None, layers=(), select: bool = True, **input
     roles = Roles(layers, {l.node.name: l.output.name for l in layers})
     results.put(roles)
     if select:
-        selection = Selection(roles, config, {})
-        selection.transforms.update({l.name: {"smoothed": False, "rotated": False} for l in selection.selected})
-        results.put(selection)
+        results.put(Selection.of(roles, config))
     return results
 
 

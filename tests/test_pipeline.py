@@ -54,7 +54,7 @@ OPTIONS = [dict(), dict(atm=False), dict(ohb=False), dict(atm=False, ohb=False),
 def test_every_configuration_has_a_valid_order(options, calibrated):
     config = QuantConfig(**options)
     if not calibrated and config.act_bits is not None:
-        return  # activation bits need a buffer (SelectLinears says so at run time)
+        pytest.skip("activation bits need a buffer (SelectLinears says so at run time)")
     names = [type(p).__name__ for p in _passes(config, _BUFFER if calibrated else None)]  # check_order ran
     assert ("FoldAttentionTemperature" in names) == (calibrated and config.atm)
     assert ("FoldOutputBalance" in names) == (calibrated and config.ohb)

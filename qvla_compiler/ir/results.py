@@ -74,6 +74,13 @@ class Selection(Result):
     config: QuantConfig
     transforms: dict[str, dict]
 
+    @classmethod
+    def of(cls, roles: Roles, config: QuantConfig) -> Selection:
+        """The layout's selection with a transforms record opened per selected linear."""
+        selection = cls(roles, config, {})
+        selection.transforms.update({l.name: {"smoothed": False, "rotated": False} for l in selection.selected})
+        return selection
+
     @property
     def selected(self) -> list[LinearLayer]:
         """The linears the layout quantizes, in graph order (less the weights kept float)."""
@@ -255,6 +262,10 @@ class Results:
 
     def put(self, value: Result) -> None:
         self._values[type(value)] = value
+
+    def setdefault(self, default: R) -> R:
+        """The stored result of `default`'s type, else `default`, stored (a result several passes add to)."""
+        return self._values.setdefault(type(default), default)
 
     @property
     def inputs(self) -> CompileInputs:
