@@ -2,8 +2,9 @@
 
 ``qvla-export --lerobot DIR -o OUT [--unroll N]``: DIR is what ``policy.save_pretrained(DIR)``
 writes (``config.json`` + ``model.safetensors``), read offline; the policy type comes from its
-config. Supported: SmolVLA. (pi0 / pi0.5 / GR00T: bench/real_graphs builds and exports their graphs
-from config objects; from a saved folder they are not supported yet.)
+config. Supported: SmolVLA, pi0, pi0.5. (GR00T N1.5: LeRobot builds it from the hub's
+nvidia/GR00T-N1.5-3B, so a saved folder cannot be read offline; bench/real_graphs exports its graphs
+from config objects.)
 
 Writes into OUT:
 
@@ -15,7 +16,7 @@ Writes into OUT:
 
 Each graph is checked against PyTorch on random inputs in ONNX Runtime; the max relative error
 (max |onnx - torch| / max |torch| over the graph's float outputs) is printed and recorded.
-The graphs are listed in models/lerobot_graphs.py; the contract is read by runtime/lerobot_contract.py,
+The graphs are listed in models/lerobot_graphs.py (SmolVLA) and models/lerobot_pi_graphs.py (pi0, pi0.5); the contract is read by runtime/lerobot_contract.py,
 the runner is runtime/lerobot_runner.py.
 """
 
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import os
 from importlib.metadata import version
 from pathlib import Path
@@ -40,6 +42,8 @@ from qvla_compiler.runtime.lerobot_env import LEROBOT_VERSION, smolvla_processor
 
 from .dynamo_export import export_batch_or_one
 from .lerobot_graphs import SmolVLAGraphs
+from .lerobot_pi_graphs import PiGraphs
+from .openpi_gemma import install_openpi_gemma
 
 CHECK_RTOL = 1e-3
 
@@ -57,13 +61,64 @@ def load_policy(folder: str | os.PathLike, config=None):
             raise QvlaInputError(f"--lerobot {folder}: SmolVLA's VLM {config.vlm_model_name!r} is not readable offline "
                                  f"(a local folder, or a hub id in the Hugging Face cache): "
                                  f"{' '.join(str(exc).split())[:200]}") from None
+    elif config.type in ("pi0", "pi05"):
+        policy = _load_pi(Path(folder), config)
     else:  # read_policy_type let only SUPPORTED through
         raise AssertionError(config.type)
     return policy.float().eval()
 
 
+def _load_pi(folder: Path, config):
+    """PI0Policy / PI05Policy with the folder's weights, every key loaded. (LeRobot's own
+    from_pretrained prints and returns a randomly initialised model when a key does not fit.)"""
+    from safetensors.torch import load_file  # optional: the lerobot extra
+
+    if config.type == "pi0":
+        from lerobot.policies.pi0.modeling_pi0 import PI0Policy as Policy  # optional: the lerobot extra
+    else:
+        from lerobot.policies.pi05.modeling_pi05 import PI05Policy as Policy  # optional: the lerobot extra
+    install_openpi_gemma()
+    config.dtype = "float32"
+    with contextlib.redirect_stdout(io.StringIO()), _logs_below_error_dropped():  # transformers' and LeRobot's notes
+        policy = Policy(config)
+        state = policy._fix_pytorch_state_dict_keys(load_file(str(folder / "model.safetensors")), config)  # noqa: SLF001
+    state = {key if key.startswith("model.") else f"model.{key}": value for key, value in state.items()}
+    own = policy.state_dict()
+    wrong = [k for k, v in state.items() if k in own and tuple(v.shape) != tuple(own[k].shape)]
+    if wrong:
+        raise QvlaInputError(f"--lerobot {folder}/model.safetensors: {wrong[0]} is {tuple(state[wrong[0]].shape)}, "
+                             f"the config's {config.type} has {tuple(own[wrong[0]].shape)}")
+    missing, unexpected = policy.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not _tied(policy, k, state)]
+    if missing or unexpected:
+        what = f"has no {missing[0]}" if missing else f"has {unexpected[0]}, which the config's model has not"
+        raise QvlaInputError(f"--lerobot {folder}/model.safetensors {what} ({len(missing)} missing, "
+                             f"{len(unexpected)} unexpected keys)")
+    return policy
+
+
+@contextlib.contextmanager
+def _logs_below_error_dropped():
+    logging.disable(logging.WARNING)
+    try:
+        yield
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+def _tied(policy, key: str, loaded: dict) -> bool:
+    """``key`` is a parameter tied to one that was loaded (save_pretrained stores a tied tensor once)."""
+    tensors = dict(policy.named_parameters(remove_duplicate=False))
+    if key not in tensors:
+        return False
+    pointer = tensors[key].data_ptr()
+    return any(name in loaded for name, t in tensors.items() if name != key and t.data_ptr() == pointer)
+
+
 def graphs_of(policy):
-    return SmolVLAGraphs(policy.model)
+    if policy.config.type == "smolvla":
+        return SmolVLAGraphs(policy.model)
+    return PiGraphs(policy.model, policy.config.type)
 
 
 # --- the check against PyTorch ---
@@ -139,7 +194,8 @@ def export_lerobot(folder: str | os.PathLike, out: str | os.PathLike, unroll: in
     def denoise_inputs(batch: int, s: int) -> dict[str, np.ndarray]:
         kv = _torch_outputs(prefix, g.random_prefix_inputs(batch, s))
         rng = np.random.default_rng(s)
-        inputs = {"x_t": g.random_noise(batch, s), "timestep": rng.uniform(0.05, 1.0, batch).astype(np.float32)}
+        inputs = {**g.random_step_inputs(batch, s), "x_t": g.random_noise(batch, s),
+                  "timestep": rng.uniform(0.05, 1.0, batch).astype(np.float32)}
         inputs.update(zip(prefix_out, kv))
         return inputs
 
@@ -152,13 +208,14 @@ def export_lerobot(folder: str | os.PathLike, out: str | os.PathLike, unroll: in
                          "runs": f"{g.steps} times per chunk (the sampling loop)"}
 
     if unroll:
-        steps = config.num_steps
-        config.num_steps = unroll  # sample_actions reads it: the N steps the graph unrolls
+        steps = getattr(config, g.steps_field)
+        setattr(config, g.steps_field, unroll)  # sample_actions reads it: the N steps the graph unrolls
         try:
             chunk = g.chunk_module()
 
             def chunk_inputs(batch: int, s: int) -> dict[str, np.ndarray]:
-                return {**g.random_prefix_inputs(batch, s), "noise": g.random_noise(batch, s)}
+                return {**g.random_prefix_inputs(batch, s), **g.random_step_inputs(batch, s),
+                        "noise": g.random_noise(batch, s)}
 
             info = export_batch_or_one(chunk, lambda b: chunk_inputs(b, seed), out / "chunk.onnx", ["actions"],
                                        try_dynamic="chunk" not in g.fixed_batch)
@@ -168,7 +225,7 @@ def export_lerobot(folder: str | os.PathLike, out: str | os.PathLike, unroll: in
                                "max_rel_error": check_graph(chunk, out / "chunk.onnx", check, "chunk"),
                                "runs": "once per chunk (instead of prefix + denoise)"}
         finally:
-            config.num_steps = steps
+            setattr(config, g.steps_field, steps)
     graphs = {name: _fix_batch(entry) for name, entry in graphs.items()}
     contract = build_contract(folder, kind, config, g, graphs, prefix_len)
     write_json_atomic(out / CONTRACT, contract)
@@ -194,7 +251,7 @@ def _fix_batch(entry: dict) -> dict:
 
 
 def build_contract(folder: Path, kind: str, config, g, graphs: dict, prefix_len: int) -> dict:
-    steps = int(config.num_steps)
+    steps = g.steps
     image_keys = list(config.image_features)
     empty = [k for k in image_keys if k.rsplit(".", 1)[-1].startswith("empty_camera_")]
     return {
@@ -204,7 +261,7 @@ def build_contract(folder: Path, kind: str, config, g, graphs: dict, prefix_len:
                    "lerobot_tested": LEROBOT_VERSION},
         "observation": {
             "images": [k for k in image_keys if k not in empty], "empty_cameras": empty,
-            "state": "observation.state" if config.robot_state_feature else None,
+            "state": "observation.state" if config.robot_state_feature else None, "state_enters": g.state_enters,
             "task": "the instruction string (the policy's tokenizer pads it to tokenizer_max_length)",
             "image_hw": list(g.image_hw), "lang_tokens": g.lang_len,
         },

@@ -46,11 +46,85 @@ def _spec(name: str, shape: list, dtype: str, what: str) -> dict:
     return {"name": name, "shape": shape, "dtype": dtype, "what": what}
 
 
-class SmolVLAGraphs:
+class FlowMatchingGraphs:
+    """What the graphs of every LeRobot flow-matching policy share: the K/V names, the action specs,
+    the observation part of the prefix inputs and the random inputs. A subclass sets ``config``,
+    ``cameras``, ``image_hw``, ``lang_len``, ``vocab``, ``layers``, ``kv_source`` and ``kv_shape``."""
+
+    def kv_names(self) -> list[str]:
+        return [f"past_{n}_{i}" for i in range(self.layers) for n in ("k", "v")]
+
+    def _observation_specs(self, image_what: str, text_what: str) -> list[dict]:
+        h, w = self.image_hw
+        specs = [_spec(f"image_{i}", ["batch", 3, h, w], FLOAT,
+                       f"camera {key}: resized with padding to {h}x{w} and scaled to [-1, 1] ({image_what})")
+                 for i, key in enumerate(self.config.image_features)]
+        return specs + [
+            _spec("image_masks", ["batch", self.cameras], BOOL, "per camera: present (an empty camera is False)"),
+            _spec("lang_tokens", ["batch", self.lang_len], INT64, text_what),
+            _spec("lang_masks", ["batch", self.lang_len], BOOL, "True on real tokens, False on padding"),
+        ]
+
+    def _state_spec(self) -> dict:
+        return _spec("state", ["batch", int(self.config.max_state_dim)], FLOAT,
+                     "observation.state normalized by the policy's preprocessor, zero-padded to max_state_dim")
+
+    def _step_specs(self) -> list[dict]:
+        """The specs of random_step_inputs."""
+        return []
+
+    def prefix_outputs_spec(self, prefix_len: int) -> list[dict]:
+        kv = [_spec(name, self.kv_shape(prefix_len), FLOAT,
+                    f"{self.kv_source} layer {name.rsplit('_', 1)[1]} {'keys' if '_k_' in name else 'values'} of the prefix")
+              for name in self.kv_names()]
+        return [_spec("prefix_pad_mask", ["batch", prefix_len], BOOL, "which prefix positions are real"), *kv]
+
+    def denoise_inputs_spec(self, prefix_len: int) -> list[dict]:
+        chunk, dim = int(self.config.chunk_size), int(self.config.max_action_dim)
+        return [*self._step_specs(),
+                _spec("x_t", ["batch", chunk, dim], FLOAT, "the noisy action chunk at this step (the noise at the first)"),
+                _spec("timestep", ["batch"], FLOAT, "flow time t of this step, 1 at the first, 1/N at the last"),
+                *self.prefix_outputs_spec(prefix_len)]
+
+    def chunk_inputs_spec(self) -> list[dict]:
+        chunk, dim = int(self.config.chunk_size), int(self.config.max_action_dim)
+        return [*self.prefix_inputs_spec(), *self._step_specs(),
+                _spec("noise", ["batch", chunk, dim], FLOAT, "the start noise x_1 ~ N(0, 1)")]
+
+    def action_spec(self, name: str) -> dict:
+        chunk, dim = int(self.config.chunk_size), int(self.config.max_action_dim)
+        what = ("the velocity v_t; the next x is x_t - v_t / N" if name == "v_t" else
+                "the action chunk in normalized units, padded to max_action_dim (the runner unpads and unnormalizes)")
+        return _spec(name, ["batch", chunk, dim], FLOAT, what)
+
+    def _random_observation(self, batch: int, seed: int) -> tuple[np.random.Generator, dict[str, np.ndarray]]:
+        rng = np.random.default_rng(seed)
+        h, w = self.image_hw
+        inputs = {f"image_{i}": rng.uniform(-1, 1, (batch, 3, h, w)).astype(np.float32) for i in range(self.cameras)}
+        inputs["image_masks"] = np.ones((batch, self.cameras), dtype=bool)
+        inputs["lang_tokens"] = rng.integers(0, self.vocab, (batch, self.lang_len), dtype=np.int64)
+        lang_masks = np.ones((batch, self.lang_len), dtype=bool)
+        lang_masks[:, self.lang_len - max(1, self.lang_len // 4):] = False  # a padded tail
+        inputs["lang_masks"] = lang_masks
+        return rng, inputs
+
+    def random_step_inputs(self, batch: int, seed: int) -> dict[str, np.ndarray]:
+        """What the denoise and chunk graphs read beside the prefix's outputs and x_t / noise."""
+        return {}
+
+    def random_noise(self, batch: int, seed: int) -> np.ndarray:
+        shape = (batch, int(self.config.chunk_size), int(self.config.max_action_dim))
+        return np.random.default_rng(seed).standard_normal(shape, dtype=np.float32)
+
+
+class SmolVLAGraphs(FlowMatchingGraphs):
     """SmolVLA's three graphs over ``model`` (a VLAFlowMatching, float32, eval); ``cameras``: how many
     images the graphs take (default: the config's image features, its empty cameras included)."""
 
     type = "smolvla"
+    kv_source = "VLM"
+    steps_field = "num_steps"  # the config field sample_actions reads
+    state_enters = "the prefix graph's state input (a prefix token)"
     # SmolVLM's get_image_features keeps the images that are not all zeros (boolean indexing by value):
     # torch.export specializes the batch of every graph that embeds images, so they are exported at batch 1
     fixed_batch = ("prefix", "chunk")
@@ -110,62 +184,16 @@ class SmolVLAGraphs:
 
     # --- what each graph reads and writes ---
 
-    def kv_names(self) -> list[str]:
-        return [f"past_{n}_{i}" for i in range(self.layers) for n in ("k", "v")]
+    def kv_shape(self, prefix_len: int) -> list:
+        return ["batch", prefix_len, self.kv_heads, self.head_dim]
 
     def prefix_inputs_spec(self) -> list[dict]:
-        h, w = self.image_hw
-        keys = list(self.config.image_features)
-        specs = [_spec(f"image_{i}", ["batch", 3, h, w], FLOAT,
-                       f"camera {key}: resized with padding to {h}x{w} and scaled to [-1, 1] (SmolVLAPolicy.prepare_images)")
-                 for i, key in enumerate(keys)]
-        specs += [
-            _spec("image_masks", ["batch", self.cameras], BOOL, "per camera: present (an empty camera is False)"),
-            _spec("lang_tokens", ["batch", self.lang_len], INT64,
-                  f"the task's token ids ({self.config.vlm_model_name} tokenizer, padded to tokenizer_max_length)"),
-            _spec("lang_masks", ["batch", self.lang_len], BOOL, "True on real tokens, False on padding"),
-            _spec("state", ["batch", int(self.config.max_state_dim)], FLOAT,
-                  "observation.state normalized by the policy's preprocessor, zero-padded to max_state_dim"),
-        ]
-        return specs
-
-    def prefix_outputs_spec(self, prefix_len: int) -> list[dict]:
-        kv = [_spec(name, ["batch", prefix_len, self.kv_heads, self.head_dim], FLOAT,
-                    f"VLM layer {name.rsplit('_', 1)[1]} {'keys' if '_k_' in name else 'values'} of the prefix")
-              for name in self.kv_names()]
-        return [_spec("prefix_pad_mask", ["batch", prefix_len], BOOL, "which prefix positions are real"), *kv]
-
-    def denoise_inputs_spec(self, prefix_len: int) -> list[dict]:
-        chunk, dim = int(self.config.chunk_size), int(self.config.max_action_dim)
-        return [_spec("x_t", ["batch", chunk, dim], FLOAT, "the noisy action chunk at this step (the noise at the first)"),
-                _spec("timestep", ["batch"], FLOAT, "flow time t of this step, 1 at the first, 1/N at the last"),
-                *self.prefix_outputs_spec(prefix_len)]
-
-    def chunk_inputs_spec(self) -> list[dict]:
-        chunk, dim = int(self.config.chunk_size), int(self.config.max_action_dim)
-        return [*self.prefix_inputs_spec(),
-                _spec("noise", ["batch", chunk, dim], FLOAT, "the start noise x_1 ~ N(0, 1)")]
-
-    def action_spec(self, name: str) -> dict:
-        chunk, dim = int(self.config.chunk_size), int(self.config.max_action_dim)
-        what = ("the velocity v_t; the next x is x_t - v_t / N" if name == "v_t" else
-                "the action chunk in normalized units, padded to max_action_dim (the runner unpads and unnormalizes)")
-        return _spec(name, ["batch", chunk, dim], FLOAT, what)
+        text = f"the task's token ids ({self.config.vlm_model_name} tokenizer, padded to tokenizer_max_length)"
+        return [*self._observation_specs("SmolVLAPolicy.prepare_images", text), self._state_spec()]
 
     # --- random inputs (the export's example and check inputs) ---
 
     def random_prefix_inputs(self, batch: int, seed: int) -> dict[str, np.ndarray]:
-        rng = np.random.default_rng(seed)
-        h, w = self.image_hw
-        inputs = {f"image_{i}": rng.uniform(-1, 1, (batch, 3, h, w)).astype(np.float32) for i in range(self.cameras)}
-        inputs["image_masks"] = np.ones((batch, self.cameras), dtype=bool)
-        inputs["lang_tokens"] = rng.integers(0, self.vocab, (batch, self.lang_len), dtype=np.int64)
-        lang_masks = np.ones((batch, self.lang_len), dtype=bool)
-        lang_masks[:, self.lang_len - max(1, self.lang_len // 4):] = False  # a padded tail
-        inputs["lang_masks"] = lang_masks
+        rng, inputs = self._random_observation(batch, seed)
         inputs["state"] = rng.standard_normal((batch, int(self.config.max_state_dim)), dtype=np.float32)
         return inputs
-
-    def random_noise(self, batch: int, seed: int) -> np.ndarray:
-        shape = (batch, int(self.config.chunk_size), int(self.config.max_action_dim))
-        return np.random.default_rng(seed).standard_normal(shape, dtype=np.float32)

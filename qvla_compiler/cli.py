@@ -15,6 +15,7 @@ import json
 import math
 import re
 import sys
+from pathlib import Path
 
 from qvla_compiler.core import io_contract
 from qvla_compiler.core.atomic import write_text_atomic
@@ -88,12 +89,13 @@ class DefaultsHelpFormatter(argparse.HelpFormatter):
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qvla-compile", description="QuantVLA post-training quantization of an ONNX VLA policy.",
                                 formatter_class=DefaultsHelpFormatter)
-    p.add_argument("model", help="input ONNX model (never modified)")
+    p.add_argument("model", help="input ONNX model (never modified), or a `qvla-export --lerobot` folder: each of "
+                   "its graphs, with the buffers qvla-calib wrote for it (qvla_compiler/compile_folder.py)")
     p.add_argument("--calib", help="calibration buffer: .npz keyed by input name, or a folder of them")
     p.add_argument("--calib-max-mb", type=float, metavar="MB",
                    help="most MB of arrays a calibration buffer may hold; up to it the buffer's compression ratio is "
                         "trusted (default: 4 x 1024 samples of the model's inputs, at least 256)")
-    p.add_argument("-o", "--output", help="output ONNX model; required unless --explain")
+    p.add_argument("-o", "--output", help="output ONNX model (a folder for an export folder); required unless --explain")
     p.add_argument("--external-data", action=argparse.BooleanOptionalAction, default=None,
                    help="weights in OUT.onnx.data beside the output OUT.onnx; a big model's ORT session is smaller "
                         "with it (default: when the input keeps its weights in external data; always past 2 GB)")
@@ -150,6 +152,10 @@ def _columns(rows) -> str:
 
 def run(args: argparse.Namespace) -> int:
     silence_ort_default_logger()  # stderr holds only qvla-compile: lines (every session qvla opens is silenced too)
+    if Path(args.model).is_dir():  # a qvla-export --lerobot folder: each of its graphs
+        from qvla_compiler.compile_folder import run_folder
+
+        return run_folder(args, run)
     overrides = _overrides(args.role_override)
     config = config_from_args(args)
     if args.explain_error:

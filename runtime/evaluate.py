@@ -49,6 +49,7 @@ from qvla_compiler.core.hashing import file_sha256
 from qvla_compiler.runtime.envs import STREAMS, SUITE_CHOICES, make_env, suite_instructions, suites_named
 from qvla_compiler.runtime import fanout
 from qvla_compiler.runtime import lerobot_runner as lr
+from qvla_compiler.runtime.lerobot_contract import load_contract
 from qvla_compiler.runtime.contract import EXECUTE
 from qvla_compiler.runtime.policy import OV_PRECISIONS, RUNTIMES, EpisodeResult, OnnxPolicy, run_episode
 from qvla_compiler.runtime.stats import episode_outcomes, paired_by_suite, paired_cell, paired_outcomes, wilson_interval
@@ -93,8 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--lerobot-dataset", metavar="DATASET", help="a local LeRobotDataset folder; the model is the "
                    "qvla-export --lerobot output folder (default: none, the simulated suites)")
     g.add_argument("--compiled", action="append", default=[], metavar="GRAPH=FILE",
-                   help="a compiled graph in place of the exported one (GRAPH: prefix, denoise or chunk); repeatable "
-                        "(default: none)")
+                   help="a compiled graph in place of the exported one (GRAPH: prefix, denoise or chunk), or the "
+                        "folder `qvla-compile OUT -o DIR` wrote (its prefix and denoise); repeatable (default: none)")
     g.add_argument("--lerobot", metavar="DIR", help="the LeRobot policy folder (default: the one the contract names)")
     g.add_argument("--frames", type=int, default=16, help="held-out dataset frames (default: %(default)s)")
     g.add_argument("--calib-json", metavar="BUFFER.json",
@@ -114,8 +115,12 @@ def run_lerobot(args) -> int:
     compiled = {}
     for item in args.compiled:
         graph, sep, path = item.partition("=")
+        if not sep and Path(item).is_dir():  # a `qvla-compile EXPORT -o DIR` folder: its prefix and denoise graphs
+            contract, base = load_contract(item)
+            compiled.update({g: str(base / contract["graphs"][g]["file"]) for g in ("prefix", "denoise")})
+            continue
         if not sep or not graph or not path:
-            raise QvlaInputError(f"--compiled must be GRAPH=FILE, got {item!r}")
+            raise QvlaInputError(f"--compiled must be GRAPH=FILE or a compiled folder, got {item!r}")
         compiled[graph] = path
     if not compiled:
         raise QvlaInputError("--lerobot-dataset needs --compiled GRAPH=FILE (the compiled graphs to evaluate)")

@@ -18,9 +18,13 @@ from .lerobot_env import import_lerobot
 
 CONTRACT = "contract.json"
 CONTRACT_FORMAT = "qvla-lerobot/1"
-SUPPORTED = ("smolvla",)
-CONFIG_MODULES = {"smolvla": "lerobot.policies.smolvla.configuration_smolvla"}
-NOT_YET = ("pi0", "pi05", "groot")  # bench/real_graphs exports them from config objects only
+SUPPORTED = ("smolvla", "pi0", "pi05")
+CONFIG_MODULES = {"smolvla": "lerobot.policies.smolvla.configuration_smolvla",
+                  "pi0": "lerobot.policies.pi0.configuration_pi0",
+                  "pi05": "lerobot.policies.pi05.configuration_pi05"}
+# LeRobot builds GR00T from the hub's nvidia/GR00T-N1.5-3B (GR00TPolicy.__init__), whatever the folder holds
+NOT_OFFLINE = {"groot": "LeRobot builds it from the hub's nvidia/GR00T-N1.5-3B, not from the folder, so it cannot "
+                        "be read offline; bench/real_graphs exports its graphs from config objects"}
 
 
 def read_policy_type(folder: str | os.PathLike) -> str:
@@ -39,7 +43,7 @@ def read_policy_type(folder: str | os.PathLike) -> str:
     if not kind:
         raise QvlaInputError(f"--lerobot {config}: no policy \"type\"")
     if kind not in SUPPORTED:
-        later = " (its graphs are exported from config objects by bench/real_graphs only)" if kind in NOT_YET else ""
+        later = f" ({NOT_OFFLINE[kind]})" if kind in NOT_OFFLINE else ""
         raise QvlaInputError(f"--lerobot {folder}: policy type {kind!r} is not supported{later}; "
                              f"supported: {', '.join(SUPPORTED)}")
     if not (folder / "model.safetensors").is_file():

@@ -3,15 +3,21 @@
 LeRobot 0.4.4 is the newest release for Python 3.11 (0.6.x needs Python 3.12). It pins torch<2.11
 and torchvision<0.26, so it is installed with ``--no-deps`` beside the CPU torch 2.13 (``pip install
 -e ".[lerobot]" && pip install --no-deps lerobot==0.4.4``; pyproject's ``lerobot`` extra carries the
-rest of its dependencies). That leaves one piece of its environment that cannot be installed:
+rest of its dependencies). That leaves two pieces of its environment that cannot be installed:
 
 - **torchvision**: the only wheels reachable for torch 2.13 are CUDA builds that fail to register
   their ops on the CPU torch, and lerobot imports torchvision at module level. When the installed
   torchvision cannot load (or none is), an import stub stands in for it: every attribute is a
   sub-module or a class that raises when used, except ``torchvision.transforms.ToTensor``, the one
   call on the path that reads a LeRobotDataset's PNG frames (PIL RGB image -> float32 CHW in [0, 1],
-  torchvision's own definition). Video datasets decode through torchcodec or torchvision.io, which
-  the stub does not provide: they need a working torchvision or torchcodec.
+  torchvision's own definition), and ``torchvision.io.VideoReader`` with the "pyav" backend, over
+  PyAV (LeRobot decodes a video dataset's frames through it when torchcodec is absent).
+
+- **openpi's transformers**: LeRobot's pi0 / pi0.5 need transformers patched by openpi's
+  ``transformers_replace`` (a git branch, not on PyPI): adaptive RMSNorm, gated residuals, attention
+  that reads a prefix K/V cache without updating it. ``qvla_compiler.models.openpi_gemma`` adds exactly
+  these to transformers' Gemma classes when a pi policy is built (the export only; the runner never
+  builds the PyTorch model).
 
 And one LeRobot call that reads more than it uses:
 
@@ -59,8 +65,38 @@ def _to_tensor_class():
     return ToTensor
 
 
+def _video_reader_class():
+    class VideoReader:
+        """torchvision.io.VideoReader(path, "video") with its "pyav" backend, over PyAV (the lerobot
+        extra's av): seek(seconds) to the key frame at or before it, then iteration of {"data": uint8
+        (C, H, W) tensor, "pts": seconds}, ``container`` the open file. What LeRobot's
+        decode_video_frames_torchvision reads."""
+
+        def __init__(self, path, stream: str = "video"):
+            import av  # optional: the lerobot extra
+
+            self.container = av.open(str(path))
+            self.stream = self.container.streams.video[0]
+
+        def seek(self, seconds: float, keyframes_only: bool = True):
+            self.container.seek(int(seconds / self.stream.time_base), stream=self.stream, backward=True,
+                                any_frame=not keyframes_only)
+            return self
+
+        def __iter__(self):
+            import torch  # optional: the runtime never imports torch unless a LeRobot policy is run
+
+            for frame in self.container.decode(self.stream):
+                rgb = frame.to_ndarray(format="rgb24").transpose(2, 0, 1)
+                yield {"data": torch.from_numpy(np.ascontiguousarray(rgb)), "pts": float(frame.pts * self.stream.time_base)}
+
+    return VideoReader
+
+
 # What the stub provides for real (module -> {attribute: factory of the value}).
-_WORKING = {"torchvision.transforms": {"ToTensor": _to_tensor_class}}
+_WORKING = {"torchvision.transforms": {"ToTensor": _to_tensor_class},
+            "torchvision": {"set_video_backend": lambda: (lambda backend: None)},
+            "torchvision.io": {"VideoReader": _video_reader_class}}
 
 
 class _StubModule(types.ModuleType):

@@ -14,8 +14,8 @@ and the denoise graph at every step of the policy's sampling loop (contract["sam
 
 Around the graphs it runs the policy's own LeRobot code, in PyTorch on the CPU: the preprocessor
 pipeline (batch axis, tokenizer, normalization: the policy folder's ``policy_preprocessor.json`` when
-it has one, else built from its config with ``dataset_stats``), SmolVLA's image preparation (resize
-with padding, [-1, 1]) and state padding, and after them the unpadding and the postprocessor
+it has one, else built from its config with ``dataset_stats``), the policy's own image preparation
+(SmolVLA's or pi's: resize with padding, [-1, 1]) and state padding, and after them the unpadding and the postprocessor
 (unnormalization). The tokenizer pads to ``tokenizer_max_length`` (the graphs' fixed language length;
 the padded positions are masked, so the actions are those of LeRobot's default longest-padding).
 
@@ -79,9 +79,9 @@ class LeRobotRunner:
     # --- observation -> the prefix graph's inputs ---
 
     def observation_inputs(self, observation: dict) -> dict[str, np.ndarray]:
-        """The prefix graph's inputs (batch 1) for one observation, by the policy's own preprocessing."""
+        """The graphs' observation inputs (batch 1) for one observation, by the policy's own preprocessing:
+        the prefix graph's, and ``state`` where the policy reads it (SmolVLA's prefix, pi0's denoise step)."""
         import torch  # optional: the runtime imports torch only to run a LeRobot policy
-        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # optional: the lerobot extra
 
         obs = self.contract["observation"]
         needed = list(obs["images"]) + ([obs["state"]] if obs["state"] else [])
@@ -93,17 +93,14 @@ class LeRobotRunner:
             raw[obs["state"]] = torch.as_tensor(np.asarray(observation[obs["state"]], dtype=np.float32))
         raw["task"] = observation["task"]
         batch = self.preprocessor(raw)
-        owner = types.SimpleNamespace(config=self.config)  # SmolVLAPolicy's helpers read only self.config
-        if getattr(self.config, "adapt_to_pi_aloha", False):
-            batch[obs["state"]] = SmolVLAPolicy._pi_aloha_decode_state(owner, batch[obs["state"]])
         with torch.no_grad():
-            images, masks = SmolVLAPolicy.prepare_images(owner, batch)
-            state = SmolVLAPolicy.prepare_state(owner, batch)
+            images, masks, state = _prepare(self.config, batch, obs["state"])
         inputs = {f"image_{i}": img.numpy().astype(np.float32) for i, img in enumerate(images)}
         inputs["image_masks"] = torch.stack(masks, dim=1).numpy().astype(bool)
         inputs["lang_tokens"] = batch["observation.language.tokens"].numpy().astype(np.int64)
         inputs["lang_masks"] = batch["observation.language.attention_mask"].numpy().astype(bool)
-        inputs["state"] = state.numpy().astype(np.float32)
+        if state is not None:
+            inputs["state"] = state.numpy().astype(np.float32)
         return inputs
 
     # --- the graphs ---
@@ -114,40 +111,45 @@ class LeRobotRunner:
         start = time.perf_counter()
         noise = np.asarray(noise, dtype=np.float32).reshape(1, *np.shape(noise)[-2:])
         if self.mode == "chunk":
-            feed = {**inputs, "noise": noise}
+            feed = self._feed("chunk", {**inputs, "noise": noise})
             if record:
                 record("chunk", feed)
             out = self._run("chunk", feed)[0]
             self.latencies.append(time.perf_counter() - start)
             return out
+        feed = self._feed("prefix", inputs)
         if record:
-            record("prefix", inputs)
+            record("prefix", feed)
         prefix_names = [o["name"] for o in self.contract["graphs"]["prefix"]["outputs"]]
-        kv = dict(zip(prefix_names, self._run("prefix", inputs)))
+        kv = dict(zip(prefix_names, self._run("prefix", feed)))
         sampling = self.contract["sampling"]
         dt = np.float32(sampling["dt"])
         x = noise
         for t in sampling["time"]:
-            feed = {"x_t": x, "timestep": np.full((x.shape[0],), t, dtype=np.float32), **kv}
+            feed = self._feed("denoise", {**inputs, "x_t": x, "timestep": np.full((x.shape[0],), t, dtype=np.float32), **kv})
             if record:
                 record("denoise", feed)
             x = x + dt * self._run("denoise", feed)[0]
         self.latencies.append(time.perf_counter() - start)
         return x
 
+    def _feed(self, name: str, values: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The inputs graph ``name`` reads, from ``values``."""
+        return {i.name: values[i.name] for i in self.sessions[name].get_inputs()}
+
     def _run(self, name: str, feed: dict[str, np.ndarray]) -> list[np.ndarray]:
-        session = self.sessions[name]
-        return session.run(None, {i.name: feed[i.name] for i in session.get_inputs()})
+        return self.sessions[name].run(None, feed)
 
     # --- actions out ---
 
     def postprocess(self, actions: np.ndarray) -> np.ndarray:
         """(1, chunk, padded) normalized -> (chunk, action dim) in the dataset's units (LeRobot's postprocessor)."""
         import torch  # optional: the runtime imports torch only to run a LeRobot policy
-        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # optional: the lerobot extra
 
         out = torch.from_numpy(np.ascontiguousarray(actions[:, :, : self.contract["action"]["dim"]]))
-        if getattr(self.config, "adapt_to_pi_aloha", False):
+        if self.config.type == "smolvla" and getattr(self.config, "adapt_to_pi_aloha", False):
+            from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # optional: the lerobot extra
+
             out = SmolVLAPolicy._pi_aloha_encode_actions(types.SimpleNamespace(config=self.config), out)
         return self.postprocessor(out).numpy()[0].astype(np.float32)
 
@@ -159,6 +161,30 @@ class LeRobotRunner:
         """The action chunk (chunk, action dim) for one observation."""
         noise = self.noise(seed) if noise is None else noise
         return self.postprocess(self.sample(self.observation_inputs(observation), noise))
+
+
+def _prepare(config, batch: dict, state_key: str | None):
+    """(images, image masks, the graphs' state input or None) of a preprocessed batch, by the policy's own
+    methods (they read only ``self.config``, and pi's the parameters' device)."""
+    import torch  # optional: the runtime imports torch only to run a LeRobot policy
+
+    owner = types.SimpleNamespace(config=config, parameters=lambda: iter([torch.zeros(())]))
+    if config.type == "smolvla":
+        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # optional: the lerobot extra
+
+        if getattr(config, "adapt_to_pi_aloha", False):
+            batch[state_key] = SmolVLAPolicy._pi_aloha_decode_state(owner, batch[state_key])
+        images, masks = SmolVLAPolicy.prepare_images(owner, batch)
+        return images, masks, SmolVLAPolicy.prepare_state(owner, batch)
+    if config.type == "pi0":
+        from lerobot.policies.pi0.modeling_pi0 import PI0Policy  # optional: the lerobot extra
+
+        images, masks = PI0Policy._preprocess_images(owner, batch)
+        return images, masks, PI0Policy.prepare_state(owner, batch)
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy  # optional: the lerobot extra
+
+    images, masks = PI05Policy._preprocess_images(owner, batch)
+    return images, masks, None  # pi0.5's state is in its prompt (the preprocessor's tokens)
 
 
 def _session(path: Path, threads: int):
@@ -191,7 +217,12 @@ def make_processors(config, folder: Path, dataset_stats: dict | None):
         raise QvlaInputError(f"{folder} has no policy_preprocessor.json (the normalization stats lerobot-train saves): "
                              "give the dataset's stats (--lerobot-dataset, or dataset_stats=LeRobotDatasetMetadata.stats)")
     kwargs = {"dataset_stats": dataset_stats} if dataset_stats is not None else {}
-    pre, post = make_pre_post_processors(config, pretrained_path=str(folder) if saved else None, **kwargs)
+    try:
+        pre, post = make_pre_post_processors(config, pretrained_path=str(folder) if saved else None, **kwargs)
+    except OSError as exc:  # the tokenizer it names is neither a folder nor in the Hugging Face cache
+        where = "its policy_preprocessor.json" if saved else f"LeRobot's {config.type} preprocessor"
+        raise QvlaInputError(f"{folder}: the tokenizer {where} names is not readable offline (a local folder, or a "
+                             f"hub id in the Hugging Face cache): {' '.join(str(exc).split())[:200]}") from None
     for step in pre.steps:
         if isinstance(step, TokenizerProcessorStep):
             step.padding, step.max_length, step.truncation = "max_length", int(config.tokenizer_max_length), True

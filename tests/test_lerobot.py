@@ -11,8 +11,6 @@ Needs the optional packages: pip install -e ".[lerobot]" && pip install --no-dep
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -152,16 +150,8 @@ def test_calibration_records_every_denoise_step_of_the_policys_loop_deterministi
     assert f"{FRAMES * steps} samples for denoise" in out and f"{FRAMES} frames of 24 in 3 episodes, seed 3" in out
 
 
-def _compile(model: Path, buffer: Path, out: Path) -> dict:
-    report = out.with_suffix(".report.json")
-    run = subprocess.run([sys.executable, "-m", "qvla_compiler.cli", str(model), "--calib", str(buffer), "-o", str(out),
-                          "--bits", "w4a8", "--report", str(report)], capture_output=True, text=True, timeout=600)
-    assert run.returncode == 0, run.stderr[-2000:]
-    return json.loads(report.read_text())
-
-
 def test_compiled_w4a8_graphs_run_in_the_runner_and_stay_close_to_fp32(tiny, exported, calibrated, capsys):
-    reports = {g: _compile(exported / f"{g}.onnx", calibrated.with_name(f"calib.{g}.npz"), exported / f"{g}.w4a8.onnx")
+    reports = {g: lerobot_tiny.compile_w4a8(exported / f"{g}.onnx", calibrated.with_name(f"calib.{g}.npz"), exported / f"{g}.w4a8.onnx")
                for g in ("prefix", "denoise")}
     for graph, report in reports.items():
         census = report["census"]
@@ -183,6 +173,51 @@ def test_compiled_w4a8_graphs_run_in_the_runner_and_stay_close_to_fp32(tiny, exp
     assert "6 held-out frames (8 calibration frames left out)" in printed and "compiled vs FP32" in printed
 
 
+def test_the_export_folder_compiles_in_one_command_into_a_folder_the_runner_and_eval_read(tiny, exported, calibrated,
+                                                                                          tmp_path, capsys):
+    """qvla-compile EXPORT --calib calib.npz -o OUT: each graph with its calib.<graph>.npz, OUT a
+    contract folder of its own (LeRobotRunner(OUT), qvla-eval EXPORT --compiled OUT)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "w4a8"
+    run = subprocess.run([sys.executable, "-m", "qvla_compiler.cli", str(exported), "--calib", str(calibrated),
+                          "-o", str(out)], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "qvla-compile: prefix:" in run.stdout and "qvla-compile: denoise:" in run.stdout
+    contract = _contract(out)
+    assert contract["compiled"]["bits"] == "w4a8" and set(contract["graphs"]) == {"prefix", "denoise"}
+    for graph in ("prefix", "denoise"):
+        report = json.loads((out / f"{graph}.report.json").read_text())
+        assert report["census"]["on_integer_kernel"] == report["census"]["selected"] > 0
+    dataset = lr.open_dataset(tiny["dataset"], contract)
+    observation = {k: v for k, v in lr.frame_observation(dataset, 2, contract).items() if k != "episode_index"}
+    runner = lr.LeRobotRunner(out, dataset_stats=dataset.meta.stats)
+    assert runner.graph_files["denoise"] == out / "denoise.onnx"
+    assert runner(observation, seed=1).shape == (6, 4)
+    capsys.readouterr()
+    assert eval_main([str(exported), "--lerobot-dataset", str(tiny["dataset"]), "--compiled", str(out),
+                      "--frames", "4", "--no-progress"]) == 0
+    assert "prefix=prefix.onnx, denoise=denoise.onnx" in capsys.readouterr().out
+    # a buffer missing: exit 2 before any work, nothing written; -o the export folder itself: refused
+    missing = subprocess.run([sys.executable, "-m", "qvla_compiler.cli", str(exported), "--calib",
+                              str(tmp_path / "none.npz"), "-o", str(tmp_path / "never")], capture_output=True, text=True)
+    assert missing.returncode == 2 and "calibration buffer" in missing.stderr and len(missing.stderr.splitlines()) == 1
+    assert not (tmp_path / "never").exists()
+    itself = subprocess.run([sys.executable, "-m", "qvla_compiler.cli", str(exported), "--calib", str(calibrated),
+                             "-o", str(exported)], capture_output=True, text=True)
+    assert itself.returncode == 2 and "the export folder itself" in itself.stderr
+    # the second graph's buffer is not a buffer: the first graph, compiled already, is removed with the folder
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "c.prefix.npz").write_bytes(calibrated.with_name("calib.prefix.npz").read_bytes())
+    (bad / "c.denoise.npz").write_bytes(b"not an npz")
+    failed = subprocess.run([sys.executable, "-m", "qvla_compiler.cli", str(exported), "--calib", str(bad / "c.npz"),
+                             "-o", str(tmp_path / "half")], capture_output=True, text=True, timeout=600)
+    assert failed.returncode == 2 and "c.denoise.npz" in failed.stderr, failed.stderr
+    assert not (tmp_path / "half").exists()
+
+
 @pytest.mark.slow
 def test_unrolled_chunk_graph_export_calibration_compile_and_eval(tiny, tmp_path):
     out = tmp_path / "out"
@@ -201,7 +236,7 @@ def test_unrolled_chunk_graph_export_calibration_compile_and_eval(tiny, tmp_path
     whole = lr.LeRobotRunner(out, {"chunk": out / "chunk.onnx"}, dataset_stats=dataset.meta.stats)
     observation = {k: v for k, v in lr.frame_observation(dataset, 3, contract).items() if k != "episode_index"}
     np.testing.assert_allclose(whole(observation, seed=1), steps(observation, seed=1), atol=1e-5)
-    report = _compile(out / "chunk.onnx", tmp_path / "calib.chunk.npz", out / "chunk.w4a8.onnx")
+    report = lerobot_tiny.compile_w4a8(out / "chunk.onnx", tmp_path / "calib.chunk.npz", out / "chunk.w4a8.onnx")
     assert report["census"]["on_integer_kernel"] == report["census"]["selected"] > 0
     assert eval_main([str(out), "--lerobot-dataset", str(tiny["dataset"]), "--compiled",
                       f"chunk={out / 'chunk.w4a8.onnx'}", "--frames", "4", "--no-progress"]) == 0
@@ -221,12 +256,13 @@ def test_a_bad_policy_folder_exits_2_naming_what_is_missing(tiny, tmp_path, caps
     empty = tmp_path / "empty"
     empty.mkdir()
     assert "no config.json" in _one_line_error(capsys, export_main(["--lerobot", str(empty), "-o", out]))
-    pi0 = tmp_path / "pi0"
-    pi0.mkdir()
-    (pi0 / "config.json").write_text(json.dumps({"type": "pi0"}))
-    assert "policy type 'pi0' is not supported" in _one_line_error(capsys, export_main(["--lerobot", str(pi0), "-o", out]))
-    (pi0 / "config.json").write_text(json.dumps({"type": "act"}))
-    assert "supported: smolvla" in _one_line_error(capsys, export_main(["--lerobot", str(pi0), "-o", out]))
+    groot = tmp_path / "groot"
+    groot.mkdir()
+    (groot / "config.json").write_text(json.dumps({"type": "groot"}))
+    err = _one_line_error(capsys, export_main(["--lerobot", str(groot), "-o", out]))
+    assert "policy type 'groot' is not supported" in err and "nvidia/GR00T-N1.5-3B" in err
+    (groot / "config.json").write_text(json.dumps({"type": "act"}))
+    assert "supported: smolvla, pi0, pi05" in _one_line_error(capsys, export_main(["--lerobot", str(groot), "-o", out]))
     weightless = tmp_path / "weightless"
     weightless.mkdir()
     (weightless / "config.json").write_text((tiny["policy"] / "config.json").read_text())
@@ -263,6 +299,23 @@ def test_a_bad_dataset_or_frame_choice_exits_2_naming_what_is_missing(tiny, expo
     assert f"has no '{lerobot_tiny.IMAGE_KEY}'" in err and "observation.images.wrist" in err
     assert "needs --compiled" in _one_line_error(capsys, eval_main([str(exported), "--lerobot-dataset",
                                                                     str(tiny["dataset"])]))
+
+
+def test_a_video_dataset_decodes_to_the_image_datasets_frames_and_calibrates(tiny, exported, tmp_path, capsys):
+    """The same episodes stored as AV1 videos (LeRobot's default): its frames, decoded through PyAV
+    (the torchvision stand-in of runtime/lerobot_env.py when torchcodec is absent), are the PNG
+    dataset's up to the codec's loss, and qvla-calib reads it."""
+    videos = lerobot_tiny.make_dataset(tmp_path / "videos", videos=True)
+    assert list(videos.glob("videos/**/*.mp4"))
+    contract = _contract(exported)
+    png, av1 = lr.open_dataset(tiny["dataset"], contract), lr.open_dataset(videos, contract)
+    for index in (0, 5, 13, 23):
+        a, b = png[index][lerobot_tiny.IMAGE_KEY], av1[index][lerobot_tiny.IMAGE_KEY]
+        assert a.shape == b.shape and float((a - b).abs().mean()) < 0.03, index
+    capsys.readouterr()
+    assert calib_main([str(exported), "--lerobot-dataset", str(videos), "-o", str(tmp_path / "v.npz"),
+                       "--frames", "4", "--no-progress"]) == 0
+    assert np.load(tmp_path / "v.prefix.npz")["image_0"].shape[0] == 4
 
 
 def test_frames_are_spread_over_the_episodes_seeded_and_never_the_excluded_ones():

@@ -25,8 +25,7 @@ Results: bench/results/real_graphs.json and bench/results/real_graphs.md.
     nice -n 19 python -m bench.real_graphs --policy pi0 [--full] [--graph denoise|loop|both]
 
 (from the repo root). Modules: offline_stubs (the
-torchvision stub, offline hub: the package's qvla_compiler/runtime/lerobot_env.py), openpi_gemma (the
-Gemma patch below), common (sizes, shared build helpers), pi / smolvla / groot (each policy's
+torchvision stub, offline hub: the package's qvla_compiler/runtime/lerobot_env.py), common (sizes, shared build helpers), pi / smolvla / groot (each policy's
 builder, graph wrappers and random inputs; SmolVLA's graph modules are the package's,
 qvla_compiler/models/lerobot_graphs.py, which `qvla-export --lerobot` exports from a saved folder),
 inventory (the module-path ground truth and the report check), measure (qvla-compile in a
@@ -40,8 +39,9 @@ Install (the policies' extra dependencies; never part of the default install):
 Two pieces of LeRobot's environment cannot be installed here and are supplied by this package:
 - pi0/pi0.5 need transformers patched by openpi's `transformers_replace` (a git branch, not on
   PyPI): adaptive RMSNorm with a conditioning Linear (scale, shift, gate), gated residuals, and
-  attention that concatenates a prefix K/V cache without updating it. `openpi_gemma.install_openpi_gemma`
-  adds exactly these to transformers' Gemma classes while a pi model is built.
+  attention that concatenates a prefix K/V cache without updating it. The package's
+  `qvla_compiler.models.openpi_gemma.install_openpi_gemma` (also what `qvla-export --lerobot`
+  uses) adds exactly these to transformers' Gemma classes while a pi model is built.
 - lerobot imports torchvision at module level (datasets, transforms), but the only torchvision
   wheels reachable are CUDA builds that do not load against the CPU torch. None of the four
   policies calls torchvision on these paths, so an import stub stands in for it; any call into

@@ -1,5 +1,6 @@
-"""pi0 / pi0.5 (PaliGemma + Gemma expert): LeRobot's model built offline, its denoise step and its
-sampling loop as nn.Modules, and random inputs for each."""
+"""pi0 / pi0.5 (PaliGemma + Gemma expert): LeRobot's model built offline from config objects and
+random inputs for its graphs. The graph modules are the package's (qvla_compiler/models/
+lerobot_pi_graphs.py: what `qvla-export --lerobot` exports from a saved folder)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import numpy as np
 
 from bench.real_graphs.common import Scale, patched, randomize_norms
 from bench.real_graphs.offline_stubs import prepare_offline_imports
-from bench.real_graphs.openpi_gemma import install_openpi_gemma
+from qvla_compiler.models.openpi_gemma import install_openpi_gemma
 
 
 def build_pi(kind: str, scale: Scale, seed: int = 0):
@@ -64,33 +65,6 @@ def build_pi(kind: str, scale: Scale, seed: int = 0):
     return randomize_norms(model.float().eval(), seed)
 
 
-class PiDenoiseStep:
-    """nn.Module factory: one denoise step of pi0/pi0.5 given the prefix K/V of every layer.
-    Inputs: [state (pi0 only)], x_t, timestep, prefix_pad_mask, past_k_0, past_v_0, ..."""
-
-    @staticmethod
-    def make(model, kind: str):
-        from torch import nn  # optional: torch (the lerobot extra)
-
-        class DenoiseStep(nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.model = model
-
-            def forward(self, *args):
-                if kind == "pi0":
-                    state, x_t, timestep, prefix_pad_mask, *kv = args
-                else:
-                    x_t, timestep, prefix_pad_mask, *kv = args
-                cache = [(kv[2 * i], kv[2 * i + 1]) for i in range(len(kv) // 2)]
-                common = dict(prefix_pad_masks=prefix_pad_mask, past_key_values=cache, x_t=x_t, timestep=timestep)
-                if kind == "pi0":
-                    return self.model.denoise_step(state=state, **common)
-                return self.model.denoise_step(**common)
-
-        return DenoiseStep().eval()
-
-
 def pi_denoise_inputs(model, kind: str, scale: Scale, batch: int, seed: int = 0) -> dict[str, np.ndarray]:
     cfg = model.config
     expert = model.paligemma_with_expert.gemma_expert.config
@@ -110,31 +84,6 @@ def pi_denoise_inputs(model, kind: str, scale: Scale, batch: int, seed: int = 0)
             inputs[f"past_{name}_{i}"] = rng.standard_normal(
                 (batch, expert.num_key_value_heads, prefix, expert.head_dim), dtype=np.float32)
     return inputs
-
-
-class PiSampleLoop:
-    """nn.Module factory: LeRobot's sample_actions (prefix pass, then every Euler step unrolled).
-    Inputs: image_0..image_{C-1}, image_masks (B, C) bool, lang_tokens, lang_masks, [state], noise."""
-
-    @staticmethod
-    def make(model, kind: str, cameras: int):
-        from torch import nn  # optional: torch (the lerobot extra)
-
-        class SampleLoop(nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.model = model
-
-            def forward(self, *args):
-                images, (image_masks, lang_tokens, lang_masks, *rest) = list(args[:cameras]), args[cameras:]
-                masks = [image_masks[:, i] for i in range(cameras)]
-                if kind == "pi0":
-                    state, noise = rest
-                    return self.model.sample_actions(images, masks, lang_tokens, lang_masks, state, noise=noise)
-                (noise,) = rest
-                return self.model.sample_actions(images, masks, lang_tokens, lang_masks, noise=noise)
-
-        return SampleLoop().eval()
 
 
 def pi_loop_inputs(model, kind: str, scale: Scale, batch: int, seed: int = 0) -> dict[str, np.ndarray]:

@@ -8,7 +8,8 @@ from bench.real_graphs.common import FULL, REDUCED, Scale
 from bench.real_graphs.groot import (GrootDenoiseStep, GrootSampleLoop, build_groot, groot_denoise_inputs,
                                      groot_loop_inputs)
 from bench.real_graphs.inventory import EXPECTED
-from bench.real_graphs.pi import PiDenoiseStep, PiSampleLoop, build_pi, pi_denoise_inputs, pi_loop_inputs
+from qvla_compiler.models.lerobot_pi_graphs import PiGraphs
+from bench.real_graphs.pi import build_pi, pi_denoise_inputs, pi_loop_inputs
 from bench.real_graphs.smolvla import (SmolDenoiseStep, SmolSampleLoop, build_smolvla, smol_denoise_inputs,
                                        smol_loop_inputs)
 
@@ -31,8 +32,9 @@ def _pi_policy(kind: str) -> Policy:
         kind,
         build=lambda scale: build_pi(kind, scale),
         graphs={
-            "denoise": lambda m, s: (PiDenoiseStep.make(m, kind), lambda b, seed: pi_denoise_inputs(m, kind, s, b, seed)),
-            "loop": lambda m, s: (PiSampleLoop.make(m, kind, s.cameras), lambda b, seed: pi_loop_inputs(m, kind, s, b, seed)),
+            "denoise": lambda m, s: (PiGraphs(m, kind).denoise_module(), lambda b, seed: pi_denoise_inputs(m, kind, s, b, seed)),
+            "loop": lambda m, s: (PiGraphs(m, kind, s.cameras).chunk_module(),
+                                  lambda b, seed: pi_loop_inputs(m, kind, s, b, seed)),
         },
         expected=EXPECTED[kind],
     )
