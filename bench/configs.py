@@ -79,6 +79,7 @@ CONFIGS = {c.name: c for c in [
 ]}
 
 # A public benchmark's rows (bench/run.py --benchmark mt10): 500 episodes per config, so the
-# comparison the benchmark is for (issue 19) rather than every ablation of the tabletop's table.
+# comparison the benchmark is for (issue 19) rather than every ablation of the tabletop's table;
+# qv-w4a8-all: the action head's attention on integer kernels too, in the closed loop (issue 36).
 MT10_CONFIGS = ("fp32", "qv-w4a8", "qv-w8a8", "qv-w4a4", "ort-static-w8a8", "ort-int4", "duquant-w4a8-all",
-                "qv-w4a8-wo8", "qv-w4a8-memory")
+                "qv-w4a8-wo8", "qv-w4a8-memory", "qv-w4a8-all")

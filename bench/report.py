@@ -53,15 +53,17 @@ def _closed_loop(summary: dict) -> list[str]:
          "Per-step action error: |a - a_FP32| of each executed step averaged over the 4 action dims, FP32 run on the "
          "same feeds (for the 8/16-step FP32 rows: vs the 4-step FP32). Paired vs FP32: over the episodes both "
          "ran (same suite and seed), b = FP32 succeeded and this row failed, c = the reverse, and the exact "
-         "McNemar p-value (runtime/stats.py); p >= 0.05 means the two success rates are not told apart.", "",
-         "| config | " + " | ".join(suites) + " | avg % | err mean | err p95 | paired vs FP32: b / c, p |",
-         "|---" * (len(suites) + 5) + "|"]
+         "McNemar p-value (runtime/stats.py); p >= 0.05 means the two success rates are not told apart. "
+         "Paired vs qv-w4a8: the same against the default build (b = qv-w4a8 succeeded and this row failed).", "",
+         "| config | " + " | ".join(suites) + " | avg % | err mean | err p95 | paired vs FP32: b / c, p "
+         "| paired vs qv-w4a8: b / c, p |",
+         "|---" * (len(suites) + 6) + "|"]
     for c in summary["configs"]:
         p = c.get("pooled") or {}
         err = p.get("per_step_error", {})
         L.append(f"| {c['name']} | " + " | ".join(_cell(c["suites"].get(s)) for s in suites) +
                  f" | {_pct(p.get('average_success_rate'))} | {_num(err.get('mean'))} | {_num(err.get('p95'))} | "
-                 f"{_paired_cell(c.get('paired'))} |")
+                 f"{_paired_cell(c.get('paired'))} | {_paired_cell(c.get('paired_default'), against=False)} |")
     return L
 
 

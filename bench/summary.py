@@ -114,6 +114,11 @@ def summarize(b) -> dict:
         ref = _paired_reference(entry, outcomes)
         if ref is not None and outcomes[entry["name"]]:
             entry["paired"] = {"reference": ref, **paired_outcomes(outcomes[ref], outcomes[entry["name"]])}
+        # the quantized rows against the default build too: is a variant better or worse than qv-w4a8?
+        if (entry["kind"] != "fp32" and entry["name"] != DEFAULT_ROW and outcomes.get(DEFAULT_ROW)
+                and outcomes[entry["name"]] and entry["steps"] == CONFIGS[DEFAULT_ROW].steps):
+            entry["paired_default"] = {"reference": DEFAULT_ROW,
+                                       **paired_outcomes(outcomes[DEFAULT_ROW], outcomes[entry["name"]])}
     summary = {"benchmark": getattr(b.args, "benchmark", "tabletop"), "suites": b.args.suites, "configs": configs, "calib": read_json(out / "calib.json"),
                "export": read_json(out / "export.sdefault.json"),
                "latency_command": lat["command"] if lat else None,
@@ -125,6 +130,9 @@ def summarize(b) -> dict:
         summary["latency_breakdown"] = bd
     summary["targets"] = mt10_targets(summary) if summary["benchmark"] == "mt10" else targets(summary)
     return summary
+
+
+DEFAULT_ROW = "qv-w4a8"  # what `qvla-compile` builds by default
 
 
 def _paired_reference(entry: dict, outcomes: dict) -> str | None:
