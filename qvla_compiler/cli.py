@@ -39,6 +39,8 @@ from qvla_compiler.plots import write_plots
 # same model when nothing is given and cannot drift apart.
 _FIELDS = [f for f in dataclasses.fields(QuantConfig) if "help" in f.metadata]
 CONFIG_OPTIONS = tuple(f.name for f in _FIELDS)
+# --cpu auto is a natural guess; argparse's "invalid choice" would not say why it is refused
+_CHOICES_CHECKED_BY_CONFIG = {"cpu"}
 _TYPES = {"str": str, "str | None": str, "int": int, "float": float, "float | None": float}
 
 
@@ -51,6 +53,8 @@ def add_config_options(p: argparse.ArgumentParser) -> None:
     for f in _FIELDS:
         flag = "--" + f.name.replace("_", "-")
         extra = {k: v for k, v in f.metadata.items() if k != "help"}
+        if f.name in _CHOICES_CHECKED_BY_CONFIG:  # QuantConfig's own line says why a value is refused
+            extra["metavar"] = "{" + ",".join(extra.pop("choices")) + "}"
         if str(f.type).startswith("bool"):
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default, help=f.metadata["help"])
         else:

@@ -283,3 +283,11 @@ def test_an_op_onnx_runtime_does_not_have_is_refused_before_the_work(tmp_path, c
     onnx.save(proto, custom)
     _expect_error(capsys, [str(custom), "--calib", str(buf), "-o", str(tmp_path / "o.onnx")],
                   "op 'Foo' of domain 'my.custom', which ONNX Runtime's CPU provider does not have", [custom, buf])
+
+
+@pytest.mark.parametrize("value,needle", [("auto", "would depend on the machine that compiles"),
+                                          ("avx3", "cpu must be one of generic, avx2")])
+def test_a_cpu_class_that_is_not_one_says_why_in_one_line(tmp_path, capsys, model_path, value, needle):
+    """--cpu auto is refused with the reason (the bytes would follow the build machine), not argparse's
+    generic "invalid choice"."""
+    _expect_error(capsys, [str(model_path), "--cpu", value, "-o", str(tmp_path / "o.onnx")], needle, [model_path])
