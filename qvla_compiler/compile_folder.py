@@ -70,8 +70,13 @@ def _report(output: Path) -> Path:
 
 def run_folder(args, compile_one) -> int:
     """Compile every graph of the export folder ``args.model`` with ``compile_one(args)`` (cli.run)."""
-    created = not Path(args.output or "").exists()
-    contract, base, out, jobs = plan(args)
+    created = bool(args.output) and not Path(args.output).exists()
+    try:
+        contract, base, out, jobs = plan(args)
+    except BaseException:  # the output checks may have made -o's folder: a refusal leaves nothing
+        if created and Path(args.output).is_dir() and not any(Path(args.output).iterdir()):
+            Path(args.output).rmdir()
+        raise
     out.mkdir(parents=True, exist_ok=True)
     (out / CONTRACT).unlink(missing_ok=True)  # a previous compile's: from here on OUT is not complete
     written: list[Path] = []
