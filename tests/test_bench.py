@@ -422,6 +422,28 @@ def test_readme_benchmark_table_is_the_committed_results(report_module, results)
         assert " ".join(legend.split()) in " ".join(readme.split())
 
 
+@pytest.mark.parametrize("results", ["", "mt10"], ids=["tabletop", "mt10"])
+def test_committed_benchmark_is_fresh_and_complete(results):
+    """The committed summary.json lists no stale result, and every row of the benchmark (bench/configs.py:
+    CONFIGS, or MT10_CONFIGS) is evaluated on every suite by its current model, pooled, and timed at 1
+    and 2 threads by the latency stage (issue 36: no table cell is a dash)."""
+    from bench.configs import CONFIGS, MT10_CONFIGS
+
+    summary = json.loads((REPO / "bench" / "results" / results / "summary.json").read_text())
+    assert summary["stale"] == []
+    rows = {c["name"]: c for c in summary["configs"]}
+    expected = MT10_CONFIGS if results == "mt10" else tuple(CONFIGS)
+    missing = [name for name in expected if name not in rows]
+    assert not missing, f"rows without any current result: {missing}"
+    for name in expected:
+        row = rows[name]
+        assert sorted(row["suites"]) == sorted(summary["suites"]), f"{name}: evaluated on {sorted(row['suites'])}"
+        assert row["pooled"] is not None, f"{name}: no pooled result"
+        assert sorted(row["latency"]) == ["1", "2"], f"{name}: latency at threads {sorted(row['latency'])}"
+        if row["kind"] != "fp32" and name != "qv-w4a8" and row["steps"] == rows["qv-w4a8"]["steps"]:
+            assert row["paired_default"]["reference"] == "qv-w4a8", f"{name}: no paired test against the default"
+
+
 def test_attention_drift_reads_the_compile_reports_logit_std(report_module):
     entry = {"logit_std": {"q0": {"teacher": [2.0, 1.0], "student": [1.9, 1.1], "student_atm": [2.0, 1.05]}},
              "atm": {"q0": [1.0526, 1.0]}, "ohb": {"o0": 1.0, "o1": 0.97}}
