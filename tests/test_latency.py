@@ -218,26 +218,22 @@ def test_runs_of_several_processes_pool_into_one_row():
         append_runs(first, measure(lambda t: {"fp32": lambda: None}, "fp32", [1], rounds=4, warmup=0), "fp32")
 
 
-def test_readme_states_the_bundled_latency_per_cpu_class_from_the_results_files():
-    """README's bundled latency sentence: each ratio and interval is the VNNI results file's cell, the
-    AVX2 ones the single-run file's; a difference it states is one `differs` finds."""
+def test_readme_states_the_bundled_latency_from_the_benchmarks_summary():
+    """README's bundled latency sentence: each ratio and interval is the latency stage's, from
+    bench/results/summary.json (the median of the runs' ratios [their interval]), on the CPU it records."""
     from pathlib import Path
-
-    from bench.timing import cell, differs
 
     repo = Path(__file__).resolve().parent.parent
     readme = " ".join((repo / "README.md").read_text().split())
-    vnni = json.loads((repo / "bench" / "results" / "fuse_latency_vnni.json").read_text())
-    avx2 = json.loads((repo / "bench" / "results" / "fuse_latency.json").read_text())
-    assert vnni["cpu"]["class"] == "vnni" and not any(avx2["cpu"][f] for f in INT8_FLAGS)
-    fused = avx2["latency"]
-    assert f"W4A8 {fused['1']['qvla-w4a8-fused']['ratio']:.3f}x / {fused['2']['qvla-w4a8-fused']['ratio']:.3f}x on the AVX2" in readme
-    lat = vnni["latency"]
-    for name, label in (("qvla-w4a8-fused", ")"), ("qvla-w4a8", "`--no-fuse`"), ("qvla-w4a8-all-fused", "`--layout all`"),
-                        ("qvla-w4a8-memory-fused", "memory-first")):
-        x = lambda t: cell(lat[t][name]).replace(" [", "x [", 1)  # noqa: E731  0.612x [0.582, 0.654]
-        assert f"{label} {x('1')} / {x('2')}" in readme, name
-    default = lambda t: lat[t]["qvla-w4a8-fused"]  # noqa: E731
-    assert differs(default("1"), lat["1"]["qvla-w4a8"]) and differs(default("1"), lat["1"]["qvla-w4a8-all-fused"])
-    assert [n for n in ("qvla-w4a8", "qvla-w4a8-all-fused", "qvla-w4a8-memory-fused")
-            if differs(default("2"), lat["2"][n])] == ["qvla-w4a8-memory-fused"]
+    summary = json.loads((repo / "bench" / "results" / "summary.json").read_text())
+    rows = {c["name"]: c for c in summary["configs"]}
+    assert summary["latency_cpu"]["class"] == "vnni" and "AVX512-VNNI AMD EPYC" in readme
+
+    def cell(name: str, threads: str) -> str:
+        row = rows[name]["latency"][threads]
+        lo, hi = row["interval"]
+        return f"{row['ratio_to_fp32']:.3f}x [{lo:.3f}, {hi:.3f}]"
+
+    for name, label in (("qv-w4a8", "the default W4A8 runs at"), ("qv-w4a8-no-fuse", "`--no-fuse`"),
+                        ("qv-w4a8-memory", "memory-first"), ("qv-w4a8-all", "ATM and OHB active) runs at")):
+        assert f"{label} {cell(name, '1')} / {cell(name, '2')}" in readme, name
