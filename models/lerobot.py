@@ -89,7 +89,8 @@ def _load_pi(folder: Path, config):
         raise QvlaInputError(f"--lerobot {folder}/model.safetensors: {wrong[0]} is {tuple(state[wrong[0]].shape)}, "
                              f"the config's {config.type} has {tuple(own[wrong[0]].shape)}")
     missing, unexpected = policy.load_state_dict(state, strict=False)
-    missing = [k for k in missing if not _tied(policy, k, state)]
+    tied = _tied_to_loaded(policy, state)
+    missing = [k for k in missing if k not in tied]
     if missing or unexpected:
         what = f"has no {missing[0]}" if missing else f"has {unexpected[0]}, which the config's model has not"
         raise QvlaInputError(f"--lerobot {folder}/model.safetensors {what} ({len(missing)} missing, "
@@ -106,13 +107,11 @@ def _logs_below_error_dropped():
         logging.disable(logging.NOTSET)
 
 
-def _tied(policy, key: str, loaded: dict) -> bool:
-    """``key`` is a parameter tied to one that was loaded (save_pretrained stores a tied tensor once)."""
+def _tied_to_loaded(policy, loaded: dict) -> set[str]:
+    """The parameters that share storage with one in ``loaded`` (save_pretrained stores a tied tensor once)."""
     tensors = dict(policy.named_parameters(remove_duplicate=False))
-    if key not in tensors:
-        return False
-    pointer = tensors[key].data_ptr()
-    return any(name in loaded for name, t in tensors.items() if name != key and t.data_ptr() == pointer)
+    stored = {t.data_ptr() for name, t in tensors.items() if name in loaded}
+    return {name for name, t in tensors.items() if name not in loaded and t.data_ptr() in stored}
 
 
 def graphs_of(policy):

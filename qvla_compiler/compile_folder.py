@@ -21,13 +21,7 @@ from qvla_compiler.core import io_contract
 from qvla_compiler.core.atomic import write_json_atomic
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.runtime.lerobot_contract import CONTRACT, load_contract
-
-
-def graph_buffers(calib: str | Path, graphs) -> dict[str, Path]:
-    """calib.npz -> {graph: calib.<graph>.npz} (qvla-calib's names for an export folder's buffers)."""
-    calib = Path(calib)
-    stem = calib.with_suffix("") if calib.suffix == ".npz" else calib
-    return {g: stem.with_name(f"{stem.name}.{g}.npz") for g in graphs}
+from qvla_compiler.runtime.lerobot_runner import buffer_paths
 
 
 def plan(args) -> tuple[dict, Path, Path, list[tuple[str, Path, Path, Path]]]:
@@ -41,14 +35,14 @@ def plan(args) -> tuple[dict, Path, Path, list[tuple[str, Path, Path, Path]]]:
     for flag in ("explain", "plot", "report", "fix_input"):
         if getattr(args, flag):
             raise QvlaInputError(f"--{flag.replace('_', '-')} is for one graph: give the graph's file "
-                                 f"(e.g. {base / contract['graphs']['denoise']['file']}), not the export folder")
+                                 f"(e.g. {base / next(iter(contract['graphs'].values()))['file']}), not the export folder")
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise QvlaInputError(f"-o {out}: with an export folder, -o is a folder")
     if out.resolve() == base.resolve():
         raise QvlaInputError(f"-o {out}: the export folder itself; the float graphs are the reference qvla-eval and "
                              "the runner compare against: write the compiled ones elsewhere")
-    buffers = graph_buffers(args.calib, contract["graphs"])
+    buffers = buffer_paths(args.calib, contract["graphs"])  # the names qvla-calib wrote
     jobs = []
     for graph, entry in contract["graphs"].items():
         model, buffer = base / entry["file"], buffers[graph]
