@@ -48,10 +48,16 @@ VARIANTS = {"qvla-w4a8": ["--no-fuse"], "qvla-w4a8-fused": ["--fuse"], "qvla-w8a
             "qvla-w4a8-kf8-attn8-fused": ["--kept-float-weights", "int8", "--attention-weights", "int8"],
             "qvla-w4a8-memory-fused": ["--kept-float-weights", "int4", "--attention-weights", "int8", "--prefer", "memory"],
             # every linear quantized, the DiT's q/k/v/o too (the benchmark's qv-w4a8-all), fused
-            "qvla-w4a8-all-fused": ["--layout", "all"]}
+            "qvla-w4a8-all-fused": ["--layout", "all"],
+            # one fusion kind left out (ir/ort_fusion_kinds.py): what each kind costs or buys
+            "qvla-w4a8-fused-no-attention": ["--fusions", "norm,gelu,rotary"],
+            "qvla-w4a8-fused-no-rotary": ["--fusions", "norm,gelu,attention"],
+            "qvla-w4a8-fused-no-norm-gelu": ["--fusions", "rotary,attention"]}
 # pairs whose difference the results file states only where the intervals do not overlap
 PAIRS = (("qvla-w4a8", "qvla-w4a8-fused"), ("qvla-w8a8", "qvla-w8a8-fused"), ("qvla-w4a8-fused", "qvla-w8a8-fused"),
-         ("qvla-w4a8-fused", "qvla-w4a8-all-fused"), ("qvla-w4a8-fused", "qvla-w4a8-memory-fused"))
+         ("qvla-w4a8-fused", "qvla-w4a8-all-fused"), ("qvla-w4a8-fused", "qvla-w4a8-memory-fused"),
+         *(("qvla-w4a8-fused", f"qvla-w4a8-fused-no-{k}") for k in ("attention", "rotary", "norm-gelu")),
+         *(("qvla-w4a8", f"qvla-w4a8-fused-no-{k}") for k in ("attention", "rotary", "norm-gelu")))
 
 
 def build(model: Path, calib: Path, work: Path, only=None) -> dict[str, dict]:

@@ -23,6 +23,7 @@ repaired around the fusions (qvla_compiler.ir.ort_fusion_repairs) and their comp
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Collection
 
 import numpy as np
 import onnx_ir as ir
@@ -31,6 +32,8 @@ from onnxscript.rewriter.ort_fusions import optimize_for_ort
 
 from qvla_compiler.core.probes import make_session
 from qvla_compiler.core.quiet import quiet_logger
+from qvla_compiler.core.config import FUSION_KINDS
+from qvla_compiler.ir.ort_fusion_kinds import only_fusion_kinds
 from qvla_compiler.ir.ort_fusion_repairs import (cos_sin_cache_per_site, narrow_weight_casts, restore_narrow_weights,
                                                  untranspose_reshaped_gemms)
 from qvla_compiler.ir.fusible_region import fusible_region
@@ -82,9 +85,10 @@ class FuseOrtKernelsPass(ir.passes.InPlacePass):
     kept and `fusions` says why (`{"dropped": reason}`): a fault of the rewriter costs speed, never
     a wrong or unloadable output."""
 
-    def __init__(self, sample: dict[str, np.ndarray] | None = None):
+    def __init__(self, sample: dict[str, np.ndarray] | None = None, kinds: Collection[str] = tuple(FUSION_KINDS)):
         super().__init__()
         self.sample = sample
+        self.kinds = tuple(kinds)
         self.fusions: dict[str, int | str] = {}
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
@@ -95,7 +99,8 @@ class FuseOrtKernelsPass(ir.passes.InPlacePass):
         narrow = narrow_weight_casts(model.graph)
         # the optimizer logs every node it does not fold; the rewriting made linear (ort_fusion_speed);
         # the elementwise remainder no fusion can reach held out (fusible_region)
-        with quiet_logger("onnxscript"), cos_sin_cache_per_site(), linear_pattern_matching():
+        with (quiet_logger("onnxscript"), cos_sin_cache_per_site(), linear_pattern_matching(),
+              only_fusion_kinds(self.kinds)):
             with fusible_region(model) as held:
                 fused, counts = optimize_for_ort(model)
             if fused is not model:  # the pass is in place: keep the caller's model object
@@ -123,8 +128,9 @@ class FuseOrtKernels(CompilePass):
     writes = (FusionRecord,)
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
-        buffer = self.results.buffer
-        fusing = FuseOrtKernelsPass(next(buffer.batches(1)) if buffer is not None else None)
+        buffer, config = self.results.buffer, self.results.config
+        kinds = tuple(FUSION_KINDS) if config.fusions == "auto" else tuple(config.fusions.split(","))
+        fusing = FuseOrtKernelsPass(next(buffer.batches(1)) if buffer is not None else None, kinds)
         result = fusing(model)
         self.results.put(FusionRecord({"fusions": fusing.fusions}))
         return result

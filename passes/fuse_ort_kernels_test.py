@@ -491,3 +491,66 @@ def test_every_fusion_pattern_holds_an_op_the_remainder_has_not():
         ops = {str(n.op) for n in rule._target_pattern._nodes}
         assert ops - INERT_OPS, f"{rule.name}: {sorted(ops)}"
         assert 2 * len(rule._target_pattern._nodes) <= RADIUS, rule.name
+
+
+def _exported_attention(tmp_path, heads: int = 2, head_dim: int = 8) -> Path:
+    """Self-attention as the dynamo exporter writes torch's scaled_dot_product_attention: q/k/v
+    projections, the head reshapes, SDPA, the output projection."""
+    import torch
+
+    class Attention(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            torch.manual_seed(0)
+            self.qkv = torch.nn.ModuleList(torch.nn.Linear(heads * head_dim, heads * head_dim) for _ in range(3))
+            self.o = torch.nn.Linear(heads * head_dim, heads * head_dim)
+
+        def forward(self, x):
+            b, s, _ = x.shape
+            q, k, v = (p(x).view(b, s, heads, head_dim).transpose(1, 2) for p in self.qkv)
+            y = torch.nn.functional.scaled_dot_product_attention(q, k, v)
+            return self.o(y.transpose(1, 2).reshape(b, s, heads * head_dim))
+
+    path = tmp_path / "attention.onnx"
+    torch.onnx.export(Attention(), (torch.randn(2, 5, heads * head_dim),), str(path), dynamo=True, opset_version=18,
+                      external_data=False)
+    return path
+
+
+@pytest.mark.parametrize("kinds, fused", [(("norm", "gelu", "rotary", "attention"), True), (("norm", "gelu", "rotary"), False)])
+def test_the_attention_kind_alone_decides_the_fused_attention_and_both_are_exact(tmp_path, kinds, fused):
+    path = _exported_attention(tmp_path)
+    x = np.random.default_rng(5).standard_normal((2, 5, 16)).astype(np.float32)
+    name = ir.load(str(path)).graph.inputs[0].name
+    expected = run_ort(ir.load(str(path)), {name: x})[0]
+    model = ir.load(str(path))
+    fusing = FuseOrtKernelsPass(kinds=kinds)
+    fusing(model)
+    ops = op_types(model)
+    assert bool({"MultiHeadAttention", "Attention"} & set(ops)) == fused  # Attention: q/k/v packed into one
+    assert (fusing.fusions.get("mha2", 0) + fusing.fusions.get("mha1", 0) > 0) == fused
+    assert fused or ops.count("MatMul") == 6  # q, k, v, QK^T, PV, o: the core left to ORT's own kernels
+    assert rel_err(run_ort(model, {name: x})[0], expected) < 1e-5
+
+
+def test_a_kind_left_out_is_not_applied_and_the_upstream_driver_is_restored(tmp_path):
+    from onnxscript.rewriter.ort_fusions import _core
+
+    path = _exported_rms_norm(tmp_path)
+    before = op_types(ir.load(str(path)))
+    saved = _core.fuse_rms_normalization
+    model = ir.load(str(path))
+    fusing = FuseOrtKernelsPass(kinds=("gelu", "rotary", "attention"))
+    fusing(model)
+    assert fusing.fusions == {} and op_types(model) == before
+    assert _core.fuse_rms_normalization is saved
+
+
+def test_unknown_fusion_kinds_are_refused():
+    from qvla_compiler.core.config import QuantConfig
+    from qvla_compiler.core.errors import QvlaInputError
+
+    with pytest.raises(QvlaInputError, match="fusions must be auto or"):
+        QuantConfig(fusions="norm,mha")
+    with pytest.raises(ValueError, match="unknown fusion kind"):
+        FuseOrtKernelsPass(kinds=("mha",))(_lone_simplified_norm(18))

@@ -35,6 +35,8 @@ ATTENTION_ROLES = ("q", "k", "v", "o")
 KEPT_FLOAT_WEIGHTS = ("float", "int8", "int4")
 ATTENTION_WEIGHTS = ("float", "int8")
 PREFER = ("speed", "memory")
+# what --fuse may apply, by the kernel it emits (qvla_compiler/ir/ort_fusion_kinds.py: which fusions each is)
+FUSION_KINDS = ("norm", "gelu", "rotary", "attention")
 WEIGHT_METHODS = ("rtn", "gptq")  # how weights are rounded onto the grid (core/quant_math, core/gptq)
 
 # (region, role) pairs each layout quantizes. Roles "other" (embeddings, input/output projections,
@@ -95,6 +97,9 @@ class QuantConfig:
     fuse: bool | None = option(None, "fuse the float remainder into ONNX Runtime's CPU contrib kernels after "
                                "lowering (norms, GELU, attention core; onnxscript's ORT fusions; needs --target "
                                "ort-cpu) (default: on with --target ort-cpu, off with qdq)")
+    fusions: str = option("auto", "the fusion kinds --fuse applies, comma-separated: norm, gelu, rotary, attention; auto: "
+                          "all but attention where --cpu's kernel table measured ORT's fused attention slower than the "
+                          "ops it replaces at the graph's attention shapes", metavar="KINDS")
     target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
                          "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
     act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer", metavar="P")
@@ -201,6 +206,9 @@ class QuantConfig:
         for name, limit in (("atm_neutral", 0.25), ("ohb_neutral", 0.3)):
             if not 0.0 <= getattr(self, name) < limit:
                 raise QvlaInputError(f"{name} must be in [0, {limit}), got {getattr(self, name)}")
+        if self.fusions != "auto" and (not self.fusions or set(self.fusions.split(",")) - set(FUSION_KINDS)):
+            raise QvlaInputError(f"fusions must be auto or a comma-separated list of {', '.join(FUSION_KINDS)}, "
+                                 f"got {self.fusions!r}")
         if self.fuse is True and self.target != "ort-cpu":
             raise QvlaInputError("--fuse emits ONNX Runtime contrib ops: it needs --target ort-cpu")
         if self.error_budget < 0:
