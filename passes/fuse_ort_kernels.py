@@ -9,6 +9,11 @@ ONNX Runtime's own transformer optimizer applies to dynamo exports), each exact 
     tanh-GELU / erf-GELU                                            -> FastGelu / Gelu
     scale, QK^T, mask, Softmax, PV and the head reshapes/transposes -> MultiHeadAttention / Attention
 
+Which run: `kinds` (--fusions; qvla_compiler/ir/ort_fusion_kinds.py). The default leaves out
+`sdpa-as-mha` (an SDPA no attention pattern took, wrapped into MultiHeadAttention by Transposes),
+measured slower than the attention it replaces; where such a site is left, the graph is fused again
+without the attention kind (report `attention_left_out`): the intermediate SDPA has no kernel.
+
 The integer kernels (MatMulIntegerToFloat, MatMulNBits, QuantizeLinear) are no pattern of these rules,
 so none is undone (the census says so per linear); a quantized activation may still round differently
 where a fused kernel's float result differs in the last bits. A lone RMSNorm is written back as ONNX
@@ -32,7 +37,7 @@ from onnxscript.rewriter.ort_fusions import optimize_for_ort
 
 from qvla_compiler.core.probes import make_session
 from qvla_compiler.core.quiet import quiet_logger
-from qvla_compiler.core.config import FUSION_KINDS
+from qvla_compiler.core.config import AUTO_FUSIONS
 from qvla_compiler.ir.ort_fusion_kinds import only_fusion_kinds
 from qvla_compiler.ir.ort_fusion_repairs import (cos_sin_cache_per_site, narrow_weight_casts, restore_narrow_weights,
                                                  untranspose_reshaped_gemms)
@@ -85,7 +90,7 @@ class FuseOrtKernelsPass(ir.passes.InPlacePass):
     kept and `fusions` says why (`{"dropped": reason}`): a fault of the rewriter costs speed, never
     a wrong or unloadable output."""
 
-    def __init__(self, sample: dict[str, np.ndarray] | None = None, kinds: Collection[str] = tuple(FUSION_KINDS)):
+    def __init__(self, sample: dict[str, np.ndarray] | None = None, kinds: Collection[str] = AUTO_FUSIONS):
         super().__init__()
         self.sample = sample
         self.kinds = tuple(kinds)
@@ -93,31 +98,44 @@ class FuseOrtKernelsPass(ir.passes.InPlacePass):
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         before = Counter(n.op_type for n in model.graph)
-        sample = self.sample
-        unfused = model.clone() if sample is not None else None  # shares the tensors
-        untranspose_reshaped_gemms(model.graph)
-        narrow = narrow_weight_casts(model.graph)
-        # the optimizer logs every node it does not fold; the rewriting made linear (ort_fusion_speed);
-        # the elementwise remainder no fusion can reach held out (fusible_region)
-        with (quiet_logger("onnxscript"), cos_sin_cache_per_site(), linear_pattern_matching(),
-              only_fusion_kinds(self.kinds)):
-            with fusible_region(model) as held:
-                fused, counts = optimize_for_ort(model)
-            if fused is not model:  # the pass is in place: keep the caller's model object
-                raise RuntimeError("optimize_for_ort returned a new model")
-            restore_narrow_weights(model.graph, narrow)
-            self.fusions = {k: v for k, v in counts.items() if v}
-            opset = model.opset_imports.get("", 1)
-            standardized = pattern.RewriteRuleSet([StandardRmsNorm.rule(opset)]).apply_to_model(model)
-        if standardized:
-            self.fusions["rms_normalization_standard"] = standardized
-        if held.note():
-            self.fusions["held_out"] = held.note()
-        problem = fused_disagreement(unfused, model, sample) if sample is not None else None
+        original = model.clone()  # shares the tensors
+        self.fusions = _fuse(model, self.kinds)
+        if "sdpa-as-mha" not in self.kinds and any(n.domain == SDPA_DOMAIN for n in model.graph):
+            # an attention site only the SDPA pattern took has no kernel without sdpa-as-mha: the graph
+            # is fused again without the attention kind, its attention the ops ORT runs unfused
+            model.graph = original.clone().graph
+            kinds = tuple(k for k in self.kinds if k != "attention")
+            self.fusions = {**_fuse(model, kinds), "attention_left_out": "a site matched only as SDPA (sdpa-as-mha off)"}
+        problem = fused_disagreement(original, model, self.sample) if self.sample is not None else None
         if problem:
-            model.graph = unfused.graph
+            model.graph = original.graph
             self.fusions = {"dropped": problem}
         return ir.passes.PassResult(model, modified=Counter(n.op_type for n in model.graph) != before)
+
+
+SDPA_DOMAIN = "ai.onnxruntime._fusion"  # onnxscript's intermediate SDPA op: no runtime kernel
+
+
+def _fuse(model: ir.Model, kinds: Collection[str]) -> dict[str, int | str]:
+    """optimize_for_ort's fusions of `kinds` on `model`, in place, with qvla's repairs around them;
+    the counts (and `held_out`, `rms_normalization_standard`) of what was fused."""
+    untranspose_reshaped_gemms(model.graph)
+    narrow = narrow_weight_casts(model.graph)
+    # the optimizer logs every node it does not fold; the rewriting made linear (ort_fusion_speed);
+    # the elementwise remainder no fusion can reach held out (fusible_region)
+    with quiet_logger("onnxscript"), cos_sin_cache_per_site(), linear_pattern_matching(), only_fusion_kinds(kinds):
+        with fusible_region(model) as held:
+            fused, counts = optimize_for_ort(model)
+        if fused is not model:  # the pass is in place: keep the caller's model object
+            raise RuntimeError("optimize_for_ort returned a new model")
+        restore_narrow_weights(model.graph, narrow)
+        fusions: dict[str, int | str] = {k: v for k, v in counts.items() if v}
+        standardized = pattern.RewriteRuleSet([StandardRmsNorm.rule(model.opset_imports.get("", 1))]).apply_to_model(model)
+    if standardized:
+        fusions["rms_normalization_standard"] = standardized
+    if held.note():
+        fusions["held_out"] = held.note()
+    return fusions
 
 
 class FuseOrtKernels(CompilePass):
@@ -129,8 +147,7 @@ class FuseOrtKernels(CompilePass):
 
     def call(self, model: ir.Model) -> ir.passes.PassResult:
         buffer, config = self.results.buffer, self.results.config
-        kinds = tuple(FUSION_KINDS) if config.fusions == "auto" else tuple(config.fusions.split(","))
-        fusing = FuseOrtKernelsPass(next(buffer.batches(1)) if buffer is not None else None, kinds)
+        fusing = FuseOrtKernelsPass(next(buffer.batches(1)) if buffer is not None else None, config.fusion_kinds)
         result = fusing(model)
         self.results.put(FusionRecord({"fusions": fusing.fusions}))
         return result

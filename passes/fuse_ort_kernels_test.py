@@ -554,3 +554,37 @@ def test_unknown_fusion_kinds_are_refused():
         QuantConfig(fusions="norm,mha")
     with pytest.raises(ValueError, match="unknown fusion kind"):
         FuseOrtKernelsPass(kinds=("mha",))(_lone_simplified_norm(18))
+
+
+def _exported_sdpa_of_4d_inputs(tmp_path) -> Path:
+    """SDPA on q/k/v given as (B, N, S, H): no projection in front, so no MultiHeadAttention pattern
+    takes it, only the SDPA one (upstream then wraps it into MHA: sdpa-as-mha)."""
+    import torch
+
+    class Sdpa(torch.nn.Module):
+        def forward(self, q, k, v):
+            return torch.nn.functional.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(2, 5, 16)
+
+    path = tmp_path / "sdpa.onnx"
+    torch.onnx.export(Sdpa(), tuple(torch.randn(2, 2, 5, 8) for _ in range(3)), str(path), dynamo=True,
+                      opset_version=18, external_data=False)
+    return path
+
+
+@pytest.mark.parametrize("kinds", [None, ("attention", "sdpa-as-mha")])
+def test_an_sdpa_only_site_stays_unfused_unless_sdpa_as_mha_is_asked_for(tmp_path, kinds):
+    path = _exported_sdpa_of_4d_inputs(tmp_path)
+    rng = np.random.default_rng(6)
+    feed = {v.name: rng.standard_normal((2, 2, 5, 8)).astype(np.float32) for v in ir.load(str(path)).graph.inputs}
+    expected = run_ort(ir.load(str(path)), feed)[0]
+    model = ir.load(str(path))
+    fusing = FuseOrtKernelsPass(kinds=kinds) if kinds else FuseOrtKernelsPass()
+    fusing(model)
+    got = op_types(model)
+    assert "SDPA" not in got
+    if kinds:
+        assert "MultiHeadAttention" in got and fusing.fusions.get("sdpa_via_mha") == 1
+    else:  # the core as exported: QK^T, Softmax, PV
+        assert "MultiHeadAttention" not in got and got.count("Softmax") == 1 and got.count("MatMul") == 2
+        assert "attention_left_out" in fusing.fusions and "sdpa" not in fusing.fusions
+    assert rel_err(run_ort(model, feed)[0], expected) < 1e-5

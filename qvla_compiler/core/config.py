@@ -36,7 +36,8 @@ KEPT_FLOAT_WEIGHTS = ("float", "int8", "int4")
 ATTENTION_WEIGHTS = ("float", "int8")
 PREFER = ("speed", "memory")
 # what --fuse may apply, by the kernel it emits (qvla_compiler/ir/ort_fusion_kinds.py: which fusions each is)
-FUSION_KINDS = ("norm", "gelu", "rotary", "attention")
+FUSION_KINDS = ("norm", "gelu", "rotary", "attention", "sdpa-as-mha")
+AUTO_FUSIONS = FUSION_KINDS[:4]  # sdpa-as-mha measured slower than the unfused attention (ort_fusion_kinds.py)
 WEIGHT_METHODS = ("rtn", "gptq")  # how weights are rounded onto the grid (core/quant_math, core/gptq)
 
 # (region, role) pairs each layout quantizes. Roles "other" (embeddings, input/output projections,
@@ -97,9 +98,9 @@ class QuantConfig:
     fuse: bool | None = option(None, "fuse the float remainder into ONNX Runtime's CPU contrib kernels after "
                                "lowering (norms, GELU, attention core; onnxscript's ORT fusions; needs --target "
                                "ort-cpu) (default: on with --target ort-cpu, off with qdq)")
-    fusions: str = option("auto", "the fusion kinds --fuse applies, comma-separated: norm, gelu, rotary, attention; auto: "
-                          "all but attention where --cpu's kernel table measured ORT's fused attention slower than the "
-                          "ops it replaces at the graph's attention shapes", metavar="KINDS")
+    fusions: str = option("auto", "the fusion kinds --fuse applies, comma-separated: norm, gelu, rotary, attention, "
+                          "sdpa-as-mha; auto: all but sdpa-as-mha, measured slower than the attention it replaces "
+                          "(docs/design-notes.md, Fusion kinds)", metavar="KINDS")
     target: str = option("ort-cpu", "qdq: canonical QuantizeLinear/DequantizeLinear for any runtime; "
                          "ort-cpu: lowered to ONNX Runtime's CPU integer kernels", choices=TARGETS)
     act_percentile: float = option(99.9, "clip activations at this percentile of |x| on the buffer", metavar="P")
@@ -239,6 +240,11 @@ class QuantConfig:
         """Weight bits for a linear the layout leaves float (None: it stays float)."""
         choice = self.attention_weights if region == "action" and role in ATTENTION_ROLES else self.kept_float_weights
         return {"float": None, "int8": 8, "int4": 4}[choice]
+
+    @property
+    def fusion_kinds(self) -> tuple[str, ...]:
+        """The fusion kinds FuseOrtKernels applies (``fusions`` with auto resolved)."""
+        return AUTO_FUSIONS if self.fusions == "auto" else tuple(self.fusions.split(","))
 
     @property
     def fuses(self) -> bool:

@@ -10,11 +10,16 @@ core/kernel_choice.py `attention_fusion_choice`):
     rotary     RotaryEmbedding and its cos/sin cache
     attention  the SDPA pattern and what becomes of it: MultiHeadAttention, Attention,
                GroupQueryAttention (with packed QKV)
+    sdpa-as-mha  an SDPA no attention pattern took, as MultiHeadAttention between Transposes and
+               Reshapes to and from its (B, S, N*H) layout (onnxscript's `replace_sdpa_by_mha`)
 
 For the duration of the block the fusion functions of the kinds left out are replaced in
 onnxscript's driver module by ones that fuse nothing (count 0), so the others run in upstream's
-order, unchanged. The SDPA fusion belongs to `attention`: alone it is only an intermediate
-function that the driver's final inlining undoes. The rules every kind shares (Gemm -> MatMul +
+order, unchanged. The SDPA fusion belongs to `attention`: alone (no MHA pattern and no
+`sdpa-as-mha`) it is only an intermediate function that the driver's final inlining undoes, the
+unfused attention again. `auto` (QuantConfig.fusions) is every kind but `sdpa-as-mha`: the one kind
+measured slower than the ops it replaces (pi0.5's full-size denoise step, where the rotary fusion is
+left out: 0.705x FP32 against 0.577x fused and 0.572x unfused; bench/results/fuse_latency_pi05_full_vnni.md). The rules every kind shares (Gemm -> MatMul +
 Add, FusedMatMul, Softmax upcasts) always run: ORT's own optimizer applies them at load anyway.
 An onnxscript whose driver lacks one of these names is refused (RuntimeError naming it) rather
 than fused in an unknown way.
@@ -32,7 +37,8 @@ FUSION_FUNCTIONS: dict[str, tuple[str, ...]] = {  # kind -> onnxscript's fusion 
     "gelu": ("fuse_erfgelu", "fuse_gelu", "fuse_bias_gelu"),
     "rotary": ("fuse_rotary_embedding", "fuse_cos_sin_cache", "fuse_partial_rotary_embedding"),
     "attention": ("fuse_sdpa", "fuse_gqa", "fuse_qkv_gqa", "fuse_mha1", "fuse_mha2", "fuse_mha_scale",
-                  "fuse_mha_bias", "fuse_attention", "replace_sdpa_by_mha"),
+                  "fuse_mha_bias", "fuse_attention"),
+    "sdpa-as-mha": ("replace_sdpa_by_mha",),
 }
 assert tuple(FUSION_FUNCTIONS) == FUSION_KINDS
 
