@@ -81,13 +81,10 @@ def parse_build(spec: str, export: Path) -> tuple[str, dict[str, Path]]:
 
 
 def make_runner(export: Path, graphs: dict[str, Path], stats: dict, threads: int):
-    """The runner with ORT's spinning off in its sessions (runtime/latency.py ort_session)."""
+    """The runner as a deployment builds it (its sessions: runtime/latency.py ort_session, spinning off)."""
     from qvla_compiler.runtime import lerobot_runner as lr
-    from qvla_compiler.runtime.latency import ort_session
-    from qvla_compiler.runtime.lerobot_env import patched
 
-    with patched(lr, "_session", ort_session):
-        return lr.LeRobotRunner(export, graphs, dataset_stats=stats, threads=threads)
+    return lr.LeRobotRunner(export, graphs, dataset_stats=stats, threads=threads)
 
 
 def timed(runner):

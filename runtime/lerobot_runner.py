@@ -39,11 +39,11 @@ import types
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 from tqdm import tqdm
 
 from qvla_compiler.core.errors import QvlaInputError
 from qvla_compiler.core.hashing import file_sha256
+from qvla_compiler.runtime.latency import ort_session
 from qvla_compiler.runtime.lerobot_contract import load_config, load_contract
 from qvla_compiler.runtime.lerobot_env import import_lerobot
 
@@ -69,7 +69,8 @@ class LeRobotRunner:
             raise QvlaInputError(f"{self.folder}: a {self.config.type} policy, the contract is of a "
                                  f"{self.contract['policy']['type']}")
         self.preprocessor, self.postprocessor = make_processors(self.config, self.folder, dataset_stats)
-        self.sessions = {name: _session(self.files[name], threads) for name in used}
+        # spinning off: between the graphs' runs the CPU goes to preprocessing, not to idle ORT threads
+        self.sessions = {name: ort_session(self.files[name], threads) for name in used}
         self.latencies: list[float] = []  # seconds of the graphs' part of each chunk
 
     @property
@@ -187,11 +188,6 @@ def _prepare(config, batch: dict, state_key: str | None):
     return images, masks, None  # pi0.5's state is in its prompt (the preprocessor's tokens)
 
 
-def _session(path: Path, threads: int):
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.log_severity_level = 3
-    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
 def _image_tensor(image):
