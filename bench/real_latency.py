@@ -78,6 +78,11 @@ QVLA = {"qvla-w4a8": ["--bits", "w4a8"], "qvla-w8a8": ["--bits", "w8a8"], "qvla-
         # the conditioning / projection linears the layout leaves float, INT8 / INT4 weight-only (MatMulNBits)
         "qvla-w4a8-kf8": ["--bits", "w4a8", "--kept-float-weights", "int8"],
         "qvla-w4a8-kf4": ["--bits", "w4a8", "--kept-float-weights", "int4"],
+        # every linear quantized, the action head's q/k/v/o too (ATM and OHB active)
+        "qvla-w4a8-all": ["--bits", "w4a8", "--layout", "all"],
+        # for a CPU with VNNI: each linear's kernel from that class's table (--cpu vnni), full-range int8
+        "qvla-w4a8-vnni": ["--bits", "w4a8", "--cpu", "vnni"],
+        "qvla-w4a8-all-vnni": ["--bits", "w4a8", "--layout", "all", "--cpu", "vnni"],
         # without the fusions of the float remainder into ORT's contrib kernels (the default fuses)
         "qvla-w4a8-no-fuse": ["--bits", "w4a8", "--no-fuse"],
         # the float remainder weight-only too, INT4 kept 4-bit in memory: qvla's memory-first build
@@ -192,7 +197,7 @@ def build_variants(fp32: Path, calib: Path, work: Path, fixed: tuple[str, ...] =
         if not wanted(name):
             continue
         path = work / f"{fp32.stem}.{name}.onnx"
-        cmd = ["qvla-compile", str(fp32), *args, "-o", str(path)]
+        cmd = ["qvla-compile", str(fp32), *args, "-o", str(path), "--report", str(path.with_suffix(".report.json"))]
 
         def compile_variant(cmd=cmd, name=name):
             log(shlex.join(cmd))
@@ -346,7 +351,7 @@ def measure_graph(fp32: Path, calib: Path, work: Path, threads: list[int], round
                     timing[t][name], timing[t]["fp32"] = pair["rows"][t][name], pair["rows"][t]["fp32"]
                 rounds_ms[name], timed = pair["runs"], pair
                 warnings.append(pair["busy_warning"])
-    profiles = {n: profile_split(variants[n]["path"], feed, max(3, rounds // 4)) for n in ("fp32", "qvla-w4a8")
+    profiles = {n: profile_split(variants[n]["path"], feed, max(3, rounds // 4)) for n in ("fp32", "qvla-w4a8", "qvla-w4a8-all-vnni")
                 if n in variants}
     every = [*QVLA, *(["qvla-w4a8-fixed"] if fixed else []), *ORT_VARIANTS, "nncf-int8", *OPENVINO_VARIANTS]
     return {"float_linears": float_linears(fp32), "variants": rows, "latency": timing, "timed_together": together,

@@ -100,6 +100,49 @@ def test_readme_real_size_table_is_the_results_file():
     assert "\n".join(real_size_rows()) in README.read_text()
 
 
+def _sections(md: str, graphs) -> dict[str, dict[str, list[str]]]:
+    """{graph: {variant: its row's cells}} of a bench/results/real_latency*.md (graphs it holds)."""
+    out = {}
+    for graph in graphs:
+        if f"\n## {graph}\n" not in md:
+            continue
+        section = md.split(f"\n## {graph}\n", 1)[1].split("\n## ", 1)[0]
+        out[graph] = {line.split(" | ")[0].lstrip("| "): [c.strip() for c in line.strip("|").split("|")]
+                      for line in section.splitlines() if line.startswith("| ") and not line.startswith("| variant")}
+    return out
+
+
+VNNI_VARIANTS = ("qvla-w4a8", "qvla-w4a8-no-fuse", "qvla-w4a8-all", "qvla-w4a8-all-vnni", "qvla-w4a8-memory", "ort-int4-b128")
+
+
+def real_size_rows_vnni() -> list[str]:
+    """The README's rows for the VNNI CPU, from bench/results/real_latency_vnni.md: each ratio at 1 / 2
+    threads (their intervals: the results file); memory-first's session beside FP32's."""
+    md = (REPO / "bench" / "results" / "real_latency_vnni.md").read_text()
+    rows = []
+    for name, graph in REAL_SIZE_GRAPHS.items():
+        cells = _sections(md, [graph]).get(graph)
+        if cells is None:
+            continue
+        ratio = lambda v, i: cells[v][i].split(" (")[0]  # noqa: E731  "0.588 [0.576, 0.624]"
+        ms = lambda i: cells["fp32"][i].split("(")[1].split()[0]  # noqa: E731
+        row = [name, f"{ms(1)} / {ms(2)} ms"]
+        for v in VNNI_VARIANTS:
+            if v not in cells:
+                row.append("-")
+                continue
+            row.append(f"{ratio(v, 1).split()[0]}x / {ratio(v, 2).split()[0]}x" + (
+                f", session {float(cells[v][4]):.0f} MB" if v == "qvla-w4a8-memory" else ""))
+        row.append(f"{float(cells['fp32'][4]):.0f} MB")
+        rows.append("| " + " | ".join(row) + " |")
+    return rows
+
+
+def test_readme_vnni_real_size_table_is_the_results_file():
+    rows = real_size_rows_vnni()
+    assert rows and "\n".join(rows) in README.read_text()
+
+
 def test_readme_is_short_and_its_links_resolve():
     text = README.read_text()
     lines = text.splitlines()
