@@ -145,7 +145,7 @@ def _attention_regions(graph: ir.Graph, attentions, nodes: dict[ir.Node, LinearL
         if masks is None:
             masks = _input_masks(graph, noise_input)
         mask = masks.get(attention.q_side, 0)
-        regions.append("action" if mask & 4 else "llm" if mask & 2 else "vision" if mask & 1 else "io")
+        regions.append(_region_of(mask))
     return regions
 
 
@@ -243,8 +243,8 @@ def _weights_not_linear(graph: ir.Graph, is_linear, noise_input: str | None) -> 
             masks = _input_masks(graph, noise_input)
         activation = next(v for v in node.inputs[:2] if v is not stored[0])
         mask = masks.get(activation, 0)
-        if mask & 6:
-            region = "action" if mask & 4 else "llm"
+        region = _region_of(mask)
+        if region in ("action", "llm"):
             how = "/".join(sorted({n.op_type for n in g.walk_back([stored[0]], lambda n: n.op_type in ops.WEIGHT_SELECT_OPS,
                                                                  lambda n: False, max_depth=8).passed})) or "as is"
             yield Gap("weights_not_linear", (node.name or "MatMul",), f"{region}: a weight read through {how}")
@@ -258,13 +258,19 @@ def _stored_weight(value: ir.Value | None) -> bool:
 
 
 def _input_masks(graph: ir.Graph, noise_input: str | None) -> dict[ir.Value, int]:
-    """Data dependence on the policy inputs: 1 images, 2 tokens, 4 the noise chain."""
+    """find_layer_roles' dependence on the policy inputs (g.input_dependence); none where the inputs
+    are not found (the roles said so already)."""
     try:
         inputs = g.policy_inputs(graph, noise_input)
     except ValueError:
         inputs = g.PolicyInputs([], [], [])
-    seeds = {v: 1 for v in inputs.images} | {v: 2 for v in inputs.tokens} | {v: 4 for v in inputs.chain}
-    return g.reachability(graph, seeds)
+    return g.input_dependence(graph, inputs)
+
+
+def _region_of(mask: int) -> str:
+    if mask >> g.CHAIN_SHIFT:
+        return "action"
+    return "llm" if mask & g.TOKENS_BIT else "vision" if mask & g.IMAGE_BIT else "io"
 
 
 def _subgraph_linears(graph: ir.Graph) -> Iterator[Gap]:

@@ -36,7 +36,7 @@ from qvla_compiler.ir.results import CompileInputs, CompilePass, Roles
 from qvla_compiler.ir.linear import REGIONS, ROLES, LinearLayer
 
 
-_IMAGE, _TOKENS, _NOISE_SHIFT = 1, 2, 2  # dependence bits; x_i of the Euler chain is bit 2 + i
+_IMAGE, _TOKENS, _NOISE_SHIFT = g.IMAGE_BIT, g.TOKENS_BIT, g.CHAIN_SHIFT  # g.input_dependence's bits
 
 
 class LayerRoleError(QvlaInputError):
@@ -272,9 +272,7 @@ def find_layer_roles(model: ir.Model, overrides: Sequence[tuple[str, str]] = (),
         inputs = g.policy_inputs(graph, noise_input)
     except ValueError as exc:
         raise LayerRoleError(str(exc)) from None
-    seeds = {v: _IMAGE for v in inputs.images} | {v: _TOKENS for v in inputs.tokens}
-    seeds.update({x: 1 << (_NOISE_SHIFT + i) for i, x in enumerate(inputs.chain)})
-    masks = g.reachability(graph, seeds)
+    masks = g.input_dependence(graph, inputs)
     for layer in layers.values():
         layer.region, layer.step = _region_step(layer, masks, attentions)
     return list(layers.values())

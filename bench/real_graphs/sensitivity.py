@@ -96,7 +96,7 @@ def _weight_noise_error(onnx_path: Path, feeds: dict, ref: np.ndarray) -> float:
     results = analyze(model, compile_inputs(None, config))
     rng = np.random.default_rng(0)
     done = set()
-    for layer in Selection(results[Roles], results.config, {}).selected:
+    for layer in Selection.of(results[Roles], results.config).selected:
         if layer.weight_key in done:
             continue
         done.add(layer.weight_key)

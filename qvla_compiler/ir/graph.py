@@ -229,6 +229,18 @@ def reachability(graph: ir.Graph, seeds: Mapping[ir.Value, int]) -> dict[ir.Valu
     return masks
 
 
+IMAGE_BIT, TOKENS_BIT, CHAIN_SHIFT = 1, 2, 2  # input_dependence's bits: x_i of the Euler chain is bit 2 + i
+
+
+def input_dependence(graph: ir.Graph, inputs: PolicyInputs) -> dict[ir.Value, int]:
+    """Bitmask per value of the policy inputs its contents depend on (`reachability`): IMAGE_BIT
+    images, TOKENS_BIT tokens, bit CHAIN_SHIFT + i the Euler chain's x_i (so `mask >> CHAIN_SHIFT`
+    is the action head's steps)."""
+    seeds = {v: IMAGE_BIT for v in inputs.images} | {v: TOKENS_BIT for v in inputs.tokens}
+    seeds.update({x: 1 << (CHAIN_SHIFT + i) for i, x in enumerate(inputs.chain)})
+    return reachability(graph, seeds)
+
+
 def euler_chain(graph: ir.Graph, noise: ir.Value | None = None) -> list[ir.Value]:
     """[x_0, x_1, ..., x_N] for an unrolled integrator x_{i+1} = x_i +/- c * v_i ending at a
     graph output and starting at a graph input (`noise` when given); [] when there is none.
