@@ -150,9 +150,7 @@ def main(argv=None) -> int:
 def render(result: dict) -> str:
     cpu, accuracy, lat = result["cpu"], result["action_error"], result["latency"]
     commands = result.get("commands", [result["command"]])
-    model = result["variants"]["fp32"]["path"]
-    subject = "the bundled policy" if model.endswith("fp32.onnx") or model.endswith("vla.onnx") else f"`{model}`"
-    lines = [f"# --fuse and the weight-only options on {subject} (ONNX Runtime CPU)", "",
+    lines = [f"# --fuse and the weight-only options on `{result['variants']['fp32']['path']}` (ONNX Runtime CPU)", "",
              ("Commands (one process each, their runs pooled): " if len(commands) > 1 else "Command: ")
              + "; ".join(f"`{c}`" for c in commands) + f" (onnxruntime {result['onnxruntime']}, revision "
              f"{result['revision']}); CPU {cpu['model']}, class {cpu['class']}, {describe_cpu(cpu)}; flags {' '.join(cpu['flags'])}.", "",

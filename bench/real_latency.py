@@ -13,7 +13,9 @@ each graph:
 - variants, built in WORKDIR/real_latency/: qvla W4A8 / W8A8 / W4A4 (`qvla-compile`, the default
   layout and target, the float remainder fused into ORT's kernels), W4A8 without that (`--no-fuse`), W4A8 with the other kept-float linears INT8 or INT4 weight-only (`--kept-float-weights
   int8` / `int4`: conditioning, state/action/time projections) and W4A8 with the float remainder weight-only (`--kept-float-weights int4
-  --attention-weights int8 --prefer memory`), ORT `quantize_static` W8A8 QDQ (MinMax on the same buffer, per-channel,
+  --attention-weights int8 --prefer memory`), W4A8 in the `all` layout (`--layout all`: the action
+  head's q/k/v/o too) and both for a VNNI CPU (`--cpu vnni`: each linear's kernel from that class's
+  table), ORT `quantize_static` W8A8 QDQ (MinMax on the same buffer, per-channel,
   every MatMul, after `quant_pre_process`) and ORT `MatMulNBitsQuantizer` int4 (symmetric,
   accuracy level 4, blocks 32 and 128, after `quant_pre_process`, which makes the weights reached
   through a Transpose constant so the quantizer sees them); past 2 GB the baselines write external

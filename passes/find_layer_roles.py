@@ -36,7 +36,6 @@ from qvla_compiler.ir.results import CompileInputs, CompilePass, Roles
 from qvla_compiler.ir.linear import REGIONS, ROLES, LinearLayer
 
 
-_IMAGE, _TOKENS, _NOISE_SHIFT = g.IMAGE_BIT, g.TOKENS_BIT, g.CHAIN_SHIFT  # g.input_dependence's bits
 
 
 class LayerRoleError(QvlaInputError):
@@ -199,18 +198,18 @@ def _sums_to_stream(value: ir.Value, stream: set[ir.Value], max_sums: int = 3) -
 
 def _region_step(layer: LinearLayer, masks, attentions: list[_Attention]) -> tuple[str, int | None]:
     mask = masks.get(layer.node.inputs[0], 0)
-    if mask >> _NOISE_SHIFT:
-        return "action", (mask >> _NOISE_SHIFT).bit_length() - 1
+    if mask >> g.CHAIN_SHIFT:
+        return "action", (mask >> g.CHAIN_SHIFT).bit_length() - 1
     if layer.role in ("k", "v"):
         mine = [a for a in attentions if layer.node in a.members["k"] + a.members["v"]]
-        queries = [masks.get(a.q_side, 0) >> _NOISE_SHIFT for a in mine]
+        queries = [masks.get(a.q_side, 0) >> g.CHAIN_SHIFT for a in mine]
         sides = [s for a in mine for s in (a.k_sides if layer.node in a.members["k"] else a.v_sides)]
-        if mine and all(queries) and not any(masks.get(s, 0) >> _NOISE_SHIFT for s in sides):
+        if mine and all(queries) and not any(masks.get(s, 0) >> g.CHAIN_SHIFT for s in sides):
             steps = {q.bit_length() - 1 for q in queries}
             return "action", steps.pop() if len(steps) == 1 else None
-    if mask & _TOKENS:
+    if mask & g.TOKENS_BIT:
         return "llm", None
-    return ("vision" if mask & _IMAGE else "io"), None
+    return ("vision" if mask & g.IMAGE_BIT else "io"), None
 
 
 def _disambiguate_names(layers: list[LinearLayer]) -> None:

@@ -552,11 +552,15 @@ def test_unknown_fusion_kinds_are_refused():
 
     with pytest.raises(QvlaInputError, match="fusions must be auto or"):
         QuantConfig(fusions="norm,mha")
+    for off in (dict(fuse=False), dict(target="qdq")):  # kinds chosen for fusions that will not run
+        with pytest.raises(QvlaInputError, match="--fusions chooses what --fuse applies"):
+            QuantConfig(fusions="norm", **off)
+    assert QuantConfig(fusions="norm").fusion_kinds == ("norm",)
     with pytest.raises(ValueError, match="unknown fusion kind"):
         FuseOrtKernelsPass(kinds=("mha",))(_lone_simplified_norm(18))
 
 
-def _exported_sdpa_of_4d_inputs(tmp_path) -> Path:
+def _exported_sdpa_of_4d_inputs(tmp_path, opset: int = 18) -> Path:
     """SDPA on q/k/v given as (B, N, S, H): no projection in front, so no MultiHeadAttention pattern
     takes it, only the SDPA one (upstream then wraps it into MHA: sdpa-as-mha)."""
     import torch
@@ -567,13 +571,14 @@ def _exported_sdpa_of_4d_inputs(tmp_path) -> Path:
 
     path = tmp_path / "sdpa.onnx"
     torch.onnx.export(Sdpa(), tuple(torch.randn(2, 2, 5, 8) for _ in range(3)), str(path), dynamo=True,
-                      opset_version=18, external_data=False)
+                      opset_version=opset, external_data=False)
     return path
 
 
+@pytest.mark.parametrize("opset", [18, 21])
 @pytest.mark.parametrize("kinds", [None, ("attention", "sdpa-as-mha")])
-def test_an_sdpa_only_site_stays_unfused_unless_sdpa_as_mha_is_asked_for(tmp_path, kinds):
-    path = _exported_sdpa_of_4d_inputs(tmp_path)
+def test_an_sdpa_only_site_stays_unfused_unless_sdpa_as_mha_is_asked_for(tmp_path, kinds, opset):
+    path = _exported_sdpa_of_4d_inputs(tmp_path, opset)
     rng = np.random.default_rng(6)
     feed = {v.name: rng.standard_normal((2, 2, 5, 8)).astype(np.float32) for v in ir.load(str(path)).graph.inputs}
     expected = run_ort(ir.load(str(path)), feed)[0]

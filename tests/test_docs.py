@@ -78,14 +78,21 @@ REAL_SIZE_GRAPHS = {"pi0.5": "pi05-full-denoise", "pi0": "pi0-full-denoise", "Sm
                     "GR00T N1.5": "groot-full-denoise"}
 
 
+def _section(md: str, graph: str) -> dict[str, list[str]] | None:
+    """{variant: its row's cells} of one graph's section of a bench/results/real_latency*.md (None: absent)."""
+    if f"\n## {graph}\n" not in md:
+        return None
+    section = md.split(f"\n## {graph}\n", 1)[1].split("\n## ", 1)[0]
+    return {line.split(" | ")[0].lstrip("| "): [c.strip() for c in line.strip("|").split("|")]
+            for line in section.splitlines() if line.startswith("| ") and not line.startswith("| variant")}
+
+
 def real_size_rows() -> list[str]:
     """The README's real-size rows, from bench/results/real_latency.md (its first section per graph)."""
     md = (REPO / "bench" / "results" / "real_latency.md").read_text()
     rows = []
     for name, graph in REAL_SIZE_GRAPHS.items():
-        section = md.split(f"\n## {graph}\n", 1)[1].split("\n## ", 1)[0]
-        cells = {line.split(" | ")[0].lstrip("| "): [c.strip() for c in line.strip("|").split("|")]
-                 for line in section.splitlines() if line.startswith("| ")}
+        cells = _section(md, graph)
         ratio = lambda variant, i: float(cells[variant][i].split()[0])  # noqa: E731
         ms = lambda i: cells["fp32"][i].split("(")[1].split()[0]  # noqa: E731
         ratios = lambda v: f"{ratio(v, 1):.2f}x / {ratio(v, 2):.2f}x"  # noqa: E731
@@ -100,18 +107,6 @@ def test_readme_real_size_table_is_the_results_file():
     assert "\n".join(real_size_rows()) in README.read_text()
 
 
-def _sections(md: str, graphs) -> dict[str, dict[str, list[str]]]:
-    """{graph: {variant: its row's cells}} of a bench/results/real_latency*.md (graphs it holds)."""
-    out = {}
-    for graph in graphs:
-        if f"\n## {graph}\n" not in md:
-            continue
-        section = md.split(f"\n## {graph}\n", 1)[1].split("\n## ", 1)[0]
-        out[graph] = {line.split(" | ")[0].lstrip("| "): [c.strip() for c in line.strip("|").split("|")]
-                      for line in section.splitlines() if line.startswith("| ") and not line.startswith("| variant")}
-    return out
-
-
 VNNI_VARIANTS = ("qvla-w4a8", "qvla-w4a8-no-fuse", "qvla-w4a8-all", "qvla-w4a8-all-vnni", "qvla-w4a8-memory", "ort-int4-b128")
 
 
@@ -121,7 +116,7 @@ def real_size_rows_vnni() -> list[str]:
     md = (REPO / "bench" / "results" / "real_latency_vnni.md").read_text()
     rows = []
     for name, graph in REAL_SIZE_GRAPHS.items():
-        cells = _sections(md, [graph]).get(graph)
+        cells = _section(md, graph)
         if cells is None:
             continue
         ratio = lambda v, i: cells[v][i].split(" (")[0]  # noqa: E731  "0.588 [0.576, 0.624]"

@@ -210,6 +210,9 @@ class QuantConfig:
         if self.fusions != "auto" and (not self.fusions or set(self.fusions.split(",")) - set(FUSION_KINDS)):
             raise QvlaInputError(f"fusions must be auto or a comma-separated list of {', '.join(FUSION_KINDS)}, "
                                  f"got {self.fusions!r}")
+        if self.fusions != "auto" and not self.fuses:
+            raise QvlaInputError("--fusions chooses what --fuse applies: it needs the fusions on (--target ort-cpu, "
+                                 "not --no-fuse)")
         if self.fuse is True and self.target != "ort-cpu":
             raise QvlaInputError("--fuse emits ONNX Runtime contrib ops: it needs --target ort-cpu")
         if self.error_budget < 0:

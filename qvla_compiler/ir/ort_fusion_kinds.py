@@ -2,8 +2,7 @@
 
 `optimize_for_ort` applies every fusion of `fuse_xformers` in a fixed order. qvla groups them by the
 kernel they emit (FUSION_FUNCTIONS) so that one kind can be left out where its kernel is slower than the
-ops it replaces (passes/fuse_ort_kernels.py decides; the attention kind is measured per CPU class,
-core/kernel_choice.py `attention_fusion_choice`):
+ops it replaces (QuantConfig.fusions says which run; passes/fuse_ort_kernels.py applies them):
 
     norm       SimplifiedLayerNormalization, Skip(Simplified)LayerNormalization
     gelu       Gelu, FastGelu, BiasGelu (com.microsoft)
@@ -17,10 +16,10 @@ For the duration of the block the fusion functions of the kinds left out are rep
 onnxscript's driver module by ones that fuse nothing (count 0), so the others run in upstream's
 order, unchanged. The SDPA fusion belongs to `attention`: alone (no MHA pattern and no
 `sdpa-as-mha`) it is only an intermediate function that the driver's final inlining undoes, the
-unfused attention again. `auto` (QuantConfig.fusions) is every kind but `sdpa-as-mha`: the one kind
-measured slower than the ops it replaces (pi0.5's full-size denoise step, where the rotary fusion is
-left out: 0.705x FP32 against 0.577x fused and 0.572x unfused; bench/results/fuse_latency_pi05_full_vnni.md). The rules every kind shares (Gemm -> MatMul +
-Add, FusedMatMul, Softmax upcasts) always run: ORT's own optimizer applies them at load anyway.
+unfused attention again. `auto` (QuantConfig.fusions) is every kind but `sdpa-as-mha`, the one kind
+measured slower than the ops it replaces (docs/design-notes.md, *Fusion kinds*). The rules every kind
+shares (Gemm -> MatMul + Add, FusedMatMul, Softmax upcasts) always run: ORT's own optimizer applies
+them at load anyway.
 An onnxscript whose driver lacks one of these names is refused (RuntimeError naming it) rather
 than fused in an unknown way.
 """
